@@ -1,0 +1,1 @@
+"""One module per ``softennet`` subcommand, each with ``register(subparsers)``; keep imports lazy."""

@@ -1,0 +1,363 @@
+"""Typed, validated configuration for one training run, and its presets.
+
+A configuration is plain data (YAML or dict) validated into :class:`Config`. Unknown keys and wrong
+types raise :class:`ConfigError` naming the dotted key path and the expected type. Presets live in
+``softennet/presets/<name>.yaml``; a YAML file may ``extends:`` a preset or another file.
+
+The run id of a configuration is :func:`config_hash` over :func:`result_dict`, which drops the keys
+that cannot change the result (:data:`NON_RESULT_KEYS`).
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal, Optional, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+PRESET_DIR = Path(__file__).with_name("presets")
+
+
+from softennet.errors import UserError
+
+
+class ConfigError(UserError, ValueError):
+    """A configuration that cannot be used; the message names the source, key path and expectation."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class PhantomConfig(_Strict):
+    """Rendering parameters of the embedded phantom (used when ``data.dataset == 'phantom'``)."""
+
+    seed: int = 0
+    sequences: int = 9  # one per material x lighting by default (3 x 3)
+    frames: int = 60
+    size: int = 64
+    camera: Literal["pinhole", "double_sphere"] = "pinhole"
+    fov_deg: float = 90.0
+    xi: float = 0.4  # double-sphere parameters, used only with camera == double_sphere
+    ds_alpha: float = 0.55
+
+
+class DataConfig(_Strict):
+    dataset: Literal["phantom", "ucl2019", "simcol3d", "frames"] = "phantom"
+    root: Optional[str] = None  # data folder; for the phantom: None renders into the cache
+    cache_dir: Optional[str] = None  # phantom cache root (default: $SOFTENNET_CACHE or ~/.cache/softennet)
+    phantom: PhantomConfig = Field(default_factory=PhantomConfig)
+    height: int = 64
+    width: int = 64
+    hflip: bool = True  # applied only to centred pinhole data
+    frame_step: int = 1  # source = target +/- frame_step
+    # explicit split by sequence name; None uses the dataset's own split (UCL 2019: SPEC 1.2;
+    # phantom/SimCol3D: last sequences held out)
+    val_sequences: Optional[list[str]] = None
+    test_sequences: Optional[list[str]] = None
+    max_train_pairs: Optional[int] = None  # cap (deterministic subset) for CPU-sized runs
+    max_eval_frames: Optional[int] = None
+    num_workers: int = 0
+
+    @field_validator("height", "width")
+    @classmethod
+    def _multiple_of_32(cls, v: int) -> int:
+        if v <= 0 or v % 32:
+            raise ValueError(f"must be a positive multiple of 32, got {v}")
+        return v
+
+
+class ModelConfig(_Strict):
+    tasks: list[Literal["depth", "lumen"]] = Field(default_factory=lambda: ["depth", "lumen"])
+    pathway: Literal["none", "conv", "pac"] = "pac"
+    pathway_levels: list[int] = Field(default_factory=lambda: [0, 1, 2, 3, 4])  # decoder levels, 4 = coarsest
+    pathway_directions: list[Literal["lumen_to_depth", "depth_to_lumen"]] = Field(
+        default_factory=lambda: ["lumen_to_depth", "depth_to_lumen"])
+    encoder_layers: Literal[18] = 18
+    pretrained: Optional[str] = None  # local ImageNet ResNet18 state_dict file
+    min_depth: float = 0.1
+    max_depth: float = 20.0
+
+    @model_validator(mode="after")
+    def _check(self) -> "ModelConfig":
+        if not self.tasks:
+            raise ValueError("tasks: at least one of depth, lumen")
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"tasks: duplicates in {self.tasks}")
+        if self.pathway != "none" and set(self.tasks) != {"depth", "lumen"}:
+            raise ValueError("pathway: pathways need both tasks (set pathway: none for a baseline)")
+        bad = [lvl for lvl in self.pathway_levels if lvl not in range(5)]
+        if bad:
+            raise ValueError(f"pathway_levels: levels must be in 0..4, got {bad}")
+        if not 0 < self.min_depth < self.max_depth:
+            raise ValueError("min_depth/max_depth: need 0 < min_depth < max_depth")
+        return self
+
+
+class LossConfig(_Strict):
+    eta: float = 0.85
+    sigma: tuple[float, float, float] = (1.0, 0.5, 0.001)  # photometric, consistency, smoothness
+    ssim_window: int = 3
+    scales: int = 4
+    validity_mask: bool = True
+    ego_mask: bool = True
+    clip: bool = True
+    clip_percentile: float = 95.0
+    consistency: bool = True
+    occlusion_weight: bool = True
+    smoothness: bool = True
+    weighting: Literal["fixed", "learned"] = "learned"
+    w_depth: float = 1.0
+    w_lumen: float = 1.0
+    rho_clamp: float = 3.0
+
+    @field_validator("clip_percentile")
+    @classmethod
+    def _pct(cls, v: float) -> float:
+        if not 0 < v <= 100:
+            raise ValueError(f"must be in (0, 100], got {v}")
+        return v
+
+    @field_validator("scales")
+    @classmethod
+    def _scales(cls, v: int) -> int:
+        if v not in range(1, 5):
+            raise ValueError(f"must be 1..4, got {v}")
+        return v
+
+
+class AlphaConfig(_Strict):
+    """PAC-alpha schedule. ``fixed``: ``value``; ``geometric``: start * factor**(epoch // period), capped;
+    ``list``: ``values[epoch]`` (last value repeated)."""
+
+    mode: Literal["fixed", "geometric", "list"] = "geometric"
+    value: float = 1.0
+    start: float = 1e-4
+    factor: float = 2.0
+    period_epochs: int = 5
+    cap: float = 1.0
+    values: list[float] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _check(self) -> "AlphaConfig":
+        if self.mode == "list" and not self.values:
+            raise ValueError("values: mode 'list' needs a non-empty list")
+        if self.period_epochs < 1:
+            raise ValueError("period_epochs: must be >= 1")
+        return self
+
+    def at(self, epoch: int) -> float:
+        """Alpha in effect during ``epoch`` (0-based)."""
+        if self.mode == "fixed":
+            return float(self.value)
+        if self.mode == "list":
+            return float(self.values[min(epoch, len(self.values) - 1)])
+        return float(min(self.cap, self.start * self.factor ** (epoch // self.period_epochs)))
+
+
+class OptimConfig(_Strict):
+    lr: float = 1e-4
+    lr_milestones: list[int] = Field(default_factory=lambda: [30])  # epochs after which lr *= lr_gamma
+    lr_gamma: float = 0.5
+    weight_decay: float = 0.0
+
+
+class TrainConfig(_Strict):
+    epochs: int = 40
+    batch_size: int = 20
+    max_steps_per_epoch: Optional[int] = None
+    eval_every_epochs: int = 1
+    checkpoint_every_steps: int = 200
+    log_every_steps: int = 10
+    amp: bool = True  # autocast on CUDA only
+
+
+class EvalConfig(_Strict):
+    val_split: Literal["val", "test"] = "val"
+    best_metric: str = "abs_rel"
+    best_mode: Literal["min", "max"] = "min"
+    batch_size: int = 8
+
+
+class Config(_Strict):
+    data: DataConfig = Field(default_factory=DataConfig)
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    loss: LossConfig = Field(default_factory=LossConfig)
+    alpha: AlphaConfig = Field(default_factory=AlphaConfig)
+    optim: OptimConfig = Field(default_factory=OptimConfig)
+    train: TrainConfig = Field(default_factory=TrainConfig)
+    eval: EvalConfig = Field(default_factory=EvalConfig)
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    threads: Optional[int] = None  # torch CPU threads; None leaves torch's default
+
+    @model_validator(mode="after")
+    def _check(self) -> "Config":
+        if "depth" not in self.model.tasks and self.eval.best_metric in DEPTH_METRICS:
+            # lumen-only baselines cannot be ranked on a depth metric: rank on lumen IoU
+            object.__setattr__(self.eval, "best_metric", "lumen_iou")
+            object.__setattr__(self.eval, "best_mode", "max")
+        return self
+
+
+DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+LUMEN_METRICS = ("lumen_iou", "mean_iou")
+
+# Keys that cannot change a run's numbers: excluded from its id.
+NON_RESULT_KEYS = (
+    "data.root",
+    "data.cache_dir",
+    "data.num_workers",
+    "device",
+    "threads",
+    "train.log_every_steps",
+    "train.checkpoint_every_steps",
+    "eval.batch_size",
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# loading
+
+
+def _format_loc(loc: tuple) -> str:
+    return ".".join(str(p) for p in loc)
+
+
+def _expected(err: dict) -> str:
+    kind = err.get("type", "")
+    if kind == "extra_forbidden":
+        return "unknown key"
+    return err.get("msg", kind)
+
+
+def validate(data: dict, source: str = "<config>") -> Config:
+    """Validate a plain dict into a :class:`Config`; errors name ``source`` and the key path."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            path = _format_loc(err["loc"]) or "<root>"
+            got = err.get("input")
+            got_s = "" if isinstance(got, dict) else f" (got {got!r})"
+            lines.append(f"{source}: {path}: {_expected(err)}{got_s}")
+        raise ConfigError("\n".join(lines)) from None
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+def _read_yaml(path: Path) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"{path}: file does not exist")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def load_raw(source: Union[str, Path, dict], _seen: Optional[tuple] = None, _base_dir: Optional[Path] = None) -> dict:
+    """Resolve a preset name, YAML file or dict (following ``extends``) into a plain, unvalidated dict."""
+    _seen = _seen or ()
+    if isinstance(source, dict):
+        data = copy.deepcopy(source)
+        here = _base_dir or Path.cwd()
+        name = "<inline>"
+    else:
+        text = str(source)
+        path = Path(text)
+        if not text.endswith((".yaml", ".yml")) and not path.exists():
+            if text not in preset_names():
+                raise ConfigError(f"{text}: neither a preset ({', '.join(preset_names())}) nor an existing file")
+            path = PRESET_DIR / f"{text}.yaml"
+        elif _base_dir is not None and not path.is_absolute():
+            path = _base_dir / path
+        path = path.resolve()
+        if path in _seen:
+            chain = " -> ".join(str(p) for p in (*_seen, path))
+            raise ConfigError(f"{path}: extends cycle: {chain}")
+        _seen = (*_seen, path)
+        data = _read_yaml(path)
+        here = path.parent
+        name = str(path)
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data
+    if not isinstance(parent, str):
+        raise ConfigError(f"{name}: extends: expected a preset name or file path, got {parent!r}")
+    base = load_raw(parent, _seen, here)
+    return deep_merge(base, data)
+
+
+def deep_merge(base: dict, update: dict) -> dict:
+    """Recursively merge ``update`` into a copy of ``base`` (mappings merge, everything else replaces)."""
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def apply_overrides(data: dict, overrides: Optional[dict[str, Any]], source: str = "<overrides>") -> dict:
+    """Return a copy of ``data`` with dotted-key overrides applied: ``{"model.pathway": "conv"}``."""
+    out = copy.deepcopy(data)
+    for dotted, value in (overrides or {}).items():
+        parts = dotted.split(".")
+        node = out
+        for i, part in enumerate(parts[:-1]):
+            nxt = node.get(part)
+            if nxt is None:
+                nxt = node[part] = {}
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"{source}: {'.'.join(parts[:i + 1])}: is not a mapping, cannot set {dotted}")
+            node = nxt
+        node[parts[-1]] = copy.deepcopy(value)
+    return out
+
+
+def load_config(source: Union[str, Path, dict, Config], overrides: Optional[dict[str, Any]] = None) -> Config:
+    """Load and validate a configuration from a preset name, a YAML path or a dict, plus overrides."""
+    if isinstance(source, Config):
+        source = source.model_dump(mode="json")
+    raw = load_raw(source)
+    raw = apply_overrides(raw, overrides)
+    name = source if isinstance(source, (str, Path)) else "<inline>"
+    return validate(raw, str(name))
+
+
+def to_dict(cfg: Config) -> dict:
+    return cfg.model_dump(mode="json")
+
+
+def result_dict(cfg: Union[Config, dict]) -> dict:
+    """The resolved configuration minus :data:`NON_RESULT_KEYS` (what a run id hashes)."""
+    data = to_dict(cfg) if isinstance(cfg, Config) else to_dict(validate(cfg))
+    for dotted in NON_RESULT_KEYS:
+        node = data
+        parts = dotted.split(".")
+        for part in parts[:-1]:
+            node = node.get(part, {})
+        node.pop(parts[-1], None)
+    return data
+
+
+def config_hash(cfg: Union[Config, dict], length: int = 12) -> str:
+    """Content hash of the result-relevant configuration: same configuration, same id."""
+    blob = json.dumps(result_dict(cfg), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:length]
+
+
+def dump_yaml(cfg: Config) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
