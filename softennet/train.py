@@ -1,0 +1,388 @@
+"""The training loop: one variant, resumable. The only place that steps an optimiser.
+
+``train(config, run_dir)`` trains one configuration and writes into ``run_dir``:
+
+- ``config.yaml``   the resolved configuration
+- ``metrics.jsonl`` one JSON object per line: ``{"kind": "train", ...}`` every ``log_every_steps``
+  steps (losses, alpha, lr, g1/g2, pairs/s) and ``{"kind": "val", ...}`` per evaluation
+- ``metrics.json``  final test metrics of the best checkpoint (written last: its presence means done)
+- ``checkpoints/last.pt`` and ``checkpoints/best.pt`` (atomic), ``log.txt``, ``env.json``
+
+An interrupted run resumes from ``checkpoints/last.pt``: model, optimiser, schedulers, task weights,
+AMP scaler, RNG states, epoch, position in the epoch's data order and the length of
+``metrics.jsonl`` at that moment are restored, so a resumed CPU run ends with the same numbers as an
+uninterrupted one.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from pathlib import Path
+from typing import Any, Callable, Optional, Union
+
+import numpy as np
+import torch
+
+from softennet.config import Config, config_hash, dump_yaml, load_config, to_dict
+from softennet.errors import UserError
+from softennet.runfiles import append_jsonl, atomic_write_text, atomic_torch_save, env_info, truncate_jsonl
+
+
+class NonFiniteLossError(RuntimeError):
+    """A loss term became NaN or infinite; the message names the step and the term."""
+
+
+ProgressFn = Callable[[dict], None]
+
+
+# ---------------------------------------------------------------------------------------------
+# small pieces
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise UserError("device: 'cuda' requested but CUDA is not available on this machine")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    return torch.device(name)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def epoch_order(n_items: int, seed: int, epoch: int) -> list[int]:
+    """Deterministic shuffled order of the training pairs for one epoch."""
+    gen = torch.Generator().manual_seed(seed * 100_003 + epoch)
+    return torch.randperm(n_items, generator=gen).tolist()
+
+
+def _rng_state() -> dict:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+
+
+def _scalar(v: Any) -> float:
+    return float(v.detach().float().item()) if torch.is_tensor(v) else float(v)
+
+
+class _Log:
+    """Appends human-readable lines to ``log.txt`` (and flushes each one)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def __call__(self, msg: str) -> None:
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        with open(self.path, "a") as fh:
+            fh.write(f"{stamp} {msg}\n")
+
+
+# ---------------------------------------------------------------------------------------------
+# the loop
+
+
+class Trainer:
+    """Holds the state of one training run; :func:`train` is the public entry point."""
+
+    def __init__(self, cfg: Config, run_dir: Path, progress: Union[None, bool, ProgressFn] = None):
+        from softennet.data.pairs import build_datasets
+        from softennet.losses import TaskWeighting
+        from softennet.nets.build import build_model
+
+        self.cfg = cfg
+        self.run_dir = run_dir
+        self.ckpt_dir = run_dir / "checkpoints"
+        self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+        self.jsonl = run_dir / "metrics.jsonl"
+        self.log = _Log(run_dir / "log.txt")
+        self.progress = progress
+        self.device = resolve_device(cfg.device)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+
+        seed_everything(cfg.seed)
+        self.datasets = build_datasets(cfg.data)
+        self.camera_model = self.datasets["train"].camera_model
+        self.model = build_model(cfg.model).to(self.device)
+        self.has_depth = "depth" in cfg.model.tasks
+        self.has_lumen = "lumen" in cfg.model.tasks
+        self.weighting = None
+        if cfg.loss.weighting == "learned" and self.has_depth and self.has_lumen:
+            self.weighting = TaskWeighting(rho_clamp=cfg.loss.rho_clamp).to(self.device)
+        groups = [{"params": [p for p in self.model.parameters() if p.requires_grad],
+                   "weight_decay": cfg.optim.weight_decay}]
+        if self.weighting is not None:
+            groups.append({"params": list(self.weighting.parameters()), "weight_decay": 0.0})
+        self.optimizer = torch.optim.Adam(groups, lr=cfg.optim.lr)
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
+            self.optimizer, milestones=cfg.optim.lr_milestones, gamma=cfg.optim.lr_gamma)
+        self.use_amp = cfg.train.amp and self.device.type == "cuda"
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
+
+        n_train = len(self.datasets["train"])
+        if n_train == 0:
+            raise UserError(f"data: the training split is empty ({cfg.data.dataset} at {cfg.data.root or 'phantom cache'})")
+        batches = n_train // cfg.train.batch_size or 1
+        self.steps_per_epoch = min(batches, cfg.train.max_steps_per_epoch or batches)
+        self.epoch = 0
+        self.step_in_epoch = 0
+        self.global_step = 0
+        self.best_value: Optional[float] = None
+        self.best_epoch: Optional[int] = None
+        self.wall_s = 0.0
+
+    # -- checkpoints -----------------------------------------------------------------------
+    def _state(self) -> dict:
+        return {
+            "model": self.model.state_dict(),
+            "weighting": self.weighting.state_dict() if self.weighting is not None else None,
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "rng": _rng_state(),
+            "epoch": self.epoch,
+            "step_in_epoch": self.step_in_epoch,
+            "global_step": self.global_step,
+            "data_order": epoch_order(len(self.datasets["train"]), self.cfg.seed, self.epoch),
+            "best_value": self.best_value,
+            "best_epoch": self.best_epoch,
+            "jsonl_lines": _count_lines(self.jsonl),
+            "wall_s": self.wall_s,
+            "config_hash": config_hash(self.cfg),
+            "camera_model": self.camera_model,
+        }
+
+    def save(self, name: str) -> None:
+        atomic_torch_save(self._state(), self.ckpt_dir / f"{name}.pt")
+
+    def try_resume(self) -> bool:
+        path = self.ckpt_dir / "last.pt"
+        if not path.exists():
+            return False
+        try:
+            state = torch.load(path, map_location=self.device, weights_only=False)
+        except Exception as exc:  # a corrupt checkpoint is never silently replaced
+            raise UserError(f"{path}: cannot load checkpoint ({exc}); move it away to restart the run") from None
+        if state.get("config_hash") != config_hash(self.cfg):
+            raise UserError(f"{path}: checkpoint belongs to another configuration "
+                            f"({state.get('config_hash')} != {config_hash(self.cfg)})")
+        self.model.load_state_dict(state["model"])
+        if self.weighting is not None and state["weighting"] is not None:
+            self.weighting.load_state_dict(state["weighting"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        _set_rng_state(state["rng"])
+        self.epoch = state["epoch"]
+        self.step_in_epoch = state["step_in_epoch"]
+        self.global_step = state["global_step"]
+        self.best_value = state["best_value"]
+        self.best_epoch = state["best_epoch"]
+        self.wall_s = state.get("wall_s", 0.0)
+        truncate_jsonl(self.jsonl, state["jsonl_lines"])
+        self.log(f"resumed from {path} at epoch {self.epoch} step {self.global_step}")
+        return True
+
+    # -- one step --------------------------------------------------------------------------
+    def _forward_losses(self, batch: dict) -> dict:
+        from softennet.losses import compute_losses
+
+        target, source = batch["target"], batch["source"]
+        both = self.model(torch.cat([target, source], 0))
+        n = target.shape[0]
+        outputs_t = {k: ([d[:n] for d in v] if isinstance(v, list) else v[:n]) for k, v in both.items()}
+        outputs_s = {k: ([d[n:] for d in v] if isinstance(v, list) else v[n:]) for k, v in both.items()}
+        T_t2s = self.model.pose(target, source) if self.has_depth else None
+        return compute_losses(batch, outputs_t, outputs_s, T_t2s, self.cfg.loss, self.camera_model,
+                              weighting=self.weighting, model_cfg=self.cfg.model)
+
+    def _check_finite(self, losses: dict) -> None:
+        for name, value in losses.items():
+            if torch.is_tensor(value) and not torch.isfinite(value.detach()).all():
+                raise NonFiniteLossError(
+                    f"step {self.global_step}: loss term '{name}' is not finite ({_scalar(value)})")
+
+    def train_step(self, batch: dict) -> dict:
+        self.model.train()
+        batch = _to_device(batch, self.device)
+        with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.use_amp):
+            losses = self._forward_losses(batch)
+        self._check_finite(losses)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(losses["total"]).backward()
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        return losses
+
+    # -- evaluation --------------------------------------------------------------------------
+    def evaluate(self, split: str) -> dict:
+        from softennet.metrics import evaluate
+
+        return evaluate(self.model, self.datasets[split], self.cfg.eval, self.device,
+                        max_frames=self.cfg.data.max_eval_frames)
+
+    def _is_better(self, metrics: dict) -> bool:
+        value = metrics.get(self.cfg.eval.best_metric)
+        if value is None or not math.isfinite(value):
+            return self.best_value is None
+        if self.best_value is None:
+            return True
+        return value < self.best_value if self.cfg.eval.best_mode == "min" else value > self.best_value
+
+    # -- the loop --------------------------------------------------------------------------
+    def _loader(self, order: list[int]):
+        from torch.utils.data import DataLoader
+
+        bs = self.cfg.train.batch_size
+        start = self.step_in_epoch * bs
+        indices = order[start:self.steps_per_epoch * bs]
+        ds = self.datasets["train"]
+        return DataLoader(torch.utils.data.Subset(ds, indices), batch_size=bs, shuffle=False, drop_last=True,
+                          num_workers=self.cfg.data.num_workers, pin_memory=self.device.type == "cuda")
+
+    def run(self) -> dict:
+        cfg = self.cfg
+        total_steps = cfg.train.epochs * self.steps_per_epoch
+        reporter = _Reporter(self.progress, total_steps, self.global_step)
+        try:
+            while self.epoch < cfg.train.epochs:
+                alpha = cfg.alpha.at(self.epoch)
+                if hasattr(self.model, "set_alpha"):
+                    self.model.set_alpha(alpha)
+                ds = self.datasets["train"]
+                if hasattr(ds, "set_epoch"):
+                    ds.set_epoch(self.epoch)
+                order = epoch_order(len(ds), cfg.seed, self.epoch)
+                t_last = time.perf_counter()
+                pairs_since = 0
+                for batch in self._loader(order):
+                    t0 = time.perf_counter()
+                    losses = self.train_step(batch)
+                    self.step_in_epoch += 1
+                    self.global_step += 1
+                    pairs_since += batch["target"].shape[0]
+                    self.wall_s += time.perf_counter() - t0
+                    now = time.perf_counter()
+                    pairs_per_s = pairs_since / max(now - t_last, 1e-9)
+                    scalars = {k: _scalar(v) for k, v in losses.items()}
+                    if self.global_step % cfg.train.log_every_steps == 0 or self.step_in_epoch == self.steps_per_epoch:
+                        append_jsonl(self.jsonl, {
+                            "kind": "train", "epoch": self.epoch, "step": self.global_step, "alpha": alpha,
+                            "lr": self.optimizer.param_groups[0]["lr"], **scalars,
+                            "pairs_per_s": round(pairs_per_s, 3)})
+                        t_last, pairs_since = now, 0
+                    reporter.step(self.epoch, self.global_step, scalars, pairs_per_s)
+                    if self.global_step % cfg.train.checkpoint_every_steps == 0:
+                        self.save("last")
+                # end of epoch
+                self.scheduler.step()
+                finished_epoch = self.epoch
+                if (finished_epoch + 1) % cfg.train.eval_every_epochs == 0 or finished_epoch + 1 == cfg.train.epochs:
+                    val = self.evaluate(cfg.eval.val_split)
+                    append_jsonl(self.jsonl, {"kind": "val", "epoch": finished_epoch, "step": self.global_step,
+                                              "split": cfg.eval.val_split, **val})
+                    self.log(f"epoch {finished_epoch} {cfg.eval.val_split}: "
+                             + ", ".join(f"{k}={v:.4f}" for k, v in val.items() if isinstance(v, float)))
+                    if self._is_better(val):
+                        self.best_value = val.get(cfg.eval.best_metric)
+                        self.best_epoch = finished_epoch
+                        self.epoch, self.step_in_epoch = finished_epoch + 1, 0
+                        self.save("best")
+                self.epoch, self.step_in_epoch = finished_epoch + 1, 0
+                self.save("last")
+        finally:
+            reporter.close()
+        return self.finish()
+
+    def finish(self) -> dict:
+        best = self.ckpt_dir / "best.pt"
+        if best.exists():
+            state = torch.load(best, map_location=self.device, weights_only=False)
+            self.model.load_state_dict(state["model"])
+        test = self.evaluate("test")
+        result = {**test, "best_epoch": self.best_epoch, "best_metric": self.cfg.eval.best_metric,
+                  "best_value": self.best_value, "epochs": self.cfg.train.epochs, "steps": self.global_step,
+                  "train_wall_s": round(self.wall_s, 3), "camera_model": self.camera_model}
+        atomic_write_text(self.run_dir / "metrics.json", json.dumps(result, indent=2, sort_keys=True))
+        self.log("finished: " + ", ".join(f"{k}={v:.4f}" for k, v in test.items() if isinstance(v, float)))
+        return result
+
+
+def _count_lines(path: Path) -> int:
+    if not path.exists():
+        return 0
+    with open(path, "rb") as fh:
+        return sum(1 for _ in fh)
+
+
+class _Reporter:
+    """Per-step progress: a rich bar (``progress`` None/True), a callback, or nothing (False)."""
+
+    def __init__(self, progress: Union[None, bool, ProgressFn], total: int, done: int):
+        self.callback = progress if callable(progress) else None
+        self.bar = None
+        self.total = total
+        if progress is None or progress is True:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.bar = Progress(TextColumn("[bold]train[/] ep {task.fields[epoch]}"), BarColumn(),
+                                MofNCompleteColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
+                                transient=False)
+            self.task = self.bar.add_task("train", total=total, completed=done, epoch=0, info="")
+            self.bar.start()
+
+    def step(self, epoch: int, step: int, scalars: dict, pairs_per_s: float) -> None:
+        if self.callback is not None:
+            self.callback({"event": "step", "epoch": epoch, "step": step, "total_steps": self.total,
+                           "losses": scalars, "pairs_per_s": pairs_per_s})
+        if self.bar is not None:
+            info = " ".join(f"{k}={scalars[k]:.3f}" for k in ("total", "depth", "lumen") if k in scalars)
+            self.bar.update(self.task, completed=step, epoch=epoch, info=f"{info} {pairs_per_s:.1f} pairs/s")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def train(config: Union[Config, dict, str, Path], run_dir: Union[str, Path],
+          progress: Union[None, bool, ProgressFn] = None) -> dict:
+    """Train one configuration into ``run_dir`` (resuming if a checkpoint is there); return test metrics.
+
+    ``progress``: None or True shows a rich progress bar, False shows nothing, a callable receives
+    one dict per step (epoch, step, total_steps, losses, pairs_per_s).
+    """
+    cfg = config if isinstance(config, Config) else load_config(config)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfg_file = run_dir / "config.yaml"
+    if cfg_file.exists():
+        existing = load_config(str(cfg_file))
+        if config_hash(existing) != config_hash(cfg):
+            raise UserError(f"{cfg_file}: run directory holds another configuration "
+                            f"(id {config_hash(existing)}, asked {config_hash(cfg)}); use a new --run-dir")
+    atomic_write_text(cfg_file, dump_yaml(cfg))
+    trainer = Trainer(cfg, run_dir, progress)
+    atomic_write_text(run_dir / "env.json", json.dumps(env_info(trainer.device), indent=2, sort_keys=True))
+    if not trainer.try_resume():
+        trainer.log(f"train_started id={config_hash(cfg)} device={trainer.device} pid={os.getpid()}")
+    return trainer.run()
