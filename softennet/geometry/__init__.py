@@ -1,0 +1,1 @@
+"""Camera models (pinhole, double sphere), rigid poses and view synthesis (torch)."""
