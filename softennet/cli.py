@@ -12,7 +12,7 @@ import sys
 
 from softennet import __version__
 
-COMMAND_MODULES = ("data", "train", "eval", "sweep", "report", "export", "predict", "bench", "main_job")
+COMMAND_MODULES = ("data", "train", "eval", "sweep", "report", "export", "predict", "bench", "reproduce")
 
 
 def build_parser() -> argparse.ArgumentParser:

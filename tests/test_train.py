@@ -1,0 +1,108 @@
+"""The training loop: learns, resumes exactly, stops on non-finite losses, writes its run files."""
+import json
+import math
+
+import pytest
+import torch
+
+from softennet.config import load_config
+from softennet.train import NonFiniteLossError, Trainer, train
+
+TINY = {
+    "data.phantom": {"seed": 3, "sequences": 3, "frames": 10, "size": 32, "camera": "pinhole"},
+    "data.height": 32,
+    "data.width": 32,
+    "data.max_eval_frames": 6,
+    "train.epochs": 2,
+    "train.batch_size": 2,
+    "train.max_steps_per_epoch": 3,
+    "train.checkpoint_every_steps": 2,
+    "train.log_every_steps": 1,
+    "device": "cpu",
+}
+
+
+def tiny_config(tmp_path, **extra):
+    return load_config("cpu", {**TINY, "data.cache_dir": str(tmp_path / "cache"), **extra})
+
+
+class _StopAt:
+    def __init__(self, step):
+        self.step = step
+
+    def __call__(self, event):
+        if event["step"] == self.step:
+            raise KeyboardInterrupt
+
+
+def test_run_files_and_metrics(tmp_path):
+    cfg = tiny_config(tmp_path)
+    metrics = train(cfg, tmp_path / "run", progress=False)
+    run = tmp_path / "run"
+    for name in ("config.yaml", "metrics.jsonl", "metrics.json", "log.txt", "env.json",
+                 "checkpoints/last.pt", "checkpoints/best.pt"):
+        assert (run / name).exists(), name
+    on_disk = json.loads((run / "metrics.json").read_text())
+    for key in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "lumen_iou", "mean_iou"):
+        assert math.isfinite(on_disk[key]), key
+        assert on_disk[key] == pytest.approx(metrics[key])
+    lines = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    train_lines = [l for l in lines if l["kind"] == "train"]
+    val_lines = [l for l in lines if l["kind"] == "val"]
+    assert [l["step"] for l in train_lines] == list(range(1, 7))
+    assert len(val_lines) == 2
+    assert {"photometric", "depth", "lumen", "total", "g1", "g2", "alpha", "lr"} <= set(train_lines[0])
+    # the compressed alpha schedule of the cpu preset: 1e-4 in epoch 0, 1e-3 in epoch 1
+    assert train_lines[0]["alpha"] == pytest.approx(1e-4) and train_lines[-1]["alpha"] == pytest.approx(1e-3)
+
+
+def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
+    cfg = tiny_config(tmp_path)
+    straight = train(cfg, tmp_path / "straight", progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, tmp_path / "resumed", progress=_StopAt(5))  # last checkpoint at step 4 (mid epoch 1)
+    state = torch.load(tmp_path / "resumed/checkpoints/last.pt", weights_only=False)
+    assert state["global_step"] == 4 and state["epoch"] == 1 and state["step_in_epoch"] == 1
+    resumed = train(cfg, tmp_path / "resumed", progress=False)
+    for key in ("abs_rel", "rmse", "a1", "lumen_iou", "mean_iou"):
+        assert resumed[key] == pytest.approx(straight[key], abs=1e-6), key
+    lines_a = (tmp_path / "straight/metrics.jsonl").read_text().splitlines()
+    lines_b = (tmp_path / "resumed/metrics.jsonl").read_text().splitlines()
+    assert len(lines_a) == len(lines_b)
+    assert "resumed from" in (tmp_path / "resumed/log.txt").read_text()
+
+
+def test_run_dir_with_other_config_is_refused(tmp_path):
+    train(tiny_config(tmp_path, **{"train.epochs": 1, "train.max_steps_per_epoch": 1}), tmp_path / "r", progress=False)
+    with pytest.raises(Exception, match="another configuration"):
+        train(tiny_config(tmp_path, **{"model.pathway": "conv", "train.epochs": 1}), tmp_path / "r", progress=False)
+
+
+def test_non_finite_loss_names_step_and_term(tmp_path):
+    trainer = Trainer(tiny_config(tmp_path), tmp_path / "run", progress=False)
+    batch = next(iter(torch.utils.data.DataLoader(trainer.datasets["train"], batch_size=2)))
+    batch["target"][0, :, 4:8, 4:8] = float("nan")
+    with pytest.raises(NonFiniteLossError, match=r"step 0: loss term '\w+' is not finite"):
+        trainer.train_step(batch)
+
+
+@pytest.mark.parametrize("variant", [
+    {"model.tasks": ["depth"], "model.pathway": "none"},
+    {"model.tasks": ["lumen"], "model.pathway": "none"},
+    {"model.pathway": "conv", "loss.weighting": "fixed", "loss.w_depth": 0.6, "loss.w_lumen": 0.4},
+])
+def test_paper_variants_train(tmp_path, variant):
+    metrics = train(tiny_config(tmp_path, **{"train.epochs": 1, "train.max_steps_per_epoch": 2, **variant}),
+                    tmp_path / "run", progress=False)
+    has_depth = "depth" in variant.get("model.tasks", ["depth", "lumen"])
+    has_lumen = "lumen" in variant.get("model.tasks", ["depth", "lumen"])
+    assert ("abs_rel" in metrics) == has_depth
+    assert ("lumen_iou" in metrics) == has_lumen
+
+
+def test_double_sphere_trains(tmp_path):
+    cfg = tiny_config(tmp_path, **{"data.phantom": {**TINY["data.phantom"], "camera": "double_sphere"},
+                                   "train.epochs": 1, "train.max_steps_per_epoch": 2})
+    metrics = train(cfg, tmp_path / "run", progress=False)
+    assert metrics["camera_model"] == "double_sphere"
+    assert math.isfinite(metrics["abs_rel"])
