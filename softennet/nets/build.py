@@ -1,0 +1,29 @@
+"""Build a :class:`SoftEnNet` from a :class:`softennet.config.ModelConfig` (or its dict form)."""
+from __future__ import annotations
+
+from typing import Union
+
+from softennet.config import ModelConfig
+from softennet.nets.softennet import InferenceModel, SoftEnNet, count_parameters, disp_to_depth
+
+__all__ = ["build_model", "SoftEnNet", "InferenceModel", "disp_to_depth", "count_parameters"]
+
+
+def build_model(model_cfg: Union[ModelConfig, dict]) -> SoftEnNet:
+    """The network a configuration describes: tasks, pathway kind/levels/directions, pretrained
+    encoders (local file), depth range. Random initialisation follows torch's current RNG state."""
+    if isinstance(model_cfg, dict):
+        from softennet.config import validate
+
+        model_cfg = validate({"model": model_cfg}, "<model config>").model
+    if not isinstance(model_cfg, ModelConfig):
+        raise TypeError(f"build_model: expected a ModelConfig or dict, got {type(model_cfg).__name__}")
+    return SoftEnNet(
+        tasks=model_cfg.tasks,
+        pathway=model_cfg.pathway,
+        pathway_levels=model_cfg.pathway_levels,
+        pathway_directions=model_cfg.pathway_directions,
+        pretrained=model_cfg.pretrained,
+        min_depth=model_cfg.min_depth,
+        max_depth=model_cfg.max_depth,
+    )

@@ -1,0 +1,145 @@
+"""The assembled multi-task network: depth and lumen sub-networks, pathways, shared-encoder pose.
+
+Variants by configuration alone (``softennet.config.ModelConfig``):
+- baseline depth: ``tasks: [depth], pathway: none``;  baseline lumen: ``tasks: [lumen], pathway: none``;
+- simple pathways: ``pathway: conv``;  SoftEnNet: ``pathway: pac`` (both tasks).
+
+The two decoders run in lockstep, coarse to fine (level 4 -> 0, see ``decoders.py``); at each
+configured pathway level both compute their features, then exchange them through the pathways,
+then the depth head of that level (levels 0..3) reads the refined depth features.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from softennet.nets.decoders import LEVELS, DepthDecoder, LumenDecoder
+from softennet.nets.encoder import ResNetEncoder
+from softennet.nets.pathways import CrossPathways
+from softennet.nets.pose import PoseDecoder
+
+
+def disp_to_depth(disp: torch.Tensor, min_depth: float = 0.1, max_depth: float = 20.0) -> torch.Tensor:
+    """Sigmoid disparity d in [0, 1] -> depth (cm) = 1 / (1/max_depth + (1/min_depth - 1/max_depth) * d).
+
+    d = 0 gives max_depth, d = 1 gives min_depth. Any shape; the output has the input's shape.
+    """
+    min_disp = 1.0 / max_depth
+    max_disp = 1.0 / min_depth
+    return 1.0 / (min_disp + (max_disp - min_disp) * disp)
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
+    """Number of (trainable) parameters of ``module``."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+class SoftEnNet(nn.Module):
+    """forward(image (B, 3, H, W) in [0, 1], H and W multiples of 32) -> dict:
+    - ``disp``: list of 4 tensors, ``disp[s]`` (B, 1, H/2^s, W/2^s) in (0, 1) (depth task);
+    - ``lumen_logits``: (B, 2, H, W) (lumen task);
+    - ``pose_features``: (B, 512, H/32, W/32), the depth encoder's last map, only with
+      ``return_features=True`` (pass it to :meth:`pose` to avoid re-encoding a frame).
+    """
+
+    def __init__(self, tasks=("depth", "lumen"), pathway: str = "pac", pathway_levels=(0, 1, 2, 3, 4),
+                 pathway_directions=("lumen_to_depth", "depth_to_lumen"), pretrained: str | None = None,
+                 min_depth: float = 0.1, max_depth: float = 20.0):
+        super().__init__()
+        self.tasks = tuple(tasks)
+        self.has_depth = "depth" in self.tasks
+        self.has_lumen = "lumen" in self.tasks
+        if not (self.has_depth or self.has_lumen):
+            raise ValueError(f"tasks: need at least one of depth, lumen, got {list(tasks)}")
+        self.min_depth = float(min_depth)
+        self.max_depth = float(max_depth)
+        if self.has_depth:
+            self.depth_encoder = ResNetEncoder(pretrained)
+            self.depth_decoder = DepthDecoder(self.depth_encoder.num_ch_enc)
+            self.pose_decoder = PoseDecoder(self.depth_encoder.num_ch_enc[-1])
+        if self.has_lumen:
+            self.lumen_encoder = ResNetEncoder(pretrained)
+            self.lumen_decoder = LumenDecoder(self.lumen_encoder.num_ch_enc)
+        self.pathway_kind = pathway
+        self.pathways: CrossPathways | None = None
+        if pathway != "none" and pathway_levels and pathway_directions:
+            if not (self.has_depth and self.has_lumen):
+                raise ValueError("pathway: pathways need both tasks (use pathway 'none' for a baseline)")
+            self.pathways = CrossPathways(pathway, pathway_levels, pathway_directions)
+
+    # -- configuration ---------------------------------------------------------------------------
+    def set_alpha(self, alpha: float) -> None:
+        """Set PAC-alpha on every pathway (a no-op without pathways)."""
+        if self.pathways is not None:
+            self.pathways.set_alpha(alpha)
+
+    @property
+    def alpha(self) -> float | None:
+        return None if self.pathways is None else float(self.pathways.alpha)
+
+    # -- forward ---------------------------------------------------------------------------------
+    def forward(self, image: torch.Tensor, return_features: bool = False) -> dict:
+        feats_d = self.depth_encoder(image) if self.has_depth else None
+        feats_l = self.lumen_encoder(image) if self.has_lumen else None
+        x_d = feats_d[-1] if feats_d is not None else None
+        x_l = feats_l[-1] if feats_l is not None else None
+        disp: list[torch.Tensor | None] = [None] * 4
+        for level in LEVELS:
+            if x_d is not None:
+                x_d = self.depth_decoder.step(level, x_d, feats_d)
+            if x_l is not None:
+                x_l = self.lumen_decoder.step(level, x_l, feats_l)
+            if self.pathways is not None:
+                x_d, x_l = self.pathways(level, x_d, x_l)
+            if x_d is not None and level < 4:
+                disp[level] = self.depth_decoder.head(level, x_d)
+        out: dict = {}
+        if self.has_depth:
+            out["disp"] = disp
+            if return_features:
+                out["pose_features"] = feats_d[-1]
+        if self.has_lumen:
+            out["lumen_logits"] = self.lumen_decoder.head(0, x_l)
+        return out
+
+    def pose(self, target: torch.Tensor, source: torch.Tensor, target_features: torch.Tensor | None = None,
+             source_features: torch.Tensor | None = None) -> torch.Tensor:
+        """T_{t->s} (B, 4, 4) from two frames (B, 3, H, W), through the shared depth encoder. Pass the
+        ``pose_features`` of :meth:`forward` to reuse an encoding already computed."""
+        if not self.has_depth:
+            raise RuntimeError("pose: the model has no depth task (pose shares the depth encoder)")
+        f_t = target_features if target_features is not None else self.depth_encoder(target)[-1]
+        f_s = source_features if source_features is not None else self.depth_encoder(source)[-1]
+        return self.pose_decoder.matrix(f_t, f_s)
+
+    def depth(self, disp: torch.Tensor) -> torch.Tensor:
+        """Disparity -> depth (cm) with this model's min/max depth."""
+        return disp_to_depth(disp, self.min_depth, self.max_depth)
+
+
+class InferenceModel(nn.Module):
+    """Export wrapper: forward(image (B, 3, H, W) in [0, 1]) -> (depth (B, 1, H, W) cm,
+    lumen probabilities (B, 2, H, W), softmax over classes). No pose.
+
+    For a single-task model the tuple holds only that task's output; ``output_names`` lists what is
+    returned, in order (``("depth", "lumen")`` for the full model).
+    """
+
+    def __init__(self, model: SoftEnNet):
+        super().__init__()
+        self.model = model
+        names = []
+        if model.has_depth:
+            names.append("depth")
+        if model.has_lumen:
+            names.append("lumen")
+        self.output_names = tuple(names)
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = self.model(image)
+        result = []
+        if self.model.has_depth:
+            result.append(self.model.depth(out["disp"][0]))
+        if self.model.has_lumen:
+            result.append(torch.softmax(out["lumen_logits"], dim=1))
+        return tuple(result)
