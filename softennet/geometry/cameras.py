@@ -119,8 +119,9 @@ def unproject(uv: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
     return rays, valid
 
 
-def pixel_grid(H: int, W: int, device=None, dtype=torch.float32) -> torch.Tensor:
+def pixel_grid(H: int, W: int, device=None, dtype=None) -> torch.Tensor:
     """All pixel centres of an (H, W) image, row-major: (H*W, 2) with ``[i*W + j] = (u=j, v=i)``."""
+    dtype = dtype or torch.get_default_dtype()
     v, u = torch.meshgrid(torch.arange(H, device=device, dtype=dtype),
                           torch.arange(W, device=device, dtype=dtype), indexing="ij")
     return torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1)
@@ -143,9 +144,9 @@ def scale_cam(cam: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
 
 
 def make_cam(fx: float, fy: float, cx: float, cy: float, xi: float = 0.0, alpha: float = 0.0,
-             dtype=torch.float32) -> torch.Tensor:
+             dtype=None) -> torch.Tensor:
     """(6,) camera tensor ``[fx, fy, cx, cy, xi, alpha]``."""
-    return torch.tensor([fx, fy, cx, cy, xi, alpha], dtype=dtype)
+    return torch.tensor([fx, fy, cx, cy, xi, alpha], dtype=dtype or torch.get_default_dtype())
 
 
 def cam_from_K(K, xi: float = 0.0, alpha: float = 0.0) -> torch.Tensor:
