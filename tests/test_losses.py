@@ -1,0 +1,327 @@
+"""Loss terms against hand-computed values and explicit-loop references (tiny tensors only)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from softennet.config import LossConfig
+from softennet.losses import (
+    TaskWeighting,
+    clip_loss,
+    combine_tasks,
+    depth_consistency,
+    l1_map,
+    lumen_loss,
+    masked_mean,
+    normalised_inverse_depth,
+    occlusion_weight,
+    percentile_threshold,
+    photometric_map,
+    smoothness_loss,
+    validity_mask,
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# reference SSIM: explicit loops, 3x3 Gaussian window (sigma 1.5), reflect padding (kornia's border)
+
+
+def _ref_dssim(x: np.ndarray, y: np.ndarray, window: int = 3) -> np.ndarray:
+    """(C, H, W) x2 -> (C, H, W) clamp((1 - SSIM)/2, 0, 1), one pixel at a time."""
+    r = window // 2
+    g = np.exp(-np.arange(-r, r + 1) ** 2 / (2 * 1.5 ** 2))
+    g /= g.sum()
+    w = np.outer(g, g)
+    C1, C2 = 0.01 ** 2, 0.03 ** 2
+    C, H, W = x.shape
+    out = np.zeros_like(x)
+    for c in range(C):
+        xp = np.pad(x[c], r, mode="reflect")
+        yp = np.pad(y[c], r, mode="reflect")
+        for i in range(H):
+            for j in range(W):
+                px, py = xp[i:i + window, j:j + window], yp[i:i + window, j:j + window]
+                mx, my = (w * px).sum(), (w * py).sum()
+                vx = (w * px * px).sum() - mx * mx
+                vy = (w * py * py).sum() - my * my
+                cxy = (w * px * py).sum() - mx * my
+                ssim = (2 * mx * my + C1) * (2 * cxy + C2) / ((mx * mx + my * my + C1) * (vx + vy + C2))
+                out[c, i, j] = np.clip((1 - ssim) / 2, 0, 1)
+    return out
+
+
+def test_l1_map_is_channel_mean_of_abs_difference():
+    a = torch.zeros(1, 3, 2, 2)
+    b = torch.zeros(1, 3, 2, 2)
+    b[0, 0, 0, 0], b[0, 1, 0, 0], b[0, 2, 0, 0] = 0.3, -0.6, 0.9  # |.| mean = 0.6
+    b[0, 2, 1, 1] = 0.3  # mean = 0.1
+    got = l1_map(a, b)
+    assert got.shape == (1, 1, 2, 2)
+    expected = torch.tensor([[[[0.6, 0.0], [0.0, 0.1]]]])
+    torch.testing.assert_close(got, expected)
+
+
+def test_photometric_eta_zero_is_l1_and_eta_one_is_reference_dssim():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(1, 3, 5, 6, generator=g)
+    y = (x + 0.2 * torch.rand(1, 3, 5, 6, generator=g)).clamp(0, 1)
+    torch.testing.assert_close(photometric_map(x, y, eta=0.0), l1_map(x, y))
+    ref = _ref_dssim(x[0].double().numpy(), y[0].double().numpy()).mean(0)
+    got = photometric_map(x, y, eta=1.0, ssim_window=3)[0, 0].double().numpy()
+    np.testing.assert_allclose(got, ref, atol=2e-5)
+    mixed = photometric_map(x, y, eta=0.85)
+    torch.testing.assert_close(mixed, 0.85 * photometric_map(x, y, eta=1.0) + 0.15 * l1_map(x, y))
+
+
+def test_photometric_identical_images_is_zero_and_rejects_bad_window():
+    x = torch.rand(2, 3, 8, 8)
+    assert photometric_map(x, x.clone()).abs().max() < 1e-5
+    with pytest.raises(ValueError, match="ssim_window"):
+        photometric_map(x, x, ssim_window=4)
+    with pytest.raises(ValueError, match="matching shapes"):
+        photometric_map(x, x[:, :, :4])
+
+
+def test_validity_mask_compare_and_ego():
+    target = torch.zeros(1, 1, 1, 4)
+    synth = torch.tensor([[[[0.1, 0.5, 0.2, 0.0]]]])  # |It - Ît|
+    source = torch.tensor([[[[0.3, 0.4, 0.2, 0.0]]]])  # |It - Is|
+    ego = torch.tensor([[[[1.0, 1.0, 1.0, 0.0]]]])
+    # compare: 0.1<0.3 yes; 0.5<0.4 no; 0.2<0.2 no (tie); 0<0 no
+    torch.testing.assert_close(validity_mask(target, synth, source, compare=True),
+                               torch.tensor([[[[1.0, 0.0, 0.0, 0.0]]]]))
+    torch.testing.assert_close(validity_mask(target, synth, source, ego=ego, compare=False), ego)
+    torch.testing.assert_close(validity_mask(target, synth, source, ego=None, compare=False),
+                               torch.ones(1, 1, 1, 4))
+    synth2 = torch.tensor([[[[0.1, 0.1, 0.1, 0.1]]]])
+    source2 = torch.tensor([[[[0.3, 0.3, 0.3, 0.3]]]])
+    torch.testing.assert_close(validity_mask(target, synth2, source2, ego=ego), ego)
+    assert not validity_mask(target, synth.requires_grad_(), source).requires_grad
+
+
+def test_validity_mask_compares_channel_averages():
+    target = torch.zeros(1, 3, 1, 1)
+    synth = torch.tensor([0.9, 0.0, 0.0]).view(1, 3, 1, 1)  # mean 0.3
+    source = torch.tensor([0.2, 0.2, 0.2]).view(1, 3, 1, 1)  # mean 0.2: source wins on average
+    assert validity_mask(target, synth, source).item() == 0.0
+    source = torch.tensor([0.4, 0.4, 0.4]).view(1, 3, 1, 1)
+    assert validity_mask(target, synth, source).item() == 1.0
+
+
+def test_clip_keeps_exactly_the_values_up_to_the_percentile():
+    loss = torch.arange(1.0, 17.0).view(1, 1, 4, 4)
+    mask = torch.ones_like(loss)
+    # nearest rank: k = ceil(0.75 * 16) = 12 -> theta = 12
+    assert percentile_threshold(loss, mask, 75.0).item() == 12.0
+    clipped = clip_loss(loss, mask, 75.0)
+    keep = loss <= 12
+    assert torch.equal(clipped[keep], loss[keep])
+    assert torch.equal(clipped[~keep], torch.full((4,), 12.0))
+    # p = 100 clips nothing
+    assert torch.equal(clip_loss(loss, mask, 100.0), loss)
+    # over valid pixels only: valid = 1..8 -> k = ceil(0.5 * 8) = 4 -> theta = 4
+    mask2 = (loss <= 8).float()
+    assert percentile_threshold(loss, mask2, 50.0).item() == 4.0
+
+
+def test_percentile_matches_numpy_inverted_cdf_per_image():
+    g = torch.Generator().manual_seed(1)
+    loss = torch.rand(3, 1, 7, 9, generator=g)
+    mask = (torch.rand(3, 1, 7, 9, generator=g) > 0.4).float()
+    mask[2] = 0.0  # an image without valid pixels: nothing to clip
+    for p in (5.0, 50.0, 95.0, 99.9):
+        theta = percentile_threshold(loss, mask, p)
+        for b in range(2):
+            vals = loss[b][mask[b] > 0.5].numpy()
+            assert theta[b].item() == pytest.approx(float(np.percentile(vals, p, method="inverted_cdf")))
+        assert math.isinf(theta[2].item())
+    clipped = clip_loss(loss, mask, 95.0)
+    assert torch.equal(clipped[2], loss[2])
+    with pytest.raises(ValueError, match="percentile"):
+        percentile_threshold(loss, mask, 0.0)
+
+
+def test_clip_threshold_is_detached_but_loss_keeps_gradient():
+    loss = torch.arange(1.0, 17.0).view(1, 1, 4, 4).requires_grad_()
+    clipped = clip_loss(loss, torch.ones_like(loss), 75.0)
+    clipped.sum().backward()
+    # gradient 1 where the value passes through, 0 where it was replaced by the (constant) theta
+    expected = (torch.arange(1.0, 17.0) <= 12).float().view(1, 1, 4, 4)
+    torch.testing.assert_close(loss.grad, expected)
+
+
+def test_depth_consistency_known_values():
+    a = torch.tensor([3.0, 2.0, 1.0, 10.0]).view(1, 1, 2, 2)
+    b = torch.tensor([1.0, 2.0, 3.0, 30.0]).view(1, 1, 2, 2)
+    dc = depth_consistency(a, b)
+    torch.testing.assert_close(dc, torch.tensor([0.5, 0.0, 0.5, 0.5]).view(1, 1, 2, 2))
+    a.requires_grad_()
+    mo = occlusion_weight(depth_consistency(a, b))
+    assert not mo.requires_grad
+    torch.testing.assert_close(mo, torch.tensor([0.5, 1.0, 0.5, 0.5]).view(1, 1, 2, 2))
+
+
+def test_masked_mean_per_image_then_batch():
+    x = torch.arange(8.0).view(2, 1, 2, 2)
+    mask = torch.tensor([[1.0, 1.0], [0.0, 0.0], [0.0, 0.0], [0.0, 1.0]]).view(2, 1, 2, 2)
+    # image 0: mean(0, 1) = 0.5; image 1: mean(7) = 7 -> 3.75
+    assert masked_mean(x, mask).item() == pytest.approx(3.75)
+    # empty mask contributes 0
+    assert masked_mean(x, torch.zeros_like(x)).item() == 0.0
+
+
+def _ref_smoothness(depth: np.ndarray, image: np.ndarray) -> float:
+    """(H, W) depth, (C, H, W) image -> explicit-loop edge-aware smoothness of D' = (1/D)/mean(1/D)."""
+    inv = 1.0 / depth
+    d = inv / inv.mean()
+    H, W = d.shape
+    sx = [abs(d[i, j] - d[i, j + 1]) * math.exp(-np.abs(image[:, i, j] - image[:, i, j + 1]).mean())
+          for i in range(H) for j in range(W - 1)]
+    sy = [abs(d[i, j] - d[i + 1, j]) * math.exp(-np.abs(image[:, i, j] - image[:, i + 1, j]).mean())
+          for i in range(H - 1) for j in range(W)]
+    return float(np.mean(sx) + np.mean(sy))
+
+
+def test_smoothness_on_inverse_depth_ramp_closed_form():
+    # 1/D = 1 + 0.1 j: D' steps by 0.1/mean(1/D) per column, nothing per row; flat image: weight 1
+    j = torch.arange(4.0)
+    inv = (1.0 + 0.1 * j).expand(4, 4)
+    depth = (1.0 / inv).view(1, 1, 4, 4)
+    image = torch.full((1, 3, 4, 4), 0.5)
+    expected = 0.1 / inv.mean().item()
+    assert smoothness_loss(depth, image).item() == pytest.approx(expected, rel=1e-5)
+    # normalisation: scaling depth changes nothing
+    assert smoothness_loss(depth * 7.0, image).item() == pytest.approx(expected, rel=1e-5)
+    # an image edge between columns 1 and 2 of height 0.6 damps that step by exp(-0.6)
+    image2 = image.clone()
+    image2[..., 2:] = 1.1
+    expected2 = expected * (2 + math.exp(-0.6)) / 3
+    assert smoothness_loss(depth, image2).item() == pytest.approx(expected2, rel=1e-5)
+
+
+def test_smoothness_matches_explicit_loop_on_random_input():
+    g = torch.Generator().manual_seed(2)
+    depth = 0.5 + 10 * torch.rand(1, 1, 5, 6, generator=g)
+    image = torch.rand(1, 3, 5, 6, generator=g)
+    assert smoothness_loss(depth, image).item() == pytest.approx(
+        _ref_smoothness(depth[0, 0].numpy().astype(np.float64), image[0].numpy().astype(np.float64)), rel=1e-5)
+    torch.testing.assert_close(normalised_inverse_depth(depth).mean(), torch.tensor(1.0))
+
+
+def _ref_ce(logits: torch.Tensor, labels: torch.Tensor) -> float:
+    """Mean over labelled pixels of -log softmax, one pixel at a time."""
+    terms = []
+    B, K, H, W = logits.shape
+    for b in range(B):
+        for i in range(H):
+            for j in range(W):
+                c = int(labels[b, i, j])
+                if c == -1:
+                    continue
+                z = logits[b, :, i, j].double()
+                terms.append(-(z[c] - torch.log(torch.exp(z).sum())).item())
+    return float(np.mean(terms)) if terms else 0.0
+
+
+def test_lumen_loss_is_sum_of_per_frame_ce_with_ignore():
+    g = torch.Generator().manual_seed(3)
+    lt, ls = torch.randn(2, 2, 3, 4, generator=g), torch.randn(2, 2, 3, 4, generator=g)
+    yt = torch.randint(0, 2, (2, 3, 4), generator=g)
+    ys = torch.randint(0, 2, (2, 3, 4), generator=g)
+    yt[0, 0] = -1
+    ys[:, 1:] = -1
+    got = lumen_loss(lt, yt, ls, ys).item()
+    assert got == pytest.approx(_ref_ce(lt, yt) + _ref_ce(ls, ys), rel=1e-5)
+    assert lumen_loss(lt, yt).item() == pytest.approx(_ref_ce(lt, yt), rel=1e-5)
+    # a frame without labels adds 0 (no NaN from 0/0)
+    none = torch.full_like(ys, -1)
+    assert lumen_loss(lt, yt, ls, none).item() == pytest.approx(_ref_ce(lt, yt), rel=1e-5)
+
+
+def test_lumen_loss_rejects_bad_labels():
+    logits = torch.zeros(1, 2, 2, 2)
+    with pytest.raises(ValueError, match="values must be -1"):
+        lumen_loss(logits, torch.tensor([[[0, 2], [1, 0]]]))
+    with pytest.raises(ValueError, match="labels: expected shape"):
+        lumen_loss(logits, torch.zeros(1, 3, 2, dtype=torch.long))
+
+
+# ---------------------------------------------------------------------------------------------
+# task weighting
+
+
+def _paper_form(ld: float, ll: float, g1: float, g2: float) -> float:
+    return ld / (2 * g1 ** 2) + ll / (2 * g2 ** 2) + math.log(1 + g1) + math.log(1 + g2)
+
+
+@pytest.mark.parametrize("rho", [(0.0, 0.0), (-2.5, 1.7), (0.3, -0.9), (2.99, -2.99)])
+def test_task_weighting_equals_paper_form(rho):
+    w = TaskWeighting(rho_clamp=3.0)
+    with torch.no_grad():
+        w.rho.copy_(torch.tensor(rho))
+    ld, ll = torch.tensor(0.37), torch.tensor(1.9)
+    got = w(ld, ll).item()
+    g1, g2 = math.exp(rho[0]), math.exp(rho[1])
+    assert got == pytest.approx(_paper_form(0.37, 1.9, g1, g2), rel=1e-5)
+    torch.testing.assert_close(w.g, torch.tensor([g1, g2]))
+
+
+def test_task_weighting_init_dtype_and_gradient_matches_paper_form():
+    w = TaskWeighting()
+    assert w.rho.dtype == torch.float32 and torch.equal(w.rho.detach(), torch.zeros(2))
+    with torch.no_grad():
+        w.rho.copy_(torch.tensor([0.4, -0.7]))
+    ld, ll = torch.tensor(0.8), torch.tensor(0.2)
+    w(ld, ll).backward()
+    # d/drho of the paper form with g = e^rho: (-L/g^3 + 1/(1+g)) * g
+    for i, L in enumerate((0.8, 0.2)):
+        g = math.exp(w.rho[i].item())
+        assert w.rho.grad[i].item() == pytest.approx((-L / g ** 3 + 1 / (1 + g)) * g, rel=1e-5)
+
+
+@pytest.mark.parametrize("value", [0.0, 1e30])
+def test_task_weighting_stays_finite_for_extreme_losses(value):
+    w = TaskWeighting(rho_clamp=3.0)
+    opt = torch.optim.SGD(w.parameters(), lr=10.0)
+    for _ in range(5):
+        ld = torch.tensor(value, requires_grad=True)
+        total = w(ld, torch.tensor(0.5))
+        opt.zero_grad()
+        total.backward()
+        assert torch.isfinite(total) and torch.isfinite(w.rho.grad).all() and torch.isfinite(ld.grad)
+        opt.step()
+        assert torch.isfinite(w.rho).all()
+    w(torch.tensor(value), torch.tensor(0.5))  # the forward projects rho back into the box
+    assert w.rho.abs().max().item() <= 3.0 + 1e-6
+    # a zero loss drives rho1 to the lower bound, a huge one to the upper bound
+    assert w.rho[0].item() == pytest.approx(-3.0 if value == 0.0 else 3.0)
+
+
+def test_task_weighting_clamp_projects_and_can_come_back():
+    w = TaskWeighting(rho_clamp=3.0)
+    with torch.no_grad():
+        w.rho.copy_(torch.tensor([10.0, -10.0]))
+    total = w(torch.tensor(0.1), torch.tensor(100.0))
+    assert torch.equal(w.rho.detach(), torch.tensor([3.0, -3.0]))
+    total.backward()
+    # at the bound the gradient still flows, pointing back inside: rho1 wants down, rho2 wants up
+    assert w.rho.grad[0].item() > 0 and w.rho.grad[1].item() < 0
+    with pytest.raises(ValueError, match="rho_clamp"):
+        TaskWeighting(rho_clamp=0.0)
+
+
+def test_combine_tasks_fixed_single_and_learned():
+    ld, ll = torch.tensor(2.0), torch.tensor(3.0)
+    fixed = LossConfig(weighting="fixed", w_depth=0.4, w_lumen=0.6)
+    assert combine_tasks(ld, ll, fixed).item() == pytest.approx(0.4 * 2 + 0.6 * 3)
+    learned = LossConfig(weighting="learned")
+    assert combine_tasks(ld, None, learned).item() == 2.0  # single task: unweighted
+    assert combine_tasks(None, ll, fixed).item() == 3.0
+    w = TaskWeighting()
+    assert combine_tasks(ld, ll, learned, w).item() == pytest.approx(_paper_form(2, 3, 1, 1), rel=1e-6)
+    with pytest.raises(ValueError, match="TaskWeighting"):
+        combine_tasks(ld, ll, learned, None)
