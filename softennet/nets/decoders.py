@@ -11,7 +11,9 @@ conv3x3 + ELU. Its output has ``DECODER_CHANNELS[i]`` channels at H / 2^i:
 
 The decoders are stepped one level at a time (:meth:`UNetDecoder.step`) so that two of them can run
 in lockstep with pathways between them; :meth:`UNetDecoder.head` maps a level's output to a
-prediction. Convolutions use reflection padding as in Monodepth2.
+prediction. Convolutions use replicate padding: Monodepth2 reflects, but reflection needs at least
+2 pixels and a 32-pixel-high input gives a 1-pixel coarsest map; replication also keeps zeros away
+from the borders.
 """
 from __future__ import annotations
 
@@ -26,11 +28,11 @@ LEVELS = (4, 3, 2, 1, 0)  # decoding order, coarse to fine
 
 
 def conv3x3(in_channels: int, out_channels: int) -> nn.Conv2d:
-    return nn.Conv2d(in_channels, out_channels, 3, padding=1, padding_mode="reflect")
+    return nn.Conv2d(in_channels, out_channels, 3, padding=1, padding_mode="replicate")
 
 
 class ConvBlock(nn.Module):
-    """conv3x3 (reflection padding) + ELU: (B, in, H, W) -> (B, out, H, W)."""
+    """conv3x3 (replicate padding) + ELU: (B, in, H, W) -> (B, out, H, W)."""
 
     def __init__(self, in_channels: int, out_channels: int):
         super().__init__()
