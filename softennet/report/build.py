@@ -1,0 +1,285 @@
+"""From sweep specs and the run store to ``reports/<name>/`` (reads runs, never trains).
+
+Outputs (each written atomically): ``report.md``, ``tables.tex``, ``report.html`` (self-contained),
+``runs.csv``, ``report.json`` and ``figures/*.png``.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import re
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional, Union
+
+import yaml
+
+from softennet.errors import UserError
+from softennet.report.aggregate import (IncompleteRunsError, MissingRunWarning, Table, aggregate_table,
+                                        check_strict)
+from softennet.report.columns import DEFAULT_COLUMNS
+from softennet.report.files import atomic_write_text
+from softennet.report.runs import read_env, read_history, read_run
+
+FORMATS = ("md", "tex", "html", "csv", "json")
+REFERENCE_FILE = Path(__file__).resolve().parent.parent / "reference" / "paper_tables.yaml"
+
+
+def load_reference() -> dict:
+    """The paper's reported numbers (package data ``softennet/reference/paper_tables.yaml``)."""
+    try:
+        return yaml.safe_load(REFERENCE_FILE.read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise UserError(f"{REFERENCE_FILE}: cannot read the paper's tables ({exc})") from None
+
+
+def slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "x"
+
+
+@dataclass
+class Report:
+    """What :func:`build_report` produced: tables, provenance, files written, warnings."""
+
+    title: str
+    tables: list[Table]
+    provenance: dict
+    files: dict[str, Path] = field(default_factory=dict)
+    figures: list[tuple[str, Path]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _store_root(spec, store: Optional[Union[str, Path]]) -> Path:
+    return Path(store) if store is not None else Path(spec.store)
+
+
+def _run_dir(root: Path, run_id: str) -> Path:
+    try:  # the sweep layer's store decides where a run lives, when it is there
+        from softennet.sweep.store import RunStore
+    except ImportError:
+        return root / run_id
+    return Path(RunStore(root).run_dir(run_id))
+
+
+def spec_table(spec, store_root: Path, reference: dict) -> tuple[Table, list]:
+    """One sweep -> one :class:`Table` (plus its variants paired with their run directories)."""
+    from softennet.report.provenance import describe_data
+
+    runs, located = [], []
+    for v in spec.variants:
+        run_dir = _run_dir(store_root, v.id)
+        runs.append(read_run(run_dir, label=v.label, display=v.display, seed=v.seed, run_id=v.id,
+                             paper_row=v.paper_row))
+        located.append((v, run_dir))
+    datas = {}
+    for v in spec.variants:
+        short, long = describe_data(v.config.data)
+        datas.setdefault(short, long)
+    caption = spec.report.caption or spec.description or ""
+    ours = "; ".join(datas.values())
+    caption = (caption.rstrip(".") + ". " if caption else "") + f"Our runs: {ours}."
+    ref_key = spec.report.reference
+    if ref_key is not None and ref_key not in reference:
+        raise UserError(f"{spec.path}: report.reference: {ref_key!r} is not a table of {REFERENCE_FILE}")
+    columns = spec.report.columns or list(DEFAULT_COLUMNS)
+    table = aggregate_table(spec.name, runs, columns, title=spec.report.title or spec.name, caption=caption,
+                            data_label=", ".join(datas), reference=reference.get(ref_key) if ref_key else None,
+                            reference_key=ref_key)
+    return table, located
+
+
+def _pick_qualitative(located: list, table: Table):
+    """(SoftEnNet variant, run dir), (baseline depth variant, run dir) | None, from finished runs."""
+    done = {r.id for row in table.rows for r in row.runs if r.usable}
+    ok = [(v, d) for v, d in located if v.id in done and (d / "checkpoints" / "best.pt").is_file()]
+    both = [(v, d) for v, d in ok if set(v.config.model.tasks) == {"depth", "lumen"}]
+    if not both:
+        return None, None
+    named = [(v, d) for v, d in both if "softennet" in (v.paper_row or v.label).lower()
+             and v.config.model.pathway == "pac"]
+    soft = (named or both)[0]
+    base = next(((v, d) for v, d in ok if list(v.config.model.tasks) == ["depth"]
+                 and v.config.data == soft[0].config.data), None)
+    return soft, base
+
+
+def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional[Union[str, Path]] = None,
+                 strict: bool = False, formats=FORMATS, figures: bool = True, qualitative_frames: int = 3,
+                 title: Optional[str] = None, now: Optional[_dt.datetime] = None,
+                 log: Optional[Callable[[str], None]] = None) -> Report:
+    """Aggregate the runs of ``spec_paths`` into ``out_dir``. Missing or unfinished runs give a
+    :class:`MissingRunWarning` (and a dash + footnote); with ``strict`` they raise
+    :class:`IncompleteRunsError` before anything is written."""
+    from softennet.report import provenance as prov_mod
+    from softennet.runfiles import git_info
+    from softennet.sweep.spec import load_sweeps
+
+    bad = [f for f in formats if f not in FORMATS]
+    if bad:
+        raise UserError(f"--format: unknown format {bad[0]!r}; expected some of {', '.join(FORMATS)}")
+    log = log or (lambda msg: None)
+    out_dir = Path(out_dir)
+    specs = load_sweeps([Path(p) for p in spec_paths])
+    reference = load_reference()
+    tables, located_by_table, sweeps_prov, runs_prov, seen = [], [], [], [], set()
+    for spec in specs:
+        root = _store_root(spec, store)
+        table, located = spec_table(spec, root, reference)
+        tables.append(table)
+        located_by_table.append(located)
+        sweeps_prov.append({"name": spec.name, "path": str(spec.path), "spec_hash": spec.spec_hash,
+                            "preset": prov_mod.spec_base(spec.path), "store": str(root),
+                            "data": "; ".join(prov_mod.describe_data(v.config.data)[1] for v in spec.variants[:1])})
+        states = {r.id: r for row in table.rows for r in row.runs}
+        for v, run_dir in located:
+            if v.id in seen:
+                continue
+            seen.add(v.id)
+            env = read_env(run_dir)
+            git = env.get("git") or {}
+            runs_prov.append({"id": v.id, "sweep": spec.name, "label": v.label, "seed": v.seed,
+                              "state": states[v.id].state, "commit": git.get("commit"), "dirty": git.get("dirty"),
+                              "device": env.get("device_name") or env.get("device"), "host": env.get("host")})
+        log(f"{spec.name}: {len(spec.variants)} runs read from {root}")
+    all_warnings = [w for t in tables for w in t.warnings]
+    if strict:
+        check_strict(tables)
+    for w in all_warnings:
+        warnings.warn(w, MissingRunWarning, stacklevel=2)
+    provenance = prov_mod.collect(sweeps_prov, runs_prov, git_info(), now=now)
+    report = Report(title=title or "SoftEnNet results: " + ", ".join(s.name for s in specs), tables=tables,
+                    provenance=provenance, warnings=list(all_warnings))
+    if figures:
+        _figures(report, specs, located_by_table, out_dir / "figures", reference, qualitative_frames, strict, log)
+    _write(report, out_dir, formats)
+    return report
+
+
+def _figures(report: Report, specs, located_by_table, fig_dir: Path, reference: dict, qualitative_frames: int,
+             strict: bool, log) -> None:
+    from rich.progress import Progress
+
+    from softennet.report import figures as fig
+
+    jobs = []
+    for spec, table, located in zip(specs, report.tables, located_by_table):
+        ref = {r["name"]: r for r in (reference.get(table.reference_key) or {}).get("rows", [])} \
+            if table.reference_key else None
+        jobs.append((f"{table.title}: each variant per metric (mean, std over seeds)",
+                     lambda t=table, r=ref: fig.ablation_chart(t, fig_dir / f"{slug(t.name)}_ablation.png", r)))
+        for row in table.rows:
+            first = next((r for r in row.runs if r.usable), None)
+            if first is None:
+                continue
+            run_dir = dict((v.id, d) for v, d in located)[first.id]
+            jobs.append((f"Training curves: {row.display} ({table.name}, seed {first.seed}, run {first.id})",
+                         lambda d=run_dir, r=row, t=table, s=first.seed: fig.training_curves(
+                             read_history(d), f"{r.display} (seed {s})",
+                             fig_dir / f"curves_{slug(t.name)}_{slug(r.label)}.png")))
+    qual = None
+    if qualitative_frames > 0:
+        for table, located in zip(report.tables, located_by_table):
+            soft, base = _pick_qualitative(located, table)
+            if soft is not None:
+                qual = (table, soft, base)
+                break
+        if qual is None:
+            msg = "qualitative grid: no finished run with both tasks and a best checkpoint"
+            report.warnings.append(msg)
+            warnings.warn(msg, MissingRunWarning, stacklevel=3)
+    seen_paths = set()
+    with Progress(transient=True) as progress:
+        task = progress.add_task("figures", total=len(jobs) + (qual is not None))
+        for caption, job in jobs:
+            path = job()
+            if path is not None and path not in seen_paths:
+                seen_paths.add(path)
+                report.figures.append((caption, Path(path)))
+            progress.advance(task)
+        if qual is not None:
+            _qualitative(report, qual, fig_dir, qualitative_frames, strict)
+            progress.advance(task)
+    log(f"{len(report.figures)} figures in {fig_dir}")
+
+
+def _qualitative(report: Report, qual, fig_dir: Path, n_frames: int, strict: bool) -> None:
+    """Draw the qualitative grid; a failure (no data, bad checkpoint) is a warning, or an error
+    with ``strict``, never a silently missing figure."""
+    table, (sv, sdir), base = qual
+    try:
+        from softennet.report.qualitative import grid_from_runs
+
+        path = grid_from_runs(fig_dir / "qualitative.png", sdir, sv.config,
+                              base[1] if base else None, base[0].config if base else None,
+                              n_frames=n_frames, title=f"{sv.display} on {table.data_label} (test frames)")
+    except (UserError, ImportError, OSError) as exc:
+        msg = f"qualitative grid: not drawn: {exc}"
+        if strict:
+            raise IncompleteRunsError(f"--strict: {msg}") from exc
+        report.warnings.append(msg)
+        warnings.warn(msg, MissingRunWarning, stacklevel=3)
+        return
+    parts = ["input"]
+    if sv.config.data.dataset != "frames":
+        parts.append("ground-truth depth")
+    if base:
+        parts.append(f"{base[0].display} depth (run {base[0].id})")
+    parts.append(f"{sv.display} depth and lumen overlay (run {sv.id})")
+    caption = (f"Qualitative, {table.data_label} test frames: " + ", ".join(parts)
+               + "; predicted depth median-scaled to the ground truth")
+    report.figures.insert(0, (caption, Path(path)))
+
+
+def _markdown_page(report: Report, out_dir: Path) -> str:
+    from softennet.report import markdown
+    from softennet.report.provenance import summary_lines
+
+    lines = [f"# {markdown.escape(report.title)}", ""]
+    lines += [f"- **{k}**: {markdown.escape(v)}" for k, v in summary_lines(report.provenance)]
+    lines.append("")
+    if report.warnings:
+        lines += ["> **Warning: missing or unfinished runs**", ">"]
+        lines += [f"> - {markdown.escape(w)}" for w in report.warnings]
+        lines.append("")
+    for t in report.tables:
+        lines.append(markdown.render_table(t))
+    if report.figures:
+        lines += ["## Figures", ""]
+        for caption, path in report.figures:
+            rel = path.relative_to(out_dir) if path.is_relative_to(out_dir) else path
+            lines += [f"![{markdown.escape(caption)}]({rel.as_posix()})", "", f"*{markdown.escape(caption)}*", ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _latex_file(report: Report) -> str:
+    from softennet.report import latex
+    from softennet.report.provenance import summary_lines
+
+    head = ["% Generated by `softennet report`; needs \\usepackage{booktabs}."]
+    head += [f"% {k}: {v}" for k, v in summary_lines(report.provenance)]
+    return "\n".join(head) + "\n\n" + "\n".join(latex.render_table(t) for t in report.tables)
+
+
+def _write(report: Report, out_dir: Path, formats) -> None:
+    from softennet.report import html, rawdata
+    from softennet.report.provenance import summary_lines
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if "md" in formats:
+        report.files["md"] = atomic_write_text(out_dir / "report.md", _markdown_page(report, out_dir))
+    if "tex" in formats:
+        report.files["tex"] = atomic_write_text(out_dir / "tables.tex", _latex_file(report))
+    if "html" in formats:
+        figs = [(c, p.read_bytes()) for c, p in report.figures]
+        page = html.render_page(report.title, report.tables, summary_lines(report.provenance), figs,
+                                report.warnings)
+        report.files["html"] = atomic_write_text(out_dir / "report.html", page)
+    if "csv" in formats:
+        report.files["csv"] = atomic_write_text(out_dir / "runs.csv", rawdata.to_csv(report.tables))
+    if "json" in formats:
+        prov = dict(report.provenance, warnings=report.warnings,
+                    figures=[{"caption": c, "file": str(p)} for c, p in report.figures])
+        report.files["json"] = atomic_write_text(out_dir / "report.json", rawdata.to_json(report.tables, prov))
+
+
+__all__ = ["build_report", "Report", "FORMATS", "IncompleteRunsError", "load_reference", "spec_table"]

@@ -1,0 +1,96 @@
+"""Where a report's numbers come from: sweeps (spec hashes), runs (ids, commits, devices), the
+data set (the phantom with its seed and parameters, or UCL 2019...), the preset, the date.
+
+Plain dicts, so that every renderer prints the same record and the JSON carries it whole.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+from pathlib import Path
+from typing import Any, Optional
+
+import yaml
+
+from softennet import __version__
+
+SHORT_NAMES = {"phantom": "phantom", "ucl2019": "UCL 2019", "simcol3d": "SimCol3D", "frames": "frames"}
+
+
+def describe_data(data: Any) -> tuple[str, str]:
+    """(short, long) description of a ``DataConfig`` (or its dict). Phantom results are always
+    labelled phantom, never UCL 2019."""
+    d = data.model_dump(mode="json") if hasattr(data, "model_dump") else dict(data)
+    kind = d.get("dataset", "?")
+    short = SHORT_NAMES.get(kind, str(kind))
+    size = f"{d.get('height')}x{d.get('width')} px input"
+    if kind == "phantom":
+        p = d.get("phantom") or {}
+        camera = p.get("camera", "pinhole")
+        cam = f"{camera} camera, {p.get('fov_deg', 90):g} deg FOV"
+        if camera == "double_sphere":
+            cam += f", xi {p.get('xi')}, alpha {p.get('ds_alpha')}"
+        long = (f"embedded phantom (procedural colon rendered by softennet, not UCL 2019): seed {p.get('seed')}, "
+                f"{p.get('sequences')} sequences x {p.get('frames')} frames, {p.get('size')} px, {cam}; {size}")
+    elif kind == "ucl2019":
+        long = f"UCL 2019 synthetic colon (Rau et al. 2019), SoftEnNet split; {size}"
+    elif kind == "simcol3d":
+        long = f"SimCol3D (UCL, EndoVis 2022); {size}"
+    else:
+        long = f"{kind} data; {size}"
+    return short, long
+
+
+def spec_base(path: Path) -> Optional[str]:
+    """The ``base:`` of a sweep file when it names a preset or file (the preset of its runs)."""
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return None
+    base = data.get("base") if isinstance(data, dict) else None
+    if isinstance(base, dict):
+        return f"inline (extends {base['extends']})" if "extends" in base else "inline"
+    return None if base is None else str(base)
+
+
+def collect(sweeps: list[dict], runs: list[dict], git: dict, now: Optional[_dt.datetime] = None) -> dict:
+    """Assemble the provenance record.
+
+    ``sweeps``: dicts with name, path, spec_hash, preset, store, data (long description);
+    ``runs``: dicts with id, sweep, label, seed, state and, from ``env.json``, commit, dirty, device, host.
+    """
+    now = now or _dt.datetime.now(_dt.timezone.utc)
+    devices = sorted({r["device"] for r in runs if r.get("device")})
+    commits = sorted({r["commit"] for r in runs if r.get("commit")})
+    return {
+        "generated": now.isoformat(timespec="seconds"),
+        "softennet_version": __version__,
+        "git": git,
+        "sweeps": sweeps,
+        "datasets": sorted({s["data"] for s in sweeps}),
+        "presets": sorted({s["preset"] for s in sweeps if s.get("preset")}),
+        "devices": devices,
+        "run_commits": commits,
+        "runs": runs,
+        "reference": "SoftEnNet paper (Mathew et al. 2023), Tables I-III, UCL 2019 synthetic test split; "
+                     "quoted from softennet/reference/paper_tables.yaml",
+    }
+
+
+def summary_lines(prov: dict) -> list[tuple[str, str]]:
+    """(field, value) pairs for the provenance block of the Markdown and HTML pages."""
+    git = prov.get("git") or {}
+    commit = git.get("commit") or "unknown"
+    if git.get("dirty"):
+        commit += " (uncommitted changes)"
+    n_done = sum(r.get("state") == "done" for r in prov["runs"])
+    return [
+        ("Generated", prov["generated"]),
+        ("Code", f"softennet {prov['softennet_version']}, git {commit}"),
+        ("Sweeps", "; ".join(f"{s['name']} ({s['path']}, spec {s['spec_hash']})" for s in prov["sweeps"])),
+        ("Data (our runs)", "; ".join(prov["datasets"])),
+        ("Preset", ", ".join(prov["presets"]) or "-"),
+        ("Device", ", ".join(prov["devices"]) or "-"),
+        ("Runs", f"{len(prov['runs'])} ({n_done} done); trained at commit "
+                 + (", ".join(c[:12] for c in prov["run_commits"]) or "-")),
+        ("Paper numbers", prov["reference"]),
+    ]

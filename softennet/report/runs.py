@@ -1,0 +1,84 @@
+"""Read what a run directory holds (DESIGN.md "run directory"), for the report; never writes.
+
+``status.json`` gives the state; ``metrics.json`` (final test metrics, written last by training)
+the numbers; ``metrics.jsonl`` the training history; ``env.json`` the commit and device.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+from softennet.errors import DataError
+from softennet.report.aggregate import STATES, RunResult
+
+
+def _read_json(path: Path) -> Optional[dict]:
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise DataError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    return data
+
+
+def run_state(run_dir: Path) -> tuple[str, str]:
+    """(state, detail) of a run directory: ``missing`` when it does not exist; a directory with
+    ``metrics.json`` and no ``status.json`` (trained by ``softennet train``) counts as done."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return "missing", ""
+    status = _read_json(run_dir / "status.json")
+    has_metrics = (run_dir / "metrics.json").is_file()
+    if status is None:
+        return ("done", "") if has_metrics else ("pending", "no status.json and no metrics.json yet")
+    state = status.get("state")
+    if state not in STATES or state == "missing":
+        raise DataError(f"{run_dir / 'status.json'}: state {state!r}, expected one of pending, running, done, failed")
+    detail = ""
+    if state == "failed" and status.get("error"):
+        detail = str(status["error"]).strip().splitlines()[-1][:200]
+    return state, detail
+
+
+def read_run(run_dir: Path, *, label: str, display: str, seed: int, run_id: str,
+             paper_row: Optional[str] = None) -> RunResult:
+    """One :class:`RunResult` from a run directory (metrics only when the run is done)."""
+    run_dir = Path(run_dir)
+    state, detail = run_state(run_dir)
+    metrics = _read_json(run_dir / "metrics.json") if state == "done" else None
+    return RunResult(label=label, display=display, seed=int(seed), id=run_id, state=state,
+                     metrics=metrics, paper_row=paper_row, detail=detail)
+
+
+def read_history(run_dir: Path) -> list[dict]:
+    """The records of ``metrics.jsonl`` (training and evaluation lines), in order.
+
+    A truncated last line (a crash mid-write) is skipped; a bad line elsewhere is a :class:`DataError`.
+    """
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.is_file():
+        return []
+    lines = path.read_text().splitlines()
+    out = []
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as exc:
+            if i == len(lines):
+                break
+            raise DataError(f"{path}: line {i} is not valid JSON ({exc})") from None
+        if not isinstance(record, dict):
+            raise DataError(f"{path}: line {i}: expected a JSON object")
+        out.append(record)
+    return out
+
+
+def read_env(run_dir: Path) -> dict:
+    """``env.json`` of a run (empty dict when absent)."""
+    return _read_json(Path(run_dir) / "env.json") or {}
