@@ -325,3 +325,170 @@ def test_combine_tasks_fixed_single_and_learned():
     assert combine_tasks(ld, ll, learned, w).item() == pytest.approx(_paper_form(2, 3, 1, 1), rel=1e-6)
     with pytest.raises(ValueError, match="TaskWeighting"):
         combine_tasks(ld, ll, learned, None)
+
+
+# ---------------------------------------------------------------------------------------------
+# compute_losses: geometry, switches, a real model
+
+
+def _disp_for_depth(depth: float, min_depth: float = 0.1, max_depth: float = 20.0) -> float:
+    return (1.0 / depth - 1.0 / max_depth) / (1.0 / min_depth - 1.0 / max_depth)
+
+
+def _shift_scene(B: int = 2, H: int = 32, W: int = 32, shift: int = 2, depth: float = 10.0, seed: int = 0):
+    """A fronto-parallel plane at ``depth`` cm seen by a 90-deg pinhole (fx = W/2) that moves along x
+    by ``shift * depth / fx`` cm: the target is the source shifted ``shift`` pixels, exactly."""
+    from softennet.geometry.cameras import make_cam
+
+    g = torch.Generator().manual_seed(seed)
+    wide = F.interpolate(torch.rand(B, 3, H // 2, (W + shift) // 2, generator=g), size=(H, W + shift),
+                         mode="bilinear", align_corners=False)
+    source = wide[..., :W].contiguous()
+    target = wide[..., shift:shift + W].contiguous()  # I_t(u) = I_s(u + shift)
+    fx = W / 2
+    cam = make_cam(fx, fx, (W - 1) / 2, (H - 1) / 2).expand(B, 6).clone()
+    T = torch.eye(4).expand(B, 4, 4).clone()
+    T[:, 0, 3] = shift * depth / fx  # P_s = P_t + t  ->  u_s = u_t + fx t_x / z
+    labels = torch.randint(0, 2, (B, H, W), generator=g)
+    batch = {"target": target, "source": source, "cam": cam, "T_t2s": T, "has_pose": torch.ones(B, dtype=torch.bool),
+             "lumen_target": labels, "lumen_source": labels.flip(-1)}
+    return batch, T
+
+
+def _const_outputs(B, H, W, depth, lumen=True, requires_grad=False):
+    d = _disp_for_depth(depth)
+    disp = [torch.full((B, 1, H >> s, W >> s), d, requires_grad=requires_grad) for s in range(4)]
+    out = {"disp": disp}
+    if lumen:
+        out["lumen_logits"] = torch.zeros(B, 2, H, W, requires_grad=requires_grad)
+    return out
+
+
+def test_compute_losses_correct_depth_beats_wrong_depth():
+    from softennet.losses import compute_losses
+
+    cfg = LossConfig(weighting="fixed", clip=False)
+    batch, T = _shift_scene(depth=10.0)
+    B, _, H, W = batch["target"].shape
+    right = compute_losses(batch, _const_outputs(B, H, W, 10.0), _const_outputs(B, H, W, 10.0), T, cfg, "pinhole")
+    wrong = compute_losses(batch, _const_outputs(B, H, W, 4.0), _const_outputs(B, H, W, 4.0), T, cfg, "pinhole")
+    assert right["photometric"].item() < 0.2 * wrong["photometric"].item()
+    # a constant depth is perfectly consistent with itself after a pure x-translation, and flat
+    assert right["consistency"].item() == pytest.approx(0.0, abs=1e-5)
+    assert right["smoothness"].item() == pytest.approx(0.0, abs=1e-6)
+    # the validity mask drops the columns that leave the source image (u + 2 > W - 1)
+    assert right["valid_fraction"].item() <= (W - 2) / W + 1e-6
+    # lumen: zero logits give log 2 per frame
+    assert right["lumen"].item() == pytest.approx(2 * math.log(2), rel=1e-5)
+
+
+def test_compute_losses_total_is_the_weighted_sum_of_its_terms():
+    from softennet.losses import compute_losses
+
+    batch, T = _shift_scene(depth=10.0, seed=1)
+    B, _, H, W = batch["target"].shape
+    g = torch.Generator().manual_seed(5)
+    mk = lambda: {"disp": [0.02 + 0.05 * torch.rand(B, 1, H >> s, W >> s, generator=g) for s in range(4)],
+                  "lumen_logits": torch.randn(B, 2, H, W, generator=g)}
+    out_t, out_s = mk(), mk()
+    fixed = LossConfig(weighting="fixed", w_depth=0.7, w_lumen=0.3)
+    res = compute_losses(batch, out_t, out_s, T, fixed, "pinhole")
+    s1, s2, s3 = fixed.sigma
+    depth = s1 * res["photometric"] + s2 * res["consistency"] + s3 * res["smoothness"]
+    torch.testing.assert_close(res["depth"], depth)
+    torch.testing.assert_close(res["total"], 0.7 * res["depth"] + 0.3 * res["lumen"])
+    assert res["consistency"].item() > 0 and res["smoothness"].item() > 0
+    assert "g1" not in res
+    w = TaskWeighting()
+    with torch.no_grad():
+        w.rho.copy_(torch.tensor([-0.5, 0.8]))
+    learned = compute_losses(batch, out_t, out_s, T, LossConfig(weighting="learned"), "pinhole", weighting=w)
+    g1, g2 = math.exp(-0.5), math.exp(0.8)
+    assert learned["total"].item() == pytest.approx(
+        _paper_form(learned["depth"].item(), learned["lumen"].item(), g1, g2), rel=1e-5)
+    assert learned["g1"].item() == pytest.approx(g1, rel=1e-6) and learned["g2"].item() == pytest.approx(g2, rel=1e-6)
+
+
+@pytest.mark.parametrize("switch,term", [("consistency", "consistency"), ("smoothness", "smoothness")])
+def test_each_switch_removes_its_term(switch, term):
+    from softennet.losses import compute_losses
+
+    batch, T = _shift_scene(seed=2)
+    B, _, H, W = batch["target"].shape
+    g = torch.Generator().manual_seed(6)
+    out_t = {"disp": [0.02 + 0.05 * torch.rand(B, 1, H >> s, W >> s, generator=g) for s in range(4)]}
+    out_s = {"disp": [0.02 + 0.05 * torch.rand(B, 1, H >> s, W >> s, generator=g) for s in range(4)]}
+    on = compute_losses(batch, out_t, out_s, T, LossConfig(), "pinhole")
+    off = compute_losses(batch, out_t, out_s, T, LossConfig(**{switch: False}), "pinhole")
+    assert term in on and term not in off
+    sigma = dict(consistency=0.5, smoothness=0.001)[term]
+    torch.testing.assert_close(off["total"], on["total"] - sigma * on[term])
+    assert "lumen" not in on and torch.equal(on["total"], on["depth"])  # depth only: unweighted
+
+
+def test_mask_clip_and_occlusion_switches_change_the_photometric_term():
+    from softennet.losses import compute_losses
+
+    batch, T = _shift_scene(seed=3)
+    B, _, H, W = batch["target"].shape
+    g = torch.Generator().manual_seed(7)
+    out_t = {"disp": [0.02 + 0.05 * torch.rand(B, 1, H >> s, W >> s, generator=g) for s in range(4)]}
+    out_s = {"disp": [0.02 + 0.05 * torch.rand(B, 1, H >> s, W >> s, generator=g) for s in range(4)]}
+    run = lambda **kw: compute_losses(batch, out_t, out_s, T, LossConfig(**kw), "pinhole")
+    base = run()
+    no_mask = run(validity_mask=False, ego_mask=False)
+    assert no_mask["valid_fraction"].item() == 1.0 and base["valid_fraction"].item() < 1.0
+    # clipping can only lower each pixel's loss; occlusion weights in [0, 1] too
+    assert run(clip=False)["photometric"].item() > base["photometric"].item()
+    assert run(occlusion_weight=False)["photometric"].item() > base["photometric"].item()
+    # with every switch off the photometric term is the plain mean of L_v over all pixels
+    bare = run(validity_mask=False, ego_mask=False, clip=False, occlusion_weight=False, consistency=False,
+               smoothness=False)
+    from softennet.geometry.warp import view_synthesis
+    from softennet.nets.build import disp_to_depth
+
+    ref = 0.0
+    for s in range(4):
+        d = F.interpolate(out_t["disp"][s], size=(H, W), mode="bilinear", align_corners=False)
+        synth = view_synthesis(batch["source"], disp_to_depth(d), T, batch["cam"], "pinhole")["image"]
+        ref += photometric_map(batch["target"], synth).mean().item() / 4
+    assert bare["photometric"].item() == pytest.approx(ref, rel=1e-5)
+    assert set(bare) == {"photometric", "valid_fraction", "depth", "total"}
+
+
+def test_compute_losses_with_a_real_model_backpropagates_finite_gradients():
+    from softennet.config import ModelConfig
+    from softennet.losses import compute_losses
+    from softennet.nets.build import build_model
+
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(tasks=["depth", "lumen"], pathway="pac"))
+    batch, _ = _shift_scene(B=2, H=32, W=32, seed=4)  # B = 2: batch norm needs > 1 value at 1x1
+    both = model(torch.cat([batch["target"], batch["source"]]))
+    out_t = {k: ([d[:2] for d in v] if isinstance(v, list) else v[:2]) for k, v in both.items()}
+    out_s = {k: ([d[2:] for d in v] if isinstance(v, list) else v[2:]) for k, v in both.items()}
+    T = model.pose(batch["target"], batch["source"])
+    w = TaskWeighting()
+    res = compute_losses(batch, out_t, out_s, T, LossConfig(), "pinhole", weighting=w, model_cfg=ModelConfig())
+    assert {"total", "depth", "lumen", "photometric", "consistency", "smoothness", "g1", "g2"} <= set(res)
+    assert all(torch.isfinite(v).all() for v in res.values())
+    assert all(not v.requires_grad for k, v in res.items() if k != "total")
+    res["total"].backward()
+    assert w.rho.grad is not None and torch.isfinite(w.rho.grad).all()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(gr).all() for gr in grads)
+    assert model.pose_decoder is not None and any(p.grad is not None for p in model.pose_decoder.parameters())
+
+
+def test_compute_losses_rejects_inconsistent_inputs():
+    from softennet.losses import compute_losses
+
+    batch, T = _shift_scene()
+    B, _, H, W = batch["target"].shape
+    out = _const_outputs(B, H, W, 10.0)
+    with pytest.raises(ValueError, match="T_t2s"):
+        compute_losses(batch, out, out, None, LossConfig(), "pinhole", weighting=TaskWeighting())
+    with pytest.raises(ValueError, match="only one of"):
+        compute_losses(batch, out, {"disp": out["disp"]}, T, LossConfig(), "pinhole", weighting=TaskWeighting())
+    with pytest.raises(ValueError, match="TaskWeighting"):
+        compute_losses(batch, out, out, T, LossConfig(weighting="learned"), "pinhole")
