@@ -1,0 +1,298 @@
+"""Executors: where :func:`softennet.sweep.worker.run_task` runs. One interface, three kinds.
+
+Every executor has ``name``, ``slots`` (variants it runs at once), ``submit(task)``,
+``wait(timeout) -> list[result]`` (results of tasks that finished, possibly none), ``running()``
+(ids in flight) and ``shutdown(interrupt: bool)``.
+
+- ``inline``: in this process, one at a time (debugging; a traceback is one ``pdb`` away).
+- ``local``: a pool of worker processes (``workers``), one fresh process per variant started from a
+  forkserver that has torch already imported; CPU threads are divided among the workers
+  (``threads = cpus // workers``) and with several CUDA devices each worker slot gets its own
+  (``CUDA_VISIBLE_DEVICES``). Workers die with the sweep process (``PR_SET_PDEATHSIG``), so a
+  ``kill -9`` of the sweep leaves stale leases that the next run takes over.
+- ``ray``: one Ray task per variant with the spec's ``num_cpus``/``num_gpus``; joins the cluster at
+  ``address`` (or ``RAY_ADDRESS``), or starts a local one when asked (``start_local``).
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import multiprocessing.connection
+import os
+import shutil
+import signal
+import subprocess
+import time
+import traceback
+from typing import Optional
+
+from softennet.errors import UserError
+from softennet.sweep.worker import run_task
+
+EXECUTORS = ("inline", "local", "ray")
+
+
+def cuda_devices() -> list[str]:
+    """CUDA device ids visible to this process, found without importing torch."""
+    env = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if env is not None:
+        return [d.strip() for d in env.split(",") if d.strip() and d.strip() != "-1"]
+    if shutil.which("nvidia-smi"):
+        try:
+            out = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True, timeout=20).stdout
+        except (OSError, subprocess.SubprocessError):
+            return []
+        return [str(i) for i, line in enumerate(l for l in out.splitlines() if l.startswith("GPU "))]
+    return []
+
+
+def _crash_result(task_id: str, error: str) -> dict:
+    return {"id": task_id, "outcome": "crashed", "error": error}
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+class InlineExecutor:
+    """Runs each variant in this process when :meth:`wait` is called."""
+
+    name = "inline"
+
+    def __init__(self, threads: Optional[int] = None):
+        self.slots = 1
+        self.threads = threads
+        self._queue: list[dict] = []
+
+    def submit(self, task: dict) -> None:
+        self._queue.append({**task, "threads": task.get("threads") or self.threads})
+
+    def running(self) -> list[str]:
+        return [t["id"] for t in self._queue]
+
+    def wait(self, timeout: float) -> list[dict]:
+        if not self._queue:
+            time.sleep(timeout)
+            return []
+        task = self._queue.pop(0)
+        result = run_task(task)
+        if result["outcome"] == "interrupted":
+            raise KeyboardInterrupt
+        return [result]
+
+    def shutdown(self, interrupt: bool = False) -> None:
+        self._queue.clear()
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _die_with_parent() -> None:
+    """Ask Linux to SIGKILL this process when its parent dies (no-op elsewhere)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _raise_interrupt(signum, frame):  # SIGTERM behaves like Ctrl-C: record, leave resumable state
+    raise KeyboardInterrupt
+
+
+def _child_main(task: dict, conn, env: dict) -> None:
+    _die_with_parent()
+    os.environ.update(env)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        result = run_task(task)
+    except BaseException as exc:  # run_task records failures itself; this is the store failing
+        result = {"id": task["id"], "outcome": "failed", "error": f"{type(exc).__name__}: {exc}",
+                  "traceback": traceback.format_exc()}
+    try:
+        conn.send(result)
+    finally:
+        conn.close()
+
+
+class LocalExecutor:
+    """A pool of ``workers`` worker processes on this machine."""
+
+    name = "local"
+
+    def __init__(self, workers: int = 1, cpus: Optional[int] = None, preload: bool = True):
+        if workers < 1:
+            raise UserError(f"--workers: expected a positive number of workers, got {workers}")
+        self.slots = workers
+        if cpus is None:
+            cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        self.threads = max(1, int(cpus) // workers)
+        self.devices = cuda_devices()
+        self._ctx = mp.get_context("forkserver")
+        if preload:
+            self._ctx.set_forkserver_preload(["torch", "softennet.train"])
+        self._free = list(range(workers))
+        self._procs: dict[str, tuple] = {}  # id -> (process, connection, slot)
+
+    def _env(self, slot: int) -> dict:
+        env = {"OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads)}
+        if self.devices:
+            env["CUDA_VISIBLE_DEVICES"] = self.devices[slot % len(self.devices)]
+        return env
+
+    def submit(self, task: dict) -> None:
+        if not self._free:
+            raise RuntimeError("LocalExecutor.submit: no free worker slot")
+        slot = self._free.pop(0)
+        task = {**task, "threads": task.get("threads") or self.threads}
+        recv, send = self._ctx.Pipe(duplex=False)
+        proc = self._ctx.Process(target=_child_main, args=(task, send, self._env(slot)),
+                                 name=f"softennet-sweep-{task['id']}")
+        proc.start()
+        send.close()
+        self._procs[task["id"]] = (proc, recv, slot)
+
+    def running(self) -> list[str]:
+        return list(self._procs)
+
+    def wait(self, timeout: float) -> list[dict]:
+        if not self._procs:
+            time.sleep(timeout)
+            return []
+        handles = [h for proc, conn, _ in self._procs.values() for h in (proc.sentinel, conn)]
+        mp.connection.wait(handles, timeout)
+        results = []
+        for rid, (proc, conn, slot) in list(self._procs.items()):
+            result = None
+            if conn.poll():
+                try:
+                    result = conn.recv()
+                except (EOFError, OSError):
+                    result = None
+                    proc.join(timeout=10)
+            if result is None and proc.is_alive():
+                continue
+            proc.join(timeout=60)
+            if result is None:
+                code = proc.exitcode
+                why = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+                result = _crash_result(rid, f"worker process {proc.pid} died without a result ({why})")
+            conn.close()
+            del self._procs[rid]
+            self._free.append(slot)
+            results.append(result)
+        return results
+
+    def shutdown(self, interrupt: bool = False, grace_s: float = 30.0) -> list[dict]:
+        """Stop the workers (Ctrl-C each, then terminate after ``grace_s``); return their results."""
+        if interrupt:
+            for proc, _, _ in self._procs.values():
+                if proc.is_alive():
+                    try:
+                        os.kill(proc.pid, signal.SIGINT)
+                    except ProcessLookupError:
+                        pass
+        results = []
+        deadline = time.time() + grace_s
+        while self._procs and time.time() < deadline:
+            results += self.wait(0.5)
+        for rid, (proc, conn, slot) in list(self._procs.items()):
+            proc.terminate()
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+            results.append(_crash_result(rid, "worker terminated at shutdown"))
+            del self._procs[rid]
+        return results
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _ray_entry(task: dict) -> dict:
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    return run_task(task)
+
+
+class RayExecutor:
+    """One Ray task per variant (``num_cpus``/``num_gpus`` per task)."""
+
+    name = "ray"
+
+    def __init__(self, address: Optional[str] = None, start_local: bool = False, num_cpus: Optional[int] = None,
+                 task_cpus: float = 1.0, task_gpus: float = 0.0, max_parallel: Optional[int] = None,
+                 object_store_mb: int = 256):
+        try:
+            import ray
+        except ImportError:
+            raise UserError("--executor ray: Ray is not installed (pip install 'softennet[ray]')") from None
+        self._ray = ray
+        address = address or os.environ.get("RAY_ADDRESS")
+        if address:
+            ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+            self._owns = False
+        elif start_local:
+            ray.init(num_cpus=num_cpus, include_dashboard=False, ignore_reinit_error=True, log_to_driver=False,
+                     object_store_memory=object_store_mb * 1024 * 1024)
+            self._owns = True
+        else:
+            raise UserError("--executor ray: no cluster to join: set RAY_ADDRESS, pass --address HOST:PORT, "
+                            "or pass --ray-local to start a local one")
+        total = float(ray.cluster_resources().get("CPU", 1.0))
+        self.slots = max_parallel or max(1, int(total // task_cpus))
+        self.threads = max(1, int(task_cpus))
+        self._remote = ray.remote(_ray_entry).options(num_cpus=task_cpus, num_gpus=task_gpus, max_retries=0)
+        self._refs: dict = {}  # ObjectRef -> id
+
+    def submit(self, task: dict) -> None:
+        ref = self._remote.remote({**task, "threads": task.get("threads") or self.threads})
+        self._refs[ref] = task["id"]
+
+    def running(self) -> list[str]:
+        return list(self._refs.values())
+
+    def wait(self, timeout: float) -> list[dict]:
+        if not self._refs:
+            time.sleep(timeout)
+            return []
+        ready, _ = self._ray.wait(list(self._refs), num_returns=len(self._refs), timeout=timeout)
+        results = []
+        for ref in ready:
+            rid = self._refs.pop(ref)
+            try:
+                results.append(self._ray.get(ref))
+            except Exception as exc:  # the worker died (RayTaskError, WorkerCrashedError, cancelled)
+                results.append(_crash_result(rid, f"ray task failed: {type(exc).__name__}: {exc}"))
+        return results
+
+    def shutdown(self, interrupt: bool = False, grace_s: float = 30.0) -> list[dict]:
+        results = []
+        if interrupt:
+            for ref in list(self._refs):
+                self._ray.cancel(ref, force=False)  # KeyboardInterrupt inside the task
+            deadline = time.time() + grace_s
+            while self._refs and time.time() < deadline:
+                results += self.wait(0.5)
+            for ref in list(self._refs):
+                self._ray.cancel(ref, force=True)
+                results.append(_crash_result(self._refs.pop(ref), "ray task cancelled at shutdown"))
+        if self._owns:
+            self._ray.shutdown()
+        return results
+
+
+def make_executor(kind: str, workers: int = 1, address: Optional[str] = None, ray_local: bool = False,
+                  ray_cpus: Optional[int] = None, resources=None) -> object:
+    """Build the executor named ``kind`` (``inline``, ``local`` or ``ray``)."""
+    if kind == "inline":
+        return InlineExecutor()
+    if kind == "local":
+        return LocalExecutor(workers=workers)
+    if kind == "ray":
+        cpus = getattr(resources, "num_cpus", 1.0)
+        gpus = getattr(resources, "num_gpus", 0.0)
+        return RayExecutor(address=address, start_local=ray_local, num_cpus=ray_cpus, task_cpus=cpus,
+                           task_gpus=gpus, max_parallel=workers if workers and workers > 1 else None)
+    raise UserError(f"--executor: unknown executor {kind!r}: expected one of {', '.join(EXECUTORS)}")

@@ -1,0 +1,466 @@
+"""Sweep spec grammar (``sweeps/*.yaml``): validation and deterministic expansion into variants.
+
+A sweep file::
+
+    name: phantom-table1          # default: the file's stem; unique among the sweeps loaded together
+    description: free text
+    base: base.yaml               # preset name, YAML file (relative to this file) or an inline mapping
+                                  # (an inline mapping may itself say ``extends: <preset or file>``)
+    seeds: [0, 1]                 # sets config ``seed``; one run per seed and row (default: base seed)
+    grid: {alpha.value: [1.0e-4, 1.0e-3]}          # cartesian product, applied to every variant
+    zip: {loss.w_depth: [0.4, 0.6], loss.w_lumen: [0.6, 0.4]}   # paired lists, equal lengths
+    variants:                     # the table rows, in order
+      - label: softennet          # unique; may hold {key} placeholders when the variant has axes
+        display: SoftEnNet        # name shown in tables (default: the label)
+        paper_row: SoftEnNet      # the row of the reference table this reproduces
+        overrides: {model.pathway: pac}   # dotted keys over the base
+        grid: {...}               # per-variant axes (same rules as the top-level ones)
+        zip: {...}
+    select: {metric: abs_rel, mode: min}          # how the winner is picked
+    report: {title: ..., caption: ..., columns: [rmse, a1], reference: table1}
+    resources: {num_cpus: 1, num_gpus: 0}         # per variant, for the ray executor
+    retries: 1                    # extra attempts after a failure, per ``sweep run``
+    store: runs                   # run store folder (relative to the working directory)
+
+String values anywhere (also in base files) may use ``${VAR}`` or ``${VAR:-default}``; an unset
+variable without a default gives ``None`` and is listed in :attr:`SweepSpec.unset_env` (``sweep run``
+refuses to start a variant whose data folder is unset).
+
+Expansion order is deterministic: variants in file order; within a variant, zip rows (outer) times
+the grid's cartesian product (keys in file order), top-level axes outermost; then seeds. A row's
+overrides are applied as: top-level axes, then the variant's ``overrides``, then its own axes.
+Auto labels: ``<label>/<short>=<value>,...`` (or just ``<short>=<value>`` without a label), where
+``short`` is the key's last segment (``alpha.value`` -> ``alpha``; full key when two axes clash).
+"""
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Optional, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from softennet.config import (DEPTH_METRICS, LUMEN_METRICS, Config, ConfigError, apply_overrides,
+                              config_hash, load_raw, to_dict, validate)
+from softennet.errors import UserError
+
+METRIC_NAMES = DEPTH_METRICS + LUMEN_METRICS
+REFERENCE_TABLES = Path(__file__).resolve().parent.parent / "reference" / "paper_tables.yaml"
+Metric = Literal["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "lumen_iou", "mean_iou"]
+
+
+class SweepError(UserError, ValueError):
+    """A sweep spec that cannot be used; the message names the file, the key path and the expectation."""
+
+
+# ---------------------------------------------------------------------------------------------
+# the file's structure
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SelectSpec(_Strict):
+    """How the winner of a sweep is picked: the best ``metric`` of the test metrics, ``min`` or ``max``."""
+
+    metric: Metric = "abs_rel"
+    mode: Literal["min", "max"] = "min"
+
+
+class ReportSpec(_Strict):
+    """What the report engineer renders: title, caption, metric columns and the reference table."""
+
+    title: Optional[str] = None
+    caption: Optional[str] = None
+    columns: Optional[list[Metric]] = None
+    reference: Optional[Literal["table1", "table2", "table3"]] = None
+
+
+class ResourcesSpec(_Strict):
+    """Per-variant resources for the ray executor."""
+
+    num_cpus: float = Field(1.0, gt=0)
+    num_gpus: float = Field(0.0, ge=0)
+
+
+class VariantSpec(_Strict):
+    label: Optional[str] = None
+    display: Optional[str] = None
+    paper_row: Optional[str] = None
+    overrides: dict[str, Any] = Field(default_factory=dict)
+    grid: Optional[dict[str, list[Any]]] = None
+    zip: Optional[dict[str, list[Any]]] = None
+
+
+class SweepFile(_Strict):
+    name: Optional[str] = None
+    description: Optional[str] = None
+    base: Union[str, dict[str, Any]]
+    seeds: Optional[list[int]] = None
+    grid: Optional[dict[str, list[Any]]] = None
+    zip: Optional[dict[str, list[Any]]] = None
+    variants: Optional[list[VariantSpec]] = None
+    select: SelectSpec = Field(default_factory=SelectSpec)
+    report: ReportSpec = Field(default_factory=ReportSpec)
+    resources: ResourcesSpec = Field(default_factory=ResourcesSpec)
+    retries: int = Field(1, ge=0)
+    store: str = "runs"
+
+
+# ---------------------------------------------------------------------------------------------
+# the expanded result
+
+
+@dataclass
+class Variant:
+    """One run of a sweep: a table row (``label``) at one ``seed``.
+
+    ``overrides``: dotted key -> value for every key whose resolved value differs from the base.
+    ``key``: the name of this run in the store index (``label``, or ``label@seed=N`` when the sweep
+    has several seeds).
+    """
+
+    label: str
+    display: str
+    paper_row: Optional[str]
+    seed: int
+    id: str
+    config: Config
+    overrides: dict[str, Any]
+    key: str
+    sweep: str
+
+
+@dataclass
+class SweepSpec:
+    name: str
+    path: Path
+    spec_hash: str
+    variants: list[Variant]
+    select: SelectSpec
+    report: ReportSpec
+    store: Path
+    resources: ResourcesSpec
+    retries: int
+    seeds: list[int]
+    base_config: Config
+    description: Optional[str] = None
+    unset_env: list[tuple[str, str]] = field(default_factory=list)  # (key path, variable)
+
+    def variant(self, label: str, seed: Optional[int] = None) -> Variant:
+        """The variant with this label (and seed, required when the sweep has several)."""
+        found = [v for v in self.variants if v.label == label and (seed is None or v.seed == seed)]
+        if len(found) != 1:
+            raise SweepError(f"{self.path}: no single variant labelled {label!r}"
+                             + (f" with seed {seed}" if seed is not None else "")
+                             + f" (labels: {', '.join(sorted({v.label for v in self.variants}))})")
+        return found[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+
+_ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
+_PLACEHOLDER = re.compile(r"\{([A-Za-z_][\w.]*)(?::([^{}]*))?\}")
+
+
+def _interpolate(obj: Any, path: str, unset: list[tuple[str, str]]) -> Any:
+    """Replace ``${VAR}`` / ``${VAR:-default}`` in every string of ``obj``; unset -> None (recorded)."""
+    if isinstance(obj, dict):
+        return {k: _interpolate(v, f"{path}.{k}" if path else str(k), unset) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_interpolate(v, f"{path}[{i}]", unset) for i, v in enumerate(obj)]
+    if not isinstance(obj, str) or "${" not in obj:
+        return obj
+    missing = []
+
+    def sub(m: re.Match) -> str:
+        value = os.environ.get(m.group(1))
+        if value is None or value == "":
+            if m.group(2) is not None:
+                return m.group(2)
+            missing.append(m.group(1))
+            return ""
+        return value
+
+    out = _ENV.sub(sub, obj)
+    if missing:
+        unset.extend((path, var) for var in missing)
+        return None
+    return out
+
+
+def _fmt(value: Any) -> str:
+    """Compact text of an axis value for auto labels (``1e-4`` -> ``0.0001``, lists joined by ``+``)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, (list, tuple)):
+        return "+".join(_fmt(v) for v in value)
+    return str(value)
+
+
+def _short_names(keys: list[str]) -> dict[str, str]:
+    names = {}
+    for key in keys:
+        parts = key.split(".")
+        names[key] = parts[-2] if parts[-1] == "value" and len(parts) > 1 else parts[-1]
+    counts: dict[str, int] = {}
+    for s in names.values():
+        counts[s] = counts.get(s, 0) + 1
+    return {k: (s if counts[s] == 1 else k) for k, s in names.items()}
+
+
+def _render(template: str, row: dict[str, Any], shorts: dict[str, str], where: str) -> str:
+    """Fill ``{key}`` / ``{key:fmt}`` placeholders from the row (dotted key or its short name)."""
+    lookup = dict(row)
+    lookup.update({shorts[k]: v for k, v in row.items()})
+
+    def sub(m: re.Match) -> str:
+        name, spec = m.group(1), m.group(2)
+        if name not in lookup:
+            expected = ", ".join(sorted(lookup)) or "none: this variant has no grid or zip axes"
+            raise SweepError(f"{where}: unknown placeholder {{{name}}}: expected one of the axis keys ({expected})")
+        value = lookup[name]
+        if spec:
+            try:
+                return format(value, spec)
+            except (TypeError, ValueError) as exc:
+                raise SweepError(f"{where}: placeholder {{{name}:{spec}}}: {exc}") from None
+        return "+".join(map(str, value)) if isinstance(value, list) else str(value)
+
+    return _PLACEHOLDER.sub(sub, template)
+
+
+def _has_placeholder(text: Optional[str]) -> bool:
+    return bool(text) and bool(_PLACEHOLDER.search(text))
+
+
+def _axis_rows(grid: Optional[dict], zip_: Optional[dict], where: str) -> list[dict[str, Any]]:
+    """Rows of one axis block: zip rows (outer) x cartesian product of the grid (keys in order)."""
+    prefix = f"{where}." if where else ""
+    if grid is not None and not grid:
+        raise SweepError(f"{prefix}grid: empty grid: expected at least one dotted key with a list of values")
+    if zip_ is not None and not zip_:
+        raise SweepError(f"{prefix}zip: empty zip: expected at least one dotted key with a list of values")
+    grid, zip_ = grid or {}, zip_ or {}
+    for key, values in grid.items():
+        if not values:
+            raise SweepError(f"{prefix}grid.{key}: empty list: expected at least one value")
+    for key, values in zip_.items():
+        if not values:
+            raise SweepError(f"{prefix}zip.{key}: empty list: expected at least one value")
+    both = sorted(set(grid) & set(zip_))
+    if both:
+        raise SweepError(f"{prefix}grid/zip: key {both[0]} is in both: expected each key on one axis only")
+    lengths = {k: len(v) for k, v in zip_.items()}
+    if len(set(lengths.values())) > 1:
+        detail = ", ".join(f"{k} has {n}" for k, n in lengths.items())
+        raise SweepError(f"{prefix}zip: lists of unequal length ({detail}): expected equal lengths")
+    zip_rows = [dict(zip(zip_, values)) for values in zip(*zip_.values())] if zip_ else [{}]
+    grid_rows = [dict(zip(grid, combo)) for combo in itertools.product(*grid.values())] if grid else [{}]
+    return [{**z, **g} for z in zip_rows for g in grid_rows]
+
+
+def _flatten(data: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for key, value in data.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, dict) and value:
+            out.update(_flatten(value, dotted + "."))
+        else:
+            out[dotted] = value
+    return out
+
+
+def config_diff(base: Config, cfg: Config) -> dict[str, Any]:
+    """Dotted keys whose resolved value in ``cfg`` differs from ``base`` (``cfg``'s values)."""
+    a, b = _flatten(to_dict(base)), _flatten(to_dict(cfg))
+    return {k: b.get(k) for k in sorted(set(a) | set(b)) if a.get(k, object()) != b.get(k, object())}
+
+
+def _pydantic_error(exc: ValidationError, source: str) -> SweepError:
+    lines = []
+    for err in exc.errors():
+        loc = ".".join(f"[{p}]" if isinstance(p, int) else str(p) for p in err["loc"]).replace(".[", "[")
+        kind = "unknown key" if err.get("type") == "extra_forbidden" else err.get("msg", err.get("type"))
+        got = err.get("input")
+        got_s = "" if isinstance(got, dict) or err.get("type") == "missing" else f" (got {got!r})"
+        lines.append(f"{source}: {loc or '<root>'}: {kind}{got_s}")
+    return SweepError("\n".join(lines))
+
+
+def _reference_rows(table: str) -> list[str]:
+    data = yaml.safe_load(REFERENCE_TABLES.read_text()) or {}
+    return [row["name"] for row in data.get(table, {}).get("rows", [])]
+
+
+# ---------------------------------------------------------------------------------------------
+# loading
+
+
+def _load_base(base: Union[str, dict], spec_path: Path, unset: list) -> tuple[dict, Config]:
+    try:
+        raw = load_raw(base, _base_dir=spec_path.parent)
+    except ConfigError as exc:
+        raise SweepError(f"{spec_path}: base: {exc}") from None
+    raw = _interpolate(raw, "base", unset)
+    try:
+        cfg = validate(raw, f"{spec_path}: base")
+    except ConfigError as exc:
+        raise SweepError(str(exc)) from None
+    return raw, cfg
+
+
+def load_sweep(path: Union[str, Path]) -> SweepSpec:
+    """Read, validate and expand one sweep file. Raises :class:`SweepError` before anything runs."""
+    path = Path(path)
+    if not path.is_file():
+        raise SweepError(f"{path}: sweep spec file does not exist")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise SweepError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise SweepError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    if "base" not in data and not {"variants", "grid", "zip"} & set(data):
+        raise SweepError(f"{path}: base: missing: expected a sweep spec (base, variants, grid, zip); "
+                         "this looks like a configuration file (pass it as a sweep's base instead)")
+    unset: list[tuple[str, str]] = []
+    data = _interpolate(data, "", unset)
+    try:
+        sf = SweepFile.model_validate(data)
+    except ValidationError as exc:
+        raise _pydantic_error(exc, str(path)) from None
+
+    base_raw, base_cfg = _load_base(sf.base, path, unset)
+    name = sf.name or path.stem
+    seeds = sf.seeds if sf.seeds is not None else [base_cfg.seed]
+    if not seeds:
+        raise SweepError(f"{path}: seeds: empty list: expected at least one integer seed")
+    if len(set(seeds)) != len(seeds):
+        raise SweepError(f"{path}: seeds: duplicates in {seeds}: expected distinct seeds")
+
+    top_rows = _axis_rows(sf.grid, sf.zip, "")
+    top_keys = list((sf.grid or {}).keys()) + list((sf.zip or {}).keys())
+    if sf.seeds is not None and "seed" in top_keys:
+        raise SweepError(f"{path}: grid/zip: seed: set by seeds: expected seeds in one place only")
+    vspecs = sf.variants if sf.variants is not None else [VariantSpec()]
+    if not vspecs:
+        raise SweepError(f"{path}: variants: empty list: expected at least one variant")
+    ref_rows = _reference_rows(sf.report.reference) if sf.report.reference else None
+
+    rows: list[tuple[str, str, Optional[str], dict, str]] = []  # label, display, paper_row, overrides, where
+    seen_labels: dict[str, str] = {}
+    for i, vs in enumerate(vspecs):
+        where = f"variants[{i}]" if sf.variants is not None else "<sweep>"
+        own_rows = _axis_rows(vs.grid, vs.zip, where)
+        own_keys = list((vs.grid or {}).keys()) + list((vs.zip or {}).keys())
+        for key in list(vs.overrides) + own_keys:
+            if key in top_keys:
+                raise SweepError(f"{path}: {where}: {key}: also a top-level grid/zip axis: "
+                                 "expected each key set in one place")
+            if key == "seed" and sf.seeds is not None:
+                raise SweepError(f"{path}: {where}: seed: set by seeds: expected seeds in one place only")
+        axis_keys = top_keys + own_keys
+        if not axis_keys and not vs.label and sf.variants is not None:
+            raise SweepError(f"{path}: {where}.label: missing: expected a label (required for a variant "
+                             "without grid or zip axes)")
+        shorts = _short_names(axis_keys)
+        for top in top_rows:
+            for own in own_rows:
+                axes = {**top, **own}
+                auto = ",".join(f"{shorts[k]}={_fmt(v)}" for k, v in axes.items())
+                if vs.label and _has_placeholder(vs.label):
+                    label = _render(vs.label, axes, shorts, f"{path}: {where}.label")
+                elif vs.label:
+                    label = f"{vs.label}/{auto}" if auto else vs.label
+                else:
+                    label = auto or "base"
+                if vs.display and _has_placeholder(vs.display):
+                    display = _render(vs.display, axes, shorts, f"{path}: {where}.display")
+                elif vs.display:
+                    display = f"{vs.display} ({auto})" if auto else vs.display
+                else:
+                    display = label
+                paper_row = (_render(vs.paper_row, axes, shorts, f"{path}: {where}.paper_row")
+                             if _has_placeholder(vs.paper_row) else vs.paper_row)
+                if ref_rows is not None and paper_row is not None and paper_row not in ref_rows:
+                    raise SweepError(f"{path}: {where}.paper_row: {paper_row!r} is not a row of reference "
+                                     f"{sf.report.reference}: expected one of {ref_rows}")
+                if label in seen_labels:
+                    raise SweepError(f"{path}: {where}.label: duplicate variant label {label!r} "
+                                     f"(also {seen_labels[label]}): expected unique labels")
+                seen_labels[label] = where
+                overrides = {**top, **vs.overrides, **own}
+                rows.append((label, display, paper_row, overrides, where))
+
+    variants = []
+    for label, display, paper_row, overrides, where in rows:
+        for seed in seeds:
+            ov = dict(overrides)
+            if sf.seeds is not None:
+                ov["seed"] = seed
+            source = f"{path}: {where} ({label})"
+            try:
+                raw = apply_overrides(base_raw, ov, source)
+                cfg = validate(raw, source)
+            except ConfigError as exc:
+                raise SweepError(str(exc)) from None
+            key = label if len(seeds) == 1 else f"{label}@seed={cfg.seed}"
+            variants.append(Variant(label=label, display=display, paper_row=paper_row, seed=cfg.seed,
+                                    id=config_hash(cfg), config=cfg, overrides=config_diff(base_cfg, cfg),
+                                    key=key, sweep=name))
+
+    blob = json.dumps({"name": name, "select": sf.select.model_dump(), "report": sf.report.model_dump(),
+                       "variants": [[v.key, v.id, v.display, v.paper_row] for v in variants]},
+                      sort_keys=True, default=str)
+    return SweepSpec(name=name, path=path, spec_hash=hashlib.sha256(blob.encode()).hexdigest()[:12],
+                     variants=variants, select=sf.select, report=sf.report, store=Path(sf.store),
+                     resources=sf.resources, retries=sf.retries, seeds=list(seeds), base_config=base_cfg,
+                     description=sf.description, unset_env=unset)
+
+
+def load_sweeps(paths: list[Union[str, Path]]) -> list[SweepSpec]:
+    """Load several sweeps; their names must be distinct (they key the store index)."""
+    if not paths:
+        raise SweepError("no sweep spec given: expected at least one sweeps/*.yaml file")
+    specs = [load_sweep(p) for p in paths]
+    by_name: dict[str, Path] = {}
+    for spec in specs:
+        if spec.name in by_name:
+            raise SweepError(f"{spec.path}: name: {spec.name!r} is also the name of {by_name[spec.name]}: "
+                             "expected distinct sweep names (set name: in one of them)")
+        by_name[spec.name] = spec.path
+    return specs
+
+
+def unique_variants(specs: list[SweepSpec]) -> list[Variant]:
+    """Every distinct run (by id) of these sweeps, first occurrence first."""
+    seen, out = set(), []
+    for spec in specs:
+        for v in spec.variants:
+            if v.id not in seen:
+                seen.add(v.id)
+                out.append(v)
+    return out
+
+
+def with_data_root(specs: list[SweepSpec], root: Union[str, Path]) -> None:
+    """Point every variant at ``root`` (``data.root`` is not part of the id, so ids are unchanged)."""
+    for spec in specs:
+        for v in spec.variants:
+            v.config = v.config.model_copy(update={"data": v.config.data.model_copy(update={"root": str(root)})})
+        spec.unset_env = [(k, var) for k, var in spec.unset_env if not k.endswith("data.root")]
+
+
+__all__ = ["SweepSpec", "Variant", "SweepError", "SelectSpec", "ReportSpec", "ResourcesSpec", "load_sweep",
+           "load_sweeps", "unique_variants", "with_data_root", "config_diff", "METRIC_NAMES"]

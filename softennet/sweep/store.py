@@ -1,0 +1,134 @@
+"""The run store: one directory per run id, their states, and the index of sweep labels.
+
+Layout (``root`` is ``runs/`` by default)::
+
+    root/index.json          {sweep name: {label (or label@seed=N): run id}}
+    root/<id>/status.json    {"state", "attempts", "lease", "started", "finished", "error",
+                              "traceback", "history": [{attempt, pid, host, started, finished,
+                              outcome, resumed}]}
+    root/<id>/lease.json     present while a process holds the run (see lease.py)
+    root/<id>/progress.json  latest step of the run in training (for progress displays)
+    root/<id>/...            what train() writes: config.yaml, metrics.json(l), checkpoints/, log.txt, env.json
+
+States, computed from the files (so they are right even after a crash):
+``done`` when ``metrics.json`` exists and parses; else ``running`` while a live process holds the
+lease; else ``failed`` when the last attempt failed; else ``pending`` (never started, interrupted,
+or its holder died: resumable from its checkpoint).
+
+Only the lease holder writes ``status.json``; the index is updated under an ``flock``.
+"""
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import time
+from pathlib import Path
+from typing import Iterator, Optional, Union
+
+from softennet.runfiles import atomic_write_json
+from softennet.sweep.lease import DEFAULT_TIMEOUT_S, Lease, is_stale, read_lease
+
+STATES = ("pending", "running", "done", "failed")
+
+
+def _read_json(path: Path) -> Optional[dict]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+class RunStore:
+    """A folder of run directories keyed by variant id."""
+
+    def __init__(self, root: Union[str, Path], lease_timeout: float = DEFAULT_TIMEOUT_S):
+        self.root = Path(root)
+        self.lease_timeout = lease_timeout
+
+    # -- reading -----------------------------------------------------------------------------
+    def run_dir(self, id: str) -> Path:
+        return self.root / id
+
+    def metrics(self, id: str) -> Optional[dict]:
+        """Final test metrics (``metrics.json`` parsed), or None when the run is not done."""
+        return _read_json(self.run_dir(id) / "metrics.json")
+
+    def lease(self, id: str) -> Optional[dict]:
+        """The live lease of the run, or None (no lease, or a stale one)."""
+        info = read_lease(self.run_dir(id))
+        if info is None or is_stale(info, self.lease_timeout):
+            return None
+        return info
+
+    def read_status(self, id: str) -> dict:
+        """``status.json`` as written (empty dict when missing)."""
+        return _read_json(self.run_dir(id) / "status.json") or {}
+
+    def state(self, id: str) -> str:
+        if self.metrics(id) is not None:
+            return "done"
+        if self.lease(id) is not None:
+            return "running"
+        if self.read_status(id).get("state") == "failed":
+            return "failed"
+        return "pending"
+
+    def status(self, id: str) -> dict:
+        """``status.json`` with ``state`` recomputed from the files and ``lease`` the live lease."""
+        st = self.read_status(id)
+        st.setdefault("attempts", 0)
+        st["state"] = self.state(id)
+        st["lease"] = self.lease(id)
+        st["run_dir"] = str(self.run_dir(id))
+        return st
+
+    def progress(self, id: str) -> Optional[dict]:
+        return _read_json(self.run_dir(id) / "progress.json")
+
+    def ids(self) -> list[str]:
+        if not self.root.is_dir():
+            return []
+        return sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+    # -- writing (lease holder only) ---------------------------------------------------------
+    def write_status(self, id: str, status: dict) -> None:
+        atomic_write_json(self.run_dir(id) / "status.json", status)
+
+    def claim(self, id: str) -> Optional[Lease]:
+        """Take the run's lease (free or stale), or None when a live process holds it."""
+        return Lease.claim(self.run_dir(id), timeout=self.lease_timeout)
+
+    # -- index -------------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def _index_lock(self) -> Iterator[None]:
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / ".index.lock", "a") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    def index(self) -> dict:
+        """``{sweep name: {label: id}}`` of every sweep registered with this store."""
+        return _read_json(self.root / "index.json") or {}
+
+    def register(self, specs) -> dict:
+        """Record which labels of these sweeps point to which ids (replacing each sweep's entry)."""
+        with self._index_lock():
+            index = self.index()
+            for spec in specs:
+                index[spec.name] = {v.key: v.id for v in spec.variants}
+            atomic_write_json(self.root / "index.json", index)
+        return index
+
+    def labels(self, id: str) -> list[str]:
+        """``sweep:label`` names that point to ``id`` in the index."""
+        return [f"{sweep}:{label}" for sweep, rows in sorted(self.index().items())
+                for label, rid in rows.items() if rid == id]
+
+
+def now_iso() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")

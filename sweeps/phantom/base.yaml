@@ -1,0 +1,18 @@
+# Base configuration of the CPU-sized phantom sweeps (a config file, not a sweep: the tables extend
+# it). Every budget key lives here, so the three tables stay comparable and their shared SoftEnNet
+# run is one run. Budget: the three phantom tables (13 distinct runs) in about 45 minutes on 2 cores.
+extends: cpu
+data:
+  dataset: phantom
+  phantom: {seed: 0, sequences: 9, frames: 40, size: 64, camera: pinhole}
+  height: 64
+  width: 64
+  max_eval_frames: 40
+train:
+  epochs: 4
+  batch_size: 4
+  max_steps_per_epoch: 25
+  checkpoint_every_steps: 25
+alpha: {mode: geometric, start: 1.0e-4, factor: 10.0, period_epochs: 1, cap: 1.0}
+optim: {lr: 3.0e-4, lr_milestones: [3], lr_gamma: 0.5}
+device: cpu

@@ -1,0 +1,32 @@
+# CPU twin of the paper's Table II on the embedded phantom (base: sweeps/phantom/base.yaml).
+name: phantom-table2
+description: Ablation on task weights (phantom twin of paper Table II)
+base: base.yaml
+variants:
+  - label: baseline_depth     # the same run as Table I's Baseline Depth
+    display: Depth
+    paper_row: Depth
+    overrides: {model.tasks: [depth], model.pathway: none}
+  - label: baseline_lumen
+    display: Lumen
+    paper_row: Lumen
+    overrides: {model.tasks: [lumen], model.pathway: none}
+  - label: "weights={w_depth},{w_lumen}"
+    display: "SoftEnNet ({w_depth}, {w_lumen})"
+    paper_row: "SoftEnNet ({w_depth}, {w_lumen})"
+    overrides: {loss.weighting: fixed}
+    zip:
+      loss.w_depth: [0.4, 0.6, 0.7, 1.0]
+      loss.w_lumen: [0.6, 0.4, 0.3, 1.0]
+  - label: softennet
+    display: SoftEnNet (L)
+    paper_row: SoftEnNet (L)
+select: {metric: rmse, mode: min}
+report:
+  title: "Table II: task weights"
+  caption: Ablation on task weights (w_d, w_l); L = learned (homoscedastic uncertainty)
+  columns: [rmse, a1, lumen_iou, mean_iou]
+  reference: table2
+resources: {num_cpus: 1, num_gpus: 0}
+retries: 1
+store: runs
