@@ -234,7 +234,10 @@ METRICS = {
 
 def _write_run(run_dir: Path, state: str, metrics: dict | None, tasks) -> None:
     run_dir.mkdir(parents=True)
-    (run_dir / "status.json").write_text(json.dumps({"state": state, "attempts": 1}))
+    status = {"state": state, "attempts": 1}
+    if state == "failed":
+        status["error"] = "Traceback...\nRuntimeError: out of memory"
+    (run_dir / "status.json").write_text(json.dumps(status))
     (run_dir / "env.json").write_text(json.dumps({"git": {"commit": "abc123def456", "dirty": False},
                                                   "device": "cpu", "host": "testhost"}))
     lines = []
@@ -262,7 +265,7 @@ def store(tmp_path):
     for v in spec.variants:
         ids[(v.label, v.seed)] = v.id
         metrics = METRICS.get((v.label, v.seed))
-        _write_run(root / v.id, "done" if metrics else "running", metrics, v.config.model.tasks)
+        _write_run(root / v.id, "done" if metrics else "failed", metrics, v.config.model.tasks)
     return spec_path, root, ids
 
 
@@ -284,7 +287,7 @@ def test_report_from_store_writes_every_format(store, tmp_path):
     md = (out / "report.md").read_text()
     assert "| SoftEnNet | phantom | 2 | **0.220 ± 0.014** | **0.850 ± 0.071** | **0.620 ± 0.014** | **0.810 ± 0.014** |" in md
     assert "| Simple Pathways¹ | phantom | 1/2 | <ins>0.250</ins> | <ins>1.000</ins> | <ins>0.580</ins> | <ins>0.790</ins> |" in md
-    assert f"seed 1 (run {ids[('simple', 1)]}) is still running" in md
+    assert f"seed 1 (run {ids[('simple', 1)]}) failed (RuntimeError: out of memory)" in md
     assert "| SoftEnNet (paper) | UCL 2019, quoted |  | 0.145 | 0.650 | 0.823 | 0.931 |" in md
     # provenance: spec hash, run ids, commit, data set, preset, device, date
     from softennet.sweep.spec import load_sweep
@@ -302,7 +305,7 @@ def test_report_from_store_writes_every_format(store, tmp_path):
     assert len(ours) == 6 and len([r for r in rows if r["source"] == "paper"]) == 11
     got = {(r["label"], int(r["seed"])): r for r in ours}
     assert float(got[("softennet", 1)]["rmse"]) == 0.80 and got[("softennet", 1)]["id"] == ids[("softennet", 1)]
-    assert got[("simple", 1)]["state"] == "running" and got[("simple", 1)]["abs_rel"] == ""
+    assert got[("simple", 1)]["state"] == "failed" and got[("simple", 1)]["abs_rel"] == ""
     assert got[("base_depth", 0)]["lumen_iou"] == "" and got[("base_depth", 0)]["data"] == "phantom"
     assert all(r["data"] == "UCL 2019" for r in rows if r["source"] == "paper")
 
@@ -341,7 +344,7 @@ def test_strict_report_fails_and_writes_nothing(store, tmp_path, capsys):
     assert not out.exists()
     assert main(["report", str(spec_path), "--store", str(root), "--out", str(out), "--strict"]) == 2
     err = capsys.readouterr().err
-    assert "--strict" in err and "Simple Pathways" in err and "is still running" in err
+    assert "--strict" in err and "Simple Pathways" in err and "failed (RuntimeError: out of memory)" in err
     assert not out.exists()
 
 
@@ -370,6 +373,26 @@ def test_corrupt_metrics_file_names_the_file(store, tmp_path):
     bad.write_text("{not json")
     with pytest.raises(DataError, match=str(bad)):
         build_report([spec_path], tmp_path / "x", store=root, figures=False)
+
+
+def test_run_state_follows_the_store(tmp_path):
+    from softennet.errors import DataError
+    from softennet.report.runs import run_state
+    from softennet.sweep.store import RunStore
+
+    store = RunStore(tmp_path)
+    assert run_state(tmp_path / "nope", store) == ("missing", "")
+    run = tmp_path / "r1"
+    run.mkdir()
+    assert run_state(run, store) == ("pending", "not started")
+    # a status left at "running" by a process that died: no live lease, so the store says pending
+    (run / "status.json").write_text(json.dumps({"state": "running"}))
+    assert run_state(run, store)[0] == "pending" and run_state(run)[0] == "running"
+    (run / "metrics.json").write_text("[1, 2]")
+    with pytest.raises(DataError, match="metrics.json: expected a JSON object"):
+        run_state(run, store)
+    (run / "metrics.json").write_text(json.dumps({"rmse": 1.0}))
+    assert run_state(run, store) == ("done", "")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -53,12 +53,13 @@ def _store_root(spec, store: Optional[Union[str, Path]]) -> Path:
     return Path(store) if store is not None else Path(spec.store)
 
 
-def _run_dir(root: Path, run_id: str) -> Path:
-    try:  # the sweep layer's store decides where a run lives, when it is there
+def _open_store(root: Path):
+    """The sweep layer's ``RunStore`` (it decides where a run lives and what state it is in)."""
+    try:
         from softennet.sweep.store import RunStore
-    except ImportError:
-        return root / run_id
-    return Path(RunStore(root).run_dir(run_id))
+    except ImportError:  # pragma: no cover - the sweep layer ships with the package
+        return None
+    return RunStore(root)
 
 
 def spec_table(spec, store_root: Path, reference: dict) -> tuple[Table, list]:
@@ -66,10 +67,11 @@ def spec_table(spec, store_root: Path, reference: dict) -> tuple[Table, list]:
     from softennet.report.provenance import describe_data
 
     runs, located = [], []
+    store = _open_store(store_root)
     for v in spec.variants:
-        run_dir = _run_dir(store_root, v.id)
+        run_dir = Path(store.run_dir(v.id)) if store is not None else store_root / v.id
         runs.append(read_run(run_dir, label=v.label, display=v.display, seed=v.seed, run_id=v.id,
-                             paper_row=v.paper_row))
+                             paper_row=v.paper_row, store=store))
         located.append((v, run_dir))
     datas = {}
     for v in spec.variants:

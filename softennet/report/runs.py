@@ -25,30 +25,41 @@ def _read_json(path: Path) -> Optional[dict]:
     return data
 
 
-def run_state(run_dir: Path) -> tuple[str, str]:
-    """(state, detail) of a run directory: ``missing`` when it does not exist; a directory with
-    ``metrics.json`` and no ``status.json`` (trained by ``softennet train``) counts as done."""
+def run_state(run_dir: Path, store=None) -> tuple[str, str]:
+    """(state, detail) of a run directory.
+
+    ``missing`` when it does not exist; ``done`` when ``metrics.json`` exists (a corrupt one is a
+    :class:`DataError` naming it, never a silent "pending"); otherwise the sweep layer's
+    ``RunStore.state`` when a ``store`` is given (live lease -> running, last attempt failed ->
+    failed, else pending), or the ``state`` recorded in ``status.json``.
+    """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         return "missing", ""
-    status = _read_json(run_dir / "status.json")
-    has_metrics = (run_dir / "metrics.json").is_file()
-    if status is None:
-        return ("done", "") if has_metrics else ("pending", "no status.json and no metrics.json yet")
-    state = status.get("state")
-    if state not in STATES or state == "missing":
-        raise DataError(f"{run_dir / 'status.json'}: state {state!r}, expected one of pending, running, done, failed")
+    if (run_dir / "metrics.json").is_file():
+        _read_json(run_dir / "metrics.json")
+        return "done", ""
+    status = _read_json(run_dir / "status.json") or {}
+    if store is not None:
+        state = store.state(run_dir.name)
+    else:
+        state = status.get("state", "pending")
+        if state not in STATES or state in ("missing", "done"):
+            raise DataError(f"{run_dir / 'status.json'}: state {state!r} without metrics.json, "
+                            "expected pending, running or failed")
     detail = ""
     if state == "failed" and status.get("error"):
         detail = str(status["error"]).strip().splitlines()[-1][:200]
+    elif state == "pending" and not status:
+        detail = "not started"
     return state, detail
 
 
 def read_run(run_dir: Path, *, label: str, display: str, seed: int, run_id: str,
-             paper_row: Optional[str] = None) -> RunResult:
+             paper_row: Optional[str] = None, store=None) -> RunResult:
     """One :class:`RunResult` from a run directory (metrics only when the run is done)."""
     run_dir = Path(run_dir)
-    state, detail = run_state(run_dir)
+    state, detail = run_state(run_dir, store)
     metrics = _read_json(run_dir / "metrics.json") if state == "done" else None
     return RunResult(label=label, display=display, seed=int(seed), id=run_id, state=state,
                      metrics=metrics, paper_row=paper_row, detail=detail)
