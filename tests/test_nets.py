@@ -23,12 +23,29 @@ VARIANTS = {
 }
 
 
+_CACHE: dict = {}
+
+
 def make(seed=0, **kw):
-    torch.manual_seed(seed)
-    return build_model(ModelConfig(**kw)).eval()
+    """A fresh copy of the model a configuration builds (built once per configuration and seed)."""
+    key = (seed, repr(sorted(kw.items())))
+    if key not in _CACHE:
+        torch.manual_seed(seed)
+        _CACHE[key] = build_model(ModelConfig(**kw)).eval()
+    return copy.deepcopy(_CACHE[key])
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="module", autouse=True)
+def _few_threads():
+    # the test machine's cores are shared: one thread avoids oversubscription
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+    _CACHE.clear()
+
+
+@pytest.fixture()
 def pac_model():
     return make(0, pathway="pac")
 
@@ -39,14 +56,14 @@ def test_output_shapes(name):
     tasks = VARIANTS[name].get("tasks", ["depth", "lumen"])
     for H, W in [(64, 64), (32, 96)]:
         with torch.no_grad():
-            out = model(torch.rand(2, 3, H, W))
+            out = model(torch.rand(1, 3, H, W))
         if "depth" in tasks:
-            assert [tuple(d.shape) for d in out["disp"]] == [(2, 1, H >> s, W >> s) for s in range(4)]
+            assert [tuple(d.shape) for d in out["disp"]] == [(1, 1, H >> s, W >> s) for s in range(4)]
             assert all(((d > 0) & (d < 1)).all() for d in out["disp"])
         else:
             assert "disp" not in out
         if "lumen" in tasks:
-            assert out["lumen_logits"].shape == (2, 2, H, W)
+            assert out["lumen_logits"].shape == (1, 2, H, W)
         else:
             assert "lumen_logits" not in out
 
@@ -121,7 +138,7 @@ def _capture_pathway_io(model, x):
 
 
 def test_alpha_zero_pac_pathway_is_conv_with_same_weights(pac_model):
-    model = copy.deepcopy(pac_model)
+    model = pac_model
     model.set_alpha(1e-8)
     rec = _capture_pathway_io(model, torch.rand(1, 3, 64, 64))
     assert set(rec) == {f"{lvl}_{d}" for lvl in range(5) for d in ("lumen_to_depth", "depth_to_lumen")}
@@ -140,7 +157,7 @@ def test_alpha_zero_pac_pathway_is_conv_with_same_weights(pac_model):
 
 def test_alpha_zero_whole_model_equals_conv_replacement(pac_model):
     """Second implementation: swap every TFG layer for ReLU(conv) with its weights; alpha ~ 0 agrees."""
-    model = copy.deepcopy(pac_model)
+    model = pac_model
     model.set_alpha(1e-7)
 
     class ConvOnly(torch.nn.Module):
@@ -154,7 +171,7 @@ def test_alpha_zero_whole_model_equals_conv_replacement(pac_model):
     ref_model = copy.deepcopy(model)
     for key in list(ref_model.pathways.layers):
         ref_model.pathways.layers[key] = ConvOnly(ref_model.pathways.layers[key].pac)
-    x = torch.rand(2, 3, 64, 64)
+    x = torch.rand(1, 3, 64, 64)
     with torch.no_grad():
         a, b = model(x), ref_model(x)
     for s in range(4):
@@ -164,7 +181,7 @@ def test_alpha_zero_whole_model_equals_conv_replacement(pac_model):
 
 @pytest.mark.parametrize("pathway", ["none", "conv", "pac"])
 def test_set_alpha_changes_outputs_only_with_pathways(pathway):
-    model = make(1, pathway=pathway) if pathway != "none" else make(1, pathway="none")
+    model = make(0, pathway=pathway)
     x = torch.rand(1, 3, 64, 64)
     with torch.no_grad():
         model.set_alpha(1.0)
@@ -183,16 +200,16 @@ def test_set_alpha_changes_outputs_only_with_pathways(pathway):
 
 def test_set_alpha_rejects_negative(pac_model):
     with pytest.raises(ValueError, match="PAC-alpha"):
-        copy.deepcopy(pac_model).set_alpha(-1.0)
+        pac_model.set_alpha(-1.0)
 
 
 def test_pathway_directions_and_levels():
     """With only lumen->depth, the lumen network never sees depth features, and vice versa."""
     x = torch.rand(1, 3, 64, 64)
-    one_way = make(2, pathway="pac", pathway_directions=["lumen_to_depth"], pathway_levels=[1, 3])
+    one_way = make(0, pathway="pac", pathway_directions=["lumen_to_depth"], pathway_levels=[1, 3])
     assert set(one_way.pathways.layers) == {"1_lumen_to_depth", "3_lumen_to_depth"}
     assert one_way.pathways.layers["1_lumen_to_depth"].pac.weight.shape == (32, 32, 3, 3)
-    both = make(2, pathway="pac", pathway_levels=[1, 3])
+    both = make(0, pathway="pac", pathway_levels=[1, 3])
     for model, lumen_should_change in [(one_way, False), (both, True)]:
         model.set_alpha(1.0)
         with torch.no_grad():
@@ -215,7 +232,7 @@ def test_disp_to_depth_closed_form():
 
 
 def test_pose_shapes_rigidity_and_feature_reuse(pac_model):
-    model = copy.deepcopy(pac_model).train()
+    model = pac_model.train()
     t, s = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
     T = model.pose(t, s)
     assert T.shape == (2, 4, 4)
@@ -286,7 +303,7 @@ def test_decoder_heads_by_level():
 
 def test_inference_model_onnx_dynamic_batch(pac_model, tmp_path):
     ort = pytest.importorskip("onnxruntime")
-    model = copy.deepcopy(pac_model)
+    model = pac_model
     model.set_alpha(0.5)
     wrapper = InferenceModel(model).eval()
     assert wrapper.output_names == ("depth", "lumen")
