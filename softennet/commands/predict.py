@@ -1,0 +1,49 @@
+"""``softennet predict MODEL.onnx INPUT --out DIR``: depth, lumen and steering with onnxruntime only.
+
+Nothing here (nor in ``softennet.predict``) imports torch.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _run(args: argparse.Namespace) -> int:
+    from softennet.predict import predict
+
+    summary = predict(args.model, args.input, args.out, exr=args.exr, batch_size=args.batch_size,
+                      reference_depth=args.reference_depth, threads=args.threads, progress=not args.quiet)
+    if args.json:
+        print(json.dumps(summary, indent=2, sort_keys=True))
+    else:
+        fps = summary["fps"]
+        print(f"{summary['frames']} frames ({summary['frames_with_lumen']} with lumen) in "
+              f"{summary['seconds']:.2f} s: {fps:.1f} fps; outputs in {args.out}")
+        ref = summary.get("reference")
+        if ref:
+            med = ref["median_centre_error_px"]
+            print(f"lumen centre vs ground truth: median error "
+                  f"{'n/a' if med is None else f'{med:.2f} px'} over {ref['frames_compared']} frames")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "predict", help="run an exported model on frames or a video (onnxruntime only)",
+        description="Run MODEL.onnx (from `softennet export`) on a folder of frames, one image or a video. "
+        "Writes per frame depth/<name>.png (16-bit), lumen/<name>.png, overlay/<name>.png, and one line "
+        "per frame in lumen.csv and lumen.jsonl with the lumen centre, its area, a confidence and the "
+        "steering direction (see softennet/predict.py for the conventions); predict.json sums up.")
+    p.add_argument("model", type=Path, help="the exported .onnx file")
+    p.add_argument("input", type=Path, help="a folder of frames, an image, or a video file")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--exr", action="store_true", help="also write depth/<name>.exr (float32 cm)")
+    p.add_argument("--batch-size", type=int, default=4, help="frames per onnxruntime call (default 4)")
+    p.add_argument("--reference-depth", type=Path, help="folder of ground-truth depth (Depth_NNNN.png): "
+                   "adds ground-truth lumen centres and the centre error in pixels")
+    p.add_argument("--threads", type=int, help="onnxruntime intra-op threads (default: all cores)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_run)

@@ -1,0 +1,532 @@
+"""Run an exported SoftEnNet (ONNX) on frames or a video with onnxruntime only (torch is never imported).
+
+Per frame it writes, under ``out_dir``:
+
+- ``depth/<name>.png``: 16-bit depth, ``code = round(depth_cm / max_depth_cm * 65535)`` (the model's
+  max depth, 20 cm by default; stated in ``predict.json``), scale-ambiguous like the model's output;
+  ``depth/<name>.exr`` (float32 cm, one channel ``Z``) with ``exr=True``;
+- ``lumen/<name>.png``: 8-bit mask, 255 = lumen, 0 = wall;
+- ``overlay/<name>.png``: the frame with lumen tinted green, the image centre (white cross), the lumen
+  centre (red dot) and the steering direction (yellow line from the centre to the lumen centre);
+- one line in ``lumen.csv`` and ``lumen.jsonl`` (see :data:`COLUMNS`).
+
+Conventions (pixel centres at integer coordinates, x = column, y = row, y pointing down):
+
+- lumen centre: centroid of the largest 8-connected lumen region (``skimage.measure``), in the
+  ORIGINAL frame's pixels; ``area_px`` its pixel count, ``area_frac`` that over H*W;
+- ``confidence``: mean lumen probability over that region's pixels (in [0.5, 1]);
+- steering: ``v = (centre_x - (W-1)/2, centre_y - (H-1)/2)``; ``steer_x, steer_y = v / |v|`` (image
+  axes, y down); ``steer_angle_deg = atan2(-v_y, v_x)`` in degrees, in (-180, 180]: 0 = right,
+  90 = up, -90 = down, 180 = left (counter-clockwise positive as seen on screen); ``offset_px = |v|``.
+  A centre exactly at the image centre gives steer 0, 0 and a null angle.
+- A frame with no lumen pixel has ``lumen_found = false`` and nulls for every lumen field.
+
+Frames of another size than the model's input are resized to it (bilinear, anti-aliased when
+shrinking) and the outputs mapped back: lumen probability bilinearly, depth through its inverse
+(disparity), as evaluation does.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import re
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Optional
+
+import numpy as np
+
+from softennet.errors import DataError, UserError
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr", ".webp", ".tga", ".ppm", ".pgm")
+VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".mpg", ".mpeg", ".m4v", ".wmv")
+COLUMNS = ("frame", "source", "width", "height", "lumen_found", "centre_x", "centre_y", "area_px",
+           "area_frac", "confidence", "steer_x", "steer_y", "steer_angle_deg", "offset_px", "regions")
+REFERENCE_COLUMNS = ("gt_lumen_found", "gt_centre_x", "gt_centre_y", "centre_error_px")
+LUMEN_PERCENTILE = 95.0  # SPEC 1.1: lumen = depth at or above the 95th percentile of valid depth
+
+
+class ModelFileError(UserError):
+    """The model file is missing, not ONNX, or not a SoftEnNet export."""
+
+
+# ---------------------------------------------------------------------------------------------
+# frames in
+
+
+def _natural_key(path: Path):
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", path.name)]
+
+
+def list_frames(folder: Path) -> list[Path]:
+    """Image files of ``folder`` in natural order; an empty folder raises DataError naming it."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DataError(f"{folder}: not a folder of frames")
+    files = sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS),
+                   key=_natural_key)
+    if not files:
+        raise DataError(f"{folder}: no frames found (expected image files: {', '.join(IMAGE_EXTS)})")
+    stems: dict[str, Path] = {}
+    for p in files:
+        if p.stem in stems:
+            raise DataError(f"{folder}: two frames share the name {p.stem!r} ({stems[p.stem].name}, {p.name}); "
+                            "outputs are named by it")
+        stems[p.stem] = p
+    return files
+
+
+def to_float_rgb(array: np.ndarray, name: str) -> np.ndarray:
+    """(H, W, C) uint8/uint16/float with C = 3 (RGB) or 4 (RGBA, alpha dropped) -> float32 (H, W, 3) in [0, 1]."""
+    if array.ndim != 3 or array.shape[2] not in (3, 4):
+        got = array.shape[2] if array.ndim == 3 else f"shape {array.shape}"
+        raise DataError(f"{name}: expected an RGB or RGBA frame (3 or 4 channels), got {got} channel(s)")
+    rgb = array[..., :3]
+    if rgb.dtype == np.uint8:
+        return rgb.astype(np.float32) / 255.0
+    if rgb.dtype == np.uint16:
+        return rgb.astype(np.float32) / 65535.0
+    if np.issubdtype(rgb.dtype, np.floating):
+        return np.clip(rgb.astype(np.float32), 0.0, 1.0)
+    raise DataError(f"{name}: unsupported pixel type {rgb.dtype} (expected uint8, uint16 or float)")
+
+
+def read_frame(path: Path) -> np.ndarray:
+    """Read one frame through OpenImageIO: float32 (H, W, 3) in [0, 1]; errors name the file."""
+    from softennet.data.images import ImageReadError, read_image
+
+    try:
+        array = read_image(path)
+    except ImageReadError as exc:
+        raise DataError(f"{path}: unreadable frame: {exc}") from None
+    return to_float_rgb(np.asarray(array), str(path))
+
+
+def iter_video(path: Path) -> Iterator[tuple[str, str, np.ndarray]]:
+    """Decode a video with the FFmpeg binary of ``imageio-ffmpeg``: yields (name, source, float32 (H, W, 3))."""
+    import imageio_ffmpeg
+
+    try:
+        reader = imageio_ffmpeg.read_frames(str(path), pix_fmt="rgb24")
+        meta = next(reader)
+    except (OSError, RuntimeError, StopIteration) as exc:
+        raise DataError(f"{path}: unreadable video: {str(exc).strip().splitlines()[-1] if str(exc) else exc}") from None
+    width, height = meta["size"]
+    i = 0
+    try:
+        for buf in reader:
+            frame = np.frombuffer(buf, dtype=np.uint8).reshape(height, width, 3)
+            yield f"frame_{i:06d}", f"{path}#{i}", frame.astype(np.float32) / 255.0
+            i += 1
+    except (OSError, RuntimeError) as exc:
+        raise DataError(f"{path}: video decoding failed at frame {i}: {exc}") from None
+    if i == 0:
+        raise DataError(f"{path}: the video has no frames")
+
+
+def video_frame_count(path: Path) -> Optional[int]:
+    import imageio_ffmpeg
+
+    try:
+        n, _ = imageio_ffmpeg.count_frames_and_secs(str(path))
+        return int(n)
+    except Exception:  # only a progress-bar hint
+        return None
+
+
+def iter_input(path: Path) -> tuple[Iterator[tuple[str, str, np.ndarray]], Optional[int], str]:
+    """Frames of a folder, an image or a video: (iterator of (name, source, float32 (H, W, 3)), count, kind)."""
+    path = Path(path)
+    if path.is_dir():
+        files = list_frames(path)
+        return ((p.stem, str(p), read_frame(p)) for p in files), len(files), "folder"
+    if not path.exists():
+        raise DataError(f"{path}: input not found (expected a folder of frames or a video file)")
+    if path.suffix.lower() in VIDEO_EXTS:
+        return iter_video(path), video_frame_count(path), "video"
+    if path.suffix.lower() in IMAGE_EXTS:
+        return iter([(path.stem, str(path), read_frame(path))]), 1, "image"
+    raise DataError(f"{path}: not a folder of frames, an image or a video ({', '.join(VIDEO_EXTS)})")
+
+
+def resize_image(image: np.ndarray, height: int, width: int, order: int = 1) -> np.ndarray:
+    """Resize (H, W[, C]) float to (height, width): bilinear, anti-aliased when shrinking; identity if equal."""
+    from skimage.transform import resize
+
+    if image.shape[:2] == (height, width):
+        return image
+    shrink = height < image.shape[0] or width < image.shape[1]
+    out = resize(image, (height, width) + image.shape[2:], order=order, mode="edge",
+                 anti_aliasing=shrink, preserve_range=True)
+    return out.astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# the model
+
+
+@dataclass
+class OnnxModel:
+    """An onnxruntime session on a SoftEnNet export with its fixed input size and depth range."""
+
+    path: Path
+    session: object
+    height: int
+    width: int
+    max_depth: float
+    min_depth: float
+    outputs: tuple[str, ...] = ("depth", "lumen")
+
+    @classmethod
+    def load(cls, path: Path, threads: Optional[int] = None) -> "OnnxModel":
+        import onnxruntime as ort
+
+        path = Path(path)
+        if not path.is_file():
+            raise ModelFileError(f"{path}: model file not found")
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = int(threads)
+        try:
+            sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ModelFileError(f"{path}: not a valid ONNX model ({first})") from None
+        inputs = {i.name: i for i in sess.get_inputs()}
+        outputs = {o.name for o in sess.get_outputs()}
+        if "image" not in inputs or not outputs & {"depth", "lumen"} or outputs - {"depth", "lumen"}:
+            raise ModelFileError(f"{path}: not a SoftEnNet export: expected input 'image' and outputs "
+                                 f"'depth' and/or 'lumen', got inputs {sorted(inputs)} and outputs {sorted(outputs)}")
+        shape = inputs["image"].shape
+        if len(shape) != 4 or not all(isinstance(s, int) for s in shape[1:]) or shape[1] != 3:
+            raise ModelFileError(f"{path}: input 'image' must be (N, 3, H, W) with fixed H, W; got {shape}")
+        meta = sess.get_modelmeta().custom_metadata_map
+        return cls(path, sess, int(shape[2]), int(shape[3]),
+                   max_depth=float(meta.get("softennet.max_depth_cm", 20.0)),
+                   min_depth=float(meta.get("softennet.min_depth_cm", 0.1)),
+                   outputs=tuple(n for n in ("depth", "lumen") if n in outputs))
+
+    def run(self, batch: np.ndarray) -> dict[str, np.ndarray]:
+        """batch (N, 3, H, W) float32 in [0, 1] -> {"depth": (N, 1, H, W) cm, "lumen": (N, 2, H, W)
+        probabilities}, each present when the model has that task."""
+        got = self.session.run(list(self.outputs), {"image": np.ascontiguousarray(batch, np.float32)})
+        return dict(zip(self.outputs, got))
+
+
+def depth_back(depth: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Model-size depth (h, w) cm -> (height, width), resized as disparity (1/depth) and inverted back."""
+    if depth.shape == (height, width):
+        return depth
+    disp = resize_image(1.0 / np.maximum(depth, 1e-6), height, width)
+    return (1.0 / np.maximum(disp, 1e-12)).astype(np.float32)
+
+
+def prob_back(prob: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Model-size lumen probability (h, w) -> (height, width), bilinearly."""
+    if prob.shape == (height, width):
+        return prob
+    return np.clip(resize_image(prob, height, width), 0.0, 1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# lumen centre and steering
+
+
+def steering(cx: float, cy: float, width: int, height: int) -> dict:
+    """Unit vector and angle from the image centre ((W-1)/2, (H-1)/2) to (cx, cy); see the module doc."""
+    vx, vy = cx - (width - 1) / 2.0, cy - (height - 1) / 2.0
+    norm = math.hypot(vx, vy)
+    if norm == 0.0:
+        return {"steer_x": 0.0, "steer_y": 0.0, "steer_angle_deg": None, "offset_px": 0.0}
+    angle = math.degrees(math.atan2(-vy, vx))
+    if angle <= -180.0:  # atan2(-0.0, x < 0) = -180: keep the documented range (-180, 180]
+        angle = 180.0
+    return {"steer_x": vx / norm, "steer_y": vy / norm, "steer_angle_deg": angle, "offset_px": norm}
+
+
+def lumen_centre(mask: np.ndarray, prob: Optional[np.ndarray] = None) -> dict:
+    """Centre of the largest 8-connected region of ``mask`` (H, W) bool, with area, confidence, steering.
+
+    ``prob`` (H, W): lumen probability, for the confidence (its mean over the region); None -> null.
+    Returns the lumen fields of :data:`COLUMNS` (nulls and ``lumen_found = False`` for an empty mask).
+    """
+    from skimage.measure import label, regionprops
+
+    mask = np.asarray(mask, dtype=bool)
+    if mask.ndim != 2:
+        raise ValueError(f"lumen_centre: mask must be (H, W), got shape {mask.shape}")
+    height, width = mask.shape
+    empty = {"lumen_found": False, "centre_x": None, "centre_y": None, "area_px": 0, "area_frac": 0.0,
+             "confidence": None, "steer_x": None, "steer_y": None, "steer_angle_deg": None,
+             "offset_px": None, "regions": 0}
+    if not mask.any():
+        return empty
+    labels = label(mask, connectivity=2)
+    regions = regionprops(labels)
+    # largest area; ties broken by the lower label (first in raster order), deterministically
+    best = max(regions, key=lambda r: (r.area, -r.label))
+    cy, cx = (float(c) for c in best.centroid)
+    conf = None
+    if prob is not None:
+        conf = float(np.asarray(prob)[labels == best.label].mean())
+    return {"lumen_found": True, "centre_x": cx, "centre_y": cy, "area_px": int(best.area),
+            "area_frac": float(best.area) / (height * width), "confidence": conf,
+            **steering(cx, cy, width, height), "regions": len(regions)}
+
+
+def lumen_from_depth(depth: np.ndarray, percentile: float = LUMEN_PERCENTILE) -> np.ndarray:
+    """Ground-truth lumen (H, W) bool from depth (H, W) (SPEC 1.1): valid depth at or above its percentile.
+
+    Valid = finite and > 0 (any units: only the ordering matters).
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    valid = np.isfinite(depth) & (depth > 0)
+    if not valid.any():
+        return np.zeros(depth.shape, dtype=bool)
+    thr = np.percentile(depth[valid], percentile)
+    return valid & (depth >= thr)
+
+
+# ---------------------------------------------------------------------------------------------
+# outputs
+
+
+def overlay(frame: np.ndarray, mask: np.ndarray, centre: dict) -> np.ndarray:
+    """uint8 (H, W, 3): frame with lumen tinted green, centre cross, lumen centre dot and steering line."""
+    from skimage.draw import disk, line
+
+    height, width = mask.shape
+    img = (np.clip(frame, 0, 1) * 255.0).astype(np.float32)
+    green = np.array([0.0, 255.0, 0.0], np.float32)
+    img[mask] = 0.6 * img[mask] + 0.4 * green
+    img = img.round().astype(np.uint8)
+    icx, icy = (width - 1) / 2.0, (height - 1) / 2.0
+    arm = max(2, min(height, width) // 20)
+    rr, cc = line(int(round(icy)), int(round(icx)) - arm, int(round(icy)), int(round(icx)) + arm)
+    rr2, cc2 = line(int(round(icy)) - arm, int(round(icx)), int(round(icy)) + arm, int(round(icx)))
+    for r, c in ((rr, cc), (rr2, cc2)):
+        keep = (r >= 0) & (r < height) & (c >= 0) & (c < width)
+        img[r[keep], c[keep]] = (255, 255, 255)
+    if centre["lumen_found"]:
+        x, y = centre["centre_x"], centre["centre_y"]
+        r, c = line(int(round(icy)), int(round(icx)), int(round(y)), int(round(x)))
+        img[r, c] = (255, 255, 0)
+        r, c = disk((y, x), max(1.5, min(height, width) / 40), shape=(height, width))
+        img[r, c] = (255, 0, 0)
+    return img
+
+
+def encode_depth_png(depth: np.ndarray, max_depth: float) -> np.ndarray:
+    """Depth (H, W) cm -> uint16 (H, W, 1): round(clip(depth, 0, max_depth) / max_depth * 65535)."""
+    code = np.round(np.clip(depth, 0.0, max_depth) / max_depth * 65535.0)
+    return code.astype(np.uint16)[..., None]
+
+
+def _csv_value(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+class _AtomicLines:
+    """A text file written line by line into a temp file, renamed over ``path`` on ``commit()``."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        fd, self.tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        self.fh = os.fdopen(fd, "w", newline="")
+
+    def write(self, text: str) -> None:
+        self.fh.write(text)
+
+    def commit(self) -> None:
+        self.fh.flush()
+        os.fsync(self.fh.fileno())
+        self.fh.close()
+        os.replace(self.tmp, self.path)
+
+    def abort(self) -> None:
+        if not self.fh.closed:
+            self.fh.close()
+        if os.path.exists(self.tmp):
+            os.unlink(self.tmp)
+
+
+def _frame_index(name: str) -> Optional[int]:
+    digits = re.findall(r"\d+", name)
+    return int(digits[-1]) if digits else None
+
+
+def reference_depths(folder: Path) -> dict[int, Path]:
+    """Depth files of ``folder`` keyed by the last number in their name (``Depth_0012.png`` -> 12)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DataError(f"{folder}: reference depth folder not found")
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS
+             and "depth" in p.name.lower()]
+    if not files:
+        raise DataError(f"{folder}: no depth images (files named *Depth*) found")
+    out = {}
+    for p in files:
+        idx = _frame_index(p.stem)
+        if idx is not None:
+            out[idx] = p
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the whole run
+
+
+def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = False, batch_size: int = 4,
+            reference_depth: Optional[Path] = None, threads: Optional[int] = None,
+            progress: bool = True) -> dict:
+    """Run the model on every frame of ``input_path`` and write the outputs listed in the module doc.
+
+    ``reference_depth``: a folder of ground-truth depth images (``*Depth_NNNN*``, matched to frames by
+    the last number in the name, or the frame index for video); adds ground-truth lumen centres
+    (SPEC 1.1 rule) and the centre error in pixels. Returns the summary written to ``predict.json``.
+    """
+    from softennet.data.images import write_exr, write_png
+    from softennet.runfiles import atomic_write_json
+
+    if batch_size < 1:
+        raise UserError(f"--batch-size must be >= 1, got {batch_size}")
+    model = OnnxModel.load(model_path, threads=threads)
+    frames, total, kind = iter_input(Path(input_path))
+    refs = reference_depths(reference_depth) if reference_depth is not None else None
+    out_dir = Path(out_dir)
+    for sub in (("depth",) if "depth" in model.outputs else ()) + ("lumen", "overlay"):
+        (out_dir / sub).mkdir(parents=True, exist_ok=True)
+    columns = COLUMNS + (REFERENCE_COLUMNS if refs is not None else ())
+    csv_out, jsonl_out = _AtomicLines(out_dir / "lumen.csv"), _AtomicLines(out_dir / "lumen.jsonl")
+    csv_buf = io.StringIO()
+    writer = csv.writer(csv_buf, lineterminator="\n")
+    writer.writerow(columns)
+    csv_out.write(csv_buf.getvalue())
+
+    errors: list[float] = []
+    n_done, n_found = 0, 0
+
+    def handle(batch: list[tuple[str, str, np.ndarray]], order: int) -> None:
+        nonlocal n_done, n_found
+        x = np.stack([resize_image(f, model.height, model.width).transpose(2, 0, 1) for _, _, f in batch])
+        out = model.run(x)
+        for k, (name, source, frame) in enumerate(batch):
+            h, w = frame.shape[:2]
+            d = depth_back(out["depth"][k, 0], h, w) if "depth" in out else None
+            if "lumen" in out:
+                p = prob_back(out["lumen"][k, 1], h, w)
+                mask = p > 0.5  # = argmax of the two softmax channels
+            else:  # depth-only model: the SPEC 1.1 rule on the predicted depth, no probability
+                p, mask = None, lumen_from_depth(d)
+            centre = lumen_centre(mask, p)
+            row = {"frame": name, "source": source, "width": w, "height": h, **centre}
+            if refs is not None:
+                idx = (order + k) if kind == "video" else _frame_index(name)
+                ref_path = refs.get(idx) if idx is not None else None
+                if ref_path is None:
+                    raise DataError(f"{reference_depth}: no reference depth for frame {name} (index {idx})")
+                from softennet.data.images import read_image
+
+                gt = np.asarray(read_image(ref_path))[..., 0].astype(np.float64)
+                gt = resize_image(gt, h, w, order=0) if gt.shape != (h, w) else gt
+                gt_c = lumen_centre(lumen_from_depth(gt))
+                row["gt_lumen_found"] = gt_c["lumen_found"]
+                row["gt_centre_x"], row["gt_centre_y"] = gt_c["centre_x"], gt_c["centre_y"]
+                err = None
+                if gt_c["lumen_found"] and centre["lumen_found"]:
+                    err = math.hypot(centre["centre_x"] - gt_c["centre_x"], centre["centre_y"] - gt_c["centre_y"])
+                    errors.append(err)
+                row["centre_error_px"] = err
+            if d is not None:
+                write_png(out_dir / "depth" / f"{name}.png", encode_depth_png(d, model.max_depth))
+                if exr:
+                    write_exr(out_dir / "depth" / f"{name}.exr", d.astype(np.float32)[..., None])
+            write_png(out_dir / "lumen" / f"{name}.png", (mask.astype(np.uint8) * 255)[..., None])
+            write_png(out_dir / "overlay" / f"{name}.png", overlay(frame, mask, centre))
+            csv_buf.seek(0)
+            csv_buf.truncate()
+            writer.writerow([_csv_value(row.get(c)) for c in columns])
+            csv_out.write(csv_buf.getvalue())
+            jsonl_out.write(json.dumps({c: row.get(c) for c in columns}) + "\n")
+            n_done += 1
+            n_found += bool(centre["lumen_found"])
+
+    t0 = time.perf_counter()
+    try:
+        with _progress(progress) as bar:
+            task = bar.add_task(f"predict {Path(input_path).name}", total=total)
+            batch: list[tuple[str, str, np.ndarray]] = []
+            start = 0
+            for item in frames:
+                batch.append(item)
+                if len(batch) == batch_size:
+                    handle(batch, start)
+                    start += len(batch)
+                    bar.advance(task, len(batch))
+                    batch = []
+            if batch:
+                handle(batch, start)
+                bar.advance(task, len(batch))
+        csv_out.commit()
+        jsonl_out.commit()
+    except BaseException:
+        csv_out.abort()
+        jsonl_out.abort()
+        raise
+    seconds = time.perf_counter() - t0
+    summary = {
+        "model": str(model_path), "input": str(input_path), "input_kind": kind, "frames": n_done,
+        "frames_with_lumen": n_found, "seconds": seconds, "fps": n_done / seconds if seconds > 0 else None,
+        "model_input_size": [model.height, model.width],
+        "depth_png": {"encoding": "round(depth_cm / max_depth_cm * 65535)", "max_depth_cm": model.max_depth,
+                      "cm_per_code": model.max_depth / 65535.0, "scale": "ambiguous (relative depth)"},
+        "outputs": list(model.outputs),
+        "lumen_png": "255 = lumen, 0 = wall",
+        "lumen_source": "model" if "lumen" in model.outputs else
+                        f"depth-only model: predicted depth >= its {LUMEN_PERCENTILE:g}th percentile (no confidence)",
+        "steering": "unit vector (image axes, y down) from ((W-1)/2, (H-1)/2) to the lumen centre; "
+                    "angle = atan2(-dy, dx) in degrees: 0 right, 90 up, 180 left, -90 down",
+        "confidence": "mean lumen probability over the largest lumen region",
+    }
+    if refs is not None:
+        summary["reference"] = {
+            "depth_folder": str(reference_depth), "frames_compared": len(errors),
+            "median_centre_error_px": float(np.median(errors)) if errors else None,
+            "mean_centre_error_px": float(np.mean(errors)) if errors else None}
+    atomic_write_json(out_dir / "predict.json", summary)
+    return summary
+
+
+class _NoProgress:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def add_task(self, *a, **k):
+        return 0
+
+    def advance(self, *a, **k):
+        pass
+
+
+def _progress(enabled: bool):
+    if not enabled:
+        return _NoProgress()
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=Console(stderr=True))
