@@ -1,0 +1,213 @@
+"""Depth metrics, IoU and evaluate() against hand-computed values."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from softennet.config import EvalConfig
+from softennet.metrics import IoUAccumulator, _eval_indices, depth_metrics, evaluate
+
+
+def test_depth_metrics_hand_computed():
+    gt = np.array([1.0, 2.0, 4.0, 8.0])
+    pred = 3.0 * np.array([1.0, 2.0, 4.0, 16.0])  # medians 3 and 9: scale 1/3 -> [1, 2, 4, 16]
+    m = depth_metrics(pred, gt)
+    assert m["scale"] == pytest.approx(1 / 3)
+    assert m["abs_rel"] == pytest.approx(0.25)  # (8/8)/4
+    assert m["sq_rel"] == pytest.approx(2.0)  # (64/8)/4
+    assert m["rmse"] == pytest.approx(4.0)  # sqrt(64/4)
+    assert m["rmse_log"] == pytest.approx(math.log(2) / 2)  # sqrt(log(2)^2 / 4)
+    assert (m["a1"], m["a2"], m["a3"]) == pytest.approx((0.75, 0.75, 0.75))  # ratio 2 > 1.25^3
+    assert m["n_valid"] == 4
+
+
+def test_depth_metrics_scale_invariance_and_tensors():
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(0.5, 19.0, size=(8, 8))
+    m = depth_metrics(torch.from_numpy(2.0 * gt).float(), torch.from_numpy(gt).float())
+    assert m["scale"] == pytest.approx(0.5, rel=1e-6)
+    assert m["abs_rel"] == pytest.approx(0.0, abs=1e-6) and m["rmse"] == pytest.approx(0.0, abs=1e-5)
+    assert m["a1"] == 1.0
+
+
+def test_depth_metrics_mask_and_clamp():
+    # gt 0 and gt 25 are outside (1e-3, 20]: ignored whatever pred says there
+    gt = np.array([10.0, 10.0, 10.0, 20.0, 0.0, 25.0])
+    pred = np.array([1.0, 1.0, 1.0, 100.0, 1e-9, 1e6])
+    m = depth_metrics(pred, gt)
+    # scale = 10 / 1; the last valid pixel becomes 1000, clamped to 20 = gt
+    assert m["scale"] == pytest.approx(10.0) and m["n_valid"] == 4
+    assert m["abs_rel"] == pytest.approx(0.0, abs=1e-12)
+    # gt exactly 20 is valid, 1e-3 is not
+    assert depth_metrics(np.array([5.0, 5.0]), np.array([1e-3, 20.0]))["n_valid"] == 1
+
+
+def test_depth_metrics_threshold_is_strict():
+    gt = np.array([1.0, 2.0, 3.0])
+    pred = np.array([1.25, 2.0, 3.0])  # medians 2 and 2: scale 1, ratio exactly 1.25 at pixel 0
+    m = depth_metrics(pred, gt)
+    assert m["a1"] == pytest.approx(2 / 3) and m["a2"] == 1.0
+
+
+def test_depth_metrics_errors_name_the_problem():
+    with pytest.raises(ValueError, match="same shape"):
+        depth_metrics(np.ones(3), np.ones(4))
+    with pytest.raises(ValueError, match="no valid ground-truth"):
+        depth_metrics(np.ones(3), np.zeros(3))
+    with pytest.raises(ValueError, match="finite and positive"):
+        depth_metrics(np.array([1.0, np.nan]), np.ones(2))
+
+
+def test_iou_tiny_confusion():
+    acc = IoUAccumulator()
+    acc.update(np.array([0, 1, 1, 1, 0, 1]), np.array([0, 0, 1, 1, 1, -1]))
+    np.testing.assert_array_equal(acc.confusion, [[1, 1], [1, 2]])
+    iou = acc.iou()
+    assert iou[0] == pytest.approx(1 / 3) and iou[1] == pytest.approx(0.5)
+    out = acc.compute()
+    assert out["lumen_iou"] == pytest.approx(0.5) and out["mean_iou"] == pytest.approx(5 / 12)
+
+
+def test_iou_accumulates_over_images_like_one_big_image():
+    rng = np.random.default_rng(1)
+    preds = [rng.integers(0, 2, (5, 7)) for _ in range(4)]
+    gts = [np.where(rng.random((5, 7)) < 0.1, -1, rng.integers(0, 2, (5, 7))) for _ in range(4)]
+    acc = IoUAccumulator()
+    for p, g in zip(preds, gts):
+        acc.update(torch.from_numpy(p), torch.from_numpy(g))
+    P, G = np.concatenate([p.ravel() for p in preds]), np.concatenate([g.ravel() for g in gts])
+    for c in (0, 1):  # explicit counting
+        tp = sum(1 for p, g in zip(P, G) if g != -1 and p == c and g == c)
+        fp = sum(1 for p, g in zip(P, G) if g != -1 and p == c and g != c)
+        fn = sum(1 for p, g in zip(P, G) if g != -1 and p != c and g == c)
+        assert acc.iou()[c] == pytest.approx(tp / (tp + fp + fn))
+
+
+def test_iou_absent_class_and_bad_labels():
+    acc = IoUAccumulator()
+    acc.update(np.zeros(4, dtype=int), np.zeros(4, dtype=int))
+    out = acc.compute()
+    assert math.isnan(out["lumen_iou"]) and out["mean_iou"] == 1.0
+    with pytest.raises(ValueError, match="labels must be in 0..1"):
+        acc.update(np.array([0, 2]), np.array([0, 1]))
+    with pytest.raises(ValueError, match="same shape"):
+        acc.update(np.zeros(3), np.zeros(4))
+
+
+def test_eval_indices_even_spacing():
+    assert _eval_indices(10, None) == list(range(10))
+    assert _eval_indices(10, 20) == list(range(10))
+    assert _eval_indices(10, 3) == [0, 4, 9]
+    with pytest.raises(ValueError, match="max_frames"):
+        _eval_indices(10, 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# evaluate() with a small model whose prediction we know
+
+
+class _ConstDepthFrames(torch.utils.data.Dataset):
+    """Frame i: a constant image whose grey level encodes that frame's (constant) depth; lumen where
+    the right half of the image is; frame 3 has no depth."""
+
+    split = "test"
+
+    def __init__(self, n=6, size=8):
+        self.n, self.size = n, size
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        depth = 2.0 + i
+        s = self.size
+        image = torch.full((3, s, s), depth / 20.0)
+        image[:, :, s // 2:] += 0.01  # the lumen half
+        lumen = torch.zeros(s, s, dtype=torch.long)
+        lumen[:, s // 2:] = 1
+        lumen[0, 0] = -1
+        has = i != 3
+        return {"target": image, "depth_target": torch.full((1, 2 * s, 2 * s), depth if has else 0.0),
+                "has_depth": torch.tensor(has), "lumen_target": lumen}
+
+
+class _KnownModel(nn.Module):
+    """Predicts ``factor`` times the depth encoded in the image (at the input resolution, half the GT
+    size) and lumen on the brighter right half; records the train flag it ran with."""
+
+    def __init__(self, factor=2.0, depth=True, lumen=True):
+        super().__init__()
+        self.factor, self.has_d, self.has_l = factor, depth, lumen
+        self.bn = nn.BatchNorm2d(3)
+        self.seen_training = []
+        self.min_depth, self.max_depth = 0.1, 20.0
+
+    def depth(self, disp):
+        from softennet.nets.build import disp_to_depth
+
+        return disp_to_depth(disp, self.min_depth, self.max_depth)
+
+    def forward(self, image):
+        self.seen_training.append(self.training)
+        _ = self.bn(image)
+        out = {}
+        if self.has_d:
+            depth = self.factor * image[:, :1, :, :1].expand(-1, 1, *image.shape[-2:]) * 20.0
+            disp = (1.0 / depth - 1.0 / self.max_depth) / (1.0 / self.min_depth - 1.0 / self.max_depth)
+            out["disp"] = [disp]
+        if self.has_l:
+            right = (image[:, :1] > image[:, :1, :, :1]).float()
+            out["lumen_logits"] = torch.cat([1 - right, right], 1)
+        return out
+
+
+def test_evaluate_known_model():
+    ds = _ConstDepthFrames()
+    model = _KnownModel(factor=2.0)
+    model.train()
+    res = evaluate(model, ds, EvalConfig(batch_size=4), "cpu")
+    assert model.training and model.seen_training == [False, False]  # eval inside, train restored
+    assert res["n_frames"] == 6 and res["n_depth_frames"] == 5  # frame 3 has no depth
+    assert res["abs_rel"] == pytest.approx(0.0, abs=1e-5) and res["a1"] == 1.0
+    assert res["scale_median"] == pytest.approx(0.5, rel=1e-5)
+    assert res["scale_std"] == pytest.approx(0.0, abs=1e-5)
+    assert res["lumen_iou"] == 1.0 and res["mean_iou"] == 1.0
+
+
+def test_evaluate_task_off_gives_no_keys_and_max_frames():
+    ds = _ConstDepthFrames()
+    res = evaluate(_KnownModel(depth=False), ds, EvalConfig(batch_size=2), "cpu", max_frames=3)
+    assert res["n_frames"] == 3
+    assert not {"abs_rel", "a1", "scale_median"} & set(res) and "lumen_iou" in res
+    res = evaluate(_KnownModel(lumen=False), ds, EvalConfig(batch_size=2), "cpu")
+    assert "lumen_iou" not in res and "mean_iou" not in res and "abs_rel" in res
+
+
+def test_evaluate_matches_per_image_average():
+    """A model with a per-pixel error: evaluate's numbers are the mean of depth_metrics per image."""
+
+    class Noisy(_KnownModel):
+        def forward(self, image):
+            out = super().forward(image)
+            ramp = torch.linspace(0.9, 1.1, image.shape[-1]).view(1, 1, 1, -1)
+            out["disp"] = [out["disp"][0] * ramp]
+            return out
+
+    ds = _ConstDepthFrames(n=4, size=8)
+    model = Noisy(lumen=False)
+    res = evaluate(model, ds, EvalConfig(batch_size=3), "cpu")
+    import torch.nn.functional as F
+
+    per = []
+    for i in (0, 1, 2):  # frame 3 has no depth
+        item = ds[i]
+        disp = model(item["target"][None])["disp"][0]
+        disp = F.interpolate(disp, size=(16, 16), mode="bilinear", align_corners=False)
+        per.append(depth_metrics(model.depth(disp)[0, 0], item["depth_target"][0]))
+    for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1"):
+        assert res[k] == pytest.approx(np.mean([p[k] for p in per]), rel=1e-6)
+    assert res["abs_rel"] > 0.01
