@@ -244,9 +244,9 @@ def _has_placeholder(text: Optional[str]) -> bool:
     return bool(text) and bool(_PLACEHOLDER.search(text))
 
 
-def _axis_rows(grid: Optional[dict], zip_: Optional[dict], where: str) -> list[dict[str, Any]]:
+def _axis_rows(grid: Optional[dict], zip_: Optional[dict], source: str, where: str) -> list[dict[str, Any]]:
     """Rows of one axis block: zip rows (outer) x cartesian product of the grid (keys in order)."""
-    prefix = f"{where}." if where else ""
+    prefix = f"{source}: {where}." if where else f"{source}: "
     if grid is not None and not grid:
         raise SweepError(f"{prefix}grid: empty grid: expected at least one dotted key with a list of values")
     if zip_ is not None and not zip_:
@@ -291,7 +291,8 @@ def _pydantic_error(exc: ValidationError, source: str) -> SweepError:
     lines = []
     for err in exc.errors():
         loc = ".".join(f"[{p}]" if isinstance(p, int) else str(p) for p in err["loc"]).replace(".[", "[")
-        kind = "unknown key" if err.get("type") == "extra_forbidden" else err.get("msg", err.get("type"))
+        kind = {"extra_forbidden": "unknown key", "missing": "missing: a required key"}.get(
+            err.get("type"), err.get("msg", err.get("type")))
         got = err.get("input")
         got_s = "" if isinstance(got, dict) or err.get("type") == "missing" else f" (got {got!r})"
         lines.append(f"{source}: {loc or '<root>'}: {kind}{got_s}")
@@ -349,7 +350,7 @@ def load_sweep(path: Union[str, Path]) -> SweepSpec:
     if len(set(seeds)) != len(seeds):
         raise SweepError(f"{path}: seeds: duplicates in {seeds}: expected distinct seeds")
 
-    top_rows = _axis_rows(sf.grid, sf.zip, "")
+    top_rows = _axis_rows(sf.grid, sf.zip, str(path), "")
     top_keys = list((sf.grid or {}).keys()) + list((sf.zip or {}).keys())
     if sf.seeds is not None and "seed" in top_keys:
         raise SweepError(f"{path}: grid/zip: seed: set by seeds: expected seeds in one place only")
@@ -362,7 +363,7 @@ def load_sweep(path: Union[str, Path]) -> SweepSpec:
     seen_labels: dict[str, str] = {}
     for i, vs in enumerate(vspecs):
         where = f"variants[{i}]" if sf.variants is not None else "<sweep>"
-        own_rows = _axis_rows(vs.grid, vs.zip, where)
+        own_rows = _axis_rows(vs.grid, vs.zip, str(path), where if sf.variants is not None else "")
         own_keys = list((vs.grid or {}).keys()) + list((vs.zip or {}).keys())
         for key in list(vs.overrides) + own_keys:
             if key in top_keys:

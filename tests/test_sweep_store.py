@@ -1,0 +1,206 @@
+"""Run store: leases (exclusive across processes, heartbeats, stale takeover), states, the index."""
+import json
+import multiprocessing as mp
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+from softennet.sweep import lease as lease_mod
+from softennet.sweep.lease import Lease, is_stale, pid_start_time, read_lease
+from softennet.sweep.store import RunStore
+from softennet.sweep.worker import record_crash
+
+CTX = mp.get_context("fork")
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def _claim_many(run_dir, barrier, done, results, i):
+    barrier.wait()
+    got = Lease.claim(Path(run_dir))
+    results.put((i, got is not None))
+    done.wait()  # the winner holds its lease until everyone has tried
+    if got is not None:
+        got.release()
+
+
+def _race(run_dir: Path, n: int = 6) -> list[int]:
+    barrier, done, results = CTX.Barrier(n), CTX.Barrier(n), CTX.Queue()
+    procs = [CTX.Process(target=_claim_many, args=(str(run_dir), barrier, done, results, i)) for i in range(n)]
+    for p in procs:
+        p.start()
+    out = [results.get(timeout=60) for _ in procs]
+    for p in procs:
+        p.join(timeout=60)
+    return sorted(i for i, won in out if won)
+
+
+def test_claim_is_exclusive_and_release_frees(tmp_path):
+    run = tmp_path / "r1"
+    first = Lease.claim(run)
+    assert first is not None and first.previous is None
+    info = read_lease(run)
+    assert info["pid"] == os.getpid() and info["token"] == first.token and info["pid_start"] == pid_start_time(os.getpid())
+    assert Lease.claim(run) is None  # held by a live process (this one)
+    first.release()
+    assert read_lease(run) is None
+    again = Lease.claim(run)
+    assert again is not None
+    again.release()
+
+
+def test_exactly_one_of_many_processes_wins_a_free_lease(tmp_path):
+    for trial in range(3):
+        winners = _race(tmp_path / f"free{trial}")
+        assert len(winners) == 1, winners
+
+
+def test_exactly_one_of_many_processes_takes_over_a_stale_lease(tmp_path):
+    for trial in range(3):
+        run = tmp_path / f"stale{trial}"
+        run.mkdir()
+        (run / "lease.json").write_text(json.dumps({"pid": _dead_pid(), "host": lease_mod.hostname(),
+                                                    "token": "old", "heartbeat": time.time()}))
+        winners = _race(run)
+        assert len(winners) == 1, winners
+        assert not (run / "lease.json.break").exists()
+
+
+def test_staleness_rules(tmp_path):
+    me = {"pid": os.getpid(), "host": lease_mod.hostname(), "pid_start": pid_start_time(os.getpid()),
+          "heartbeat": 0.0}
+    assert not is_stale(me)  # same host, alive: heartbeat age does not matter
+    assert is_stale({**me, "pid": _dead_pid()})
+    assert is_stale({**me, "pid_start": "1"})  # the pid was reused by another process
+    other = {"pid": 1, "host": "elsewhere.invalid", "heartbeat": 1000.0}
+    assert is_stale(other, timeout=60, now=1061.0)
+    assert not is_stale(other, timeout=60, now=1059.0)
+
+
+def test_heartbeat_refreshes_and_detects_loss(tmp_path):
+    run = tmp_path / "hb"
+    held = Lease.claim(run)
+    before = read_lease(run)["heartbeat"]
+    time.sleep(0.02)
+    assert held.heartbeat() is True
+    assert read_lease(run)["heartbeat"] > before
+    held.start_heartbeat(interval=0.05)
+    time.sleep(0.3)
+    assert read_lease(run)["heartbeat"] > before + 0.05
+    # another process decided we were dead and took the lease over
+    (run / "lease.json").write_text(json.dumps({**read_lease(run), "token": "theirs"}))
+    time.sleep(0.3)
+    assert held.lost
+    held.release()
+    assert read_lease(run)["token"] == "theirs"  # release never removes someone else's lease
+
+
+def test_leftover_break_lock_is_cleaned(tmp_path, monkeypatch):
+    run = tmp_path / "brk"
+    run.mkdir()
+    (run / "lease.json").write_text(json.dumps({"pid": _dead_pid(), "host": lease_mod.hostname(), "token": "t",
+                                                "heartbeat": 0}))
+    brk = run / "lease.json.break"
+    brk.write_text("")
+    os.utime(brk, (time.time() - 3600, time.time() - 3600))
+    got = Lease.claim(run)  # the old break lock is removed on the first try, the stale lease on a later one
+    assert got is not None and got.previous["token"] == "t"
+    got.release()
+
+
+def test_stale_lease_of_a_killed_process_is_taken_over(tmp_path):
+    run = tmp_path / "killed"
+    code = ("import sys, time; from pathlib import Path; from softennet.sweep.lease import Lease;"
+            "l = Lease.claim(Path(sys.argv[1])); print('held' if l else 'busy', flush=True); time.sleep(60)")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(run)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        store = RunStore(tmp_path)
+        assert store.state("killed") == "running"
+        assert store.lease("killed")["pid"] == proc.pid
+        assert store.claim("killed") is None
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        assert store.state("killed") == "pending"
+        taken = store.claim("killed")
+        assert taken is not None and taken.previous["pid"] == proc.pid
+        taken.release()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_states_from_files(tmp_path):
+    store = RunStore(tmp_path)
+    assert store.state("abc") == "pending" and store.status("abc")["attempts"] == 0
+    assert store.metrics("abc") is None
+    d = store.run_dir("abc")
+    d.mkdir()
+    (d / "metrics.json").write_text("{not json")
+    assert store.state("abc") == "pending"  # done means metrics.json exists AND parses
+    store.write_status("abc", {"state": "failed", "attempts": 2, "error": "boom"})
+    assert store.state("abc") == "failed"
+    st = store.status("abc")
+    assert (st["state"], st["attempts"], st["error"], st["lease"]) == ("failed", 2, "boom", None)
+    held = store.claim("abc")
+    assert store.state("abc") == "running" and store.status("abc")["lease"]["token"] == held.token
+    held.release()
+    store.write_status("abc", {"state": "running", "attempts": 3})  # its process died: no live lease
+    assert store.state("abc") == "pending"
+    (d / "metrics.json").write_text(json.dumps({"abs_rel": 0.5}))
+    assert store.state("abc") == "done" and store.metrics("abc") == {"abs_rel": 0.5}
+    assert store.ids() == ["abc"]
+
+
+def test_record_crash_marks_the_attempt_failed(tmp_path):
+    store = RunStore(tmp_path)
+    d = store.run_dir("x1")
+    d.mkdir()
+    store.write_status("x1", {"state": "running", "attempts": 1,
+                              "history": [{"attempt": 1, "pid": _dead_pid(), "outcome": None}]})
+    (d / "lease.json").write_text(json.dumps({"pid": _dead_pid(), "host": lease_mod.hostname(), "token": "z",
+                                              "heartbeat": 0}))
+    assert record_crash(store, "x1", "worker process 123 died without a result (killed by signal 9)")
+    st = store.status("x1")
+    assert st["state"] == "failed" and "signal 9" in st["error"]
+    assert st["history"][-1]["outcome"] == "crashed"
+    assert "worker crashed" in (d / "log.txt").read_text()
+    assert read_lease(d) is None
+
+
+def _register(root, name):
+    spec = SimpleNamespace(name=name, variants=[SimpleNamespace(key=f"{name}-{i}", id=f"{name}{i}") for i in range(20)])
+    for _ in range(10):
+        RunStore(root).register([spec])
+
+
+def test_index_updates_from_concurrent_processes_all_survive(tmp_path):
+    procs = [CTX.Process(target=_register, args=(str(tmp_path), f"s{i}")) for i in range(4)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=60)
+        assert p.exitcode == 0
+    index = RunStore(tmp_path).index()
+    assert sorted(index) == ["s0", "s1", "s2", "s3"]
+    assert index["s2"]["s2-5"] == "s25"
+    assert RunStore(tmp_path).labels("s37") == ["s3:s3-7"]
+
+
+@pytest.mark.parametrize("bad", ["", "{", "[]"])
+def test_unreadable_lease_or_status_is_not_trusted(tmp_path, bad):
+    store = RunStore(tmp_path)
+    d = store.run_dir("q")
+    d.mkdir()
+    (d / "status.json").write_text(bad)
+    assert store.read_status("q") == {} and store.state("q") == "pending"
