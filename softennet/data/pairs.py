@@ -1,0 +1,332 @@
+"""Training pairs: (target, source) frames of one sequence with depth, lumen, camera and pose.
+
+``PairDataset(data_cfg, split)`` yields dicts (docs/INTERFACES.md):
+
+- ``target``, ``source``: (3, H, W) float32 in [0, 1], resized to ``(data.height, data.width)``
+  (bilinear with antialiasing, ``align_corners=False``: pixel centres map as
+  ``u1 = (u0 + 0.5) * W1/W0 - 0.5``, the mapping :func:`scale_cam` applies to the intrinsics);
+- ``depth_target``, ``depth_source``: (1, H, W) float32 cm, zeros where unknown; resized with
+  ``nearest-exact`` so valid and invalid depths never mix; ``has_depth``: bool tensor;
+- ``lumen_target``, ``lumen_source``: (H, W) int64, 1 where depth >= the 95th percentile of that
+  frame's valid depths (SPEC 1.1, computed on the resized depth), 0 elsewhere, -1 where unknown;
+- ``cam``: (6,) float32 for (H, W); ``T_t2s``: (4, 4) float32 ``inv(P_s) @ P_t`` from the
+  camera-to-world poses (identity when unknown); ``has_pose``: bool tensor; ``index``: int.
+
+Pairs. Every target frame appears once per epoch. A target's sources are the frames
+``data.frame_step`` before and after it **in the same index run**. Where both exist the dataset
+alternates deterministically: item ``i`` in epoch ``e`` takes the earlier neighbour when
+``(i + e)`` is even and the later one otherwise, so each target is paired with both sides across
+epochs and half the items of any epoch look each way (``set_epoch`` is called by the training loop).
+Train and val keep only targets that have both neighbours (UCL 2019: the first and last frame of each
+run are dropped, SPEC 1.2); test keeps every frame with at least one neighbour.
+
+Splits. UCL 2019: SPEC 1.2's lists. SimCol3D / phantom / frames: ``data.val_sequences`` /
+``data.test_sequences`` when set, else the phantom manifest's ``splits``, else the last sequence is
+test and the one before it val (with two sequences: no val; with one: test only). Explicit lists
+always win; a sequence in both val and test is an error.
+
+Flips. With ``data.hflip``, training items of a pinhole camera whose principal point is centred
+(``|cx - (W-1)/2| <= 0.51`` px) are mirrored with probability 1/2, drawn from a generator seeded by
+``(seed, epoch, index)``: target, source, depths, lumen and camera flip together and the pose becomes
+``S T S`` with ``S = diag(-1, 1, 1, 1)``.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset
+
+from softennet.data import readers as R
+from softennet.errors import DataError, UserError
+from softennet.geometry.cameras import scale_cam
+from softennet.geometry.pose import invert_pose
+
+SPLITS = ("train", "val", "test")
+LUMEN_PERCENTILE = 95.0
+VALID_DEPTH_MIN = 1e-3  # cm; SPEC 7's valid-GT floor
+_FLIP = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))
+
+
+# ---------------------------------------------------------------------------------------------
+# pure helpers
+
+
+def default_cache_root(data_cfg) -> Path:
+    """Phantom cache root: ``data.cache_dir``, else ``$SOFTENNET_CACHE``, else ``~/.cache/softennet``."""
+    if data_cfg.cache_dir:
+        return Path(data_cfg.cache_dir).expanduser()
+    env = os.environ.get("SOFTENNET_CACHE")
+    if env:
+        return Path(env).expanduser()
+    return Path.home() / ".cache" / "softennet"
+
+
+def resolve_root(data_cfg) -> Path:
+    """The data folder: ``data.root``, or for the phantom with no root, the rendered cache folder."""
+    if data_cfg.root:
+        return Path(data_cfg.root).expanduser()
+    if data_cfg.dataset == "phantom":
+        from softennet.data.phantom import ensure_phantom, options_from_config
+
+        return Path(ensure_phantom(options_from_config(data_cfg.phantom), default_cache_root(data_cfg)))
+    raise UserError(f"data.root: required for dataset {data_cfg.dataset!r} (the folder holding its files)")
+
+
+def percentile(values: torch.Tensor, q: float) -> torch.Tensor:
+    """``q``-th percentile of a 1-D tensor with linear interpolation (numpy's default).
+
+    Sort-based, so it has no element limit (``torch.quantile`` fails above 2**24 elements).
+    """
+    if values.numel() == 0:
+        raise ValueError("percentile of an empty tensor")
+    s, _ = torch.sort(values.reshape(-1).to(torch.float64))
+    pos = (q / 100.0) * (s.numel() - 1)
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, s.numel() - 1)
+    return s[lo] + (s[hi] - s[lo]) * (pos - lo)
+
+
+def lumen_from_depth(depth: torch.Tensor, q: float = LUMEN_PERCENTILE) -> torch.Tensor:
+    """Lumen labels from z-depth (SPEC 1.1).
+
+    Args:
+        depth: (H, W) depth in cm; values <= 1e-3 or non-finite are unknown.
+        q: percentile of the frame's valid depths at and above which a pixel is lumen.
+
+    Returns:
+        (H, W) int64: 1 lumen, 0 wall, -1 unknown (all -1 when no depth is valid).
+    """
+    valid = torch.isfinite(depth) & (depth > VALID_DEPTH_MIN)
+    out = torch.full(depth.shape, -1, dtype=torch.int64)
+    if not valid.any():
+        return out
+    thr = percentile(depth[valid], q)
+    out[valid] = (depth[valid].to(torch.float64) >= thr).to(torch.int64)
+    return out
+
+
+def evenly_spaced(n: int, k: Optional[int]) -> np.ndarray:
+    """Deterministic subset of ``k`` of ``range(n)``, evenly spaced (all when ``k`` is None or >= n)."""
+    if k is None or k >= n:
+        return np.arange(n)
+    if k <= 0:
+        raise UserError(f"max_train_pairs / max_eval_frames: must be positive, got {k}")
+    return (np.arange(k) * n) // k
+
+
+def _default_split(seqs: list[R.Sequence], layout: str, manifest: Optional[dict]) -> dict[str, list[str]]:
+    names = [s.name for s in seqs]
+    if layout == "ucl2019":
+        val = [n for n in names if n in R.UCL_VAL]
+        test = [n for n in names if n in R.UCL_TEST]
+        return {"val": val, "test": test, "train": [n for n in names if n not in val and n not in test]}
+    splits = (manifest or {}).get("splits")
+    if splits:
+        out = {k: list(splits.get(k, [])) for k in ("val", "test")}
+        held = set(out["val"]) | set(out["test"])
+        out["train"] = list(splits["train"]) if "train" in splits else [n for n in names if n not in held]
+        return out
+    test = names[-1:]
+    val = names[-2:-1] if len(names) >= 3 else []
+    return {"val": val, "test": test, "train": [n for n in names if n not in val and n not in test]}
+
+
+def split_sequences(seqs: list[R.Sequence], data_cfg, layout: str,
+                    manifest: Optional[dict] = None) -> dict[str, list[R.Sequence]]:
+    """Assign sequences to train/val/test (see the module docstring for the rules)."""
+    by_name = {s.name: s for s in seqs}
+    split = _default_split(seqs, layout, manifest)
+    for key in ("val", "test"):
+        explicit = getattr(data_cfg, f"{key}_sequences")
+        if explicit is not None:
+            unknown = [n for n in explicit if n not in by_name]
+            if unknown:
+                raise UserError(f"data.{key}_sequences: unknown sequences {unknown}; "
+                                f"available: {', '.join(by_name)}")
+            split[key] = list(explicit)
+    if data_cfg.val_sequences is not None or data_cfg.test_sequences is not None:
+        held = set(split["val"]) | set(split["test"])
+        split["train"] = [n for n in by_name if n not in held]
+    both = sorted(set(split["val"]) & set(split["test"]))
+    if both:
+        raise UserError(f"data.val_sequences / data.test_sequences: {both} are in both val and test")
+    for key in SPLITS:
+        unknown = [n for n in split[key] if n not in by_name]
+        if unknown:
+            where = "manifest.json splits" if manifest and manifest.get("splits") else "split"
+            raise DataError(f"{where}: {key} names sequences {unknown} that the data folder does not have")
+    return {key: [by_name[n] for n in split[key]] for key in SPLITS}
+
+
+def pair_items(seqs: list[R.Sequence], split: str, step: int) -> list[tuple[int, int, tuple[int, ...]]]:
+    """``(sequence index, target position, source positions)`` for every target of the split.
+
+    Sources are the positions ``step`` before/after the target in the same run; train and val keep
+    targets with both, test every target with at least one.
+    """
+    if step < 1:
+        raise UserError(f"data.frame_step: must be >= 1, got {step}")
+    need_both = split != "test"
+    items = []
+    for si, seq in enumerate(seqs):
+        for run in seq.runs:
+            for j, pos in enumerate(run):
+                srcs = tuple(run[j + d] for d in (-step, step) if 0 <= j + d < len(run))
+                if len(srcs) == 2 or (srcs and not need_both):
+                    items.append((si, pos, srcs))
+    return items
+
+
+def _resize_image(img: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(C, H0, W0) -> (C, H, W) bilinear, antialiased when shrinking, align_corners=False."""
+    if tuple(img.shape[-2:]) == size:
+        return img
+    out = F.interpolate(img[None], size=size, mode="bilinear", align_corners=False, antialias=True)[0]
+    return out.clamp_(0, 1)
+
+
+def _resize_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(1, H0, W0) -> (1, H, W) by nearest-exact (pixel-centre aligned, never mixes valid and invalid)."""
+    if tuple(depth.shape[-2:]) == size:
+        return depth
+    return F.interpolate(depth[None], size=size, mode="nearest-exact")[0]
+
+
+def _flip_seed(seed: int, epoch: int, index: int) -> int:
+    return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1)[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# the dataset
+
+
+class PairDataset(Dataset):
+    """(target, source) pairs of one split; see the module docstring for pairing, splits and flips.
+
+    Args:
+        data_cfg: :class:`softennet.config.DataConfig`.
+        split: ``"train"``, ``"val"`` or ``"test"``.
+        seed: run seed for the flip draws (the training loop passes ``config.seed``).
+        sequences / layout / manifest: already-read data (``build_datasets`` reads once for all splits).
+    """
+
+    def __init__(self, data_cfg, split: str, *, seed: int = 0, sequences: Optional[list[R.Sequence]] = None,
+                 layout: Optional[str] = None, manifest: Optional[dict] = None):
+        if split not in SPLITS:
+            raise UserError(f"split: expected one of {', '.join(SPLITS)}, got {split!r}")
+        self.cfg = data_cfg
+        self.split = split
+        self.seed = int(seed)
+        self.epoch = 0
+        self.size = (int(data_cfg.height), int(data_cfg.width))
+        if sequences is None:
+            sequences, layout, manifest, _ = load_sequences(data_cfg)
+        layout = layout or data_cfg.dataset
+        self.layout = layout
+        models = {s.model for s in sequences}
+        if len(models) > 1:
+            raise DataError(f"data: sequences mix camera models {sorted(models)}; one model per dataset")
+        self.camera_model = models.pop() if models else "pinhole"
+        self.sequences = split_sequences(sequences, data_cfg, layout, manifest)[split]
+        items = pair_items(self.sequences, split, data_cfg.frame_step)
+        cap = data_cfg.max_train_pairs if split == "train" else data_cfg.max_eval_frames
+        self.items = [items[i] for i in evenly_spaced(len(items), cap)]
+        if split == "train" and not self.items:
+            names = ", ".join(s.name for s in self.sequences) or "none"
+            raise DataError(f"data: the train split has no pairs (sequences: {names}); it needs sequences with "
+                            f"runs of at least {2 * data_cfg.frame_step + 1} frames (data.frame_step = "
+                            f"{data_cfg.frame_step})")
+        self._flip_ok = [self._centred_pinhole(s) for s in self.sequences]
+
+    # -- bookkeeping ------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the source side and flip draws of ``epoch`` (0-based)."""
+        self.epoch = int(epoch)
+
+    def _centred_pinhole(self, seq: R.Sequence) -> bool:
+        return seq.model == "pinhole" and abs(float(seq.cam[2]) - (seq.image_size[1] - 1) / 2) <= 0.51
+
+    def pair(self, index: int) -> tuple[R.Sequence, int, int]:
+        """(sequence, target position, source position) of item ``index`` in the current epoch."""
+        si, t, srcs = self.items[index]
+        s = srcs[0] if len(srcs) == 1 else srcs[(index + self.epoch) % 2]
+        return self.sequences[si], t, s
+
+    def will_flip(self, index: int) -> bool:
+        """Whether item ``index`` is mirrored in the current epoch."""
+        if not (self.cfg.hflip and self.split == "train" and self._flip_ok[self.items[index][0]]):
+            return False
+        gen = torch.Generator().manual_seed(_flip_seed(self.seed, self.epoch, index))
+        return bool(torch.rand(1, generator=gen).item() < 0.5)
+
+    def describe(self, index: int) -> str:
+        seq, t, s = self.pair(index)
+        return f"{seq.name} frame {seq.frame_ids[t]} <- {seq.frame_ids[s]}"
+
+    # -- loading ----------------------------------------------------------------------------
+    def _frame(self, seq: R.Sequence, pos: int):
+        img = torch.from_numpy(R.load_frame(seq, pos)).permute(2, 0, 1).contiguous()
+        img = _resize_image(img, self.size)
+        d = R.load_depth(seq, pos)
+        if d is None:
+            depth = torch.zeros(1, *self.size)
+            lumen = torch.full(self.size, -1, dtype=torch.int64)
+        else:
+            depth = _resize_depth(torch.from_numpy(d)[None], self.size)
+            lumen = lumen_from_depth(depth[0])
+        return img, depth, lumen, d is not None
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self.items):
+            raise IndexError(f"index {index} out of range for {len(self.items)} {self.split} pairs")
+        seq, t, s = self.pair(index)
+        img_t, depth_t, lumen_t, has_dt = self._frame(seq, t)
+        img_s, depth_s, lumen_s, has_ds = self._frame(seq, s)
+        H0, W0 = seq.image_size
+        cam = scale_cam(torch.as_tensor(seq.cam, dtype=torch.float64), self.size[1] / W0, self.size[0] / H0)
+        if seq.poses is not None:
+            P = torch.as_tensor(seq.poses[[t, s]], dtype=torch.float64)
+            T = invert_pose(P[1:2]) @ P[0:1]
+            T = T[0]
+        else:
+            T = torch.eye(4, dtype=torch.float64)
+        if self.will_flip(index):
+            img_t, img_s, depth_t, depth_s = (x.flip(-1) for x in (img_t, img_s, depth_t, depth_s))
+            lumen_t, lumen_s = lumen_t.flip(-1), lumen_s.flip(-1)
+            cam = cam.clone()
+            cam[2] = (self.size[1] - 1) - cam[2]
+            T = _FLIP.to(T) @ T @ _FLIP.to(T)
+        return {
+            "target": img_t.float(), "source": img_s.float(),
+            "depth_target": depth_t.float(), "depth_source": depth_s.float(),
+            "has_depth": torch.tensor(has_dt and has_ds),
+            "lumen_target": lumen_t, "lumen_source": lumen_s,
+            "cam": cam.float(), "T_t2s": T.float(), "has_pose": torch.tensor(seq.poses is not None),
+            "index": index,
+        }
+
+
+def load_sequences(data_cfg):
+    """(sequences, layout, manifest or None, root) for ``data_cfg``: one read serves all splits."""
+    root = resolve_root(data_cfg)
+    layout = data_cfg.dataset
+    if layout not in R.READERS:
+        raise UserError(f"data.dataset: expected one of {', '.join(R.LAYOUTS)}, got {layout!r}")
+    seqs = R.READERS[layout](root)
+    manifest = R.read_manifest(root) if (Path(root) / "manifest.json").is_file() else None
+    return seqs, layout, manifest, root
+
+
+def build_datasets(data_cfg, seed: int = 0) -> dict[str, PairDataset]:
+    """``{"train", "val", "test"}`` datasets from one read of the data folder (val/test may be empty)."""
+    seqs, layout, manifest, _ = load_sequences(data_cfg)
+    return {split: PairDataset(data_cfg, split, seed=seed, sequences=seqs, layout=layout, manifest=manifest)
+            for split in SPLITS}
