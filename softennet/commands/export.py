@@ -1,0 +1,80 @@
+"""``softennet export SPEC [--metric M --mode min|max] --out DIR``: export the sweep's winner to ONNX.
+
+Exits 0 when the exported model passes the parity check (verified), 1 when it fails, 2 on a user error.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _run(args: argparse.Namespace) -> int:
+    from softennet.errors import UserError
+    from softennet.export import (CARD_JSON, CARD_MD, DEPTH_REL_TOL, LUMEN_AGREEMENT_MIN, MODEL_FILE,
+                                  export_run, select_run)
+
+    if bool(args.spec) == bool(args.run):
+        raise UserError("export: give sweep spec file(s) or --run RUN_DIR (exactly one of the two)")
+    if args.run and (args.metric or args.mode):
+        raise UserError("export: --metric/--mode select among a sweep's runs; they do not apply with --run")
+    if args.run:
+        run_dir, source = Path(args.run), {"selection": "given explicitly (--run)"}
+    else:
+        run_dir, source = select_run(args.spec, args.metric, args.mode, args.store)
+        sel = source["selection"]
+        print(f"winner: {source['label']} (run {run_dir.name}), {sel['metric']} = {sel['value']} "
+              f"({sel['mode']})", file=sys.stderr)
+
+    def say(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr)
+
+    card = export_run(run_dir, Path(args.out), source=source, frames_dir=args.frames, n_frames=args.n_frames,
+                      latency_repeats=args.latency_repeats, onnx_path=args.onnx, progress=say)
+    out = Path(args.out)
+    if args.json:
+        print(json.dumps(card, indent=2, sort_keys=True, default=str))
+    else:
+        ov, lat = card["parity"]["overall"], card.get("latency")
+        parts = []
+        if "depth_max_rel_err" in ov:
+            parts.append(f"depth max abs err {ov['depth_max_abs_err_cm']:.2e} cm, max rel err "
+                         f"{ov['depth_max_rel_err']:.2e} (limit {DEPTH_REL_TOL:g})")
+        if "lumen_argmax_agreement" in ov:
+            parts.append(f"lumen argmax agreement {ov['lumen_argmax_agreement']:.4%} "
+                         f"(limit {LUMEN_AGREEMENT_MIN:.1%})")
+        print(f"parity: {'passed' if card['verified'] else 'FAILED'}: " + "; ".join(parts))
+        if lat:
+            print(f"latency (batch 1, {lat['height']}x{lat['width']}): torch eager "
+                  f"{lat['torch_eager']['median_ms']:.2f} ms, onnxruntime {lat['onnxruntime']['median_ms']:.2f} ms "
+                  f"(x{lat['speedup']:.2f})")
+        print(f"wrote {out / MODEL_FILE}, {out / CARD_JSON}, {out / CARD_MD}"
+              + ("" if card["verified"] else "  [NOT VERIFIED]"))
+    return 0 if card["verified"] else 1
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "export", help="export the best finished run of a sweep to ONNX, check parity, write a model card",
+        description="Pick the best finished run of the sweep(s) by their selection rule (or --metric/--mode), "
+        "export its best checkpoint's inference graph (depth + lumen, no pose) to DIR/softennet.onnx, "
+        "check onnxruntime against PyTorch on real test frames and random inputs, time both, and write "
+        "DIR/model_card.json and .md. Exit status 1 when the parity check fails (model not verified).")
+    p.add_argument("spec", nargs="*", help="sweep spec file(s) whose runs compete")
+    p.add_argument("--run", type=Path, help="export this run directory instead of a sweep's winner")
+    p.add_argument("--metric", help="rank on this test metric instead of the spec's select.metric")
+    p.add_argument("--mode", choices=["min", "max"], help="with --metric: lower or higher is better")
+    p.add_argument("--store", type=Path, help="run store folder (default: the spec's store)")
+    p.add_argument("--out", type=Path, required=True, help="output folder for the .onnx and the model card")
+    p.add_argument("--frames", type=Path, help="folder of real frames for the parity check "
+                   "(default: the run's test split)")
+    p.add_argument("--n-frames", type=int, default=8, help="real frames in the parity check (default 8)")
+    p.add_argument("--latency-repeats", type=int, default=20,
+                   help="timed batch-1 runs per engine, median reported (default 20; 0 skips timing)")
+    p.add_argument("--onnx", type=Path, help="verify this existing .onnx against the run's checkpoint "
+                   "instead of exporting a new one")
+    p.add_argument("--quiet", action="store_true", help="no progress messages")
+    p.add_argument("--json", action="store_true", help="print the model card as JSON")
+    p.set_defaults(func=_run)

@@ -1,0 +1,512 @@
+"""ONNX export of a trained SoftEnNet, its parity check against PyTorch, latency, and the model card.
+
+The exported graph is the inference path only (depth and lumen sub-networks, no pose network):
+
+- input ``image``: (N, 3, H, W) float32 RGB in [0, 1]; the (x - 0.45) / 0.225 normalisation is inside
+  the graph. N is dynamic, H and W are the training size (``predict`` resizes other frames).
+- output ``depth``: (N, 1, H, W) float32 in cm, scale-ambiguous (self-supervised: only relative depth
+  is meaningful; evaluation median-scales it against ground truth).
+- output ``lumen``: (N, 2, H, W) float32 softmax probabilities, class 0 = colon wall, 1 = lumen.
+
+A model is marked verified only when onnxruntime reproduces PyTorch on real test frames and on random
+inputs within :data:`DEPTH_REL_TOL` (max relative depth error) and :data:`LUMEN_AGREEMENT_MIN` (share
+of pixels whose lumen argmax agrees). Everything is written atomically.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+
+from softennet.errors import DataError, UserError
+from softennet.runfiles import atomic_write_json, atomic_write_text
+
+OPSET = 18  # pinned: the torch.export-based exporter's native opset, run by onnxruntime >= 1.16
+INPUT_NAME = "image"
+OUTPUT_NAMES = ("depth", "lumen")
+DEPTH_REL_TOL = 1e-4
+LUMEN_AGREEMENT_MIN = 0.999
+MODEL_FILE = "model.onnx"
+CARD_JSON = "model_card.json"
+CARD_MD = "model_card.md"
+CARD_FORMAT = "softennet-model-card/1"
+NORMALISATION = {"mean": 0.45, "std": 0.225, "where": "inside the graph: (image - 0.45) / 0.225"}
+
+
+class ExportError(UserError):
+    """The export cannot proceed (no finished run, missing checkpoint, unusable model file)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# loading a run
+
+
+def load_run(run_dir: Path):
+    """Load ``run_dir``'s configuration and best checkpoint into an eval-mode ``InferenceModel``.
+
+    Returns ``(cfg: Config, model: InferenceModel, checkpoint_info: dict)``; raises
+    :class:`ExportError` naming the missing or unreadable file.
+    """
+    import torch
+
+    from softennet.config import load_config
+    from softennet.nets.build import InferenceModel, build_model
+
+    run_dir = Path(run_dir)
+    cfg_path = run_dir / "config.yaml"
+    ckpt_path = run_dir / "checkpoints" / "best.pt"
+    if not cfg_path.is_file():
+        raise ExportError(f"{cfg_path}: run configuration not found (is {run_dir} a run directory?)")
+    if not ckpt_path.is_file():
+        raise ExportError(f"{ckpt_path}: best checkpoint not found (has the run finished?)")
+    cfg = load_config(cfg_path)
+    try:
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises several types for a corrupt file
+        raise ExportError(f"{ckpt_path}: cannot read checkpoint: {exc}") from None
+    if not isinstance(ckpt, dict) or "model" not in ckpt:
+        raise ExportError(f"{ckpt_path}: expected a dict with key 'model' (a state_dict)")
+    net = build_model(cfg.model)
+    missing, unexpected = net.load_state_dict(ckpt["model"], strict=False)
+    if missing or unexpected:
+        raise ExportError(f"{ckpt_path}: checkpoint does not match the configured model: "
+                          f"missing {list(missing)[:5]}, unexpected {list(unexpected)[:5]}")
+    model = InferenceModel(net).eval()
+    info = {"path": str(ckpt_path), "epoch": ckpt.get("epoch"), "step": ckpt.get("step"),
+            "sha256": _sha256(ckpt_path)}
+    return cfg, model, info
+
+
+def read_metrics(run_dir: Path) -> dict:
+    path = Path(run_dir) / "metrics.json"
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path}: not valid JSON: {exc}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# export
+
+
+def export_onnx(model, path: Path, height: int, width: int, opset: int = OPSET,
+                metadata: Optional[dict[str, str]] = None) -> Path:
+    """Export ``model`` (forward(image (N,3,H,W)) -> (depth (N,1,H,W), lumen (N,2,H,W))) to ``path``.
+
+    Dynamic batch axis ``N``, fixed H and W, opset ``opset``; ``metadata`` goes into the model's
+    ``metadata_props`` (read back by onnxruntime as ``custom_metadata_map``). Written atomically.
+    """
+    import onnx
+    import torch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = model.eval()
+    names = tuple(getattr(model, "output_names", OUTPUT_NAMES))
+    example = torch.rand(2, 3, height, width, generator=torch.Generator().manual_seed(0))
+    batch = torch.export.Dim("N", min=1, max=4096)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.onnx", dir=path.parent)
+    os.close(fd)
+    try:
+        with torch.no_grad():
+            program = torch.onnx.export(
+                model, (example,), input_names=[INPUT_NAME], output_names=list(names),
+                opset_version=opset, dynamo=True, dynamic_shapes=({0: batch},), verbose=False,
+                external_data=False)
+        proto = program.model_proto
+        for key, value in (metadata or {}).items():
+            entry = proto.metadata_props.add()
+            entry.key, entry.value = str(key), str(value)
+        onnx.checker.check_model(proto)
+        onnx.save_model(proto, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def ort_session(onnx_path: Path, threads: Optional[int] = None):
+    """An onnxruntime CPU session for ``onnx_path``; a file that is not ONNX raises ExportError."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = int(threads)
+    try:
+        return ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:
+        raise ExportError(f"{onnx_path}: not a loadable ONNX model: {exc}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# parity
+
+
+def compare_outputs(ref: dict[str, np.ndarray], got: dict[str, np.ndarray]) -> dict:
+    """Errors of onnxruntime's outputs ``got`` against PyTorch's ``ref`` (same keys).
+
+    ``depth`` (N, 1, H, W) cm: max absolute and max relative error, relative = |got - ref| / |ref| per
+    pixel (ref >= min_depth > 0). ``lumen`` (N, 2, H, W) probabilities: max absolute error and the share
+    of pixels whose argmax over the 2 classes agrees.
+    """
+    out: dict[str, Any] = {}
+    finite = True
+    for name, r in ref.items():
+        g = got[name]
+        if g.shape != r.shape:
+            raise ExportError(f"output {name!r}: onnxruntime shape {g.shape} != PyTorch shape {r.shape}")
+        finite = finite and bool(np.isfinite(g).all())
+        out["n"] = int(r.shape[0])
+    if "depth" in ref:
+        d_ref = ref["depth"].astype(np.float64)
+        abs_err = np.abs(got["depth"].astype(np.float64) - d_ref)
+        rel_err = abs_err / np.maximum(np.abs(d_ref), np.finfo(np.float64).tiny)
+        out["depth_max_abs_err_cm"] = float(abs_err.max()) if finite else float("inf")
+        out["depth_max_rel_err"] = float(rel_err.max()) if finite else float("inf")
+    if "lumen" in ref:
+        agree = np.argmax(got["lumen"], axis=1) == np.argmax(ref["lumen"], axis=1)
+        out["lumen_prob_max_abs_err"] = float(np.abs(got["lumen"].astype(np.float64) - ref["lumen"]).max()) \
+            if finite else float("inf")
+        out["lumen_argmax_agreement"] = float(agree.mean()) if finite else 0.0
+    out["finite"] = finite
+    return out
+
+
+def _set_passes(s: dict, rel_tol: float, min_agreement: float) -> bool:
+    return (s["finite"] and s.get("depth_max_rel_err", 0.0) <= rel_tol
+            and s.get("lumen_argmax_agreement", 1.0) >= min_agreement)
+
+
+def parity_check(onnx_path: Path, model, inputs: dict[str, np.ndarray],
+                 rel_tol: float = DEPTH_REL_TOL, min_agreement: float = LUMEN_AGREEMENT_MIN) -> dict:
+    """Run ``model`` (PyTorch) and ``onnx_path`` (onnxruntime) on each named input (N, 3, H, W) float32.
+
+    Returns ``{"passed": bool, "criteria": ..., "sets": {name: compare_outputs(...)}, "overall": ...}``;
+    ``passed`` needs every set within ``rel_tol`` and ``min_agreement`` (and finite outputs).
+    """
+    import torch
+
+    names = tuple(getattr(model, "output_names", OUTPUT_NAMES))
+    sess = ort_session(onnx_path)
+    have = [o.name for o in sess.get_outputs()]
+    if sorted(have) != sorted(names):
+        raise ExportError(f"{onnx_path}: graph outputs {have} do not match the model's {list(names)}")
+    sets = {}
+    for name, x in inputs.items():
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        with torch.no_grad():
+            ref = model(torch.from_numpy(x))
+        ref = dict(zip(names, (t.numpy() for t in ref)))
+        got = dict(zip(names, sess.run(list(names), {INPUT_NAME: x})))
+        sets[name] = compare_outputs(ref, got)
+    overall: dict[str, float] = {}
+    for key, pick in (("depth_max_abs_err_cm", max), ("depth_max_rel_err", max),
+                      ("lumen_prob_max_abs_err", max), ("lumen_argmax_agreement", min)):
+        vals = [s[key] for s in sets.values() if key in s]
+        if vals:
+            overall[key] = pick(vals)
+    passed = bool(sets) and all(_set_passes(s, rel_tol, min_agreement) for s in sets.values())
+    return {"passed": passed,
+            "criteria": {"depth_max_rel_err": rel_tol, "lumen_argmax_agreement_min": min_agreement},
+            "sets": sets, "overall": overall}
+
+
+def random_inputs(height: int, width: int, batches: Sequence[int] = (1, 3), seed: int = 0) -> dict:
+    """Uniform [0, 1) inputs of each batch size (float32 (N, 3, H, W)), seeded."""
+    rng = np.random.default_rng(seed)
+    return {f"random_b{n}": rng.random((n, 3, height, width), dtype=np.float32) for n in batches}
+
+
+def real_frames_from_config(cfg, n: int) -> tuple[np.ndarray, str]:
+    """Up to ``n`` evenly spaced target frames (n, 3, H, W) of the run's test split, and a description."""
+    from softennet.data.pairs import PairDataset
+
+    ds = PairDataset(cfg.data, "test")
+    if len(ds) == 0:
+        raise ExportError(f"the run's test split ({cfg.data.dataset}) has no frames")
+    idx = np.unique(np.linspace(0, len(ds) - 1, num=min(n, len(ds))).round().astype(int))
+    frames = np.stack([ds[int(i)]["target"].numpy() for i in idx]).astype(np.float32)
+    return frames, f"{cfg.data.dataset} test split, items {idx.tolist()} of {len(ds)}"
+
+
+def real_frames_from_folder(folder: Path, height: int, width: int, n: int) -> tuple[np.ndarray, str]:
+    """Up to ``n`` evenly spaced frames of an image folder, resized to (height, width): (n, 3, H, W)."""
+    from softennet.predict import list_frames, read_frame, resize_image
+
+    files = list_frames(Path(folder))
+    idx = np.unique(np.linspace(0, len(files) - 1, num=min(n, len(files))).round().astype(int))
+    frames = [resize_image(read_frame(files[int(i)]), height, width).transpose(2, 0, 1) for i in idx]
+    return np.stack(frames).astype(np.float32), f"{folder}: {len(idx)} of {len(files)} frames"
+
+
+# ---------------------------------------------------------------------------------------------
+# latency
+
+
+def median_latency_ms(fn: Callable[[], Any], repeats: int, warmup: int = 2) -> dict:
+    """Call ``fn`` ``warmup`` times untimed, then ``repeats`` times; median and spread in milliseconds."""
+    if repeats < 1:
+        raise UserError(f"latency repeats must be >= 1, got {repeats}")
+    for _ in range(max(0, warmup)):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return {"median_ms": statistics.median(times), "min_ms": min(times), "max_ms": max(times),
+            "repeats": repeats, "warmup": warmup}
+
+
+def measure_latency(onnx_path: Path, model, height: int, width: int, repeats: int = 20,
+                    warmup: int = 3) -> dict:
+    """Batch-1 latency of PyTorch eager (no_grad) versus onnxruntime (CPU), same thread count."""
+    import torch
+
+    threads = torch.get_num_threads()
+    x = np.random.default_rng(1).random((1, 3, height, width), dtype=np.float32)
+    xt = torch.from_numpy(x)
+    sess = ort_session(onnx_path, threads=threads)
+
+    def run_torch():
+        with torch.no_grad():
+            model(xt)
+
+    torch_t = median_latency_ms(run_torch, repeats, warmup)
+    ort_t = median_latency_ms(lambda: sess.run(None, {INPUT_NAME: x}), repeats, warmup)
+    return {
+        "batch": 1, "height": height, "width": width, "threads": threads,
+        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                    "cpu_count": os.cpu_count()},
+        "torch_eager": torch_t, "onnxruntime": ort_t,
+        "speedup": torch_t["median_ms"] / ort_t["median_ms"] if ort_t["median_ms"] > 0 else None,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# the card
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _versions() -> dict:
+    import onnx
+    import onnxruntime
+    import torch
+
+    from softennet import __version__
+
+    return {"softennet": __version__, "torch": torch.__version__, "onnx": onnx.__version__,
+            "onnxruntime": onnxruntime.__version__, "python": platform.python_version()}
+
+
+def io_spec(height: int, width: int, min_depth: float, max_depth: float,
+            outputs: Sequence[str] = OUTPUT_NAMES) -> dict:
+    """Input and output specification of the exported graph (the card's ``input``/``outputs``)."""
+    spec = {
+        "input": {
+            INPUT_NAME: {"shape": ["N", 3, height, width], "dtype": "float32", "layout": "NCHW",
+                         "channels": "RGB", "range": [0.0, 1.0],
+                         "normalisation": NORMALISATION,
+                         "resize": f"frames of another size are resized to {height}x{width} by the caller "
+                                   "(softennet predict does it and maps the outputs back)"}},
+        "outputs": {
+            "depth": {"shape": ["N", 1, height, width], "dtype": "float32", "units": "cm",
+                      "range": [min_depth, max_depth],
+                      "semantics": "z-depth along the optical axis; SCALE-AMBIGUOUS (self-supervised "
+                                   "monocular training): relative depth only, multiply by a per-frame scale "
+                                   "(e.g. median(gt)/median(pred)) before reading it as centimetres"},
+            "lumen": {"shape": ["N", 2, height, width], "dtype": "float32",
+                      "semantics": "softmax probabilities; channel 0 = colon wall, channel 1 = lumen; "
+                                   "mask = argmax over channels"}},
+    }
+    spec["outputs"] = {k: v for k, v in spec["outputs"].items() if k in outputs}
+    spec["dynamic_axes"] = {name: {"0": "N"} for name in (INPUT_NAME, *spec["outputs"])}
+    return spec
+
+
+def render_card_md(card: dict) -> str:
+    """The Markdown twin of the JSON card."""
+    src, par, lat = card["source"], card["parity"], card.get("latency")
+    status = "VERIFIED" if card["verified"] else "NOT VERIFIED (parity failed)"
+    lines = [f"# SoftEnNet ONNX model card: `{card['model_file']}`", "",
+             f"**Status: {status}**", "",
+             "## Source",
+             f"- run id: `{src.get('run_id')}` ({src.get('run_dir')})",
+             f"- sweep: {src.get('sweeps') or '-'}; label: {src.get('label') or '-'}",
+             f"- selection: {src.get('selection')}",
+             f"- checkpoint: `{src['checkpoint'].get('path')}` (epoch {src['checkpoint'].get('epoch')}, "
+             f"step {src['checkpoint'].get('step')})",
+             f"- model: tasks {card['config']['model']['tasks']}, pathway `{card['config']['model']['pathway']}`,"
+             f" loss weighting `{card['config']['loss']['weighting']}`",
+             f"- ONNX opset {card['opset']}, sha256 `{card['sha256']}`", "",
+             "## Metrics (the run's test split)", ""]
+    metrics = card.get("metrics") or {}
+    scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float))}
+    if scalars:
+        lines += ["| metric | value |", "|---|---|"]
+        lines += [f"| {k} | {v:.4f} |" for k, v in scalars.items()]
+    else:
+        lines.append("(no metrics.json in the run directory)")
+    spec_in = card["input"][INPUT_NAME]
+    lines += ["", "## Input",
+              f"- `{INPUT_NAME}`: {spec_in['shape']} {spec_in['dtype']}, {spec_in['channels']} in "
+              f"[0, 1]; N (batch) is dynamic",
+              f"- normalisation: {spec_in['normalisation']['where']}", f"- {spec_in['resize']}", "",
+              "## Outputs"]
+    for name, spec in card["outputs"].items():
+        unit = f" {spec['units']}" if "units" in spec else ""
+        lines.append(f"- `{name}`: {spec['shape']} {spec['dtype']}{unit}: {spec['semantics']}")
+    crit = par["criteria"]
+    lines += ["", "## Parity (onnxruntime vs PyTorch)",
+              f"Criteria: depth max relative error <= {crit['depth_max_rel_err']:g}, lumen argmax "
+              f"agreement >= {crit['lumen_argmax_agreement_min']:.3%}. Result: "
+              f"**{'passed' if par['passed'] else 'FAILED'}**.", "",
+              "| input set | N | depth max abs err (cm) | depth max rel err | lumen prob max abs err "
+              "| lumen argmax agreement |", "|---|---|---|---|---|---|"]
+    def fmt(s: dict, key: str, pct: bool = False) -> str:
+        if key not in s:
+            return "-"
+        return f"{s[key]:.5%}" if pct else f"{s[key]:.3e}"
+
+    for name, s in par["sets"].items():
+        lines.append(f"| {name} | {s['n']} | {fmt(s, 'depth_max_abs_err_cm')} | {fmt(s, 'depth_max_rel_err')} "
+                     f"| {fmt(s, 'lumen_prob_max_abs_err')} | {fmt(s, 'lumen_argmax_agreement', True)} |")
+    if par.get("real_frames"):
+        lines.append(f"\nReal frames: {par['real_frames']}")
+    if lat:
+        lines += ["", "## Latency (batch 1, this machine)",
+                  f"{lat['height']}x{lat['width']}, {lat['threads']} threads, {lat['machine']['processor']} "
+                  f"({lat['machine']['cpu_count']} CPUs); median of {lat['torch_eager']['repeats']} runs "
+                  f"after {lat['torch_eager']['warmup']} warm-up runs.", "",
+                  "| engine | median ms | min ms | max ms | fps |", "|---|---|---|---|---|"]
+        for key, label in (("torch_eager", "PyTorch eager"), ("onnxruntime", "onnxruntime")):
+            t = lat[key]
+            lines.append(f"| {label} | {t['median_ms']:.2f} | {t['min_ms']:.2f} | {t['max_ms']:.2f} "
+                         f"| {1e3 / t['median_ms']:.1f} |")
+        if lat.get("speedup"):
+            lines.append(f"\nonnxruntime speed-up over PyTorch eager: {lat['speedup']:.2f}x")
+    lines += ["", f"Created {card['created']} with {card['versions']}.", ""]
+    return "\n".join(lines)
+
+
+def write_card(out_dir: Path, card: dict) -> tuple[Path, Path]:
+    out_dir = Path(out_dir)
+    atomic_write_json(out_dir / CARD_JSON, card)
+    atomic_write_text(out_dir / CARD_MD, render_card_md(card))
+    return out_dir / CARD_JSON, out_dir / CARD_MD
+
+
+# ---------------------------------------------------------------------------------------------
+# the whole step
+
+
+def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
+               frames_dir: Optional[Path] = None, n_frames: int = 8, latency_repeats: int = 20,
+               latency_warmup: int = 3, onnx_path: Optional[Path] = None, progress=None) -> dict:
+    """Export ``run_dir``'s best checkpoint to ``out_dir``/softennet.onnx, check parity, write the card.
+
+    ``onnx_path`` given: verify that existing file against the checkpoint instead of exporting
+    (it is copied to ``out_dir`` when it lives elsewhere). Real frames come from ``frames_dir`` or, by
+    default, from the run's test split. Returns the card (``card["verified"]`` tells parity).
+    """
+    import shutil
+
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    say = progress or (lambda msg: None)
+    cfg, model, ckpt_info = load_run(run_dir)
+    height, width = cfg.data.height, cfg.data.width
+    metadata = {"softennet.run_id": run_dir.name, "softennet.height": str(height),
+                "softennet.width": str(width), "softennet.min_depth_cm": str(cfg.model.min_depth),
+                "softennet.max_depth_cm": str(cfg.model.max_depth), "softennet.card": CARD_JSON}
+    target = out_dir / MODEL_FILE
+    if onnx_path is None:
+        say(f"exporting {run_dir.name} at {height}x{width}, opset {OPSET}")
+        export_onnx(model, target, height, width, metadata=metadata)
+    else:
+        onnx_path = Path(onnx_path)
+        if not onnx_path.is_file():
+            raise ExportError(f"{onnx_path}: ONNX file not found")
+        if onnx_path.resolve() != target.resolve():
+            out_dir.mkdir(parents=True, exist_ok=True)
+            tmp = target.with_name(f".{target.name}.tmp")
+            shutil.copyfile(onnx_path, tmp)
+            os.replace(tmp, target)
+    ort_session(target)  # fails clearly on a file that is not ONNX
+
+    say("loading real test frames")
+    if frames_dir is not None:
+        real, real_desc = real_frames_from_folder(Path(frames_dir), height, width, n_frames)
+    else:
+        real, real_desc = real_frames_from_config(cfg, n_frames)
+    inputs = {"real_frames": real, **random_inputs(height, width)}
+    say("checking parity with onnxruntime")
+    parity = parity_check(target, model, inputs)
+    parity["real_frames"] = real_desc
+    latency = None
+    if latency_repeats > 0:
+        say(f"timing batch 1 ({latency_repeats} runs each)")
+        latency = measure_latency(target, model, height, width, latency_repeats, latency_warmup)
+
+    card = {
+        "format": CARD_FORMAT,
+        "model_file": MODEL_FILE,
+        "sha256": _sha256(target),
+        "verified": bool(parity["passed"]),
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "versions": _versions(),
+        "opset": OPSET,
+        "source": {"run_id": run_dir.name, "run_dir": str(run_dir.resolve()), "checkpoint": ckpt_info,
+                   **(source or {})},
+        "config": cfg.model_dump(mode="json"),
+        "metrics": read_metrics(run_dir),
+        **io_spec(height, width, cfg.model.min_depth, cfg.model.max_depth, model.output_names),
+        "parity": parity,
+        "latency": latency,
+    }
+    write_card(out_dir, card)
+    return card
+
+
+def select_run(spec_paths: Sequence[Path], metric: Optional[str] = None, mode: Optional[str] = None,
+               store_root: Optional[Path] = None) -> tuple[Path, dict]:
+    """The winner of the sweeps in ``spec_paths``: (run dir, source record for the card).
+
+    Uses the sweep layer's selection rule (``select_winner``); ``metric``/``mode`` override the
+    specs' ``select``; ``store_root`` overrides the specs' run store.
+    """
+    from softennet.sweep.select import select_winner
+    from softennet.sweep.spec import load_sweeps
+    from softennet.sweep.store import RunStore
+
+    specs = load_sweeps([Path(p) for p in spec_paths])
+    if not specs:
+        raise ExportError("no sweep spec given")
+    root = Path(store_root) if store_root is not None else Path(specs[0].store)
+    store = RunStore(root)
+    variant, metrics = select_winner(specs, store, metric=metric, mode=mode)
+    run_dir = Path(store.run_dir(variant.id))
+    sel_metric = metric or specs[0].select.metric
+    sel_mode = mode or specs[0].select.mode
+    source = {"sweeps": [s.name for s in specs], "spec_files": [str(s.path) for s in specs],
+              "label": variant.label, "display": variant.display, "seed": variant.seed,
+              "selection": {"metric": sel_metric, "mode": sel_mode, "value": (metrics or {}).get(sel_metric)}}
+    return run_dir, source
