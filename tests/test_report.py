@@ -321,8 +321,9 @@ def test_report_from_store_writes_every_format(store, tmp_path):
 
     figs = [p for _, p in report.figures]
     names = sorted(p.name for p in figs)
-    assert names == ["curves_tiny-table1_base_depth.png", "curves_tiny-table1_simple.png",
-                     "curves_tiny-table1_softennet.png", "tiny-table1_ablation.png"]
+    assert names == sorted([f"curves_base_depth_{ids[('base_depth', 0)][:8]}.png",
+                            f"curves_simple_{ids[('simple', 0)][:8]}.png",
+                            f"curves_softennet_{ids[('softennet', 0)][:8]}.png", "tiny-table1_ablation.png"])
     for p in figs:
         w, h = _png_size(p)
         assert w > 300 and h > 150
@@ -331,6 +332,38 @@ def test_report_from_store_writes_every_format(store, tmp_path):
     assert "http://" not in page and "https://" not in page
     assert "<strong>0.220&nbsp;±&nbsp;0.014</strong>" in page and "Missing or unfinished runs" in page
     assert not list(out.rglob("*.tmp"))
+
+
+SPEC3 = """\
+name: tiny-table3
+base: cpu
+seeds: [0, 1]
+variants:
+  - {label: softennet, display: SoftEnNet, paper_row: "0.0001 -> 1"}
+  - {label: alpha_fixed, display: "alpha = 0.01", paper_row: "0.01", overrides: {alpha.mode: fixed, alpha.value: 0.01}}
+report: {caption: "TFG PAC-alpha ablation on UCL 2019 synthetic data", columns: [rmse, a1], reference: table3}
+"""
+
+
+def test_two_tables_share_a_run_and_never_call_phantom_ucl(store, tmp_path):
+    from softennet.report.build import build_report
+
+    spec_path, root, ids = store
+    spec3 = tmp_path / "tiny3.yaml"
+    spec3.write_text(SPEC3)
+    with pytest.warns(MissingRunWarning):
+        report = build_report([spec_path, spec3], tmp_path / "two", store=root, qualitative_frames=0)
+    assert [t.name for t in report.tables] == ["tiny-table1", "tiny-table3"]
+    t3 = report.tables[1]
+    # the SoftEnNet run is the same id in both sweeps: its numbers appear, alpha_fixed was never run
+    assert t3.rows[0].cells["rmse"].text == "0.850" and t3.rows[1].n_done == 0
+    assert t3.caption.startswith("TFG PAC-alpha ablation on the phantom data. Our runs: embedded phantom")
+    assert [r.name for r in t3.reference_rows][-1] == "0.0001 -> 1"
+    curves = [p.name for _, p in report.figures if p.name.startswith("curves_softennet")]
+    assert len(curves) == 1
+    assert (tmp_path / "two" / "figures" / "tiny-table3_ablation.png").is_file()
+    md = (tmp_path / "two" / "report.md").read_text()
+    assert "TFG PAC-alpha ablation on the phantom data" in md and "| 0.0001 -> 1 (paper) |" in md
 
 
 def test_strict_report_fails_and_writes_nothing(store, tmp_path, capsys):

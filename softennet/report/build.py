@@ -78,6 +78,9 @@ def spec_table(spec, store_root: Path, reference: dict) -> tuple[Table, list]:
         short, long = describe_data(v.config.data)
         datas.setdefault(short, long)
     caption = spec.report.caption or spec.description or ""
+    if "UCL 2019" not in datas:
+        # a caption copied from the paper must not label our phantom (or other) runs as UCL 2019
+        caption = re.sub(r"UCL 2019( synthetic)?( data)?", f"the {', '.join(datas)} data", caption)
     ours = "; ".join(datas.values())
     caption = (caption.rstrip(".") + ". " if caption else "") + f"Our runs: {ours}."
     ref_key = spec.report.reference
@@ -163,7 +166,7 @@ def _figures(report: Report, specs, located_by_table, fig_dir: Path, reference: 
 
     from softennet.report import figures as fig
 
-    jobs = []
+    jobs, plotted = [], set()
     for spec, table, located in zip(specs, report.tables, located_by_table):
         ref = {r["name"]: r for r in (reference.get(table.reference_key) or {}).get("rows", [])} \
             if table.reference_key else None
@@ -171,13 +174,14 @@ def _figures(report: Report, specs, located_by_table, fig_dir: Path, reference: 
                      lambda t=table, r=ref: fig.ablation_chart(t, fig_dir / f"{slug(t.name)}_ablation.png", r)))
         for row in table.rows:
             first = next((r for r in row.runs if r.usable), None)
-            if first is None:
+            if first is None or first.id in plotted:  # a run shared by several tables is drawn once
                 continue
+            plotted.add(first.id)
             run_dir = dict((v.id, d) for v, d in located)[first.id]
-            jobs.append((f"Training curves: {row.display} ({table.name}, seed {first.seed}, run {first.id})",
-                         lambda d=run_dir, r=row, t=table, s=first.seed: fig.training_curves(
-                             read_history(d), f"{r.display} (seed {s})",
-                             fig_dir / f"curves_{slug(t.name)}_{slug(r.label)}.png")))
+            jobs.append((f"Training curves: {row.display} (seed {first.seed}, run {first.id})",
+                         lambda d=run_dir, r=row, run=first: fig.training_curves(
+                             read_history(d), f"{r.display} (seed {run.seed}, run {run.id})",
+                             fig_dir / f"curves_{slug(r.label)}_{run.id[:8]}.png")))
     qual = None
     if qualitative_frames > 0:
         for table, located in zip(report.tables, located_by_table):

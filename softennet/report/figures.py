@@ -75,7 +75,7 @@ def training_curves(history: list[dict], title: str, path: Path) -> Optional[Pat
     if ax.lines:
         ax.legend(fontsize=7)
     ax.set(title="validation", xlabel="epoch")
-    fig.suptitle(title)
+    fig.suptitle(title, y=1.04)
     return _save(fig, path)
 
 
@@ -112,8 +112,8 @@ def ablation_chart(table: Table, path: Path, reference: Optional[dict] = None) -
         ax.set_xticks(x)
         ax.set_xticklabels(labels, rotation=35, ha="right", fontsize=8)
     if quoted_drawn:
-        fig.legend(loc="upper right", fontsize=8)
-    fig.suptitle(f"{table.title} ({table.data_label or 'ours'}; best green, second olive)")
+        fig.legend(loc="upper right", bbox_to_anchor=(1.0, 1.12), fontsize=8)
+    fig.suptitle(f"{table.title} ({table.data_label or 'ours'}; best green, second olive)", y=1.06)
     return _save(fig, path)
 
 
