@@ -229,13 +229,14 @@ class RayExecutor:
         except ImportError:
             raise UserError("--executor ray: Ray is not installed (pip install 'softennet[ray]')") from None
         self._ray = ray
-        address = address or os.environ.get("RAY_ADDRESS")
+        if not address and not start_local:
+            address = os.environ.get("RAY_ADDRESS")
         if address:
             ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
             self._owns = False
-        elif start_local:
-            ray.init(num_cpus=num_cpus, include_dashboard=False, ignore_reinit_error=True, log_to_driver=False,
-                     object_store_memory=object_store_mb * 1024 * 1024)
+        elif start_local:  # an explicit request for a local cluster wins over $RAY_ADDRESS
+            ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, ignore_reinit_error=True,
+                     log_to_driver=False, object_store_memory=object_store_mb * 1024 * 1024)
             self._owns = True
         else:
             raise UserError("--executor ray: no cluster to join: set RAY_ADDRESS, pass --address HOST:PORT, "
