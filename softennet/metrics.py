@@ -185,7 +185,8 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
     Returns:
         dict: the depth metrics averaged over frames with valid ground truth (when the model has the
         depth task and the split has depth), ``scale_median``, ``scale_std``, ``n_depth_frames``;
-        ``lumen_iou``, ``mean_iou`` (lumen task, over labelled pixels); ``n_frames``.
+        ``lumen_iou``, ``mean_iou`` (lumen task, over labelled pixels); ``n_frames``. An empty
+        dataset gives ``{"n_frames": 0}``.
         The model is run in eval mode under no_grad and put back in its previous mode.
     """
     import torch
@@ -194,8 +195,8 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
 
     device = torch.device(device)
     indices = _eval_indices(len(dataset), max_frames)
-    if not indices:
-        raise ValueError("evaluate: the dataset is empty")
+    if not indices:  # e.g. a data set too small for a val split: nothing to measure
+        return {"n_frames": 0}
     loader = DataLoader(Subset(dataset, indices), batch_size=int(eval_cfg.batch_size), shuffle=False, num_workers=0)
 
     per_image: dict[str, list[float]] = {k: [] for k in (*DEPTH_KEYS, "scale")}

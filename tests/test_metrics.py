@@ -211,3 +211,86 @@ def test_evaluate_matches_per_image_average():
     for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1"):
         assert res[k] == pytest.approx(np.mean([p[k] for p in per]), rel=1e-6)
     assert res["abs_rel"] > 0.01
+
+
+# ---------------------------------------------------------------------------------------------
+# softennet eval RUN_DIR
+
+
+def _simcol_fixture(root, names=("S1", "S2", "S3"), n=5, size=32):
+    """A tiny SimCol3D-layout data set: random frames, smooth 16-bit depth, straight-line poses."""
+    from softennet.data import images as I
+
+    rng = np.random.default_rng(0)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "cam.txt").write_text(f"{size / 2} 0 {(size - 1) / 2} 0 {size / 2} {(size - 1) / 2} 0 0 1")
+    yy, xx = np.mgrid[0:size, 0:size]
+    for name in names:
+        folder = root / f"Frames_{name}"
+        for i in range(n):
+            I.write_png(folder / f"FrameBuffer_{i:04d}.png", rng.integers(0, 256, (size, size, 3)).astype(np.uint8))
+            depth_cm = 2.0 + 10.0 * np.exp(-((xx - size / 2) ** 2 + (yy - size / 2) ** 2) / (2 * (size / 4) ** 2))
+            code = np.round(depth_cm / 20.0 * 65280).astype(np.uint16)
+            I.write_png(folder / f"Depth_{i:04d}.png", code[..., None])
+        np.savetxt(root / f"SavedPosition_{name}.txt", np.array([[0.0, 0.0, 0.3 * i] for i in range(n)]))
+        np.savetxt(root / f"SavedRotationQuaternion_{name}.txt", np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)))
+
+
+@pytest.fixture
+def run_dir(tmp_path):
+    from softennet.config import dump_yaml, load_config
+    from softennet.nets.build import build_model
+
+    data = tmp_path / "data"
+    _simcol_fixture(data)
+    cfg = load_config({"data": {"dataset": "simcol3d", "root": str(data), "height": 32, "width": 32},
+                       "model": {"tasks": ["depth", "lumen"], "pathway": "conv"},
+                       "eval": {"batch_size": 4}, "device": "cpu"})
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.yaml").write_text(dump_yaml(cfg))
+    torch.manual_seed(0)
+    model = build_model(cfg.model)
+    torch.save({"model": model.state_dict(), "epoch": 3}, run / "checkpoints" / "best.pt")
+    return run, cfg, model
+
+
+def test_eval_command_json_matches_direct_evaluate(run_dir, capsys):
+    import json
+
+    from softennet.cli import main
+    from softennet.data.pairs import build_datasets
+
+    run, cfg, model = run_dir
+    assert main(["eval", str(run), "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    test = build_datasets(cfg.data)["test"]
+    direct = evaluate(model, test, cfg.eval, "cpu")
+    assert got["n_frames"] == len(test) == 5  # the last sequence is the test split
+    assert got["split"] == "test" and got["checkpoint"] == "best" and got["epoch"] == 3
+    for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "lumen_iou", "mean_iou", "scale_median"):
+        assert got[k] == pytest.approx(direct[k], rel=1e-6, abs=1e-9)
+    assert 0 <= got["a1"] <= got["a2"] <= got["a3"] <= 1
+    # the table form prints every metric name
+    assert main(["eval", str(run), "--split", "val", "--quiet"]) == 0
+    table = capsys.readouterr().out
+    assert "abs_rel" in table and "lumen_iou" in table and "val" in table
+
+
+def test_eval_command_errors_name_the_file(run_dir, tmp_path, capsys):
+    from softennet.cli import main
+
+    run, _, _ = run_dir
+    assert main(["eval", str(run), "--checkpoint", "last"]) == 2
+    err = capsys.readouterr().err
+    assert "last.pt" in err and "available: best" in err
+    assert main(["eval", str(tmp_path / "nope")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["eval", str(run), "--max-frames", "0"]) == 2
+    assert "--max-frames" in capsys.readouterr().err
+    torch.save({"weights": {}}, run / "checkpoints" / "last.pt")
+    assert main(["eval", str(run), "--checkpoint", "last"]) == 2
+    assert "expected a dict with key 'model'" in capsys.readouterr().err
+    (run / "config.yaml").unlink()
+    assert main(["eval", str(run)]) == 2
+    assert "config.yaml: missing" in capsys.readouterr().err

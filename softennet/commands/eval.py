@@ -1,0 +1,103 @@
+"""``softennet eval RUN_DIR``: re-evaluate a trained run's checkpoint on its test (or val) split."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def evaluate_run(run_dir: Path, split: str = "test", checkpoint: str = "best", device: str | None = None,
+                 max_frames: int | None = None, progress=None) -> dict:
+    """Load ``run_dir/config.yaml`` and ``run_dir/checkpoints/<checkpoint>.pt``, rebuild the model and
+    the split's dataset, and return :func:`softennet.metrics.evaluate`'s metrics (plus provenance keys
+    ``split``, ``checkpoint``, ``epoch``)."""
+    import torch
+
+    from softennet.config import load_config
+    from softennet.data.pairs import build_datasets
+    from softennet.errors import DataError, UserError
+    from softennet.metrics import evaluate
+    from softennet.nets.build import build_model
+    from softennet.train import resolve_device
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise UserError(f"{run_dir}: not a run directory (it does not exist)")
+    cfg_file = run_dir / "config.yaml"
+    if not cfg_file.is_file():
+        raise DataError(f"{cfg_file}: missing; is {run_dir} a run directory written by 'softennet train'?")
+    cfg = load_config(str(cfg_file))
+    ckpt = run_dir / "checkpoints" / f"{checkpoint}.pt"
+    if not ckpt.is_file():
+        have = sorted(p.stem for p in (run_dir / "checkpoints").glob("*.pt"))
+        raise DataError(f"{ckpt}: no such checkpoint (available: {', '.join(have) or 'none'})")
+    dev = resolve_device(device or cfg.device)
+    try:
+        # the trainer's checkpoints hold RNG states (numpy objects) next to the weights: a full
+        # unpickle, acceptable for a run directory this tool wrote itself
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise DataError(f"{ckpt}: cannot load checkpoint ({exc})") from None
+    if not isinstance(state, dict) or "model" not in state:
+        raise DataError(f"{ckpt}: expected a dict with key 'model' (a state_dict), got "
+                        f"{sorted(state) if isinstance(state, dict) else type(state).__name__}")
+    model = build_model(cfg.model)
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        first = str(exc).splitlines()[:3]
+        raise DataError(f"{ckpt}: weights do not match the model of {cfg_file}: {' '.join(first)}") from None
+    model.to(dev)
+    datasets = build_datasets(cfg.data, seed=cfg.seed)
+    if split not in datasets:
+        raise UserError(f"--split: expected one of {', '.join(datasets)}, got {split!r}")
+    dataset = datasets[split]
+    if len(dataset) == 0:
+        raise DataError(f"data: the {split} split of {cfg.data.dataset} has no frames")
+    metrics = evaluate(model, dataset, cfg.eval, dev, max_frames=max_frames, progress=progress)
+    metrics.update({"split": split, "checkpoint": checkpoint, "epoch": state.get("epoch"),
+                    "camera_model": getattr(dataset, "camera_model", None)})
+    return metrics
+
+
+def _print_table(metrics: dict, title: str) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from softennet.metrics import format_metrics
+
+    table = Table(title=title)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for name, value in format_metrics(metrics):
+        table.add_row(name, value)
+    Console().print(table)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from softennet.errors import UserError
+
+    if args.max_frames is not None and args.max_frames < 1:
+        raise UserError(f"--max-frames: expected a positive number, got {args.max_frames}")
+    metrics = evaluate_run(Path(args.run_dir), split=args.split, checkpoint=args.checkpoint, device=args.device,
+                           max_frames=args.max_frames, progress=not (args.json or args.quiet))
+    if args.json:
+        print(json.dumps(metrics, indent=2, sort_keys=True))
+    else:
+        _print_table(metrics, f"{args.run_dir}: {args.checkpoint}.pt on {args.split} (epoch {metrics.get('epoch')})")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="re-evaluate a run's checkpoint on its test or val split",
+                       description="Rebuild the model of RUN_DIR/config.yaml, load RUN_DIR/checkpoints/"
+                       "<checkpoint>.pt and evaluate it: depth metrics (per-image median scaling, SPEC 7) "
+                       "and lumen IoU over the split.")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory written by 'softennet train'")
+    p.add_argument("--split", choices=["test", "val"], default="test", help="which split (default: test)")
+    p.add_argument("--checkpoint", choices=["best", "last"], default="best", help="which checkpoint (default: best)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="override the configured device")
+    p.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many (evenly spaced) frames")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.set_defaults(func=_run)
