@@ -78,17 +78,15 @@ def resolve_root(data_cfg) -> Path:
 
 
 def percentile(values: torch.Tensor, q: float) -> torch.Tensor:
-    """``q``-th percentile of a 1-D tensor with linear interpolation (numpy's default).
+    """``q``-th percentile of a tensor's values with linear interpolation, as a float64 scalar tensor.
 
-    Sort-based, so it has no element limit (``torch.quantile`` fails above 2**24 elements).
+    numpy's partition-based percentile (no element limit, unlike ``torch.quantile`` above 2**24
+    elements, and several times faster than a full sort here); the data path is on the CPU anyway.
     """
     if values.numel() == 0:
         raise ValueError("percentile of an empty tensor")
-    s, _ = torch.sort(values.reshape(-1).to(torch.float64))
-    pos = (q / 100.0) * (s.numel() - 1)
-    lo = int(np.floor(pos))
-    hi = min(lo + 1, s.numel() - 1)
-    return s[lo] + (s[hi] - s[lo]) * (pos - lo)
+    flat = values.detach().reshape(-1).cpu().numpy().astype(np.float64, copy=False)
+    return torch.tensor(np.percentile(flat, q), dtype=torch.float64)
 
 
 def lumen_from_depth(depth: torch.Tensor, q: float = LUMEN_PERCENTILE) -> torch.Tensor:

@@ -181,12 +181,29 @@ def _frame_size(path: Path) -> tuple[int, int]:
     return images.image_size(path)
 
 
-def verify_sequence(seq: Sequence) -> None:
+def verify_sequence(seq: Sequence, advance: Optional[Callable[[], None]] = None) -> None:
     """Read every frame and depth file fully: raises ImageReadError / DataError naming the first bad file."""
     for i in range(len(seq)):
         load_frame(seq, i)
         if seq.depths[i] is not None:
             load_depth(seq, i)
+        if advance is not None:
+            advance()
+
+
+def verify_sequences(seqs: list[Sequence], progress: bool = True) -> None:
+    """:func:`verify_sequence` over all sequences, with a rich progress bar (frames read)."""
+    if not progress:
+        for s in seqs:
+            verify_sequence(s)
+        return
+    from rich.progress import Progress
+
+    with Progress(transient=True) as bar:
+        task = bar.add_task("checking frames", total=sum(len(s) for s in seqs))
+        for s in seqs:
+            bar.update(task, description=f"checking {s.name}")
+            verify_sequence(s, lambda: bar.advance(task))
 
 
 def _finish(seqs: list[Sequence], root: Path, check: str) -> list[Sequence]:
@@ -195,8 +212,7 @@ def _finish(seqs: list[Sequence], root: Path, check: str) -> list[Sequence]:
     if not seqs:
         raise DataError(f"{root}: no sequences found")
     if check == "full":
-        for s in seqs:
-            verify_sequence(s)
+        verify_sequences(seqs)
     return sorted(seqs, key=lambda s: _natural_key(Path(s.name)))
 
 
