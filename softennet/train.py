@@ -121,7 +121,7 @@ class Trainer:
             torch.set_num_threads(cfg.threads)
 
         seed_everything(cfg.seed)
-        self.datasets = build_datasets(cfg.data)
+        self.datasets = build_datasets(cfg.data, seed=cfg.seed)
         self.camera_model = self.datasets["train"].camera_model
         self.model = build_model(cfg.model).to(self.device)
         self.has_depth = "depth" in cfg.model.tasks
@@ -208,11 +208,15 @@ class Trainer:
         from softennet.losses import compute_losses
 
         target, source = batch["target"], batch["source"]
-        both = self.model(torch.cat([target, source], 0))
+        # both frames in one batch through the networks; the pose decoder reuses their depth encoding
+        both = self.model(torch.cat([target, source], 0), return_features=self.has_depth)
         n = target.shape[0]
         outputs_t = {k: ([d[:n] for d in v] if isinstance(v, list) else v[:n]) for k, v in both.items()}
         outputs_s = {k: ([d[n:] for d in v] if isinstance(v, list) else v[n:]) for k, v in both.items()}
-        T_t2s = self.model.pose(target, source) if self.has_depth else None
+        T_t2s = None
+        if self.has_depth:
+            T_t2s = self.model.pose(target, source, target_features=outputs_t.pop("pose_features"),
+                                    source_features=outputs_s.pop("pose_features"))
         return compute_losses(batch, outputs_t, outputs_s, T_t2s, self.cfg.loss, self.camera_model,
                               weighting=self.weighting, model_cfg=self.cfg.model)
 
