@@ -49,7 +49,11 @@ class SweepDisplay:
     """Live view of a sweep run (see the module docstring)."""
 
     def __init__(self, console: Optional[Console] = None, refresh_s: float = 1.0, quiet: bool = False):
-        self.console = console or Console(stderr=True)
+        if console is None:
+            console = Console(stderr=True)
+            if not console.is_terminal:  # logs and CI: one line per event, never wrapped at 80 columns
+                console = Console(stderr=True, width=400)
+        self.console = console
         self.live_mode = self.console.is_terminal and not quiet
         self.quiet = quiet
         self.refresh_s = refresh_s
