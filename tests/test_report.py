@@ -386,14 +386,14 @@ def test_cli_report_without_strict_warns_and_succeeds(store, tmp_path, capsys):
 
     spec_path, root, _ = store
     out = tmp_path / "cli"
-    rc = main(["report", str(spec_path), "--store", str(root), "--out", str(out), "--no-figures",
+    rc = main(["report", str(spec_path), "--store", str(root), "--out", str(out), "--qualitative-frames", "0",
                "--format", "md,json", "--json"])
     assert rc == 0
     captured = capsys.readouterr()
     assert "warning:" in captured.err and "Simple Pathways" in captured.err
     printed = json.loads(captured.out)
-    assert sorted(printed["files"]) == ["json", "md"] and printed["figures"] == []
-    assert sorted(p.name for p in out.iterdir()) == ["report.json", "report.md"]
+    assert sorted(printed["files"]) == ["json", "md"] and len(printed["figures"]) == 4  # stdout is pure JSON
+    assert sorted(p.name for p in out.iterdir()) == ["figures", "report.json", "report.md"]
     assert main(["report", str(spec_path), "--out", str(out), "--format", "pdf"]) == 2
 
 

@@ -162,6 +162,7 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
 
 def _figures(report: Report, specs, located_by_table, fig_dir: Path, reference: dict, qualitative_frames: int,
              strict: bool, log) -> None:
+    from rich.console import Console
     from rich.progress import Progress
 
     from softennet.report import figures as fig
@@ -194,7 +195,7 @@ def _figures(report: Report, specs, located_by_table, fig_dir: Path, reference: 
             report.warnings.append(msg)
             warnings.warn(msg, MissingRunWarning, stacklevel=3)
     seen_paths = set()
-    with Progress(transient=True) as progress:
+    with Progress(transient=True, console=Console(stderr=True)) as progress:
         task = progress.add_task("figures", total=len(jobs) + (qual is not None))
         for caption, job in jobs:
             path = job()
