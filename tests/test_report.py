@@ -475,3 +475,12 @@ def test_load_model_without_checkpoint_is_a_data_error(tmp_path):
 
     with pytest.raises(DataError, match="best.pt"):
         load_model(tmp_path, load_config("cpu"))
+
+
+def test_latex_and_markdown_escape_user_text():
+    assert latex.escape("α = 0.01 → 1, a_b & 50% #1") == r"$\alpha$ = 0.01 $\rightarrow$ 1, a\_b \& 50\% \#1"
+    assert latex.escape("{x}~^\\") == r"\{x\}\textasciitilde{}\textasciicircum{}\textbackslash{}"
+    assert markdown.escape("w|l *x* a_b") == r"w\|l \*x\* a\_b"
+    runs = [_run("a", "w_d | w_l", 0, "done", rmse=0.5)]
+    md = markdown.render_table(aggregate_table("t", runs, ["rmse"], data_label="phantom"))
+    assert "| w\\_d \\| w\\_l | phantom | 0.500 |" in md  # one value: nothing to rank against

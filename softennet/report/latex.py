@@ -22,6 +22,13 @@ _SPECIALS = {
     "±": r"$\pm$",
     "→": r"$\rightarrow$",
     "−": "-",
+    "α": r"$\alpha$",
+    "δ": r"$\delta$",
+    "↓": r"$\downarrow$",
+    "↑": r"$\uparrow$",
+    "×": r"$\times$",
+    "²": r"$^2$",
+    "³": r"$^3$",
 }
 
 
