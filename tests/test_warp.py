@@ -145,3 +145,17 @@ def test_sample_at_align_corners_and_errors():
         view_synthesis(torch.rand(1, 3, 8, 8), torch.rand(1, 1, 4, 4), torch.eye(4)[None], CAMS["pinhole"])
     with pytest.raises(ValueError, match="T_t2s"):
         view_synthesis(torch.rand(1, 3, 8, 8), torch.rand(1, 1, 8, 8), torch.eye(4), CAMS["pinhole"])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    cam = CAMS["double_sphere"].float()
+    gen = torch.Generator().manual_seed(4)
+    src = torch.rand(2, 3, H, W, generator=gen, dtype=torch.float32)
+    depth = 4 + torch.rand(2, 1, H, W, generator=gen, dtype=torch.float32)
+    T = P.pose_vec_to_matrix(torch.tensor([[0.01, 0.02, 0.0], [0.0, -0.03, 0.01]]),
+                             torch.tensor([[0.2, 0.0, 0.1], [-0.1, 0.1, 0.3]])).float()
+    ref = view_synthesis(src, depth, T, cam, "double_sphere")
+    out = view_synthesis(src.cuda(), depth.cuda(), T.cuda(), cam, "double_sphere")  # cam left on the CPU
+    for key in ("image", "mask", "coords", "depth_in_source"):
+        torch.testing.assert_close(out[key].cpu(), ref[key], atol=1e-4, rtol=1e-4)

@@ -64,7 +64,7 @@ def project(points: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"points must have shape (B, N, 3), got {tuple(points.shape)}")
     _check_cam(cam, points.shape[0])
-    fx, fy, cx, cy, xi, alpha = _split(cam.to(points.dtype))
+    fx, fy, cx, cy, xi, alpha = _split(cam.to(points))
     x, y, z = points.unbind(-1)
     in_front = z > _EPS_Z
     if model == "pinhole":
@@ -98,7 +98,7 @@ def unproject(uv: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
     if uv.ndim != 3 or uv.shape[-1] != 2:
         raise ValueError(f"uv must have shape (B, N, 2), got {tuple(uv.shape)}")
     _check_cam(cam, uv.shape[0])
-    fx, fy, cx, cy, xi, alpha = _split(cam.to(uv.dtype))
+    fx, fy, cx, cy, xi, alpha = _split(cam.to(uv))
     mx = (uv[..., 0] - cx) / fx
     my = (uv[..., 1] - cy) / fy
     if model == "pinhole":
@@ -107,10 +107,10 @@ def unproject(uv: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
     r2 = mx * mx + my * my
     lim = 1 - (2 * alpha - 1) * r2  # > 0 is the unprojection domain when alpha > 0.5
     valid = (alpha <= 0.5) | (lim > 0)
-    mz = (1 - alpha * alpha * r2) / (alpha * torch.sqrt(lim.clamp_min(0)) + 1 - alpha)
+    mz = (1 - alpha * alpha * r2) / (alpha * torch.sqrt(lim.clamp_min(1e-12)) + 1 - alpha)
     disc = mz * mz + (1 - xi * xi) * r2
     valid = valid & (disc >= 0)
-    s = (mz * xi + torch.sqrt(disc.clamp_min(0))) / (mz * mz + r2).clamp_min(1e-12)
+    s = (mz * xi + torch.sqrt(disc.clamp_min(1e-12))) / (mz * mz + r2).clamp_min(1e-12)
     rz = s * mz - xi
     valid = valid & (rz > _EPS_Z)
     rz_safe = torch.where(valid, rz, torch.ones_like(rz))

@@ -72,12 +72,12 @@ def view_synthesis(source: torch.Tensor, depth_t: torch.Tensor, T_t2s: torch.Ten
         raise ValueError(f"T_t2s must have shape {(B, 4, 4)}, got {tuple(T_t2s.shape)}")
     if cam.ndim == 1:
         cam = cam[None]
-    cam = cam.to(depth_t.dtype).expand(B, 6)
+    cam = cam.to(depth_t).expand(B, 6)
 
     grid = pixel_grid(H, W, device=depth_t.device, dtype=depth_t.dtype).expand(B, H * W, 2)
     rays, ok_t = unproject(grid, cam, model)
     z_t = depth_t.reshape(B, H * W, 1)
-    points_s = transform_points(T_t2s.to(depth_t.dtype), rays * z_t)
+    points_s = transform_points(T_t2s.to(depth_t), rays * z_t)
     uv, ok_s = project(points_s, cam, model)
 
     u, v = uv[..., 0], uv[..., 1]
