@@ -267,7 +267,7 @@ def test_eval_command_json_matches_direct_evaluate(run_dir, capsys):
     test = build_datasets(cfg.data)["test"]
     direct = evaluate(model, test, cfg.eval, "cpu")
     assert got["n_frames"] == len(test) == 5  # the last sequence is the test split
-    assert got["split"] == "test" and got["checkpoint"] == "best" and got["epoch"] == 3
+    assert got["split"] == "test" and got["checkpoint"] == "best" and got["epochs_trained"] == 3
     for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "lumen_iou", "mean_iou", "scale_median"):
         assert got[k] == pytest.approx(direct[k], rel=1e-6, abs=1e-9)
     assert 0 <= got["a1"] <= got["a2"] <= got["a3"] <= 1

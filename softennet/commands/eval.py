@@ -10,7 +10,7 @@ def evaluate_run(run_dir: Path, split: str = "test", checkpoint: str = "best", d
                  max_frames: int | None = None, progress=None) -> dict:
     """Load ``run_dir/config.yaml`` and ``run_dir/checkpoints/<checkpoint>.pt``, rebuild the model and
     the split's dataset, and return :func:`softennet.metrics.evaluate`'s metrics (plus provenance keys
-    ``split``, ``checkpoint``, ``epoch``)."""
+    ``split``, ``checkpoint``, ``epochs_trained``, ``camera_model``)."""
     import torch
 
     from softennet.config import load_config
@@ -55,7 +55,8 @@ def evaluate_run(run_dir: Path, split: str = "test", checkpoint: str = "best", d
     if len(dataset) == 0:
         raise DataError(f"data: the {split} split of {cfg.data.dataset} has no frames")
     metrics = evaluate(model, dataset, cfg.eval, dev, max_frames=max_frames, progress=progress)
-    metrics.update({"split": split, "checkpoint": checkpoint, "epoch": state.get("epoch"),
+    # the trainer stores the epoch to resume at, i.e. the number of epochs completed
+    metrics.update({"split": split, "checkpoint": checkpoint, "epochs_trained": state.get("epoch"),
                     "camera_model": getattr(dataset, "camera_model", None)})
     return metrics
 
@@ -84,7 +85,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(metrics, indent=2, sort_keys=True))
     else:
-        _print_table(metrics, f"{args.run_dir}: {args.checkpoint}.pt on {args.split} (epoch {metrics.get('epoch')})")
+        _print_table(metrics, f"{args.run_dir}: {args.checkpoint}.pt on {args.split} "
+                     f"({metrics.get('epochs_trained')} epochs trained)")
     return 0
 
 
