@@ -60,6 +60,7 @@ class InlineExecutor:
     def __init__(self, threads: Optional[int] = None):
         self.slots = 1
         self.threads = threads
+        self.on_progress = None  # set by the scheduler: refresh the display while a run trains here
         self._queue: list[dict] = []
 
     def submit(self, task: dict) -> None:
@@ -73,7 +74,7 @@ class InlineExecutor:
             time.sleep(timeout)
             return []
         task = self._queue.pop(0)
-        result = run_task(task)
+        result = run_task(task, on_progress=self.on_progress)
         if result["outcome"] == "interrupted":
             raise KeyboardInterrupt
         return [result]
@@ -96,14 +97,18 @@ def _die_with_parent() -> None:
         pass
 
 
-def _raise_interrupt(signum, frame):  # SIGTERM behaves like Ctrl-C: record, leave resumable state
+def _raise_interrupt(signum, frame):
+    """SIGINT/SIGTERM in a worker: raise KeyboardInterrupt once (train stops, the worker records
+    ``interrupted``); later signals are ignored so they cannot cut that bookkeeping short."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise KeyboardInterrupt
 
 
 def _child_main(task: dict, conn, env: dict) -> None:
     _die_with_parent()
     os.environ.update(env)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGINT, _raise_interrupt)
     signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         result = run_task(task)
@@ -212,7 +217,7 @@ class LocalExecutor:
 
 
 def _ray_entry(task: dict) -> dict:
-    signal.signal(signal.SIGTERM, _raise_interrupt)
+    # ray.cancel(force=False) raises KeyboardInterrupt in here: run_task records "interrupted"
     return run_task(task)
 
 

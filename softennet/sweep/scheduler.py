@@ -97,6 +97,8 @@ def run_sweeps(specs: list[SweepSpec], store: RunStore, executor, retries: Optio
 
     if display is not None:
         display.start(snapshot())
+        if hasattr(executor, "on_progress"):
+            executor.on_progress = lambda: display.update(snapshot())
     try:
         while queue or in_flight:
             for v in list(queue):

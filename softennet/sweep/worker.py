@@ -46,8 +46,9 @@ def _write_progress(path: Path, data: dict) -> None:
 class _Progress:
     """train()'s progress callback: writes ``progress.json`` now and then, checks the lease."""
 
-    def __init__(self, run_dir: Path, lease, every_s: float):
+    def __init__(self, run_dir: Path, lease, every_s: float, hook=None):
         self.path = run_dir / "progress.json"
+        self.hook = hook  # in-process display refresh (inline executor)
         self.lease = lease
         self.every_s = every_s
         self.last = 0.0
@@ -63,6 +64,8 @@ class _Progress:
         _write_progress(self.path, {"step": event.get("step"), "total_steps": event.get("total_steps"),
                                     "epoch": event.get("epoch"), "pairs_per_s": event.get("pairs_per_s"),
                                     "time": now, "since": self.t0, "pid": os.getpid()})
+        if self.hook is not None:
+            self.hook()
 
 
 def _finish_attempt(status: dict, outcome: str, **fields: Any) -> dict:
@@ -72,8 +75,9 @@ def _finish_attempt(status: dict, outcome: str, **fields: Any) -> dict:
     return status
 
 
-def run_task(task: dict) -> dict:
-    """Claim, train (resuming when a checkpoint exists), record; never raises for a failed run."""
+def run_task(task: dict, on_progress=None) -> dict:
+    """Claim, train (resuming when a checkpoint exists), record; never raises for a failed run.
+    ``on_progress()`` is called after each progress write (in this process)."""
     from softennet.config import validate
 
     store = RunStore(task["store"], lease_timeout=task.get("lease_timeout", 120.0))
@@ -113,7 +117,7 @@ def run_task(task: dict) -> dict:
                 cfg.threads = int(task["threads"])
             from softennet.train import train
 
-            metrics = train(cfg, run_dir, progress=_Progress(run_dir, lease, task.get("progress_s", 1.0)))
+            metrics = train(cfg, run_dir, progress=_Progress(run_dir, lease, task.get("progress_s", 1.0), on_progress))
         except KeyboardInterrupt:
             store.write_status(rid, _finish_attempt(status, "interrupted", state="pending"))
             _log(run_dir, f"attempt {attempt} interrupted; rerun to resume from checkpoints/last.pt")
