@@ -20,8 +20,9 @@ The trainer calls exactly::
 
 Returns a dict of scalar tensors: ``total`` (the one to backpropagate) and, depending on what is on,
 ``depth`` (L_d), ``photometric`` (L_v' averaged over scales, before sigma), ``consistency`` (L_c),
-``smoothness`` (L_e), ``lumen`` (L_l) and, with learned weighting, ``g1``, ``g2`` (detached). A term
-that is switched off is absent (and contributes nothing to ``total``).
+``smoothness`` (L_e), ``valid_fraction`` (mean of V), ``lumen`` (L_l) and, with learned weighting,
+``g1``, ``g2``; all but ``total`` are detached. A term that is switched off is absent (and
+contributes nothing to ``total``).
 
 Choices where the paper is silent (each documented at its function):
 
