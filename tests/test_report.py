@@ -7,8 +7,6 @@ import json
 import math
 import random
 import statistics
-import textwrap
-import warnings
 from decimal import Decimal
 from pathlib import Path
 
