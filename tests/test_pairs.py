@@ -181,6 +181,12 @@ def test_phantom_manifest_splits_and_no_flip_for_double_sphere(tmp_path):
     assert train.camera_model == "double_sphere"
     assert not any(train.will_flip(i) for i in range(len(train)))
     torch.testing.assert_close(train[0]["cam"][4:], torch.tensor([0.4, 0.55]))
+    # a manifest may share sequences between splits (the phantom's smoke sets); explicit lists may not
+    man["splits"] = {"train": ["A"], "val": ["A"], "test": ["A"]}
+    (tmp_path / "manifest.json").write_text(json.dumps(man))
+    ds = Pm.build_datasets(_cfg(tmp_path, "phantom"))
+    assert [s.name for s in ds["val"].sequences] == [s.name for s in ds["test"].sequences] == ["A"]
+    assert len(ds["test"]) == 5 and len(ds["val"]) == 3
 
 
 # ----------------------------------------------------------------------------------- flips

@@ -23,7 +23,8 @@ run are dropped, SPEC 1.2); test keeps every frame with at least one neighbour.
 Splits. UCL 2019: SPEC 1.2's lists. SimCol3D / phantom / frames: ``data.val_sequences`` /
 ``data.test_sequences`` when set, else the phantom manifest's ``splits``, else the last sequence is
 test and the one before it val (with two sequences: no val; with one: test only). Explicit lists
-always win; a sequence in both val and test is an error.
+always win; a sequence in both explicit val and test lists is an error (a manifest may share
+sequences between splits: the phantom does so for smoke sets of fewer than 3 sequences).
 
 Flips. With ``data.hflip``, training items of a pinhole camera whose principal point is centred
 (``|cx - (W-1)/2| <= 0.51`` px) are mirrored with probability 1/2, drawn from a generator seeded by
@@ -151,7 +152,8 @@ def split_sequences(seqs: list[R.Sequence], data_cfg, layout: str,
         held = set(split["val"]) | set(split["test"])
         split["train"] = [n for n in by_name if n not in held]
     both = sorted(set(split["val"]) & set(split["test"]))
-    if both:
+    # the phantom's manifest may share sequences on purpose (a smoke set with < 3 sequences)
+    if both and (data_cfg.val_sequences is not None or data_cfg.test_sequences is not None):
         raise UserError(f"data.val_sequences / data.test_sequences: {both} are in both val and test")
     for key in SPLITS:
         unknown = [n for n in split[key] if n not in by_name]
