@@ -262,3 +262,29 @@ def test_frames_without_depth_and_collate(tmp_path):
     assert batch["index"].tolist() == [0, 1]
     with pytest.raises(IndexError):
         train[len(train)]
+
+
+# ----------------------------------------------------------------------------------- the phantom, end to end
+
+
+def test_phantom_rendered_on_demand_is_geometrically_consistent(tmp_path):
+    """data.root = None renders the phantom into the cache; GT depth + pose carry frame t into frame s."""
+    from softennet.config import PhantomConfig
+
+    cfg = DataConfig(dataset="phantom", cache_dir=str(tmp_path), height=32, width=32, hflip=False,
+                     phantom=PhantomConfig(sequences=3, frames=5, size=32))
+    ds = Pm.build_datasets(cfg)
+    assert (len(ds["train"]), len(ds["val"]), len(ds["test"])) == (3, 3, 5)
+    assert len(list(tmp_path.glob("*/manifest.json"))) == 1
+    train = ds["train"]
+    for i in range(len(train)):
+        b = train[i]
+        assert bool(b["has_pose"]) and bool(b["has_depth"])
+        d_t, d_s = b["depth_target"][None], b["depth_source"][None]
+        out = view_synthesis(d_s, d_t, b["T_t2s"][None], b["cam"][None], train.camera_model)
+        # inside the view, off the 20 cm cap, and where all four bilinear neighbours in s are off it too
+        m = out["mask"].bool() & (d_t > 0) & (d_t < 19.9) & (out["sample"]((d_s < 19.9).float()) > 0.999)
+        assert m.float().mean() > 0.5
+        rel = ((out["depth_in_source"] - out["sample"](d_s)).abs() / out["depth_in_source"])[m]
+        unwarped = ((d_t - d_s).abs() / d_t.clamp_min(1e-3))[m]
+        assert rel.median() < 4e-3 and rel.median() < 0.2 * unwarped.median(), (rel.median(), unwarped.median())

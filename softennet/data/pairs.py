@@ -33,7 +33,6 @@ Flips. With ``data.hflip``, training items of a pinhole camera whose principal p
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Optional
 
@@ -58,13 +57,13 @@ _FLIP = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))
 
 
 def default_cache_root(data_cfg) -> Path:
-    """Phantom cache root: ``data.cache_dir``, else ``$SOFTENNET_CACHE``, else ``~/.cache/softennet``."""
+    """Phantom cache root: ``data.cache_dir``, else the phantom's own default
+    (``$SOFTENNET_CACHE`` or ``~/.cache/softennet/phantom``), so every caller finds the same folder."""
     if data_cfg.cache_dir:
         return Path(data_cfg.cache_dir).expanduser()
-    env = os.environ.get("SOFTENNET_CACHE")
-    if env:
-        return Path(env).expanduser()
-    return Path.home() / ".cache" / "softennet"
+    from softennet.data.phantom import default_cache_root as phantom_default
+
+    return Path(phantom_default())
 
 
 def resolve_root(data_cfg) -> Path:
