@@ -288,3 +288,16 @@ def test_phantom_rendered_on_demand_is_geometrically_consistent(tmp_path):
         rel = ((out["depth_in_source"] - out["sample"](d_s)).abs() / out["depth_in_source"])[m]
         unwarped = ((d_t - d_s).abs() / d_t.clamp_min(1e-3))[m]
         assert rel.median() < 4e-3 and rel.median() < 0.2 * unwarped.median(), (rel.median(), unwarped.median())
+
+
+def test_ucl2019_split_reproduces_the_papers_frame_counts():
+    """44 sequences x runs 0-79, 185-261, 294-500 -> 12,530 / 1,790 / 1,456 targets (SPEC 1.2)."""
+    ids = [*range(0, 80), *range(185, 262), *range(294, 501)]
+    names = [f"T{t}_L{l}_{k}" for t in (1, 2, 3) for l in (1, 2, 3) for k in range(1, 6)]
+    names.remove("T2_L1_4")
+    seqs = [R.Sequence(n, [], [], None, np.zeros(6), (256, 256), runs=R.runs_from_ids(ids), frame_ids=ids)
+            for n in names]
+    assert len(seqs) == 44 and [len(r) for r in seqs[0].runs] == [80, 77, 207]
+    split = Pm.split_sequences(seqs, DataConfig(dataset="ucl2019"), "ucl2019")
+    counts = {k: len(Pm.pair_items(v, k, 1)) for k, v in split.items()}
+    assert counts == {"train": 12530, "val": 1790, "test": 1456}
