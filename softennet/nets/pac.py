@@ -2,6 +2,8 @@
 
     out_i = sum_j K(f_i, f_j) W[p_i - p_j] x_j + b,    K(f_i, f_j) = exp(-0.5 * |f_i - f_j|^2)
 
+(K values below ``KERNEL_FLOOR`` = 1e-12 are taken as 0: see the constant.)
+
 ``x`` is the input (B, C_in, H, W), ``f`` the guidance (B, C_f, H, W) with the same H, W and any
 channel count. The squared distance is summed over the guidance channels, so one kernel per pixel
 pair is shared by all input and output channels. The kernel is NOT normalised: as the guidance goes to
@@ -12,12 +14,16 @@ Padding: zero padding of both ``x`` and ``f`` by ``k // 2`` ("same" output size,
 Because padded ``x`` is zero, the value of the padded guidance never reaches the output; padding it
 the same way only keeps the shifted slices aligned.
 
-Implementation (``pac_conv2d``): take the k^2 shifted slices of padded ``x`` and ``f``, weight each
-slice of ``x`` by its kernel, concatenate the k^2 weighted slices along channels (offset-major), and
-apply one 1x1 convolution whose weight is the (out, in, k, k) weight permuted to (out, k, k, in) and
-reshaped from its own parameter shape. Only slicing, exp, mul, cat and conv: it traces to ONNX
-(opset >= 11) with dynamic batch/size and runs in onnxruntime. ``pac_conv2d_unfold`` is the naive
-``F.unfold`` formulation, kept as a reference for tests and benchmarks.
+Export form (``pac_conv2d_slices``, what ONNX tracing records): take the k^2 shifted slices of
+padded ``x`` and ``f``, weight each slice of ``x`` by its kernel, concatenate the k^2 weighted slices
+along channels (offset-major), and apply one 1x1 convolution whose weight is the (out, in, k, k)
+weight permuted to (out, k, k, in) and reshaped from its own parameter shape. Only slicing, exp, mul,
+cat and conv: it traces to ONNX (opset >= 11) with dynamic batch/size and runs in onnxruntime.
+
+Training form (``pac_conv2d`` outside tracing): the same sum computed one offset at a time into one
+scratch buffer, with a hand-written backward that recomputes the slices, so autograd keeps x, f, the
+weight and the k^2 kernel maps instead of k^2 copies of the activation (see benchmarks/bench_pac.py).
+``pac_conv2d_unfold`` is the naive ``F.unfold`` formulation, a reference for tests and benchmarks.
 """
 from __future__ import annotations
 
@@ -26,6 +32,12 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+
+# Kernel values below this are set to 0 (in both forms). They are far below float32 resolution next
+# to the centre weight K = 1, and products with them would reach the denormal range, whose arithmetic
+# is ~100x slower on x86 CPUs (seen with 64-channel random guidance: K ~ exp(-64)).
+KERNEL_FLOOR = 1e-12
 
 
 def _check_inputs(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
@@ -48,41 +60,24 @@ def _check_inputs(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
     return k
 
 
-def pac_kernel(guidance: torch.Tensor, kernel_size: int) -> list[torch.Tensor]:
-    """The k^2 Gaussian kernels between each pixel and its neighbours.
-
-    guidance (B, C_f, H, W) -> list of k^2 tensors (B, 1, H, W), offset-major (row dy, then column dx):
-    entry ``dy * k + dx`` is exp(-0.5 * sum_c (f[p + (dy - k//2, dx - k//2)] - f[p])^2), with the
-    guidance zero padded outside the image.
-    """
-    k = kernel_size
-    pad = k // 2
-    H, W = guidance.shape[-2:]
-    fp = F.pad(guidance, (pad, pad, pad, pad))
-    kernels = []
-    for dy in range(k):
-        for dx in range(k):
-            if dy == pad and dx == pad:
-                kernels.append(torch.ones_like(guidance[:, :1]))
-                continue
-            diff = fp[:, :, dy:dy + H, dx:dx + W] - guidance
-            kernels.append(torch.exp(-0.5 * (diff * diff).sum(dim=1, keepdim=True)))
-    return kernels
+def _resolve_k(x, guidance, weight, bias, kernel_size) -> int:
+    if torch.jit.is_tracing() and kernel_size is not None:
+        return kernel_size  # shapes are tensors under tracing: keep k a constant, skip the checks
+    k = _check_inputs(x, guidance, weight, bias)
+    if kernel_size is not None and kernel_size != k:
+        raise ValueError(f"pac_conv2d: kernel_size={kernel_size} but weight has k={k}")
+    return k
 
 
-def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
-               bias: torch.Tensor | None = None, kernel_size: int | None = None) -> torch.Tensor:
-    """Pixel-adaptive convolution, shifted-slice form (stride 1, "same" zero padding).
+def pac_conv2d_slices(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
+                      bias: torch.Tensor | None = None, kernel_size: int | None = None) -> torch.Tensor:
+    """PAC in the export-friendly shifted-slice form (what ONNX export traces).
 
     x (B, C_in, H, W), guidance (B, C_f, H, W), weight (C_out, C_in, k, k), bias (C_out,) or None
     -> (B, C_out, H, W). ``kernel_size`` (optional, = k) keeps k a Python constant under ONNX tracing.
+    Autograd through it holds the k^2 weighted slices (k^2 times the activation).
     """
-    if torch.jit.is_tracing() and kernel_size is not None:
-        k = kernel_size  # shapes are tensors under tracing: keep k a constant, skip the checks
-    else:
-        k = _check_inputs(x, guidance, weight, bias)
-        if kernel_size is not None and kernel_size != k:
-            raise ValueError(f"pac_conv2d: kernel_size={kernel_size} but weight has k={k}")
+    k = _resolve_k(x, guidance, weight, bias, kernel_size)
     pad = k // 2
     H, W = x.shape[-2:]
     xp = F.pad(x, (pad, pad, pad, pad))
@@ -95,11 +90,128 @@ def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
                 continue
             diff = fp[:, :, dy:dy + H, dx:dx + W] - guidance
             kern = torch.exp(-0.5 * (diff * diff).sum(dim=1, keepdim=True))  # (B, 1, H, W)
+            kern = kern * (kern >= KERNEL_FLOOR).to(kern.dtype)
             slices.append(xp[:, :, dy:dy + H, dx:dx + W] * kern)
     stacked = torch.cat(slices, dim=1)  # (B, k*k*C_in, H, W), offset-major
     c_out, c_in, kh, kw = weight.shape
     w1x1 = weight.permute(0, 2, 3, 1).reshape(c_out, kh * kw * c_in, 1, 1)
     return F.conv2d(stacked, w1x1, bias)
+
+
+def _offsets(k: int):
+    return [(dy, dx) for dy in range(k) for dx in range(k)]
+
+
+def _fused_forward(x, guidance, weight, bias, k):
+    """Offset by offset: out += W[:, :, dy, dx] @ (x_shift * K_shift), one (B, C, H, W) scratch buffer
+    instead of k^2 of them. Returns out (B, C_out, H, W) and the kernels K (B, k*k, H, W)."""
+    B, C, H, W = x.shape
+    c_out = weight.shape[0]
+    pad = k // 2
+    xp = F.pad(x, (pad, pad, pad, pad))
+    fp = F.pad(guidance, (pad, pad, pad, pad))
+    kern = x.new_empty(B, k * k, H, W)
+    out = x.new_zeros(B, c_out, H * W) if bias is None else bias.view(1, c_out, 1).expand(B, c_out, H * W).clone()
+    buf = x.new_empty(B, C, H, W)
+    taps = weight.permute(2, 3, 0, 1).contiguous()  # (k, k, C_out, C_in): each tap BLAS-contiguous
+    for o, (dy, dx) in enumerate(_offsets(k)):
+        if dy == pad and dx == pad:
+            kern[:, o] = 1.0
+            y = x
+        else:
+            d = torch.sub(fp[:, :, dy:dy + H, dx:dx + W], guidance, out=buf).square_().sum(dim=1)
+            ko = torch.exp(d.mul_(-0.5), out=kern[:, o])
+            ko.mul_(ko >= KERNEL_FLOOR)
+            y = torch.mul(xp[:, :, dy:dy + H, dx:dx + W], kern[:, o:o + 1], out=buf)
+        out.baddbmm_(taps[dy, dx].expand(B, c_out, C), y.reshape(B, C, H * W))
+    return out.view(B, c_out, H, W), kern
+
+
+class _PacFunction(torch.autograd.Function):
+    """PAC with a hand-written backward that recomputes the shifted slices instead of storing them:
+    it saves x, guidance, weight and the k^2 kernel maps (k^2 / C_in of an activation)."""
+
+    @staticmethod
+    def forward(ctx, x, guidance, weight, bias, k):
+        out, kern = _fused_forward(x, guidance, weight, bias, k)
+        ctx.save_for_backward(x, guidance, weight, kern)
+        ctx.k = k
+        ctx.has_bias = bias is not None
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        x, guidance, weight, kern = ctx.saved_tensors
+        k = ctx.k
+        need_x, need_f, need_w, need_b = ctx.needs_input_grad[:4]
+        B, C, H, W = x.shape
+        c_out = weight.shape[0]
+        pad = k // 2
+        g = grad_out.contiguous().view(B, c_out, H * W)
+        xp = F.pad(x, (pad, pad, pad, pad))
+        fp = F.pad(guidance, (pad, pad, pad, pad))
+        grad_xp = torch.zeros_like(xp) if need_x else None
+        grad_fp = torch.zeros_like(fp) if need_f else None
+        grad_f = torch.zeros_like(guidance) if need_f else None
+        ybuf = x.new_empty(B, C, H, W)
+        dybuf = x.new_empty(B, C, H * W)
+        taps_t = weight.permute(2, 3, 1, 0).contiguous()  # (k, k, C_in, C_out)
+        gw = x.new_empty(k, k, c_out, C) if need_w else None
+        for o, (dy, dx) in enumerate(_offsets(k)):
+            centre = dy == pad and dx == pad
+            xs = xp[:, :, dy:dy + H, dx:dx + W]
+            ko = kern[:, o:o + 1]
+            if need_w:
+                y = x if centre else torch.mul(xs, ko, out=ybuf)
+                gw[dy, dx] = torch.bmm(g, y.reshape(B, C, H * W).transpose(1, 2)).sum(0)
+            if not (need_x or (need_f and not centre)):
+                continue
+            # dL/d(x_shift * K) = W_o^T g
+            dy_o = torch.bmm(taps_t[dy, dx].expand(B, C, c_out), g, out=dybuf).view(B, C, H, W)
+            if need_x:
+                grad_xp[:, :, dy:dy + H, dx:dx + W].addcmul_(dy_o, ko)
+            if need_f and not centre:
+                # K = exp(-0.5 |f_s - f|^2): dL/df_s = -dL/dK * K * (f_s - f), dL/df = +...
+                t = (dy_o * xs).sum(dim=1, keepdim=True).mul_(ko)
+                diff = fp[:, :, dy:dy + H, dx:dx + W] - guidance
+                grad_fp[:, :, dy:dy + H, dx:dx + W].addcmul_(diff, t, value=-1.0)
+                grad_f.addcmul_(diff, t)
+        grad_x = grad_xp[:, :, pad:pad + H, pad:pad + W] if need_x else None
+        if need_f:
+            grad_f += grad_fp[:, :, pad:pad + H, pad:pad + W]
+        grad_w = gw.permute(2, 3, 0, 1).contiguous() if need_w else None
+        grad_b = grad_out.sum(dim=(0, 2, 3)) if (need_b and ctx.has_bias) else None
+        return grad_x, grad_f, grad_w, grad_b, None
+
+
+def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
+               bias: torch.Tensor | None = None, kernel_size: int | None = None) -> torch.Tensor:
+    """Pixel-adaptive convolution (stride 1, "same" zero padding).
+
+    x (B, C_in, H, W), guidance (B, C_f, H, W), weight (C_out, C_in, k, k), bias (C_out,) or None
+    -> (B, C_out, H, W).
+
+    Under ONNX tracing / TorchScript this is :func:`pac_conv2d_slices` (the export form); otherwise
+    the same maths computed offset by offset with a memory-lean autograd function (the k^2 slices
+    are recomputed in backward rather than stored). Both agree to float rounding.
+    """
+    if torch.jit.is_tracing() or torch.jit.is_scripting():
+        return pac_conv2d_slices(x, guidance, weight, bias, kernel_size)
+    k = _resolve_k(x, guidance, weight, bias, kernel_size)
+    device_type = x.device.type
+    if torch.is_autocast_enabled(device_type):
+        # autocast would treat the ops inside differently (exp in float32, in-place GEMMs untouched):
+        # run the whole layer in the autocast dtype, like a convolution, with autocast off inside
+        dtype = torch.get_autocast_dtype(device_type)
+    else:
+        dtype = torch.promote_types(x.dtype, weight.dtype)
+    x, guidance, weight = x.to(dtype).contiguous(), guidance.to(dtype).contiguous(), weight.to(dtype)
+    bias = bias.to(dtype) if bias is not None else None
+    with torch.autocast(device_type, enabled=False):
+        if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (x, guidance, weight, bias)):
+            return _PacFunction.apply(x, guidance, weight, bias, k)
+        return _fused_forward(x, guidance, weight, bias, k)[0]
 
 
 def pac_conv2d_unfold(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
@@ -114,6 +226,7 @@ def pac_conv2d_unfold(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Ten
     fu = F.unfold(guidance, k, padding=pad).view(B, cf, k * k, H * W)
     centre = guidance.reshape(B, cf, 1, H * W)
     kern = torch.exp(-0.5 * ((fu - centre) ** 2).sum(dim=1, keepdim=True))  # (B, 1, k*k, HW)
+    kern = kern * (kern >= KERNEL_FLOOR).to(kern.dtype)
     cols = (xu * kern).view(B, C * k * k, H * W)
     out = torch.matmul(weight.reshape(weight.shape[0], C * k * k), cols).view(B, -1, H, W)
     if bias is not None:

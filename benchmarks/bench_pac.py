@@ -1,0 +1,108 @@
+"""PAC cost: the shifted-slice PAC (``softennet.nets.pac.pac_conv2d``) against ``nn.Conv2d`` of the same
+shape (k = 3, C -> C, zero padding) and against the naive unfold PAC, forward + backward, at the shape
+of each decoder level (where the TFG layers sit) for a 256x256 input, batch 4.
+
+Reported per level: median seconds of one forward+backward (gradients w.r.t. input, guidance and
+weights; the conv has no guidance), the ratios pac/conv and unfold/pac, and the bytes autograd saves
+for backward (the activation memory each form holds per layer). ``quick``: 64x64 input, batch 1.
+"""
+from __future__ import annotations
+
+import statistics
+import time
+
+import torch
+import torch.nn.functional as F
+
+from softennet.nets.decoders import DECODER_CHANNELS
+from softennet.nets.pac import pac_conv2d, pac_conv2d_unfold
+
+
+def _conv(x, g, w, b):
+    return F.conv2d(x, w, b, padding=w.shape[-1] // 2)
+
+
+METHODS = {"conv": _conv, "pac": pac_conv2d, "pac_unfold": pac_conv2d_unfold}
+
+
+def _inputs(batch: int, channels: int, size: int, device: str, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(batch, channels, size, size, generator=g).to(device).requires_grad_()
+    # guidance scaled so that |f_i - f_j|^2 ~ 2 on average: kernels ~ exp(-1), neither ~1 nor ~0
+    f = (torch.randn(batch, channels, size, size, generator=g) / channels**0.5).to(device).requires_grad_()
+    w = (0.1 * torch.randn(channels, channels, 3, 3, generator=g)).to(device).requires_grad_()
+    b = torch.zeros(channels).to(device).requires_grad_()
+    return x, f, w, b
+
+
+def _sync(device: str) -> None:
+    if device == "cuda":
+        torch.cuda.synchronize()
+
+
+def time_fwd_bwd(fn, args, repeats: int, device: str) -> float:
+    """Median seconds of forward + backward of ``fn(*args)`` (after one warm-up)."""
+    times = []
+    for i in range(repeats + 1):
+        for a in args:
+            a.grad = None
+        _sync(device)
+        t0 = time.perf_counter()
+        out = fn(*args)
+        out.backward(torch.ones_like(out))
+        _sync(device)
+        if i:
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def saved_bytes(fn, args) -> int:
+    """Bytes of the tensors autograd saves for backward in one forward of ``fn(*args)``."""
+    total = 0
+
+    def pack(t):
+        nonlocal total
+        total += t.numel() * t.element_size()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        fn(*args)
+    return total
+
+
+def run(quick: bool = False, device: str = "cpu") -> dict:
+    size, batch, repeats = (64, 1, 3) if quick else (256, 4, 5)
+    rows = []
+    for level in (0, 1, 2, 3, 4):
+        channels, side = DECODER_CHANNELS[level], size >> level
+        args = _inputs(batch, channels, side, device, seed=level)
+        ref = _conv(*args)
+        row = {"level": level, "shape": f"{batch}x{channels}x{side}x{side}"}
+        with torch.no_grad():  # sanity: the two PAC forms agree
+            err = (pac_conv2d(*args) - pac_conv2d_unfold(*args)).abs().max().item()
+        for name, fn in METHODS.items():
+            row[f"{name}_s"] = time_fwd_bwd(fn, args, repeats, device)
+        for name, fn in METHODS.items():
+            row[f"{name}_saved_MB"] = saved_bytes(fn, args) / 2**20
+        row["pac/conv"] = row["pac_s"] / row["conv_s"]
+        row["unfold/pac"] = row["pac_unfold_s"] / row["pac_s"]
+        row["max_abs_diff_pac_vs_unfold"] = err
+        del ref
+        rows.append(row)
+    total = {name: sum(r[f"{name}_s"] for r in rows) for name in METHODS}
+    return {
+        "input": f"{size}x{size}, batch {batch}, k=3, C->C per decoder level",
+        "device": device,
+        "threads": torch.get_num_threads(),
+        "rows": rows,
+        "pac_over_conv_all_levels": total["pac"] / total["conv"],
+        "unfold_over_pac_all_levels": total["pac_unfold"] / total["pac"],
+        "pac_over_conv_max": max(r["pac/conv"] for r in rows),
+    }
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(json.dumps(run(quick="--quick" in sys.argv), indent=1))
