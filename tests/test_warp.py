@@ -1,5 +1,4 @@
 """View synthesis against analytic scenes: a textured plane seen from two known poses."""
-import math
 
 import pytest
 import torch

@@ -15,7 +15,6 @@ stay clean; always combine results with the returned ``valid`` mask.
 """
 from __future__ import annotations
 
-from typing import Sequence as _Seq
 
 import torch
 
