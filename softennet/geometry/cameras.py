@@ -15,7 +15,6 @@ stay clean; always combine results with the returned ``valid`` mask.
 """
 from __future__ import annotations
 
-
 import torch
 
 MODELS = ("pinhole", "double_sphere")
