@@ -1,0 +1,22 @@
+"""The embedded colon phantom (SPEC 1.4): a procedural colon rendered into the SimCol3D layout.
+
+Modules, one job each: :mod:`.options` (what to render, no torch), :mod:`.colon` (tube geometry),
+:mod:`.trajectory` (camera path), :mod:`.texture` (wall albedo), :mod:`.raycast` (vectorised ray
+casting), :mod:`.shading` (lights), :mod:`.render` (frames, files, cache).
+
+``render_dataset``, ``ensure_phantom``, ``options_from_config`` and ``default_cache_root`` are
+loaded on first access, so importing this package (or its options) does not import torch.
+"""
+from softennet.data.phantom.options import PhantomOptions, PhantomOptionsError, options_hash
+
+_LAZY = ("render_dataset", "ensure_phantom", "options_from_config", "default_cache_root", "OutputNotEmptyError")
+
+__all__ = ["PhantomOptions", "PhantomOptionsError", "options_hash", *_LAZY]
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        from softennet.data.phantom import render
+
+        return getattr(render, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
