@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 
 
@@ -133,6 +134,11 @@ def _run(args: argparse.Namespace) -> int:
     executor = make_executor(args.executor, workers=args.workers, address=args.address, ray_local=args.ray_local,
                              ray_cpus=args.ray_cpus, resources=resources)
     display = SweepDisplay(quiet=args.quiet)
+
+    def _term(signum, frame):  # a batch scheduler's SIGTERM stops as cleanly as Ctrl-C
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
     summary = run_sweeps(specs, store, executor, retries=args.retries, display=display,
                          heartbeat_s=args.heartbeat)
     names = {v.id: v.label for s in specs for v in s.variants}

@@ -8,7 +8,7 @@ Every executor has ``name``, ``slots`` (variants it runs at once), ``submit(task
 - ``local``: a pool of worker processes (``workers``), one fresh process per variant started from a
   forkserver that has torch already imported; CPU threads are divided among the workers
   (``threads = cpus // workers``) and with several CUDA devices each worker slot gets its own
-  (``CUDA_VISIBLE_DEVICES``). Workers die with the sweep process (``PR_SET_PDEATHSIG``), so a
+  (``CUDA_VISIBLE_DEVICES``). Workers die with the sweep process (a watchdog thread in each), so a
   ``kill -9`` of the sweep leaves stale leases that the next run takes over.
 - ``ray``: one Ray task per variant with the spec's ``num_cpus``/``num_gpus``; joins the cluster at
   ``address`` (or ``RAY_ADDRESS``), or starts a local one when asked (``start_local``).
@@ -26,6 +26,7 @@ import traceback
 from typing import Optional
 
 from softennet.errors import UserError
+from softennet.sweep.lease import pid_start_time
 from softennet.sweep.worker import run_task
 
 EXECUTORS = ("inline", "local", "ray")
@@ -86,15 +87,31 @@ class InlineExecutor:
 # ---------------------------------------------------------------------------------------------
 
 
-def _die_with_parent() -> None:
-    """Ask Linux to SIGKILL this process when its parent dies (no-op elsewhere)."""
+def _die_with_sweep(sweep_pid: int, sweep_start: Optional[str], interval: float = 0.5) -> None:
+    """Kill this worker as soon as the sweep process is gone (e.g. ``kill -9``), like a child in
+    its process group would be, so its lease goes stale and the next ``sweep run`` resumes the run.
+
+    ``PR_SET_PDEATHSIG`` alone is not enough: a forkserver child's parent is the forkserver, which
+    itself stays alive while its children hold its "alive" pipe. So a daemon thread watches the
+    sweep's pid (and start time, against pid reuse)."""
+    import threading
+
+    from softennet.sweep.lease import pid_alive
+
     try:
         import ctypes
 
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: the forkserver's death
     except (OSError, AttributeError):
         pass
+
+    def watch() -> None:
+        while True:
+            time.sleep(interval)
+            if not pid_alive(sweep_pid, sweep_start):
+                os.kill(os.getpid(), signal.SIGKILL)
+
+    threading.Thread(target=watch, name="sweep-watchdog", daemon=True).start()
 
 
 def _raise_interrupt(signum, frame):
@@ -105,8 +122,8 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def _child_main(task: dict, conn, env: dict) -> None:
-    _die_with_parent()
+def _child_main(task: dict, conn, env: dict, sweep_pid: int, sweep_start: Optional[str]) -> None:
+    _die_with_sweep(sweep_pid, sweep_start)
     os.environ.update(env)
     signal.signal(signal.SIGINT, _raise_interrupt)
     signal.signal(signal.SIGTERM, _raise_interrupt)
@@ -137,6 +154,8 @@ class LocalExecutor:
         self._ctx = mp.get_context("forkserver")
         if preload:
             self._ctx.set_forkserver_preload(["torch", "softennet.train"])
+        self._pid = os.getpid()
+        self._pid_start = pid_start_time(self._pid)
         self._free = list(range(workers))
         self._procs: dict[str, tuple] = {}  # id -> (process, connection, slot)
 
@@ -152,7 +171,7 @@ class LocalExecutor:
         slot = self._free.pop(0)
         task = {**task, "threads": task.get("threads") or self.threads}
         recv, send = self._ctx.Pipe(duplex=False)
-        proc = self._ctx.Process(target=_child_main, args=(task, send, self._env(slot)),
+        proc = self._ctx.Process(target=_child_main, args=(task, send, self._env(slot), self._pid, self._pid_start),
                                  name=f"softennet-sweep-{task['id']}")
         proc.start()
         send.close()

@@ -17,7 +17,7 @@ from softennet.config import to_dict
 from softennet.errors import UserError
 from softennet.sweep.spec import SweepSpec, Variant, unique_variants
 from softennet.sweep.store import RunStore
-from softennet.sweep.worker import record_crash
+from softennet.sweep.worker import record_crash, repair_done
 
 
 @dataclass
@@ -80,6 +80,7 @@ def run_sweeps(specs: list[SweepSpec], store: RunStore, executor, retries: Optio
     for v in variants:
         if store.state(v.id) == "done":
             summary.already_done.append(v.id)
+            repair_done(store, v.id)
         else:
             queue.append(v)
     names = {v.id: v.label for v in variants}

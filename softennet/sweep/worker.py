@@ -164,3 +164,27 @@ def record_crash(store: RunStore, rid: str, error: str) -> bool:
         return True
     finally:
         lease.release()
+
+
+def repair_done(store: RunStore, rid: str) -> bool:
+    """A run whose ``metrics.json`` exists but whose status was never marked done (its process
+    died between the two writes): record the open attempt as done. False when it is held."""
+    if store.read_status(rid).get("state") == "done":
+        return True
+    lease = store.claim(rid)
+    if lease is None:
+        return False
+    try:
+        status = store.read_status(rid)
+        if store.metrics(rid) is None or status.get("state") == "done":
+            return True
+        history = status.get("history", [])
+        if history and history[-1].get("outcome") is None:
+            history[-1].update({"outcome": "done", "finished": now_iso()})
+        status.update({"id": rid, "state": "done", "lease": None, "history": history,
+                       "finished": status.get("finished") or now_iso()})
+        store.write_status(rid, status)
+        _log(store.run_dir(rid), "status marked done (metrics.json was written before the process died)")
+        return True
+    finally:
+        lease.release()
