@@ -482,3 +482,17 @@ def test_latex_and_markdown_escape_user_text():
     runs = [_run("a", "w_d | w_l", 0, "done", rmse=0.5)]
     md = markdown.render_table(aggregate_table("t", runs, ["rmse"], data_label="phantom"))
     assert "| w\\_d \\| w\\_l | phantom | 0.500 |" in md  # one value: nothing to rank against
+
+
+def test_atomic_write_leaves_no_temp_and_a_readable_file(tmp_path):
+    import os
+    import stat
+
+    from softennet.report.files import atomic_write_text
+
+    path = atomic_write_text(tmp_path / "a" / "x.md", "one")
+    atomic_write_text(path, "two")
+    assert path.read_text() == "two" and os.listdir(path.parent) == ["x.md"]
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask

@@ -18,6 +18,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from softennet.report.aggregate import Table  # noqa: E402
 from softennet.report.files import atomic_write_bytes  # noqa: E402
@@ -46,6 +47,9 @@ def training_curves(history: list[dict], title: str, path: Path) -> Optional[Pat
         ys = [r.get(key) for r in train]
         if any(y is not None for y in ys):
             ax.plot(steps, [np.nan if y is None else y for y in ys], label=key, lw=1.2)
+    positive = [y for line in ax.lines for y in line.get_ydata() if np.isfinite(y)]
+    if positive and min(positive) > 0:
+        ax.set_yscale("log")  # the terms differ by orders of magnitude (smoothness ~1e-3)
     ax.set(title="losses", xlabel="step")
     ax.legend(fontsize=7)
     ax = axes[1]
@@ -75,6 +79,8 @@ def training_curves(history: list[dict], title: str, path: Path) -> Optional[Pat
     if ax.lines:
         ax.legend(fontsize=7)
     ax.set(title="validation", xlabel="epoch")
+    for ax in axes:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.suptitle(title, y=1.04)
     return _save(fig, path)
 
