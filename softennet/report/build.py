@@ -178,11 +178,12 @@ def _figures(report: Report, specs, located_by_table, fig_dir: Path, reference: 
             if first is None or first.id in plotted:  # a run shared by several tables is drawn once
                 continue
             plotted.add(first.id)
-            run_dir = dict((v.id, d) for v, d in located)[first.id]
+            variant, run_dir = next((v, d) for v, d in located if v.id == first.id)
+            pathways = variant.config.model.pathway != "none"
             jobs.append((f"Training curves: {row.display} (seed {first.seed}, run {first.id})",
-                         lambda d=run_dir, r=row, run=first: fig.training_curves(
+                         lambda d=run_dir, r=row, run=first, pw=pathways: fig.training_curves(
                              read_history(d), f"{r.display} (seed {run.seed}, run {run.id})",
-                             fig_dir / f"curves_{slug(r.label)}_{run.id[:8]}.png")))
+                             fig_dir / f"curves_{slug(r.label)}_{run.id[:8]}.png", pathways=pw)))
     qual = None
     if qualitative_frames > 0:
         for table, located in zip(report.tables, located_by_table):

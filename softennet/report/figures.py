@@ -34,8 +34,10 @@ def _save(fig, path: Path) -> Path:
     return atomic_write_bytes(Path(path), buf.getvalue())
 
 
-def training_curves(history: list[dict], title: str, path: Path) -> Optional[Path]:
-    """Plot one run's training history; returns ``path``, or ``None`` when it has no training lines."""
+def training_curves(history: list[dict], title: str, path: Path, pathways: bool = True) -> Optional[Path]:
+    """Plot one run's training history; returns ``path``, or ``None`` when it has no training lines.
+
+    ``pathways``: whether the network has TFG pathways (without, PAC-alpha is logged but unused)."""
     train = [r for r in history if r.get("kind") == "train" and "step" in r]
     val = [r for r in history if r.get("kind") == "val"]
     if not train:
@@ -60,15 +62,16 @@ def training_curves(history: list[dict], title: str, path: Path) -> Optional[Pat
     if ax.lines:
         ax.legend(fontsize=7)
     else:
-        ax.text(0.5, 0.5, "fixed task weights", ha="center", va="center", transform=ax.transAxes)
+        ax.text(0.5, 0.5, "none learned\n(fixed weights or one task)", ha="center", va="center",
+                transform=ax.transAxes)
     ax.set(title="learned task weights g", xlabel="step")
     ax = axes[2]
     alpha = [r.get("alpha") for r in train]
-    if any(a is not None and a > 0 for a in alpha):
+    if pathways and any(a is not None and a > 0 for a in alpha):
         ax.plot(steps, [np.nan if a is None else a for a in alpha], color="tab:purple")
         ax.set_yscale("log")
     else:
-        ax.text(0.5, 0.5, "no PAC-alpha", ha="center", va="center", transform=ax.transAxes)
+        ax.text(0.5, 0.5, "no pathways: PAC-alpha unused", ha="center", va="center", transform=ax.transAxes)
     ax.set(title="PAC-alpha", xlabel="step")
     ax = axes[3]
     epochs = [r.get("epoch", i) for i, r in enumerate(val)]
@@ -79,7 +82,10 @@ def training_curves(history: list[dict], title: str, path: Path) -> Optional[Pat
     if ax.lines:
         ax.legend(fontsize=7)
     ax.set(title="validation", xlabel="epoch")
-    for ax in axes:
+    if len(set(epochs)) <= 12:
+        ax.set_xticks(sorted(set(epochs)))
+        ax.set_xlim(min(epochs, default=0) - 0.5, max(epochs, default=0) + 0.5)
+    for ax in axes[:3]:
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.suptitle(title, y=1.04)
     return _save(fig, path)
