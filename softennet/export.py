@@ -14,14 +14,17 @@ of pixels whose lumen argmax agrees). Everything is written atomically.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
+import io
 import json
 import os
 import platform
 import statistics
 import tempfile
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
@@ -31,6 +34,7 @@ from softennet.errors import DataError, UserError
 from softennet.runfiles import atomic_write_json, atomic_write_text
 
 OPSET = 18  # pinned: the torch.export-based exporter's native opset, run by onnxruntime >= 1.16
+EXPORTERS = ("dynamo", "torchscript")
 INPUT_NAME = "image"
 OUTPUT_NAMES = ("depth", "lumen")
 DEPTH_REL_TOL = 1e-4
@@ -101,30 +105,45 @@ def read_metrics(run_dir: Path) -> dict:
 
 
 def export_onnx(model, path: Path, height: int, width: int, opset: int = OPSET,
-                metadata: Optional[dict[str, str]] = None) -> Path:
+                metadata: Optional[dict[str, str]] = None, exporter: str = "dynamo") -> Path:
     """Export ``model`` (forward(image (N,3,H,W)) -> (depth (N,1,H,W), lumen (N,2,H,W))) to ``path``.
 
     Dynamic batch axis ``N``, fixed H and W, opset ``opset``; ``metadata`` goes into the model's
     ``metadata_props`` (read back by onnxruntime as ``custom_metadata_map``). Written atomically.
+    ``exporter``: ``"dynamo"`` (torch.export-based, torch's default and maintained path) or
+    ``"torchscript"`` (the legacy tracer: about 3x faster to export, deprecated since torch 2.9).
+    Either way the result is checked by :func:`parity_check`, not trusted.
     """
     import onnx
     import torch
 
+    if exporter not in EXPORTERS:
+        raise UserError(f"exporter: expected one of {', '.join(EXPORTERS)}, got {exporter!r}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval()
     names = tuple(getattr(model, "output_names", OUTPUT_NAMES))
     example = torch.rand(2, 3, height, width, generator=torch.Generator().manual_seed(0))
-    batch = torch.export.Dim("N", min=1, max=4096)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.onnx", dir=path.parent)
     os.close(fd)
     try:
         with torch.no_grad():
-            program = torch.onnx.export(
-                model, (example,), input_names=[INPUT_NAME], output_names=list(names),
-                opset_version=opset, dynamo=True, dynamic_shapes=({0: batch},), verbose=False,
-                external_data=False)
-        proto = program.model_proto
+            if exporter == "dynamo":
+                batch = torch.export.Dim("N", min=1, max=4096)
+                with contextlib.redirect_stdout(io.StringIO()):  # the exporter prints its stages
+                    program = torch.onnx.export(
+                        model, (example,), input_names=[INPUT_NAME], output_names=list(names),
+                        opset_version=opset, dynamo=True, dynamic_shapes=({0: batch},), verbose=False,
+                        external_data=False)
+                proto = program.model_proto
+            else:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", DeprecationWarning)
+                    torch.onnx.export(
+                        model, (example,), tmp, input_names=[INPUT_NAME], output_names=list(names),
+                        opset_version=opset, dynamo=False,
+                        dynamic_axes={n: {0: "N"} for n in (INPUT_NAME, *names)})
+                proto = onnx.load_model(tmp)
         for key, value in (metadata or {}).items():
             entry = proto.metadata_props.add()
             entry.key, entry.value = str(key), str(value)
@@ -159,7 +178,8 @@ def compare_outputs(ref: dict[str, np.ndarray], got: dict[str, np.ndarray]) -> d
 
     ``depth`` (N, 1, H, W) cm: max absolute and max relative error, relative = |got - ref| / |ref| per
     pixel (ref >= min_depth > 0). ``lumen`` (N, 2, H, W) probabilities: max absolute error and the share
-    of pixels whose argmax over the 2 classes agrees.
+    of pixels whose argmax over the 2 classes agrees. Non-finite onnxruntime outputs give
+    ``finite: False`` and null figures (the card stays valid JSON).
     """
     out: dict[str, Any] = {}
     finite = True
@@ -173,13 +193,13 @@ def compare_outputs(ref: dict[str, np.ndarray], got: dict[str, np.ndarray]) -> d
         d_ref = ref["depth"].astype(np.float64)
         abs_err = np.abs(got["depth"].astype(np.float64) - d_ref)
         rel_err = abs_err / np.maximum(np.abs(d_ref), np.finfo(np.float64).tiny)
-        out["depth_max_abs_err_cm"] = float(abs_err.max()) if finite else float("inf")
-        out["depth_max_rel_err"] = float(rel_err.max()) if finite else float("inf")
+        out["depth_max_abs_err_cm"] = float(abs_err.max()) if finite else None
+        out["depth_max_rel_err"] = float(rel_err.max()) if finite else None
     if "lumen" in ref:
         agree = np.argmax(got["lumen"], axis=1) == np.argmax(ref["lumen"], axis=1)
         out["lumen_prob_max_abs_err"] = float(np.abs(got["lumen"].astype(np.float64) - ref["lumen"]).max()) \
-            if finite else float("inf")
-        out["lumen_argmax_agreement"] = float(agree.mean()) if finite else 0.0
+            if finite else None
+        out["lumen_argmax_agreement"] = float(agree.mean()) if finite else None
     out["finite"] = finite
     return out
 
@@ -211,10 +231,10 @@ def parity_check(onnx_path: Path, model, inputs: dict[str, np.ndarray],
         ref = dict(zip(names, (t.numpy() for t in ref)))
         got = dict(zip(names, sess.run(list(names), {INPUT_NAME: x})))
         sets[name] = compare_outputs(ref, got)
-    overall: dict[str, float] = {}
+    overall: dict[str, Any] = {"finite": all(s["finite"] for s in sets.values())}
     for key, pick in (("depth_max_abs_err_cm", max), ("depth_max_rel_err", max),
                       ("lumen_prob_max_abs_err", max), ("lumen_argmax_agreement", min)):
-        vals = [s[key] for s in sets.values() if key in s]
+        vals = [s[key] for s in sets.values() if s.get(key) is not None]
         if vals:
             overall[key] = pick(vals)
     passed = bool(sets) and all(_set_passes(s, rel_tol, min_agreement) for s in sets.values())
@@ -382,9 +402,10 @@ def render_card_md(card: dict) -> str:
               f"**{'passed' if par['passed'] else 'FAILED'}**.", "",
               "| input set | N | depth max abs err (cm) | depth max rel err | lumen prob max abs err "
               "| lumen argmax agreement |", "|---|---|---|---|---|---|"]
+
     def fmt(s: dict, key: str, pct: bool = False) -> str:
-        if key not in s:
-            return "-"
+        if s.get(key) is None:
+            return "-" if key not in s else "non-finite"
         return f"{s[key]:.5%}" if pct else f"{s[key]:.3e}"
 
     for name, s in par["sets"].items():
@@ -421,7 +442,8 @@ def write_card(out_dir: Path, card: dict) -> tuple[Path, Path]:
 
 def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
                frames_dir: Optional[Path] = None, n_frames: int = 8, latency_repeats: int = 20,
-               latency_warmup: int = 3, onnx_path: Optional[Path] = None, progress=None) -> dict:
+               latency_warmup: int = 3, onnx_path: Optional[Path] = None, exporter: str = "dynamo",
+               progress=None) -> dict:
     """Export ``run_dir``'s best checkpoint to ``out_dir``/softennet.onnx, check parity, write the card.
 
     ``onnx_path`` given: verify that existing file against the checkpoint instead of exporting
@@ -439,18 +461,18 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
                 "softennet.max_depth_cm": str(cfg.model.max_depth), "softennet.card": CARD_JSON}
     target = out_dir / MODEL_FILE
     if onnx_path is None:
-        say(f"exporting {run_dir.name} at {height}x{width}, opset {OPSET}")
-        export_onnx(model, target, height, width, metadata=metadata)
+        say(f"exporting {run_dir.name} at {height}x{width}, opset {OPSET} ({exporter} exporter)")
+        export_onnx(model, target, height, width, metadata=metadata, exporter=exporter)
     else:
         onnx_path = Path(onnx_path)
         if not onnx_path.is_file():
             raise ExportError(f"{onnx_path}: ONNX file not found")
+        ort_session(onnx_path)  # a file that is not ONNX fails here, naming it, before anything is written
         if onnx_path.resolve() != target.resolve():
             out_dir.mkdir(parents=True, exist_ok=True)
             tmp = target.with_name(f".{target.name}.tmp")
             shutil.copyfile(onnx_path, tmp)
             os.replace(tmp, target)
-    ort_session(target)  # fails clearly on a file that is not ONNX
 
     say("loading real test frames")
     if frames_dir is not None:
@@ -474,6 +496,7 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "versions": _versions(),
         "opset": OPSET,
+        "exporter": exporter if onnx_path is None else f"existing file {onnx_path}",
         "source": {"run_id": run_dir.name, "run_dir": str(run_dir.resolve()), "checkpoint": ckpt_info,
                    **(source or {})},
         "config": cfg.model_dump(mode="json"),

@@ -21,6 +21,10 @@ Conventions (pixel centres at integer coordinates, x = column, y = row, y pointi
   A centre exactly at the image centre gives steer 0, 0 and a null angle.
 - A frame with no lumen pixel has ``lumen_found = false`` and nulls for every lumen field.
 
+A single-task export works too: a depth-only model gets its lumen from the predicted depth by the
+training data's rule (at or above the frame's 95th percentile; confidence null); a lumen-only model
+writes no depth.
+
 Frames of another size than the model's input are resized to it (bilinear, anti-aliased when
 shrinking) and the outputs mapped back: lumen probability bilinearly, depth through its inverse
 (disparity), as evaluation does.
@@ -64,12 +68,18 @@ def _natural_key(path: Path):
 
 
 def list_frames(folder: Path) -> list[Path]:
-    """Image files of ``folder`` in natural order; an empty folder raises DataError naming it."""
+    """Image files of ``folder`` in natural order; an empty folder raises DataError naming it.
+
+    A data-set sequence folder (SimCol3D / UCL / phantom: ``FrameBuffer_NNNN.png`` beside
+    ``Depth_NNNN.png``) yields only its ``FrameBuffer`` images.
+    """
     folder = Path(folder)
     if not folder.is_dir():
         raise DataError(f"{folder}: not a folder of frames")
     files = sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS),
                    key=_natural_key)
+    if any("framebuffer" in p.name.lower() for p in files):
+        files = [p for p in files if "framebuffer" in p.name.lower()]
     if not files:
         raise DataError(f"{folder}: no frames found (expected image files: {', '.join(IMAGE_EXTS)})")
     stems: dict[str, Path] = {}

@@ -219,11 +219,13 @@ def test_reference_depth_gives_centre_error(model, tmp_path):
     frames.mkdir()
     depths.mkdir()
     write_png(frames / "FrameBuffer_0007.png", frame_with_rect(H, W, slice(10, 20), slice(2, 12)))
+    write_png(frames / "Depth_0007.png", np.zeros((H, W, 1), np.uint16))  # a data-set folder: not a frame
     gt = np.full((H, W, 1), 1000, np.uint16)
     gt[12:22, 2:12] = 60000  # ground-truth lumen two rows lower than the predicted one
     write_png(depths / "Depth_0007.png", gt)
     summary = predict(model, frames, tmp_path / "out", reference_depth=depths, progress=False)
     _, lines, header = read_rows(tmp_path / "out")
+    assert [j["frame"] for j in lines] == ["FrameBuffer_0007"]
     assert header[-4:] == ["gt_lumen_found", "gt_centre_x", "gt_centre_y", "centre_error_px"]
     assert lines[0]["gt_centre_y"] == pytest.approx(16.5) and lines[0]["centre_error_px"] == pytest.approx(2.0)
     assert summary["reference"]["median_centre_error_px"] == pytest.approx(2.0)

@@ -32,7 +32,8 @@ def _run(args: argparse.Namespace) -> int:
             print(msg, file=sys.stderr)
 
     card = export_run(run_dir, Path(args.out), source=source, frames_dir=args.frames, n_frames=args.n_frames,
-                      latency_repeats=args.latency_repeats, onnx_path=args.onnx, progress=say)
+                      latency_repeats=args.latency_repeats, onnx_path=args.onnx,
+                      exporter=args.exporter, progress=say)
     out = Path(args.out)
     if args.json:
         print(json.dumps(card, indent=2, sort_keys=True, default=str))
@@ -45,6 +46,8 @@ def _run(args: argparse.Namespace) -> int:
         if "lumen_argmax_agreement" in ov:
             parts.append(f"lumen argmax agreement {ov['lumen_argmax_agreement']:.4%} "
                          f"(limit {LUMEN_AGREEMENT_MIN:.1%})")
+        if not ov.get("finite", True):
+            parts.append("onnxruntime gave non-finite outputs")
         print(f"parity: {'passed' if card['verified'] else 'FAILED'}: " + "; ".join(parts))
         if lat:
             print(f"latency (batch 1, {lat['height']}x{lat['width']}): torch eager "
@@ -75,6 +78,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="timed batch-1 runs per engine, median reported (default 20; 0 skips timing)")
     p.add_argument("--onnx", type=Path, help="verify this existing .onnx against the run's checkpoint "
                    "instead of exporting a new one")
+    p.add_argument("--exporter", choices=["dynamo", "torchscript"], default="dynamo",
+                   help="torch.onnx exporter: dynamo (torch.export-based, default) or torchscript (legacy, "
+                   "faster to export); parity is checked either way")
     p.add_argument("--quiet", action="store_true", help="no progress messages")
     p.add_argument("--json", action="store_true", help="print the model card as JSON")
     p.set_defaults(func=_run)
