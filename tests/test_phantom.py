@@ -298,7 +298,7 @@ def test_trace_matches_a_dense_march():
     H = W = 32
     v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
     rays = torch.stack([(u.reshape(-1) - 15.5) / 16, (v.reshape(-1) - 15.5) / 16, torch.ones(H * W)], 1)
-    hits = raycast.trace_image(win, rays, torch.ones(H * W, dtype=torch.bool), H, W, 30.0)
+    hits = raycast.trace_image(win, raycast.RayGrid(rays, torch.ones(H * W, dtype=torch.bool), H, W), 30.0)
     # reference: sample every ray densely (fully converged centreline projection at each sample)
     # and take the first sample outside the tube
     pick = torch.arange(0, H * W, 7)
@@ -307,10 +307,11 @@ def test_trace_matches_a_dense_march():
     for k in pick.tolist():
         d = rays[k].expand(len(zs), 3)
         dx, dy = d[:, 0].contiguous(), d[:, 1].contiguous()
-        uu = torch.full((len(zs),), float(win.u_cam))
+        lo, hi = torch.zeros(len(zs)), torch.full((len(zs),), float(win.count[0] - 1))
+        uu = torch.full((len(zs),), float(win.u_cam[0]))
         for _ in range(30):
-            uu = raycast._Local(win, dx, dy, zs, uu, derivatives=False).u_proj
-        f = raycast._Local(win, dx, dy, zs, uu, derivatives=False).f
+            uu = raycast._Local(win, dx, dy, zs, uu, lo, hi, derivatives=False).u_proj
+        f = raycast._Local(win, dx, dy, zs, uu, lo, hi, derivatives=False).f
         out = (f <= 0).nonzero()
         ref.append(zs[out[0, 0]].item() if len(out) else float("inf"))
     ref = torch.tensor(ref)
@@ -320,6 +321,16 @@ def test_trace_matches_a_dense_march():
     err = (got[both] - ref[both]).abs()
     assert float(err.max()) <= 30.0 / 6000 + 1e-4  # within one reference sample
     assert float(hits.normal.norm(dim=1)[hits.hit].sub(1).abs().max()) < 1e-4
+    # two frames traced together give the same hits as each alone
+    row2 = col.at(9.0)
+    R2 = np.stack([row2[colon_mod.N], row2[colon_mod.B], row2[colon_mod.T]], 1)
+    win2 = raycast.camera_window(col, 9.0, R2, row2[colon_mod.C])
+    grid = raycast.RayGrid(rays, torch.ones(H * W, dtype=torch.bool), H, W)
+    both_frames = raycast.trace_image(raycast.stack_windows([win, win2]), grid, 30.0)
+    alone = raycast.trace_image(win2, grid, 30.0)
+    torch.testing.assert_close(both_frames.depth[:H * W], hits.depth)
+    torch.testing.assert_close(both_frames.depth[H * W:], alone.depth)
+    torch.testing.assert_close(both_frames.s[H * W:], alone.s)
 
 
 # ---------------------------------------------------------------------------------------------

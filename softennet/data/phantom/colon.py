@@ -120,14 +120,15 @@ def smooth_noise(rng: np.random.Generator, s: np.ndarray, wavelengths: tuple[flo
     return out / max(np.abs(out).max(), 1e-12)
 
 
-def _rodrigues(axis_angle: np.ndarray) -> np.ndarray:
-    """(3,) axis * angle -> (3, 3) rotation matrix."""
-    angle = float(np.linalg.norm(axis_angle))
-    if angle < 1e-15:
-        return np.eye(3)
-    k = axis_angle / angle
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+def _rodrigues_batch(axis_angle: np.ndarray) -> np.ndarray:
+    """(n, 3) axis * angle -> (n, 3, 3) rotation matrices."""
+    angle = np.linalg.norm(axis_angle, axis=1)
+    k = axis_angle / np.maximum(angle, 1e-300)[:, None]
+    K = np.zeros((len(angle), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    return np.eye(3)[None] + s * K + (1 - c) * (K @ K)
 
 
 def centreline(rng: np.random.Generator, length: float, ds: float, max_curvature: float):
@@ -148,12 +149,12 @@ def centreline(rng: np.random.Generator, length: float, ds: float, max_curvature
     # curvature, second-order accurate); the world frame is the running product of those steps.
     kk1 = 0.5 * (k1[1:] + k1[:-1]) * ds
     kk2 = 0.5 * (k2[1:] + k2[:-1]) * ds
-    steps = [_rodrigues(np.array([-b, a, 0.0])) for a, b in zip(kk1, kk2)]
+    steps = _rodrigues_batch(np.stack([-kk2, kk1, np.zeros_like(kk1)], -1))
     frames = np.empty((m, 3, 3))  # columns: N, B, T in world coordinates
     frames[0] = np.eye(3)
     F = frames[0]
-    for i, Rb in enumerate(steps, start=1):
-        F = F @ Rb
+    for i in range(1, m):
+        F = F @ steps[i - 1]
         frames[i] = F
     Ns, Bs, Ts = frames[:, :, 0], frames[:, :, 1], frames[:, :, 2]
     c = np.zeros((m, 3))

@@ -46,22 +46,40 @@ MODEL_ERR = 5.0
 
 @dataclass
 class Window:
-    """The part of a colon a camera can see, in that camera's frame.
+    """The part of a colon each of B cameras can see, in that camera's frame, stacked.
 
-    rows: (24, M) float32: T (3), N (3), B (3), c.T, c.N, c.B, g (5), dg/ds (5), k1, k2 per sample.
-    ds: sample spacing (cm); s0: arc length of sample 0 (cm); u_cam: the camera's position in
-    sample units.
+    rows: (24, M) float32, the frames' samples one after another: T (3), N (3), B (3), c.T, c.N,
+    c.B, g (5), dg/ds (5), k1, k2 per sample. Frame ``b`` owns columns ``base[b] .. base[b] +
+    count[b] - 1``; sample ``base[b] + j`` is at arc length ``s0[b] + j * ds``. ``u_cam[b]`` is
+    camera ``b``'s centreline position in column units. ds: sample spacing (cm).
     """
 
     rows: torch.Tensor
     ds: float
-    s0: float
-    u_cam: float
+    s0: torch.Tensor      # (B,) float64
+    u_cam: torch.Tensor   # (B,) float32
+    base: torch.Tensor    # (B,) int64
+    count: torch.Tensor   # (B,) int64
+
+    @property
+    def batch(self) -> int:
+        return int(self.base.shape[0])
+
+
+def stack_windows(wins: list[Window]) -> Window:
+    """One :class:`Window` holding several frames' windows (rays pick theirs by frame index)."""
+    if not wins:
+        raise ValueError("stack_windows: no windows")
+    counts = torch.cat([w.count for w in wins])
+    base = torch.cumsum(counts, 0) - counts
+    u_cam = torch.cat([w.u_cam - w.base.to(w.u_cam.dtype) for w in wins]) + base.to(torch.float32)
+    return Window(rows=torch.cat([w.rows for w in wins], dim=1), ds=wins[0].ds,
+                  s0=torch.cat([w.s0 for w in wins]), u_cam=u_cam, base=base, count=counts)
 
 
 def camera_window(colon: "_c.Colon", s_cam: float, R_c2w: np.ndarray, t_c2w: np.ndarray,
                   behind: float = 4.0, ahead: float = 45.0) -> Window:
-    """Table samples within ``[s_cam - behind, s_cam + ahead]`` cm, in the camera frame.
+    """Table samples within ``[s_cam - behind, s_cam + ahead]`` cm, in the camera frame (B = 1).
 
     Args:
         colon: the colon.
@@ -78,7 +96,9 @@ def camera_window(colon: "_c.Colon", s_cam: float, R_c2w: np.ndarray, t_c2w: np.
     dots = [(c * v).sum(1, keepdims=True) for v in (Tv, Nv, Bv)]
     rows = np.concatenate([Tv, Nv, Bv, *dots, win[:, _c.G], win[:, _c.DG], win[:, _c.K]], axis=1).T
     return Window(rows=torch.from_numpy(np.ascontiguousarray(rows, dtype=np.float32)), ds=ds,
-                  s0=i0 * ds, u_cam=(s_cam - i0 * ds) / ds)
+                  s0=torch.tensor([i0 * ds], dtype=torch.float64),
+                  u_cam=torch.tensor([(s_cam - i0 * ds) / ds], dtype=torch.float32),
+                  base=torch.zeros(1, dtype=torch.long), count=torch.tensor([i1 - i0]))
 
 
 @dataclass
@@ -89,7 +109,8 @@ class Hits:
     s: (N,) arc length of the hit (cm, along the colon); cos_t, sin_t: (N,) its angle around the
     centreline; rho: (N,) its distance from the centreline (cm);
     normal: (N, 3) unit surface normal in camera coordinates, pointing into the lumen;
-    hit: (N,) bool; ray_evals: wall-function evaluations summed over rays (a cost measure).
+    hit: (N,) bool; u: (N,) the hit's window column (float); ray_evals: wall-function
+    evaluations summed over rays (a cost measure).
     """
 
     depth: torch.Tensor
@@ -99,13 +120,14 @@ class Hits:
     rho: torch.Tensor
     normal: torch.Tensor
     hit: torch.Tensor
+    u: torch.Tensor
     ray_evals: int
 
 
 class _Local:
     """Wall function and its derivatives at ``z * d`` for a batch of rays (all 1-D, length n).
 
-    ``u`` is the centreline guess (sample units). The evaluation uses the nearest sample ``i`` to
+    ``u`` is the centreline guess (window column units, kept within the ray's frame ``[lo, hi]``). The evaluation uses the nearest sample ``i`` to
     it and the first-order expansion around ``i``; ``u_proj`` is the Newton-refined projection of
     the point (``delta / (1 - k1 x - k2 y)``) and ``du_dz`` its derivative along the ray, used to
     predict the guess at the next point.
@@ -113,9 +135,8 @@ class _Local:
 
     __slots__ = ("f", "fz", "grad", "u_proj", "du_dz", "trusted", "delta", "rho", "cos", "sin", "r_s", "r_t", "G")
 
-    def __init__(self, win: Window, dx, dy, z, u, derivatives: bool = True):
-        M = win.rows.shape[1]
-        i = u.round().clamp_(0, M - 1).long()
+    def __init__(self, win: Window, dx, dy, z, u, lo, hi, derivatives: bool = True):
+        i = torch.minimum(torch.maximum(u.round(), lo), hi).long()
         G = win.rows.index_select(1, i)
         dT = torch.addcmul(torch.addcmul(G[_TZ], dx, G[_TX]), dy, G[_TY])
         dN = torch.addcmul(torch.addcmul(G[_NZ], dx, G[_NX]), dy, G[_NY])
@@ -151,18 +172,20 @@ class _Local:
         self.r_s, self.r_t = r_s, r_t
 
 
-def trace(win: Window, dirs: torch.Tensor, z_far: float, z0: torch.Tensor | None = None,
-          u_start: torch.Tensor | None = None, cone: torch.Tensor | None = None, tol: float = 2e-5,
+def trace(win: Window, dirs: torch.Tensor, z_far: float, frame: torch.Tensor | None = None,
+          z0: torch.Tensor | None = None, u_start: torch.Tensor | None = None,
+          cone: torch.Tensor | None = None, tol: float = 2e-5,
           safety: float = 0.9, overstep: float = 1.0, min_step: float = 0.02, max_iter: int = 200) -> Hits:
     """Cast rays from the camera centre against the wall of a camera-frame window.
 
     Args:
         win: :class:`Window` from :func:`camera_window`.
         dirs: (N, 3) ray directions with ``d_z == 1`` (camera frame).
+        frame: (N,) int64 index of each ray's frame in ``win`` (default: all 0).
         z_far: give up beyond this z-depth (cm): such rays are misses.
         z0: optional (N,) start depth per ray, known to lie in front of the first wall (a start
             that lands outside the tube is detected and restarted from the camera).
-        u_start: optional (N,) centreline guess at ``z0`` (sample units).
+        u_start: optional (N,) centreline guess at ``z0`` (window column units).
         cone: optional (N,) tangent of a cone's half-angle around each ray. The wall is then
             inflated by ``1.5 |grad f|`` times the cone radius, and ``depth`` is the last point
             found inside the inflated wall: a safe start for every ray within the cone.
@@ -179,17 +202,21 @@ def trace(win: Window, dirs: torch.Tensor, z_far: float, z0: torch.Tensor | None
     dx = dirs[:, 0].to(dt).contiguous()
     dy = dirs[:, 1].to(dt).contiguous()
     dnorm = torch.sqrt(1 + dx * dx + dy * dy)
+    frame = torch.zeros(n, dtype=torch.long) if frame is None else frame
+    lo = win.base.to(dt).index_select(0, frame)
+    hi = (win.base + win.count - 1).to(dt).index_select(0, frame)
+    u_cam = win.u_cam.to(dt).index_select(0, frame)
     z = torch.zeros(n, dtype=dt) if z0 is None else z0.to(dt).clone()
-    u = torch.full((n,), float(win.u_cam), dtype=dt) if u_start is None else u_start.to(dt).clone()
+    u = u_cam.clone() if u_start is None else u_start.to(dt).clone()
     if z0 is not None:
         # settle the centreline coordinate at the start point, then restart rays that begin outside
-        for _ in range(3):
-            u = _Local(win, dx, dy, z, u, derivatives=False).u_proj
-        loc = _Local(win, dx, dy, z, u, derivatives=False)
+        u = _Local(win, dx, dy, z, u, lo, hi, derivatives=False).u_proj
+        loc = _Local(win, dx, dy, z, u, lo, hi, derivatives=False)
+        u = loc.u_proj
         bad = (loc.f <= 0) | ~loc.trusted
         if bool(bad.any()):
             z = torch.where(bad, torch.zeros_like(z), z)
-            u = torch.where(bad, torch.full_like(u, float(win.u_cam)), u)
+            u = torch.where(bad, u_cam, u)
     z_lo = z.clone()
     z_hi = torch.full((n,), BIG, dtype=dt)
     idx = torch.arange(n)
@@ -197,10 +224,10 @@ def trace(win: Window, dirs: torch.Tensor, z_far: float, z0: torch.Tensor | None
     out_u = torch.zeros(n, dtype=dt)
     evals = 0
     kcone = torch.zeros(n, dtype=dt) if cone is None else 1.5 * cone.to(dt) * dnorm
-    state = [dx, dy, dnorm, z, u, z_lo, z_hi, idx, kcone]
+    state = [dx, dy, dnorm, z, u, z_lo, z_hi, idx, kcone, lo, hi]
     for _ in range(max_iter):
-        dx, dy, dnorm, z, u, z_lo, z_hi, idx, kcone = state
-        loc = _Local(win, dx, dy, z, u)
+        dx, dy, dnorm, z, u, z_lo, z_hi, idx, kcone, lo, hi = state
+        loc = _Local(win, dx, dy, z, u, lo, hi)
         evals += z.numel()
         f, fz = loc.f, loc.fz
         if cone is not None:
@@ -235,7 +262,7 @@ def trace(win: Window, dirs: torch.Tensor, z_far: float, z0: torch.Tensor | None
         z_new = torch.where(done, z, step)
         u = loc.u_proj + loc.du_dz * (z_new - z)
         z = z_new
-        state = [dx, dy, dnorm, z, u, z_lo, z_hi, idx, kcone]
+        state = [dx, dy, dnorm, z, u, z_lo, z_hi, idx, kcone, lo, hi]
         # finished rays stay put (z frozen); drop them once they are a quarter of the working set
         n_done = int(done.sum())
         res = z if cone is None else torch.where(escaped, z, z_lo)
@@ -250,14 +277,14 @@ def trace(win: Window, dirs: torch.Tensor, z_far: float, z0: torch.Tensor | None
             keep = (~done).nonzero().squeeze(1)
             state = [t.index_select(0, keep) for t in state]
     if state is not None:  # iteration cap: whatever converged counts, the rest are misses
-        dx, dy, dnorm, z, u, z_lo, z_hi, idx, kcone = state
+        dx, dy, dnorm, z, u, z_lo, z_hi, idx, kcone, lo, hi = state
         if cone is not None:
             _store(out_z, out_u, idx, z_lo, u, torch.ones_like(z_lo, dtype=torch.bool))
-            return _finish(win, dirs.to(dt), out_z, out_u, evals)
-        loc = _Local(win, dx, dy, z, u, derivatives=False)
+            return _finish(win, dirs.to(dt), frame, out_z, out_u, evals)
+        loc = _Local(win, dx, dy, z, u, lo, hi, derivatives=False)
         conv = (loc.f.abs() < 10 * tol) | ((z_hi < BIG) & (z_hi - z_lo <= 10 * tol * (1 + z_lo)))
         _store(out_z, out_u, idx, z, loc.u_proj, conv)
-    return _finish(win, dirs.to(dt), out_z, out_u, evals)
+    return _finish(win, dirs.to(dt), frame, out_z, out_u, evals)
 
 
 def _store(out_z, out_u, idx, z, u, hit):
@@ -265,12 +292,14 @@ def _store(out_z, out_u, idx, z, u, hit):
     out_u[idx] = u
 
 
-def _finish(win: Window, dirs, z, u, evals) -> Hits:
+def _finish(win: Window, dirs, frame, z, u, evals) -> Hits:
     """Surface attributes (angle, radius, inward normal) at the hits."""
     hit = torch.isfinite(z)
     zz = torch.where(hit, z, torch.zeros_like(z))
     dx, dy = dirs[:, 0].contiguous(), dirs[:, 1].contiguous()
-    loc = _Local(win, dx, dy, zz, u)
+    lo = win.base.to(z.dtype).index_select(0, frame)
+    hi = (win.base + win.count - 1).to(z.dtype).index_select(0, frame)
+    loc = _Local(win, dx, dy, zz, u, lo, hi)
     G, c, s = loc.G, loc.cos, loc.sin
     Tv = G[_TX:_TZ + 1].T
     Nv = G[_NX:_NZ + 1].T
@@ -280,43 +309,68 @@ def _finish(win: Window, dirs, z, u, evals) -> Hits:
     # grad(r - rho) points into the lumen: that is the shading normal
     inward = Tv * loc.r_s[:, None] + e_theta * (loc.r_t / loc.rho)[:, None] - e_rho
     normal = inward / inward.norm(dim=1, keepdim=True).clamp_min(1e-12)
-    s_abs = win.s0 + loc.u_proj * win.ds
-    return Hits(depth=z, s=s_abs, cos_t=c, sin_t=s, rho=loc.rho, normal=normal, hit=hit, ray_evals=evals)
+    s_abs = win.s0.index_select(0, frame) + (loc.u_proj.double() - lo.double()) * win.ds
+    return Hits(depth=z, s=s_abs.to(z.dtype), cos_t=c, sin_t=s, rho=loc.rho, normal=normal, hit=hit,
+                u=loc.u_proj, ray_evals=evals)
 
 
-def trace_image(win: Window, rays: torch.Tensor, valid: torch.Tensor, H: int, W: int, z_far: float,
-                coarse: int = 4, **kw) -> Hits:
-    """Trace all pixels of an (H, W) image, coarse-to-fine.
+class RayGrid:
+    """Per-pixel rays of an (H, W) camera and what the cone pass needs, computed once.
 
-    Args:
-        rays: (H*W, 3) per-pixel rays with ``z == 1`` (row-major); valid: (H*W,) bool.
-        coarse: tile size of the cone pass (1, or a size that does not divide H and W, disables it):
-            one cone per tile is marched against the inflated wall, and the tile's rays start
-            where their cone stopped.
+    rays: (H*W, 3) with ``z == 1`` (row-major); valid: (H*W,) bool; ray_len: (H*W,) |ray|.
+    With ``coarse`` dividing H and W, the image is cut into coarse x coarse tiles and each tile
+    gets a cone: ``axes`` (tiles, 3) with ``z == 1`` around the mean direction of its rays and
+    ``tan_half`` (tiles,) the tangent of the half-angle that contains them all.
     """
-    if coarse <= 1 or H % coarse or W % coarse:
-        hits = trace(win, rays, z_far, **kw)
+
+    def __init__(self, rays: torch.Tensor, valid: torch.Tensor, H: int, W: int, coarse: int = 4):
+        if rays.shape != (H * W, 3):
+            raise ValueError(f"rays must have shape ({H * W}, 3) for a {H}x{W} image, got {tuple(rays.shape)}")
+        self.rays, self.valid, self.H, self.W = rays.contiguous(), valid, H, W
+        self.ray_len = rays.norm(dim=1)
+        self.coarse = coarse if coarse > 1 and H % coarse == 0 and W % coarse == 0 else 1
+        if self.coarse > 1:
+            h, w, k = H // coarse, W // coarse, coarse
+            unit = rays / self.ray_len[:, None]
+            tiles = unit.view(h, k, w, k, 3).permute(0, 2, 1, 3, 4).reshape(h * w, k * k, 3)
+            axis = tiles.mean(1)
+            axis = axis / axis.norm(dim=1, keepdim=True)
+            cos_max = (tiles * axis[:, None, :]).sum(-1).min(1).values.clamp(-1, 1)
+            self.tan_half = torch.sqrt(1 - cos_max ** 2) / cos_max.clamp_min(1e-3)
+            self.axes = (axis / axis[:, 2:3].clamp_min(1e-6)).contiguous()
+
+    def per_tile(self, t: torch.Tensor) -> torch.Tensor:
+        """(B * tiles,) -> (B * H * W,): each pixel takes its tile's value."""
+        h, w, k = self.H // self.coarse, self.W // self.coarse, self.coarse
+        B = t.numel() // (h * w)
+        return t.view(B, h, 1, w, 1).expand(B, h, k, w, k).reshape(-1)
+
+
+def trace_image(win: Window, grid: RayGrid, z_far: float, fine_overstep: float = 1.0, **kw) -> Hits:
+    """Trace every pixel of every frame in ``win`` (B frames, same camera), coarse-to-fine.
+
+    A cone per tile of ``grid`` is first marched against the wall inflated by the cone's radius;
+    each full-resolution ray then starts where its tile's cone stopped (at the same distance from
+    the camera), which is in front of its first wall. Results are ordered frame-major,
+    ``(B * H * W,)``; invalid pixels are misses.
+    """
+    B, HW = win.batch, grid.H * grid.W
+    frames = torch.arange(B).repeat_interleave(HW)
+    rays = grid.rays.repeat(B, 1)
+    if grid.coarse == 1:
+        hits = trace(win, rays, z_far, frame=frames, **kw)
     else:
-        # one cone per coarse x coarse tile, around the mean direction of the tile's rays
-        h, w, k = H // coarse, W // coarse, coarse
-        unit = rays / rays.norm(dim=1, keepdim=True)
-        tiles = unit.view(h, k, w, k, 3).permute(0, 2, 1, 3, 4).reshape(h * w, k * k, 3)
-        axis = tiles.mean(1)
-        axis = axis / axis.norm(dim=1, keepdim=True)
-        cos_max = (tiles * axis[:, None, :]).sum(-1).min(1).values.clamp(-1, 1)
-        tan_half = torch.sqrt(1 - cos_max ** 2) / cos_max.clamp_min(1e-3)
-        axis_z1 = axis / axis[:, 2:3].clamp_min(1e-6)
-        cone_hits = trace(win, axis_z1, z_far, cone=tan_half, **kw)
-        # the cone's safe ray length, carried to every ray of its tile
-        axis_len = cone_hits.depth * axis_z1.norm(dim=1)
-        per_tile = lambda t: t.view(h, 1, w, 1).expand(h, k, w, k).reshape(-1)
-        ray_len = rays.norm(dim=1)
-        z0 = (per_tile(axis_len) / ray_len).clamp_max(z_far)
-        u0 = per_tile((cone_hits.s - win.s0) / win.ds)
-        hits = trace(win, rays, z_far, z0=z0, u_start=u0, **kw)
-        hits.ray_evals += cone_hits.ray_evals
-    inv = ~valid
-    if bool(inv.any()):
-        hits.depth = torch.where(inv, torch.full_like(hits.depth, float("inf")), hits.depth)
+        ntile = grid.axes.shape[0]
+        cone_frames = torch.arange(B).repeat_interleave(ntile)
+        axes = grid.axes.repeat(B, 1)
+        cone = trace(win, axes, z_far, frame=cone_frames, cone=grid.tan_half.repeat(B), **kw)
+        axis_len = cone.depth * axes.norm(dim=1)
+        z0 = (grid.per_tile(axis_len) / grid.ray_len.repeat(B)).clamp_max(z_far)
+        u0 = grid.per_tile(cone.u)
+        hits = trace(win, rays, z_far, frame=frames, z0=z0, u_start=u0, **{"overstep": fine_overstep, **kw})
+        hits.ray_evals += cone.ray_evals
+    valid = grid.valid.repeat(B)
+    if not bool(valid.all()):
+        hits.depth = torch.where(valid, hits.depth, torch.full_like(hits.depth, float("inf")))
         hits.hit = hits.hit & valid
     return hits

@@ -95,9 +95,9 @@ class SequenceRenderer:
         if not bool(valid.all()):
             raise UserError(f"phantom: {int((~valid).sum())} pixels have no forward ray for camera={o.camera} "
                             f"fov_deg={o.fov:g} xi={o.xi} alpha={o.alpha}: lower fov_deg")
-        self.rays = rays[0].contiguous()
-        self.valid = valid[0]
-        self.ray_len = self.rays.norm(dim=1)
+        self.grid = raycast.RayGrid(rays[0], valid[0], o.size, o.size)
+        self.rays = self.grid.rays
+        self.ray_len = self.grid.ray_len
         # angular size of a pixel along each ray (radians): footprint for the texture's level of detail
         self.pixel_angle = self._pixel_angle(uv)
         self.ray_evals = 0
@@ -113,35 +113,44 @@ class SequenceRenderer:
         b = r1[0] / r1[0].norm(dim=1, keepdim=True)
         return torch.acos((a * b).sum(1).clamp(-1, 1)).clamp_min(1e-6)
 
-    def render(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Frame ``k``: (RGB (H, W, 3) uint8, depth codes (H, W) uint16)."""
+    def render(self, frames: list[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Frames ``frames`` traced together: a list of (RGB (H, W, 3) uint8, depth codes (H, W) uint16)."""
         o = self.options
         tr = self.trajectory
-        win = raycast.camera_window(self.colon, float(tr.s[k]), tr.R[k], tr.t[k], ahead=Z_FAR_CM * 1.5)
-        hits = raycast.trace_image(win, self.rays, self.valid, o.size, o.size, Z_FAR_CM)
+        win = raycast.stack_windows([raycast.camera_window(self.colon, float(tr.s[k]), tr.R[k], tr.t[k],
+                                                           ahead=Z_FAR_CM * 1.5) for k in frames])
+        hits = raycast.trace_image(win, self.grid, Z_FAR_CM)
         self.ray_evals += hits.ray_evals
+        B = len(frames)
+        rays, ray_len = self.rays.repeat(B, 1), self.ray_len.repeat(B)
         hit = hits.hit
         z = torch.where(hit, hits.depth, torch.zeros_like(hits.depth))
-        points = self.rays * z[:, None]
-        dist = self.ray_len * z
-        cos_inc = (-(hits.normal * self.rays).sum(1) / self.ray_len).abs().clamp_min(0.2)
-        footprint = dist * self.pixel_angle / cos_inc
+        points = rays * z[:, None]
+        cos_inc = (-(hits.normal * rays).sum(1) / ray_len).abs().clamp_min(0.2)
+        footprint = ray_len * z * self.pixel_angle.repeat(B) / cos_inc
         albedo = self.texture.sample(hits.s, hits.cos_t, hits.sin_t, footprint)
         if o.albedo_only:
             value = shading.albedo_only(albedo)
         else:
             value = shading.shade(points, hits.normal, albedo, self.material, self.lighting)
         value = torch.where(hit[:, None], value, torch.zeros_like(value))
-        rgb = (value * 255).round().clamp(0, 255).to(torch.uint8).view(o.size, o.size, 3).numpy()
+        rgb = (value * 255).round().clamp(0, 255).to(torch.uint8).view(B, o.size, o.size, 3).numpy()
         cap = o.depth_cap_cm
         depth = torch.where(hit & (hits.depth < cap), hits.depth, torch.full_like(hits.depth, cap))
         codes = (depth.double() / 20.0 * DEPTH_CODE_MAX).round().clamp(0, 65535).to(torch.int32)
-        return rgb, codes.numpy().astype(np.uint16).reshape(o.size, o.size)
+        codes = codes.numpy().astype(np.uint16).reshape(B, o.size, o.size)
+        return [(rgb[b], codes[b]) for b in range(B)]
 
     def poses_unity(self) -> tuple[np.ndarray, np.ndarray]:
         """(positions (F, 3) cm, quaternions (F, 4) xyzw) of ``F P_rh F`` (Unity's left-handed frame)."""
         P = F_FLIP @ self.trajectory.poses() @ F_FLIP
         return P[:, :3, 3], matrix_to_quaternion_xyzw(P[:, :3, :3])
+
+
+def frames_per_batch(size: int, rays: int = 2 ** 18) -> int:
+    """Frames traced together: about ``rays`` rays per batch (amortises the per-iteration
+    overhead of the few rays still searching at the end of each trace)."""
+    return max(1, rays // (size * size))
 
 
 def matrix_to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
@@ -252,16 +261,18 @@ def render_sequence(options: PhantomOptions, index: int, out_dir: Path,
     """Render sequence ``index`` into ``out_dir`` (frames folder + pose files); returns its manifest entry."""
     out_dir = Path(out_dir)
     r = SequenceRenderer(options, index)
+    batch = frames_per_batch(options.size)
     final = out_dir / f"Frames_{r.name}"
     tmp = out_dir / f".tmp-Frames_{r.name}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        for k in range(options.frames):
-            rgb, codes = r.render(k)
-            write_png(tmp / f"FrameBuffer_{k:04d}.png", rgb)
-            write_png(tmp / f"Depth_{k:04d}.png", codes)
-            if advance:
-                advance()
+        for start in range(0, options.frames, batch):
+            ks = list(range(start, min(start + batch, options.frames)))
+            for k, (rgb, codes) in zip(ks, r.render(ks)):
+                write_png(tmp / f"FrameBuffer_{k:04d}.png", rgb)
+                write_png(tmp / f"Depth_{k:04d}.png", codes)
+                if advance:
+                    advance()
         pos, quat = r.poses_unity()
         _atomic_text(out_dir / f"SavedPosition_{r.name}.txt", _fmt_rows(pos, 6))
         _atomic_text(out_dir / f"SavedRotationQuaternion_{r.name}.txt", _fmt_rows(quat, 9))

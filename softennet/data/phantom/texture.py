@@ -40,15 +40,36 @@ class Material:
 
 
 MATERIALS = (
-    Material("T1", (0.80, 0.42, 0.36), (0.45, 0.08, 0.08), 0.75, 0.35, 1.2, 0.30, 0.12, 0.30, 40.0),
-    Material("T2", (0.72, 0.30, 0.25), (0.35, 0.05, 0.06), 0.85, 0.45, 0.9, 0.15, 0.18, 0.55, 90.0),
-    Material("T3", (0.86, 0.58, 0.47), (0.55, 0.18, 0.15), 0.60, 0.25, 1.6, 0.45, 0.08, 0.15, 20.0),
+    Material("T1", (0.80, 0.42, 0.36), (0.45, 0.08, 0.08), 0.75, 0.35, 1.8, 0.30, 0.12, 0.30, 40.0),
+    Material("T2", (0.72, 0.30, 0.25), (0.35, 0.05, 0.06), 0.85, 0.45, 1.4, 0.15, 0.18, 0.55, 90.0),
+    Material("T3", (0.86, 0.58, 0.47), (0.55, 0.18, 0.15), 0.60, 0.25, 2.4, 0.45, 0.08, 0.15, 20.0),
 )
 
 
 def _bandpass_noise(rng: np.random.Generator, shape: tuple[int, int], texel: float, wavelength: float,
                     bandwidth: float = 0.6) -> np.ndarray:
-    """Zero-mean, unit-std Gaussian noise band-limited to ``wavelength`` cm (log-Gaussian band)."""
+    """Zero-mean, unit-std Gaussian noise band-limited to ``wavelength`` cm (log-Gaussian band).
+
+    Smooth fields are synthesised on a grid coarser by a power of two (still >= 8 samples per
+    wavelength) and upsampled bilinearly, periodic along theta: the FFTs shrink accordingly.
+    """
+    q = 1
+    while q < 16 and wavelength / (2 * q * texel) >= 8 and shape[0] % (2 * q) == 0 and shape[1] % (2 * q) == 0:
+        q *= 2
+    small = _bandpass_noise_full(rng, (shape[0] // q, shape[1] // q), texel * q, wavelength, bandwidth)
+    if q == 1:
+        return small
+    t = torch.from_numpy(small)[None, None]
+    t = torch.cat([t[..., -1:], t, t[..., :1]], dim=3)  # wrap theta
+    t = F.pad(t, (0, 0, 1, 1), mode="replicate")
+    up = F.interpolate(t, scale_factor=q, mode="bilinear", align_corners=False)[0, 0]
+    # input sample j sits at output (j + 0.5) q - 0.5; crop the padding back off
+    up = up[q:q + shape[0], q:q + shape[1]].numpy()
+    return up / max(up.std(), 1e-12)
+
+
+def _bandpass_noise_full(rng: np.random.Generator, shape: tuple[int, int], texel: float, wavelength: float,
+                         bandwidth: float) -> np.ndarray:
     white = rng.standard_normal(shape)
     fy = np.fft.fftfreq(shape[0], d=texel)[:, None]
     fx = np.fft.rfftfreq(shape[1], d=texel)[None, :]
@@ -82,7 +103,7 @@ def make_texture(rng: np.random.Generator, length: float, radius: float, materia
     fine = _bandpass_noise(rng, shape, t, material.vessel_scale * 0.35)
     patches = _bandpass_noise(rng, shape, t, 6.0, 0.5)
     mottle = _bandpass_noise(rng, shape, t, 2.5, 0.5)
-    vessels = _lines(coarse, 1.6)        # line half-width ~1.6 texels
+    vessels = _lines(coarse, 1.2)        # line half-width ~1.2 texels
     capillaries = _lines(fine, 1.0)
     # smooth switch into low-texture patches covering ~material.low_texture of the wall
     thr = np.quantile(patches, material.low_texture)
