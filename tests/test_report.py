@@ -439,15 +439,15 @@ def test_qualitative_grid_from_a_saved_checkpoint(tmp_path):
     from softennet.report.figures import qualitative_grid
     from softennet.report.qualitative import frame_indices, load_model, predict_samples
 
-    cfg = load_config("cpu")
+    cfg = load_config("cpu", {"model.pathway": "none"})  # both tasks, no PAC: cheap on a shared CPU
     torch.manual_seed(0)
     model = build_model(cfg.model)
     (tmp_path / "checkpoints").mkdir()
     torch.save({"model": model.state_dict(), "epoch": 1}, tmp_path / "checkpoints" / "best.pt")
     loaded = load_model(tmp_path, cfg)
     g = torch.Generator().manual_seed(1)
-    dataset = [{"target": torch.rand(3, 64, 64, generator=g),
-                "depth_target": 1 + 10 * torch.rand(1, 64, 64, generator=g),
+    dataset = [{"target": torch.rand(3, 32, 32, generator=g),
+                "depth_target": 1 + 10 * torch.rand(1, 32, 32, generator=g),
                 "has_depth": torch.tensor(True)} for _ in range(2)]
     samples = predict_samples(dataset, [0, 1], loaded)
     model.eval()
@@ -456,7 +456,7 @@ def test_qualitative_grid_from_a_saved_checkpoint(tmp_path):
     prob = torch.softmax(ref["lumen_logits"], 1)[0, 1].numpy()
     np.testing.assert_allclose(samples[0]["lumen"], prob, atol=1e-6)
     for s, item in zip(samples, dataset):
-        assert s["depth"].shape == (64, 64) and s["image"].shape == (64, 64, 3)
+        assert s["depth"].shape == (32, 32) and s["image"].shape == (32, 32, 3)
         gt = item["depth_target"][0].numpy()
         assert np.median(s["depth"]) == pytest.approx(np.median(gt), rel=1e-3)  # median scaling
     assert frame_indices(10, 3) == [0, 4, 9] and frame_indices(2, 5) == [0, 1]
