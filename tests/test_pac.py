@@ -8,7 +8,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from softennet.nets.pac import PacConv2d, pac_conv2d, pac_conv2d_unfold
+from softennet.nets.pac import KERNEL_FLOOR, PacConv2d, pac_conv2d, pac_conv2d_slices, pac_conv2d_unfold
+
+FORMS = {"fused": pac_conv2d, "slices": pac_conv2d_slices, "unfold": pac_conv2d_unfold}
 
 
 def pac_loop(x: np.ndarray, f: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -42,10 +44,12 @@ def test_matches_per_pixel_loop(k, cf):
     ref = pac_loop(x.numpy(), f.numpy(), w.numpy(), b.numpy())
     # the kernel must actually vary, otherwise this would only test a conv
     assert not np.allclose(ref, F.conv2d(x, w, b, padding=k // 2).numpy(), atol=1e-2)
-    out = pac_conv2d(x, f, w, b)
-    assert out.shape == (2, 4, 6, 7)
-    np.testing.assert_allclose(out.numpy(), ref, atol=1e-5, rtol=0)
-    np.testing.assert_allclose(pac_conv2d_unfold(x, f, w, b).numpy(), ref, atol=1e-5, rtol=0)
+    for name, form in FORMS.items():
+        for grad in (False, True):  # the fused form has a separate no-grad path
+            with torch.set_grad_enabled(grad):
+                out = form(x.requires_grad_(grad), f, w, b)
+            assert out.shape == (2, 4, 6, 7), name
+            np.testing.assert_allclose(out.detach().numpy(), ref, atol=1e-5, rtol=0, err_msg=name)
 
 
 def test_float32_module_matches_loop():
@@ -89,13 +93,79 @@ def test_bad_inputs_raise_clear_errors():
         PacConv2d(3, 4, 2)
 
 
-def test_gradcheck_float64():
+@pytest.mark.parametrize("form", ["fused", "slices"])
+def test_gradcheck_float64(form):
     g = torch.Generator().manual_seed(5)
-    x = torch.randn(1, 2, 4, 5, generator=g, dtype=torch.float64, requires_grad=True)
-    f = (0.5 * torch.randn(1, 2, 4, 5, generator=g, dtype=torch.float64)).requires_grad_()
+    x = torch.randn(2, 2, 3, 4, generator=g, dtype=torch.float64, requires_grad=True)
+    f = (0.5 * torch.randn(2, 3, 3, 4, generator=g, dtype=torch.float64)).requires_grad_()
     w = torch.randn(3, 2, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
     b = torch.randn(3, generator=g, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(pac_conv2d, (x, f, w, b), eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(FORMS[form], (x, f, w, b), eps=1e-6, atol=1e-5)
+
+
+def test_fused_gradients_equal_autograd_of_slices_for_any_subset():
+    """The hand-written backward against autograd through the slice form, with only some inputs
+    requiring gradients (each branch of the backward), k = 5, no bias."""
+    g = torch.Generator().manual_seed(11)
+    base = [torch.randn(2, 3, 7, 6, generator=g), 0.4 * torch.randn(2, 2, 7, 6, generator=g),
+            torch.randn(4, 3, 5, 5, generator=g)]
+    for mask in [(1, 1, 1), (1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 1, 1)]:
+        grads = []
+        for form in (pac_conv2d, pac_conv2d_slices):
+            inputs = [t.clone().requires_grad_(bool(m)) for t, m in zip(base, mask)]
+            out = form(*inputs, None)
+            out.backward(torch.cos(torch.arange(out.numel(), dtype=out.dtype)).view_as(out))
+            grads.append([t.grad for t in inputs])
+        for a, b_ in zip(*grads):
+            assert (a is None) == (b_ is None)
+            if a is not None:
+                torch.testing.assert_close(a, b_, atol=1e-4, rtol=1e-4)
+
+
+def test_fused_form_saves_less_for_backward():
+    """Autograd keeps k^2 slices for the slice form; the fused form keeps x, f, W and k^2 kernel maps."""
+    x = torch.randn(2, 16, 32, 32, requires_grad=True)
+    f = torch.randn(2, 16, 32, 32, requires_grad=True)
+    w = torch.randn(16, 16, 3, 3, requires_grad=True)
+    sizes = {}
+    for name in ("fused", "slices"):
+        total = 0
+
+        def pack(t):
+            nonlocal total
+            total += t.numel() * t.element_size()
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            FORMS[name](x, f, w, None)
+        sizes[name] = total
+    act = x.numel() * x.element_size()
+    assert sizes["fused"] <= 3 * act  # x, f, kernels (9/16 of x), weight
+    assert sizes["slices"] >= 9 * act
+
+
+def test_kernel_floor_only_drops_negligible_weights():
+    # guidance so far apart that every off-centre kernel is below the floor: PAC = centre tap only
+    x = torch.randn(1, 2, 5, 5)
+    f = torch.arange(25.0).view(1, 1, 5, 5) * 10.0
+    w = torch.randn(3, 2, 3, 3)
+    centre = F.conv2d(x, w[:, :, 1:2, 1:2])
+    assert math.exp(-0.5 * 100.0) < KERNEL_FLOOR
+    for form in FORMS.values():
+        torch.testing.assert_close(form(x, f, w, None), centre)
+
+
+def test_autocast_bfloat16_cpu():
+    torch.manual_seed(2)
+    m = PacConv2d(4, 4, 3)
+    x, f = torch.randn(1, 4, 8, 8, requires_grad=True), 0.3 * torch.randn(1, 4, 8, 8)
+    ref = m(x, f)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = m(x, f)
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.float(), ref, atol=0.1, rtol=0.05)
+    out.float().sum().backward()
+    assert x.grad is not None and m.weight.grad.dtype == torch.float32
 
 
 def test_onnx_export_matches_onnxruntime(tmp_path):

@@ -102,6 +102,28 @@ def _offsets(k: int):
     return [(dy, dx) for dy in range(k) for dx in range(k)]
 
 
+def _kernels(guidance: torch.Tensor, k: int) -> torch.Tensor:
+    """Kernel maps (B, k*k, H, W), offset-major: [:, dy*k + dx] is K(f_p, f_{p+s}), s = (dy, dx) - k//2.
+
+    K is symmetric, so only the first half of the offsets is computed; the mirrored offset -s is the
+    same map shifted by s: K_{-s}(p) = K_s(p - s). Where p - s falls outside the image the value is 0,
+    which is harmless because the x it multiplies is zero padding there.
+    """
+    B, cf, H, W = guidance.shape
+    kk, pad = k * k, k // 2
+    fp = F.pad(guidance, (pad, pad, pad, pad))
+    kern = guidance.new_empty(B, kk, H, W)
+    kern[:, kk // 2] = 1.0
+    fbuf = torch.empty_like(guidance)
+    for o, (dy, dx) in enumerate(_offsets(k)[:kk // 2]):
+        d = torch.sub(fp[:, :, dy:dy + H, dx:dx + W], guidance, out=fbuf).square_().sum(dim=1)
+        ko = torch.exp(d.mul_(-0.5), out=kern[:, o])
+        ko.mul_(ko >= KERNEL_FLOOR)
+        mdy, mdx = k - 1 - dy, k - 1 - dx  # the mirrored offset
+        kern[:, kk - 1 - o] = F.pad(ko, (pad, pad, pad, pad))[:, mdy:mdy + H, mdx:mdx + W]
+    return kern
+
+
 def _fused_forward(x, guidance, weight, bias, k):
     """Offset by offset: out += W[:, :, dy, dx] @ (x_shift * K_shift), one (B, C, H, W) scratch buffer
     instead of k^2 of them. Returns out (B, C_out, H, W) and the kernels K (B, k*k, H, W)."""
@@ -109,19 +131,14 @@ def _fused_forward(x, guidance, weight, bias, k):
     c_out = weight.shape[0]
     pad = k // 2
     xp = F.pad(x, (pad, pad, pad, pad))
-    fp = F.pad(guidance, (pad, pad, pad, pad))
-    kern = x.new_empty(B, k * k, H, W)
+    kern = _kernels(guidance, k)
     out = x.new_zeros(B, c_out, H * W) if bias is None else bias.view(1, c_out, 1).expand(B, c_out, H * W).clone()
     buf = x.new_empty(B, C, H, W)
     taps = weight.permute(2, 3, 0, 1).contiguous()  # (k, k, C_out, C_in): each tap BLAS-contiguous
     for o, (dy, dx) in enumerate(_offsets(k)):
         if dy == pad and dx == pad:
-            kern[:, o] = 1.0
             y = x
         else:
-            d = torch.sub(fp[:, :, dy:dy + H, dx:dx + W], guidance, out=buf).square_().sum(dim=1)
-            ko = torch.exp(d.mul_(-0.5), out=kern[:, o])
-            ko.mul_(ko >= KERNEL_FLOOR)
             y = torch.mul(xp[:, :, dy:dy + H, dx:dx + W], kern[:, o:o + 1], out=buf)
         out.baddbmm_(taps[dy, dx].expand(B, c_out, C), y.reshape(B, C, H * W))
     return out.view(B, c_out, H, W), kern
@@ -147,19 +164,18 @@ class _PacFunction(torch.autograd.Function):
         need_x, need_f, need_w, need_b = ctx.needs_input_grad[:4]
         B, C, H, W = x.shape
         c_out = weight.shape[0]
-        pad = k // 2
+        kk, pad = k * k, k // 2
         g = grad_out.contiguous().view(B, c_out, H * W)
         xp = F.pad(x, (pad, pad, pad, pad))
-        fp = F.pad(guidance, (pad, pad, pad, pad))
         grad_xp = torch.zeros_like(xp) if need_x else None
-        grad_fp = torch.zeros_like(fp) if need_f else None
-        grad_f = torch.zeros_like(guidance) if need_f else None
+        # t[:, o] = dL/dK_o * K_o, the kernel's share of the gradient (one channel per offset)
+        t = x.new_zeros(B, kk, H, W) if need_f else None
         ybuf = x.new_empty(B, C, H, W)
         dybuf = x.new_empty(B, C, H * W)
         taps_t = weight.permute(2, 3, 1, 0).contiguous()  # (k, k, C_in, C_out)
         gw = x.new_empty(k, k, c_out, C) if need_w else None
         for o, (dy, dx) in enumerate(_offsets(k)):
-            centre = dy == pad and dx == pad
+            centre = o == kk // 2
             xs = xp[:, :, dy:dy + H, dx:dx + W]
             ko = kern[:, o:o + 1]
             if need_w:
@@ -172,14 +188,24 @@ class _PacFunction(torch.autograd.Function):
             if need_x:
                 grad_xp[:, :, dy:dy + H, dx:dx + W].addcmul_(dy_o, ko)
             if need_f and not centre:
-                # K = exp(-0.5 |f_s - f|^2): dL/df_s = -dL/dK * K * (f_s - f), dL/df = +...
-                t = (dy_o * xs).sum(dim=1, keepdim=True).mul_(ko)
-                diff = fp[:, :, dy:dy + H, dx:dx + W] - guidance
-                grad_fp[:, :, dy:dy + H, dx:dx + W].addcmul_(diff, t, value=-1.0)
-                grad_f.addcmul_(diff, t)
-        grad_x = grad_xp[:, :, pad:pad + H, pad:pad + W] if need_x else None
+                torch.mul(dy_o, xs, out=ybuf)
+                torch.sum(ybuf, dim=1, out=t[:, o]).mul_(kern[:, o])
+        grad_f = None
         if need_f:
+            # K_o(p) and K_{-o}(p + s) are one kernel (the pair p, p + s): add their shares, then
+            # K = exp(-0.5 |f_{p+s} - f_p|^2) gives dL/df_{p+s} = -t (f_{p+s} - f_p), dL/df_p = +t (...)
+            fp = F.pad(guidance, (pad, pad, pad, pad))
+            grad_fp = torch.zeros_like(fp)
+            grad_f = torch.zeros_like(guidance)
+            fbuf = torch.empty_like(guidance)
+            for o, (dy, dx) in enumerate(_offsets(k)[:kk // 2]):
+                t_mirror = F.pad(t[:, kk - 1 - o], (pad, pad, pad, pad))[:, dy:dy + H, dx:dx + W]
+                to = (t[:, o] + t_mirror).unsqueeze(1)
+                diff = torch.sub(fp[:, :, dy:dy + H, dx:dx + W], guidance, out=fbuf)
+                grad_fp[:, :, dy:dy + H, dx:dx + W].addcmul_(diff, to, value=-1.0)
+                grad_f.addcmul_(diff, to)
             grad_f += grad_fp[:, :, pad:pad + H, pad:pad + W]
+        grad_x = grad_xp[:, :, pad:pad + H, pad:pad + W] if need_x else None
         grad_w = gw.permute(2, 3, 0, 1).contiguous() if need_w else None
         grad_b = grad_out.sum(dim=(0, 2, 3)) if (need_b and ctx.has_bias) else None
         return grad_x, grad_f, grad_w, grad_b, None
