@@ -77,7 +77,7 @@ def test_inline_failure_is_recorded_others_continue_retries_and_rerun_skips(tmp_
     assert rc == 1
     assert f"FAILED broken ({broken})" in out.err and str(store_root / broken / "log.txt") in out.err
     store = RunStore(store_root)
-    assert store.state(ok) == "done"
+    assert store.state(ok) == "done", store.status(ok)
     st = store.status(broken)
     assert st["state"] == "failed" and st["attempts"] == 2  # one retry
     assert [h["outcome"] for h in st["history"]] == ["failed", "failed"]
