@@ -496,3 +496,13 @@ def test_atomic_write_leaves_no_temp_and_a_readable_file(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
+
+
+def test_reference_note_is_shown_under_the_table():
+    from softennet.report.build import load_reference
+
+    ref = load_reference()["table2"]
+    t = aggregate_table("t2", RUNS[:2], ["rmse", "a1"], reference=ref, reference_key="table2")
+    note = "Note on the paper's numbers: the Depth row here (rmse 0.681) differs from Table I's Baseline Depth"
+    assert note in markdown.render_table(t)
+    assert note.replace("_", r"\_") in latex.render_table(t)

@@ -116,6 +116,7 @@ class Table:
     reference_rows: list[ReferenceRow] = field(default_factory=list)
     reference_key: Optional[str] = None
     reference_caption: str = ""
+    reference_note: str = ""  # the reference file's ``note`` on that table, shown under it
     reference_data: str = "UCL 2019"
     notes: list[str] = field(default_factory=list)  # footnote texts, notes[i] is number i + 1
     warnings: list[str] = field(default_factory=list)
@@ -267,6 +268,7 @@ def aggregate_table(
         data_label=data_label,
         reference_key=reference_key,
         reference_caption=str((reference or {}).get("caption", "")),
+        reference_note=str((reference or {}).get("note", "")),
         decimals=decimals,
     )
     for members in group_runs(runs):

@@ -111,6 +111,8 @@ def render_table(table: Table, label_prefix: str = "tab:") -> str:
     notes = [f"\\textsuperscript{{{i}}}~{escape(n)}" for i, n in enumerate(table.notes, 1)]
     if any(r.quoted_other for r in table.reference_rows):
         notes.append(r"\textsuperscript{\ddag}~quoted by the paper from another publication.")
+    if table.reference_rows and table.reference_note:
+        notes.append(f"Note on the paper's numbers: {escape(table.reference_note.rstrip('.'))}.")
     legend = (f"Mean $\\pm$ sample std over n seeds; " if (table.has_std or table.show_n) else "") + (
         f"rounded to {table.decimals} decimals; best of our runs in bold, second underlined "
         "(ranked on the rounded values); - : not applicable or not available.")

@@ -55,6 +55,8 @@ def legend(table: Table) -> list[str]:
                      f"{table.reference_data} synthetic data, not on our data, and are not ranked.")
         if any(r.quoted_other for r in table.reference_rows):
             parts.append(f"{QUOTED_MARK} the paper itself quotes this row from another publication.")
+        if table.reference_note:
+            parts.append(f"Note on the paper's numbers: {table.reference_note.rstrip('.')}.")
     parts.append("- : not applicable or not available.")
     return parts
 
