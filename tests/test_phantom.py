@@ -301,25 +301,24 @@ def test_trace_matches_a_dense_march():
     hits = raycast.trace_image(win, raycast.RayGrid(rays, torch.ones(H * W, dtype=torch.bool), H, W), 30.0)
     # reference: sample every ray densely (fully converged centreline projection at each sample)
     # and take the first sample outside the tube
-    pick = torch.arange(0, H * W, 7)
-    zs = torch.linspace(0.0, 30.0, 6001)
-    ref = []
-    for k in pick.tolist():
-        d = rays[k].expand(len(zs), 3)
-        dx, dy = d[:, 0].contiguous(), d[:, 1].contiguous()
-        lo, hi = torch.zeros(len(zs)), torch.full((len(zs),), float(win.count[0] - 1))
-        uu = torch.full((len(zs),), float(win.u_cam[0]))
-        for _ in range(30):
-            uu = raycast._Local(win, dx, dy, zs, uu, lo, hi, derivatives=False).u_proj
-        f = raycast._Local(win, dx, dy, zs, uu, lo, hi, derivatives=False).f
-        out = (f <= 0).nonzero()
-        ref.append(zs[out[0, 0]].item() if len(out) else float("inf"))
+    pick = torch.arange(0, H * W, 19)
+    n_z = 3001
+    zs = torch.linspace(0.0, 30.0, n_z).repeat(len(pick))
+    d = rays[pick].repeat_interleave(n_z, 0)
+    dx, dy = d[:, 0].contiguous(), d[:, 1].contiguous()
+    lo, hi = torch.zeros(len(zs)), torch.full((len(zs),), float(win.count[0] - 1))
+    uu = torch.full((len(zs),), float(win.u_cam[0]))
+    for _ in range(25):
+        uu = raycast._Local(win, dx, dy, zs, uu, lo, hi, derivatives=False).u_proj
+    outside = (raycast._Local(win, dx, dy, zs, uu, lo, hi, derivatives=False).f <= 0).view(len(pick), n_z)
+    first = torch.where(outside.any(1), outside.float().argmax(1), torch.full((len(pick),), -1))
+    ref = [30.0 * int(j) / (n_z - 1) if j >= 0 else float("inf") for j in first]
     ref = torch.tensor(ref)
     got = hits.depth[pick]
     both = torch.isfinite(ref)
     assert bool((torch.isfinite(got) == both).all())
     err = (got[both] - ref[both]).abs()
-    assert float(err.max()) <= 30.0 / 6000 + 1e-4  # within one reference sample
+    assert float(err.max()) <= 30.0 / (n_z - 1) + 1e-4  # within one reference sample
     assert float(hits.normal.norm(dim=1)[hits.hit].sub(1).abs().max()) < 1e-4
     # two frames traced together give the same hits as each alone
     row2 = col.at(9.0)

@@ -15,9 +15,12 @@ the bracket pins it down to ``|f| < tol``.
 
 Speed: the per-ray state lives in contiguous 1-D tensors (strided column access is many times
 slower in eager torch on CPU), finished rays are dropped from the working set once a quarter of
-them are done, and :func:`trace_image` first traces a 4x-subsampled grid and starts each full-
-resolution ray just in front of the nearest wall its coarse neighbours saw (rays whose start
-lands outside the tube restart from the camera).
+them are done, several frames are traced in one batch (each ray indexes its own frame's part of
+a stacked :class:`Window`), and :func:`trace_image` first marches one cone per 4x4 pixel tile
+against the wall inflated by the cone's radius, then starts each pixel's ray where its cone
+stopped (a start that lands outside the tube falls back to the camera centre). Plain rays from
+the camera with Newton steps larger than the sphere bound were seen to tunnel through thin fold
+tips; the cone start keeps full-resolution rays short without that risk.
 """
 from __future__ import annotations
 
