@@ -102,7 +102,7 @@ SoftEnNet & UCL 2019 &  & 0.145 & 0.823 & 0.931 \\
 {\footnotesize \textsuperscript{1}~1 of 2 seeds finished, the values are over those: seed 1 (run l2d1) is pending \\
 \textsuperscript{2}~no finished run: seed 0 (run no\_c0) failed (NonFiniteLossError: loss term 'total' is not finite); seed 1 (run no\_c1) has no run in the store \\
 \textsuperscript{\ddag}~quoted by the paper from another publication. \\
-Mean $\pm$ sample std over n seeds; rounded to 3 decimals; best of our runs in bold, second underlined (ranked on the rounded values); - : not applicable or not available.}
+Mean $\pm$ sample std over n seeds, rounded to 3 decimals; best of our runs in bold, second underlined (ranked on the rounded values); - : not applicable or not available.}
 \end{table}
 """
 
@@ -506,3 +506,17 @@ def test_reference_note_is_shown_under_the_table():
     note = "Note on the paper's numbers: the Depth row here (rmse 0.681) differs from Table I's Baseline Depth"
     assert note in markdown.render_table(t)
     assert note.replace("_", r"\_") in latex.render_table(t)
+
+
+@pytest.mark.skipif(__import__("shutil").which("pdflatex") is None, reason="pdflatex not installed")
+def test_latex_table_compiles_with_booktabs(tmp_path):
+    import subprocess
+
+    body = latex.render_table(_table())
+    doc = ("\\documentclass{article}\n\\usepackage[T1]{fontenc}\n\\usepackage{booktabs}\n"
+           "\\begin{document}\n" + body + "\\end{document}\n")
+    (tmp_path / "t.tex").write_text(doc)
+    proc = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error", "t.tex"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout[-2000:]
+    assert (tmp_path / "t.pdf").stat().st_size > 1000

@@ -113,8 +113,8 @@ def render_table(table: Table, label_prefix: str = "tab:") -> str:
         notes.append(r"\textsuperscript{\ddag}~quoted by the paper from another publication.")
     if table.reference_rows and table.reference_note:
         notes.append(f"Note on the paper's numbers: {escape(table.reference_note.rstrip('.'))}.")
-    legend = (f"Mean $\\pm$ sample std over n seeds; " if (table.has_std or table.show_n) else "") + (
-        f"rounded to {table.decimals} decimals; best of our runs in bold, second underlined "
+    legend = ("Mean $\\pm$ sample std over n seeds, r" if (table.has_std or table.show_n) else "R") + (
+        f"ounded to {table.decimals} decimals; best of our runs in bold, second underlined "
         "(ranked on the rounded values); - : not applicable or not available.")
     notes.append(legend)
     out.append(r"\par\smallskip")
