@@ -11,6 +11,12 @@ from pathlib import Path
 from typing import Any, Callable
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _atomic(path: Path, write: Callable[[str], None]) -> None:
     """Write through ``write(tmp_path)`` into a temp file beside ``path``, fsync, then rename over it."""
     path = Path(path)
@@ -19,6 +25,7 @@ def _atomic(path: Path, write: Callable[[str], None]) -> None:
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o644 & ~_umask())  # mkstemp creates 0600; give run files ordinary permissions
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
