@@ -3,8 +3,9 @@ shape (k = 3, C -> C, zero padding) and against the naive unfold PAC, forward + 
 of each decoder level (where the TFG layers sit) for a 256x256 input, batch 4.
 
 Reported per level: median seconds of one forward+backward (gradients w.r.t. input, guidance and
-weights; the conv has no guidance), the ratios pac/conv and unfold/pac, and the bytes autograd saves
-for backward (the activation memory each form holds per layer). ``quick``: 64x64 input, batch 1.
+weights; the conv has no guidance), the ratios pac/conv and unfold/pac (medians of per-round ratios,
+the methods interleaved), and the bytes autograd saves for backward (the activation memory each form
+holds per layer). ``quick``: 64x64 input, batch 1. The guidance is random with |f_i - f_j|^2 ~ 2.
 """
 from __future__ import annotations
 
@@ -40,20 +41,27 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def time_fwd_bwd(fn, args, repeats: int, device: str) -> float:
-    """Median seconds of forward + backward of ``fn(*args)`` (after one warm-up)."""
-    times = []
+def _once(fn, args, device: str) -> float:
+    for a in args:
+        a.grad = None
+    _sync(device)
+    t0 = time.perf_counter()
+    out = fn(*args)
+    out.backward(torch.ones_like(out))
+    _sync(device)
+    return time.perf_counter() - t0
+
+
+def time_interleaved(methods: dict, args, repeats: int, device: str) -> dict[str, list[float]]:
+    """Seconds of forward + backward of each method, ``repeats`` times, the methods interleaved in
+    each round (after one warm-up round) so that load changes on a shared machine hit all alike."""
+    times: dict[str, list[float]] = {name: [] for name in methods}
     for i in range(repeats + 1):
-        for a in args:
-            a.grad = None
-        _sync(device)
-        t0 = time.perf_counter()
-        out = fn(*args)
-        out.backward(torch.ones_like(out))
-        _sync(device)
-        if i:
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for name, fn in methods.items():
+            dt = _once(fn, args, device)
+            if i:
+                times[name].append(dt)
+    return times
 
 
 def saved_bytes(fn, args) -> int:
@@ -71,7 +79,7 @@ def saved_bytes(fn, args) -> int:
 
 
 def run(quick: bool = False, device: str = "cpu") -> dict:
-    size, batch, repeats = (64, 1, 3) if quick else (256, 4, 5)
+    size, batch, repeats = (64, 1, 3) if quick else (256, 4, 7)
     rows = []
     for level in (0, 1, 2, 3, 4):
         channels, side = DECODER_CHANNELS[level], size >> level
@@ -80,12 +88,14 @@ def run(quick: bool = False, device: str = "cpu") -> dict:
         row = {"level": level, "shape": f"{batch}x{channels}x{side}x{side}"}
         with torch.no_grad():  # sanity: the two PAC forms agree
             err = (pac_conv2d(*args) - pac_conv2d_unfold(*args)).abs().max().item()
+        times = time_interleaved(METHODS, args, repeats, device)
         for name, fn in METHODS.items():
-            row[f"{name}_s"] = time_fwd_bwd(fn, args, repeats, device)
+            row[f"{name}_s"] = statistics.median(times[name])
         for name, fn in METHODS.items():
             row[f"{name}_saved_MB"] = saved_bytes(fn, args) / 2**20
-        row["pac/conv"] = row["pac_s"] / row["conv_s"]
-        row["unfold/pac"] = row["pac_unfold_s"] / row["pac_s"]
+        # median of the per-round ratios: robust to load that changes between rounds
+        row["pac/conv"] = statistics.median(p / c for p, c in zip(times["pac"], times["conv"]))
+        row["unfold/pac"] = statistics.median(u / p for u, p in zip(times["pac_unfold"], times["pac"]))
         row["max_abs_diff_pac_vs_unfold"] = err
         del ref
         rows.append(row)
