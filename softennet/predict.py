@@ -425,6 +425,7 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
     csv_out.write(csv_buf.getvalue())
 
     errors: list[float] = []
+    agreement = {"missed": 0, "spurious": 0, "both_empty": 0}  # lumen found by gt only / model only / neither
     n_done, n_found = 0, 0
 
     def handle(batch: list[tuple[str, str, np.ndarray]], order: int) -> None:
@@ -457,6 +458,12 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
                 if gt_c["lumen_found"] and centre["lumen_found"]:
                     err = math.hypot(centre["centre_x"] - gt_c["centre_x"], centre["centre_y"] - gt_c["centre_y"])
                     errors.append(err)
+                elif gt_c["lumen_found"]:
+                    agreement["missed"] += 1
+                elif centre["lumen_found"]:
+                    agreement["spurious"] += 1
+                else:
+                    agreement["both_empty"] += 1
                 row["centre_error_px"] = err
             if d is not None:
                 write_png(out_dir / "depth" / f"{name}.png", encode_depth_png(d, model.max_depth))
@@ -512,6 +519,8 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
     if refs is not None:
         summary["reference"] = {
             "depth_folder": str(reference_depth), "frames_compared": len(errors),
+            "frames_missed": agreement["missed"], "frames_spurious": agreement["spurious"],
+            "frames_both_empty": agreement["both_empty"],
             "median_centre_error_px": float(np.median(errors)) if errors else None,
             "mean_centre_error_px": float(np.mean(errors)) if errors else None}
     atomic_write_json(out_dir / "predict.json", summary)

@@ -223,12 +223,17 @@ def test_reference_depth_gives_centre_error(model, tmp_path):
     gt = np.full((H, W, 1), 1000, np.uint16)
     gt[12:22, 2:12] = 60000  # ground-truth lumen two rows lower than the predicted one
     write_png(depths / "Depth_0007.png", gt)
+    write_png(frames / "FrameBuffer_0008.png", frame_with_rect(H, W, None, None))  # model: no lumen
+    write_png(depths / "Depth_0008.png", gt)  # ground truth: lumen -> a miss
     summary = predict(model, frames, tmp_path / "out", reference_depth=depths, progress=False)
     _, lines, header = read_rows(tmp_path / "out")
-    assert [j["frame"] for j in lines] == ["FrameBuffer_0007"]
+    assert [j["frame"] for j in lines] == ["FrameBuffer_0007", "FrameBuffer_0008"]
+    assert lines[1]["gt_lumen_found"] is True and lines[1]["centre_error_px"] is None
     assert header[-4:] == ["gt_lumen_found", "gt_centre_x", "gt_centre_y", "centre_error_px"]
     assert lines[0]["gt_centre_y"] == pytest.approx(16.5) and lines[0]["centre_error_px"] == pytest.approx(2.0)
     assert summary["reference"]["median_centre_error_px"] == pytest.approx(2.0)
+    assert summary["reference"]["frames_compared"] == 1
+    assert summary["reference"]["frames_missed"] == 1 and summary["reference"]["frames_spurious"] == 0
 
 
 def test_video_input(model, tmp_path):

@@ -25,7 +25,8 @@ def _run(args: argparse.Namespace) -> int:
         if ref:
             med = ref["median_centre_error_px"]
             print(f"lumen centre vs ground truth: median error "
-                  f"{'n/a' if med is None else f'{med:.2f} px'} over {ref['frames_compared']} frames")
+                  f"{'n/a' if med is None else f'{med:.2f} px'} over {ref['frames_compared']} frames "
+                  f"(lumen missed in {ref['frames_missed']}, spurious in {ref['frames_spurious']})")
     return 0
 
 
