@@ -165,14 +165,15 @@ def iter_input(path: Path) -> tuple[Iterator[tuple[str, str, np.ndarray]], Optio
 
 
 def resize_image(image: np.ndarray, height: int, width: int, order: int = 1) -> np.ndarray:
-    """Resize (H, W[, C]) float to (height, width): bilinear, anti-aliased when shrinking; identity if equal."""
+    """Resize (H, W[, C]) to (height, width) as float32: ``order`` 1 = bilinear, anti-aliased when
+    shrinking; 0 = nearest (no smoothing: label-like maps); identity when the size is already right."""
     from skimage.transform import resize
 
     if image.shape[:2] == (height, width):
         return image
     shrink = height < image.shape[0] or width < image.shape[1]
     out = resize(image, (height, width) + image.shape[2:], order=order, mode="edge",
-                 anti_aliasing=shrink, preserve_range=True)
+                 anti_aliasing=shrink and order > 0, preserve_range=True)
     return out.astype(np.float32)
 
 
@@ -393,6 +394,22 @@ def reference_depths(folder: Path) -> dict[int, Path]:
     return out
 
 
+def reference_centre(depth_path: Path, centre: dict, height: int, width: int) -> dict:
+    """Ground-truth lumen centre of a depth image (SPEC 1.1 rule, nearest-resized to the frame's
+    (height, width)) and its distance in pixels to the predicted ``centre`` (None unless both exist)."""
+    from softennet.data.images import read_image
+
+    gt = np.asarray(read_image(depth_path))[..., 0].astype(np.float64)
+    if gt.shape != (height, width):
+        gt = resize_image(gt, height, width, order=0)
+    gt_c = lumen_centre(lumen_from_depth(gt))
+    err = None
+    if gt_c["lumen_found"] and centre["lumen_found"]:
+        err = math.hypot(centre["centre_x"] - gt_c["centre_x"], centre["centre_y"] - gt_c["centre_y"])
+    return {"gt_lumen_found": gt_c["lumen_found"], "gt_centre_x": gt_c["centre_x"],
+            "gt_centre_y": gt_c["centre_y"], "centre_error_px": err}
+
+
 # ---------------------------------------------------------------------------------------------
 # the whole run
 
@@ -447,24 +464,16 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
                 ref_path = refs.get(idx) if idx is not None else None
                 if ref_path is None:
                     raise DataError(f"{reference_depth}: no reference depth for frame {name} (index {idx})")
-                from softennet.data.images import read_image
-
-                gt = np.asarray(read_image(ref_path))[..., 0].astype(np.float64)
-                gt = resize_image(gt, h, w, order=0) if gt.shape != (h, w) else gt
-                gt_c = lumen_centre(lumen_from_depth(gt))
-                row["gt_lumen_found"] = gt_c["lumen_found"]
-                row["gt_centre_x"], row["gt_centre_y"] = gt_c["centre_x"], gt_c["centre_y"]
-                err = None
-                if gt_c["lumen_found"] and centre["lumen_found"]:
-                    err = math.hypot(centre["centre_x"] - gt_c["centre_x"], centre["centre_y"] - gt_c["centre_y"])
-                    errors.append(err)
-                elif gt_c["lumen_found"]:
+                ref = reference_centre(ref_path, centre, h, w)
+                row.update(ref)
+                if ref["centre_error_px"] is not None:
+                    errors.append(ref["centre_error_px"])
+                elif ref["gt_lumen_found"]:
                     agreement["missed"] += 1
                 elif centre["lumen_found"]:
                     agreement["spurious"] += 1
                 else:
                     agreement["both_empty"] += 1
-                row["centre_error_px"] = err
             if d is not None:
                 write_png(out_dir / "depth" / f"{name}.png", encode_depth_png(d, model.max_depth))
                 if exr:
