@@ -56,10 +56,11 @@ def assert_trained_once(store: RunStore, ids):
         assert {"abs_rel", "lumen_iou"} & set(store.metrics(rid))
 
 
-def tiny_spec(tmp_path, variants, retries=0) -> Path:
+def tiny_spec(tmp_path, variants, retries=0, **extra) -> Path:
+    """The smoke sweep's base with other variants (lumen-only ones are the cheapest to train)."""
     base = yaml.safe_load(SMOKE.read_text())["base"]
     path = tmp_path / "tiny.yaml"
-    path.write_text(yaml.safe_dump({"name": "tiny", "base": base, "variants": variants, "retries": retries}))
+    path.write_text(yaml.safe_dump({"name": "tiny", "base": base, "variants": variants, "retries": retries, **extra}))
     return path
 
 
@@ -162,8 +163,10 @@ def test_kill_9_mid_way_then_rerun_resumes_and_trains_nothing_twice(tmp_path, en
 
 
 def test_two_concurrent_sweep_runs_train_each_variant_once(tmp_path, env):
+    path = tiny_spec(tmp_path, [{"label": "lumen", "overrides": {"model.tasks": ["lumen"], "model.pathway": "none"}}],
+                     seeds=[0, 1, 2, 3])
     store_root = tmp_path / "runs"
-    cmd = [sys.executable, "-m", "softennet.cli", "sweep", "run", str(SMOKE), "--store", str(store_root),
+    cmd = [sys.executable, "-m", "softennet.cli", "sweep", "run", str(path), "--store", str(store_root),
            "--workers", "1", "--json", "--quiet"]
     procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for _ in range(2)]
@@ -176,9 +179,12 @@ def test_two_concurrent_sweep_runs_train_each_variant_once(tmp_path, env):
     for p, (out, err) in zip(procs, outs):
         assert p.returncode == 0, err[-3000:]
     summaries = [json.loads(out) for out, _ in outs]
-    ids = [v.id for v in load_sweep(SMOKE).variants]
+    ids = [v.id for v in load_sweep(path).variants]
+    assert len(set(ids)) == 4
     trained = summaries[0]["trained"] + summaries[1]["trained"]
     assert sorted(trained) == sorted(ids)  # each trained by exactly one of the two
+    for s in summaries:  # and each process saw the other's runs finish
+        assert sorted(s["trained"] + s["by_others"]) == sorted(ids)
     store = RunStore(store_root)
     assert_trained_once(store, ids)
     for i in ids:

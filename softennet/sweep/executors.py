@@ -15,12 +15,14 @@ Every executor has ``name``, ``slots`` (variants it runs at once), ``submit(task
 """
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import multiprocessing.connection
 import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 import traceback
 from typing import Optional
@@ -30,6 +32,7 @@ from softennet.sweep.lease import pid_start_time
 from softennet.sweep.worker import run_task
 
 EXECUTORS = ("inline", "local", "ray")
+FORWARDED_ENV = ("SOFTENNET_CACHE", "SOFTENNET_UCL2019")
 
 
 def cuda_devices() -> list[str]:
@@ -75,7 +78,8 @@ class InlineExecutor:
             time.sleep(timeout)
             return []
         task = self._queue.pop(0)
-        result = run_task(task, on_progress=self.on_progress)
+        with contextlib.redirect_stdout(sys.stderr):  # stdout is for the command's own (JSON) output
+            result = run_task(task, on_progress=self.on_progress)
         if result["outcome"] == "interrupted":
             raise KeyboardInterrupt
         return [result]
@@ -124,6 +128,7 @@ def _raise_interrupt(signum, frame):
 
 def _child_main(task: dict, conn, env: dict, sweep_pid: int, sweep_start: Optional[str]) -> None:
     _die_with_sweep(sweep_pid, sweep_start)
+    os.dup2(2, 1)  # a worker's prints (e.g. the phantom renderer's bar) must not mix into `--json` output
     os.environ.update(env)
     signal.signal(signal.SIGINT, _raise_interrupt)
     signal.signal(signal.SIGTERM, _raise_interrupt)
@@ -255,12 +260,16 @@ class RayExecutor:
         self._ray = ray
         if not address and not start_local:
             address = os.environ.get("RAY_ADDRESS")
+        # the variables the data layer reads travel with the tasks (workers may run on other hosts)
+        env_vars = {k: os.environ[k] for k in FORWARDED_ENV if os.environ.get(k)}
+        runtime_env = {"env_vars": env_vars} if env_vars else None
         if address:
-            ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+            ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, runtime_env=runtime_env)
             self._owns = False
         elif start_local:  # an explicit request for a local cluster wins over $RAY_ADDRESS
             ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, ignore_reinit_error=True,
-                     log_to_driver=False, object_store_memory=object_store_mb * 1024 * 1024)
+                     log_to_driver=False, object_store_memory=object_store_mb * 1024 * 1024,
+                     runtime_env=runtime_env)
             self._owns = True
         else:
             raise UserError("--executor ray: no cluster to join: set RAY_ADDRESS, pass --address HOST:PORT, "

@@ -61,7 +61,13 @@ def preflight(specs: list[SweepSpec]) -> None:
 
 
 def make_task(v: Variant, store: RunStore, heartbeat_s: float = 10.0) -> dict:
-    return {"id": v.id, "store": str(store.root), "config": to_dict(v.config), "label": v.label,
+    """The plain-data task a worker runs. Paths become absolute: a worker (a Ray task above all)
+    may run in another working directory. ``data.root``/``cache_dir`` are not part of the id."""
+    config = to_dict(v.config)
+    for key in ("root", "cache_dir"):
+        if config["data"].get(key):
+            config["data"][key] = str(Path(config["data"][key]).expanduser().resolve())
+    return {"id": v.id, "store": str(store.root.resolve()), "config": config, "label": v.label,
             "lease_timeout": store.lease_timeout, "heartbeat_s": heartbeat_s, "threads": v.config.threads}
 
 
