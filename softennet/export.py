@@ -229,7 +229,11 @@ def parity_check(onnx_path: Path, model, inputs: dict[str, np.ndarray],
         with torch.no_grad():
             ref = model(torch.from_numpy(x))
         ref = dict(zip(names, (t.numpy() for t in ref)))
-        got = dict(zip(names, sess.run(list(names), {INPUT_NAME: x})))
+        try:
+            got = dict(zip(names, sess.run(list(names), {INPUT_NAME: x})))
+        except Exception as exc:  # a graph that cannot run these inputs fails parity, it does not crash
+            sets[name] = {"n": int(x.shape[0]), "finite": False, "error": str(exc).strip().splitlines()[0]}
+            continue
         sets[name] = compare_outputs(ref, got)
     overall: dict[str, Any] = {"finite": all(s["finite"] for s in sets.values())}
     for key, pick in (("depth_max_abs_err_cm", max), ("depth_max_rel_err", max),
@@ -411,6 +415,9 @@ def render_card_md(card: dict) -> str:
     for name, s in par["sets"].items():
         lines.append(f"| {name} | {s['n']} | {fmt(s, 'depth_max_abs_err_cm')} | {fmt(s, 'depth_max_rel_err')} "
                      f"| {fmt(s, 'lumen_prob_max_abs_err')} | {fmt(s, 'lumen_argmax_agreement', True)} |")
+    for name, s in par["sets"].items():
+        if s.get("error"):
+            lines.append(f"\n{name}: onnxruntime could not run the graph: {s['error']}")
     if par.get("real_frames"):
         lines.append(f"\nReal frames: {par['real_frames']}")
     if lat:
@@ -444,7 +451,7 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
                frames_dir: Optional[Path] = None, n_frames: int = 8, latency_repeats: int = 20,
                latency_warmup: int = 3, onnx_path: Optional[Path] = None, exporter: str = "dynamo",
                progress=None) -> dict:
-    """Export ``run_dir``'s best checkpoint to ``out_dir``/softennet.onnx, check parity, write the card.
+    """Export ``run_dir``'s best checkpoint to ``out_dir``/model.onnx, check parity, write the card.
 
     ``onnx_path`` given: verify that existing file against the checkpoint instead of exporting
     (it is copied to ``out_dir`` when it lives elsewhere). Real frames come from ``frames_dir`` or, by
@@ -460,6 +467,14 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
                 "softennet.width": str(width), "softennet.min_depth_cm": str(cfg.model.min_depth),
                 "softennet.max_depth_cm": str(cfg.model.max_depth), "softennet.card": CARD_JSON}
     target = out_dir / MODEL_FILE
+    say("loading real test frames")  # before exporting: a missing data set fails fast
+    if frames_dir is not None:
+        real, real_desc = real_frames_from_folder(Path(frames_dir), height, width, n_frames)
+    else:
+        real, real_desc = real_frames_from_config(cfg, n_frames)
+    for stale in (out_dir / CARD_JSON, out_dir / CARD_MD):  # an old card must not describe a new model
+        if stale.exists():
+            stale.unlink()
     if onnx_path is None:
         say(f"exporting {run_dir.name} at {height}x{width}, opset {OPSET} ({exporter} exporter)")
         export_onnx(model, target, height, width, metadata=metadata, exporter=exporter)
@@ -474,11 +489,6 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
             shutil.copyfile(onnx_path, tmp)
             os.replace(tmp, target)
 
-    say("loading real test frames")
-    if frames_dir is not None:
-        real, real_desc = real_frames_from_folder(Path(frames_dir), height, width, n_frames)
-    else:
-        real, real_desc = real_frames_from_config(cfg, n_frames)
     inputs = {"real_frames": real, **random_inputs(height, width)}
     say("checking parity with onnxruntime")
     parity = parity_check(target, model, inputs)

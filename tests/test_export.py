@@ -140,6 +140,30 @@ def test_perturbed_graph_fails_parity(exported, tmp_path, capsys):
     assert "NOT VERIFIED" in (out / CARD_MD).read_text()
 
 
+def test_graph_of_another_input_size_fails_parity_without_crashing(exported, tmp_path):
+    from onnx import TensorProto, helper
+
+    image = helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 3, 32, 32])
+    outs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["N", c, 32, 32]) for n, c in (("depth", 1),
+                                                                                              ("lumen", 2))]
+    inits = [helper.make_tensor(n, TensorProto.INT64, [1], [v]) for n, v in (("a", 0), ("b", 1), ("c", 2), ("ax", 1))]
+    nodes = [helper.make_node("Slice", ["image", "a", "b", "ax"], ["depth"]),
+             helper.make_node("Slice", ["image", "b", "c", "ax"], ["g"]),
+             helper.make_node("Concat", ["depth", "g"], ["lumen"], axis=1)]
+    graph = helper.make_model(helper.make_graph(nodes, "small", [image], outs, initializer=inits),
+                              opset_imports=[helper.make_opsetid("", 18)])
+    graph.ir_version = 9
+    small = tmp_path / "small.onnx"
+    onnx.save_model(graph, str(small))
+    out = tmp_path / "out"
+    rc = main(["export", "--run", str(exported["run_dir"]), "--out", str(out), "--onnx", str(small),
+               "--n-frames", "1", "--latency-repeats", "0", "--quiet"])
+    assert rc == 1
+    card = json.loads((out / CARD_JSON).read_text())
+    assert not card["verified"] and all("error" in s for s in card["parity"]["sets"].values())
+    assert "could not run the graph" in (out / CARD_MD).read_text()
+
+
 def test_predict_on_export_matches_torch_centres(exported, tmp_path):
     from softennet.data.pairs import lumen_from_depth as lumen_from_depth_torch
     from softennet.data.pairs import load_sequences

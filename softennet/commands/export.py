@@ -46,6 +46,7 @@ def _run(args: argparse.Namespace) -> int:
         if "lumen_argmax_agreement" in ov:
             parts.append(f"lumen argmax agreement {ov['lumen_argmax_agreement']:.4%} "
                          f"(limit {LUMEN_AGREEMENT_MIN:.1%})")
+        parts += [f"{name}: {s['error']}" for name, s in card["parity"]["sets"].items() if s.get("error")]
         if not ov.get("finite", True):
             parts.append("onnxruntime gave non-finite outputs")
         print(f"parity: {'passed' if card['verified'] else 'FAILED'}: " + "; ".join(parts))
