@@ -64,6 +64,12 @@ def time_interleaved(methods: dict, args, repeats: int, device: str) -> dict[str
     return times
 
 
+def _stderr_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
 def saved_bytes(fn, args) -> int:
     """Bytes of the tensors autograd saves for backward in one forward of ``fn(*args)``."""
     total = 0
@@ -78,10 +84,26 @@ def saved_bytes(fn, args) -> int:
     return total
 
 
-def run(quick: bool = False, device: str = "cpu") -> dict:
+def run(quick: bool = False, device: str = "cpu", threads: int | None = 1) -> dict:
+    """``threads``: torch CPU threads while timing (restored after). One thread by default: on a
+    shared, oversubscribed machine the many small parallel ops of PAC wait on descheduled threads,
+    which measures the machine's load rather than the layer. None keeps torch's setting."""
+    previous = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        return _run(quick, device)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _run(quick: bool, device: str) -> dict:
     size, batch, repeats = (64, 1, 3) if quick else (256, 4, 7)
+    from rich.progress import track
+
     rows = []
-    for level in (0, 1, 2, 3, 4):
+    for level in track((0, 1, 2, 3, 4), description="PAC vs conv, per decoder level", transient=True,
+                       console=_stderr_console()):
         channels, side = DECODER_CHANNELS[level], size >> level
         args = _inputs(batch, channels, side, device, seed=level)
         ref = _conv(*args)

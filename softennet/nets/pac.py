@@ -102,7 +102,7 @@ def _offsets(k: int):
     return [(dy, dx) for dy in range(k) for dx in range(k)]
 
 
-def _kernels(guidance: torch.Tensor, k: int) -> torch.Tensor:
+def _kernels(guidance: torch.Tensor, fp: torch.Tensor, k: int) -> torch.Tensor:
     """Kernel maps (B, k*k, H, W), offset-major: [:, dy*k + dx] is K(f_p, f_{p+s}), s = (dy, dx) - k//2.
 
     K is symmetric, so only the first half of the offsets is computed; the mirrored offset -s is the
@@ -111,7 +111,6 @@ def _kernels(guidance: torch.Tensor, k: int) -> torch.Tensor:
     """
     B, cf, H, W = guidance.shape
     kk, pad = k * k, k // 2
-    fp = F.pad(guidance, (pad, pad, pad, pad))
     kern = guidance.new_empty(B, kk, H, W)
     kern[:, kk // 2] = 1.0
     fbuf = torch.empty_like(guidance)
@@ -126,12 +125,14 @@ def _kernels(guidance: torch.Tensor, k: int) -> torch.Tensor:
 
 def _fused_forward(x, guidance, weight, bias, k):
     """Offset by offset: out += W[:, :, dy, dx] @ (x_shift * K_shift), one (B, C, H, W) scratch buffer
-    instead of k^2 of them. Returns out (B, C_out, H, W) and the kernels K (B, k*k, H, W)."""
+    instead of k^2 of them. Returns out (B, C_out, H, W), the kernels K (B, k*k, H, W) and the
+    zero-padded x and guidance."""
     B, C, H, W = x.shape
     c_out = weight.shape[0]
     pad = k // 2
     xp = F.pad(x, (pad, pad, pad, pad))
-    kern = _kernels(guidance, k)
+    fp = F.pad(guidance, (pad, pad, pad, pad))
+    kern = _kernels(guidance, fp, k)
     out = x.new_zeros(B, c_out, H * W) if bias is None else bias.view(1, c_out, 1).expand(B, c_out, H * W).clone()
     buf = x.new_empty(B, C, H, W)
     taps = weight.permute(2, 3, 0, 1).contiguous()  # (k, k, C_out, C_in): each tap BLAS-contiguous
@@ -141,17 +142,17 @@ def _fused_forward(x, guidance, weight, bias, k):
         else:
             y = torch.mul(xp[:, :, dy:dy + H, dx:dx + W], kern[:, o:o + 1], out=buf)
         out.baddbmm_(taps[dy, dx].expand(B, c_out, C), y.reshape(B, C, H * W))
-    return out.view(B, c_out, H, W), kern
+    return out.view(B, c_out, H, W), kern, xp, fp
 
 
 class _PacFunction(torch.autograd.Function):
     """PAC with a hand-written backward that recomputes the shifted slices instead of storing them:
-    it saves x, guidance, weight and the k^2 kernel maps (k^2 / C_in of an activation)."""
+    it saves the padded x and guidance, the weight and the k^2 kernel maps (k^2 / C_in of an activation)."""
 
     @staticmethod
     def forward(ctx, x, guidance, weight, bias, k):
-        out, kern = _fused_forward(x, guidance, weight, bias, k)
-        ctx.save_for_backward(x, guidance, weight, kern)
+        out, kern, xp, fp = _fused_forward(x, guidance, weight, bias, k)
+        ctx.save_for_backward(xp, fp, weight, kern)
         ctx.k = k
         ctx.has_bias = bias is not None
         return out
@@ -159,14 +160,15 @@ class _PacFunction(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
-        x, guidance, weight, kern = ctx.saved_tensors
+        xp, fp, weight, kern = ctx.saved_tensors
         k = ctx.k
         need_x, need_f, need_w, need_b = ctx.needs_input_grad[:4]
-        B, C, H, W = x.shape
-        c_out = weight.shape[0]
+        B, c_out, H, W = grad_out.shape
+        C = xp.shape[1]
         kk, pad = k * k, k // 2
+        x = xp[:, :, pad:pad + H, pad:pad + W]
+        guidance = fp[:, :, pad:pad + H, pad:pad + W]
         g = grad_out.contiguous().view(B, c_out, H * W)
-        xp = F.pad(x, (pad, pad, pad, pad))
         grad_xp = torch.zeros_like(xp) if need_x else None
         # t[:, o] = dL/dK_o * K_o, the kernel's share of the gradient (one channel per offset)
         t = x.new_zeros(B, kk, H, W) if need_f else None
@@ -179,7 +181,7 @@ class _PacFunction(torch.autograd.Function):
             xs = xp[:, :, dy:dy + H, dx:dx + W]
             ko = kern[:, o:o + 1]
             if need_w:
-                y = x if centre else torch.mul(xs, ko, out=ybuf)
+                y = torch.mul(xs, ko, out=ybuf) if not centre else ybuf.copy_(x)
                 gw[dy, dx] = torch.bmm(g, y.reshape(B, C, H * W).transpose(1, 2)).sum(0)
             if not (need_x or (need_f and not centre)):
                 continue
@@ -194,10 +196,9 @@ class _PacFunction(torch.autograd.Function):
         if need_f:
             # K_o(p) and K_{-o}(p + s) are one kernel (the pair p, p + s): add their shares, then
             # K = exp(-0.5 |f_{p+s} - f_p|^2) gives dL/df_{p+s} = -t (f_{p+s} - f_p), dL/df_p = +t (...)
-            fp = F.pad(guidance, (pad, pad, pad, pad))
             grad_fp = torch.zeros_like(fp)
-            grad_f = torch.zeros_like(guidance)
-            fbuf = torch.empty_like(guidance)
+            grad_f = torch.zeros_like(guidance, memory_format=torch.contiguous_format)
+            fbuf = torch.empty_like(grad_f)
             for o, (dy, dx) in enumerate(_offsets(k)[:kk // 2]):
                 t_mirror = F.pad(t[:, kk - 1 - o], (pad, pad, pad, pad))[:, dy:dy + H, dx:dx + W]
                 to = (t[:, o] + t_mirror).unsqueeze(1)
