@@ -533,6 +533,9 @@ def select_run(spec_paths: Sequence[Path], metric: Optional[str] = None, mode: O
     specs = load_sweeps([Path(p) for p in spec_paths])
     if not specs:
         raise ExportError("no sweep spec given")
+    if store_root is None and len({str(sp.store) for sp in specs}) > 1:
+        raise ExportError(f"store: the sweeps name different stores "
+                          f"({', '.join(sorted({str(sp.store) for sp in specs}))}): pass --store")
     root = Path(store_root) if store_root is not None else Path(specs[0].store)
     store = RunStore(root)
     variant, metrics = select_winner(specs, store, metric=metric, mode=mode)
