@@ -444,11 +444,14 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
     errors: list[float] = []
     agreement = {"missed": 0, "spurious": 0, "both_empty": 0}  # lumen found by gt only / model only / neither
     n_done, n_found = 0, 0
+    infer_s = 0.0  # time inside onnxruntime only
 
     def handle(batch: list[tuple[str, str, np.ndarray]], order: int) -> None:
-        nonlocal n_done, n_found
+        nonlocal n_done, n_found, infer_s
         x = np.stack([resize_image(f, model.height, model.width).transpose(2, 0, 1) for _, _, f in batch])
+        t_run = time.perf_counter()
         out = model.run(x)
+        infer_s += time.perf_counter() - t_run
         for k, (name, source, frame) in enumerate(batch):
             h, w = frame.shape[:2]
             d = depth_back(out["depth"][k, 0], h, w) if "depth" in out else None
@@ -514,6 +517,7 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
     summary = {
         "model": str(model_path), "input": str(input_path), "input_kind": kind, "frames": n_done,
         "frames_with_lumen": n_found, "seconds": seconds, "fps": n_done / seconds if seconds > 0 else None,
+        "inference_fps": n_done / infer_s if infer_s > 0 else None, "batch_size": batch_size,
         "model_input_size": [model.height, model.width],
         "depth_png": {"encoding": "round(depth_cm / max_depth_cm * 65535)", "max_depth_cm": model.max_depth,
                       "cm_per_code": model.max_depth / 65535.0, "scale": "ambiguous (relative depth)"},

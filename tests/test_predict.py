@@ -107,6 +107,7 @@ def test_folder_outputs_bit_depths_and_centres(model, frames, tmp_path):
     out = tmp_path / "out"
     summary = predict(model, frames, out, exr=True, batch_size=2, progress=False)
     assert summary["frames"] == 3 and summary["frames_with_lumen"] == 2 and summary["fps"] > 0
+    assert summary["inference_fps"] >= summary["fps"]
     rows, lines, header = read_rows(out)
     assert header == list(COLUMNS)
     assert [r["frame"] for r in rows] == ["f_0001", "f_0002", "f_0003"] == [j["frame"] for j in lines]

@@ -19,7 +19,8 @@ def _run(args: argparse.Namespace) -> int:
     else:
         fps = summary["fps"]
         print(f"{summary['frames']} frames ({summary['frames_with_lumen']} with lumen) in "
-              f"{summary['seconds']:.2f} s: {fps:.1f} fps; outputs in {args.out}")
+              f"{summary['seconds']:.2f} s: {fps:.1f} fps end to end ({summary['inference_fps']:.1f} fps in "
+              f"onnxruntime); outputs in {args.out}")
         ref = summary.get("reference")
         if ref:
             med = ref["median_centre_error_px"]
