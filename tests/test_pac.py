@@ -195,3 +195,34 @@ def test_onnx_export_matches_onnxruntime(tmp_path):
         with torch.no_grad():
             ref = model(xb, fb).numpy()
         np.testing.assert_allclose(y, ref, atol=1e-5, rtol=0)
+
+
+@pytest.mark.slow
+def test_dynamo_onnx_export_uses_slice_form(tmp_path):
+    """torch.export (ONNX dynamo=True) also records the export form and matches onnxruntime."""
+    ort = pytest.importorskip("onnxruntime")
+    import contextlib
+    import io
+
+    torch.manual_seed(8)
+    m = PacConv2d(4, 5, 3).eval()
+
+    class Wrap(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.pac = m
+
+        def forward(self, x, f):
+            return self.pac(x, f)
+
+    x, f = torch.randn(2, 4, 16, 16), torch.randn(2, 3, 16, 16)
+    batch = torch.export.Dim("N")
+    with contextlib.redirect_stdout(io.StringIO()):
+        program = torch.onnx.export(Wrap().eval(), (x, f), dynamo=True, opset_version=18,
+                                    dynamic_shapes=({0: batch}, {0: batch}), external_data=False)
+    sess = ort.InferenceSession(program.model_proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    x, f = torch.randn(3, 4, 16, 16), torch.randn(3, 3, 16, 16)
+    names = [i.name for i in sess.get_inputs()]
+    (y,) = sess.run(None, {names[0]: x.numpy(), names[1]: f.numpy()})
+    with torch.no_grad():
+        np.testing.assert_allclose(y, m(x, f).numpy(), atol=1e-5, rtol=0)

@@ -212,6 +212,11 @@ class _PacFunction(torch.autograd.Function):
         return grad_x, grad_f, grad_w, grad_b, None
 
 
+def _exporting() -> bool:
+    """True under TorchScript tracing/scripting and under torch.export / dynamo (ONNX dynamo=True)."""
+    return torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling()
+
+
 def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
                bias: torch.Tensor | None = None, kernel_size: int | None = None) -> torch.Tensor:
     """Pixel-adaptive convolution (stride 1, "same" zero padding).
@@ -219,11 +224,12 @@ def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
     x (B, C_in, H, W), guidance (B, C_f, H, W), weight (C_out, C_in, k, k), bias (C_out,) or None
     -> (B, C_out, H, W).
 
-    Under ONNX tracing / TorchScript this is :func:`pac_conv2d_slices` (the export form); otherwise
+    Under ONNX tracing, TorchScript or torch.export / torch.compile this is :func:`pac_conv2d_slices`
+    (the export form); otherwise
     the same maths computed offset by offset with a memory-lean autograd function (the k^2 slices
     are recomputed in backward rather than stored). Both agree to float rounding.
     """
-    if torch.jit.is_tracing() or torch.jit.is_scripting():
+    if _exporting():
         return pac_conv2d_slices(x, guidance, weight, bias, kernel_size)
     k = _resolve_k(x, guidance, weight, bias, kernel_size)
     device_type = x.device.type
