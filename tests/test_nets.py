@@ -323,3 +323,17 @@ def test_inference_model_onnx_dynamic_batch(pac_model, tmp_path):
         np.testing.assert_allclose(lumen.sum(axis=1), 1.0, atol=1e-5)
         np.testing.assert_allclose(lumen, ref_lumen.numpy(), atol=1e-5)
         assert ((0.1 <= depth) & (depth <= 20.0)).all()
+
+
+def test_pretrained_torchvision_uses_hub_cache(tmp_path, monkeypatch):
+    """``pretrained: torchvision`` loads torchvision's ImageNet file from the torch hub cache (filled
+    here with a random state_dict under the official name, so no network is needed)."""
+    from softennet.nets.encoder import TORCHVISION_WEIGHTS
+
+    url = torchvision.models.ResNet18_Weights.IMAGENET1K_V1.url
+    cache = tmp_path / "hub" / "checkpoints"
+    cache.mkdir(parents=True)
+    state = _save_resnet18(cache / url.rsplit("/", 1)[-1], seed=9)
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    enc = ResNetEncoder(TORCHVISION_WEIGHTS)
+    torch.testing.assert_close(enc.layer2[0].conv1.weight, state["layer2.0.conv1.weight"])

@@ -18,6 +18,7 @@ from torch import nn
 from softennet.errors import UserError
 
 ENCODER_CHANNELS = (64, 64, 128, 256, 512)
+TORCHVISION_WEIGHTS = "torchvision"  # model.pretrained value meaning torchvision's ImageNet weights
 
 
 class PretrainedWeightsError(UserError):
@@ -58,9 +59,22 @@ def load_resnet18_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     return {k: state[k] for k in wanted}
 
 
+def _torchvision_imagenet_resnet18():
+    """torchvision's own ImageNet weights (downloaded into the torch hub cache on first use)."""
+    import torchvision
+
+    try:
+        return torchvision.models.resnet18(weights=torchvision.models.ResNet18_Weights.IMAGENET1K_V1)
+    except Exception as exc:  # no network, proxy, corrupt cache...
+        raise PretrainedWeightsError(
+            f"model.pretrained: {TORCHVISION_WEIGHTS!r}: cannot get torchvision's ImageNet resnet18 weights "
+            f"({exc}); download them where a network is reachable and pass the file path instead") from None
+
+
 class ResNetEncoder(nn.Module):
-    """ResNet18 feature pyramid. ``pretrained``: path to a local ImageNet state_dict (torchvision
-    resnet18 keys) or None for random initialisation."""
+    """ResNet18 feature pyramid. ``pretrained``: None for random initialisation, a path to a local
+    ImageNet state_dict (torchvision resnet18 keys), or ``"torchvision"`` for torchvision's own
+    ImageNet weights (needs the network or a filled torch hub cache)."""
 
     num_ch_enc = ENCODER_CHANNELS
 
@@ -68,10 +82,13 @@ class ResNetEncoder(nn.Module):
         super().__init__()
         import torchvision
 
-        net = torchvision.models.resnet18(weights=None)
-        if pretrained is not None:
-            state = load_resnet18_state_dict(pretrained)
-            net.load_state_dict(state, strict=False)  # fc.* is not used; all other keys checked above
+        if pretrained is not None and str(pretrained) == TORCHVISION_WEIGHTS:
+            net = _torchvision_imagenet_resnet18()
+        else:
+            net = torchvision.models.resnet18(weights=None)
+            if pretrained is not None:
+                state = load_resnet18_state_dict(pretrained)
+                net.load_state_dict(state, strict=False)  # fc.* is unused; all other keys checked above
         self.conv1, self.bn1, self.relu, self.maxpool = net.conv1, net.bn1, net.relu, net.maxpool
         self.layer1, self.layer2, self.layer3, self.layer4 = net.layer1, net.layer2, net.layer3, net.layer4
 
