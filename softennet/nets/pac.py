@@ -142,17 +142,18 @@ def _fused_forward(x, guidance, weight, bias, k):
         else:
             y = torch.mul(xp[:, :, dy:dy + H, dx:dx + W], kern[:, o:o + 1], out=buf)
         out.baddbmm_(taps[dy, dx].expand(B, c_out, C), y.reshape(B, C, H * W))
-    return out.view(B, c_out, H, W), kern, xp, fp
+    return out.view(B, c_out, H, W), kern, xp, fp, taps
 
 
 class _PacFunction(torch.autograd.Function):
     """PAC with a hand-written backward that recomputes the shifted slices instead of storing them:
-    it saves the padded x and guidance, the weight and the k^2 kernel maps (k^2 / C_in of an activation)."""
+    it saves the padded x and guidance, the weight (tap-major) and the k^2 kernel maps (k^2 / C_in of
+    an activation)."""
 
     @staticmethod
     def forward(ctx, x, guidance, weight, bias, k):
-        out, kern, xp, fp = _fused_forward(x, guidance, weight, bias, k)
-        ctx.save_for_backward(xp, fp, weight, kern)
+        out, kern, xp, fp, taps = _fused_forward(x, guidance, weight, bias, k)
+        ctx.save_for_backward(xp, fp, taps, kern)
         ctx.k = k
         ctx.has_bias = bias is not None
         return out
@@ -160,11 +161,11 @@ class _PacFunction(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
-        xp, fp, weight, kern = ctx.saved_tensors
+        xp, fp, taps, kern = ctx.saved_tensors
         k = ctx.k
         need_x, need_f, need_w, need_b = ctx.needs_input_grad[:4]
         B, c_out, H, W = grad_out.shape
-        C = xp.shape[1]
+        C = taps.shape[-1]
         kk, pad = k * k, k // 2
         x = xp[:, :, pad:pad + H, pad:pad + W]
         guidance = fp[:, :, pad:pad + H, pad:pad + W]
@@ -174,7 +175,6 @@ class _PacFunction(torch.autograd.Function):
         t = x.new_zeros(B, kk, H, W) if need_f else None
         ybuf = x.new_empty(B, C, H, W)
         dybuf = x.new_empty(B, C, H * W)
-        taps_t = weight.permute(2, 3, 1, 0).contiguous()  # (k, k, C_in, C_out)
         gw = x.new_empty(k, k, c_out, C) if need_w else None
         for o, (dy, dx) in enumerate(_offsets(k)):
             centre = o == kk // 2
@@ -186,7 +186,7 @@ class _PacFunction(torch.autograd.Function):
             if not (need_x or (need_f and not centre)):
                 continue
             # dL/d(x_shift * K) = W_o^T g
-            dy_o = torch.bmm(taps_t[dy, dx].expand(B, C, c_out), g, out=dybuf).view(B, C, H, W)
+            dy_o = torch.bmm(taps[dy, dx].t().expand(B, C, c_out), g, out=dybuf).view(B, C, H, W)
             if need_x:
                 grad_xp[:, :, dy:dy + H, dx:dx + W].addcmul_(dy_o, ko)
             if need_f and not centre:
