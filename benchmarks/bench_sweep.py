@@ -13,6 +13,7 @@ An untimed warm-up run renders the phantom into a shared cache first, so renderi
 from __future__ import annotations
 
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -43,13 +44,17 @@ FOUR = [
 ]
 
 
-def _cli(args: list[str], env: dict) -> float:
+def _cli(args: list[str], env: dict) -> tuple[float, float]:
+    """(wall s, CPU s of the whole process tree) of one ``softennet`` command."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     res = subprocess.run([sys.executable, "-m", "softennet.cli", *args], env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if res.returncode != 0:
         raise RuntimeError(f"softennet {' '.join(args)} failed ({res.returncode}):\n{res.stderr[-2000:]}")
-    return wall
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu
 
 
 def _write(path: Path, data: dict) -> Path:
@@ -59,7 +64,7 @@ def _write(path: Path, data: dict) -> Path:
 
 def run(quick: bool = True) -> dict:
     base = TINY_BASE if quick else FULL_BASE
-    repeats = 1 if quick else 2
+    repeats = 1 if quick else 3
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
         tmp = Path(tmp)
         env = {**os.environ, "SOFTENNET_CACHE": str(tmp / "cache"), "PYTHONUNBUFFERED": "1"}
@@ -70,25 +75,36 @@ def run(quick: bool = True) -> dict:
         # warm-up (untimed): renders the phantom into the shared cache, warms the page cache
         _cli(["train", str(cfg_file), "--run-dir", str(tmp / "warmup"), "--quiet"], env)
 
-        train_walls, sweep_walls = [], []
+        train_runs, sweep_runs = [], []
+        for r in range(repeats):  # interleaved, so load changes on a shared machine hit both alike
+            train_runs.append(_cli(["train", str(cfg_file), "--run-dir", str(tmp / f"train{r}"), "--quiet"], env))
+            sweep_runs.append(_cli(["sweep", "run", str(one), "--store", str(tmp / f"store{r}"), "--workers", "1",
+                                    "--quiet"], env))
+        w1_runs, w2_runs = [], []
         for r in range(repeats):
-            train_walls.append(_cli(["train", str(cfg_file), "--run-dir", str(tmp / f"train{r}"), "--quiet"], env))
-            sweep_walls.append(_cli(["sweep", "run", str(one), "--store", str(tmp / f"store{r}"), "--workers", "1",
-                                     "--quiet"], env))
-        t_train, t_sweep = min(train_walls), min(sweep_walls)
-
-        w1 = _cli(["sweep", "run", str(four), "--store", str(tmp / "w1"), "--workers", "1", "--quiet"], env)
-        w2 = _cli(["sweep", "run", str(four), "--store", str(tmp / "w2"), "--workers", "2", "--quiet"], env)
+            w1_runs.append(_cli(["sweep", "run", str(four), "--store", str(tmp / f"w1-{r}"), "--workers", "1",
+                                 "--quiet"], env))
+            w2_runs.append(_cli(["sweep", "run", str(four), "--store", str(tmp / f"w2-{r}"), "--workers", "2",
+                                 "--quiet"], env))
+    best = lambda runs, i: min(r[i] for r in runs)  # noqa: E731
+    t_train, t_sweep, w1, w2 = best(train_runs, 0), best(sweep_runs, 0), best(w1_runs, 0), best(w2_runs, 0)
+    c_train, c_sweep = best(train_runs, 1), best(sweep_runs, 1)
+    rnd = lambda runs: [[round(w, 2), round(c, 2)] for w, c in runs]  # noqa: E731
     return {
         "rows": [
-            {"what": "one variant: softennet train", "wall_s": round(t_train, 2), "runs": train_walls},
-            {"what": "one variant: softennet sweep run --workers 1", "wall_s": round(t_sweep, 2), "runs": sweep_walls},
-            {"what": "4 variants: sweep run --workers 1", "wall_s": round(w1, 2)},
-            {"what": "4 variants: sweep run --workers 2", "wall_s": round(w2, 2)},
+            {"what": "one variant: softennet train", "wall_s": round(t_train, 2), "cpu_s": round(c_train, 2),
+             "runs_wall_cpu": rnd(train_runs)},
+            {"what": "one variant: softennet sweep run --workers 1", "wall_s": round(t_sweep, 2),
+             "cpu_s": round(c_sweep, 2), "runs_wall_cpu": rnd(sweep_runs)},
+            {"what": "4 variants: sweep run --workers 1", "wall_s": round(w1, 2), "runs_wall_cpu": rnd(w1_runs)},
+            {"what": "4 variants: sweep run --workers 2", "wall_s": round(w2, 2), "runs_wall_cpu": rnd(w2_runs)},
         ],
         "harness_overhead_fraction": round((t_sweep - t_train) / t_train, 4),
+        "harness_overhead_cpu_fraction": round((c_sweep - c_train) / c_train, 4),
         "workers2_speedup": round(w1 / w2, 3),
+        "repeats": repeats,
         "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "load_average_1m_at_end": round(os.getloadavg()[0], 2),
         "config": "quick (32 px, 4 steps)" if quick else "full (64 px, 2 epochs x 12 steps)",
     }
 

@@ -203,3 +203,38 @@ def test_smoke_sweep_through_ray_on_a_local_two_cpu_cluster(tmp_path, env):
     store = RunStore(store_root)
     assert_trained_once(store, planned)
     assert sorted(store.index()["smoke"].values()) == sorted(planned)
+
+
+def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path, env):
+    path = tiny_spec(tmp_path, [{"label": "lumen", "overrides": {"model.tasks": ["lumen"], "model.pathway": "none",
+                                                                 "train.max_steps_per_epoch": 3}}])
+    rid = load_sweep(path).variants[0].id
+    store_root = tmp_path / "runs"
+    store = RunStore(store_root)
+    proc = subprocess.Popen([sys.executable, "-m", "softennet.cli", "sweep", "run", str(path), "--store",
+                             str(store_root), "--quiet"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.time() + 600
+        while time.time() < deadline and proc.poll() is None:
+            if (store.run_dir(rid) / "checkpoints" / "last.pt").exists() and store.metrics(rid) is None:
+                proc.send_signal(signal.SIGINT)  # what Ctrl-C delivers to the sweep process
+                break
+            time.sleep(0.05)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if store.metrics(rid) is not None:
+        pytest.skip("the run finished before the interrupt landed (machine too fast for this window)")
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted: rerun the same command to resume" in err
+    st = store.status(rid)
+    assert st["state"] == "pending" and st["lease"] is None
+    assert st["history"][-1]["outcome"] == "interrupted"
+    assert "interrupted; rerun to resume" in (store.run_dir(rid) / "log.txt").read_text()
+    res = sweep(["run", path, "--store", store_root, "--json", "--quiet"], env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    hist = store.status(rid)["history"]
+    assert [h["outcome"] for h in hist] == ["interrupted", "done"] and hist[-1]["resumed"] is True
+    assert_trained_once(store, [rid])
