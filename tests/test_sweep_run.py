@@ -238,3 +238,34 @@ def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path, env):
     hist = store.status(rid)["history"]
     assert [h["outcome"] for h in hist] == ["interrupted", "done"] and hist[-1]["resumed"] is True
     assert_trained_once(store, [rid])
+
+
+def test_local_workers_split_cpu_threads_and_get_one_cuda_device_each(monkeypatch):
+    from softennet.errors import UserError
+    from softennet.sweep.executors import LocalExecutor, cuda_devices
+
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "3,5")
+    assert cuda_devices() == ["3", "5"]
+    ex = LocalExecutor(workers=3, cpus=16, preload=False)
+    assert ex.threads == 5 and ex.slots == 3
+    envs = [ex._env(slot) for slot in range(3)]
+    assert [e["CUDA_VISIBLE_DEVICES"] for e in envs] == ["3", "5", "3"]  # round robin over the devices
+    assert {e["OMP_NUM_THREADS"] for e in envs} == {"5"}
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "-1")
+    assert cuda_devices() == []
+    assert "CUDA_VISIBLE_DEVICES" not in LocalExecutor(workers=2, cpus=2, preload=False)._env(0)
+    with pytest.raises(UserError, match="--workers: expected a positive number of workers, got 0"):
+        LocalExecutor(workers=0)
+
+
+def test_ray_executor_without_a_cluster_says_how_to_get_one(monkeypatch):
+    pytest.importorskip("ray", reason="ray is an optional dependency (pip install 'softennet[ray]'); CI installs it")
+    from softennet.errors import UserError
+    from softennet.sweep.executors import make_executor
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    with pytest.raises(UserError, match=r"--executor ray: no cluster to join: set RAY_ADDRESS, pass --address "
+                                        r"HOST:PORT, or pass --ray-local"):
+        make_executor("ray")
+    with pytest.raises(UserError, match=r"--executor: unknown executor 'slurm': expected one of inline, local, ray"):
+        make_executor("slurm")
