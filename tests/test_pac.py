@@ -13,6 +13,16 @@ from softennet.nets.pac import KERNEL_FLOOR, PacConv2d, pac_conv2d, pac_conv2d_s
 FORMS = {"fused": pac_conv2d, "slices": pac_conv2d_slices, "unfold": pac_conv2d_unfold}
 
 
+@pytest.fixture(params=["columns", "taps"])
+def strategy(request, monkeypatch):
+    """Run a test with each strategy of the fused form (all slices in one GEMM / offset by offset)."""
+    import softennet.nets.pac as pac
+
+    use = request.param == "columns"
+    monkeypatch.setattr(pac, "_use_columns", lambda x, k: use)
+    return request.param
+
+
 def pac_loop(x: np.ndarray, f: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
     """out[n, o, i] = sum_j exp(-0.5 |f_i - f_j|^2) W[o, :, p_i - p_j] . x_j + b[o], zero padding."""
     B, C, H, W = x.shape
@@ -35,7 +45,7 @@ def pac_loop(x: np.ndarray, f: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.n
 
 
 @pytest.mark.parametrize("k,cf", [(3, 2), (5, 1), (3, 4)])
-def test_matches_per_pixel_loop(k, cf):
+def test_matches_per_pixel_loop(k, cf, strategy):
     g = torch.Generator().manual_seed(k * 10 + cf)
     x = torch.randn(2, 3, 6, 7, generator=g, dtype=torch.float64)
     f = torch.randn(2, cf, 6, 7, generator=g, dtype=torch.float64) * 0.7
@@ -94,7 +104,9 @@ def test_bad_inputs_raise_clear_errors():
 
 
 @pytest.mark.parametrize("form", ["fused", "slices"])
-def test_gradcheck_float64(form):
+def test_gradcheck_float64(form, strategy):
+    if form == "slices" and strategy == "taps":
+        pytest.skip("the slice form has one strategy")
     g = torch.Generator().manual_seed(5)
     x = torch.randn(2, 2, 3, 4, generator=g, dtype=torch.float64, requires_grad=True)
     f = (0.5 * torch.randn(2, 3, 3, 4, generator=g, dtype=torch.float64)).requires_grad_()
@@ -103,7 +115,7 @@ def test_gradcheck_float64(form):
     assert torch.autograd.gradcheck(FORMS[form], (x, f, w, b), eps=1e-6, atol=1e-5)
 
 
-def test_fused_gradients_equal_autograd_of_slices_for_any_subset():
+def test_fused_gradients_equal_autograd_of_slices_for_any_subset(strategy):
     """The hand-written backward against autograd through the slice form, with only some inputs
     requiring gradients (each branch of the backward), k = 5, no bias."""
     g = torch.Generator().manual_seed(11)
@@ -122,7 +134,7 @@ def test_fused_gradients_equal_autograd_of_slices_for_any_subset():
                 torch.testing.assert_close(a, b_, atol=1e-4, rtol=1e-4)
 
 
-def test_fused_form_saves_less_for_backward():
+def test_fused_form_saves_less_for_backward(strategy):
     """Autograd keeps k^2 slices for the slice form; the fused form keeps x, f, W and k^2 kernel maps."""
     x = torch.randn(2, 16, 32, 32, requires_grad=True)
     f = torch.randn(2, 16, 32, 32, requires_grad=True)
@@ -144,7 +156,7 @@ def test_fused_form_saves_less_for_backward():
     assert sizes["slices"] >= 9 * act
 
 
-def test_kernel_floor_only_drops_negligible_weights():
+def test_kernel_floor_only_drops_negligible_weights(strategy):
     # guidance so far apart that every off-centre kernel is below the floor: PAC = centre tap only
     x = torch.randn(1, 2, 5, 5)
     f = torch.arange(25.0).view(1, 1, 5, 5) * 10.0
@@ -155,7 +167,7 @@ def test_kernel_floor_only_drops_negligible_weights():
         torch.testing.assert_close(form(x, f, w, None), centre)
 
 
-def test_autocast_bfloat16_cpu():
+def test_autocast_bfloat16_cpu(strategy):
     torch.manual_seed(2)
     m = PacConv2d(4, 4, 3)
     x, f = torch.randn(1, 4, 8, 8, requires_grad=True), 0.3 * torch.randn(1, 4, 8, 8)

@@ -39,6 +39,14 @@ from torch import nn
 # is ~100x slower on x86 CPUs (seen with 64-channel random guidance: K ~ exp(-64)).
 KERNEL_FLOOR = 1e-12
 
+# Maps of at most this many pixels (per image) whose k^2 weighted slices fit in COLUMNS_MAX_BYTES are
+# computed with all slices in one buffer and one GEMM; larger ones offset by offset with one
+# slice-sized buffer. Measured on CPU (benchmarks/bench_pac.py shapes, batch 4-16): offset by offset
+# wins from 8x8 up (its per-image GEMMs get wide enough, and big fresh buffers are slow to fault in);
+# the single GEMM wins at 4x4 (1.6x).
+COLUMNS_MAX_PIXELS = 32
+COLUMNS_MAX_BYTES = 32 * 2**20
+
 
 def _check_inputs(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
                   bias: torch.Tensor | None) -> int:
@@ -123,19 +131,44 @@ def _kernels(guidance: torch.Tensor, fp: torch.Tensor, k: int) -> torch.Tensor:
     return kern
 
 
+def _columns(xp: torch.Tensor, kern: torch.Tensor, k: int, H: int, W: int) -> torch.Tensor:
+    """The k^2 weighted slices as one (k*k, C, B, H, W) tensor: [o] = (x_shift_o * K_o), channels first
+    so that one GEMM over all offsets, pixels and images applies the weight."""
+    B, C = xp.shape[:2]
+    cols = xp.new_empty(k * k, C, B, H, W)
+    for o, (dy, dx) in enumerate(_offsets(k)):
+        xs = xp[:, :, dy:dy + H, dx:dx + W].transpose(0, 1)
+        torch.mul(xs, kern[:, o].unsqueeze(0), out=cols[o])
+    return cols
+
+
+def _use_columns(x: torch.Tensor, k: int) -> bool:
+    return (x.shape[-1] * x.shape[-2] <= COLUMNS_MAX_PIXELS
+            and x.numel() * k * k * x.element_size() <= COLUMNS_MAX_BYTES)
+
+
 def _fused_forward(x, guidance, weight, bias, k):
-    """Offset by offset: out += W[:, :, dy, dx] @ (x_shift * K_shift), one (B, C, H, W) scratch buffer
-    instead of k^2 of them. Returns out (B, C_out, H, W), the kernels K (B, k*k, H, W) and the
-    zero-padded x and guidance."""
+    """PAC without autograd. Returns out (B, C_out, H, W), the kernels K (B, k*k, H, W), the
+    zero-padded x and guidance, and the tap-major weight (k, k, C_out, C_in).
+
+    Small inputs: all weighted slices in one buffer and one GEMM (:func:`_columns`). Large inputs:
+    offset by offset, out += W[:, :, dy, dx] @ (x_shift * K_shift), with one (B, C, H, W) scratch
+    buffer instead of k^2 of them (large fresh buffers are slow to fault in and hold memory).
+    """
     B, C, H, W = x.shape
     c_out = weight.shape[0]
     pad = k // 2
     xp = F.pad(x, (pad, pad, pad, pad))
     fp = F.pad(guidance, (pad, pad, pad, pad))
     kern = _kernels(guidance, fp, k)
+    taps = weight.permute(2, 3, 0, 1).contiguous()  # (k, k, C_out, C_in): each tap BLAS-contiguous
+    if _use_columns(x, k):
+        cols = _columns(xp, kern, k, H, W).view(k * k * C, B * H * W)
+        w2 = taps.permute(2, 0, 1, 3).reshape(c_out, k * k * C)  # offset-major, like the columns
+        out = torch.mm(w2, cols) if bias is None else torch.addmm(bias.unsqueeze(1), w2, cols)
+        return out.view(c_out, B, H, W).transpose(0, 1).contiguous(), kern, xp, fp, taps
     out = x.new_zeros(B, c_out, H * W) if bias is None else bias.view(1, c_out, 1).expand(B, c_out, H * W).clone()
     buf = x.new_empty(B, C, H, W)
-    taps = weight.permute(2, 3, 0, 1).contiguous()  # (k, k, C_out, C_in): each tap BLAS-contiguous
     for o, (dy, dx) in enumerate(_offsets(k)):
         if dy == pad and dx == pad:
             y = x
@@ -143,6 +176,58 @@ def _fused_forward(x, guidance, weight, bias, k):
             y = torch.mul(xp[:, :, dy:dy + H, dx:dx + W], kern[:, o:o + 1], out=buf)
         out.baddbmm_(taps[dy, dx].expand(B, c_out, C), y.reshape(B, C, H * W))
     return out.view(B, c_out, H, W), kern, xp, fp, taps
+
+
+def _backward_columns(g, xp, taps, kern, k, need_x, need_f, need_w):
+    """x-side gradients, all offsets in one GEMM each. Returns (grad_xp, t, grad_w) (None where not needed)."""
+    B, c_out, H, W = g.shape
+    C, kk = xp.shape[1], k * k
+    gt = g.transpose(0, 1).reshape(c_out, B * H * W)
+    cols = _columns(xp, kern, k, H, W)
+    w2 = taps.permute(2, 0, 1, 3).reshape(c_out, kk * C)
+    grad_w = grad_xp = t = None
+    if need_w:
+        grad_w = torch.mm(gt, cols.view(kk * C, -1).t()).view(c_out, k, k, C).permute(0, 3, 1, 2).contiguous()
+    if need_x or need_f:
+        dcols = torch.mm(w2.t(), gt).view(kk, C, B, H, W)  # dL/d(x_shift * K)
+        if need_f:  # sum_c dL/d(x_s K) * x_s K = dL/dK * K
+            t = (dcols * cols).sum(dim=1).transpose(0, 1)
+        if need_x:
+            grad_xp = torch.zeros_like(xp)
+            for o, (dy, dx) in enumerate(_offsets(k)):
+                grad_xp[:, :, dy:dy + H, dx:dx + W].addcmul_(dcols[o].transpose(0, 1), kern[:, o:o + 1])
+    return grad_xp, t, grad_w
+
+
+def _backward_taps(g, xp, taps, kern, k, need_x, need_f, need_w):
+    """x-side gradients offset by offset (large inputs). Same returns as :func:`_backward_columns`."""
+    B, c_out, H, W = g.shape
+    C, kk, pad = xp.shape[1], k * k, k // 2
+    x = xp[:, :, pad:pad + H, pad:pad + W]
+    g = g.contiguous().view(B, c_out, H * W)
+    grad_xp = torch.zeros_like(xp) if need_x else None
+    t = xp.new_zeros(B, kk, H, W) if need_f else None
+    ybuf = xp.new_empty(B, C, H, W)
+    dybuf = xp.new_empty(B, C, H * W)
+    gw = xp.new_empty(k, k, c_out, C) if need_w else None
+    for o, (dy, dx) in enumerate(_offsets(k)):
+        centre = o == kk // 2
+        xs = xp[:, :, dy:dy + H, dx:dx + W]
+        ko = kern[:, o:o + 1]
+        if need_w:
+            y = torch.mul(xs, ko, out=ybuf) if not centre else ybuf.copy_(x)
+            gw[dy, dx] = torch.bmm(g, y.reshape(B, C, H * W).transpose(1, 2)).sum(0)
+        if not (need_x or (need_f and not centre)):
+            continue
+        # dL/d(x_shift * K) = W_o^T g
+        dy_o = torch.bmm(taps[dy, dx].t().expand(B, C, c_out), g, out=dybuf).view(B, C, H, W)
+        if need_x:
+            grad_xp[:, :, dy:dy + H, dx:dx + W].addcmul_(dy_o, ko)
+        if need_f and not centre:
+            torch.mul(dy_o, xs, out=ybuf)
+            torch.sum(ybuf, dim=1, out=t[:, o]).mul_(kern[:, o])
+    grad_w = gw.permute(2, 3, 0, 1).contiguous() if need_w else None
+    return grad_xp, t, grad_w
 
 
 class _PacFunction(torch.autograd.Function):
@@ -156,6 +241,7 @@ class _PacFunction(torch.autograd.Function):
         ctx.save_for_backward(xp, fp, taps, kern)
         ctx.k = k
         ctx.has_bias = bias is not None
+        ctx.columns = _use_columns(x, k)
         return out
 
     @staticmethod
@@ -165,37 +251,15 @@ class _PacFunction(torch.autograd.Function):
         k = ctx.k
         need_x, need_f, need_w, need_b = ctx.needs_input_grad[:4]
         B, c_out, H, W = grad_out.shape
-        C = taps.shape[-1]
         kk, pad = k * k, k // 2
-        x = xp[:, :, pad:pad + H, pad:pad + W]
-        guidance = fp[:, :, pad:pad + H, pad:pad + W]
-        g = grad_out.contiguous().view(B, c_out, H * W)
-        grad_xp = torch.zeros_like(xp) if need_x else None
+        x_side = _backward_columns if ctx.columns else _backward_taps
         # t[:, o] = dL/dK_o * K_o, the kernel's share of the gradient (one channel per offset)
-        t = x.new_zeros(B, kk, H, W) if need_f else None
-        ybuf = x.new_empty(B, C, H, W)
-        dybuf = x.new_empty(B, C, H * W)
-        gw = x.new_empty(k, k, c_out, C) if need_w else None
-        for o, (dy, dx) in enumerate(_offsets(k)):
-            centre = o == kk // 2
-            xs = xp[:, :, dy:dy + H, dx:dx + W]
-            ko = kern[:, o:o + 1]
-            if need_w:
-                y = torch.mul(xs, ko, out=ybuf) if not centre else ybuf.copy_(x)
-                gw[dy, dx] = torch.bmm(g, y.reshape(B, C, H * W).transpose(1, 2)).sum(0)
-            if not (need_x or (need_f and not centre)):
-                continue
-            # dL/d(x_shift * K) = W_o^T g
-            dy_o = torch.bmm(taps[dy, dx].t().expand(B, C, c_out), g, out=dybuf).view(B, C, H, W)
-            if need_x:
-                grad_xp[:, :, dy:dy + H, dx:dx + W].addcmul_(dy_o, ko)
-            if need_f and not centre:
-                torch.mul(dy_o, xs, out=ybuf)
-                torch.sum(ybuf, dim=1, out=t[:, o]).mul_(kern[:, o])
+        grad_xp, t, grad_w = x_side(grad_out, xp, taps, kern, k, need_x, need_f, need_w)
         grad_f = None
         if need_f:
             # K_o(p) and K_{-o}(p + s) are one kernel (the pair p, p + s): add their shares, then
             # K = exp(-0.5 |f_{p+s} - f_p|^2) gives dL/df_{p+s} = -t (f_{p+s} - f_p), dL/df_p = +t (...)
+            guidance = fp[:, :, pad:pad + H, pad:pad + W]
             grad_fp = torch.zeros_like(fp)
             grad_f = torch.zeros_like(guidance, memory_format=torch.contiguous_format)
             fbuf = torch.empty_like(grad_f)
@@ -207,7 +271,6 @@ class _PacFunction(torch.autograd.Function):
                 grad_f.addcmul_(diff, to)
             grad_f += grad_fp[:, :, pad:pad + H, pad:pad + W]
         grad_x = grad_xp[:, :, pad:pad + H, pad:pad + W] if need_x else None
-        grad_w = gw.permute(2, 3, 0, 1).contiguous() if need_w else None
         grad_b = grad_out.sum(dim=(0, 2, 3)) if (need_b and ctx.has_bias) else None
         return grad_x, grad_f, grad_w, grad_b, None
 
