@@ -20,9 +20,11 @@ along channels (offset-major), and apply one 1x1 convolution whose weight is the
 weight permuted to (out, k, k, in) and reshaped from its own parameter shape. Only slicing, exp, mul,
 cat and conv: it traces to ONNX (opset >= 11) with dynamic batch/size and runs in onnxruntime.
 
-Training form (``pac_conv2d`` outside tracing): the same sum computed one offset at a time into one
-scratch buffer, with a hand-written backward that recomputes the slices, so autograd keeps x, f, the
-weight and the k^2 kernel maps instead of k^2 copies of the activation (see benchmarks/bench_pac.py).
+Training form (``pac_conv2d`` outside tracing): the same sum with a hand-written backward that
+recomputes the slices, so autograd keeps x, f, the weight and the k^2 kernel maps instead of k^2
+copies of the activation. Maps larger than 32 pixels go offset by offset through one slice-sized
+buffer; tiny maps put all slices in one buffer for one GEMM. Kernels are computed once per symmetric
+pair of offsets. Costs are in benchmarks/bench_pac.py.
 ``pac_conv2d_unfold`` is the naive ``F.unfold`` formulation, a reference for tests and benchmarks.
 """
 from __future__ import annotations
@@ -288,9 +290,9 @@ def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
     -> (B, C_out, H, W).
 
     Under ONNX tracing, TorchScript or torch.export / torch.compile this is :func:`pac_conv2d_slices`
-    (the export form); otherwise
-    the same maths computed offset by offset with a memory-lean autograd function (the k^2 slices
-    are recomputed in backward rather than stored). Both agree to float rounding.
+    (the export form); otherwise the same maths through a memory-lean autograd function (the k^2
+    slices are recomputed in backward rather than stored). The forms agree to float rounding.
+    Under autocast the layer runs in the autocast dtype.
     """
     if _exporting():
         return pac_conv2d_slices(x, guidance, weight, bias, kernel_size)
