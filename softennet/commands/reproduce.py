@@ -4,7 +4,7 @@ Stages (each one skips what is already done, so an interrupted job continues whe
 1. sweeps: the CPU-sized twins of the paper's Tables I-III (``sweeps/phantom/``), run together so the
    shared variants train once; the phantom renders into its cache on first use;
 2. report: Tables I-III in every format with figures and provenance (``reports/phantom-cpu/``);
-3. export: the winner of Table I to ONNX, verified against PyTorch with onnxruntime, with its card;
+3. export: the winner of Table III (all its variants predict depth and lumen) to ONNX, verified against PyTorch with onnxruntime, with its card;
 4. predict: the exported model on a held-out phantom sequence (rendered with another seed).
 Wall time of each stage goes to ``<out>/stages.json``.
 """
@@ -61,7 +61,10 @@ def _run(args: argparse.Namespace) -> int:
     _stage("sweeps", run_args, timings)
     _stage("report", ["report", *sweeps, "--store", args.store, "--out", str(out)], timings)
     model_dir = out / "model"
-    _stage("export", ["export", sweeps[0], "--store", args.store, "--out", str(model_dir)], timings)
+    # the robot needs both outputs, so the winner is taken from the sweep whose variants all predict
+    # depth and lumen (by default Table III: the SoftEnNet family) under that sweep's selection rule
+    export_spec = args.export_sweep or sweeps[-1]
+    _stage("export", ["export", export_spec, "--store", args.store, "--out", str(model_dir)], timings)
     if not args.skip_predict:
         t0 = time.perf_counter()
         frames = _heldout_sequence(sweeps[0])
@@ -83,6 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--store", default="runs", help="run store (default runs/)")
     p.add_argument("--out", default="reports/phantom-cpu", help="report folder (default reports/phantom-cpu)")
     p.add_argument("--predict-out", default="runs/predict-heldout", help="predict output folder")
+    p.add_argument("--export-sweep", help="sweep whose winner is exported (default: the last of --sweeps)")
     p.add_argument("--executor", default="local", choices=["inline", "local", "ray"])
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--skip-predict", action="store_true")

@@ -9,10 +9,11 @@ data:
   width: 64
   max_eval_frames: 40
 train:
-  epochs: 4
+  epochs: 6
   batch_size: 4
-  max_steps_per_epoch: 25
-  checkpoint_every_steps: 25
+  max_steps_per_epoch: 30
+  eval_every_epochs: 2
+  checkpoint_every_steps: 30
 alpha: {mode: geometric, start: 1.0e-4, factor: 10.0, period_epochs: 1, cap: 1.0}
-optim: {lr: 3.0e-4, lr_milestones: [3], lr_gamma: 0.5}
+optim: {lr: 3.0e-4, lr_milestones: [4], lr_gamma: 0.5}
 device: cpu

@@ -21,7 +21,7 @@ variants:
 select: {metric: abs_rel, mode: min}
 report:
   title: "Table I (phantom): SoftEnNet"
-  caption: Quantitative study of SoftEnNet on UCL 2019 synthetic data
+  caption: Quantitative study of SoftEnNet on the embedded colon phantom (CPU budget)
   columns: [abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3, lumen_iou, mean_iou]
   reference: table1
 resources: {num_cpus: 1, num_gpus: 0}
