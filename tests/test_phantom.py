@@ -18,7 +18,7 @@ import torch
 from softennet.cli import main
 from softennet.data.phantom import PhantomOptions, PhantomOptionsError, options_hash
 from softennet.data.phantom import colon as colon_mod
-from softennet.data.phantom import raycast
+from softennet.data.phantom import march, raycast
 from softennet.data.phantom.options import camera_vector, splits
 from softennet.data.phantom.render import (OutputNotEmptyError, ensure_phantom, matrix_to_quaternion_xyzw,
                                            options_from_config, render_dataset)
@@ -289,47 +289,102 @@ def test_quaternion_writer_inverts_kornia_reader():
 # ray casting against a brute-force reference
 
 
-def test_trace_matches_a_dense_march():
-    rng = np.random.default_rng(2)
-    col = colon_mod.make_colon(rng, 50.0)
-    row = col.at(6.0)
+def _camera_on_centreline(col, s_cam, offset=0.0):
+    row = col.at(s_cam)
     R = np.stack([row[colon_mod.N], row[colon_mod.B], row[colon_mod.T]], 1)
-    win = raycast.camera_window(col, 6.0, R, row[colon_mod.C] + 0.3 * row[colon_mod.N])
-    H = W = 32
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
-    rays = torch.stack([(u.reshape(-1) - 15.5) / 16, (v.reshape(-1) - 15.5) / 16, torch.ones(H * W)], 1)
-    hits = raycast.trace_image(win, raycast.RayGrid(rays, torch.ones(H * W, dtype=torch.bool), H, W), 30.0)
-    # reference: sample every ray densely (fully converged centreline projection at each sample)
-    # and take the first sample outside the tube
-    pick = torch.arange(0, H * W, 19)
-    n_z = 3001
-    zs = torch.linspace(0.0, 30.0, n_z).repeat(len(pick))
-    d = rays[pick].repeat_interleave(n_z, 0)
+    return raycast.camera_window(col, s_cam, R, row[colon_mod.C] + offset * row[colon_mod.N],
+                                 extra=march.window_bounds(col))
+
+
+def _dense_first_exit(win, rays, z_max=30.0, n_z=3001, frame=0):
+    """Reference: sample every ray densely (fully converged centreline projection at each sample)
+    and return the depth of the first sample outside the tube (inf: none)."""
+    zs = torch.linspace(0.0, z_max, n_z).repeat(len(rays))
+    d = rays.repeat_interleave(n_z, 0)
     dx, dy = d[:, 0].contiguous(), d[:, 1].contiguous()
-    lo, hi = torch.zeros(len(zs)), torch.full((len(zs),), float(win.count[0] - 1))
-    uu = torch.full((len(zs),), float(win.u_cam[0]))
+    lo = torch.full((len(zs),), float(win.base[frame]))
+    hi = torch.full((len(zs),), float(win.base[frame] + win.count[frame] - 1))
+    uu = torch.full((len(zs),), float(win.u_cam[frame]))
     for _ in range(25):
         uu = raycast._Local(win, dx, dy, zs, uu, lo, hi, derivatives=False).u_proj
-    outside = (raycast._Local(win, dx, dy, zs, uu, lo, hi, derivatives=False).f <= 0).view(len(pick), n_z)
-    first = torch.where(outside.any(1), outside.float().argmax(1), torch.full((len(pick),), -1))
-    ref = [30.0 * int(j) / (n_z - 1) if j >= 0 else float("inf") for j in first]
-    ref = torch.tensor(ref)
+    outside = (raycast._Local(win, dx, dy, zs, uu, lo, hi, derivatives=False).f <= 0).view(len(rays), n_z)
+    first = torch.where(outside.any(1), outside.float().argmax(1), torch.full((len(rays),), -1))
+    return torch.tensor([z_max * int(j) / (n_z - 1) if j >= 0 else float("inf") for j in first])
+
+
+def _grid_rays(H, W):
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    return torch.stack([(u.reshape(-1) - (W - 1) / 2) / (W / 2), (v.reshape(-1) - (H - 1) / 2) / (H / 2),
+                        torch.ones(H * W)], 1)
+
+
+@pytest.mark.parametrize("tracer", ["plane_march", "z_march"])
+def test_trace_matches_a_dense_march(tracer):
+    rng = np.random.default_rng(2)
+    col = colon_mod.make_colon(rng, 50.0)
+    win = _camera_on_centreline(col, 6.0, offset=0.3)
+    H = W = 32
+    rays = _grid_rays(H, W)
+    valid = torch.ones(H * W, dtype=torch.bool)
+    if tracer == "plane_march":
+        grid = march.TileGrid(rays, valid, H, W)
+        trace = lambda w: march.trace_image(w, grid, 30.0)  # noqa: E731
+    else:
+        grid = raycast.RayGrid(rays, valid, H, W)
+        trace = lambda w: raycast.trace_image(w, grid, 30.0)  # noqa: E731
+    hits = trace(win)
+    pick = torch.arange(0, H * W, 19)
+    ref = _dense_first_exit(win, rays[pick])
     got = hits.depth[pick]
     both = torch.isfinite(ref)
     assert bool((torch.isfinite(got) == both).all())
     err = (got[both] - ref[both]).abs()
-    assert float(err.max()) <= 30.0 / (n_z - 1) + 1e-4  # within one reference sample
+    assert float(err.max()) <= 30.0 / 3000 + 1e-4  # within one reference sample
     assert float(hits.normal.norm(dim=1)[hits.hit].sub(1).abs().max()) < 1e-4
     # two frames traced together give the same hits as each alone
-    row2 = col.at(9.0)
-    R2 = np.stack([row2[colon_mod.N], row2[colon_mod.B], row2[colon_mod.T]], 1)
-    win2 = raycast.camera_window(col, 9.0, R2, row2[colon_mod.C])
-    grid = raycast.RayGrid(rays, torch.ones(H * W, dtype=torch.bool), H, W)
-    both_frames = raycast.trace_image(raycast.stack_windows([win, win2]), grid, 30.0)
-    alone = raycast.trace_image(win2, grid, 30.0)
+    win2 = _camera_on_centreline(col, 9.0)
+    both_frames = trace(raycast.stack_windows([win, win2]))
+    alone = trace(win2)
     torch.testing.assert_close(both_frames.depth[:H * W], hits.depth)
     torch.testing.assert_close(both_frames.depth[H * W:], alone.depth)
     torch.testing.assert_close(both_frames.s[H * W:], alone.s)
+
+
+def test_plane_march_agrees_with_the_z_march_on_whole_images():
+    """Two independent tracers of the same surface: the plane march (renderer) and the z-march."""
+    rng = np.random.default_rng(5)
+    col = colon_mod.make_colon(rng, 60.0)
+    wins = [_camera_on_centreline(col, s, offset=o) for s, o in ((5.0, 0.4), (11.3, -0.2), (17.8, 0.0))]
+    H = W = 48
+    rays = _grid_rays(H, W) * torch.tensor([1.3, 1.3, 1.0])  # ~105 degrees across
+    valid = torch.ones(H * W, dtype=torch.bool)
+    win = raycast.stack_windows(wins)
+    new = march.trace_image(win, march.TileGrid(rays, valid, H, W, levels=[16, 4, 2]), 30.0)
+    old = raycast.trace_image(win, raycast.RayGrid(rays, valid, H, W), 30.0)
+    assert bool((new.hit == old.hit).all()) and float(new.hit.float().mean()) > 0.9
+    diff = (new.depth[new.hit] - old.depth[new.hit]).abs()
+    assert float(diff.median()) < 1e-4
+    # silhouettes of fold tips may flip by a grazing micrometre; nothing else may differ
+    assert float((diff > 0.01).float().mean()) < 0.005
+    same = diff < 1e-3
+    cos = (new.normal[new.hit][same] * old.normal[new.hit][same]).sum(1)
+    # the nearest-sample model's normal steps at sample seams on steep fold flanks
+    assert float(cos.min()) > 0.99 and float((cos < 0.999).float().mean()) < 0.01
+    assert float((new.s[new.hit][same] - old.s[new.hit][same]).abs().max()) < 2e-3
+
+
+def test_plane_march_hands_edge_on_rays_to_the_z_march():
+    """Rays almost perpendicular to the centreline (wide double-sphere corners) use the fallback."""
+    rng = np.random.default_rng(4)
+    col = colon_mod.make_colon(rng, 50.0)
+    win = _camera_on_centreline(col, 8.0, offset=0.2)
+    H = W = 16
+    rays = _grid_rays(H, W) * torch.tensor([12.0, 12.0, 1.0])  # up to ~86 degrees off the axis
+    grid = march.TileGrid(rays, torch.ones(H * W, dtype=torch.bool), H, W, levels=[4])
+    hits = march.trace_image(win, grid, 30.0)
+    ref = _dense_first_exit(win, rays, z_max=3.0, n_z=3001)
+    assert bool(torch.isfinite(ref).all())
+    assert float((hits.depth - ref).abs().max()) <= 3.0 / 3000 + 1e-4
 
 
 # ---------------------------------------------------------------------------------------------

@@ -75,10 +75,44 @@ class Colon:
         g = self.table[i, G] + self.table[i, DG] * delta[..., None]
         return (g * fourier_basis(np.cos(theta), np.sin(theta))).sum(-1)
 
+    def bounds(self, half_window: float = 2.0) -> np.ndarray:
+        """(M, 3) upper bounds on derivatives of ``r(s, theta)`` over ``[s - half_window, s + half_window]`` cm.
+
+        Columns ``[R_ss, R_st, R_tt]``: max ``|d2r/ds2|`` (1/cm), max ``|d2r/ds dtheta|`` (cm/cm) and max
+        ``|d2r/dtheta2| + 2 |dr/dtheta|`` (cm) over theta and the window, from the Fourier coefficients
+        (``|a cos kt + b sin kt| <= hypot(a, b)``), times 1.25 for the sampled model's seams. Cached per
+        window. The plane march (:mod:`.march`) bounds the wall function's curvature along a ray with them.
+        """
+        cache = self.__dict__.setdefault("_bounds", {})
+        if half_window not in cache:
+            g, dg = self.table[:, G], self.table[:, DG]
+            d2g = np.gradient(dg, self.ds, axis=0)
+            h = np.hypot
+            r_ss = np.abs(d2g[:, 0]) + h(d2g[:, 1], d2g[:, 2]) + h(d2g[:, 3], d2g[:, 4])
+            r_st = 3 * h(dg[:, 1], dg[:, 2]) + h(dg[:, 3], dg[:, 4])
+            r_tt = 15 * h(g[:, 1], g[:, 2]) + 3 * h(g[:, 3], g[:, 4])
+            raw = np.stack([r_ss, r_st, r_tt], 1) * 1.25
+            w = max(1, int(round(half_window / self.ds)))
+            cache[half_window] = _running_max(raw, w)
+        return cache[half_window]
+
     def min_radius(self) -> np.ndarray:
         """(M,) lower bound of the radius over theta at each sample (cm)."""
         g = self.table[:, G]
         return g[:, 0] - np.hypot(g[:, 1], g[:, 2]) - np.hypot(g[:, 3], g[:, 4])
+
+
+def _running_max(x: np.ndarray, w: int) -> np.ndarray:
+    """(M, C) -> (M, C): max over rows ``[i - w, i + w]`` (clipped at the ends), by doubling."""
+    out = x.copy()
+    span = 0  # out[i] = max over [i - span, i + span]
+    while span < w:
+        k = min(span + 1, w - span)  # grow the window by k on each side
+        shifted_lo = np.concatenate([np.repeat(out[:1], k, 0), out[:-k]]) if k < len(out) else np.repeat(out[:1], len(out), 0)
+        shifted_hi = np.concatenate([out[k:], np.repeat(out[-1:], k, 0)]) if k < len(out) else np.repeat(out[-1:], len(out), 0)
+        out = np.maximum(out, np.maximum(shifted_lo, shifted_hi))
+        span += k
+    return out
 
 
 def fourier_basis(cos_t, sin_t):

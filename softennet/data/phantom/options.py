@@ -13,7 +13,7 @@ from typing import Optional
 from softennet.errors import UserError
 
 # Bumped whenever the renderer's output for the same options changes (invalidates caches).
-RENDER_VERSION = 1
+RENDER_VERSION = 2
 CAMERAS = ("pinhole", "double_sphere")
 DEFAULT_FOV = {"pinhole": 90.0, "double_sphere": 120.0}
 DEPTH_CODE_MAX = 65280  # SimCol3D: depth_cm = code / 65280 * 20

@@ -81,13 +81,15 @@ def stack_windows(wins: list[Window]) -> Window:
 
 
 def camera_window(colon: "_c.Colon", s_cam: float, R_c2w: np.ndarray, t_c2w: np.ndarray,
-                  behind: float = 4.0, ahead: float = 45.0) -> Window:
+                  behind: float = 4.0, ahead: float = 45.0, extra: np.ndarray | None = None) -> Window:
     """Table samples within ``[s_cam - behind, s_cam + ahead]`` cm, in the camera frame (B = 1).
 
     Args:
         colon: the colon.
         s_cam: arc length of the camera's nearest centreline point (cm).
         R_c2w: (3, 3) camera-to-world rotation; t_c2w: (3,) camera centre in world (cm).
+        extra: optional (M_colon, k) frame-independent per-sample columns appended as rows 24.. (the
+            plane march's bounds).
     """
     ds = colon.ds
     i0 = max(0, int(np.floor((s_cam - behind) / ds)))
@@ -97,7 +99,10 @@ def camera_window(colon: "_c.Colon", s_cam: float, R_c2w: np.ndarray, t_c2w: np.
     c = (win[:, _c.C] - t_c2w) @ Rw2c.T
     Tv, Nv, Bv = (win[:, sl] @ Rw2c.T for sl in (_c.T, _c.N, _c.B))
     dots = [(c * v).sum(1, keepdims=True) for v in (Tv, Nv, Bv)]
-    rows = np.concatenate([Tv, Nv, Bv, *dots, win[:, _c.G], win[:, _c.DG], win[:, _c.K]], axis=1).T
+    cols = [Tv, Nv, Bv, *dots, win[:, _c.G], win[:, _c.DG], win[:, _c.K]]
+    if extra is not None:
+        cols.append(extra[i0:i1])
+    rows = np.concatenate(cols, axis=1).T
     return Window(rows=torch.from_numpy(np.ascontiguousarray(rows, dtype=np.float32)), ds=ds,
                   s0=torch.tensor([i0 * ds], dtype=torch.float64),
                   u_cam=torch.tensor([(s_cam - i0 * ds) / ds], dtype=torch.float32),
@@ -136,7 +141,8 @@ class _Local:
     predict the guess at the next point.
     """
 
-    __slots__ = ("f", "fz", "grad", "u_proj", "du_dz", "trusted", "delta", "rho", "cos", "sin", "r_s", "r_t", "G")
+    __slots__ = ("f", "fz", "grad", "u_proj", "du_dz", "trusted", "delta", "rho", "cos", "sin", "r_s", "r_t", "G",
+                 "jac")
 
     def __init__(self, win: Window, dx, dy, z, u, lo, hi, derivatives: bool = True):
         i = torch.minimum(torch.maximum(u.round(), lo), hi).long()
@@ -160,6 +166,7 @@ class _Local:
         self.u_proj = i.to(z.dtype) + delta / (jac * win.ds)
         self.du_dz = dT / (jac * win.ds)
         self.trusted = delta.abs() <= _TRUST * win.ds
+        self.jac = jac
         self.delta = delta
         self.rho, self.cos, self.sin, self.G = rho, c, s, G
         if not derivatives:
@@ -309,9 +316,9 @@ def _finish(win: Window, dirs, frame, z, u, evals) -> Hits:
     Bv = G[_BX:_BZ + 1].T
     e_rho = Nv * c[:, None] + Bv * s[:, None]
     e_theta = Bv * c[:, None] - Nv * s[:, None]
-    # grad(r - rho) points into the lumen: that is the shading normal
-    inward = Tv * loc.r_s[:, None] + e_theta * (loc.r_t / loc.rho)[:, None] - e_rho
-    normal = inward / inward.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    # grad(r - rho) = T r_s / jac + e_theta r_t / rho - e_rho points into the lumen: the shading normal
+    inward = Tv * (loc.r_s / loc.jac)[:, None] + e_theta * (loc.r_t / loc.rho)[:, None] - e_rho
+    normal = inward / torch.sqrt((inward * inward).sum(1, keepdim=True)).clamp_min(1e-12)
     s_abs = win.s0.index_select(0, frame) + (loc.u_proj.double() - lo.double()) * win.ds
     return Hits(depth=z, s=s_abs.to(z.dtype), cos_t=c, sin_t=s, rho=loc.rho, normal=normal, hit=hit,
                 u=loc.u_proj, ray_evals=evals)

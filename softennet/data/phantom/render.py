@@ -35,7 +35,7 @@ import torch
 
 from softennet import __version__
 from softennet.data.phantom import colon as _colon
-from softennet.data.phantom import raycast, shading, texture
+from softennet.data.phantom import march, raycast, shading, texture
 from softennet.data.phantom.options import (DEPTH_CODE_MAX, RENDER_VERSION, PhantomOptions, camera_vector,
                                             options_hash, sequence_name, splits)
 from softennet.data.phantom.trajectory import make_trajectory
@@ -95,9 +95,10 @@ class SequenceRenderer:
         if not bool(valid.all()):
             raise UserError(f"phantom: {int((~valid).sum())} pixels have no forward ray for camera={o.camera} "
                             f"fov_deg={o.fov:g} xi={o.xi} alpha={o.alpha}: lower fov_deg")
-        self.grid = raycast.RayGrid(rays[0], valid[0], o.size, o.size)
+        self.grid = march.TileGrid(rays[0], valid[0], o.size, o.size)
         self.rays = self.grid.rays
-        self.ray_len = self.grid.ray_len
+        self.ray_len = self.rays.norm(dim=1)
+        self.bounds = march.window_bounds(self.colon)
         # angular size of a pixel along each ray (radians): footprint for the texture's level of detail
         self.pixel_angle = self._pixel_angle(uv)
         self.ray_evals = 0
@@ -118,8 +119,8 @@ class SequenceRenderer:
         o = self.options
         tr = self.trajectory
         win = raycast.stack_windows([raycast.camera_window(self.colon, float(tr.s[k]), tr.R[k], tr.t[k],
-                                                           ahead=Z_FAR_CM * 1.5) for k in frames])
-        hits = raycast.trace_image(win, self.grid, Z_FAR_CM)
+                                                           ahead=Z_FAR_CM * 1.5, extra=self.bounds) for k in frames])
+        hits = march.trace_image(win, self.grid, Z_FAR_CM)
         self.ray_evals += hits.ray_evals
         B = len(frames)
         rays, ray_len = self.rays.repeat(B, 1), self.ray_len.repeat(B)

@@ -1,0 +1,350 @@
+"""Plane march: ray casting of the colon through its centreline's normal planes, coarse to fine.
+
+Every table sample ``i`` of a camera-frame :class:`~.raycast.Window` defines a plane through
+``c_i`` with normal ``T_i``. A ray ``p = z d`` (``d_z = 1``) crosses it at ``z_i = (c_i . T_i) / a_i``,
+``a_i = d . T_i``, at the in-plane point ``(x, y) = z_i (d . N_i, d . B_i) - (c_i . N_i, c_i . B_i)``, where
+the wall function ``f = r(s_i, theta) - rho`` is exact (no centreline projection to solve). The
+march variable is the arc length ``s``: as ``s`` grows the crossing slides along the ray
+(``dz/ds = [(1 + k1 c.N + k2 c.B) a - c.T (k1 d.N + k2 d.B)] / a^2`` and ``d(x, y)/ds = dz/ds (d.N, d.B)``
+with the table's parallel-transport frame), which gives ``df/ds`` in closed form.
+
+A step from plane ``i`` is safe when a lower bound of ``f`` ahead stays positive:
+``f(s_i + h) >= f_i + f'_i h - M2 h^2 / 2`` with ``M2`` a bound on ``|f''|`` along the ray built from
+:meth:`~.colon.Colon.bounds` and the crossing's lateral speed ``v`` (``|rho''| <= v^2 / rho``,
+``|theta'| <= v / rho``). The largest safe ``h`` is the Newton step far from trouble and shrinks
+near folds, so rays converge quadratically without stepping over thin fold tips; the march moves
+in whole planes (``floor(h / ds)``), ``ds`` being the reference resolution.
+
+Coarse to fine: one cone per tile of a tile hierarchy (e.g. 16, 4, 1 pixels) marches against the
+wall shrunk by the cone's footprint on the plane; each child starts at its parent's last safe
+plane. Pixel rays stop at the first plane outside the wall (linear interpolation of ``f`` to the
+previous plane) or where the Newton step lands within one plane, and a last Newton step of the
+nearest-sample model of :mod:`.raycast` (the reference surface) polishes the depth.
+
+Rays that meet a plane almost edge-on (``a_i < A_MIN |d|``, beyond ~84 degrees from the tangent;
+only in the corners of wide double-sphere views) are handed to :func:`.raycast.trace`.
+
+Work is in large 1-D float32 tensors over all rays of all frames in the batch; finished rays are
+dropped from the working set once a quarter of it is done.
+"""
+from __future__ import annotations
+
+import torch
+
+from softennet.data.phantom import raycast as _rc
+from softennet.data.phantom.raycast import Hits, Window
+
+# extra rows of the window table (after raycast's 24): bounds from Colon.bounds()
+_RSS, _RST, _RTT = 24, 25, 26          # over +-H_MAX
+_LSS, _LST, _LTT = 27, 28, 29          # over +-H_LOCAL
+ROWS = 30
+A_MIN = 0.1        # planes met at a smaller cosine go to the z-march fallback
+H_MAX = 1.5        # cm: longest step (the wide bounds hold over +-2 cm windows)
+H_LOCAL = 0.25     # cm: longest step under the local bounds (which hold over +-0.3 cm)
+RHO_FLOOR = 0.5    # cm: floor of the distance from the centreline inside the curvature bound
+M2_SLACK = (1.3, 0.05)
+OMEGA = 1.5
+OMEGA_CONE = 1.0  # M2 <- 1.3 * M2 + 0.05: unmodelled frame rotation along the step
+
+
+class _Plane:
+    """Wall function at plane columns ``i`` for rays ``(dx, dy, 1)`` (1-D tensors, length n)."""
+
+    __slots__ = ("f", "fp", "z", "zp", "m2", "m2_local", "cap", "rho", "cos_a")
+
+    def __init__(self, win: Window, dx, dy, i, cone=None):
+        G = win.rows.index_select(1, i)
+        a = torch.addcmul(torch.addcmul(G[_rc._TZ], dx, G[_rc._TX]), dy, G[_rc._TY])
+        n_ = torch.addcmul(torch.addcmul(G[_rc._NZ], dx, G[_rc._NX]), dy, G[_rc._NY])
+        b_ = torch.addcmul(torch.addcmul(G[_rc._BZ], dx, G[_rc._BX]), dy, G[_rc._BY])
+        cT, cN, cB = G[_rc._CT], G[_rc._CN], G[_rc._CB]
+        a_safe = a.clamp_min(1e-3)
+        inv_a = 1.0 / a_safe
+        z = cT * inv_a
+        x = z * n_ - cN
+        y = z * b_ - cB
+        rho = torch.sqrt(torch.addcmul(x * x, y, y)).clamp_min_(1e-6)
+        inv_rho = 1.0 / rho
+        c, s = x * inv_rho, y * inv_rho
+        c2 = c * c
+        c3 = c * (4 * c2 - 3)
+        s3 = s * (4 * c2 - 1)
+        g0, g1, g2, g3, g4 = (G[_rc._G0 + k] for k in range(5))
+        r = torch.addcmul(torch.addcmul(torch.addcmul(torch.addcmul(g0, g1, c3), g2, s3), g3, c), g4, s)
+        k1, k2 = G[_rc._K1], G[_rc._K2]
+        dcT = 1 + k1 * cN + k2 * cB
+        da = k1 * n_ + k2 * b_
+        zp = (dcT * a_safe - cT * da) * inv_a * inv_a
+        vx, vy = zp * n_, zp * b_
+        d0, d1, d2, d3, d4 = (G[_rc._D0 + k] for k in range(5))
+        r_s = torch.addcmul(torch.addcmul(torch.addcmul(torch.addcmul(d0, d1, c3), d2, s3), d3, c), d4, s)
+        r_t = 3 * (g2 * c3 - g1 * s3) + g4 * c - g3 * s
+        rho_p = c * vx + s * vy
+        th_p = (c * vy - s * vx) * inv_rho
+        fp = r_s + r_t * th_p - rho_p
+        f = r - rho
+        v = zp.abs() * torch.sqrt(n_ * n_ + b_ * b_)
+        rho_w = rho
+        if cone is not None:
+            # every ray of the cone crosses the plane within R of the axis' crossing: shrink the
+            # wall by R times the in-plane gradient bound (R grows like z: dR/ds = R z' / z)
+            R = cone * z * inv_a
+            rho_w = (rho - R).clamp_min(RHO_FLOOR)
+            grad = 1 + (3 * torch.sqrt(g1 * g1 + g2 * g2) + torch.sqrt(g3 * g3 + g4 * g4)) / rho_w
+            f = f - grad * R
+            fp = fp - grad * R * zp / z.clamp_min(1e-3)
+        rho_b = 0.7 * rho_w.clamp_min(RHO_FLOOR)
+        vr = v / rho_b
+        common = v * vr
+        m2 = G[_RSS] + 2 * G[_RST] * vr + G[_RTT] * vr * vr + common
+        self.m2 = m2 * M2_SLACK[0] + M2_SLACK[1]
+        m2l = G[_LSS] + 2 * G[_LST] * vr + G[_LTT] * vr * vr + common
+        self.m2_local = m2l * M2_SLACK[0] + M2_SLACK[1]
+        # keep rho above 0.7 rho along the step, so the bound above holds
+        self.cap = (0.3 * rho_w.clamp_min(RHO_FLOOR) / v.clamp_min(1e-6)).clamp_max_(H_MAX)
+        self.f, self.fp, self.z, self.zp, self.rho = f, fp, z, zp, rho
+        self.cos_a = a / torch.sqrt(1 + dx * dx + dy * dy)  # edge-on planes: the caller hands the ray over
+
+
+def _safe_step(f, fp, m2, cap):
+    """Largest h with f + fp h - m2 h^2 / 2 > 0 (f > 0), capped; 0 where f <= 0."""
+    fpos = f.clamp_min(0)
+    disc = torch.sqrt(torch.addcmul(fp * fp, m2, fpos, value=2.0))
+    h = 2 * fpos / (disc - fp).clamp_min(1e-12)
+    return torch.minimum(h, cap)
+
+
+def _hermite_root(f0, m0, f1, m1):
+    """Root t in [0, 1] of the cubic Hermite with values f0 > 0 >= f1 and slopes m0, m1 (per unit t):
+    the secant root, then one Newton step on the cubic."""
+    t = (f0 / (f0 - f1).clamp_min(1e-12)).clamp(0, 1)
+    t2, t3 = t * t, t * t * t
+    H = (2 * t3 - 3 * t2 + 1) * f0 + (t3 - 2 * t2 + t) * m0 + (3 * t2 - 2 * t3) * f1 + (t3 - t2) * m1
+    dH = (6 * t2 - 6 * t) * (f0 - f1) + (3 * t2 - 4 * t + 1) * m0 + (3 * t2 - 2 * t) * m1
+    step = H / torch.where(dH < -1e-12, dH, torch.full_like(dH, -1e-12))
+    return (t - step).clamp(0, 1)
+
+
+def march(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Tensor, z_far: float,
+          cone: torch.Tensor | None = None, max_iter: int = 400):
+    """March rays plane by plane from column ``start`` (a plane known to be in front of any wall).
+
+    Args:
+        win: stacked camera-frame window whose rows carry the bound rows (:func:`window_bounds`).
+        dirs: (N, 3) ray directions, ``d_z = 1``; frame: (N,) frame index of each ray.
+        start: (N,) int64 window column to start at.
+        cone: optional (N,) cone footprint factor (:class:`TileGrid`): march the cone instead.
+    Returns:
+        cone: ``(safe, edge, evals)``: safe (N,) int64 last column every ray of the cone is known to
+        reach inside the tube; edge (N,) bool: met an edge-on plane.
+        rays: ``(z, u, edge, evals)``: z (N,) hit z-depth (``inf``: miss), u (N,) hit column (float),
+        edge (N,) bool: rays to trace with the z-march instead.
+    """
+    n = dirs.shape[0]
+    dt = win.rows.dtype
+    ds = win.ds
+    hi = (win.base + win.count - 1).index_select(0, frame)
+    i = torch.minimum(start, hi)
+    out_z = torch.full((n,), float("inf"), dtype=dt)
+    out_u = torch.zeros(n, dtype=dt)
+    out_safe = start.clone()
+    edge_out = torch.zeros(n, dtype=torch.bool)
+    # per-ray state, one row each (columns are exact in float32 below 2^24): directions, column,
+    # last column, ray index, and the previous plane's column, f, f', z, z' (f_prev < 0: none yet)
+    rows = [dirs[:, 0], dirs[:, 1], i, hi, torch.arange(n), i, torch.full((n,), -1.0), torch.zeros(n),
+            torch.zeros(n), torch.zeros(n)]
+    if cone is not None:
+        rows.append(cone)
+    S = torch.stack([r.to(dt) for r in rows])
+    DX, DY, I, HI, IDX, IP, FP_, DP_, ZP_, VP_ = range(10)
+    evals = 0
+    for _ in range(max_iter):
+        i = S[I].long()
+        P = _Plane(win, S[DX], S[DY], i, S[10] if cone is not None else None)
+        evals += i.numel()
+        f = P.f
+        edge = P.cos_a < A_MIN
+        h = torch.maximum(_safe_step(f, P.fp, P.m2, P.cap),
+                          _safe_step(f, P.fp, P.m2_local, P.cap.clamp_max(H_LOCAL)))
+        h = h * (OMEGA if cone is None else OMEGA_CONE)
+        steps = torch.floor(h * (1.0 / ds))
+        outside = f <= 0
+        # cones end where they cannot advance a whole plane; rays where they are outside
+        done = outside | (P.z >= z_far) | edge | (S[I] >= S[HI])
+        if cone is not None:
+            done = done | (steps < 1)
+        if bool(done.any()):
+            last = bool(done.all())
+            fin = None if last else done.nonzero().squeeze(1)
+            sel = (lambda t: t) if last else (lambda t: t.index_select(-1, fin))
+            D = sel(S)
+            ids = D[IDX].long()
+            edge_out[ids] = sel(edge)
+            o, fprev = sel(outside), D[FP_]
+            if cone is not None:
+                out_safe[ids] = torch.where(o & (fprev > 0), D[IP], D[I]).long()
+            else:
+                have = o & (fprev > 0)
+                hcm = (D[I] - D[IP]) * ds
+                f1, m1, z1, w1 = sel(f), sel(P.fp), sel(P.z), sel(P.zp)
+                t = _hermite_root(fprev, D[DP_] * hcm, f1, m1 * hcm)
+                t = torch.where(have, t, torch.ones_like(t))
+                t2, t3 = t * t, t * t * t
+                z0 = torch.where(have, D[ZP_], z1)
+                z_hit = ((2 * t3 - 3 * t2 + 1) * z0 + (t3 - 2 * t2 + t) * D[VP_] * hcm
+                         + (3 * t2 - 2 * t3) * z1 + (t3 - t2) * w1 * hcm)
+                out_z[ids] = torch.where(o, z_hit, torch.full_like(z_hit, float("inf")))
+                out_u[ids] = D[IP] + t * (D[I] - D[IP])
+            if last:
+                S = None
+                break
+            keep = (~done).nonzero().squeeze(1)
+            S = S.index_select(1, keep)
+            f, fp, z, zp, steps = (t.index_select(0, keep) for t in (f, P.fp, P.z, P.zp, steps))
+        else:
+            fp, z, zp = P.fp, P.z, P.zp
+        S[IP] = S[I]
+        S[I] = torch.minimum(S[I] + steps.clamp_min(1), S[HI])
+        S[FP_], S[DP_], S[ZP_], S[VP_] = f, fp, z, zp
+    if S is not None:  # iteration cap: cones stay where they are, rays go to the fallback
+        ids = S[IDX].long()
+        if cone is not None:
+            out_safe[ids] = S[I].long()
+        else:
+            edge_out[ids] = True
+    if cone is not None:
+        return out_safe, edge_out, evals
+    return out_z, out_u, edge_out, evals
+
+
+def window_bounds(colon) -> "np.ndarray":
+    """(M, 6) per-sample bound columns of ``colon`` in the order :func:`march` reads them (rows 24..29 of
+    a window built by ``raycast.camera_window(..., extra=window_bounds(colon))``)."""
+    import numpy as np
+
+    return np.concatenate([colon.bounds(2.0), colon.bounds(H_LOCAL + 0.05)], axis=1)
+
+
+class TileGrid:
+    """Per-pixel rays of an (H, W) camera with a hierarchy of tile cones, computed once.
+
+    rays: (H*W, 3) with ``z == 1`` (row-major); valid: (H*W,) bool. ``levels`` are tile sizes from
+    coarse to fine, each dividing the previous and H, W; level ``k`` has ``(H/k)*(W/k)`` cones with
+    axes (n, 3), ``z == 1``, and footprint factors ``tan(half angle) |axis|^2 * 1.2``.
+    """
+
+    def __init__(self, rays: torch.Tensor, valid: torch.Tensor, H: int, W: int, levels=None):
+        if rays.shape != (H * W, 3):
+            raise ValueError(f"rays must have shape ({H * W}, 3) for a {H}x{W} image, got {tuple(rays.shape)}")
+        self.rays, self.valid, self.H, self.W = rays.contiguous(), valid, H, W
+        self.levels = [k for k in (levels or default_levels(H, W)) if k > 1 and H % k == 0 and W % k == 0]
+        unit = rays / rays.norm(dim=1, keepdim=True)
+        self.axes, self.factor = [], []
+        for k in self.levels:
+            h, w = H // k, W // k
+            tiles = unit.view(h, k, w, k, 3).permute(0, 2, 1, 3, 4).reshape(h * w, k * k, 3)
+            axis = tiles.mean(1)
+            axis = axis / axis.norm(dim=1, keepdim=True)
+            cos_max = (tiles * axis[:, None, :]).sum(-1).min(1).values.clamp(-1, 1)
+            tan_half = torch.sqrt(1 - cos_max ** 2) / cos_max.clamp_min(1e-3)
+            ax = axis / axis[:, 2:3].clamp_min(1e-6)
+            # footprint on a plane crossed at cosine a/|d|: z |d| tan / (a / |d|), stretched for the
+            # spread of directions inside the cone
+            self.axes.append(ax.contiguous())
+            self.factor.append(tan_half * ax.pow(2).sum(1) * (1.2 + 2 * tan_half))
+
+    def children(self, level: int, t: torch.Tensor, B: int) -> torch.Tensor:
+        """(B * tiles of level,) -> (B * tiles of level + 1 (or pixels),): each child takes its parent's value."""
+        k = self.levels[level]
+        kc = self.levels[level + 1] if level + 1 < len(self.levels) else 1
+        r = k // kc
+        h, w = self.H // k, self.W // k
+        return t.view(B, h, 1, w, 1).expand(B, h, r, w, r).reshape(-1)
+
+
+def default_levels(H: int, W: int) -> list[int]:
+    """Tile sizes of the cone hierarchy: 16, 4 (and 2 for images of 128 px and more)."""
+    return [16, 4, 2] if min(H, W) >= 128 else [16, 4] if min(H, W) >= 32 else [4]
+
+
+def surface_attributes(win: Window, rays: torch.Tensor, frame: torch.Tensor, z: torch.Tensor, u: torch.Tensor,
+                       evals: int = 0) -> Hits:
+    """:class:`~.raycast.Hits` at depths ``z`` (N,) (``inf``: miss) with centreline guesses ``u`` (N,) (window
+    columns), on the nearest-sample model of :mod:`.raycast` (its angle, radius and inward normal)."""
+    dt = win.rows.dtype
+    hit = torch.isfinite(z)
+    zz = torch.where(hit, z, torch.zeros_like(z))
+    lo = win.base.index_select(0, frame)
+    hi = lo + win.count.index_select(0, frame) - 1
+    i = torch.minimum(torch.maximum(u.round().long(), lo), hi)
+    G = win.rows.index_select(1, i)
+    dx, dy = rays[:, 0].to(dt).contiguous(), rays[:, 1].to(dt).contiguous()
+    R = _rc
+    dT = torch.addcmul(torch.addcmul(G[R._TZ], dx, G[R._TX]), dy, G[R._TY])
+    dN = torch.addcmul(torch.addcmul(G[R._NZ], dx, G[R._NX]), dy, G[R._NY])
+    dB = torch.addcmul(torch.addcmul(G[R._BZ], dx, G[R._BX]), dy, G[R._BY])
+    delta = zz * dT - G[R._CT]
+    x = zz * dN - G[R._CN]
+    y = zz * dB - G[R._CB]
+    rho = torch.sqrt(torch.addcmul(x * x, y, y)).clamp_min_(1e-6)
+    inv_rho = 1.0 / rho
+    c, s = x * inv_rho, y * inv_rho
+    c2 = c * c
+    c3 = c * (4 * c2 - 3)
+    s3 = s * (4 * c2 - 1)
+    g = [torch.addcmul(G[R._G0 + k], G[R._D0 + k], delta) for k in range(5)]
+    r_s = torch.addcmul(torch.addcmul(torch.addcmul(torch.addcmul(G[R._D0], G[R._D0 + 1], c3), G[R._D0 + 2], s3),
+                                      G[R._D0 + 3], c), G[R._D0 + 4], s)
+    r_t = 3 * (g[2] * c3 - g[1] * s3) + g[4] * c - g[3] * s
+    jac = (1 - G[R._K1] * x - G[R._K2] * y).clamp_min_(0.2)
+    u_proj = i.to(dt) + delta / (jac * win.ds)
+    # grad(r - rho) = T r_s / jac + e_theta r_t / rho - e_rho points into the lumen: the shading normal
+    a_t = r_s / jac
+    a_th = r_t * inv_rho
+    comps = []
+    for k in range(3):
+        Tk, Nk, Bk = G[R._TX + k], G[R._NX + k], G[R._BX + k]
+        e_rho = c * Nk + s * Bk
+        e_th = c * Bk - s * Nk
+        comps.append(a_t * Tk + a_th * e_th - e_rho)
+    nx, ny, nz = comps
+    inv_n = torch.rsqrt(torch.addcmul(torch.addcmul(nx * nx, ny, ny), nz, nz).clamp_min_(1e-24))
+    normal = torch.stack([nx * inv_n, ny * inv_n, nz * inv_n], 1)
+    s_abs = win.s0.index_select(0, frame) + (u_proj.double() - lo.double()) * win.ds
+    return Hits(depth=z, s=s_abs.to(dt), cos_t=c, sin_t=s, rho=rho, normal=normal, hit=hit, u=u_proj, ray_evals=evals)
+
+
+def trace_image(win: Window, grid: TileGrid, z_far: float) -> Hits:
+    """Trace every pixel of every frame in ``win`` (B frames, same camera), coarse to fine.
+
+    ``win`` must carry the bound rows (:func:`window_bounds`). Results are frame-major ``(B * H * W,)``;
+    invalid pixels are misses.
+    """
+    B, HW = win.batch, grid.H * grid.W
+    start = torch.ceil(win.u_cam.double()).long().clamp_max(win.base + win.count - 1)  # first plane ahead
+    evals = 0
+    cur = None
+    for lv, k in enumerate(grid.levels):
+        nt = grid.axes[lv].shape[0]
+        frames = torch.arange(B).repeat_interleave(nt)
+        st = start.index_select(0, frames) if cur is None else cur
+        safe, _, ev = march(win, grid.axes[lv].repeat(B, 1), frames, st, z_far, cone=grid.factor[lv].repeat(B))
+        evals += ev
+        cur = grid.children(lv, safe, B)
+    frames = torch.arange(B).repeat_interleave(HW)
+    rays = grid.rays.repeat(B, 1)
+    st = start.index_select(0, frames) if cur is None else cur
+    z, u, edge, ev = march(win, rays, frames, st, z_far)
+    evals += ev
+    hits = surface_attributes(win, rays, frames, z, u, evals + z.numel())
+    if bool(edge.any()):
+        sel = edge.nonzero().squeeze(1)
+        fb = _rc.trace(win, rays.index_select(0, sel), z_far, frame=frames.index_select(0, sel))
+        for name in ("depth", "s", "cos_t", "sin_t", "rho", "normal", "hit", "u"):
+            getattr(hits, name)[sel] = getattr(fb, name)
+        hits.ray_evals += fb.ray_evals
+    valid = grid.valid.repeat(B)
+    if not bool(valid.all()):
+        hits.depth = torch.where(valid, hits.depth, torch.full_like(hits.depth, float("inf")))
+        hits.hit = hits.hit & valid
+    return hits
