@@ -2,8 +2,9 @@
 
 Per frame it writes, under ``out_dir``:
 
-- ``depth/<name>.png``: 16-bit depth, ``code = round(depth_cm / max_depth_cm * 65535)`` (the model's
-  max depth, 20 cm by default; stated in ``predict.json``), scale-ambiguous like the model's output;
+- ``depth/<name>.png``: 16-bit depth in the SimCol3D convention, ``code = round(depth_cm / 20 * 65280)``
+  (clipped to 65535, i.e. 20.08 cm; stated in ``predict.json``), so the data readers take it back;
+  scale-ambiguous like the model's output;
   ``depth/<name>.exr`` (float32 cm, one channel ``Z``) with ``exr=True``;
 - ``lumen/<name>.png``: 8-bit mask, 255 = lumen, 0 = wall;
 - ``overlay/<name>.png``: the frame with lumen tinted green, the image centre (white cross), the lumen
@@ -332,10 +333,13 @@ def overlay(frame: np.ndarray, mask: np.ndarray, centre: dict) -> np.ndarray:
     return img
 
 
-def encode_depth_png(depth: np.ndarray, max_depth: float) -> np.ndarray:
-    """Depth (H, W) cm -> uint16 (H, W, 1): round(clip(depth, 0, max_depth) / max_depth * 65535)."""
-    code = np.round(np.clip(depth, 0.0, max_depth) / max_depth * 65535.0)
-    return code.astype(np.uint16)[..., None]
+DEPTH_PNG_CM_PER_CODE = 20.0 / 65280.0  # SimCol3D: cm = code / 65280 * 20
+
+
+def encode_depth_png(depth: np.ndarray) -> np.ndarray:
+    """Depth (H, W) cm -> uint16 (H, W, 1): round(depth / 20 * 65280), clipped to [0, 65535]."""
+    code = np.round(np.asarray(depth, np.float64) / DEPTH_PNG_CM_PER_CODE)
+    return np.clip(code, 0, 65535).astype(np.uint16)[..., None]
 
 
 def _csv_value(v) -> str:
@@ -478,7 +482,7 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
                 else:
                     agreement["both_empty"] += 1
             if d is not None:
-                write_png(out_dir / "depth" / f"{name}.png", encode_depth_png(d, model.max_depth))
+                write_png(out_dir / "depth" / f"{name}.png", encode_depth_png(d))
                 if exr:
                     write_exr(out_dir / "depth" / f"{name}.exr", d.astype(np.float32)[..., None])
             write_png(out_dir / "lumen" / f"{name}.png", (mask.astype(np.uint8) * 255)[..., None])
@@ -519,8 +523,9 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
         "frames_with_lumen": n_found, "seconds": seconds, "fps": n_done / seconds if seconds > 0 else None,
         "inference_fps": n_done / infer_s if infer_s > 0 else None, "batch_size": batch_size,
         "model_input_size": [model.height, model.width],
-        "depth_png": {"encoding": "round(depth_cm / max_depth_cm * 65535)", "max_depth_cm": model.max_depth,
-                      "cm_per_code": model.max_depth / 65535.0, "scale": "ambiguous (relative depth)"},
+        "depth_png": {"encoding": "round(depth_cm / 20 * 65280), clipped to 65535 (SimCol3D convention)",
+                      "cm_per_code": DEPTH_PNG_CM_PER_CODE, "model_max_depth_cm": model.max_depth,
+                      "scale": "ambiguous (relative depth)"},
         "outputs": list(model.outputs),
         "lumen_png": "255 = lumen, 0 = wall",
         "lumen_source": "model" if "lumen" in model.outputs else

@@ -131,7 +131,8 @@ def test_folder_outputs_bit_depths_and_centres(model, frames, tmp_path):
     g = round(0.25 * 255) / 255.0
     np.testing.assert_allclose(exr1, 0.1 + 19.9 * g, rtol=1e-6)
     png1 = read_image(out / "depth" / "f_0001.png")[..., 0]
-    assert np.all(png1 == round((0.1 + 19.9 * g) / 20.0 * 65535))
+    assert np.all(png1 == round((0.1 + 19.9 * g) / 20.0 * 65280))  # SimCol3D: cm = code / 65280 * 20
+    np.testing.assert_allclose(png1 / 65280 * 20, exr1, atol=0.5 * 20 / 65280 + 1e-6)  # decodes back
     j1 = lines[0]
     cx, cy = loop_centroid(expect)
     assert j1["lumen_found"] is True and j1["centre_x"] == pytest.approx(cx) and j1["centre_y"] == pytest.approx(cy)
@@ -164,7 +165,7 @@ def test_folder_outputs_bit_depths_and_centres(model, frames, tmp_path):
     assert j3["area_px"] == pytest.approx(ref.sum(), rel=0.15)
 
     info = json.loads((out / "predict.json").read_text())
-    assert info["depth_png"]["max_depth_cm"] == 20.0 and info["model_input_size"] == [H, W]
+    assert info["depth_png"]["cm_per_code"] == 20.0 / 65280 and info["model_input_size"] == [H, W]
 
 
 def test_lumen_centre_largest_region_against_loop():
@@ -260,9 +261,9 @@ def test_video_input(model, tmp_path):
 
 
 def test_depth_png_encoding_clips_and_rounds():
-    code = encode_depth_png(np.array([[0.0, 10.0, 20.0, 25.0, -1.0]]), 20.0)
+    code = encode_depth_png(np.array([[0.0, 10.0, 20.0, 20.5, -1.0]]))
     assert code.dtype == np.uint16 and code.shape == (1, 5, 1)
-    assert code[0, :, 0].tolist() == [0, 32768, 65535, 65535, 0]
+    assert code[0, :, 0].tolist() == [0, 32640, 65280, 65535, 0]
 
 
 def test_cli_imports_no_torch(model, frames, tmp_path):
