@@ -17,15 +17,18 @@ def _umask() -> int:
     return mask
 
 
-def _atomic(path: Path, write: Callable[[str], None]) -> None:
-    """Write through ``write(tmp_path)`` into a temp file beside ``path``, fsync, then rename over it."""
+def atomic_write(path: Path, write: Callable[[str], None], keep_suffix: bool = False) -> Path:
+    """Write ``path`` through ``write(tmp_path)``: a temp file beside it, fsync, then rename over it,
+    so readers see the old file or the whole new one. ``keep_suffix`` gives the temp file the same
+    extension (writers such as OpenImageIO choose the format from it)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix if keep_suffix else ".tmp",
+                               dir=path.parent)
     os.close(fd)
     try:
         write(tmp)
-        os.chmod(tmp, 0o644 & ~_umask())  # mkstemp creates 0600; give run files ordinary permissions
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; give outputs ordinary permissions
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -33,14 +36,19 @@ def _atomic(path: Path, write: Callable[[str], None]) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    return path
 
 
-def atomic_write_text(path: Path, text: str) -> None:
+def atomic_write_bytes(path: Path, data: bytes) -> Path:
     def write(tmp: str) -> None:
-        with open(tmp, "w") as fh:
-            fh.write(text)
+        with open(tmp, "wb") as fh:
+            fh.write(data)
 
-    _atomic(path, write)
+    return atomic_write(path, write)
+
+
+def atomic_write_text(path: Path, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def atomic_write_json(path: Path, data: Any) -> None:
@@ -50,7 +58,7 @@ def atomic_write_json(path: Path, data: Any) -> None:
 def atomic_torch_save(obj: Any, path: Path) -> None:
     import torch
 
-    _atomic(path, lambda tmp: torch.save(obj, tmp))
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
 def append_jsonl(path: Path, record: dict) -> None:

@@ -14,7 +14,6 @@ Two OpenImageIO 3.2 pitfalls handled here (SPEC 1.5):
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Iterable, Optional, Union
 
@@ -22,6 +21,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from softennet.errors import DataError
+from softennet.runfiles import atomic_write
 
 PathLike = Union[str, os.PathLike]
 
@@ -152,10 +152,8 @@ def _write(path: PathLike, array: np.ndarray, oiio_type) -> Path:
     spec.attribute("oiio:UnassociatedAlpha", 1)
     if path.suffix.lower() == ".exr":
         spec.attribute("compression", "zip")
-    # same folder (os.replace stays atomic) and same extension (OIIO picks the writer from it)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
+
+    def write(tmp: str) -> None:
         out = oiio.ImageOutput.create(tmp)
         if out is None:
             raise ImageWriteError(f"{path}: no OpenImageIO writer ({_clean(oiio.geterror())})")
@@ -165,11 +163,9 @@ def _write(path: PathLike, array: np.ndarray, oiio_type) -> Path:
                 raise ImageWriteError(f"{path}: write failed ({_clean(out.geterror())})")
         finally:
             out.close()
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+
+    # same folder (the rename stays atomic) and same extension (OIIO picks the writer from it)
+    atomic_write(path, write, keep_suffix=True)
     return path
 
 
