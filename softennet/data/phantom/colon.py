@@ -96,6 +96,11 @@ class Colon:
             cache[half_window] = _running_max(raw, w)
         return cache[half_window]
 
+    def min_radius_within(self, half_window: float) -> np.ndarray:
+        """(M,) lower bound of the wall radius over theta and ``[s - half_window, s + half_window]`` (cm)."""
+        w = max(1, int(round(half_window / self.ds)))
+        return -_running_max(-self.min_radius()[:, None], w)[:, 0]
+
     def min_radius(self) -> np.ndarray:
         """(M,) lower bound of the radius over theta at each sample (cm)."""
         g = self.table[:, G]

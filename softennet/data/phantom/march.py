@@ -37,10 +37,14 @@ from softennet.data.phantom.raycast import Hits, Window
 # extra rows of the window table (after raycast's 24): bounds from Colon.bounds()
 _RSS, _RST, _RTT = 24, 25, 26          # over +-H_MAX
 _LSS, _LST, _LTT = 27, 28, 29          # over +-H_LOCAL
-ROWS = 30
+_RMIN = 30                             # smallest wall radius over +-H_AXIS
+ROWS = 31
 A_MIN = 0.1        # planes met at a smaller cosine go to the z-march fallback
 H_MAX = 1.5        # cm: longest step (the wide bounds hold over +-2 cm windows)
 H_LOCAL = 0.25     # cm: longest step under the local bounds (which hold over +-0.3 cm)
+H_AXIS = 6.0       # cm: longest step of the lumen bound (smallest radius over +-6 cm)
+VMAX_AXIS = 0.7
+KAPPA = 0.12       # 1/cm: bound on the centreline curvature (ColonParams.max_curvature, with slack)
 RHO_FLOOR = 0.5    # cm: floor of the distance from the centreline inside the curvature bound
 M2_SLACK = (1.3, 0.05)
 OMEGA = 1.5
@@ -50,7 +54,7 @@ OMEGA_CONE = 1.0  # M2 <- 1.3 * M2 + 0.05: unmodelled frame rotation along the s
 class _Plane:
     """Wall function at plane columns ``i`` for rays ``(dx, dy, 1)`` (1-D tensors, length n)."""
 
-    __slots__ = ("f", "fp", "z", "zp", "m2", "m2_local", "cap", "rho", "cos_a")
+    __slots__ = ("f", "fp", "z", "zp", "m2", "m2_local", "cap", "rho", "cos_a", "h_axis")
 
     def __init__(self, win: Window, dx, dy, i, cone=None):
         G = win.rows.index_select(1, i)
@@ -85,6 +89,8 @@ class _Plane:
         f = r - rho
         v = zp.abs() * torch.sqrt(n_ * n_ + b_ * b_)
         rho_w = rho
+        rho_out = rho  # farthest ray of the cone from the centreline
+        v_out = v
         if cone is not None:
             # every ray of the cone crosses the plane within R of the axis' crossing: shrink the
             # wall by R times the in-plane gradient bound (R grows like z: dR/ds = R z' / z)
@@ -92,7 +98,10 @@ class _Plane:
             rho_w = (rho - R).clamp_min(RHO_FLOOR)
             grad = 1 + (3 * torch.sqrt(g1 * g1 + g2 * g2) + torch.sqrt(g3 * g3 + g4 * g4)) / rho_w
             f = f - grad * R
-            fp = fp - grad * R * zp / z.clamp_min(1e-3)
+            dR = R * zp / z.clamp_min(1e-3)
+            fp = fp - grad * dR
+            rho_out = rho + R
+            v_out = v + dR.abs()
         rho_b = 0.7 * rho_w.clamp_min(RHO_FLOOR)
         vr = v / rho_b
         common = v * vr
@@ -102,6 +111,12 @@ class _Plane:
         self.m2_local = m2l * M2_SLACK[0] + M2_SLACK[1]
         # keep rho above 0.7 rho along the step, so the bound above holds
         self.cap = (0.3 * rho_w.clamp_min(RHO_FLOOR) / v.clamp_min(1e-6)).clamp_max_(H_MAX)
+        # lumen bound: r >= r_min ahead and rho(s + h) <= rho + v h + KAPPA (1 + v^2) h^2 / 2, so the
+        # ray stays inside while that stays below r_min (long steps down the middle of the tube)
+        gap = (G[_RMIN] - 1.02 * rho_out - 0.01).clamp_min(0) * (v_out < VMAX_AXIS)
+        kap = KAPPA * (1 + v_out * v_out)
+        self.h_axis = (2 * gap / (v_out + torch.sqrt(torch.addcmul(v_out * v_out, kap, gap, value=2.0)))
+                       ).clamp_max_(H_AXIS)
         self.f, self.fp, self.z, self.zp, self.rho = f, fp, z, zp, rho
         self.cos_a = a / torch.sqrt(1 + dx * dx + dy * dy)  # edge-on planes: the caller hands the ray over
 
@@ -125,8 +140,38 @@ def _hermite_root(f0, m0, f1, m1):
     return (t - step).clamp(0, 1)
 
 
+# rows of march()'s state
+_DX, _DY, _I, _HI, _IDX, _IP, _FP, _DP, _ZP, _VP, _IC, _F, _DF, _Z, _V, _DONE, _OUT, _EDGE = range(18)
+_NROWS = 18
+CONE_TAIL = 0.03  # cones stop once this share of them is still marching
+CHUNK = 65536  # rays per evaluation: temporaries stay small (allocator-friendly, cache-resident)
+
+
+def _step(win: Window, S: torch.Tensor, z_far: float, ds: float, is_cone: bool) -> None:
+    """One march step for the rays of a state chunk ``S`` (rows as above), in place."""
+    # the plane evaluated last time becomes the previous one
+    S[_IP] = S[_IC]
+    S[_FP], S[_DP], S[_ZP], S[_VP] = S[_F], S[_DF], S[_Z], S[_V]
+    S[_IC] = S[_I]
+    i = S[_I].long()
+    P = _Plane(win, S[_DX], S[_DY], i, S[_NROWS] if is_cone else None)
+    f = P.f
+    h = torch.maximum(torch.maximum(_safe_step(f, P.fp, P.m2, P.cap),
+                                    _safe_step(f, P.fp, P.m2_local, P.cap.clamp_max(H_LOCAL))), P.h_axis)
+    steps = torch.floor(h * ((OMEGA_CONE if is_cone else OMEGA) / ds))
+    outside = f <= 0
+    edge = P.cos_a < A_MIN
+    # cones end where they cannot advance a whole plane; rays where they are outside
+    done = outside | (P.z >= z_far) | edge | (S[_I] >= S[_HI])
+    if is_cone:
+        done |= steps < 1
+    S[_F], S[_DF], S[_Z], S[_V] = f, P.fp, P.z, P.zp
+    S[_DONE], S[_OUT], S[_EDGE] = done, outside, edge
+    torch.minimum(S[_I] + steps.clamp_min_(1), S[_HI], out=S[_I])
+
+
 def march(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Tensor, z_far: float,
-          cone: torch.Tensor | None = None, max_iter: int = 400):
+          cone: torch.Tensor | None = None, max_iter: int = 400, min_active: int = 0):
     """March rays plane by plane from column ``start`` (a plane known to be in front of any wall).
 
     Args:
@@ -134,6 +179,9 @@ def march(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Ten
         dirs: (N, 3) ray directions, ``d_z = 1``; frame: (N,) frame index of each ray.
         start: (N,) int64 window column to start at.
         cone: optional (N,) cone footprint factor (:class:`TileGrid`): march the cone instead.
+        max_iter, min_active: stop after ``max_iter`` steps or once at most ``min_active`` rays are still
+            marching (cones: their current plane is safe, the finer level takes over; rays: the
+            z-march takes over).
     Returns:
         cone: ``(safe, edge, evals)``: safe (N,) int64 last column every ray of the cone is known to
         reach inside the tube; edge (N,) bool: met an edge-on plane.
@@ -149,67 +197,52 @@ def march(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Ten
     out_u = torch.zeros(n, dtype=dt)
     out_safe = start.clone()
     edge_out = torch.zeros(n, dtype=torch.bool)
-    # per-ray state, one row each (columns are exact in float32 below 2^24): directions, column,
-    # last column, ray index, and the previous plane's column, f, f', z, z' (f_prev < 0: none yet)
-    rows = [dirs[:, 0], dirs[:, 1], i, hi, torch.arange(n), i, torch.full((n,), -1.0), torch.zeros(n),
-            torch.zeros(n), torch.zeros(n)]
+    # Per-ray state, one row each (float32 holds the integer columns exactly below 2^24): direction,
+    # next column to evaluate, last column, ray index; the previous and the current plane's column,
+    # f, f', z, z' (f < 0 before the first: no previous plane); done / outside / edge-on flags.
+    S = torch.zeros(_NROWS + (cone is not None), n, dtype=dt)
+    S[_DX], S[_DY], S[_I], S[_HI], S[_IDX] = dirs[:, 0], dirs[:, 1], i, hi, torch.arange(n)
+    S[_F] = -1.0
     if cone is not None:
-        rows.append(cone)
-    S = torch.stack([r.to(dt) for r in rows])
-    DX, DY, I, HI, IDX, IP, FP_, DP_, ZP_, VP_ = range(10)
+        S[_NROWS] = cone
     evals = 0
     for _ in range(max_iter):
-        i = S[I].long()
-        P = _Plane(win, S[DX], S[DY], i, S[10] if cone is not None else None)
-        evals += i.numel()
-        f = P.f
-        edge = P.cos_a < A_MIN
-        h = torch.maximum(_safe_step(f, P.fp, P.m2, P.cap),
-                          _safe_step(f, P.fp, P.m2_local, P.cap.clamp_max(H_LOCAL)))
-        h = h * (OMEGA if cone is None else OMEGA_CONE)
-        steps = torch.floor(h * (1.0 / ds))
-        outside = f <= 0
-        # cones end where they cannot advance a whole plane; rays where they are outside
-        done = outside | (P.z >= z_far) | edge | (S[I] >= S[HI])
-        if cone is not None:
-            done = done | (steps < 1)
-        if bool(done.any()):
-            last = bool(done.all())
-            fin = None if last else done.nonzero().squeeze(1)
-            sel = (lambda t: t) if last else (lambda t: t.index_select(-1, fin))
-            D = sel(S)
-            ids = D[IDX].long()
-            edge_out[ids] = sel(edge)
-            o, fprev = sel(outside), D[FP_]
+        m = S.shape[1]
+        if m <= min_active:
+            break
+        evals += m
+        for k in range(0, m, CHUNK):
+            _step(win, S[:, k:k + CHUNK], z_far, ds, cone is not None)
+        done = S[_DONE] > 0
+        n_done = int(done.sum())
+        if n_done:
+            last = n_done == m
+            D = S if last else S.index_select(1, done.nonzero().squeeze(1))
+            ids = D[_IDX].long()
+            edge_out[ids] = D[_EDGE] > 0
+            o = D[_OUT] > 0
+            have = o & (D[_FP] > 0)
             if cone is not None:
-                out_safe[ids] = torch.where(o & (fprev > 0), D[IP], D[I]).long()
+                out_safe[ids] = torch.where(have, D[_IP], D[_IC]).long()
             else:
-                have = o & (fprev > 0)
-                hcm = (D[I] - D[IP]) * ds
-                f1, m1, z1, w1 = sel(f), sel(P.fp), sel(P.z), sel(P.zp)
-                t = _hermite_root(fprev, D[DP_] * hcm, f1, m1 * hcm)
+                hcm = (D[_IC] - D[_IP]) * ds
+                t = _hermite_root(D[_FP], D[_DP] * hcm, D[_F], D[_DF] * hcm)
                 t = torch.where(have, t, torch.ones_like(t))
                 t2, t3 = t * t, t * t * t
-                z0 = torch.where(have, D[ZP_], z1)
-                z_hit = ((2 * t3 - 3 * t2 + 1) * z0 + (t3 - 2 * t2 + t) * D[VP_] * hcm
-                         + (3 * t2 - 2 * t3) * z1 + (t3 - t2) * w1 * hcm)
+                z1 = D[_Z]
+                z0 = torch.where(have, D[_ZP], z1)
+                z_hit = ((2 * t3 - 3 * t2 + 1) * z0 + (t3 - 2 * t2 + t) * D[_VP] * hcm
+                         + (3 * t2 - 2 * t3) * z1 + (t3 - t2) * D[_V] * hcm)
                 out_z[ids] = torch.where(o, z_hit, torch.full_like(z_hit, float("inf")))
-                out_u[ids] = D[IP] + t * (D[I] - D[IP])
+                out_u[ids] = D[_IP] + t * (D[_IC] - D[_IP])
             if last:
                 S = None
                 break
-            keep = (~done).nonzero().squeeze(1)
-            S = S.index_select(1, keep)
-            f, fp, z, zp, steps = (t.index_select(0, keep) for t in (f, P.fp, P.z, P.zp, steps))
-        else:
-            fp, z, zp = P.fp, P.z, P.zp
-        S[IP] = S[I]
-        S[I] = torch.minimum(S[I] + steps.clamp_min(1), S[HI])
-        S[FP_], S[DP_], S[ZP_], S[VP_] = f, fp, z, zp
+            S = S.index_select(1, (~done).nonzero().squeeze(1))
     if S is not None:  # iteration cap: cones stay where they are, rays go to the fallback
-        ids = S[IDX].long()
+        ids = S[_IDX].long()
         if cone is not None:
-            out_safe[ids] = S[I].long()
+            out_safe[ids] = S[_I].long()
         else:
             edge_out[ids] = True
     if cone is not None:
@@ -222,7 +255,8 @@ def window_bounds(colon) -> "np.ndarray":
     a window built by ``raycast.camera_window(..., extra=window_bounds(colon))``)."""
     import numpy as np
 
-    return np.concatenate([colon.bounds(2.0), colon.bounds(H_LOCAL + 0.05)], axis=1)
+    return np.concatenate([colon.bounds(2.0), colon.bounds(H_LOCAL + 0.05),
+                           colon.min_radius_within(H_AXIS + 0.1)[:, None]], axis=1)
 
 
 class TileGrid:
@@ -263,8 +297,9 @@ class TileGrid:
 
 
 def default_levels(H: int, W: int) -> list[int]:
-    """Tile sizes of the cone hierarchy: 16, 4 (and 2 for images of 128 px and more)."""
-    return [16, 4, 2] if min(H, W) >= 128 else [16, 4] if min(H, W) >= 32 else [4]
+    """Tile sizes of the cone hierarchy: 16 and 4 pixels (4 alone below 64 pixels). Finer levels cost
+    more in their own steps than they save the pixels (measured at 64 and 256 pixels)."""
+    return [16, 4] if min(H, W) >= 64 else [4]
 
 
 def surface_attributes(win: Window, rays: torch.Tensor, frame: torch.Tensor, z: torch.Tensor, u: torch.Tensor,
@@ -314,6 +349,18 @@ def surface_attributes(win: Window, rays: torch.Tensor, frame: torch.Tensor, z: 
     return Hits(depth=z, s=s_abs.to(dt), cos_t=c, sin_t=s, rho=rho, normal=normal, hit=hit, u=u_proj, ray_evals=evals)
 
 
+def _chunked_attributes(win, rays, frame, z, u, evals) -> Hits:
+    n = z.numel()
+    parts = [surface_attributes(win, rays[k:k + CHUNK], frame[k:k + CHUNK], z[k:k + CHUNK], u[k:k + CHUNK])
+             for k in range(0, n, CHUNK)]
+    if len(parts) == 1:
+        parts[0].ray_evals = evals
+        return parts[0]
+    cat = {name: torch.cat([getattr(h, name) for h in parts]) for name in
+           ("depth", "s", "cos_t", "sin_t", "rho", "normal", "hit", "u")}
+    return Hits(ray_evals=evals, **cat)
+
+
 def trace_image(win: Window, grid: TileGrid, z_far: float) -> Hits:
     """Trace every pixel of every frame in ``win`` (B frames, same camera), coarse to fine.
 
@@ -328,7 +375,10 @@ def trace_image(win: Window, grid: TileGrid, z_far: float) -> Hits:
         nt = grid.axes[lv].shape[0]
         frames = torch.arange(B).repeat_interleave(nt)
         st = start.index_select(0, frames) if cur is None else cur
-        safe, _, ev = march(win, grid.axes[lv].repeat(B, 1), frames, st, z_far, cone=grid.factor[lv].repeat(B))
+        # the last few cones (down the lumen, along grazing walls) hand over to their children early:
+        # one long tail of small steps at the finest level instead of one per level
+        safe, _, ev = march(win, grid.axes[lv].repeat(B, 1), frames, st, z_far, cone=grid.factor[lv].repeat(B),
+                            min_active=int(CONE_TAIL * nt * B))
         evals += ev
         cur = grid.children(lv, safe, B)
     frames = torch.arange(B).repeat_interleave(HW)
@@ -336,7 +386,7 @@ def trace_image(win: Window, grid: TileGrid, z_far: float) -> Hits:
     st = start.index_select(0, frames) if cur is None else cur
     z, u, edge, ev = march(win, rays, frames, st, z_far)
     evals += ev
-    hits = surface_attributes(win, rays, frames, z, u, evals + z.numel())
+    hits = _chunked_attributes(win, rays, frames, z, u, evals + z.numel())
     if bool(edge.any()):
         sel = edge.nonzero().squeeze(1)
         fb = _rc.trace(win, rays.index_select(0, sel), z_far, frame=frames.index_select(0, sel))

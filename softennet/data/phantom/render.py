@@ -123,21 +123,30 @@ class SequenceRenderer:
         hits = march.trace_image(win, self.grid, Z_FAR_CM)
         self.ray_evals += hits.ray_evals
         B = len(frames)
-        rays, ray_len = self.rays.repeat(B, 1), self.ray_len.repeat(B)
-        hit = hits.hit
-        z = torch.where(hit, hits.depth, torch.zeros_like(hits.depth))
-        points = rays * z[:, None]
-        cos_inc = (-(hits.normal * rays).sum(1) / ray_len).abs().clamp_min(0.2)
-        footprint = ray_len * z * self.pixel_angle.repeat(B) / cos_inc
-        albedo = self.texture.sample(hits.s, hits.cos_t, hits.sin_t, footprint)
-        if o.albedo_only:
-            value = shading.albedo_only(albedo)
-        else:
-            value = shading.shade(points, hits.normal, albedo, self.material, self.lighting)
-        value = torch.where(hit[:, None], value, torch.zeros_like(value))
-        rgb = (value * 255).round().clamp(0, 255).to(torch.uint8).view(B, o.size, o.size, 3).numpy()
+        n = B * o.size * o.size
+        rgb = torch.empty(n, 3, dtype=torch.uint8)
+        HW = o.size * o.size
+        # per-pixel shading in chunks: small temporaries are much cheaper than full-batch ones
+        for k in range(0, n, march.CHUNK):
+            sl = slice(k, min(k + march.CHUNK, n))
+            pix = torch.arange(sl.start, sl.stop) % HW
+            rays, ray_len = self.rays.index_select(0, pix), self.ray_len.index_select(0, pix)
+            hit = hits.hit[sl]
+            z = torch.where(hit, hits.depth[sl], torch.zeros_like(hits.depth[sl]))
+            normal = hits.normal[sl]
+            points = rays * z[:, None]
+            cos_inc = (-(normal * rays).sum(1) / ray_len).abs().clamp_min(0.2)
+            footprint = ray_len * z * self.pixel_angle.index_select(0, pix) / cos_inc
+            albedo = self.texture.sample(hits.s[sl], hits.cos_t[sl], hits.sin_t[sl], footprint)
+            if o.albedo_only:
+                value = shading.albedo_only(albedo)
+            else:
+                value = shading.shade(points, normal, albedo, self.material, self.lighting)
+            value = torch.where(hit[:, None], value, torch.zeros_like(value))
+            rgb[sl] = (value * 255).round().clamp(0, 255).to(torch.uint8)
+        rgb = rgb.view(B, o.size, o.size, 3).numpy()
         cap = o.depth_cap_cm
-        depth = torch.where(hit & (hits.depth < cap), hits.depth, torch.full_like(hits.depth, cap))
+        depth = torch.where(hits.hit & (hits.depth < cap), hits.depth, torch.full_like(hits.depth, cap))
         codes = (depth.double() / 20.0 * DEPTH_CODE_MAX).round().clamp(0, 65535).to(torch.int32)
         codes = codes.numpy().astype(np.uint16).reshape(B, o.size, o.size)
         return [(rgb[b], codes[b]) for b in range(B)]

@@ -44,23 +44,33 @@ LIGHTINGS = (
 def shade(points: torch.Tensor, normal: torch.Tensor, albedo: torch.Tensor, material: Material,
           lighting: Lighting) -> torch.Tensor:
     """Display value (N, 3) in [0, 1] of hits ``points`` (N, 3) cm with inward ``normal`` (N, 3), ``albedo`` (N, 3)."""
-    dist = points.norm(dim=1, keepdim=True).clamp_min(1e-6)
-    view = -points / dist
-    colour = torch.tensor(lighting.colour, dtype=points.dtype)
-    total = torch.zeros_like(albedo)
+    px, py, pz = points.unbind(1)
+    nx, ny, nz = normal.unbind(1)
+    dist2 = torch.addcmul(torch.addcmul(px * px, py, py), pz, pz).clamp_min_(1e-12)
+    inv_dist = torch.rsqrt(dist2)
+    vx, vy, vz = -px * inv_dist, -py * inv_dist, -pz * inv_dist  # view direction
     ks = material.specular * lighting.specular_gain
-    for off in lighting.offsets:
-        to_light = torch.tensor(off, dtype=points.dtype) - points
-        d2 = (to_light * to_light).sum(1, keepdim=True).clamp_min(1e-6)
-        l_dir = to_light / d2.sqrt()
-        ndl = (normal * l_dir).sum(1, keepdim=True).clamp_min(0)
-        half = l_dir + view
-        half = half / half.norm(dim=1, keepdim=True).clamp_min(1e-9)
-        ndh = (normal * half).sum(1, keepdim=True).clamp_min(0)
-        spec = ks * ndh.pow(material.shininess) * (ndl > 0)
-        total = total + colour * (albedo * ndl + spec) / d2
-    value = lighting.exposure * total * torch.exp(-dist / lighting.extinction)
-    return value.clamp(0, 1).pow(1 / GAMMA)
+    diffuse = torch.zeros_like(px)
+    specular = torch.zeros_like(px)
+    for ox, oy, oz in lighting.offsets:
+        lx, ly, lz = ox - px, oy - py, oz - pz
+        d2 = torch.addcmul(torch.addcmul(lx * lx, ly, ly), lz, lz).clamp_min_(1e-6)
+        inv_d2 = 1.0 / d2
+        inv_d = torch.sqrt(inv_d2)
+        lx, ly, lz = lx * inv_d, ly * inv_d, lz * inv_d
+        ndl = torch.addcmul(torch.addcmul(nx * lx, ny, ly), nz, lz).clamp_min_(0)
+        hx, hy, hz = lx + vx, ly + vy, lz + vz
+        inv_h = torch.rsqrt(torch.addcmul(torch.addcmul(hx * hx, hy, hy), hz, hz).clamp_min_(1e-18))
+        ndh = (torch.addcmul(torch.addcmul(nx * hx, ny, hy), nz, hz) * inv_h).clamp_min_(1e-30)
+        # Blinn-Phong lobe, only where the light reaches the surface (the exponent is floored: tiny
+        # lobes would be denormal floats, which are ~50x slower to compute and below 8-bit anyway)
+        lobe = torch.exp((torch.log(ndh) * material.shininess).clamp_min_(-60.0)) * (ndl > 0)
+        diffuse = torch.addcmul(diffuse, ndl, inv_d2)
+        specular = torch.addcmul(specular, lobe, inv_d2)
+    colour = torch.tensor(lighting.colour, dtype=points.dtype)
+    total = (albedo * diffuse[:, None] + (ks * specular)[:, None]) * colour
+    fade = lighting.exposure * torch.exp(dist2.sqrt() * (-1.0 / lighting.extinction))
+    return (total * fade[:, None]).clamp_(0, 1).pow_(1 / GAMMA)
 
 
 def albedo_only(albedo: torch.Tensor) -> torch.Tensor:
