@@ -204,3 +204,33 @@ def test_unreadable_lease_or_status_is_not_trusted(tmp_path, bad):
     d.mkdir()
     (d / "status.json").write_text(bad)
     assert store.read_status("q") == {} and store.state("q") == "pending"
+
+
+def test_select_winner_over_finished_runs(tmp_path):
+    import yaml
+
+    from softennet.sweep.select import select_winner
+    from softennet.sweep.spec import SweepError, load_sweep
+
+    path = tmp_path / "w.yaml"
+    path.write_text(yaml.safe_dump({"name": "w", "base": "cpu", "select": {"metric": "abs_rel", "mode": "min"},
+                                    "variants": [{"label": "a"}, {"label": "b", "overrides": {"model.pathway": "conv"}},
+                                                 {"label": "c", "overrides": {"model.pathway": "none",
+                                                                              "model.tasks": ["lumen"]}},
+                                                 {"label": "d", "overrides": {"loss.w_depth": 0.5}}]}))
+    spec = load_sweep(path)
+    store = RunStore(tmp_path / "runs")
+    with pytest.raises(SweepError, match=r"w: no finished run has metric abs_rel \(0 of 4 runs done"):
+        select_winner([spec], store)
+    values = {"a": {"abs_rel": 0.30, "lumen_iou": 0.5}, "b": {"abs_rel": 0.20, "lumen_iou": 0.7},
+              "c": {"lumen_iou": 0.9}, "d": {"abs_rel": 0.20, "lumen_iou": 0.1}}
+    for v in spec.variants:
+        d = store.run_dir(v.id)
+        d.mkdir(parents=True)
+        (d / "metrics.json").write_text(json.dumps(values[v.label]))
+    winner, metrics = select_winner([spec], store)
+    assert winner.label == "b" and metrics["abs_rel"] == 0.20  # tie with d: the first listed wins
+    assert select_winner([spec], store, metric="lumen_iou", mode="max")[0].label == "c"
+    assert select_winner([spec], store, metric="abs_rel", mode="max")[0].label == "a"
+    with pytest.raises(SweepError, match=r"select: metric: unknown metric 'psnr'"):
+        select_winner([spec], store, metric="psnr")
