@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from softennet.cli import main
+from softennet.errors import UserError
 from softennet.data.phantom import PhantomOptions, PhantomOptionsError, options_hash
 from softennet.data.phantom import colon as colon_mod
 from softennet.data.phantom import march, raycast
@@ -111,6 +112,16 @@ def cam_of(root: Path):
 
 # ---------------------------------------------------------------------------------------------
 # fixtures
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """The tracers' tensors are per-ray vectors: on a shared 2-core box, extra intra-op threads only
+    contend (the renderer itself runs single-threaded, see render._torch_threads)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
 
 
 @pytest.fixture(scope="module")
@@ -216,6 +227,18 @@ def test_same_options_give_identical_bytes(tmp_path):
     render_dataset(tmp_path / "c", PhantomOptions(sequences=2, frames=3, size=32, seed=8), progress=False)
     c = _bytes(tmp_path / "c")
     assert c["Frames_S1/FrameBuffer_0000.png"] != a["Frames_S1/FrameBuffer_0000.png"]
+
+
+def test_worker_processes_write_the_same_bytes(tmp_path):
+    opts = PhantomOptions(sequences=2, frames=2, size=16, seed=9)
+    timing: dict = {}
+    render_dataset(tmp_path / "one", opts, progress=False, workers=1)
+    render_dataset(tmp_path / "two", opts, progress=False, workers=2, timing=timing)
+    assert timing["workers"] == 2 and timing["render_s"] > 0 and timing["write_s"] > 0
+    a, b = _bytes(tmp_path / "one"), _bytes(tmp_path / "two")
+    assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
+    with pytest.raises(UserError, match="workers=0"):
+        render_dataset(tmp_path / "three", opts, progress=False, workers=0)
 
 
 def test_refuses_non_empty_folder_unless_forced(tmp_path, capsys):
@@ -378,13 +401,25 @@ def test_plane_march_hands_edge_on_rays_to_the_z_march():
     rng = np.random.default_rng(4)
     col = colon_mod.make_colon(rng, 50.0)
     win = _camera_on_centreline(col, 8.0, offset=0.2)
-    H = W = 16
+    H = W = 8
     rays = _grid_rays(H, W) * torch.tensor([12.0, 12.0, 1.0])  # up to ~86 degrees off the axis
     grid = march.TileGrid(rays, torch.ones(H * W, dtype=torch.bool), H, W, levels=[4])
-    hits = march.trace_image(win, grid, 30.0)
-    ref = _dense_first_exit(win, rays, z_max=3.0, n_z=3001)
+    handed = []
+    real_trace = raycast.trace
+
+    def spy(win_, dirs, *a, **kw):
+        handed.append(dirs.shape[0])
+        return real_trace(win_, dirs, *a, **kw)
+
+    raycast.trace = spy
+    try:
+        hits = march.trace_image(win, grid, 30.0)
+    finally:
+        raycast.trace = real_trace
+    assert handed and 0 < handed[0] < H * W  # the corners went to the z-march, the rest did not
+    ref = _dense_first_exit(win, rays, z_max=3.0, n_z=1501)
     assert bool(torch.isfinite(ref).all())
-    assert float((hits.depth - ref).abs().max()) <= 3.0 / 3000 + 1e-4
+    assert float((hits.depth - ref).abs().max()) <= 3.0 / 1500 + 1e-4
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,18 +13,25 @@ def _phantom(args: argparse.Namespace) -> int:
     opts = PhantomOptions(seed=args.seed, sequences=args.sequences, frames=args.frames, size=args.size,
                           camera=args.camera, fov_deg=args.fov, xi=args.xi, alpha=args.alpha,
                           albedo_only=args.albedo_only, step_cm=args.step)
+    timing: dict = {}
     t0 = time.perf_counter()
-    man = render_dataset(args.out, opts, force=args.force, progress=not args.quiet)
+    man = render_dataset(args.out, opts, force=args.force, progress=not args.quiet, workers=args.workers,
+                         timing=timing)
     elapsed = time.perf_counter() - t0
     n = opts.sequences * opts.frames
+    render_s = timing.get("render_s", 0.0)
     summary = {"out": str(args.out), "sequences": [s["name"] for s in man["sequences"]], "frames": n,
                "size": opts.size, "camera": opts.camera, "seconds": round(elapsed, 3),
-               "frames_per_second": round(n / elapsed, 3) if elapsed > 0 else None, "splits": man["splits"]}
+               "frames_per_second": round(n / elapsed, 3) if elapsed > 0 else None,
+               "render_frames_per_second": round(n / render_s, 3) if render_s > 0 else None,
+               "workers": timing.get("workers"), "splits": man["splits"]}
     if args.json:
         print(json.dumps(summary, indent=2, sort_keys=True))
     else:
         print(f"wrote {n} frames ({opts.sequences} sequences x {opts.frames}, {opts.size}x{opts.size} px, "
-              f"{opts.camera}) to {args.out} in {elapsed:.1f} s ({summary['frames_per_second']} frames/s)")
+              f"{opts.camera}) to {args.out} in {elapsed:.1f} s ({summary['frames_per_second']} frames/s overall; "
+              f"rendering alone {summary['render_frames_per_second']} frames/s per process, "
+              f"{summary['workers']} process{'es' if summary['workers'] != 1 else ''})")
         print("splits: " + "; ".join(f"{k}: {', '.join(v)}" for k, v in man["splits"].items()))
     return 0
 
@@ -77,6 +84,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     ph.add_argument("--step", type=float, default=0.2, help="mean camera advance per frame in cm (default 0.2)")
     ph.add_argument("--albedo-only", action="store_true",
                     help="write the bare wall albedo (no lights, fall-off or specular): for photometric checks")
+    ph.add_argument("--workers", type=int, default=None,
+                    help="processes rendering sequences in parallel (default: 2 on a multi-core machine for "
+                    "large jobs, else 1; the files do not depend on it)")
     ph.add_argument("--force", action="store_true", help="replace the phantom files in a non-empty folder")
     ph.add_argument("--quiet", action="store_true", help="no progress bar")
     ph.add_argument("--json", action="store_true", help="print a JSON summary")

@@ -38,7 +38,8 @@ from softennet.data.phantom.raycast import Hits, Window
 _RSS, _RST, _RTT = 24, 25, 26          # over +-H_MAX
 _LSS, _LST, _LTT = 27, 28, 29          # over +-H_LOCAL
 _RMIN = 30                             # smallest wall radius over +-H_AXIS
-ROWS = 31
+_MCN, _MCB, _DCT = 31, 32, 33          # -c.N, -c.B, 1 + k1 c.N + k2 c.B (added per batch: prepare())
+ROWS = 34
 A_MIN = 0.1        # planes met at a smaller cosine go to the z-march fallback
 H_MAX = 1.5        # cm: longest step (the wide bounds hold over +-2 cm windows)
 H_LOCAL = 0.25     # cm: longest step under the local bounds (which hold over +-0.3 cm)
@@ -52,73 +53,74 @@ OMEGA_CONE = 1.0  # M2 <- 1.3 * M2 + 0.05: unmodelled frame rotation along the s
 
 
 class _Plane:
-    """Wall function at plane columns ``i`` for rays ``(dx, dy, 1)`` (1-D tensors, length n)."""
+    """Wall function at plane columns ``i`` for rays ``(dx, dy, 1)`` (1-D tensors, length n).
 
-    __slots__ = ("f", "fp", "z", "zp", "m2", "m2_local", "cap", "rho", "cos_a", "h_axis")
+    ``amin_d`` (n,) is ``A_MIN |d|``: planes with ``d . T`` below it are edge-on (``edge``).
+    """
 
-    def __init__(self, win: Window, dx, dy, i, cone=None):
+    __slots__ = ("f", "fp", "z", "zp", "m2", "m2_local", "cap", "edge", "h_axis")
+
+    def __init__(self, win: Window, dx, dy, i, amin_d, cone=None):
+        R = _rc
         G = win.rows.index_select(1, i)
-        a = torch.addcmul(torch.addcmul(G[_rc._TZ], dx, G[_rc._TX]), dy, G[_rc._TY])
-        n_ = torch.addcmul(torch.addcmul(G[_rc._NZ], dx, G[_rc._NX]), dy, G[_rc._NY])
-        b_ = torch.addcmul(torch.addcmul(G[_rc._BZ], dx, G[_rc._BX]), dy, G[_rc._BY])
-        cT, cN, cB = G[_rc._CT], G[_rc._CN], G[_rc._CB]
-        a_safe = a.clamp_min(1e-3)
-        inv_a = 1.0 / a_safe
+        a = torch.addcmul(torch.addcmul(G[R._TZ], dx, G[R._TX]), dy, G[R._TY])
+        n_ = torch.addcmul(torch.addcmul(G[R._NZ], dx, G[R._NX]), dy, G[R._NY])
+        b_ = torch.addcmul(torch.addcmul(G[R._BZ], dx, G[R._BX]), dy, G[R._BY])
+        cT = G[R._CT]
+        self.edge = a < amin_d
+        a_c = a.clamp_min_(1e-3)
+        inv_a = a_c.reciprocal()
         z = cT * inv_a
-        x = z * n_ - cN
-        y = z * b_ - cB
-        rho = torch.sqrt(torch.addcmul(x * x, y, y)).clamp_min_(1e-6)
-        inv_rho = 1.0 / rho
-        c, s = x * inv_rho, y * inv_rho
+        x = torch.addcmul(G[_MCN], z, n_)  # z d.N - c.N
+        y = torch.addcmul(G[_MCB], z, b_)
+        r2 = torch.addcmul(x * x, y, y).clamp_min_(1e-12)
+        inv_rho = r2.rsqrt()
+        rho = r2.mul_(inv_rho)
+        c, s = x.mul_(inv_rho), y.mul_(inv_rho)
         c2 = c * c
-        c3 = c * (4 * c2 - 3)
-        s3 = s * (4 * c2 - 1)
-        g0, g1, g2, g3, g4 = (G[_rc._G0 + k] for k in range(5))
-        r = torch.addcmul(torch.addcmul(torch.addcmul(torch.addcmul(g0, g1, c3), g2, s3), g3, c), g4, s)
-        k1, k2 = G[_rc._K1], G[_rc._K2]
-        dcT = 1 + k1 * cN + k2 * cB
-        da = k1 * n_ + k2 * b_
-        zp = (dcT * a_safe - cT * da) * inv_a * inv_a
-        vx, vy = zp * n_, zp * b_
-        d0, d1, d2, d3, d4 = (G[_rc._D0 + k] for k in range(5))
-        r_s = torch.addcmul(torch.addcmul(torch.addcmul(torch.addcmul(d0, d1, c3), d2, s3), d3, c), d4, s)
-        r_t = 3 * (g2 * c3 - g1 * s3) + g4 * c - g3 * s
-        rho_p = c * vx + s * vy
-        th_p = (c * vy - s * vx) * inv_rho
-        fp = r_s + r_t * th_p - rho_p
-        f = r - rho
-        v = zp.abs() * torch.sqrt(n_ * n_ + b_ * b_)
+        c3 = (c2 * 4).sub_(3).mul_(c)
+        s3 = c2.mul_(4).sub_(1).mul_(s)
+        g0, g1, g2, g3, g4 = (G[R._G0 + k] for k in range(5))
+        f = torch.addcmul(torch.addcmul(torch.addcmul(torch.addcmul(g0, g1, c3), g2, s3), g3, c), g4, s).sub_(rho)
+        # dz/ds along the plane sweep, and f' = r_s + r_theta theta' - rho' with (x, y)' = z' (d.N, d.B)
+        da = torch.addcmul(G[R._K1] * n_, G[R._K2], b_)
+        zp = (G[_DCT] * a_c).addcmul_(cT, da, value=-1).mul_(inv_a).mul_(inv_a)
+        cn = torch.addcmul(c * n_, s, b_)          # rho' / z'
+        sn = torch.addcmul(c * b_, s, n_, value=-1)  # rho theta' / z'
+        r_s = torch.addcmul(torch.addcmul(torch.addcmul(torch.addcmul(G[R._D0], G[R._D0 + 1], c3),
+                                                        G[R._D0 + 2], s3), G[R._D0 + 3], c), G[R._D0 + 4], s)
+        r_t = (g2 * c3).addcmul_(g1, s3, value=-1).mul_(3).addcmul_(g4, c).addcmul_(g3, s, value=-1)
+        fp = r_s.add_(r_t.mul_(inv_rho).mul_(sn).sub_(cn).mul_(zp))
+        v = torch.addcmul(n_ * n_, b_, b_).sqrt_().mul_(zp.abs())  # lateral speed of the crossing
         rho_w = rho
         rho_out = rho  # farthest ray of the cone from the centreline
         v_out = v
         if cone is not None:
-            # every ray of the cone crosses the plane within R of the axis' crossing: shrink the
-            # wall by R times the in-plane gradient bound (R grows like z: dR/ds = R z' / z)
-            R = cone * z * inv_a
-            rho_w = (rho - R).clamp_min(RHO_FLOOR)
+            # every ray of the cone crosses the plane within Rc of the axis' crossing: shrink the
+            # wall by Rc times the in-plane gradient bound (Rc grows like z: dRc/ds = Rc z' / z)
+            Rc = cone * z * inv_a
+            rho_w = (rho - Rc).clamp_min_(RHO_FLOOR)
             grad = 1 + (3 * torch.sqrt(g1 * g1 + g2 * g2) + torch.sqrt(g3 * g3 + g4 * g4)) / rho_w
-            f = f - grad * R
-            dR = R * zp / z.clamp_min(1e-3)
+            f = f - grad * Rc
+            dR = Rc * zp / z.clamp_min(1e-3)
             fp = fp - grad * dR
-            rho_out = rho + R
+            rho_out = rho + Rc
             v_out = v + dR.abs()
-        rho_b = 0.7 * rho_w.clamp_min(RHO_FLOOR)
-        vr = v / rho_b
-        common = v * vr
-        m2 = G[_RSS] + 2 * G[_RST] * vr + G[_RTT] * vr * vr + common
-        self.m2 = m2 * M2_SLACK[0] + M2_SLACK[1]
-        m2l = G[_LSS] + 2 * G[_LST] * vr + G[_LTT] * vr * vr + common
-        self.m2_local = m2l * M2_SLACK[0] + M2_SLACK[1]
+        rho_b = rho_w.clamp_min(RHO_FLOOR)
+        vr = v / (0.7 * rho_b)
+        common = v * vr * M2_SLACK[0]
+        # the bound rows carry the slack already: M2 = S (R_ss + 2 R_st vr + R_tt vr^2 + v vr) + c
+        self.m2 = torch.addcmul(G[_RSS], vr, torch.addcmul(G[_RST], vr, G[_RTT])).add_(common)
+        self.m2_local = torch.addcmul(G[_LSS], vr, torch.addcmul(G[_LST], vr, G[_LTT])).add_(common)
         # keep rho above 0.7 rho along the step, so the bound above holds
-        self.cap = (0.3 * rho_w.clamp_min(RHO_FLOOR) / v.clamp_min(1e-6)).clamp_max_(H_MAX)
+        self.cap = (0.3 * rho_b / v.clamp_min(1e-6)).clamp_max_(H_MAX)
         # lumen bound: r >= r_min ahead and rho(s + h) <= rho + v h + KAPPA (1 + v^2) h^2 / 2, so the
         # ray stays inside while that stays below r_min (long steps down the middle of the tube)
-        gap = (G[_RMIN] - 1.02 * rho_out - 0.01).clamp_min(0) * (v_out < VMAX_AXIS)
-        kap = KAPPA * (1 + v_out * v_out)
-        self.h_axis = (2 * gap / (v_out + torch.sqrt(torch.addcmul(v_out * v_out, kap, gap, value=2.0)))
-                       ).clamp_max_(H_AXIS)
-        self.f, self.fp, self.z, self.zp, self.rho = f, fp, z, zp, rho
-        self.cos_a = a / torch.sqrt(1 + dx * dx + dy * dy)  # edge-on planes: the caller hands the ray over
+        gap = (G[_RMIN] - 1.02 * rho_out - 0.01).clamp_min_(0).mul_(v_out < VMAX_AXIS)
+        kap = (v_out * v_out).add_(1).mul_(KAPPA)
+        root = torch.addcmul(v_out * v_out, kap, gap, value=2.0).sqrt_().add_(v_out)
+        self.h_axis = (2 * gap).div_(root).clamp_max_(H_AXIS)
+        self.f, self.fp, self.z, self.zp = f, fp, z, zp
 
 
 def _safe_step(f, fp, m2, cap):
@@ -141,8 +143,8 @@ def _hermite_root(f0, m0, f1, m1):
 
 
 # rows of march()'s state
-_DX, _DY, _I, _HI, _IDX, _IP, _FP, _DP, _ZP, _VP, _IC, _F, _DF, _Z, _V, _DONE, _OUT, _EDGE = range(18)
-_NROWS = 18
+_DX, _DY, _I, _HI, _IDX, _IP, _FP, _DP, _ZP, _VP, _IC, _F, _DF, _Z, _V, _DONE, _OUT, _EDGE, _AMIN = range(19)
+_NROWS = 19
 CONE_TAIL = 0.03  # cones stop once this share of them is still marching
 CHUNK = 65536  # rays per evaluation: temporaries stay small (allocator-friendly, cache-resident)
 
@@ -154,13 +156,13 @@ def _step(win: Window, S: torch.Tensor, z_far: float, ds: float, is_cone: bool) 
     S[_FP], S[_DP], S[_ZP], S[_VP] = S[_F], S[_DF], S[_Z], S[_V]
     S[_IC] = S[_I]
     i = S[_I].long()
-    P = _Plane(win, S[_DX], S[_DY], i, S[_NROWS] if is_cone else None)
+    P = _Plane(win, S[_DX], S[_DY], i, S[_AMIN], S[_NROWS] if is_cone else None)
     f = P.f
     h = torch.maximum(torch.maximum(_safe_step(f, P.fp, P.m2, P.cap),
                                     _safe_step(f, P.fp, P.m2_local, P.cap.clamp_max(H_LOCAL))), P.h_axis)
     steps = torch.floor(h * ((OMEGA_CONE if is_cone else OMEGA) / ds))
     outside = f <= 0
-    edge = P.cos_a < A_MIN
+    edge = P.edge
     # cones end where they cannot advance a whole plane; rays where they are outside
     done = outside | (P.z >= z_far) | edge | (S[_I] >= S[_HI])
     if is_cone:
@@ -203,6 +205,7 @@ def march(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Ten
     S = torch.zeros(_NROWS + (cone is not None), n, dtype=dt)
     S[_DX], S[_DY], S[_I], S[_HI], S[_IDX] = dirs[:, 0], dirs[:, 1], i, hi, torch.arange(n)
     S[_F] = -1.0
+    S[_AMIN] = A_MIN * torch.sqrt(1 + S[_DX] * S[_DX] + S[_DY] * S[_DY])
     if cone is not None:
         S[_NROWS] = cone
     evals = 0
@@ -248,6 +251,25 @@ def march(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Ten
     if cone is not None:
         return out_safe, edge_out, evals
     return out_z, out_u, edge_out, evals
+
+
+def prepare(win: Window) -> Window:
+    """``win`` (built with ``extra=window_bounds(colon)``) with the march's derived rows: the bound rows
+    scaled by the slack and ``-c.N``, ``-c.B``, ``1 + k1 c.N + k2 c.B`` appended."""
+    rows = win.rows
+    if rows.shape[0] == ROWS:
+        return win
+    if rows.shape[0] != _MCN:
+        raise ValueError(f"window has {rows.shape[0]} rows; build it with extra=window_bounds(colon) "
+                         f"({_MCN} rows)")
+    slack, const = M2_SLACK
+    b = rows[_RSS:_RMIN]
+    scaled = torch.stack([b[0] * slack + const, b[1] * 2 * slack, b[2] * slack,
+                          b[3] * slack + const, b[4] * 2 * slack, b[5] * slack])
+    cN, cB = rows[_rc._CN], rows[_rc._CB]
+    dct = 1 + rows[_rc._K1] * cN + rows[_rc._K2] * cB
+    out = torch.cat([rows[:_RSS], scaled, rows[_RMIN:_RMIN + 1], torch.stack([-cN, -cB, dct])]).contiguous()
+    return Window(rows=out, ds=win.ds, s0=win.s0, u_cam=win.u_cam, base=win.base, count=win.count)
 
 
 def window_bounds(colon) -> "np.ndarray":
@@ -367,6 +389,7 @@ def trace_image(win: Window, grid: TileGrid, z_far: float) -> Hits:
     ``win`` must carry the bound rows (:func:`window_bounds`). Results are frame-major ``(B * H * W,)``;
     invalid pixels are misses.
     """
+    win = prepare(win)
     B, HW = win.batch, grid.H * grid.W
     start = torch.ceil(win.u_cam.double()).long().clamp_max(win.base + win.count - 1)  # first plane ahead
     evals = 0

@@ -157,7 +157,7 @@ class SequenceRenderer:
         return P[:, :3, 3], matrix_to_quaternion_xyzw(P[:, :3, :3])
 
 
-def frames_per_batch(size: int, rays: int = 2 ** 18) -> int:
+def frames_per_batch(size: int, rays: int = 2 ** 19) -> int:
     """Frames traced together: about ``rays`` rays per batch (amortises the per-iteration
     overhead of the few rays still searching at the end of each trace)."""
     return max(1, rays // (size * size))
@@ -267,20 +267,31 @@ def _progress(enabled: bool):
 
 
 def render_sequence(options: PhantomOptions, index: int, out_dir: Path,
-                    advance: Optional[Callable[[], None]] = None) -> dict:
-    """Render sequence ``index`` into ``out_dir`` (frames folder + pose files); returns its manifest entry."""
+                    advance: Optional[Callable[[], None]] = None, timing: Optional[dict] = None) -> dict:
+    """Render sequence ``index`` into ``out_dir`` (frames folder + pose files); returns its manifest entry.
+
+    ``timing``, when given, gets ``render_s`` (tracing and shading) and ``write_s`` (PNG files) added.
+    """
+    import time
+
     out_dir = Path(out_dir)
     r = SequenceRenderer(options, index)
     batch = frames_per_batch(options.size)
     final = out_dir / f"Frames_{r.name}"
     tmp = out_dir / f".tmp-Frames_{r.name}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
+    render_s = write_s = 0.0
     try:
         for start in range(0, options.frames, batch):
             ks = list(range(start, min(start + batch, options.frames)))
-            for k, (rgb, codes) in zip(ks, r.render(ks)):
+            t0 = time.perf_counter()
+            images = r.render(ks)
+            render_s += time.perf_counter() - t0
+            for k, (rgb, codes) in zip(ks, images):
+                t0 = time.perf_counter()
                 write_png(tmp / f"FrameBuffer_{k:04d}.png", rgb)
                 write_png(tmp / f"Depth_{k:04d}.png", codes)
+                write_s += time.perf_counter() - t0
                 if advance:
                     advance()
         pos, quat = r.poses_unity()
@@ -290,10 +301,28 @@ def render_sequence(options: PhantomOptions, index: int, out_dir: Path,
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    if timing is not None:
+        timing["render_s"] = timing.get("render_s", 0.0) + render_s
+        timing["write_s"] = timing.get("write_s", 0.0) + write_s
     return {"name": r.name, "material": r.material_id, "lighting": r.lighting_id,
             "material_name": r.material.name, "lighting_name": r.lighting.name, "frames": options.frames,
             "radius_cm": round(float(r.colon.params.radius), 6), "ray_evals_per_pixel":
             round(r.ray_evals / (options.frames * options.size ** 2), 3)}
+
+
+def _worker_sequence(options: PhantomOptions, index: int, out_dir: str) -> tuple[dict, dict]:
+    """Process-pool entry: one sequence, single-threaded (see :func:`_torch_threads`)."""
+    timing: dict = {}
+    with _torch_threads(1), torch.no_grad():
+        entry = render_sequence(options, index, Path(out_dir), timing=timing)
+    return entry, timing
+
+
+def default_workers(options: PhantomOptions) -> int:
+    """Processes for :func:`render_dataset`: one per core (at most 2) for jobs of more than ~2 s,
+    else 1 (starting a worker costs about a second). Output bytes do not depend on it."""
+    big = options.sequences >= 2 and options.frames * options.size ** 2 >= 2 ** 21
+    return max(1, min(2, os.cpu_count() or 1, options.sequences)) if big else 1
 
 
 def manifest_for(options: PhantomOptions, entries: list[dict]) -> dict:
@@ -329,21 +358,46 @@ def manifest_for(options: PhantomOptions, entries: list[dict]) -> dict:
 
 
 def render_dataset(out_dir: Union[str, Path], options: PhantomOptions, force: bool = False,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, workers: Optional[int] = None, timing: Optional[dict] = None) -> dict:
     """Render the whole data set into ``out_dir`` (refused if it is not empty, unless ``force``).
 
+    ``workers`` processes render sequences in parallel (``None``: :func:`default_workers`); the files
+    are the same for any number. ``timing``, when given, gets ``render_s`` / ``write_s`` summed over
+    sequences (seconds of tracing + shading and of PNG writing) and ``workers``.
     Returns the manifest (also written to ``out_dir/manifest.json``, last).
     """
     out_dir = Path(out_dir)
+    if workers is None:
+        workers = default_workers(options)
+    if not isinstance(workers, int) or workers < 1:
+        raise UserError(f"phantom: workers={workers!r}: expected a positive integer")
     _prepare_out(out_dir, force)
     K = camera_vector(options)
     _atomic_text(out_dir / "cam.txt", _fmt_rows(np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1]]), 6))
-    entries = []
-    with _torch_threads(1), torch.no_grad(), _progress(progress) as bar:
+    timing = {} if timing is None else timing
+    timing["workers"] = workers
+    entries: list[Optional[dict]] = [None] * options.sequences
+    with _progress(progress) as bar:
         task = bar.add_task(f"{options.sequences} x {options.frames} frames, {options.size} px",
                             total=options.sequences * options.frames)
-        for i in range(options.sequences):
-            entries.append(render_sequence(options, i, out_dir, advance=lambda: bar.advance(task)))
+        if workers == 1:
+            with _torch_threads(1), torch.no_grad():
+                for i in range(options.sequences):
+                    entries[i] = render_sequence(options, i, out_dir, advance=lambda: bar.advance(task),
+                                                 timing=timing)
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+                futures = {pool.submit(_worker_sequence, options, i, str(out_dir)): i
+                           for i in range(options.sequences)}
+                for fut in as_completed(futures):
+                    entry, t = fut.result()
+                    entries[futures[fut]] = entry
+                    for key in ("render_s", "write_s"):
+                        timing[key] = timing.get(key, 0.0) + t.get(key, 0.0)
+                    bar.advance(task, options.frames)
     man = manifest_for(options, entries)
     _atomic_text(out_dir / "manifest.json", json.dumps(man, indent=2, sort_keys=True) + "\n")
     return man
