@@ -38,8 +38,8 @@ from softennet.data.phantom.raycast import Hits, Window
 _RSS, _RST, _RTT = 24, 25, 26          # over +-H_MAX
 _LSS, _LST, _LTT = 27, 28, 29          # over +-H_LOCAL
 _RMIN = 30                             # smallest wall radius over +-H_AXIS
-_MCN, _MCB, _DCT = 31, 32, 33          # -c.N, -c.B, 1 + k1 c.N + k2 c.B (added per batch: prepare())
-ROWS = 34
+_DCT = 31                              # 1 + k1 c.N + k2 c.B: d(c.T)/ds (added per batch: prepare())
+ROWS = 32
 A_MIN = 0.1        # planes met at a smaller cosine go to the z-march fallback
 H_MAX = 1.5        # cm: longest step (the wide bounds hold over +-2 cm windows)
 H_LOCAL = 0.25     # cm: longest step under the local bounds (which hold over +-0.3 cm)
@@ -71,8 +71,8 @@ class _Plane:
         a_c = a.clamp_min_(1e-3)
         inv_a = a_c.reciprocal()
         z = cT * inv_a
-        x = torch.addcmul(G[_MCN], z, n_)  # z d.N - c.N
-        y = torch.addcmul(G[_MCB], z, b_)
+        x = (z * n_).sub_(G[R._CN])  # crossing point in the plane: z d.N - c.N, z d.B - c.B
+        y = (z * b_).sub_(G[R._CB])
         r2 = torch.addcmul(x * x, y, y).clamp_min_(1e-12)
         inv_rho = r2.rsqrt()
         rho = r2.mul_(inv_rho)
@@ -255,20 +255,20 @@ def march(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Ten
 
 def prepare(win: Window) -> Window:
     """``win`` (built with ``extra=window_bounds(colon)``) with the march's derived rows: the bound rows
-    scaled by the slack and ``-c.N``, ``-c.B``, ``1 + k1 c.N + k2 c.B`` appended."""
+    scaled by the slack and ``1 + k1 c.N + k2 c.B`` appended."""
     rows = win.rows
     if rows.shape[0] == ROWS:
         return win
-    if rows.shape[0] != _MCN:
+    if rows.shape[0] != _DCT:
         raise ValueError(f"window has {rows.shape[0]} rows; build it with extra=window_bounds(colon) "
-                         f"({_MCN} rows)")
+                         f"({_DCT} rows)")
     slack, const = M2_SLACK
     b = rows[_RSS:_RMIN]
     scaled = torch.stack([b[0] * slack + const, b[1] * 2 * slack, b[2] * slack,
                           b[3] * slack + const, b[4] * 2 * slack, b[5] * slack])
     cN, cB = rows[_rc._CN], rows[_rc._CB]
     dct = 1 + rows[_rc._K1] * cN + rows[_rc._K2] * cB
-    out = torch.cat([rows[:_RSS], scaled, rows[_RMIN:_RMIN + 1], torch.stack([-cN, -cB, dct])]).contiguous()
+    out = torch.cat([rows[:_RSS], scaled, rows[_RMIN:_RMIN + 1], dct[None]]).contiguous()
     return Window(rows=out, ds=win.ds, s0=win.s0, u_cam=win.u_cam, base=win.base, count=win.count)
 
 

@@ -143,17 +143,23 @@ class MipTexture:
         lod = torch.log2((footprint / self.texel).clamp_min(1.0)).clamp_max(len(self.levels) - 1)
         lo = lod.floor()
         w_hi = lod - lo
-        out = torch.zeros(s.shape[0], 3, dtype=s.dtype)
-        lo_i = lo.long()
+        # bucket the samples by level once (stable sort), then each level samples a contiguous run:
+        # its own samples at weight 1 - w_hi and the level below's at weight w_hi
+        order = torch.sort(lo.to(torch.uint8), stable=True).indices  # uint8 keys: a radix sort
+        counts = torch.bincount(lo.long(), minlength=len(self.levels)).tolist()
+        xs, ys, wh = x0.index_select(0, order), y0.index_select(0, order), w_hi.index_select(0, order)
+        acc = torch.zeros(s.shape[0], 3, dtype=s.dtype)
+        ends = [0]
+        for c in counts:
+            ends.append(ends[-1] + c)
         for lvl in range(len(self.levels)):
-            a = (lo_i == lvl).nonzero().squeeze(1)
-            b = (lo_i == lvl - 1).nonzero().squeeze(1)
-            if a.numel() == 0 and b.numel() == 0:
-                continue
-            sel = torch.cat([a, b])
-            w = torch.cat([1 - w_hi[a], w_hi[b]])
-            out.index_add_(0, sel, self._sample_level(lvl, x0[sel], y0[sel]) * w[:, None])
-        return out
+            a0, a1 = ends[lvl], ends[lvl + 1]                               # lo == lvl: weight 1 - w_hi
+            b0, b1 = (ends[lvl - 1], ends[lvl]) if lvl > 0 else (0, 0)      # lo == lvl - 1: weight w_hi
+            if a1 > a0:
+                acc[a0:a1].addcmul_(self._sample_level(lvl, xs[a0:a1], ys[a0:a1]), (1 - wh[a0:a1])[:, None])
+            if b1 > b0:
+                acc[b0:b1].addcmul_(self._sample_level(lvl, xs[b0:b1], ys[b0:b1]), wh[b0:b1, None])
+        return torch.empty_like(acc).index_copy_(0, order, acc)
 
     def _sample_level(self, lvl: int, x0: torch.Tensor, y0: torch.Tensor) -> torch.Tensor:
         tex = self.levels[lvl]
