@@ -1,8 +1,9 @@
 """The embedded colon phantom (SPEC 1.4): a procedural colon rendered into the SimCol3D layout.
 
 Modules, one job each: :mod:`.options` (what to render, no torch), :mod:`.colon` (tube geometry),
-:mod:`.trajectory` (camera path), :mod:`.texture` (wall albedo), :mod:`.raycast` (vectorised ray
-casting), :mod:`.shading` (lights), :mod:`.render` (frames, files, cache).
+:mod:`.trajectory` (camera path), :mod:`.texture` (wall albedo), :mod:`.march` (the renderer's ray
+casting: plane march, coarse to fine), :mod:`.raycast` (camera-frame windows and the z-march, its
+fallback and test reference), :mod:`.shading` (lights), :mod:`.render` (frames, files, cache).
 
 ``render_dataset``, ``ensure_phantom``, ``options_from_config`` and ``default_cache_root`` are
 loaded on first access, so importing this package (or its options) does not import torch.

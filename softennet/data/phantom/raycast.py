@@ -1,4 +1,7 @@
-"""Vectorised ray casting of the procedural colon (torch, all rays of a frame at once).
+"""Camera-frame windows of the colon table, and the z-march: ray casting along the z-depth.
+
+The renderer traces with :mod:`.march` (plane march); the z-march here is its fallback for rays that
+meet the centreline's normal planes edge-on, and an independent second tracer for the tests.
 
 Rays start at the camera centre, which lies inside the tube. Along a ray ``p(z) = z * d`` (``d`` has
 ``d_z = 1``, so the march variable ``z`` is the z-depth) the wall function
