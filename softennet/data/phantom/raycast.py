@@ -97,19 +97,34 @@ def camera_window(colon: "_c.Colon", s_cam: float, R_c2w: np.ndarray, t_c2w: np.
     ds = colon.ds
     i0 = max(0, int(np.floor((s_cam - behind) / ds)))
     i1 = min(colon.table.shape[0], int(np.ceil((s_cam + ahead) / ds)) + 1)
-    win = colon.table[i0:i1]
-    Rw2c = np.asarray(R_c2w, dtype=np.float64).T
-    c = (win[:, _c.C] - t_c2w) @ Rw2c.T
-    Tv, Nv, Bv = (win[:, sl] @ Rw2c.T for sl in (_c.T, _c.N, _c.B))
-    dots = [(c * v).sum(1, keepdims=True) for v in (Tv, Nv, Bv)]
-    cols = [Tv, Nv, Bv, *dots, win[:, _c.G], win[:, _c.DG], win[:, _c.K]]
-    if extra is not None:
-        cols.append(extra[i0:i1])
-    rows = np.concatenate(cols, axis=1).T
-    return Window(rows=torch.from_numpy(np.ascontiguousarray(rows, dtype=np.float32)), ds=ds,
+    static, frames = _static_rows(colon, extra)
+    vecs = frames[i0:i1].copy()  # (M, 4, 3): c, T, N, B in world coordinates
+    vecs[:, 0] -= t_c2w
+    # ... in camera coordinates (x_cam = R^T x_world): one (4M, 3) @ (3, 3) product
+    vecs = (vecs.reshape(-1, 3) @ np.asarray(R_c2w, dtype=np.float64)).reshape(-1, 4, 3)
+    rows = np.empty((12 + static.shape[0], i1 - i0), dtype=np.float32)
+    rows[0:9] = vecs[:, 1:].reshape(-1, 9).T
+    rows[9:12] = np.einsum("mj,mkj->km", vecs[:, 0], vecs[:, 1:])  # c.T, c.N, c.B
+    rows[12:] = static[:, i0:i1]
+    return Window(rows=torch.from_numpy(rows), ds=ds,
                   s0=torch.tensor([i0 * ds], dtype=torch.float64),
                   u_cam=torch.tensor([(s_cam - i0 * ds) / ds], dtype=torch.float32),
                   base=torch.zeros(1, dtype=torch.long), count=torch.tensor([i1 - i0]))
+
+
+def _static_rows(colon: "_c.Colon", extra: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-colon constants, cached: (12 + k, M_colon) float32 frame-independent rows (g, dg/ds, k1, k2,
+    then ``extra``) and the (M_colon, 4, 3) float64 centreline points and frames ``c, T, N, B``."""
+    cache = colon.__dict__.setdefault("_static_rows", {})
+    key = None if extra is None else id(extra)
+    if key not in cache:
+        t = colon.table
+        cols = [t[:, _c.G], t[:, _c.DG], t[:, _c.K]] + ([] if extra is None else [extra])
+        rows = np.ascontiguousarray(np.concatenate(cols, axis=1).T, dtype=np.float32)
+        frames = np.ascontiguousarray(np.stack([t[:, _c.C], t[:, _c.T], t[:, _c.N], t[:, _c.B]], 1))
+        cache.clear()  # one extra array per colon at a time (the renderer's bounds)
+        cache[key] = (rows, frames, extra)  # holding extra keeps its id() from being reused
+    return cache[key][0], cache[key][1]
 
 
 @dataclass
