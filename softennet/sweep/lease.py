@@ -13,8 +13,8 @@ also created exclusively): the breaker re-reads the lease, checks it is still th
 and removes it; then it claims normally. So two processes that both see a stale lease never both
 take it over.
 
-The holder refreshes ``heartbeat`` from a daemon thread (``start_heartbeat``); each refresh first
-checks the token is still its own, and marks the lease ``lost`` otherwise (another host decided this
+The holder refreshes its heartbeat (the file's mtime) from a daemon thread (``start_heartbeat``);
+each refresh first checks the token is still its own, and marks the lease ``lost`` otherwise (another host decided this
 holder was dead), so the holder can stop instead of training alongside the new owner.
 """
 from __future__ import annotations
@@ -67,11 +67,18 @@ def pid_alive(pid: int, start: Optional[str] = None) -> bool:
 
 
 def read_lease(run_dir: Path) -> Optional[dict]:
-    """The lease of ``run_dir`` as a dict, or None when there is none (or it cannot be parsed)."""
+    """The lease of ``run_dir`` as a dict, or None when there is none (or it cannot be parsed).
+    ``heartbeat`` is the later of the recorded time and the file's mtime (what heartbeats touch)."""
+    path = Path(run_dir) / LEASE_NAME
     try:
-        return json.loads((Path(run_dir) / LEASE_NAME).read_text())
+        info = json.loads(path.read_text())
+        mtime = path.stat().st_mtime
     except (OSError, ValueError):
         return None
+    if not isinstance(info, dict):
+        return None
+    info["heartbeat"] = max(float(info.get("heartbeat", 0.0)), mtime)
+    return info
 
 
 def is_stale(info: dict, timeout: float = DEFAULT_TIMEOUT_S, now: Optional[float] = None) -> bool:
@@ -161,7 +168,7 @@ class Lease:
                 tmp.unlink()
             current = read_lease(run_dir)
             if current is None:
-                # being replaced by a heartbeat or just released: look again shortly
+                # just released, or unreadable for a moment: look again shortly
                 time.sleep(0.05)
                 continue
             if not is_stale(current, timeout):
@@ -173,14 +180,18 @@ class Lease:
         return None
 
     def heartbeat(self) -> bool:
-        """Refresh the heartbeat; False (and ``lost``) when the lease is no longer ours."""
+        """Refresh the heartbeat; False (and ``lost``) when the lease is no longer ours.
+
+        A heartbeat only touches the file's mtime and never rewrites its content, so even when a
+        new owner replaces the lease between our check and our touch, ownership stays theirs (the
+        touch merely makes their lease look fresh, which it is)."""
         current = read_lease(self.run_dir)
         if current is None or current.get("token") != self.token:
             self.lost = True
             return False
-        self.info = {**self.info, "heartbeat": time.time()}
-        tmp = _write_private(self.path, self.info)
-        os.replace(tmp, self.path)
+        now = time.time()
+        os.utime(self.path, (now, now))
+        self.info = {**self.info, "heartbeat": now}
         return True
 
     def start_heartbeat(self, interval: float = HEARTBEAT_S) -> None:
