@@ -49,6 +49,7 @@ KAPPA = 0.12       # 1/cm: bound on the centreline curvature (ColonParams.max_cu
 RHO_FLOOR = 0.5    # cm: floor of the distance from the centreline inside the curvature bound
 M2_SLACK = (1.3, 0.05)
 OMEGA = 1.5
+OVERSHOOT = 2      # planes a ray may step past its certified step to land just beyond its Newton root
 OMEGA_CONE = 1.0  # M2 <- 1.3 * M2 + 0.05: unmodelled frame rotation along the step
 
 
@@ -161,6 +162,11 @@ def _step(win: Window, S: torch.Tensor, z_far: float, ds: float, is_cone: bool) 
     h = torch.maximum(torch.maximum(_safe_step(f, P.fp, P.m2, P.cap),
                                     _safe_step(f, P.fp, P.m2_local, P.cap.clamp_max(H_LOCAL))), P.h_axis)
     steps = torch.floor(h * ((OMEGA_CONE if is_cone else OMEGA) / ds))
+    if not is_cone and OVERSHOOT:
+        # land on the plane just past the Newton root when it is at most OVERSHOOT planes beyond the
+        # certified step: the bracket's uncertified part is then as thin as a forced one-plane step
+        newton = torch.ceil(f / (-P.fp).clamp_min_(1e-6) * (1.0 / ds))
+        steps = torch.maximum(steps, torch.minimum(newton, steps + OVERSHOOT))
     outside = f <= 0
     edge = P.edge
     # cones end where they cannot advance a whole plane; rays where they are outside
@@ -236,7 +242,7 @@ def march(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Ten
                 z0 = torch.where(have, D[_ZP], z1)
                 z_hit = ((2 * t3 - 3 * t2 + 1) * z0 + (t3 - 2 * t2 + t) * D[_VP] * hcm
                          + (3 * t2 - 2 * t3) * z1 + (t3 - t2) * D[_V] * hcm)
-                out_z[ids] = torch.where(o, z_hit, torch.full_like(z_hit, float("inf")))
+                out_z[ids] = torch.where(o & (z_hit < z_far), z_hit, torch.full_like(z_hit, float("inf")))
                 out_u[ids] = D[_IP] + t * (D[_IC] - D[_IP])
             if last:
                 S = None
