@@ -143,21 +143,23 @@ def _hermite_root(f0, m0, f1, m1):
     return (t - step).clamp(0, 1)
 
 
-# rows of march()'s state
-_DX, _DY, _I, _HI, _IDX, _IP, _FP, _DP, _ZP, _VP, _IC, _F, _DF, _Z, _V, _DONE, _OUT, _EDGE, _AMIN = range(19)
-_NROWS = 19
+# rows of march()'s state: direction, next column to evaluate, last column, ray index, A_MIN |d|;
+# then two banks (the current and the previous plane, swapping roles every step) of column, f, f', z, z'
+_DX, _DY, _I, _HI, _IDX, _AMIN = range(6)
+_BANK = (6, 11)
+_IC, _F, _DF, _Z, _V = range(5)   # offsets inside a bank
+_NROWS = 16                       # (+ the cone footprint factor for cones)
 CONE_TAIL = 0.03  # cones stop once this share of them is still marching
 CHUNK = 65536  # rays per evaluation: temporaries stay small (allocator-friendly, cache-resident)
 
 
-def _step(win: Window, S: torch.Tensor, z_far: float, ds: float, is_cone: bool) -> None:
-    """One march step for the rays of a state chunk ``S`` (rows as above), in place."""
-    # the plane evaluated last time becomes the previous one
-    S[_IP] = S[_IC]
-    S[_FP], S[_DP], S[_ZP], S[_VP] = S[_F], S[_DF], S[_Z], S[_V]
-    S[_IC] = S[_I]
-    i = S[_I].long()
-    P = _Plane(win, S[_DX], S[_DY], i, S[_AMIN], S[_NROWS] if is_cone else None)
+def _step(win: Window, S: torch.Tensor, flags: torch.Tensor, cur: int, z_far: float, ds: float,
+          is_cone: bool) -> None:
+    """One march step for a state chunk ``S`` (rows above) into bank ``cur``; ``flags`` (3, n) bool
+    receives done / outside / edge-on. In place."""
+    c0 = _BANK[cur]
+    S[c0 + _IC] = S[_I]
+    P = _Plane(win, S[_DX], S[_DY], S[_I].long(), S[_AMIN], S[_NROWS] if is_cone else None)
     f = P.f
     h = torch.maximum(torch.maximum(_safe_step(f, P.fp, P.m2, P.cap),
                                     _safe_step(f, P.fp, P.m2_local, P.cap.clamp_max(H_LOCAL))), P.h_axis)
@@ -165,16 +167,15 @@ def _step(win: Window, S: torch.Tensor, z_far: float, ds: float, is_cone: bool) 
     if not is_cone and OVERSHOOT:
         # land on the plane just past the Newton root when it is at most OVERSHOOT planes beyond the
         # certified step: the bracket's uncertified part is then as thin as a forced one-plane step
-        newton = torch.ceil(f / (-P.fp).clamp_min_(1e-6) * (1.0 / ds))
+        newton = torch.ceil(f / (-P.fp).clamp_min(1e-6) * (1.0 / ds))
         steps = torch.maximum(steps, torch.minimum(newton, steps + OVERSHOOT))
     outside = f <= 0
-    edge = P.edge
     # cones end where they cannot advance a whole plane; rays where they are outside
-    done = outside | (P.z >= z_far) | edge | (S[_I] >= S[_HI])
+    done = outside | (P.z >= z_far) | P.edge | (S[_I] >= S[_HI])
     if is_cone:
         done |= steps < 1
-    S[_F], S[_DF], S[_Z], S[_V] = f, P.fp, P.z, P.zp
-    S[_DONE], S[_OUT], S[_EDGE] = done, outside, edge
+    S[c0 + _F], S[c0 + _DF], S[c0 + _Z], S[c0 + _V] = f, P.fp, P.z, P.zp
+    flags[0], flags[1], flags[2] = done, outside, P.edge
     torch.minimum(S[_I] + steps.clamp_min_(1), S[_HI], out=S[_I])
 
 
@@ -205,49 +206,54 @@ def march(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Ten
     out_u = torch.zeros(n, dtype=dt)
     out_safe = start.clone()
     edge_out = torch.zeros(n, dtype=torch.bool)
-    # Per-ray state, one row each (float32 holds the integer columns exactly below 2^24): direction,
-    # next column to evaluate, last column, ray index; the previous and the current plane's column,
-    # f, f', z, z' (f < 0 before the first: no previous plane); done / outside / edge-on flags.
+    # per-ray state (float32 holds the integer columns exactly below 2^24); f < 0 in the previous
+    # bank: no previous plane yet
     S = torch.zeros(_NROWS + (cone is not None), n, dtype=dt)
     S[_DX], S[_DY], S[_I], S[_HI], S[_IDX] = dirs[:, 0], dirs[:, 1], i, hi, torch.arange(n)
-    S[_F] = -1.0
     S[_AMIN] = A_MIN * torch.sqrt(1 + S[_DX] * S[_DX] + S[_DY] * S[_DY])
+    S[_BANK[0] + _F] = S[_BANK[1] + _F] = -1.0
     if cone is not None:
         S[_NROWS] = cone
+    flag_buf = torch.zeros(3, n, dtype=torch.bool)
     evals = 0
+    cur = 0
     for _ in range(max_iter):
         m = S.shape[1]
         if m <= min_active:
             break
         evals += m
+        flags = flag_buf[:, :m]
         for k in range(0, m, CHUNK):
-            _step(win, S[:, k:k + CHUNK], z_far, ds, cone is not None)
-        done = S[_DONE] > 0
+            _step(win, S[:, k:k + CHUNK], flags[:, k:k + CHUNK], cur, z_far, ds, cone is not None)
+        done = flags[0]
         n_done = int(done.sum())
         if n_done:
             last = n_done == m
-            D = S if last else S.index_select(1, done.nonzero().squeeze(1))
+            sel = None if last else done.nonzero().squeeze(1)
+            D = S if last else S.index_select(1, sel)
+            o = flags[1] if last else flags[1].index_select(0, sel)
             ids = D[_IDX].long()
-            edge_out[ids] = D[_EDGE] > 0
-            o = D[_OUT] > 0
-            have = o & (D[_FP] > 0)
+            edge_out[ids] = flags[2] if last else flags[2].index_select(0, sel)
+            c0, p0 = _BANK[cur], _BANK[1 - cur]
+            have = o & (D[p0 + _F] > 0)
             if cone is not None:
-                out_safe[ids] = torch.where(have, D[_IP], D[_IC]).long()
+                out_safe[ids] = torch.where(have, D[p0 + _IC], D[c0 + _IC]).long()
             else:
-                hcm = (D[_IC] - D[_IP]) * ds
-                t = _hermite_root(D[_FP], D[_DP] * hcm, D[_F], D[_DF] * hcm)
+                hcm = (D[c0 + _IC] - D[p0 + _IC]) * ds
+                t = _hermite_root(D[p0 + _F], D[p0 + _DF] * hcm, D[c0 + _F], D[c0 + _DF] * hcm)
                 t = torch.where(have, t, torch.ones_like(t))
                 t2, t3 = t * t, t * t * t
-                z1 = D[_Z]
-                z0 = torch.where(have, D[_ZP], z1)
-                z_hit = ((2 * t3 - 3 * t2 + 1) * z0 + (t3 - 2 * t2 + t) * D[_VP] * hcm
-                         + (3 * t2 - 2 * t3) * z1 + (t3 - t2) * D[_V] * hcm)
+                z1 = D[c0 + _Z]
+                z0 = torch.where(have, D[p0 + _Z], z1)
+                z_hit = ((2 * t3 - 3 * t2 + 1) * z0 + (t3 - 2 * t2 + t) * D[p0 + _V] * hcm
+                         + (3 * t2 - 2 * t3) * z1 + (t3 - t2) * D[c0 + _V] * hcm)
                 out_z[ids] = torch.where(o & (z_hit < z_far), z_hit, torch.full_like(z_hit, float("inf")))
-                out_u[ids] = D[_IP] + t * (D[_IC] - D[_IP])
+                out_u[ids] = D[p0 + _IC] + t * (D[c0 + _IC] - D[p0 + _IC])
             if last:
                 S = None
                 break
             S = S.index_select(1, (~done).nonzero().squeeze(1))
+        cur = 1 - cur
     if S is not None:  # iteration cap: cones stay where they are, rays go to the fallback
         ids = S[_IDX].long()
         if cone is not None:
