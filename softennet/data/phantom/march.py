@@ -8,24 +8,32 @@ march variable is the arc length ``s``: as ``s`` grows the crossing slides along
 (``dz/ds = [(1 + k1 c.N + k2 c.B) a - c.T (k1 d.N + k2 d.B)] / a^2`` and ``d(x, y)/ds = dz/ds (d.N, d.B)``
 with the table's parallel-transport frame), which gives ``df/ds`` in closed form.
 
-A step from plane ``i`` is safe when a lower bound of ``f`` ahead stays positive:
+A step from plane ``i`` is certified when a lower bound of ``f`` ahead stays positive:
 ``f(s_i + h) >= f_i + f'_i h - M2 h^2 / 2`` with ``M2`` a bound on ``|f''|`` along the ray built from
-:meth:`~.colon.Colon.bounds` and the crossing's lateral speed ``v`` (``|rho''| <= v^2 / rho``,
-``|theta'| <= v / rho``). The largest safe ``h`` is the Newton step far from trouble and shrinks
-near folds, so rays converge quadratically without stepping over thin fold tips; the march moves
-in whole planes (``floor(h / ds)``), ``ds`` being the reference resolution.
+:meth:`~.colon.Colon.bounds` (over +-2 cm and over +-0.3 cm, whichever allows more) and the
+crossing's lateral speed ``v`` (``|rho''| <= v^2 / rho``, ``|theta'| <= v / rho``); down the middle of
+the tube a second bound (the smallest radius within 6 cm against ``rho + v h + kappa h^2 / 2``)
+allows long steps. The largest certified ``h`` approaches the Newton step near a smooth wall and
+shrinks near folds, so rays converge quickly without stepping over thin fold tips; the march moves
+in whole planes (``floor(OMEGA h / ds)``; ``OMEGA`` = 1.5 for pixel rays, 1 for cones, the bound
+being conservative by more than that in dense-reference checks), ``ds`` being the table spacing.
 
-Coarse to fine: one cone per tile of a tile hierarchy (e.g. 16, 4, 1 pixels) marches against the
-wall shrunk by the cone's footprint on the plane; each child starts at its parent's last safe
-plane. Pixel rays stop at the first plane outside the wall (linear interpolation of ``f`` to the
-previous plane) or where the Newton step lands within one plane, and a last Newton step of the
-nearest-sample model of :mod:`.raycast` (the reference surface) polishes the depth.
+Coarse to fine: one cone per tile of a tile hierarchy (16 and 4 pixels) marches against the wall
+shrunk by the cone's footprint on the plane; each child starts at its parent's last certified
+plane (the last few percent of slow cones hand over early, so only the pixel level has a long
+tail of steps). A pixel ray stops at the first plane outside the wall; the hit is the root of the
+cubic Hermite of ``f`` (values and slopes) between that plane and the previous one, its depth the
+Hermite of ``z`` there. A ray may land up to ``OVERSHOOT`` planes past its certified step when
+its Newton root is there, which makes the uncertified part of a bracket no thicker than two
+planes (the table's resolution). Surface attributes (angle, radius, normal) come from the
+nearest-sample model of :mod:`.raycast` at the hit.
 
 Rays that meet a plane almost edge-on (``a_i < A_MIN |d|``, beyond ~84 degrees from the tangent;
 only in the corners of wide double-sphere views) are handed to :func:`.raycast.trace`.
 
-Work is in large 1-D float32 tensors over all rays of all frames in the batch; finished rays are
-dropped from the working set once a quarter of it is done.
+Work is in 1-D float32 tensors over all rays of all frames in the batch, evaluated in chunks of
+``CHUNK`` rays (small temporaries are much cheaper than batch-sized ones); finished rays leave the
+working set after every step.
 """
 from __future__ import annotations
 
@@ -44,13 +52,13 @@ A_MIN = 0.1        # planes met at a smaller cosine go to the z-march fallback
 H_MAX = 1.5        # cm: longest step (the wide bounds hold over +-2 cm windows)
 H_LOCAL = 0.25     # cm: longest step under the local bounds (which hold over +-0.3 cm)
 H_AXIS = 6.0       # cm: longest step of the lumen bound (smallest radius over +-6 cm)
-VMAX_AXIS = 0.7
+VMAX_AXIS = 0.7    # the lumen bound only for rays this slow across the planes (v = tan of their angle)
 KAPPA = 0.12       # 1/cm: bound on the centreline curvature (ColonParams.max_curvature, with slack)
 RHO_FLOOR = 0.5    # cm: floor of the distance from the centreline inside the curvature bound
-M2_SLACK = (1.3, 0.05)
-OMEGA = 1.5
+M2_SLACK = (1.3, 0.05)  # M2 <- 1.3 * M2 + 0.05: unmodelled frame rotation along the step
+OMEGA = 1.5        # pixel rays step OMEGA times the certified distance (cones: OMEGA_CONE)
+OMEGA_CONE = 1.0
 OVERSHOOT = 2      # planes a ray may step past its certified step to land just beyond its Newton root
-OMEGA_CONE = 1.0  # M2 <- 1.3 * M2 + 0.05: unmodelled frame rotation along the step
 
 
 class _Plane:
