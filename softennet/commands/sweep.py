@@ -56,6 +56,12 @@ def _fmt_value(v) -> str:
     return str(v)
 
 
+def escape(text: str) -> str:
+    from rich.markup import escape as rich_escape
+
+    return rich_escape(text)
+
+
 def _console():
     from rich.console import Console
 
@@ -82,8 +88,9 @@ def _plan(args: argparse.Namespace) -> int:
     for r in rows:
         diff = ", ".join(f"{k}={_fmt_value(v)}" for k, v in r["overrides"].items()) or "(base)"
         style = _STATE_STYLE.get(r["state"], "")
-        table.add_row(r["id"], r["label"], f"[{style}]{r['state']}[/]", str(r["attempts"]), diff,
-                      ", ".join(r["labels"]))
+        # values such as [depth] would otherwise be read as rich markup and vanish
+        table.add_row(r["id"], escape(r["label"]), f"[{style}]{r['state']}[/]", str(r["attempts"]), escape(diff),
+                      escape(", ".join(r["labels"])))
     _console().print(table)
     print(f"{len(rows)} distinct runs; " + ", ".join(
         f"{sum(r['state'] == s for r in rows)} {s}" for s in ("done", "running", "failed", "pending")))
@@ -115,8 +122,9 @@ def _status(args: argparse.Namespace) -> int:
             p, lease = r.get("progress") or {}, r.get("lease") or {}
             note = f"step {p.get('step', '?')}/{p.get('total_steps', '?')} pid {lease.get('pid')}@{lease.get('host')}"
         style = _STATE_STYLE.get(r["state"], "")
-        table.add_row(r["id"], r["label"], f"[{style}]{r['state']}[/]", str(r["attempts"]),
-                      *[f"{m[c]:.4f}" if isinstance(m.get(c), (int, float)) else "-" for c in columns], note)
+        table.add_row(r["id"], escape(r["label"]), f"[{style}]{r['state']}[/]", str(r["attempts"]),
+                      *[f"{m[c]:.4f}" if isinstance(m.get(c), (int, float)) else "-" for c in columns],
+                      escape(note))
     _console().print(table)
     print(f"{len(rows)} distinct runs in {store.root}; " + ", ".join(
         f"{sum(r['state'] == s for r in rows)} {s}" for s in ("done", "running", "failed", "pending")))
