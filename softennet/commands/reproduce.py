@@ -4,7 +4,8 @@ Stages (each one skips what is already done, so an interrupted job continues whe
 1. sweeps: the CPU-sized twins of the paper's Tables I-III (``sweeps/phantom/``), run together so the
    shared variants train once; the phantom renders into its cache on first use;
 2. report: Tables I-III in every format with figures and provenance (``reports/phantom-cpu/``);
-3. export: the winner of Table III (all its variants predict depth and lumen) to ONNX, verified against PyTorch with onnxruntime, with its card;
+3. export: the Table III run (all its variants predict depth and lumen) with the best mean IoU, since
+   a steering robot needs the lumen, to ONNX, verified against PyTorch with onnxruntime, with its card;
 4. predict: the exported model on a held-out phantom sequence (rendered with another seed).
 Wall time of each stage goes to ``<out>/stages.json``.
 """
@@ -64,13 +65,17 @@ def _run(args: argparse.Namespace) -> int:
     # the robot needs both outputs, so the winner is taken from the sweep whose variants all predict
     # depth and lumen (by default Table III: the SoftEnNet family) under that sweep's selection rule
     export_spec = args.export_sweep or sweeps[-1]
-    _stage("export", ["export", export_spec, "--store", args.store, "--out", str(model_dir)], timings)
+    export_args = ["export", export_spec, "--store", args.store, "--out", str(model_dir)]
+    if args.export_metric:
+        export_args += ["--metric", args.export_metric, "--mode", args.export_mode]
+    _stage("export", export_args, timings)
     if not args.skip_predict:
         t0 = time.perf_counter()
         frames = _heldout_sequence(sweeps[0])
         timings["render_heldout"] = {"seconds": round(time.perf_counter() - t0, 1), "frames": str(frames)}
-        _stage("predict", ["predict", str(model_dir / "model.onnx"), str(frames), "--out", str(args.predict_out)],
-               timings)
+        # the held-out sequence has ground-truth depth: predict compares its lumen centres with it
+        _stage("predict", ["predict", str(model_dir / "model.onnx"), str(frames), "--out", str(args.predict_out),
+                           "--reference-depth", str(frames)], timings)
     timings["total_seconds"] = round(time.perf_counter() - t_all, 1)
     from softennet.runfiles import atomic_write_text
 
@@ -87,6 +92,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="reports/phantom-cpu", help="report folder (default reports/phantom-cpu)")
     p.add_argument("--predict-out", default="runs/predict-heldout", help="predict output folder")
     p.add_argument("--export-sweep", help="sweep whose winner is exported (default: the last of --sweeps)")
+    p.add_argument("--export-metric", default="mean_iou",
+                   help="test metric that picks the exported winner (default mean_iou: steering needs the "
+                   "lumen; empty string: the sweep's own select rule)")
+    p.add_argument("--export-mode", default="max", choices=["min", "max"])
     p.add_argument("--executor", default="local", choices=["inline", "local", "ray"])
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--skip-predict", action="store_true")
