@@ -6,7 +6,8 @@ Stages (each one skips what is already done, so an interrupted job continues whe
 2. report: Tables I-III in every format with figures and provenance (``reports/phantom-cpu/``);
 3. export: the Table III run (all its variants predict depth and lumen) with the best mean IoU, since
    a steering robot needs the lumen, to ONNX, verified against PyTorch with onnxruntime, with its card;
-4. predict: the exported model on a held-out phantom sequence (rendered with another seed).
+4. predict: the exported model on a held-out phantom sequence (rendered with another seed), with its
+   lumen centres compared to the ground truth (``<out>/predict/``).
 Wall time of each stage goes to ``<out>/stages.json``.
 """
 from __future__ import annotations
@@ -74,7 +75,8 @@ def _run(args: argparse.Namespace) -> int:
         frames = _heldout_sequence(sweeps[0])
         timings["render_heldout"] = {"seconds": round(time.perf_counter() - t0, 1), "frames": str(frames)}
         # the held-out sequence has ground-truth depth: predict compares its lumen centres with it
-        _stage("predict", ["predict", str(model_dir / "model.onnx"), str(frames), "--out", str(args.predict_out),
+        predict_out = args.predict_out or str(out / "predict")
+        _stage("predict", ["predict", str(model_dir / "model.onnx"), str(frames), "--out", predict_out,
                            "--reference-depth", str(frames)], timings)
     timings["total_seconds"] = round(time.perf_counter() - t_all, 1)
     from softennet.runfiles import atomic_write_text
@@ -90,7 +92,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sweeps", nargs="+", help=f"sweep specs (default: {' '.join(DEFAULT_SWEEPS)})")
     p.add_argument("--store", default="runs", help="run store (default runs/)")
     p.add_argument("--out", default="reports/phantom-cpu", help="report folder (default reports/phantom-cpu)")
-    p.add_argument("--predict-out", default="runs/predict-heldout", help="predict output folder")
+    p.add_argument("--predict-out", help="predict output folder (default: <out>/predict)")
     p.add_argument("--export-sweep", help="sweep whose winner is exported (default: the last of --sweeps)")
     p.add_argument("--export-metric", default="mean_iou",
                    help="test metric that picks the exported winner (default mean_iou: steering needs the "
