@@ -1,6 +1,7 @@
 """``softennet reproduce``: the main job, end to end on the embedded phantom.
 
-Stages (each one skips what is already done, so an interrupted job continues where it stopped):
+Stages (the sweeps stage skips finished runs and resumes interrupted ones, so an interrupted job
+continues where it stopped; the later stages are quick and are redone from what is on disk):
 1. sweeps: the CPU-sized twins of the paper's Tables I-III (``sweeps/phantom/``), run together so the
    shared variants train once; the phantom renders into its cache on first use;
 2. report: Tables I-III in every format with figures and provenance (``reports/phantom-cpu/``);
