@@ -1,15 +1,22 @@
 """Metrics of trivial predictions on the test split of a sweep's data (the README's "constant" row).
 
 Depth: a constant prediction (after the per-image median scaling of SPEC 7 it equals the median of
-the ground truth); lumen: every pixel colon wall. Usage: ``python scripts/trivial_baseline.py [SPEC]``.
+the ground truth); lumen: every pixel colon wall.
+Usage: ``python scripts/trivial_baseline.py [SWEEP_SPEC | CONFIG]`` (a sweep file, a preset name or a
+run's config.yaml; default sweeps/phantom/table1.yaml).
 """
 import sys
 import numpy as np, torch, json
 from softennet.sweep.spec import load_sweep
 from softennet.data.pairs import build_datasets
 from softennet.metrics import depth_metrics, IoUAccumulator
-spec = load_sweep(sys.argv[1] if len(sys.argv) > 1 else "sweeps/phantom/table1.yaml")
-cfg = spec.variants[0].config
+from softennet.config import load_config
+
+source = sys.argv[1] if len(sys.argv) > 1 else "sweeps/phantom/table1.yaml"
+try:
+    cfg = load_sweep(source).variants[0].config
+except Exception:  # not a sweep: a preset or a configuration file
+    cfg = load_config(source)
 ds = build_datasets(cfg.data, seed=cfg.seed)["test"]
 acc = {}
 iou = IoUAccumulator()
