@@ -10,13 +10,7 @@ from softennet.geometry import pose as P
 
 
 
-@pytest.fixture(autouse=True)
-def _float64():
-    """Round trips are checked to 1e-9: run this module in float64, restore the default after."""
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
+pytestmark = pytest.mark.usefixtures("float64")  # tests/conftest.py
 
 
 def _ds_project_loop(p, cam):

@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from softennet.nets.pac import KERNEL_FLOOR, PacConv2d, pac_conv2d, pac_conv2d_slices, pac_conv2d_unfold
+from benchmarks.bench_pac import saved_bytes
 
 FORMS = {"fused": pac_conv2d, "slices": pac_conv2d_slices, "unfold": pac_conv2d_unfold}
 
@@ -141,16 +142,7 @@ def test_fused_form_saves_less_for_backward(strategy):
     w = torch.randn(16, 16, 3, 3, requires_grad=True)
     sizes = {}
     for name in ("fused", "slices"):
-        total = 0
-
-        def pack(t):
-            nonlocal total
-            total += t.numel() * t.element_size()
-            return t
-
-        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-            FORMS[name](x, f, w, None)
-        sizes[name] = total
+        sizes[name] = saved_bytes(FORMS[name], (x, f, w, None))
     act = x.numel() * x.element_size()
     assert sizes["fused"] <= 3 * act  # x, f, kernels (9/16 of x), weight
     assert sizes["slices"] >= 9 * act

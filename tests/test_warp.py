@@ -10,12 +10,7 @@ from softennet.geometry.warp import sample_at, view_synthesis
 H = W = 48
 
 
-@pytest.fixture(autouse=True)
-def _float64():
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
+pytestmark = pytest.mark.usefixtures("float64")  # tests/conftest.py
 
 
 def _render_plane(cam, model, n, d, T_w2c=None):
