@@ -8,6 +8,12 @@
 - ``metrics.json``  final test metrics of the best checkpoint (written last: its presence means done)
 - ``checkpoints/last.pt`` and ``checkpoints/best.pt`` (atomic), ``log.txt``, ``env.json``
 
+``best.pt`` holds weights only (model, task weighting, epoch, step, the selection value), since
+nothing resumes from it. ``last.pt`` holds the full training state while the run is in progress;
+once ``metrics.json`` is written it is rewritten to the same weights-only form (``"complete":
+True``), as a finished run's optimiser state can never be used again (another epoch count is another
+configuration). That keeps a finished two-task run at about a third of the disk it would need.
+
 An interrupted run resumes from ``checkpoints/last.pt``: model, optimiser, schedulers, task weights,
 AMP scaler, RNG states, epoch, position in the epoch's data order and the length of
 ``metrics.jsonl`` at that moment are restored, so a resumed CPU run ends with the same numbers as an
@@ -172,8 +178,29 @@ class Trainer:
             "camera_model": self.camera_model,
         }
 
+    def _weights(self) -> dict:
+        """What evaluation, export and prediction need: no optimiser, scheduler or RNG state."""
+        return {
+            "model": self.model.state_dict(),
+            "weighting": self.weighting.state_dict() if self.weighting is not None else None,
+            "epoch": self.epoch,
+            "global_step": self.global_step,
+            "best_value": self.best_value,
+            "best_epoch": self.best_epoch,
+            "config_hash": config_hash(self.cfg),
+            "camera_model": self.camera_model,
+        }
+
     def save(self, name: str) -> None:
-        atomic_torch_save(self._state(), self.ckpt_dir / f"{name}.pt")
+        """``last``: the full resumable state; ``best``: weights only."""
+        state = self._weights() if name == "best" else self._state()
+        atomic_torch_save(state, self.ckpt_dir / f"{name}.pt")
+
+    def _slim_last(self) -> None:
+        """Rewrite a finished run's ``last.pt`` as final weights (see the module docstring)."""
+        state = self._weights()
+        state.update(complete=True, wall_s=self.wall_s)
+        atomic_torch_save(state, self.ckpt_dir / "last.pt")
 
     def try_resume(self) -> bool:
         path = self.ckpt_dir / "last.pt"
@@ -189,6 +216,12 @@ class Trainer:
         self.model.load_state_dict(state["model"])
         if self.weighting is not None and state["weighting"] is not None:
             self.weighting.load_state_dict(state["weighting"])
+        if state.get("complete"):  # a finished run: nothing left to train, only to evaluate again
+            self.epoch, self.global_step = state["epoch"], state["global_step"]
+            self.best_value, self.best_epoch = state["best_value"], state["best_epoch"]
+            self.wall_s = state.get("wall_s", 0.0)
+            self.log(f"{path}: run already complete at epoch {self.epoch}; evaluating again")
+            return True
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
@@ -328,6 +361,7 @@ class Trainer:
                   "best_value": self.best_value, "epochs": self.cfg.train.epochs, "steps": self.global_step,
                   "train_wall_s": round(self.wall_s, 3), "camera_model": self.camera_model}
         atomic_write_text(self.run_dir / "metrics.json", json.dumps(result, indent=2, sort_keys=True))
+        self._slim_last()  # only after metrics.json: a crash before it must still find the full state
         self.log("finished: " + ", ".join(f"{k}={v:.4f}" for k, v in test.items() if isinstance(v, float)))
         return result
 

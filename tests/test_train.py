@@ -54,6 +54,19 @@ def test_run_files_and_metrics(tmp_path):
     assert {"photometric", "depth", "lumen", "total", "g1", "g2", "alpha", "lr"} <= set(train_lines[0])
     # the compressed alpha schedule of the cpu preset: 1e-4 in epoch 0, 1e-3 in epoch 1
     assert train_lines[0]["alpha"] == pytest.approx(1e-4) and train_lines[-1]["alpha"] == pytest.approx(1e-3)
+    # a finished run keeps weights only: no optimiser state in either checkpoint
+    last = torch.load(run / "checkpoints/last.pt", weights_only=False)
+    best = torch.load(run / "checkpoints/best.pt", weights_only=False)
+    assert last["complete"] is True and last["global_step"] == 6 and last["epoch"] == 2
+    assert "optimizer" not in last and "optimizer" not in best and "rng" not in best
+    assert set(best["model"]) == set(last["model"])
+    # training a finished run again trains nothing and reports the same test metrics
+    again = train(cfg, run, progress=False)
+    assert again["steps"] == 6
+    for key in ("abs_rel", "lumen_iou"):
+        assert again[key] == pytest.approx(metrics[key], abs=1e-6), key
+    assert len((run / "metrics.jsonl").read_text().splitlines()) == len(lines)
+    assert "run already complete" in (run / "log.txt").read_text()
 
 
 def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
