@@ -80,6 +80,8 @@ class ModelConfig(_Strict):
     pretrained: Optional[str] = None  # local ImageNet ResNet18 state_dict file
     min_depth: float = 0.1
     max_depth: float = 20.0
+    # the pose decoder's output factor (Monodepth2: 0.01); translation is in the depth's units (cm)
+    pose_scale: float = 0.01
 
     @model_validator(mode="after")
     def _check(self) -> "ModelConfig":
@@ -94,6 +96,8 @@ class ModelConfig(_Strict):
             raise ValueError(f"pathway_levels: levels must be in 0..4, got {bad}")
         if not 0 < self.min_depth < self.max_depth:
             raise ValueError("min_depth/max_depth: need 0 < min_depth < max_depth")
+        if not self.pose_scale > 0:
+            raise ValueError(f"pose_scale: need a positive factor, got {self.pose_scale}")
         return self
 
 

@@ -187,6 +187,12 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
         depth task and the split has depth), ``scale_median``, ``scale_std``, ``n_depth_frames``;
         ``lumen_iou``, ``mean_iou`` (lumen task, over labelled pixels); ``n_frames``. An empty
         dataset gives ``{"n_frames": 0}``.
+        For a model with a ``pose`` method and pairs with ``source`` and ``cam``: ``photometric``, the
+        photometric error (SPEC 4, eta 0.85, SSIM window 3) of the source warped into the target
+        with the predicted full-resolution depth and pose, averaged over each frame's ego-mask
+        pixels, with no validity mask or clip; ``photometric_identity``, the same for the unwarped
+        source. Unlike the training term (a mean over V, whose support grows as the model learns),
+        both are means over a fixed support, so they are comparable across epochs.
         The model is run in eval mode under no_grad and put back in its previous mode.
     """
     import torch
@@ -200,6 +206,8 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
     loader = DataLoader(Subset(dataset, indices), batch_size=int(eval_cfg.batch_size), shuffle=False, num_workers=0)
 
     per_image: dict[str, list[float]] = {k: [] for k in (*DEPTH_KEYS, "scale")}
+    photo: dict[str, list[float]] = {"photometric": [], "photometric_identity": []}
+    camera_model = getattr(dataset, "camera_model", "pinhole")
     iou = IoUAccumulator(num_classes=2, ignore_index=-1)
     saw_depth = saw_lumen = False
     n_frames = 0
@@ -215,6 +223,8 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
                 if "disp" in out:
                     saw_depth = True
                     _depth_batch(model, out["disp"][0], batch, per_image, F)
+                    if hasattr(model, "pose") and "source" in batch and "cam" in batch:
+                        _photometric_batch(model, image, out["disp"][0], batch, camera_model, device, photo, F)
                 if "lumen_logits" in out:
                     saw_lumen = True
                     logits = out["lumen_logits"].float()
@@ -236,10 +246,34 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
             result["scale_median"] = float(np.median(per_image["scale"]))
             result["scale_std"] = float(np.std(per_image["scale"]))
         result["n_depth_frames"] = n_depth
+        if photo["photometric"]:
+            result.update({k: float(np.mean(v)) for k, v in photo.items()})
     if saw_lumen:
         result.update(iou.compute())
     result["n_frames"] = n_frames
     return result
+
+
+def _photometric_batch(model, target, disp, batch: dict, camera_model: str, device, photo: dict, F) -> None:
+    """Per-frame photometric error of the predicted warp and of the unwarped source (see evaluate)."""
+    from softennet.geometry.warp import view_synthesis
+    from softennet.losses import photometric_map
+
+    source = batch["source"].to(device).float()
+    disp = disp.float()
+    if tuple(disp.shape[-2:]) != tuple(target.shape[-2:]):
+        disp = F.interpolate(disp, size=tuple(target.shape[-2:]), mode="bilinear", align_corners=False)
+    depth = model.depth(disp)
+    warped = view_synthesis(source, depth, model.pose(target, source), batch["cam"].to(device).float(),
+                            model=camera_model)
+    mask = warped["mask"].float()[:, 0]
+    err_warp = photometric_map(target, warped["image"])[:, 0]
+    err_identity = photometric_map(target, source)[:, 0]
+    for b in range(target.shape[0]):
+        m = mask[b]
+        if m.sum() > 0:
+            photo["photometric"].append(float((err_warp[b] * m).sum() / m.sum()))
+            photo["photometric_identity"].append(float((err_identity[b] * m).sum() / m.sum()))
 
 
 def _depth_batch(model, disp, batch: dict, per_image: dict, F) -> None:
@@ -274,7 +308,8 @@ def _depth_batch(model, disp, batch: dict, per_image: dict, F) -> None:
 
 def format_metrics(metrics: dict) -> list[tuple[str, str]]:
     """(name, value) rows in the paper's column order, for tables."""
-    order = (*DEPTH_KEYS, "lumen_iou", "mean_iou", "scale_median", "scale_std", "n_depth_frames", "n_frames")
+    order = (*DEPTH_KEYS, "lumen_iou", "mean_iou", "photometric", "photometric_identity", "scale_median", "scale_std",
+             "n_depth_frames", "n_frames")
     rows = []
     for k in order:
         if k in metrics:

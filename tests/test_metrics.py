@@ -294,3 +294,82 @@ def test_eval_command_errors_name_the_file(run_dir, tmp_path, capsys):
     (run / "config.yaml").unlink()
     assert main(["eval", str(run)]) == 2
     assert "config.yaml: missing" in capsys.readouterr().err
+
+
+# the validation photometric error: identity pose equals the unwarped error, the true pose beats it
+
+
+def _rotation_y(angle: float) -> torch.Tensor:
+    c, s = math.cos(angle), math.sin(angle)
+    T = torch.eye(4)
+    T[0, 0], T[0, 2], T[2, 0], T[2, 2] = c, s, -s, c
+    return T
+
+
+class _RotatedPairs(torch.utils.data.Dataset):
+    """Pairs of a smooth random texture (target) and that texture seen after a known camera rotation
+    (source, made with view_synthesis from the inverse rotation); ``T_t2s`` is the rotation."""
+
+    split = "val"
+    camera_model = "pinhole"
+
+    def __init__(self, n=4, size=32, angle=0.06):
+        from softennet.geometry.pose import invert_pose
+        from softennet.geometry.warp import view_synthesis
+
+        gen = torch.Generator().manual_seed(0)
+        noise = torch.rand(n, 3, size // 4, size // 4, generator=gen)
+        self.target = torch.nn.functional.interpolate(noise, size=(size, size), mode="bicubic", align_corners=False).clamp(0, 1)
+        self.cam = torch.tensor([size / 2, size / 2, (size - 1) / 2, (size - 1) / 2, 0.0, 0.0])
+        self.T = _rotation_y(angle)
+        depth = torch.full((n, 1, size, size), 5.0)
+        self.source = view_synthesis(self.target, depth, invert_pose(self.T[None]).expand(n, 4, 4), self.cam)["image"]
+
+    def __len__(self):
+        return self.target.shape[0]
+
+    def __getitem__(self, i):
+        s = self.target.shape[-1]
+        return {"target": self.target[i], "source": self.source[i], "cam": self.cam, "T_t2s": self.T,
+                "depth_target": torch.full((1, s, s), 5.0), "has_depth": torch.tensor(True)}
+
+
+class _FixedPoseModel(nn.Module):
+    """Constant disparity; ``pose`` returns the same transform for every pair."""
+
+    def __init__(self, T):
+        super().__init__()
+        self.T = T
+        self.min_depth, self.max_depth = 0.1, 20.0
+
+    def depth(self, disp):
+        from softennet.nets.build import disp_to_depth
+
+        return disp_to_depth(disp, self.min_depth, self.max_depth)
+
+    def forward(self, image):
+        return {"disp": [torch.full_like(image[:, :1], 0.3)]}
+
+    def pose(self, target, source):
+        return self.T.expand(target.shape[0], 4, 4)
+
+
+def test_evaluate_photometric_identity_pose_equals_the_unwarped_error():
+    ds = _RotatedPairs()
+    res = evaluate(_FixedPoseModel(torch.eye(4)), ds, EvalConfig(batch_size=3), "cpu")
+    assert res["photometric_identity"] > 0.02
+    assert res["photometric"] == pytest.approx(res["photometric_identity"], abs=1e-6)
+
+
+def test_evaluate_photometric_true_pose_beats_the_unwarped_error():
+    ds = _RotatedPairs()
+    true = evaluate(_FixedPoseModel(ds.T), ds, EvalConfig(batch_size=4), "cpu")
+    wrong = evaluate(_FixedPoseModel(_rotation_y(-0.06)), ds, EvalConfig(batch_size=4), "cpu")
+    assert true["photometric"] < 0.3 * true["photometric_identity"]
+    assert wrong["photometric"] > true["photometric_identity"]  # turning the other way doubles the shift
+
+
+def test_evaluate_without_pose_has_no_photometric_keys():
+    ds = _ConstDepthFrames()
+    res = evaluate(_KnownModel(), ds, EvalConfig(batch_size=2), "cpu")
+    assert "photometric" not in res and "photometric_identity" not in res

@@ -254,6 +254,22 @@ def test_pose_shapes_rigidity_and_feature_reuse(pac_model):
         lumen_only.pose(t, s)
 
 
+def test_pose_scale_multiplies_the_pose_output():
+    torch.manual_seed(0)
+    small = build_model(ModelConfig(pathway="none", pose_scale=0.01)).eval()
+    large = build_model(ModelConfig(pathway="none", pose_scale=0.1)).eval()
+    large.load_state_dict(small.state_dict())
+    t, s = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        f_t, f_s = small.depth_encoder(t)[-1], small.depth_encoder(s)[-1]
+        aa_small, tr_small = small.pose_decoder(f_t, f_s)
+        aa_large, tr_large = large.pose_decoder(f_t, f_s)
+    torch.testing.assert_close(aa_large, 10 * aa_small)
+    torch.testing.assert_close(tr_large, 10 * tr_small)
+    with pytest.raises(ValueError, match="pose_scale"):
+        ModelConfig(pose_scale=0.0)
+
+
 def _save_resnet18(path, seed=3):
     torch.manual_seed(seed)
     state = torchvision.models.resnet18(weights=None).state_dict()

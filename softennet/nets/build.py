@@ -26,4 +26,5 @@ def build_model(model_cfg: Union[ModelConfig, dict]) -> SoftEnNet:
         pretrained=model_cfg.pretrained,
         min_depth=model_cfg.min_depth,
         max_depth=model_cfg.max_depth,
+        pose_scale=model_cfg.pose_scale,
     )

@@ -44,7 +44,7 @@ class SoftEnNet(nn.Module):
 
     def __init__(self, tasks=("depth", "lumen"), pathway: str = "pac", pathway_levels=(0, 1, 2, 3, 4),
                  pathway_directions=("lumen_to_depth", "depth_to_lumen"), pretrained: str | None = None,
-                 min_depth: float = 0.1, max_depth: float = 20.0):
+                 min_depth: float = 0.1, max_depth: float = 20.0, pose_scale: float = 0.01):
         super().__init__()
         self.tasks = tuple(tasks)
         self.has_depth = "depth" in self.tasks
@@ -56,7 +56,7 @@ class SoftEnNet(nn.Module):
         if self.has_depth:
             self.depth_encoder = ResNetEncoder(pretrained)
             self.depth_decoder = DepthDecoder(self.depth_encoder.num_ch_enc)
-            self.pose_decoder = PoseDecoder(self.depth_encoder.num_ch_enc[-1])
+            self.pose_decoder = PoseDecoder(self.depth_encoder.num_ch_enc[-1], scale=pose_scale)
         if self.has_lumen:
             self.lumen_encoder = ResNetEncoder(pretrained)
             self.lumen_decoder = LumenDecoder(self.lumen_encoder.num_ch_enc)
