@@ -127,7 +127,7 @@ def test_phantom_twins_share_one_base_and_one_softennet_run():
         for v in s.variants:
             assert v.config.data.dataset == "phantom" and v.config.data.root is None
             assert v.config.train.epochs == specs[0].variants[0].config.train.epochs
-    assert len(unique_variants(specs)) == 13
+    assert len(unique_variants(specs)) == 14  # Table III adds schedule_to_one
 
 
 def test_cli_plan_json_lists_the_shared_variant_once(capsys, tmp_path):

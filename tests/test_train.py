@@ -52,8 +52,8 @@ def test_run_files_and_metrics(tmp_path):
     assert [l["step"] for l in train_lines] == list(range(1, 7))
     assert len(val_lines) == 2
     assert {"photometric", "depth", "lumen", "total", "g1", "g2", "alpha", "lr"} <= set(train_lines[0])
-    # the compressed alpha schedule of the cpu preset: 1e-4 in epoch 0, 1e-3 in epoch 1
-    assert train_lines[0]["alpha"] == pytest.approx(1e-4) and train_lines[-1]["alpha"] == pytest.approx(1e-3)
+    # the compressed alpha schedule of the cpu preset: 1e-4 in epoch 0, 2.5e-4 in epoch 1
+    assert train_lines[0]["alpha"] == pytest.approx(1e-4) and train_lines[-1]["alpha"] == pytest.approx(2.5e-4)
     # a finished run keeps weights only: no optimiser state in either checkpoint
     last = torch.load(run / "checkpoints/last.pt", weights_only=False)
     best = torch.load(run / "checkpoints/best.pt", weights_only=False)

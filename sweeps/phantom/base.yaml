@@ -1,7 +1,7 @@
 # Base configuration of the CPU-sized phantom sweeps (a config file, not a sweep: the tables extend
 # it). Every budget key lives here, so the three tables stay comparable and their shared SoftEnNet
-# run is one run. Budget: the three phantom tables (13 distinct runs, 100 steps of 4 pairs each) in about
-# 35 minutes on 2 cores.
+# run is one run. Budget: the three phantom tables (14 distinct runs, 150 steps of 4 pairs each) in about
+# 40 minutes on 2 cores. The pose factor and the PAC-alpha schedule come from the cpu preset.
 extends: cpu
 data:
   dataset: phantom
@@ -12,9 +12,8 @@ data:
 train:
   epochs: 5
   batch_size: 4
-  max_steps_per_epoch: 20
+  max_steps_per_epoch: 30
   eval_every_epochs: 2
-  checkpoint_every_steps: 20
-alpha: {mode: geometric, start: 1.0e-4, factor: 10.0, period_epochs: 1, cap: 1.0}  # 1e-4 ... 1 in epoch 4
+  checkpoint_every_steps: 30
 optim: {lr: 3.0e-4, lr_milestones: [4], lr_gamma: 0.5}
 device: cpu

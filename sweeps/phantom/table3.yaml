@@ -1,6 +1,7 @@
 # CPU twin of the paper's Table III on the embedded phantom (base: sweeps/phantom/base.yaml).
-# The base's schedule is compressed to the short run (1e-4 x10 per epoch, capped at 1), so it does
-# reach 1; no extra schedule row is needed here.
+# The schedule row is the base configuration: the cpu preset's compression of the paper's literal
+# schedule (1e-4 x2.5 per epoch; over these 5 epochs it ends at 0.0039). schedule_to_one is an extra
+# row, not in the paper, as in sweeps/paper/table3.yaml: x10 per epoch, reaching 1 in epoch 4.
 name: phantom-table3
 description: Ablation on the TFG PAC-alpha (phantom twin of paper Table III)
 base: base.yaml
@@ -12,8 +13,11 @@ variants:
     grid:
       alpha.value: [0.0001, 0.001, 0.01, 0.1, 1.0]
   - label: softennet
-    display: "0.0001 -> 1"
+    display: "0.0001 -> 0.0039 (x2.5 / epoch)"
     paper_row: "0.0001 -> 1"
+  - label: schedule_to_one
+    display: "0.0001 -> 1 (x10 / epoch)"
+    overrides: {alpha.factor: 10.0}
 select: {metric: rmse, mode: min}
 report:
   title: "Table III (phantom): PAC-alpha"
