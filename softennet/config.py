@@ -181,9 +181,19 @@ class TrainConfig(_Strict):
 
 class EvalConfig(_Strict):
     val_split: Literal["val", "test"] = "val"
+    # which validation metric picks checkpoints/best.pt (with best_mode), or "last": the checkpoint of
+    # the latest evaluation (no selection; at small budgets validation noise otherwise picks an early
+    # epoch, before a two-task run's second head has learned)
     best_metric: str = "abs_rel"
     best_mode: Literal["min", "max"] = "min"
     batch_size: int = 8
+
+    @model_validator(mode="after")
+    def _check(self) -> "EvalConfig":
+        allowed = (*DEPTH_METRICS, *LUMEN_METRICS, "photometric", "last")
+        if self.best_metric not in allowed:
+            raise ValueError(f"best_metric: expected one of {', '.join(allowed)}, got {self.best_metric!r}")
+        return self
 
 
 class Config(_Strict):

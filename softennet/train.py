@@ -279,6 +279,8 @@ class Trainer:
                         max_frames=self.cfg.data.max_eval_frames)
 
     def _is_better(self, metrics: dict) -> bool:
+        if self.cfg.eval.best_metric == "last":
+            return True
         value = metrics.get(self.cfg.eval.best_metric)
         if value is None or not math.isfinite(value):
             return self.best_value is None

@@ -54,6 +54,8 @@ def test_run_files_and_metrics(tmp_path):
     assert {"photometric", "depth", "lumen", "total", "g1", "g2", "alpha", "lr"} <= set(train_lines[0])
     # the compressed alpha schedule of the cpu preset: 1e-4 in epoch 0, 2.5e-4 in epoch 1
     assert train_lines[0]["alpha"] == pytest.approx(1e-4) and train_lines[-1]["alpha"] == pytest.approx(2.5e-4)
+    # the cpu preset keeps the last evaluation's checkpoint as best.pt
+    assert metrics["best_metric"] == "last" and metrics["best_epoch"] == 1
     # a finished run keeps weights only: no optimiser state in either checkpoint
     last = torch.load(run / "checkpoints/last.pt", weights_only=False)
     best = torch.load(run / "checkpoints/best.pt", weights_only=False)
@@ -119,3 +121,14 @@ def test_double_sphere_trains(tmp_path):
     metrics = train(cfg, tmp_path / "run", progress=False)
     assert metrics["camera_model"] == "double_sphere"
     assert math.isfinite(metrics["abs_rel"])
+
+
+def test_best_metric_selects_the_minimum_and_unknown_names_are_refused(tmp_path):
+    cfg = tiny_config(tmp_path, **{"eval.best_metric": "abs_rel", "train.epochs": 3})
+    metrics = train(cfg, tmp_path / "run", progress=False)
+    vals = [json.loads(l) for l in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
+    vals = [v for v in vals if v["kind"] == "val"]
+    best = min(vals, key=lambda v: v["abs_rel"])
+    assert metrics["best_epoch"] == best["epoch"] and metrics["best_value"] == pytest.approx(best["abs_rel"])
+    with pytest.raises(Exception, match="best_metric: expected one of .*got 'absrel'"):
+        tiny_config(tmp_path, **{"eval.best_metric": "absrel"})

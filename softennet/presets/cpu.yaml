@@ -29,6 +29,10 @@ optim:
   lr: 3.0e-4
   lr_milestones: [5]
   lr_gamma: 0.5
+# the last evaluation's checkpoint: selecting on validation abs_rel at this budget kept epoch-1
+# checkpoints in every two-task phantom run, before the lumen head had learned (test lumen IoU 0)
+eval:
+  best_metric: last
 train:
   epochs: 6
   batch_size: 8
