@@ -10,9 +10,9 @@
 
 ``best.pt`` holds weights only (model, task weighting, epoch, step, the selection value), since
 nothing resumes from it. ``last.pt`` holds the full training state while the run is in progress;
-once ``metrics.json`` is written it is rewritten to the same weights-only form (``"complete":
-True``), as a finished run's optimiser state can never be used again (another epoch count is another
-configuration). That keeps a finished two-task run at about a third of the disk it would need.
+once ``metrics.json`` is written it is rewritten to the same weights-only form holding the final
+epoch's weights (``"complete": True``), as a finished run's optimiser state can never be used again
+(another epoch count is another configuration). That keeps a finished two-task run at about a third of the disk it would need.
 
 An interrupted run resumes from ``checkpoints/last.pt``: model, optimiser, schedulers, task weights,
 AMP scaler, RNG states, epoch, position in the epoch's data order and the length of
@@ -196,11 +196,14 @@ class Trainer:
         state = self._weights() if name == "best" else self._state()
         atomic_torch_save(state, self.ckpt_dir / f"{name}.pt")
 
-    def _slim_last(self) -> None:
-        """Rewrite a finished run's ``last.pt`` as final weights (see the module docstring)."""
+    def _final_weights(self) -> dict:
+        """The weights as training left them, copied (loading best.pt afterwards overwrites them in place)."""
         state = self._weights()
+        state["model"] = {k: v.detach().clone() for k, v in state["model"].items()}
+        if state["weighting"] is not None:
+            state["weighting"] = {k: v.detach().clone() for k, v in state["weighting"].items()}
         state.update(complete=True, wall_s=self.wall_s)
-        atomic_torch_save(state, self.ckpt_dir / "last.pt")
+        return state
 
     def try_resume(self) -> bool:
         path = self.ckpt_dir / "last.pt"
@@ -354,6 +357,7 @@ class Trainer:
         return self.finish()
 
     def finish(self) -> dict:
+        final = self._final_weights()
         best = self.ckpt_dir / "best.pt"
         if best.exists():
             state = torch.load(best, map_location=self.device, weights_only=False)
@@ -363,7 +367,9 @@ class Trainer:
                   "best_value": self.best_value, "epochs": self.cfg.train.epochs, "steps": self.global_step,
                   "train_wall_s": round(self.wall_s, 3), "camera_model": self.camera_model}
         atomic_write_text(self.run_dir / "metrics.json", json.dumps(result, indent=2, sort_keys=True))
-        self._slim_last()  # only after metrics.json: a crash before it must still find the full state
+        # last.pt becomes the final weights only after metrics.json: a crash before that must still
+        # find the full training state
+        atomic_torch_save(final, self.ckpt_dir / "last.pt")
         self.log("finished: " + ", ".join(f"{k}={v:.4f}" for k, v in test.items() if isinstance(v, float)))
         return result
 

@@ -132,3 +132,21 @@ def test_best_metric_selects_the_minimum_and_unknown_names_are_refused(tmp_path)
     assert metrics["best_epoch"] == best["epoch"] and metrics["best_value"] == pytest.approx(best["abs_rel"])
     with pytest.raises(Exception, match="best_metric: expected one of .*got 'absrel'"):
         tiny_config(tmp_path, **{"eval.best_metric": "absrel"})
+
+
+def test_finished_last_pt_holds_the_final_weights_whichever_checkpoint_is_best(tmp_path):
+    # the same seed trains the same weights; only the selection differs (min vs max abs_rel)
+    states = {}
+    for mode in ("min", "max"):
+        cfg = tiny_config(tmp_path, **{"eval.best_metric": "abs_rel", "eval.best_mode": mode})
+        metrics = train(cfg, tmp_path / mode, progress=False)
+        states[mode] = {name: torch.load(tmp_path / mode / "checkpoints" / f"{name}.pt", weights_only=False)
+                        for name in ("best", "last")}
+        assert states[mode]["last"]["complete"] is True
+        assert states[mode]["best"]["epoch"] == metrics["best_epoch"] + 1
+    assert {states["min"]["best"]["epoch"], states["max"]["best"]["epoch"]} == {1, 2}
+    for key, value in states["min"]["last"]["model"].items():
+        torch.testing.assert_close(states["max"]["last"]["model"][key], value, rtol=0, atol=0)
+    differ = [k for k, v in states["min"]["best"]["model"].items()
+              if v.is_floating_point() and not torch.equal(v, states["max"]["best"]["model"][k])]
+    assert differ, "the two best checkpoints come from different epochs and must differ"
