@@ -520,3 +520,21 @@ def test_latex_table_compiles_with_booktabs(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout[-2000:]
     assert (tmp_path / "t.pdf").stat().st_size > 1000
+
+
+def test_regenerated_report_drops_curves_of_runs_no_longer_in_it(store, tmp_path):
+    from softennet.report.build import build_report
+
+    spec_path, root, ids = store
+    out = tmp_path / "reports" / "tiny"
+    (out / "figures").mkdir(parents=True)
+    stale = out / "figures" / "curves_softennet_deadbeef.png"
+    stale.write_bytes(PNG_MAGIC)
+    other = out / "figures" / "my_notes.png"
+    other.write_bytes(PNG_MAGIC)
+    with pytest.warns(MissingRunWarning):
+        report = build_report([spec_path], out, store=root, qualitative_frames=0)
+    curves = sorted(p.name for p in (out / "figures").glob("curves_*.png"))
+    assert curves and "curves_softennet_deadbeef.png" not in curves
+    assert curves == sorted(Path(p).name for _, p in report.figures if Path(p).name.startswith("curves_"))
+    assert other.exists()

@@ -207,7 +207,18 @@ def _figures(report: Report, specs, located_by_table, fig_dir: Path, reference: 
         if qual is not None:
             _qualitative(report, qual, fig_dir, qualitative_frames, strict)
             progress.advance(task)
+    _remove_stale_curves(fig_dir, {Path(p).resolve() for _, p in report.figures}, log)
     log(f"{len(report.figures)} figures in {fig_dir}")
+
+
+def _remove_stale_curves(fig_dir: Path, current: set, log) -> None:
+    """Delete ``curves_*.png`` this report did not write: the curves of runs no longer in its tables
+    (their names carry the run id), which a regenerated report would otherwise keep beside the new ones."""
+    stale = [p for p in sorted(fig_dir.glob("curves_*.png")) if p.resolve() not in current]
+    for path in stale:
+        path.unlink()
+    if stale:
+        log(f"removed {len(stale)} training-curve figures of runs no longer in the report")
 
 
 def _qualitative(report: Report, qual, fig_dir: Path, n_frames: int, strict: bool) -> None:
