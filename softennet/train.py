@@ -12,7 +12,8 @@
 nothing resumes from it. ``last.pt`` holds the full training state while the run is in progress;
 once ``metrics.json`` is written it is rewritten to the same weights-only form holding the final
 epoch's weights (``"complete": True``), as a finished run's optimiser state can never be used again
-(another epoch count is another configuration). That keeps a finished two-task run at about a third of the disk it would need.
+(another epoch count is another configuration). That keeps a finished two-task run at about a third
+of the disk it would need.
 
 An interrupted run resumes from ``checkpoints/last.pt``: model, optimiser, schedulers, task weights,
 AMP scaler, RNG states, epoch, position in the epoch's data order and the length of
@@ -159,23 +160,17 @@ class Trainer:
 
     # -- checkpoints -----------------------------------------------------------------------
     def _state(self) -> dict:
+        """The full resumable state: the weights plus optimiser, schedulers, RNG and data position."""
         return {
-            "model": self.model.state_dict(),
-            "weighting": self.weighting.state_dict() if self.weighting is not None else None,
+            **self._weights(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
             "rng": _rng_state(),
-            "epoch": self.epoch,
             "step_in_epoch": self.step_in_epoch,
-            "global_step": self.global_step,
             "data_order": epoch_order(len(self.datasets["train"]), self.cfg.seed, self.epoch),
-            "best_value": self.best_value,
-            "best_epoch": self.best_epoch,
             "jsonl_lines": _count_lines(self.jsonl),
             "wall_s": self.wall_s,
-            "config_hash": config_hash(self.cfg),
-            "camera_model": self.camera_model,
         }
 
     def _weights(self) -> dict:
@@ -219,22 +214,17 @@ class Trainer:
         self.model.load_state_dict(state["model"])
         if self.weighting is not None and state["weighting"] is not None:
             self.weighting.load_state_dict(state["weighting"])
+        self.epoch, self.global_step = state["epoch"], state["global_step"]
+        self.best_value, self.best_epoch = state["best_value"], state["best_epoch"]
+        self.wall_s = state.get("wall_s", 0.0)
         if state.get("complete"):  # a finished run: nothing left to train, only to evaluate again
-            self.epoch, self.global_step = state["epoch"], state["global_step"]
-            self.best_value, self.best_epoch = state["best_value"], state["best_epoch"]
-            self.wall_s = state.get("wall_s", 0.0)
             self.log(f"{path}: run already complete at epoch {self.epoch}; evaluating again")
             return True
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
         _set_rng_state(state["rng"])
-        self.epoch = state["epoch"]
         self.step_in_epoch = state["step_in_epoch"]
-        self.global_step = state["global_step"]
-        self.best_value = state["best_value"]
-        self.best_epoch = state["best_epoch"]
-        self.wall_s = state.get("wall_s", 0.0)
         truncate_jsonl(self.jsonl, state["jsonl_lines"])
         self.log(f"resumed from {path} at epoch {self.epoch} step {self.global_step}")
         return True
