@@ -76,7 +76,7 @@ def main():
         disp = model(b["target"])["disp"][0]
         disp = F.interpolate(disp, size=b["target"].shape[-2:], mode="bilinear", align_corners=False)
         depth = model.depth(disp)
-        T = model.pose(b["target"], b["source"])
+        T = model.pose(b["target"], b["source"], source_after=b["source_after"])
     scaled = depth * (gt_depth.median() / depth.median())
     print(f"model depth + model pose     {warp_error(b, depth, T, cam_model):.4f}")
     print(f"model depth (scaled) + gt pose {warp_error(b, scaled, gt_T, cam_model):.4f}")

@@ -82,6 +82,11 @@ class ModelConfig(_Strict):
     max_depth: float = 20.0
     # the pose decoder's output factor (Monodepth2: 0.01); translation is in the depth's units (cm)
     pose_scale: float = 0.01
+    # the order the pose decoder reads a pair in. "temporal" (Monodepth2): always (earlier, later), and the
+    # pose is inverted when the source is the earlier frame, so the network predicts the forward motion in
+    # every pair. "pair": (target, source) as given, so it must also tell from the images which way the
+    # camera moved (a sign flip between the two halves of the pairs)
+    pose_order: Literal["temporal", "pair"] = "temporal"
 
     @model_validator(mode="after")
     def _check(self) -> "ModelConfig":

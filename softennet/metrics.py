@@ -264,7 +264,9 @@ def _photometric_batch(model, target, disp, batch: dict, camera_model: str, devi
     if tuple(disp.shape[-2:]) != tuple(target.shape[-2:]):
         disp = F.interpolate(disp, size=tuple(target.shape[-2:]), mode="bilinear", align_corners=False)
     depth = model.depth(disp)
-    warped = view_synthesis(source, depth, model.pose(target, source), batch["cam"].to(device).float(),
+    after = batch.get("source_after")
+    T_t2s = model.pose(target, source, source_after=None if after is None else after.to(device))
+    warped = view_synthesis(source, depth, T_t2s, batch["cam"].to(device).float(),
                             model=camera_model)
     mask = warped["mask"].float()[:, 0]
     err_warp = photometric_map(target, warped["image"])[:, 0]

@@ -242,7 +242,8 @@ class Trainer:
         T_t2s = None
         if self.has_depth:
             T_t2s = self.model.pose(target, source, target_features=outputs_t.pop("pose_features"),
-                                    source_features=outputs_s.pop("pose_features"))
+                                    source_features=outputs_s.pop("pose_features"),
+                                    source_after=batch.get("source_after"))
         return compute_losses(batch, outputs_t, outputs_s, T_t2s, self.cfg.loss, self.camera_model,
                               weighting=self.weighting, model_cfg=self.cfg.model)
 

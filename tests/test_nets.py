@@ -270,6 +270,38 @@ def test_pose_scale_multiplies_the_pose_output():
         ModelConfig(pose_scale=0.0)
 
 
+def test_pose_reads_pairs_in_time_order_and_inverts_backward_pairs():
+    """pose_order "temporal": a pair whose source is the earlier frame is read as (source, target) and
+    the result inverted; "pair" ignores source_after. Mixed batches match per-pair calls."""
+    from softennet.geometry.pose import invert_pose
+
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(pathway="none", pose_scale=0.1)).eval()
+    t, s = torch.rand(3, 3, 64, 64), torch.rand(3, 3, 64, 64)
+    after = torch.tensor([True, False, True])
+    with torch.no_grad():
+        T = model.pose(t, s, source_after=after)
+        forward = model.pose(t, s)                      # decoder(target, source)
+        backward = model.pose(s, t)                     # decoder(source, target) = T_{s->t}
+        assert T.shape == (3, 4, 4)
+        torch.testing.assert_close(T[after], forward[after])
+        torch.testing.assert_close(T[~after], invert_pose(backward[~after]))
+        # T_{t->s} for a backward pair composes with the decoder's own T_{s->t} to the identity
+        torch.testing.assert_close(T[1] @ backward[1], torch.eye(4), atol=1e-5, rtol=0)
+        # the decoder is not symmetric, so the order matters: the backward pair differs from "pair" order
+        assert (T[1] - forward[1]).abs().max() > 1e-6
+        for i in range(3):
+            torch.testing.assert_close(model.pose(t[i:i + 1], s[i:i + 1], source_after=after[i:i + 1]),
+                                       T[i:i + 1])
+        model.pose_order = "pair"
+        torch.testing.assert_close(model.pose(t, s, source_after=after), forward)
+        model.pose_order = "temporal"
+        with pytest.raises(ValueError, match="one flag per pair"):
+            model.pose(t, s, source_after=torch.tensor([True, False]))
+    with pytest.raises(ValueError, match="pose_order"):
+        ModelConfig(pose_order="reverse")
+
+
 def _save_resnet18(path, seed=3):
     torch.manual_seed(seed)
     state = torchvision.models.resnet18(weights=None).state_dict()

@@ -158,6 +158,7 @@ def test_simcol_default_split_and_gt_pose(tmp_path):
         expected = np.linalg.inv(seq.poses[s]) @ seq.poses[t]
         np.testing.assert_allclose(item["T_t2s"].numpy(), expected, atol=1e-5)
         assert bool(item["has_pose"])
+        assert bool(item["source_after"]) == (seq.frame_ids[s] > seq.frame_ids[t])
         # depth codes / 65280 * 20 cm, resized 40 -> 32
         assert 0 < item["depth_target"].max() <= 20
     # both sources of a target give mutually inverse relative poses
@@ -168,6 +169,11 @@ def test_simcol_default_split_and_gt_pose(tmp_path):
     ds2 = Pm.build_datasets(_cfg(tmp_path, "simcol3d", frame_step=2))
     seq, t, s = ds2["train"].pair(0)
     assert abs(seq.frame_ids[t] - seq.frame_ids[s]) == 2
+    # half the items of an epoch look each way, and each item swaps side the next epoch
+    sides = [bool(train[i]["source_after"]) for i in range(len(train))]
+    assert 0 < sum(sides) < len(sides)
+    train.set_epoch(1)
+    assert [bool(train[i]["source_after"]) for i in range(len(train))] == [not a for a in sides]
 
 
 def test_phantom_manifest_splits_and_no_flip_for_double_sphere(tmp_path):

@@ -10,7 +10,9 @@
 - ``lumen_target``, ``lumen_source``: (H, W) int64, 1 where depth >= the 95th percentile of that
   frame's valid depths (SPEC 1.1, computed on the resized depth), 0 elsewhere, -1 where unknown;
 - ``cam``: (6,) float32 for (H, W); ``T_t2s``: (4, 4) float32 ``inv(P_s) @ P_t`` from the
-  camera-to-world poses (identity when unknown); ``has_pose``: bool tensor; ``index``: int.
+  camera-to-world poses (identity when unknown); ``has_pose``: bool tensor; ``index``: int;
+- ``source_after``: bool tensor, True when the source frame comes after the target in time (the pose
+  network reads the two frames in time order, see :meth:`softennet.nets.softennet.SoftEnNet.pose`).
 
 Pairs. Every target frame appears once per epoch. A target's sources are the frames
 ``data.frame_step`` before and after it **in the same index run**. Where both exist the dataset
@@ -309,7 +311,7 @@ class PairDataset(Dataset):
             "has_depth": torch.tensor(has_dt and has_ds),
             "lumen_target": lumen_t, "lumen_source": lumen_s,
             "cam": cam.float(), "T_t2s": T.float(), "has_pose": torch.tensor(seq.poses is not None),
-            "index": index,
+            "index": index, "source_after": torch.tensor(s > t),
         }
 
 

@@ -27,4 +27,5 @@ def build_model(model_cfg: Union[ModelConfig, dict]) -> SoftEnNet:
         min_depth=model_cfg.min_depth,
         max_depth=model_cfg.max_depth,
         pose_scale=model_cfg.pose_scale,
+        pose_order=model_cfg.pose_order,
     )

@@ -13,6 +13,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from softennet.geometry.pose import invert_pose
 from softennet.nets.decoders import LEVELS, DepthDecoder, LumenDecoder
 from softennet.nets.encoder import ResNetEncoder
 from softennet.nets.pathways import CrossPathways
@@ -44,8 +45,12 @@ class SoftEnNet(nn.Module):
 
     def __init__(self, tasks=("depth", "lumen"), pathway: str = "pac", pathway_levels=(0, 1, 2, 3, 4),
                  pathway_directions=("lumen_to_depth", "depth_to_lumen"), pretrained: str | None = None,
-                 min_depth: float = 0.1, max_depth: float = 20.0, pose_scale: float = 0.01):
+                 min_depth: float = 0.1, max_depth: float = 20.0, pose_scale: float = 0.01,
+                 pose_order: str = "temporal"):
         super().__init__()
+        if pose_order not in ("temporal", "pair"):
+            raise ValueError(f"pose_order: expected 'temporal' or 'pair', got {pose_order!r}")
+        self.pose_order = pose_order
         self.tasks = tuple(tasks)
         self.has_depth = "depth" in self.tasks
         self.has_lumen = "lumen" in self.tasks
@@ -103,14 +108,33 @@ class SoftEnNet(nn.Module):
         return out
 
     def pose(self, target: torch.Tensor, source: torch.Tensor, target_features: torch.Tensor | None = None,
-             source_features: torch.Tensor | None = None) -> torch.Tensor:
+             source_features: torch.Tensor | None = None,
+             source_after: torch.Tensor | None = None) -> torch.Tensor:
         """T_{t->s} (B, 4, 4) from two frames (B, 3, H, W), through the shared depth encoder. Pass the
-        ``pose_features`` of :meth:`forward` to reuse an encoding already computed."""
+        ``pose_features`` of :meth:`forward` to reuse an encoding already computed.
+
+        ``source_after`` (B,) bool: whether each source frame comes after its target in time (the
+        dataset's ``source_after``). With ``pose_order`` "temporal" (Monodepth2) the decoder reads every
+        pair as (earlier, later) and predicts T_{earlier->later}; where the source is the earlier frame
+        that is T_{s->t}, inverted here to T_{t->s}. So the network predicts the forward motion in every
+        pair instead of having to tell its direction from the images. ``None``, or ``pose_order``
+        "pair", reads (target, source) as given.
+        """
         if not self.has_depth:
             raise RuntimeError("pose: the model has no depth task (pose shares the depth encoder)")
         f_t = target_features if target_features is not None else self.depth_encoder(target)[-1]
         f_s = source_features if source_features is not None else self.depth_encoder(source)[-1]
-        return self.pose_decoder.matrix(f_t, f_s)
+        if source_after is None or self.pose_order == "pair":
+            return self.pose_decoder.matrix(f_t, f_s)
+        after = torch.as_tensor(source_after, device=f_t.device).to(torch.bool).reshape(-1)
+        if after.shape[0] != f_t.shape[0]:
+            raise ValueError(f"pose: source_after must hold one flag per pair ({f_t.shape[0]}), "
+                             f"got shape {tuple(torch.as_tensor(source_after).shape)}")
+        a4 = after.view(-1, 1, 1, 1)
+        earlier = torch.where(a4, f_t, f_s)
+        later = torch.where(a4, f_s, f_t)
+        T_forward = self.pose_decoder.matrix(earlier, later)  # T_{earlier -> later}
+        return torch.where(after.view(-1, 1, 1), T_forward, invert_pose(T_forward))
 
     def depth(self, disp: torch.Tensor) -> torch.Tensor:
         """Disparity -> depth (cm) with this model's min/max depth."""
