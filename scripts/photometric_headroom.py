@@ -10,8 +10,10 @@ mean over each frame's ego mask, no validity mask, no clip) of:
   ground-truth pose, and the predicted pose against the truth (rotation angle, translation length,
   cosine of the translation directions, forward translation / median depth).
 
-Usage: ``python scripts/photometric_headroom.py CONFIG [CHECKPOINT] [--split train|val|test] [--pairs N]``
-(CONFIG: a preset name or a run's config.yaml; CHECKPOINT: a run's checkpoints/last.pt or best.pt).
+Usage: ``python scripts/photometric_headroom.py CONFIG [CHECKPOINT | --untrained] [--split train|val|test]
+[--pairs N]`` (CONFIG: a preset name or a run's config.yaml; CHECKPOINT: a run's checkpoints/last.pt or
+best.pt; ``--untrained``: the network as initialised by the configuration's seed, the starting point
+of a run).
 """
 import argparse
 
@@ -48,6 +50,7 @@ def main():
     ap.add_argument("checkpoint", nargs="?")
     ap.add_argument("--split", default="train", choices=["train", "val", "test"])
     ap.add_argument("--pairs", type=int, default=64)
+    ap.add_argument("--untrained", action="store_true", help="the network at initialisation (config seed)")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -65,10 +68,14 @@ def main():
     print(f"gt depth + gt pose           {warp_error(b, gt_depth, gt_T, cam_model):.4f}")
     const = torch.full_like(gt_depth, float(gt_depth.median()))
     print(f"constant depth + gt pose     {warp_error(b, const, gt_T, cam_model):.4f}")
-    if not args.checkpoint:
+    if args.checkpoint and args.untrained:
+        ap.error("give a checkpoint or --untrained, not both")
+    if not (args.checkpoint or args.untrained):
         return
+    torch.manual_seed(cfg.seed)
     model = build_model(cfg.model)
-    model.load_state_dict(torch.load(args.checkpoint, map_location="cpu", weights_only=False)["model"])
+    if args.checkpoint:
+        model.load_state_dict(torch.load(args.checkpoint, map_location="cpu", weights_only=False)["model"])
     model.eval()
     if hasattr(model, "set_alpha"):
         model.set_alpha(cfg.alpha.at(cfg.train.epochs - 1))

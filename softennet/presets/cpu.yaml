@@ -1,5 +1,5 @@
 # CPU-sized: the phantom at 64x64, a few minutes on 2 cores. Same losses and networks as the paper,
-# with two changes measured on this budget (see the keys below).
+# with two changes measured on this budget (see the alpha and eval keys below).
 data:
   dataset: phantom
   phantom: {seed: 0, sequences: 9, frames: 60, size: 64, camera: pinhole}
@@ -10,15 +10,12 @@ data:
 model:
   tasks: [depth, lumen]
   pathway: pac
-  # Monodepth2's 0.01 pose factor: from random initialisation in a few hundred steps the predicted
-  # translation stays ~10x too small for the depth scale, and depth drifts towards min_depth; with
-  # 0.1 the depth-only baseline reached test abs_rel 0.268 instead of 0.305 (constant: 0.311)
-  pose_scale: 0.1
 loss:
   weighting: learned
 # the paper's literal schedule (1e-4 doubling every 5 of 40 epochs, ending at 0.0128) compressed to 6
 # epochs: 1e-4 x 2.5 per epoch, ending at 0.0098. Raising alpha to 1 in a run this short wrecked
-# the PAC run's depth (val abs_rel 0.254 at alpha 0.01 -> 0.302 at alpha 1, a constant's level)
+# the PAC run's depth (val abs_rel 0.254 at alpha 0.01 -> 0.302 at alpha 1, a constant's level;
+# measured with model.pose_order: pair, before the pose learned the camera motion)
 alpha:
   mode: geometric
   start: 1.0e-4
@@ -30,7 +27,8 @@ optim:
   lr_milestones: [5]
   lr_gamma: 0.5
 # the last evaluation's checkpoint: selecting on validation abs_rel at this budget kept epoch-1
-# checkpoints in every two-task phantom run, before the lumen head had learned (test lumen IoU 0)
+# checkpoints in every two-task phantom run, before the lumen head had learned (test lumen IoU 0;
+# measured with model.pose_order: pair)
 eval:
   best_metric: last
 train:
