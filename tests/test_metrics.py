@@ -350,7 +350,7 @@ class _FixedPoseModel(nn.Module):
     def forward(self, image):
         return {"disp": [torch.full_like(image[:, :1], 0.3)]}
 
-    def pose(self, target, source):
+    def pose(self, target, source, source_after=None):
         return self.T.expand(target.shape[0], 4, 4)
 
 
