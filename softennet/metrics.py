@@ -268,14 +268,12 @@ def _photometric_batch(model, target, disp, batch: dict, camera_model: str, devi
     T_t2s = model.pose(target, source, source_after=None if after is None else after.to(device))
     warped = view_synthesis(source, depth, T_t2s, batch["cam"].to(device).float(),
                             model=camera_model)
-    mask = warped["mask"].float()[:, 0]
-    err_warp = photometric_map(target, warped["image"])[:, 0]
-    err_identity = photometric_map(target, source)[:, 0]
-    for b in range(target.shape[0]):
-        m = mask[b]
-        if m.sum() > 0:
-            photo["photometric"].append(float((err_warp[b] * m).sum() / m.sum()))
-            photo["photometric_identity"].append(float((err_identity[b] * m).sum() / m.sum()))
+    mask = warped["mask"].float().flatten(1)                          # (B, H*W)
+    support = mask.sum(1)
+    keep = support > 0                                                 # frames whose warp lands nowhere are skipped
+    for key, synth in (("photometric", warped["image"]), ("photometric_identity", source)):
+        per_frame = (photometric_map(target, synth).flatten(1) * mask).sum(1) / support.clamp(min=1)
+        photo[key].extend(per_frame[keep].tolist())
 
 
 def _depth_batch(model, disp, batch: dict, per_image: dict, F) -> None:

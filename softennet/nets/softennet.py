@@ -126,10 +126,11 @@ class SoftEnNet(nn.Module):
         f_s = source_features if source_features is not None else self.depth_encoder(source)[-1]
         if source_after is None or self.pose_order == "pair":
             return self.pose_decoder.matrix(f_t, f_s)
-        after = torch.as_tensor(source_after, device=f_t.device).to(torch.bool).reshape(-1)
-        if after.shape[0] != f_t.shape[0]:
+        flags = torch.as_tensor(source_after, device=f_t.device)
+        if flags.numel() != f_t.shape[0]:
             raise ValueError(f"pose: source_after must hold one flag per pair ({f_t.shape[0]}), "
-                             f"got shape {tuple(torch.as_tensor(source_after).shape)}")
+                             f"got shape {tuple(flags.shape)}")
+        after = flags.to(torch.bool).reshape(-1)
         a4 = after.view(-1, 1, 1, 1)
         earlier = torch.where(a4, f_t, f_s)
         later = torch.where(a4, f_s, f_t)

@@ -1,7 +1,7 @@
 # Base configuration of the CPU-sized phantom sweeps (a config file, not a sweep: the tables extend
 # it). Every budget key lives here, so the three tables stay comparable and their shared SoftEnNet
 # run is one run. Budget: the three phantom tables (14 distinct runs, 150 steps of 4 pairs each) in about
-# 40 minutes on 2 cores. The pose factor and the PAC-alpha schedule come from the cpu preset.
+# 30 minutes on 2 cores (29.0 measured). The model, loss and PAC-alpha schedule come from the cpu preset.
 extends: cpu
 data:
   dataset: phantom
