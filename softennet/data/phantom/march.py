@@ -187,6 +187,75 @@ def _step(win: Window, S: torch.Tensor, flags: torch.Tensor, cur: int, z_far: fl
     torch.minimum(S[_I] + steps.clamp_min_(1), S[_HI], out=S[_I])
 
 
+def _initial_state(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Tensor,
+                   cone: torch.Tensor | None) -> torch.Tensor:
+    """March state (rows above, ``(_NROWS [+ 1], N)``) of rays ``dirs`` (N, 3) at column ``start`` (N,)."""
+    n = dirs.shape[0]
+    hi = (win.base + win.count - 1).index_select(0, frame)
+    # float32 holds the integer columns exactly below 2^24; f < 0 in the previous bank: no
+    # previous plane yet
+    S = torch.zeros(_NROWS + (cone is not None), n, dtype=win.rows.dtype)
+    S[_DX], S[_DY], S[_I], S[_HI], S[_IDX] = dirs[:, 0], dirs[:, 1], torch.minimum(start, hi), hi, torch.arange(n)
+    S[_AMIN] = A_MIN * torch.sqrt(1 + S[_DX] * S[_DX] + S[_DY] * S[_DY])
+    S[_BANK[0] + _F] = S[_BANK[1] + _F] = -1.0
+    if cone is not None:
+        S[_NROWS] = cone
+    return S
+
+
+def _bracket_hit(D: torch.Tensor, have: torch.Tensor, cur: int, ds: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(z, u) (n,) of the wall crossing of finished rays ``D`` (state columns): the root of the cubic
+    Hermite of ``f`` between the previous bank and bank ``cur``, and the Hermite of ``z`` there. Rays
+    without a previous plane inside (``~have``) take bank ``cur``'s plane."""
+    c0, p0 = _BANK[cur], _BANK[1 - cur]
+    hcm = (D[c0 + _IC] - D[p0 + _IC]) * ds
+    t = _hermite_root(D[p0 + _F], D[p0 + _DF] * hcm, D[c0 + _F], D[c0 + _DF] * hcm)
+    t = torch.where(have, t, torch.ones_like(t))
+    t2, t3 = t * t, t * t * t
+    z1 = D[c0 + _Z]
+    z0 = torch.where(have, D[p0 + _Z], z1)
+    z_hit = ((2 * t3 - 3 * t2 + 1) * z0 + (t3 - 2 * t2 + t) * D[p0 + _V] * hcm
+             + (3 * t2 - 2 * t3) * z1 + (t3 - t2) * D[c0 + _V] * hcm)
+    return z_hit, D[p0 + _IC] + t * (D[c0 + _IC] - D[p0 + _IC])
+
+
+class _MarchResult:
+    """What :func:`march` returns, filled in as rays finish (all (N,), indexed by ray).
+
+    z: hit z-depth (``inf``: miss); u: hit column (float); safe: a cone's last safe column (int64);
+    edge: met an edge-on plane (rays: also those still marching at the iteration cap, for the z-march).
+    """
+
+    def __init__(self, start: torch.Tensor, dtype: torch.dtype, is_cone: bool, z_far: float, ds: float):
+        n = start.shape[0]
+        self.is_cone, self.z_far, self.ds = is_cone, z_far, ds
+        self.z = torch.full((n,), float("inf"), dtype=dtype)
+        self.u = torch.zeros(n, dtype=dtype)
+        self.safe = start.clone()
+        self.edge = torch.zeros(n, dtype=torch.bool)
+
+    def finish(self, D: torch.Tensor, outside: torch.Tensor, edge: torch.Tensor, cur: int) -> None:
+        """Record finished rays ``D`` (state columns) whose last step went into bank ``cur``."""
+        ids = D[_IDX].long()
+        self.edge[ids] = edge
+        c0, p0 = _BANK[cur], _BANK[1 - cur]
+        have = outside & (D[p0 + _F] > 0)
+        if self.is_cone:
+            self.safe[ids] = torch.where(have, D[p0 + _IC], D[c0 + _IC]).long()
+            return
+        z_hit, u_hit = _bracket_hit(D, have, cur, self.ds)
+        self.z[ids] = torch.where(outside & (z_hit < self.z_far), z_hit, torch.full_like(z_hit, float("inf")))
+        self.u[ids] = u_hit
+
+    def give_up(self, S: torch.Tensor) -> None:
+        """Rays still marching at the iteration cap: cones stay where they are, rays go to the fallback."""
+        ids = S[_IDX].long()
+        if self.is_cone:
+            self.safe[ids] = S[_I].long()
+        else:
+            self.edge[ids] = True
+
+
 def march(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Tensor, z_far: float,
           cone: torch.Tensor | None = None, max_iter: int = 400, min_active: int = 0):
     """March rays plane by plane from column ``start`` (a plane known to be in front of any wall).
@@ -205,24 +274,10 @@ def march(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Ten
         rays: ``(z, u, edge, evals)``: z (N,) hit z-depth (``inf``: miss), u (N,) hit column (float),
         edge (N,) bool: rays to trace with the z-march instead.
     """
-    n = dirs.shape[0]
-    dt = win.rows.dtype
-    ds = win.ds
-    hi = (win.base + win.count - 1).index_select(0, frame)
-    i = torch.minimum(start, hi)
-    out_z = torch.full((n,), float("inf"), dtype=dt)
-    out_u = torch.zeros(n, dtype=dt)
-    out_safe = start.clone()
-    edge_out = torch.zeros(n, dtype=torch.bool)
-    # per-ray state (float32 holds the integer columns exactly below 2^24); f < 0 in the previous
-    # bank: no previous plane yet
-    S = torch.zeros(_NROWS + (cone is not None), n, dtype=dt)
-    S[_DX], S[_DY], S[_I], S[_HI], S[_IDX] = dirs[:, 0], dirs[:, 1], i, hi, torch.arange(n)
-    S[_AMIN] = A_MIN * torch.sqrt(1 + S[_DX] * S[_DX] + S[_DY] * S[_DY])
-    S[_BANK[0] + _F] = S[_BANK[1] + _F] = -1.0
-    if cone is not None:
-        S[_NROWS] = cone
-    flag_buf = torch.zeros(3, n, dtype=torch.bool)
+    is_cone = cone is not None
+    S = _initial_state(win, dirs, frame, start, cone)
+    out = _MarchResult(start, win.rows.dtype, is_cone, z_far, win.ds)
+    flag_buf = torch.zeros(3, dirs.shape[0], dtype=torch.bool)
     evals = 0
     cur = 0
     for _ in range(max_iter):
@@ -232,45 +287,23 @@ def march(win: Window, dirs: torch.Tensor, frame: torch.Tensor, start: torch.Ten
         evals += m
         flags = flag_buf[:, :m]
         for k in range(0, m, CHUNK):
-            _step(win, S[:, k:k + CHUNK], flags[:, k:k + CHUNK], cur, z_far, ds, cone is not None)
+            _step(win, S[:, k:k + CHUNK], flags[:, k:k + CHUNK], cur, z_far, win.ds, is_cone)
         done = flags[0]
         n_done = int(done.sum())
+        if n_done == m:
+            out.finish(S, flags[1], flags[2], cur)
+            S = None
+            break
         if n_done:
-            last = n_done == m
-            sel = None if last else done.nonzero().squeeze(1)
-            D = S if last else S.index_select(1, sel)
-            o = flags[1] if last else flags[1].index_select(0, sel)
-            ids = D[_IDX].long()
-            edge_out[ids] = flags[2] if last else flags[2].index_select(0, sel)
-            c0, p0 = _BANK[cur], _BANK[1 - cur]
-            have = o & (D[p0 + _F] > 0)
-            if cone is not None:
-                out_safe[ids] = torch.where(have, D[p0 + _IC], D[c0 + _IC]).long()
-            else:
-                hcm = (D[c0 + _IC] - D[p0 + _IC]) * ds
-                t = _hermite_root(D[p0 + _F], D[p0 + _DF] * hcm, D[c0 + _F], D[c0 + _DF] * hcm)
-                t = torch.where(have, t, torch.ones_like(t))
-                t2, t3 = t * t, t * t * t
-                z1 = D[c0 + _Z]
-                z0 = torch.where(have, D[p0 + _Z], z1)
-                z_hit = ((2 * t3 - 3 * t2 + 1) * z0 + (t3 - 2 * t2 + t) * D[p0 + _V] * hcm
-                         + (3 * t2 - 2 * t3) * z1 + (t3 - t2) * D[c0 + _V] * hcm)
-                out_z[ids] = torch.where(o & (z_hit < z_far), z_hit, torch.full_like(z_hit, float("inf")))
-                out_u[ids] = D[p0 + _IC] + t * (D[c0 + _IC] - D[p0 + _IC])
-            if last:
-                S = None
-                break
+            sel = done.nonzero().squeeze(1)
+            out.finish(S.index_select(1, sel), flags[1].index_select(0, sel), flags[2].index_select(0, sel), cur)
             S = S.index_select(1, (~done).nonzero().squeeze(1))
         cur = 1 - cur
-    if S is not None:  # iteration cap: cones stay where they are, rays go to the fallback
-        ids = S[_IDX].long()
-        if cone is not None:
-            out_safe[ids] = S[_I].long()
-        else:
-            edge_out[ids] = True
-    if cone is not None:
-        return out_safe, edge_out, evals
-    return out_z, out_u, edge_out, evals
+    if S is not None:
+        out.give_up(S)
+    if is_cone:
+        return out.safe, out.edge, evals
+    return out.z, out.u, out.edge, evals
 
 
 def prepare(win: Window) -> Window:

@@ -200,6 +200,96 @@ class _Local:
         self.r_s, self.r_t = r_s, r_t
 
 
+class _Rays:
+    """Working set of the z-march: 1-D tensors over the rays still searching (all length n).
+
+    dx, dy: direction (``d_z = 1``); dnorm: ``|d|``; z: current depth (cm); u: centreline guess
+    (window columns); z_lo / z_hi: the bracket (``z_hi = BIG`` until the wall is seen); idx: each
+    ray's position in the output; kcone: cone inflation factor (0 for plain rays); lo, hi: the
+    ray's frame's first and last window column.
+    """
+
+    __slots__ = ("dx", "dy", "dnorm", "z", "u", "z_lo", "z_hi", "idx", "kcone", "lo", "hi")
+
+    def __init__(self, **fields):
+        for name in self.__slots__:
+            setattr(self, name, fields[name])
+
+    def __len__(self) -> int:
+        return self.z.numel()
+
+    def select(self, keep: torch.Tensor) -> "_Rays":
+        """The rays at positions ``keep`` (int64)."""
+        return _Rays(**{name: getattr(self, name).index_select(0, keep) for name in self.__slots__})
+
+
+def _start_rays(win: Window, dirs: torch.Tensor, frame: torch.Tensor, z0, u_start, cone) -> _Rays:
+    """The z-march's initial working set: every ray at the camera, or at ``z0`` with the centreline
+    coordinate settled there (rays whose start lies outside the tube restart from the camera)."""
+    n = dirs.shape[0]
+    dt = win.rows.dtype
+    dx = dirs[:, 0].to(dt).contiguous()
+    dy = dirs[:, 1].to(dt).contiguous()
+    dnorm = torch.sqrt(1 + dx * dx + dy * dy)
+    lo = win.base.to(dt).index_select(0, frame)
+    hi = (win.base + win.count - 1).to(dt).index_select(0, frame)
+    u_cam = win.u_cam.to(dt).index_select(0, frame)
+    z = torch.zeros(n, dtype=dt) if z0 is None else z0.to(dt).clone()
+    u = u_cam.clone() if u_start is None else u_start.to(dt).clone()
+    if z0 is not None:
+        u = _Local(win, dx, dy, z, u, lo, hi, derivatives=False).u_proj
+        loc = _Local(win, dx, dy, z, u, lo, hi, derivatives=False)
+        u = loc.u_proj
+        bad = (loc.f <= 0) | ~loc.trusted
+        if bool(bad.any()):
+            z = torch.where(bad, torch.zeros_like(z), z)
+            u = torch.where(bad, u_cam, u)
+    kcone = torch.zeros(n, dtype=dt) if cone is None else 1.5 * cone.to(dt) * dnorm
+    return _Rays(dx=dx, dy=dy, dnorm=dnorm, z=z, u=u, z_lo=z.clone(), z_hi=torch.full((n,), BIG, dtype=dt),
+                 idx=torch.arange(n), kcone=kcone, lo=lo, hi=hi)
+
+
+def _z_step(win: Window, rays: _Rays, is_cone: bool, z_far: float, tol: float, safety: float,
+            overstep: float, min_step: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One z-march iteration: updates the bracket and moves every unfinished ray to its next point
+    (in place). Returns (n,) bool masks ``(done, converged, escaped)``; finished rays stay put."""
+    z, z_lo, z_hi = rays.z, rays.z_lo, rays.z_hi
+    loc = _Local(win, rays.dx, rays.dy, z, rays.u, rays.lo, rays.hi)
+    f, fz = loc.f, loc.fz
+    if is_cone:
+        k = rays.kcone * loc.grad
+        f = f - k * z
+        fz = fz - k
+    # The first-order model around sample i is off by up to ~MODEL_ERR * delta^2: its sign
+    # is believed only beyond that; an unsure point is re-evaluated with the refined guess.
+    exact = loc.trusted
+    sure = exact | (f.abs() > MODEL_ERR * loc.delta * loc.delta)
+    inside = f > 0
+    z_lo = rays.z_lo = torch.where(inside & sure, z, z_lo)
+    z_hi = rays.z_hi = torch.where(~inside & sure, z, z_hi)
+    bracketed = z_hi < BIG
+    converged = exact & ((f.abs() < tol) | (bracketed & (z_hi - z_lo <= tol * (1 + z_lo))))
+    escaped = ~bracketed & (z >= z_far) & inside
+    done = converged | escaped
+    # next point: Newton, kept between the sphere bound and overstep times it while marching,
+    # and inside the bracket (else bisection) once bracketed
+    sphere = safety * f.clamp_min(0) / (rays.dnorm * loc.grad)
+    newton = -f / torch.where(fz < 0, fz, torch.full_like(f, -1e-12))
+    # a floor on the step keeps grazing rays (f ~ 0 for a long stretch) moving; an overshoot
+    # is caught by the bracket, only a sliver thinner than the floor could be stepped over
+    stride = torch.minimum(torch.maximum(newton, sphere), overstep * sphere).clamp_min_(min_step)
+    ahead = (z + stride).clamp_max_(z_far)
+    z_nt = z - f / torch.where(fz.abs() > 1e-12, fz, torch.full_like(f, -1e-12))
+    in_br = (z_nt > z_lo) & (z_nt < z_hi)
+    inner = torch.where(in_br, z_nt, 0.5 * (z_lo + z_hi))
+    step = torch.where(bracketed, inner, ahead)
+    step = torch.where(sure, step, z)
+    z_new = torch.where(done, z, step)
+    rays.u = loc.u_proj + loc.du_dz * (z_new - z)
+    rays.z = z_new
+    return done, converged, escaped
+
+
 def trace(win: Window, dirs: torch.Tensor, z_far: float, frame: torch.Tensor | None = None,
           z0: torch.Tensor | None = None, u_start: torch.Tensor | None = None,
           cone: torch.Tensor | None = None, tol: float = 2e-5,
@@ -227,92 +317,41 @@ def trace(win: Window, dirs: torch.Tensor, z_far: float, frame: torch.Tensor | N
         raise ValueError(f"dirs must have shape (N, 3), got {tuple(dirs.shape)}")
     n = dirs.shape[0]
     dt = win.rows.dtype
-    dx = dirs[:, 0].to(dt).contiguous()
-    dy = dirs[:, 1].to(dt).contiguous()
-    dnorm = torch.sqrt(1 + dx * dx + dy * dy)
     frame = torch.zeros(n, dtype=torch.long) if frame is None else frame
-    lo = win.base.to(dt).index_select(0, frame)
-    hi = (win.base + win.count - 1).to(dt).index_select(0, frame)
-    u_cam = win.u_cam.to(dt).index_select(0, frame)
-    z = torch.zeros(n, dtype=dt) if z0 is None else z0.to(dt).clone()
-    u = u_cam.clone() if u_start is None else u_start.to(dt).clone()
-    if z0 is not None:
-        # settle the centreline coordinate at the start point, then restart rays that begin outside
-        u = _Local(win, dx, dy, z, u, lo, hi, derivatives=False).u_proj
-        loc = _Local(win, dx, dy, z, u, lo, hi, derivatives=False)
-        u = loc.u_proj
-        bad = (loc.f <= 0) | ~loc.trusted
-        if bool(bad.any()):
-            z = torch.where(bad, torch.zeros_like(z), z)
-            u = torch.where(bad, u_cam, u)
-    z_lo = z.clone()
-    z_hi = torch.full((n,), BIG, dtype=dt)
-    idx = torch.arange(n)
+    rays = _start_rays(win, dirs, frame, z0, u_start, cone)
     out_z = torch.full((n,), float("inf"), dtype=dt)
     out_u = torch.zeros(n, dtype=dt)
     evals = 0
-    kcone = torch.zeros(n, dtype=dt) if cone is None else 1.5 * cone.to(dt) * dnorm
-    state = [dx, dy, dnorm, z, u, z_lo, z_hi, idx, kcone, lo, hi]
     for _ in range(max_iter):
-        dx, dy, dnorm, z, u, z_lo, z_hi, idx, kcone, lo, hi = state
-        loc = _Local(win, dx, dy, z, u, lo, hi)
-        evals += z.numel()
-        f, fz = loc.f, loc.fz
-        if cone is not None:
-            k = kcone * loc.grad
-            f = f - k * z
-            fz = fz - k
-        # The first-order model around sample i is off by up to ~MODEL_ERR * delta^2: its sign
-        # is believed only beyond that; an unsure point is re-evaluated with the refined guess.
-        exact = loc.trusted
-        sure = exact | (f.abs() > MODEL_ERR * loc.delta * loc.delta)
-        inside = f > 0
-        z_lo = torch.where(inside & sure, z, z_lo)
-        z_hi = torch.where(~inside & sure, z, z_hi)
-        bracketed = z_hi < BIG
-        ok = exact
-        converged = ok & ((f.abs() < tol) | (bracketed & (z_hi - z_lo <= tol * (1 + z_lo))))
-        escaped = ~bracketed & (z >= z_far) & inside
-        done = converged | escaped
-        # next point: Newton, kept between the sphere bound and overstep times it while marching,
-        # and inside the bracket (else bisection) once bracketed
-        sphere = safety * f.clamp_min(0) / (dnorm * loc.grad)
-        newton = -f / torch.where(fz < 0, fz, torch.full_like(f, -1e-12))
-        # a floor on the step keeps grazing rays (f ~ 0 for a long stretch) moving; an overshoot
-        # is caught by the bracket, only a sliver thinner than the floor could be stepped over
-        stride = torch.minimum(torch.maximum(newton, sphere), overstep * sphere).clamp_min_(min_step)
-        march = (z + stride).clamp_max_(z_far)
-        z_nt = z - f / torch.where(fz.abs() > 1e-12, fz, torch.full_like(f, -1e-12))
-        in_br = (z_nt > z_lo) & (z_nt < z_hi)
-        inner = torch.where(in_br, z_nt, 0.5 * (z_lo + z_hi))
-        step = torch.where(bracketed, inner, march)
-        step = torch.where(sure, step, z)
-        z_new = torch.where(done, z, step)
-        u = loc.u_proj + loc.du_dz * (z_new - z)
-        z = z_new
-        state = [dx, dy, dnorm, z, u, z_lo, z_hi, idx, kcone, lo, hi]
+        evals += len(rays)
+        done, converged, escaped = _z_step(win, rays, cone is not None, z_far, tol, safety, overstep, min_step)
         # finished rays stay put (z frozen); drop them once they are a quarter of the working set
         n_done = int(done.sum())
-        res = z if cone is None else torch.where(escaped, z, z_lo)
+        res = rays.z if cone is None else torch.where(escaped, rays.z, rays.z_lo)
         hit = converged if cone is None else done
-        if n_done == z.numel():
-            _store(out_z, out_u, idx, res, u, hit)
-            state = None
+        if n_done == len(rays):
+            _store(out_z, out_u, rays.idx, res, rays.u, hit)
+            rays = None
             break
-        if n_done >= max(z.numel() // 4, 1):
+        if n_done >= max(len(rays) // 4, 1):
             fin = done.nonzero().squeeze(1)
-            _store(out_z, out_u, idx[fin], res[fin], u[fin], hit[fin])
-            keep = (~done).nonzero().squeeze(1)
-            state = [t.index_select(0, keep) for t in state]
-    if state is not None:  # iteration cap: whatever converged counts, the rest are misses
-        dx, dy, dnorm, z, u, z_lo, z_hi, idx, kcone, lo, hi = state
-        if cone is not None:
-            _store(out_z, out_u, idx, z_lo, u, torch.ones_like(z_lo, dtype=torch.bool))
-            return _finish(win, dirs.to(dt), frame, out_z, out_u, evals)
-        loc = _Local(win, dx, dy, z, u, lo, hi, derivatives=False)
-        conv = (loc.f.abs() < 10 * tol) | ((z_hi < BIG) & (z_hi - z_lo <= 10 * tol * (1 + z_lo)))
-        _store(out_z, out_u, idx, z, loc.u_proj, conv)
+            _store(out_z, out_u, rays.idx[fin], res[fin], rays.u[fin], hit[fin])
+            rays = rays.select((~done).nonzero().squeeze(1))
+    if rays is not None:
+        _give_up(win, rays, cone is not None, tol, out_z, out_u)
     return _finish(win, dirs.to(dt), frame, out_z, out_u, evals)
+
+
+def _give_up(win: Window, rays: _Rays, is_cone: bool, tol: float, out_z, out_u) -> None:
+    """At the iteration cap: a cone keeps its last safe depth; a ray counts as a hit if it has
+    (nearly: 10 ``tol``) converged, else it is a miss."""
+    if is_cone:
+        _store(out_z, out_u, rays.idx, rays.z_lo, rays.u, torch.ones_like(rays.z_lo, dtype=torch.bool))
+        return
+    z, z_lo, z_hi = rays.z, rays.z_lo, rays.z_hi
+    loc = _Local(win, rays.dx, rays.dy, z, rays.u, rays.lo, rays.hi, derivatives=False)
+    conv = (loc.f.abs() < 10 * tol) | ((z_hi < BIG) & (z_hi - z_lo <= 10 * tol * (1 + z_lo)))
+    _store(out_z, out_u, rays.idx, z, loc.u_proj, conv)
 
 
 def _store(out_z, out_u, idx, z, u, hit):
