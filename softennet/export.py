@@ -18,7 +18,6 @@ import contextlib
 import datetime as _dt
 import hashlib
 import io
-import json
 import os
 import platform
 import statistics
@@ -30,8 +29,8 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
-from softennet.errors import DataError, UserError
-from softennet.runfiles import atomic_write_json, atomic_write_text
+from softennet.errors import UserError
+from softennet.runfiles import atomic_write_json, atomic_write_text, read_json
 
 OPSET = 18  # pinned: the torch.export-based exporter's native opset, run by onnxruntime >= 1.16
 EXPORTERS = ("dynamo", "torchscript")
@@ -91,13 +90,7 @@ def load_run(run_dir: Path):
 
 
 def read_metrics(run_dir: Path) -> dict:
-    path = Path(run_dir) / "metrics.json"
-    if not path.is_file():
-        return {}
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{path}: not valid JSON: {exc}") from None
+    return read_json(Path(run_dir) / "metrics.json", "final test metrics") or {}
 
 
 # ---------------------------------------------------------------------------------------------

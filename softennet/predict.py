@@ -47,6 +47,7 @@ from typing import Iterator, Optional
 import numpy as np
 
 from softennet.errors import DataError, UserError
+from softennet.runfiles import natural_key
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr", ".webp", ".tga", ".ppm", ".pgm")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".mpg", ".mpeg", ".m4v", ".wmv")
@@ -64,10 +65,6 @@ class ModelFileError(UserError):
 # frames in
 
 
-def _natural_key(path: Path):
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", path.name)]
-
-
 def list_frames(folder: Path) -> list[Path]:
     """Image files of ``folder`` in natural order; an empty folder raises DataError naming it.
 
@@ -78,7 +75,7 @@ def list_frames(folder: Path) -> list[Path]:
     if not folder.is_dir():
         raise DataError(f"{folder}: not a folder of frames")
     files = sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS),
-                   key=_natural_key)
+                   key=natural_key)
     if any("framebuffer" in p.name.lower() for p in files):
         files = [p for p in files if "framebuffer" in p.name.lower()]
     if not files:
@@ -333,15 +330,6 @@ def overlay(frame: np.ndarray, mask: np.ndarray, centre: dict) -> np.ndarray:
     return img
 
 
-DEPTH_PNG_CM_PER_CODE = 20.0 / 65280.0  # SimCol3D: cm = code / 65280 * 20
-
-
-def encode_depth_png(depth: np.ndarray) -> np.ndarray:
-    """Depth (H, W) cm -> uint16 (H, W, 1): round(depth / 20 * 65280), clipped to [0, 65535]."""
-    code = np.round(np.asarray(depth, np.float64) / DEPTH_PNG_CM_PER_CODE)
-    return np.clip(code, 0, 65535).astype(np.uint16)[..., None]
-
-
 def _csv_value(v) -> str:
     if v is None:
         return ""
@@ -427,7 +415,7 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
     the last number in the name, or the frame index for video); adds ground-truth lumen centres
     (SPEC 1.1 rule) and the centre error in pixels. Returns the summary written to ``predict.json``.
     """
-    from softennet.data.images import write_exr, write_png
+    from softennet.data.images import SIMCOL_CM_PER_CODE, encode_depth, write_exr, write_png
     from softennet.runfiles import atomic_write_json
 
     if batch_size < 1:
@@ -482,7 +470,7 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
                 else:
                     agreement["both_empty"] += 1
             if d is not None:
-                write_png(out_dir / "depth" / f"{name}.png", encode_depth_png(d))
+                write_png(out_dir / "depth" / f"{name}.png", encode_depth(d)[..., None])
                 if exr:
                     write_exr(out_dir / "depth" / f"{name}.exr", d.astype(np.float32)[..., None])
             write_png(out_dir / "lumen" / f"{name}.png", (mask.astype(np.uint8) * 255)[..., None])
@@ -524,7 +512,7 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
         "inference_fps": n_done / infer_s if infer_s > 0 else None, "batch_size": batch_size,
         "model_input_size": [model.height, model.width],
         "depth_png": {"encoding": "round(depth_cm / 20 * 65280), clipped to 65535 (SimCol3D convention)",
-                      "cm_per_code": DEPTH_PNG_CM_PER_CODE, "model_max_depth_cm": model.max_depth,
+                      "cm_per_code": SIMCOL_CM_PER_CODE, "model_max_depth_cm": model.max_depth,
                       "scale": "ambiguous (relative depth)"},
         "outputs": list(model.outputs),
         "lumen_png": "255 = lumen, 0 = wall",

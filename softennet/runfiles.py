@@ -1,14 +1,78 @@
-"""Atomic file writes and the environment record of a run directory (no torch at import time)."""
+"""The harness's own files: atomic writes, the one JSON reader, the natural order of file names,
+and the environment record of a run directory (no torch at import time).
+
+One policy for a JSON file that exists but does not parse: every JSON file the harness writes goes
+through :func:`atomic_write` (or, for sweep leases, a fully written temporary file hard-linked
+into place), so a process that dies mid-write leaves the old file or none, never a torn one. A
+corrupt file is therefore damage from outside and :func:`read_json` reports it
+(:class:`CorruptFileError`, naming the file) instead of treating it as absent. JSON-lines logs are
+the exception by design: they are appended to, so a crash can leave a partial last line, which
+their readers skip.
+"""
 from __future__ import annotations
 
 import json
 import os
 import platform
+import re
 import socket
 import subprocess
 import tempfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Optional, Union
+
+from softennet.errors import DataError
+
+_JSON_TYPES = {dict: "a JSON object", list: "a JSON array", str: "a JSON string", bool: "true or false",
+               int: "a number", float: "a number", type(None): "null"}
+
+
+class MissingFileError(DataError):
+    """A file that must exist does not; the message names it and what it should hold."""
+
+
+class CorruptFileError(DataError):
+    """A file that exists but does not hold what it should (not valid JSON, or the wrong JSON type);
+    the message names the file and what was expected."""
+
+
+def read_json(path: Union[str, os.PathLike], what: str, *, required: bool = False,
+              expect: Optional[type] = dict) -> Any:
+    """The parsed content of the JSON file ``path``; ``None`` when it does not exist.
+
+    Args:
+        path: the file.
+        what: what the file holds, for messages (``"phantom manifest"``, ``"run status"``).
+        required: a missing file raises :class:`MissingFileError` instead of returning None.
+        expect: the top-level JSON type required (``dict``: an object; ``None``: any).
+    Raises:
+        CorruptFileError: the file exists but is not valid JSON (or not UTF-8), or its top level is
+            not ``expect``.
+        DataError: the file exists but cannot be read (a folder, no permission).
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except (FileNotFoundError, NotADirectoryError):
+        if required:
+            raise MissingFileError(f"{path}: {what} is missing") from None
+        return None
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+    try:
+        data = json.loads(raw)
+    except ValueError as exc:  # JSONDecodeError and UnicodeDecodeError
+        raise CorruptFileError(f"{path}: not valid JSON, expected {what} ({exc})") from None
+    if expect is not None and not isinstance(data, expect):
+        raise CorruptFileError(f"{path}: expected {_JSON_TYPES.get(expect, expect.__name__)} ({what}), "
+                               f"got {_JSON_TYPES.get(type(data), type(data).__name__)}")
+    return data
+
+
+def natural_key(path: Union[str, os.PathLike]) -> list:
+    """Sort key of a file name (the last component of ``path``) in natural order: runs of digits
+    compare as numbers, the rest case-insensitively (``frame_2`` before ``frame_10``)."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", Path(path).name)]
 
 
 def _umask() -> int:

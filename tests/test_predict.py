@@ -22,7 +22,7 @@ from onnx import TensorProto, helper
 
 from softennet.cli import main
 from softennet.data.images import read_image, write_png
-from softennet.predict import (COLUMNS, encode_depth_png, lumen_centre, lumen_from_depth, predict, steering)
+from softennet.predict import COLUMNS, lumen_centre, lumen_from_depth, predict, steering
 
 H = W = 32
 
@@ -258,12 +258,6 @@ def test_video_input(model, tmp_path):
         assert j["lumen_found"]
         assert j["centre_x"] == pytest.approx(7.5 + 4 * i, abs=1.0) and j["centre_y"] == pytest.approx(15.5, abs=1.0)
         assert (out / "overlay" / f"{j['frame']}.png").is_file()
-
-
-def test_depth_png_encoding_clips_and_rounds():
-    code = encode_depth_png(np.array([[0.0, 10.0, 20.0, 20.5, -1.0]]))
-    assert code.dtype == np.uint16 and code.shape == (1, 5, 1)
-    assert code[0, :, 0].tolist() == [0, 32640, 65280, 65535, 0]
 
 
 def test_cli_imports_no_torch(model, frames, tmp_path):

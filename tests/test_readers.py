@@ -53,6 +53,41 @@ def test_exr_round_trip(tmp_path):
     np.testing.assert_array_equal(back[..., 0], a)
 
 
+def test_depth_codec_simcol_scale_round_trip_and_clipping():
+    # SimCol3D: 65280 codes per 20 cm, rounded to the nearest code, clipped to the 16-bit range
+    code = I.encode_depth(np.array([[0.0, 10.0, 20.0, 20.5, -1.0, np.nan, np.inf]]))
+    assert code.dtype == np.uint16 and code.shape == (1, 7)
+    assert code[0].tolist() == [0, 32640, 65280, 65535, 0, 0, 65535]
+    assert I.encode_depth(np.array([1, 3]) / 128).tolist() == [26, 76]  # ties (25.5, 76.5 codes) to even
+    assert I.encode_depth(65535 * 20 / 65280 + 1e-9) == 65535  # the largest code: 20.08 cm
+    depth = RNG.random((9, 11)) * 20
+    back = I.decode_depth(I.encode_depth(depth))
+    assert back.dtype == np.float32 and back.shape == depth.shape
+    np.testing.assert_allclose(back, depth, atol=0.5 * 20 / 65280 + 1e-5)  # within half a code
+    codes = RNG.integers(0, 65536, (5, 6)).astype(np.uint16)
+    np.testing.assert_array_equal(I.encode_depth(I.decode_depth(codes)), codes)  # codes survive
+    np.testing.assert_allclose(I.decode_depth(np.array([65280, 32640, 1])), [20.0, 10.0, 20 / 65280], rtol=1e-7)
+
+
+def test_depth_codec_ucl_max_code_rule():
+    # UCL 2019: value / max_code * 20, max_code 255 for 8-bit and 65535 for 16-bit files
+    np.testing.assert_allclose(I.decode_ucl_depth(np.array([0, 51, 255], np.uint8)), [0.0, 4.0, 20.0], rtol=1e-7)
+    np.testing.assert_allclose(I.decode_ucl_depth(np.array([65535, 13107], np.uint16)), [20.0, 4.0], rtol=1e-7)
+    assert I.ucl_cm_per_code(8) == 20 / 255 and I.ucl_cm_per_code(16) == 20 / 65535
+    with pytest.raises(ValueError, match="8- or 16-bit"):
+        I.ucl_cm_per_code(12)
+    with pytest.raises(ValueError, match="uint8 or uint16"):
+        I.decode_ucl_depth(np.array([1.0]))
+
+
+def test_natural_key_orders_numbers_by_value():
+    from softennet.runfiles import natural_key
+
+    names = ["frame_10.png", "Frame_2.png", "frame_1.png", "frame_1b.png", "x/S12", "y/S3"]
+    assert sorted(names, key=natural_key) == ["frame_1.png", "frame_1b.png", "Frame_2.png", "frame_10.png",
+                                              "y/S3", "x/S12"]  # the last path component, case-folded
+
+
 def test_write_errors(tmp_path):
     with pytest.raises(I.ImageWriteError, match="uint8 or uint16"):
         I.write_png(tmp_path / "f.png", np.zeros((4, 4), np.float32))
@@ -267,6 +302,21 @@ def test_phantom_manifest_errors(tmp_path, kw, match):
     _write_simcol(tmp_path, "S2", n=2, colon=None)
     _manifest(tmp_path, **kw)
     with pytest.raises(DataError, match=match):
+        R.read_phantom(tmp_path)
+
+
+def test_phantom_manifest_missing_or_corrupt_names_the_file(tmp_path):
+    from softennet.runfiles import CorruptFileError, MissingFileError
+
+    _write_simcol(tmp_path, "S1", n=2, colon=None)
+    path = tmp_path / "manifest.json"
+    with pytest.raises(MissingFileError, match=f"{path}: phantom manifest is missing"):
+        R.read_manifest(tmp_path)
+    path.write_text('{"camera": "pinhole",')  # cut short
+    with pytest.raises(CorruptFileError, match=f"{path}: not valid JSON, expected phantom manifest"):
+        R.read_phantom(tmp_path)
+    path.write_text('["pinhole"]')
+    with pytest.raises(CorruptFileError, match=rf"{path}: expected a JSON object \(phantom manifest\), got a JSON array"):
         R.read_phantom(tmp_path)
 
 

@@ -498,6 +498,54 @@ def test_atomic_write_leaves_no_temp_and_a_readable_file(tmp_path):
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
 
 
+def test_read_json_tells_a_missing_file_from_a_corrupt_one(tmp_path):
+    from softennet.errors import DataError
+    from softennet.runfiles import CorruptFileError, MissingFileError, read_json
+
+    path = tmp_path / "status.json"
+    assert read_json(path, "run status") is None  # absent: None, unless required
+    with pytest.raises(MissingFileError, match=f"{path}: run status is missing"):
+        read_json(path, "run status", required=True)
+    path.write_text('{"state": "done"}')
+    assert read_json(path, "run status", required=True) == {"state": "done"}
+    for text, match in [("", "not valid JSON, expected run status"), ('{"state": ', "not valid JSON"),
+                        ("[1, 2]", r"expected a JSON object \(run status\), got a JSON array"),
+                        ("3", "expected a JSON object .*, got a number")]:
+        path.write_text(text)
+        with pytest.raises(CorruptFileError, match=f"{path}: {match}"):
+            read_json(path, "run status")
+    path.write_bytes(b'{"a": "\xff"}')  # not UTF-8
+    with pytest.raises(CorruptFileError, match=str(path)):
+        read_json(path, "run status")
+    assert read_json(path.with_name("list.json"), "x", expect=list) is None
+    path.write_text("[1, 2]")
+    assert read_json(path, "numbers", expect=list) == [1, 2] and read_json(path, "any", expect=None) == [1, 2]
+    with pytest.raises(DataError, match=f"{tmp_path}: cannot read a folder"):
+        read_json(tmp_path, "a folder")
+    assert issubclass(CorruptFileError, DataError) and not issubclass(CorruptFileError, MissingFileError)
+
+
+def test_report_and_export_raise_on_a_corrupt_metrics_file(tmp_path):
+    from softennet.export import read_metrics
+    from softennet.report.runs import read_env, run_state
+    from softennet.runfiles import CorruptFileError
+
+    run = tmp_path / "r1"
+    run.mkdir()
+    assert read_metrics(run) == {} and read_env(run) == {}
+    (run / "status.json").write_text('{"state": "fail')  # never read as "no status"
+    with pytest.raises(CorruptFileError, match=f"{run / 'status.json'}: not valid JSON, expected run status"):
+        run_state(run)
+    (run / "metrics.json").write_text("{")
+    with pytest.raises(CorruptFileError, match=f"{run / 'metrics.json'}: not valid JSON, expected final test metrics"):
+        read_metrics(run)
+    with pytest.raises(CorruptFileError, match="metrics.json"):
+        run_state(run)
+    (run / "env.json").write_text("nul")
+    with pytest.raises(CorruptFileError, match="env.json: not valid JSON"):
+        read_env(run)
+
+
 def test_reference_note_is_shown_under_the_table():
     from softennet.report.build import load_reference
 

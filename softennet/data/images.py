@@ -1,4 +1,4 @@
-"""Image files through OpenImageIO: 8/16-bit PNG and float EXR. No torch here.
+"""Image files through OpenImageIO: 8/16-bit PNG and float EXR, and the depth-PNG codec. No torch here.
 
 Arrays are always ``(H, W, C)`` numpy arrays, as stored (``uint8``, ``uint16``; EXR as
 ``float32``). Writes go to a temporary file in the target folder and are moved into place with
@@ -10,6 +10,13 @@ Two OpenImageIO 3.2 pitfalls handled here (SPEC 1.5):
   error; every array goes to OIIO as ``(H, W, C)``.
 - PNG alpha is associated (premultiplied) by default on read and write; we ask for unassociated
   alpha both ways so RGBA values round-trip and dropping alpha leaves the stored RGB.
+
+Depth PNGs hold z-depth codes over a 0..20 cm range, in one of two conventions:
+
+- SimCol3D (also the phantom and ``softennet predict``): 65280 codes per 20 cm,
+  ``depth_cm = code / 65280 * 20``; :func:`encode_depth` writes it, :func:`decode_depth` reads it.
+- UCL 2019: the full range of the file's bit depth, ``depth_cm = code / max_code * 20`` (255 for
+  8-bit, 65535 for 16-bit files); :func:`decode_ucl_depth` reads it.
 """
 from __future__ import annotations
 
@@ -186,3 +193,47 @@ def write_exr(path: PathLike, array: np.ndarray) -> Path:
     if array.dtype.kind != "f":
         raise ImageWriteError(f"{path}: EXR needs float pixels, got {array.dtype}")
     return _write(path, array.astype(np.float32, copy=False), oiio.FLOAT)
+
+
+# ---------------------------------------------------------------------------------------------
+# depth codes
+
+DEPTH_RANGE_CM = 20.0           # both conventions encode 0..20 cm
+SIMCOL_DEPTH_CODES = 65280      # SimCol3D: this code is 20 cm
+SIMCOL_CM_PER_CODE = DEPTH_RANGE_CM / SIMCOL_DEPTH_CODES
+MAX_DEPTH_CODE = 65535          # the largest 16-bit code: 20.08 cm in the SimCol3D convention
+
+
+def encode_depth(depth_cm: np.ndarray) -> np.ndarray:
+    """Depth in cm, any shape -> uint16 SimCol3D codes of the same shape.
+
+    ``code = round(depth_cm / 20 * 65280)`` in float64 (ties to even), clipped to ``[0, 65535]``:
+    negative depth gives 0, anything beyond 20.08 cm gives 65535, NaN gives 0 (no depth).
+    """
+    code = np.round(np.asarray(depth_cm, dtype=np.float64) / DEPTH_RANGE_CM * SIMCOL_DEPTH_CODES)
+    code = np.where(np.isnan(code), 0.0, code)
+    return np.clip(code, 0, MAX_DEPTH_CODE).astype(np.uint16)
+
+
+def decode_depth(codes: np.ndarray, cm_per_code: float = SIMCOL_CM_PER_CODE) -> np.ndarray:
+    """Integer depth codes, any shape -> float32 depth in cm, ``code * cm_per_code`` (in float32).
+
+    The default scale is SimCol3D's (20 / 65280 cm per code); a reader that knows a file's
+    convention passes its scale (:func:`ucl_cm_per_code` for UCL 2019).
+    """
+    return np.asarray(codes).astype(np.float32) * np.float32(cm_per_code)
+
+
+def ucl_cm_per_code(bits: int) -> float:
+    """UCL 2019's scale for a file of ``bits`` (8 or 16) bits: 20 cm over the largest code."""
+    if bits not in (8, 16):
+        raise ValueError(f"UCL 2019 depth is 8- or 16-bit, got {bits}-bit")
+    return DEPTH_RANGE_CM / (2 ** bits - 1)
+
+
+def decode_ucl_depth(codes: np.ndarray) -> np.ndarray:
+    """uint8 / uint16 UCL 2019 depth codes -> float32 cm: ``code / max_code * 20`` (max_code 255 or 65535)."""
+    codes = np.asarray(codes)
+    if codes.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"UCL 2019 depth codes are uint8 or uint16, got {codes.dtype}")
+    return decode_depth(codes, ucl_cm_per_code(8 * codes.dtype.itemsize))

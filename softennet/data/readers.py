@@ -25,7 +25,6 @@ Layouts:
 """
 from __future__ import annotations
 
-import json
 import math
 import re
 from dataclasses import dataclass, field
@@ -36,11 +35,10 @@ import numpy as np
 
 from softennet.data import images
 from softennet.errors import DataError
+from softennet.runfiles import natural_key, read_json
 
 LAYOUTS = ("phantom", "ucl2019", "simcol3d", "frames")
 FRAME_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr")
-DEPTH_MAX_CM = 20.0
-SIMCOL_DEPTH_CODE = 65280  # SimCol3D stores depth as code / 65280 * 20 cm
 
 _UCL_SEQ = re.compile(r"^(?:C_)?T(\d+)_L(\d+)_(\d+)(?:_resized)?$")
 _UCL_FLAT = re.compile(r"^(?:C_)?T(\d+)_L(\d+)_(\d+)(?:_resized)?_(FrameBuffer|Depth)_(\d+)\.png$", re.I)
@@ -88,10 +86,6 @@ class Sequence:
 
 # ---------------------------------------------------------------------------------------------
 # helpers
-
-
-def _natural_key(path: Path):
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", path.name)]
 
 
 def runs_from_ids(ids: list[int], step: int = 1) -> list[list[int]]:
@@ -213,7 +207,7 @@ def _finish(seqs: list[Sequence], root: Path, check: str) -> list[Sequence]:
         raise DataError(f"{root}: no sequences found")
     if check == "full":
         verify_sequences(seqs)
-    return sorted(seqs, key=lambda s: _natural_key(Path(s.name)))
+    return sorted(seqs, key=lambda s: natural_key(s.name))
 
 
 def _pair_depths(frames: list[Path], depth_for: Callable[[Path], Path]) -> list[Path]:
@@ -284,7 +278,7 @@ def read_ucl2019(root: Union[str, Path], check: str = "header") -> list[Sequence
             cam=pinhole_fov_cam(*size, 90.0), image_size=size, model="pinhole",
             runs=runs_from_ids(ids),
             # 0 when unchecked: load_depth then scales by what each file stores
-            depth_scale=DEPTH_MAX_CM / (255 if bits == 8 else 65535) if bits else 0.0,
+            depth_scale=images.ucl_cm_per_code(bits) if bits else 0.0,
             frame_ids=ids, depth_bits=bits))
     if not seqs:
         raise DataError(f"{root}: no UCL 2019 frames found (expected C_T<t>_L<l>_<k>_resized/FrameBuffer_NNNN.png, "
@@ -312,7 +306,7 @@ def read_simcol3d(root: Union[str, Path], check: str = "header") -> list[Sequenc
     """Sequences of the SimCol3D layout (SPEC 1.3); also the phantom's layout without its manifest."""
     root = _check_root(root)
     dirs = sorted((p for p in [root, *root.rglob("Frames_*")] if p.is_dir() and p.name.startswith("Frames_")),
-                  key=lambda p: _natural_key(p))
+                  key=natural_key)
     seqs = []
     names: dict[str, Path] = {}
     for d in dirs:
@@ -338,7 +332,7 @@ def read_simcol3d(root: Union[str, Path], check: str = "header") -> list[Sequenc
             size = images.image_size(frames[0])
         seqs.append(Sequence(
             name=name, frames=frames, depths=list(depths), poses=poses, cam=cam, image_size=size,
-            model="pinhole", runs=runs_from_ids(ids), depth_scale=DEPTH_MAX_CM / SIMCOL_DEPTH_CODE,
+            model="pinhole", runs=runs_from_ids(ids), depth_scale=images.SIMCOL_CM_PER_CODE,
             frame_ids=ids, depth_bits=16))
     if not seqs:
         raise DataError(f"{root}: no SimCol3D frames found (expected Frames_<name>/FrameBuffer_NNNN.png)")
@@ -348,14 +342,7 @@ def read_simcol3d(root: Union[str, Path], check: str = "header") -> list[Sequenc
 def read_manifest(root: Union[str, Path]) -> dict:
     """The phantom's ``manifest.json``, checked for the keys the reader needs."""
     path = Path(root) / "manifest.json"
-    if not path.is_file():
-        raise DataError(f"{path}: phantom manifest is missing")
-    try:
-        man = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise DataError(f"{path}: not valid JSON: {exc}") from None
-    if not isinstance(man, dict):
-        raise DataError(f"{path}: expected a JSON object at the top level")
+    man = read_json(path, "phantom manifest", required=True)
     camera = man.get("camera")
     if camera not in ("pinhole", "double_sphere"):
         raise DataError(f"{path}: key 'camera' must be 'pinhole' or 'double_sphere', got {camera!r}")
@@ -402,7 +389,7 @@ def read_phantom(root: Union[str, Path], check: str = "header") -> list[Sequence
 
 def _image_files(folder: Path) -> list[Path]:
     return sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in FRAME_EXTS
-                   and not p.name.startswith(".")), key=_natural_key)
+                   and not p.name.startswith(".")), key=natural_key)
 
 
 def read_frames(root: Union[str, Path], check: str = "header", fov_deg: float = 90.0) -> list[Sequence]:
@@ -414,7 +401,7 @@ def read_frames(root: Union[str, Path], check: str = "header", fov_deg: float = 
     """
     root = _check_root(root)
     folders = [root] + sorted((p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")),
-                              key=_natural_key)
+                              key=natural_key)
     seqs = []
     for folder in folders:
         files = _image_files(folder)
@@ -486,13 +473,15 @@ def load_frame(seq: Sequence, i: int) -> np.ndarray:
 
 
 def load_depth(seq: Sequence, i: int) -> Optional[np.ndarray]:
-    """Depth of frame ``i`` as float32 (H, W) cm (``code * depth_scale``), or None without depth."""
+    """Depth of frame ``i`` as float32 (H, W) cm, or None without depth: ``code * depth_scale``, or
+    UCL 2019's ``code / max_code * 20`` of the file's bit depth when the scale is unknown (0)."""
     path = seq.depths[i]
     if path is None:
         return None
     bits = (seq.depth_bits,) if seq.depth_bits else (8, 16)
     codes = images.read_grey(path, bits=bits)
-    scale = seq.depth_scale or DEPTH_MAX_CM / images.max_code(codes)
     if codes.shape != tuple(seq.image_size):
         raise DataError(f"{path}: depth is {codes.shape}, the sequence's frames are {tuple(seq.image_size)}")
-    return codes.astype(np.float32) * np.float32(scale)
+    if seq.depth_scale:
+        return images.decode_depth(codes, seq.depth_scale)
+    return images.decode_ucl_depth(codes)

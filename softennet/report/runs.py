@@ -11,18 +11,7 @@ from typing import Optional
 
 from softennet.errors import DataError
 from softennet.report.aggregate import STATES, RunResult
-
-
-def _read_json(path: Path) -> Optional[dict]:
-    if not path.is_file():
-        return None
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DataError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise DataError(f"{path}: expected a JSON object, got {type(data).__name__}")
-    return data
+from softennet.runfiles import read_json
 
 
 def run_state(run_dir: Path, store=None) -> tuple[str, str]:
@@ -37,9 +26,9 @@ def run_state(run_dir: Path, store=None) -> tuple[str, str]:
     if not run_dir.is_dir():
         return "missing", ""
     if (run_dir / "metrics.json").is_file():
-        _read_json(run_dir / "metrics.json")
+        read_json(run_dir / "metrics.json", "final test metrics")
         return "done", ""
-    status = _read_json(run_dir / "status.json") or {}
+    status = read_json(run_dir / "status.json", "run status") or {}
     if store is not None:
         state = store.state(run_dir.name)
     else:
@@ -60,7 +49,7 @@ def read_run(run_dir: Path, *, label: str, display: str, seed: int, run_id: str,
     """One :class:`RunResult` from a run directory (metrics only when the run is done)."""
     run_dir = Path(run_dir)
     state, detail = run_state(run_dir, store)
-    metrics = _read_json(run_dir / "metrics.json") if state == "done" else None
+    metrics = read_json(run_dir / "metrics.json", "final test metrics") if state == "done" else None
     return RunResult(label=label, display=display, seed=int(seed), id=run_id, state=state,
                      metrics=metrics, paper_row=paper_row, detail=detail)
 
@@ -92,4 +81,4 @@ def read_history(run_dir: Path) -> list[dict]:
 
 def read_env(run_dir: Path) -> dict:
     """``env.json`` of a run (empty dict when absent)."""
-    return _read_json(Path(run_dir) / "env.json") or {}
+    return read_json(Path(run_dir) / "env.json", "run environment record") or {}

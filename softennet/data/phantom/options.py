@@ -16,7 +16,6 @@ from softennet.errors import UserError
 RENDER_VERSION = 2
 CAMERAS = ("pinhole", "double_sphere")
 DEFAULT_FOV = {"pinhole": 90.0, "double_sphere": 120.0}
-DEPTH_CODE_MAX = 65280  # SimCol3D: depth_cm = code / 65280 * 20
 
 
 class PhantomOptionsError(UserError, ValueError):

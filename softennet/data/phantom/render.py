@@ -36,8 +36,9 @@ import torch
 from softennet import __version__
 from softennet.data.phantom import colon as _colon
 from softennet.data.phantom import march, raycast, shading, texture
-from softennet.data.phantom.options import (DEPTH_CODE_MAX, RENDER_VERSION, PhantomOptions, camera_vector,
-                                            options_hash, sequence_name, splits)
+from softennet.data import images
+from softennet.data.phantom.options import (RENDER_VERSION, PhantomOptions, camera_vector, options_hash,
+                                            sequence_name, splits)
 from softennet.data.phantom.trajectory import make_trajectory
 from softennet.errors import DataError, UserError
 
@@ -147,8 +148,7 @@ class SequenceRenderer:
         rgb = rgb.view(B, o.size, o.size, 3).numpy()
         cap = o.depth_cap_cm
         depth = torch.where(hits.hit & (hits.depth < cap), hits.depth, torch.full_like(hits.depth, cap))
-        codes = (depth.double() / 20.0 * DEPTH_CODE_MAX).round().clamp(0, 65535).to(torch.int32)
-        codes = codes.numpy().astype(np.uint16).reshape(B, o.size, o.size)
+        codes = images.encode_depth(depth.numpy()).reshape(B, o.size, o.size)
         return [(rgb[b], codes[b]) for b in range(B)]
 
     def poses_unity(self) -> tuple[np.ndarray, np.ndarray]:
@@ -285,9 +285,9 @@ def render_sequence(options: PhantomOptions, index: int, out_dir: Path,
         for start in range(0, options.frames, batch):
             ks = list(range(start, min(start + batch, options.frames)))
             t0 = time.perf_counter()
-            images = r.render(ks)
+            rendered = r.render(ks)
             render_s += time.perf_counter() - t0
-            for k, (rgb, codes) in zip(ks, images):
+            for k, (rgb, codes) in zip(ks, rendered):
                 t0 = time.perf_counter()
                 write_png(tmp / f"FrameBuffer_{k:04d}.png", rgb)
                 write_png(tmp / f"Depth_{k:04d}.png", codes)
@@ -340,8 +340,8 @@ def manifest_for(options: PhantomOptions, entries: list[dict]) -> dict:
         "size": options.size,
         "fov_deg": options.fov,
         "cam": cam,
-        "depth_max_cm": 20.0,
-        "depth_code_max": DEPTH_CODE_MAX,
+        "depth_max_cm": images.DEPTH_RANGE_CM,
+        "depth_code_max": images.SIMCOL_DEPTH_CODES,
         "depth_cap_cm": options.depth_cap_cm,
         "depth": "z-depth along the optical axis",
         "pose_convention": "camera-to-world, Unity left-handed (P_lh = F P_rh F, F = diag(1,-1,1,1)); "
