@@ -1,0 +1,315 @@
+"""A run's per-frame test metrics and how its table value is computed from them. No torch.
+
+A run's test set is a list of frames, each keyed by ``(sequence, index)``; a :class:`FrameTable`
+holds one float column per metric (NaN where a frame has no value, e.g. no depth ground truth) and
+the lumen confusion counts of each frame. What the report's table shows for the run (its *table
+value*) is not always a mean over frames: IoU comes from the counts summed over the frames, since
+IoU is not a mean of per-frame IoUs. Every rule here is therefore written as a **ratio of sums**
+of per-frame additive terms, which is what lets the bootstrap recompute any metric over any
+resample of the frames from the resampled totals alone:
+
+- :class:`MeanOfFrames` (depth, photometric): terms ``[x, 1]`` over the frames with a value,
+  value ``sum x / count``;
+- :class:`RatioOfSums` (one IoU): terms ``[sum of numerator counts, sum of denominator counts]``,
+  value ``total numerator / total denominator`` (NaN when the denominator is 0: a class absent
+  from both prediction and ground truth has no IoU);
+- :class:`MeanOfParts` (mean IoU): the parts' terms side by side, value the mean of the parts'
+  values over those that are defined (as :class:`softennet.metrics.IoUAccumulator` does).
+
+Which rule and which direction a metric has comes from a small table of :class:`MetricStat`
+(:func:`metric_stats`), built from ``(name, group, direction)`` entries.
+"""
+from __future__ import annotations
+
+import csv
+import math
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Mapping, Optional, Sequence
+
+import numpy as np
+
+from softennet.errors import UserError
+
+FrameKey = tuple[str, int]  # (sequence name, frame index)
+KEY_COLUMNS = ("sequence", "index")
+COUNT_COLUMNS = ("lumen_tp", "lumen_fp", "lumen_fn", "lumen_tn")
+DIRECTIONS = ("min", "max")
+
+
+@dataclass(frozen=True, eq=False)
+class FrameTable:
+    """One run's per-frame test metrics.
+
+    ``frames``: the F frame keys, in the run's order; ``columns``: metric or count name -> (F,)
+    float64 array (NaN where the frame has no value); ``where``: what the table was read from
+    (a file or a run), named in error messages.
+    """
+
+    frames: tuple[FrameKey, ...]
+    columns: Mapping[str, np.ndarray]
+    where: str = ""
+
+    def __post_init__(self):
+        twice = [key for key, n in Counter(self.frames).items() if n > 1]
+        if twice:
+            raise UserError(f"{self.where or 'frame table'}: frame listed twice: {_frame_text(twice[0])}")
+        n = len(self.frames)
+        for name, values in self.columns.items():
+            if np.shape(values) != (n,):
+                raise UserError(f"{self.where or 'frame table'}: column {name!r} has shape {np.shape(values)}, "
+                                f"expected ({n},), one value per frame")
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frames)
+
+    def column(self, name: str) -> np.ndarray:
+        """The (F,) float64 column ``name``; a :class:`UserError` naming the table if absent."""
+        if name not in self.columns:
+            raise UserError(f"{self.where or 'frame table'}: no column {name!r} "
+                            f"(has: {', '.join(self.columns) or 'none'})")
+        return np.asarray(self.columns[name], dtype=np.float64)
+
+    @classmethod
+    def from_records(cls, records: Iterable[Mapping], where: str = "") -> "FrameTable":
+        """From one mapping per frame (e.g. :class:`csv.DictReader` rows): the key columns
+        ``sequence`` and ``index`` plus numeric columns; an empty cell is NaN."""
+        records = list(records)
+        names = [k for k in (records[0] if records else {}) if k not in KEY_COLUMNS]
+        frames, values = [], {name: np.empty(len(records)) for name in names}
+        for i, record in enumerate(records):
+            frames.append(_frame_key(record, i, where))
+            for name in names:
+                values[name][i] = _number(record.get(name), name, i, where)
+        return cls(tuple(frames), values, where)
+
+
+def read_frame_table(path) -> FrameTable:
+    """Read a ``metrics_frames.csv`` (header row, one row per test frame) into a :class:`FrameTable`."""
+    path = Path(path)
+    try:
+        with path.open(newline="") as f:
+            return FrameTable.from_records(csv.DictReader(f), where=str(path))
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read the per-frame metrics ({exc.strerror})") from exc
+
+
+def _frame_key(record: Mapping, i: int, where: str) -> FrameKey:
+    try:
+        sequence, index = record[KEY_COLUMNS[0]], record[KEY_COLUMNS[1]]
+    except KeyError as exc:
+        raise UserError(f"{where or 'frame table'}: row {i + 1} has no {exc.args[0]!r} column "
+                        f"(each frame needs {' and '.join(KEY_COLUMNS)})") from None
+    try:
+        return str(sequence), int(index)
+    except (TypeError, ValueError):
+        raise UserError(f"{where or 'frame table'}: row {i + 1}: index {index!r} is not an integer") from None
+
+
+def _number(cell, name: str, i: int, where: str) -> float:
+    if cell is None or (isinstance(cell, str) and cell.strip() == ""):
+        return math.nan
+    try:
+        return float(cell)
+    except (TypeError, ValueError):
+        raise UserError(f"{where or 'frame table'}: row {i + 1}, column {name!r}: {cell!r} is not a number") from None
+
+
+def _frame_text(key: FrameKey) -> str:
+    return f"{key[0]}/{key[1]}"
+
+
+# ---------------------------------------------------------------------------------------------
+# aggregation rules: per-frame additive terms (F, k) and the value of their totals (..., k)
+
+
+def _ratio(numerator: np.ndarray, denominator: np.ndarray) -> np.ndarray:
+    """numerator / denominator, NaN where the denominator is 0 (no warning)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(denominator > 0, numerator / np.where(denominator > 0, denominator, 1.0), np.nan)
+
+
+@dataclass(frozen=True)
+class MeanOfFrames:
+    """Mean of one column over the frames that have a value (finite); NaN frames are left out."""
+
+    column: str
+    kind = "mean_of_frames"
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return (self.column,)
+
+    @property
+    def n_terms(self) -> int:
+        return 2
+
+    def terms(self, table: FrameTable) -> np.ndarray:
+        """(F, 2): ``[x, 1]`` for frames with a finite value, ``[0, 0]`` for the others."""
+        x = table.column(self.column)
+        if not np.isfinite(x).any():
+            raise UserError(f"{table.where or 'frame table'}: column {self.column!r} has no value in any frame")
+        has = np.isfinite(x)
+        return np.stack([np.where(has, x, 0.0), has.astype(np.float64)], axis=-1)
+
+    def value(self, totals: np.ndarray) -> np.ndarray:
+        """(..., 2) totals -> (...) mean."""
+        return _ratio(totals[..., 0], totals[..., 1])
+
+
+@dataclass(frozen=True)
+class RatioOfSums:
+    """Total of the ``numerator`` count columns over the total of the ``denominator`` ones."""
+
+    numerator: tuple[str, ...]
+    denominator: tuple[str, ...]
+    kind = "ratio_of_sums"
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(self.numerator + self.denominator))
+
+    @property
+    def n_terms(self) -> int:
+        return 2
+
+    def terms(self, table: FrameTable) -> np.ndarray:
+        """(F, 2): per frame, the numerator's and the denominator's counts."""
+        counts = {name: _counts(table, name) for name in {*self.numerator, *self.denominator}}
+        return np.stack([sum(counts[n] for n in self.numerator), sum(counts[n] for n in self.denominator)], axis=-1)
+
+    def value(self, totals: np.ndarray) -> np.ndarray:
+        return _ratio(totals[..., 0], totals[..., 1])
+
+
+def _counts(table: FrameTable, name: str) -> np.ndarray:
+    values = table.column(name)
+    bad = ~np.isfinite(values) | (values < 0) | (values != np.round(values))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise UserError(f"{table.where or 'frame table'}: column {name!r}, frame {_frame_text(table.frames[i])}: "
+                        f"{float(values[i])!r} is not a pixel count (a whole number >= 0)")
+    return values
+
+
+@dataclass(frozen=True)
+class MeanOfParts:
+    """Mean of several rules' values, over the parts defined (not NaN) in each total."""
+
+    parts: tuple
+    kind = "mean_of_parts"
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(name for part in self.parts for name in part.columns))
+
+    @property
+    def n_terms(self) -> int:
+        return sum(p.n_terms for p in self.parts)
+
+    def terms(self, table: FrameTable) -> np.ndarray:
+        return np.concatenate([p.terms(table) for p in self.parts], axis=-1)
+
+    def value(self, totals: np.ndarray) -> np.ndarray:
+        values, start = [], 0
+        for part in self.parts:
+            values.append(part.value(totals[..., start:start + part.n_terms]))
+            start += part.n_terms
+        stacked = np.stack(values, axis=-1)
+        defined = np.isfinite(stacked)
+        count = defined.sum(axis=-1)
+        return _ratio(np.where(defined, stacked, 0.0).sum(axis=-1), count.astype(np.float64))
+
+
+LUMEN_IOU = RatioOfSums(("lumen_tp",), ("lumen_tp", "lumen_fp", "lumen_fn"))
+# the wall (background) class: its true positives are the lumen's true negatives, and the lumen's
+# false negatives / positives are its false positives / negatives
+WALL_IOU = RatioOfSums(("lumen_tn",), ("lumen_tn", "lumen_fp", "lumen_fn"))
+MEAN_IOU = MeanOfParts((LUMEN_IOU, WALL_IOU))
+COUNT_RULES = {"lumen_iou": LUMEN_IOU, "wall_iou": WALL_IOU, "mean_iou": MEAN_IOU}
+
+
+# ---------------------------------------------------------------------------------------------
+# the metric table: name -> rule and direction
+
+
+@dataclass(frozen=True)
+class MetricStat:
+    """What the statistics need to know of a metric: its rule and whether lower (``"min"``) or
+    higher (``"max"``) is better."""
+
+    name: str
+    direction: str
+    aggregation: object  # MeanOfFrames | RatioOfSums | MeanOfParts
+
+    def table_value(self, table: FrameTable) -> float:
+        """The run's value as its table shows it (depth: mean over frames; IoU: from summed counts)."""
+        return float(self.aggregation.value(self.aggregation.terms(table).sum(axis=0)))
+
+
+def aggregation_for(name: str, group: str):
+    """The rule of metric ``name`` of ``group`` (``depth``, ``photometric``: mean over frames;
+    ``lumen``: IoU from the summed confusion counts)."""
+    if group == "lumen":
+        if name not in COUNT_RULES:
+            raise UserError(f"metric {name!r} (group lumen): no rule to compute it from the confusion counts; "
+                            f"known: {', '.join(COUNT_RULES)}")
+        return COUNT_RULES[name]
+    if group in ("depth", "photometric"):
+        return MeanOfFrames(name)
+    raise UserError(f"metric {name!r}: unknown group {group!r}; expected depth, lumen or photometric")
+
+
+def metric_stats(entries: Iterable) -> dict[str, MetricStat]:
+    """name -> :class:`MetricStat` from entries with ``name``, ``group`` and ``direction`` (objects
+    with those attributes, or ``(name, group, direction)`` tuples). Entries with no direction
+    (diagnostics such as the scaling ratio) are left out: they are never compared."""
+    out = {}
+    for entry in entries:
+        name, group, direction = (entry if isinstance(entry, tuple)
+                                  else (entry.name, entry.group, entry.direction))
+        if direction is None:
+            continue
+        if direction not in DIRECTIONS:
+            raise UserError(f"metric {name!r}: direction {direction!r}; expected min or max")
+        out[name] = MetricStat(name, direction, aggregation_for(name, group))
+    return out
+
+
+def default_metric_stats() -> dict[str, MetricStat]:
+    """The report's metric columns (:data:`softennet.report.columns.COLUMNS`) as a metric table."""
+    from softennet.report.columns import COLUMNS
+
+    groups = {"Depth": "depth", "Semantic": "lumen"}
+    return metric_stats((c.key, groups.get(c.group, "depth"), c.direction) for c in COLUMNS.values())
+
+
+def get_stat(stats: Optional[Mapping[str, MetricStat]], metric: str, where: str) -> MetricStat:
+    stats = default_metric_stats() if stats is None else stats
+    if metric not in stats:
+        raise UserError(f"{where}: metric {metric!r} cannot be compared; expected one of {', '.join(stats)}")
+    return stats[metric]
+
+
+def stack_terms(tables: Sequence[FrameTable], aggregation, wheres: Sequence[str]) -> np.ndarray:
+    """(len(tables), F, k) terms of every table, with the frames in the first table's order.
+
+    All tables must hold the same test frames; ``wheres`` names each table (e.g. ``"row softennet,
+    seed 1"``) in the error that says which frames differ.
+    """
+    first = tables[0]
+    order = {key: i for i, key in enumerate(first.frames)}
+    out = np.empty((len(tables), first.n_frames, aggregation.n_terms))
+    for j, (table, where) in enumerate(zip(tables, wheres)):
+        if set(table.frames) != set(order):
+            missing = [k for k in first.frames if k not in set(table.frames)]
+            extra = [k for k in table.frames if k not in order]
+            example = _frame_text((missing or extra)[0])
+            raise UserError(f"{where} ({table.where or 'frame table'}): its test frames differ from "
+                            f"{wheres[0]}'s: {len(missing)} missing, {len(extra)} extra (e.g. {example}); "
+                            "rows are compared on the same frames")
+        position = np.array([order[k] for k in table.frames])
+        out[j, position] = aggregation.terms(table)
+    return out
