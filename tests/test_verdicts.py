@@ -249,7 +249,8 @@ def test_bad_input_names_what_is_wrong(tmp_path):
     with pytest.raises(UserError, match="metric 'scale_median' cannot be compared"):
         evaluate_comparisons([Comparison("c", "scale_median", "a", "b")], {"a": a, "b": b})
     short = {0: _table(np.random.default_rng(0), frames=FRAMES[:-1], where="runs/x/metrics_frames.csv")}
-    with pytest.raises(UserError, match=r"row b, seed 0 \(runs/x/metrics_frames.csv\).*1 missing, 0 extra \(e.g. S8/11\)"):
+    expected = r"row b, seed 0 \(runs/x/metrics_frames.csv\).*1 missing, 0 extra \(e.g. S8/11\)"
+    with pytest.raises(UserError, match=expected):
         paired_difference(a, short, STATS["abs_rel"], labels=("a", "b"))
     with pytest.raises(UserError, match="frame listed twice: S1/0"):
         FrameTable((("S1", 0), ("S1", 0)), {})
@@ -288,3 +289,17 @@ def test_the_metric_table_comes_from_registry_entries():
         metric_stats([("dice", "lumen", "max")])
     with pytest.raises(UserError, match="unknown group 'pose'"):
         metric_stats([("ate", "pose", "min")])
+
+
+def test_an_undefined_value_or_no_frames_is_an_error_naming_the_run():
+    rng = np.random.default_rng(21)
+    no_lumen = _table(rng, where="runs/n/metrics_frames.csv")
+    for name in ("lumen_tp", "lumen_fp", "lumen_fn"):
+        no_lumen.columns[name][:] = 0
+    with pytest.raises(UserError, match="row b, seed 0: lumen_iou is undefined"):
+        paired_difference({0: _table(rng)}, {0: no_lumen}, STATS["lumen_iou"], labels=("a", "b"))
+    with pytest.raises(UserError, match="row r, seed 0: lumen_iou is undefined"):
+        row_spread("r", {0: no_lumen}, STATS["lumen_iou"])
+    empty = FrameTable((), {"abs_rel": np.empty(0)}, "e.csv")
+    with pytest.raises(UserError, match=r"row r, seed 0 \(e.csv\): no test frames"):
+        row_spread("r", {0: empty}, STATS["abs_rel"])

@@ -11,7 +11,8 @@ a percentile CI (:func:`percentile_ci`) and a two-sided p-value (:func:`bootstra
 Determinism: one :class:`numpy.random.Generator` seeded with ``seed`` draws the resamples in
 blocks of :data:`BLOCK` (a constant, so the result depends on neither memory nor chunking); the
 resampled totals are sums in a fixed order (``numpy.einsum``, no BLAS threads), so the same inputs,
-seed and numpy version give the same bytes. Memory per block: about ``BLOCK * S * F * 24`` bytes.
+seed and numpy version give the same bytes. Memory per block: about ``BLOCK * S * F * 32`` bytes
+(the frame draws, their counts and a copy).
 """
 from __future__ import annotations
 
@@ -42,14 +43,16 @@ def resample_seed_means(terms: np.ndarray, aggregation, n_resamples: int = N_RES
         raise ValueError(f"terms: expected (rows, seeds >= 1, frames >= 1, k), got shape {terms.shape}")
     if n_resamples < 1:
         raise ValueError(f"n_resamples: expected >= 1, got {n_resamples}")
-    n_rows, n_seeds, n_frames, _ = terms.shape
+    n_rows, n_seeds, n_frames, k = terms.shape
+    # (S, rows * k, F): the frame axis contiguous, so each total is one contiguous dot product
+    by_seed = np.ascontiguousarray(terms.transpose(1, 0, 3, 2)).reshape(n_seeds, n_rows * k, n_frames)
     rng = np.random.default_rng(seed)
     out = np.empty((n_resamples, n_rows))
     for start in range(0, n_resamples, BLOCK):
         size = min(BLOCK, n_resamples - start)
         drawn_seeds = rng.integers(0, n_seeds, size=(size, n_seeds)).ravel()  # (size * S,)
         counts = frame_counts(rng, size * n_seeds, n_frames)  # (size * S, F)
-        totals = _resampled_totals(terms, drawn_seeds, counts)  # (rows, size * S, k)
+        totals = _resampled_totals(by_seed, drawn_seeds, counts).reshape(n_rows, k, -1).transpose(0, 2, 1)
         values = aggregation.value(totals).reshape(n_rows, size, n_seeds)
         out[start:start + size] = values.mean(axis=2).T
     return out
@@ -63,14 +66,13 @@ def frame_counts(rng: np.random.Generator, n_draws: int, n_frames: int) -> np.nd
     return np.bincount(picks.ravel(), minlength=n_draws * n_frames).reshape(n_draws, n_frames).astype(np.float64)
 
 
-def _resampled_totals(terms: np.ndarray, drawn_seeds: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """totals[i, d] = sum_f counts[d, f] * terms[i, drawn_seeds[d], f]: (rows, n_draws, k)."""
-    n_rows, n_seeds, _, k = terms.shape
-    totals = np.empty((n_rows, len(drawn_seeds), k))
-    for s in range(n_seeds):
+def _resampled_totals(by_seed: np.ndarray, drawn_seeds: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """totals[j, d] = sum_f by_seed[drawn_seeds[d], j, f] * counts[d, f]: (rows * k, n_draws)."""
+    totals = np.empty((by_seed.shape[1], len(drawn_seeds)))
+    for s in range(by_seed.shape[0]):
         where = np.flatnonzero(drawn_seeds == s)
         if where.size:
-            totals[:, where] = np.einsum("df,ifk->idk", counts[where], terms[:, s])
+            totals[:, where] = np.einsum("jf,df->jd", by_seed[s], counts[where])
     return totals
 
 

@@ -26,7 +26,7 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Mapping, Optional, Sequence
+from typing import Iterable, Mapping, Optional, Protocol, Sequence
 
 import numpy as np
 
@@ -125,6 +125,24 @@ def _frame_text(key: FrameKey) -> str:
 # aggregation rules: per-frame additive terms (F, k) and the value of their totals (..., k)
 
 
+class Aggregation(Protocol):
+    """How a run's table value comes from its frames, as a function of per-frame additive terms."""
+
+    @property
+    def n_terms(self) -> int:
+        """k, the number of additive terms per frame."""
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """The frame-table columns the terms are read from."""
+
+    def terms(self, table: FrameTable) -> np.ndarray:
+        """(F, k) per-frame terms, finite; their sum over any multiset of frames gives the totals."""
+
+    def value(self, totals: np.ndarray) -> np.ndarray:
+        """(..., k) totals -> (...) metric values, NaN where undefined."""
+
+
 def _ratio(numerator: np.ndarray, denominator: np.ndarray) -> np.ndarray:
     """numerator / denominator, NaN where the denominator is 0 (no warning)."""
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -136,7 +154,6 @@ class MeanOfFrames:
     """Mean of one column over the frames that have a value (finite); NaN frames are left out."""
 
     column: str
-    kind = "mean_of_frames"
 
     @property
     def columns(self) -> tuple[str, ...]:
@@ -165,7 +182,6 @@ class RatioOfSums:
 
     numerator: tuple[str, ...]
     denominator: tuple[str, ...]
-    kind = "ratio_of_sums"
 
     @property
     def columns(self) -> tuple[str, ...]:
@@ -198,8 +214,7 @@ def _counts(table: FrameTable, name: str) -> np.ndarray:
 class MeanOfParts:
     """Mean of several rules' values, over the parts defined (not NaN) in each total."""
 
-    parts: tuple
-    kind = "mean_of_parts"
+    parts: tuple[Aggregation, ...]
 
     @property
     def columns(self) -> tuple[str, ...]:
@@ -242,7 +257,7 @@ class MetricStat:
 
     name: str
     direction: str
-    aggregation: object  # MeanOfFrames | RatioOfSums | MeanOfParts
+    aggregation: Aggregation  # MeanOfFrames | RatioOfSums | MeanOfParts
 
     def table_value(self, table: FrameTable) -> float:
         """The run's value as its table shows it (depth: mean over frames; IoU: from summed counts)."""
@@ -300,6 +315,8 @@ def stack_terms(tables: Sequence[FrameTable], aggregation, wheres: Sequence[str]
     seed 1"``) in the error that says which frames differ.
     """
     first = tables[0]
+    if first.n_frames == 0:
+        raise UserError(f"{wheres[0]} ({first.where or 'frame table'}): no test frames")
     order = {key: i for i, key in enumerate(first.frames)}
     out = np.empty((len(tables), first.n_frames, aggregation.n_terms))
     for j, (table, where) in enumerate(zip(tables, wheres)):

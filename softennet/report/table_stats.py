@@ -20,9 +20,9 @@ import numpy as np
 
 from softennet.errors import UserError
 from softennet.report.aggregate import sample_std
-from softennet.report.bootstrap import BOOTSTRAP_SEED, N_RESAMPLES, percentile_ci, resample_seed_means, seed_values
+from softennet.report.bootstrap import BOOTSTRAP_SEED, N_RESAMPLES, percentile_ci, resample_seed_means
 from softennet.report.frame_metrics import FrameTable, MetricStat, get_stat, stack_terms
-from softennet.report.verdicts import Runs, ci_contains_zero, paired_difference
+from softennet.report.verdicts import Runs, ci_contains_zero, defined_seed_values, paired_difference
 
 
 @dataclass(frozen=True)
@@ -72,7 +72,7 @@ def row_spread(label: str, runs: Runs, stat: MetricStat, *, n_resamples: int = N
     seeds = sorted(runs)
     names = [f"row {label}, seed {s}" for s in seeds]
     terms = stack_terms([runs[s] for s in seeds], stat.aggregation, names)[None]  # (1, S, F, k)
-    values = [float(v) for v in seed_values(terms, stat.aggregation)[0]]
+    values = [float(v) for v in defined_seed_values(terms, stat, names)[0]]
     ci = None
     if len(seeds) > 1:
         ci = percentile_ci(resample_seed_means(terms, stat.aggregation, n_resamples, seed)[:, 0])

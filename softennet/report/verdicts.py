@@ -108,10 +108,7 @@ def paired_difference(better: Runs, other: Runs, stat: MetricStat, *, n_resample
     tables = [better[s] for s in seeds] + [other[s] for s in seeds]
     names = [f"{where}: row {label}, seed {s}" for label in labels for s in seeds]
     terms = stack_terms(tables, stat.aggregation, names).reshape(2, len(seeds), -1, stat.aggregation.n_terms)
-    per_seed = seed_values(terms, stat.aggregation)  # (2, S)
-    if not np.isfinite(per_seed).all():
-        row, i = np.argwhere(~np.isfinite(per_seed))[0]
-        raise UserError(f"{names[row * len(seeds) + i]}: {stat.name} is undefined over its test frames")
+    per_seed = defined_seed_values(terms, stat, names)  # (2, S)
     draws = resample_seed_means(terms, stat.aggregation, n_resamples, seed)
     differences = draws[:, 0] - draws[:, 1]
     p_ttest, p_wilcoxon = seed_tests(per_seed[0], per_seed[1])
@@ -126,6 +123,16 @@ def paired_difference(better: Runs, other: Runs, stat: MetricStat, *, n_resample
         p_wilcoxon=p_wilcoxon,
         n_resamples=int(np.isfinite(differences).sum()),
     )
+
+
+def defined_seed_values(terms: np.ndarray, stat: MetricStat, names: Sequence[str]) -> np.ndarray:
+    """(rows, S) table values of (rows, S, F, k) terms; a :class:`UserError` naming the run (``names``
+    in row-major order) whose value is undefined (e.g. an IoU of a class absent from every frame)."""
+    values = seed_values(terms, stat.aggregation)
+    if not np.isfinite(values).all():
+        row, i = np.argwhere(~np.isfinite(values))[0]
+        raise UserError(f"{names[row * values.shape[1] + i]}: {stat.name} is undefined over its test frames")
+    return values
 
 
 def seed_tests(better: np.ndarray, other: np.ndarray) -> tuple[Optional[float], Optional[float]]:
