@@ -34,7 +34,6 @@ from softennet.errors import UserError
 
 FrameKey = tuple[str, int]  # (sequence name, frame index)
 KEY_COLUMNS = ("sequence", "index")
-COUNT_COLUMNS = ("lumen_tp", "lumen_fp", "lumen_fn", "lumen_tn")
 DIRECTIONS = ("min", "max")
 
 
@@ -54,21 +53,26 @@ class FrameTable:
     def __post_init__(self):
         twice = [key for key, n in Counter(self.frames).items() if n > 1]
         if twice:
-            raise UserError(f"{self.where or 'frame table'}: frame listed twice: {_frame_text(twice[0])}")
+            raise UserError(f"{self.label}: frame listed twice: {_frame_text(twice[0])}")
         n = len(self.frames)
         for name, values in self.columns.items():
             if np.shape(values) != (n,):
-                raise UserError(f"{self.where or 'frame table'}: column {name!r} has shape {np.shape(values)}, "
+                raise UserError(f"{self.label}: column {name!r} has shape {np.shape(values)}, "
                                 f"expected ({n},), one value per frame")
 
     @property
     def n_frames(self) -> int:
         return len(self.frames)
 
+    @property
+    def label(self) -> str:
+        """How error messages name the table."""
+        return self.where or "frame table"
+
     def column(self, name: str) -> np.ndarray:
         """The (F,) float64 column ``name``; a :class:`UserError` naming the table if absent."""
         if name not in self.columns:
-            raise UserError(f"{self.where or 'frame table'}: no column {name!r} "
+            raise UserError(f"{self.label}: no column {name!r} "
                             f"(has: {', '.join(self.columns) or 'none'})")
         return np.asarray(self.columns[name], dtype=np.float64)
 
@@ -167,7 +171,7 @@ class MeanOfFrames:
         """(F, 2): ``[x, 1]`` for frames with a finite value, ``[0, 0]`` for the others."""
         x = table.column(self.column)
         if not np.isfinite(x).any():
-            raise UserError(f"{table.where or 'frame table'}: column {self.column!r} has no value in any frame")
+            raise UserError(f"{table.label}: column {self.column!r} has no value in any frame")
         has = np.isfinite(x)
         return np.stack([np.where(has, x, 0.0), has.astype(np.float64)], axis=-1)
 
@@ -205,7 +209,7 @@ def _counts(table: FrameTable, name: str) -> np.ndarray:
     bad = ~np.isfinite(values) | (values < 0) | (values != np.round(values))
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise UserError(f"{table.where or 'frame table'}: column {name!r}, frame {_frame_text(table.frames[i])}: "
+        raise UserError(f"{table.label}: column {name!r}, frame {_frame_text(table.frames[i])}: "
                         f"{float(values[i])!r} is not a pixel count (a whole number >= 0)")
     return values
 
@@ -316,7 +320,7 @@ def stack_terms(tables: Sequence[FrameTable], aggregation, wheres: Sequence[str]
     """
     first = tables[0]
     if first.n_frames == 0:
-        raise UserError(f"{wheres[0]} ({first.where or 'frame table'}): no test frames")
+        raise UserError(f"{wheres[0]} ({first.label}): no test frames")
     order = {key: i for i, key in enumerate(first.frames)}
     out = np.empty((len(tables), first.n_frames, aggregation.n_terms))
     for j, (table, where) in enumerate(zip(tables, wheres)):
@@ -324,7 +328,7 @@ def stack_terms(tables: Sequence[FrameTable], aggregation, wheres: Sequence[str]
             missing = [k for k in first.frames if k not in set(table.frames)]
             extra = [k for k in table.frames if k not in order]
             example = _frame_text((missing or extra)[0])
-            raise UserError(f"{where} ({table.where or 'frame table'}): its test frames differ from "
+            raise UserError(f"{where} ({table.label}): its test frames differ from "
                             f"{wheres[0]}'s: {len(missing)} missing, {len(extra)} extra (e.g. {example}); "
                             "rows are compared on the same frames")
         position = np.array([order[k] for k in table.frames])
