@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import sys
 
 from softennet import __version__
 
-COMMAND_MODULES = ("data", "train", "eval", "sweep", "report", "export", "predict", "bench", "reproduce")
+# every name here must be a module of softennet/commands/: a missing one is an error, never skipped,
+# so a typo cannot silently hide a command (tests/test_cli.py imports each one)
+COMMAND_MODULES = ("data", "train", "eval", "sweep", "report", "export", "predict", "reproduce")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,11 +25,25 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"softennet {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
-        modname = f"softennet.commands.{name}"
-        if importlib.util.find_spec(modname) is None:
-            continue
-        importlib.import_module(modname).register(sub)
+        command_module(name).register(sub)
     return parser
+
+
+def command_module(name: str):
+    """The module ``softennet.commands.<name>``; ImportError naming it when it is missing or has no
+    ``register(subparsers)``."""
+    modname = f"softennet.commands.{name}"
+    try:
+        module = importlib.import_module(modname)
+    except ModuleNotFoundError as exc:
+        if exc.name != modname:
+            raise  # the command exists but one of its own imports is missing: keep that error
+        raise ImportError(f"softennet command {name!r}: module {modname} does not exist "
+                          "(listed in softennet.cli.COMMAND_MODULES)", name=modname) from None
+    if not callable(getattr(module, "register", None)):
+        raise ImportError(f"softennet command {name!r}: {modname} has no register(subparsers) function",
+                          name=modname)
+    return module
 
 
 def main(argv: list[str] | None = None) -> int:

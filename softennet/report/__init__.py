@@ -2,7 +2,7 @@
 
 - :mod:`~softennet.report.aggregate`: runs -> tables (mean ± std over seeds, ranks on rounded values)
 - :mod:`~softennet.report.markdown`, :mod:`~softennet.report.latex`, :mod:`~softennet.report.html`,
-  :mod:`~softennet.report.export` (CSV, JSON): one aggregation, several formats
+  :mod:`~softennet.report.rawdata` (CSV, JSON): one aggregation, several formats
 - :mod:`~softennet.report.figures` (matplotlib) and :mod:`~softennet.report.qualitative` (torch,
   imported only when the qualitative grid is drawn)
 - :mod:`~softennet.report.runs`, :mod:`~softennet.report.provenance`: what is read from the store
