@@ -459,6 +459,8 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
     """
     import shutil
 
+    from softennet.paths import portable_path
+
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     say = progress or (lambda msg: None)
     cfg, model, ckpt_info = load_run(run_dir)
@@ -506,8 +508,8 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "versions": _versions(),
         "opset": OPSET,
-        "exporter": exporter if onnx_path is None else f"existing file {onnx_path}",
-        "source": {"run_id": run_dir.name, "run_dir": str(run_dir.resolve()), "checkpoint": ckpt_info,
+        "exporter": exporter if onnx_path is None else f"existing file {portable_path(onnx_path)}",
+        "source": {"run_id": run_dir.name, "run_dir": portable_path(run_dir), "checkpoint": ckpt_info,
                    **(source or {})},
         "config": cfg.model_dump(mode="json"),
         "metrics": read_metrics(run_dir),

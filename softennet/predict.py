@@ -47,6 +47,7 @@ from typing import Iterator, Optional
 import numpy as np
 
 from softennet.errors import DataError, UserError
+from softennet.paths import portable_path
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr", ".webp", ".tga", ".ppm", ".pgm")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".mpg", ".mpeg", ".m4v", ".wmv")
@@ -132,7 +133,7 @@ def iter_video(path: Path) -> Iterator[tuple[str, str, np.ndarray]]:
     try:
         for buf in reader:
             frame = np.frombuffer(buf, dtype=np.uint8).reshape(height, width, 3)
-            yield f"frame_{i:06d}", f"{path}#{i}", frame.astype(np.float32) / 255.0
+            yield f"frame_{i:06d}", f"{portable_path(path)}#{i}", frame.astype(np.float32) / 255.0
             i += 1
     except (OSError, RuntimeError) as exc:
         raise DataError(f"{path}: video decoding failed at frame {i}: {exc}") from None
@@ -155,13 +156,13 @@ def iter_input(path: Path) -> tuple[Iterator[tuple[str, str, np.ndarray]], Optio
     path = Path(path)
     if path.is_dir():
         files = list_frames(path)
-        return ((p.stem, str(p), read_frame(p)) for p in files), len(files), "folder"
+        return ((p.stem, portable_path(p), read_frame(p)) for p in files), len(files), "folder"
     if not path.exists():
         raise DataError(f"{path}: input not found (expected a folder of frames or a video file)")
     if path.suffix.lower() in VIDEO_EXTS:
         return iter_video(path), video_frame_count(path), "video"
     if path.suffix.lower() in IMAGE_EXTS:
-        return iter([(path.stem, str(path), read_frame(path))]), 1, "image"
+        return iter([(path.stem, portable_path(path), read_frame(path))]), 1, "image"
     raise DataError(f"{path}: not a folder of frames, an image or a video ({', '.join(VIDEO_EXTS)})")
 
 
@@ -519,7 +520,7 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
         raise
     seconds = time.perf_counter() - t0
     summary = {
-        "model": str(model_path), "input": str(input_path), "input_kind": kind, "frames": n_done,
+        "model": portable_path(model_path), "input": portable_path(input_path), "input_kind": kind, "frames": n_done,
         "frames_with_lumen": n_found, "seconds": seconds, "fps": n_done / seconds if seconds > 0 else None,
         "inference_fps": n_done / infer_s if infer_s > 0 else None, "batch_size": batch_size,
         "model_input_size": [model.height, model.width],
@@ -536,7 +537,7 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
     }
     if refs is not None:
         summary["reference"] = {
-            "depth_folder": str(reference_depth), "frames_compared": len(errors),
+            "depth_folder": portable_path(reference_depth), "frames_compared": len(errors),
             "frames_missed": agreement["missed"], "frames_spurious": agreement["spurious"],
             "frames_both_empty": agreement["both_empty"],
             "median_centre_error_px": float(np.median(errors)) if errors else None,

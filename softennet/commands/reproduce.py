@@ -9,87 +9,231 @@ continues where it stopped; the later stages are quick and are redone from what 
    a steering robot needs the lumen, to ONNX, verified against PyTorch with onnxruntime, with its card;
 4. predict: the exported model on a held-out phantom sequence (rendered with another seed), with its
    lumen centres compared to the ground truth (``<out>/predict/``).
-Wall time of each stage goes to ``<out>/stages.json``.
+Each stage calls the library function behind its command, so a failure arrives as that function's
+exception and message. What each stage did and how long it took goes to ``<out>/stages.json``
+(rewritten after every stage, a failed one included; paths in it are relative to the working folder
+or the phantom cache).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
+
+from softennet.errors import UserError
+from softennet.paths import portable_path
 
 DEFAULT_SWEEPS = ("sweeps/phantom/table1.yaml", "sweeps/phantom/table2.yaml", "sweeps/phantom/table3.yaml")
+STAGES_FILE = "stages.json"
 
 
-def _stage(name: str, argv: list[str], timings: dict) -> None:
+class StageError(UserError):
+    """A stage of the main job that ran but did not succeed (failed runs, a model that fails parity)."""
+
+
+@dataclass(frozen=True)
+class JobOptions:
+    """What ``softennet reproduce`` runs; the defaults are the main job's."""
+
+    sweeps: tuple[str, ...] = DEFAULT_SWEEPS
+    store: str = "runs"
+    out: str = "reports/phantom-cpu"
+    predict_out: Optional[str] = None  # default: <out>/predict
+    export_sweep: Optional[str] = None  # default: the last sweep
+    export_metric: Optional[str] = "mean_iou"  # None: the export sweep's own select rule
+    export_mode: str = "max"
+    exporter: str = "dynamo"
+    latency_repeats: int = 20
+    executor: str = "local"
+    workers: int = 2
+    skip_predict: bool = False
+    heldout_seed_offset: int = 1000
+
+
+@dataclass
+class StageLog:
+    """Times the stages and keeps their record in ``path`` (written after every stage)."""
+
+    path: Path
+    record: dict = field(default_factory=dict)
+    started: float = field(default_factory=time.perf_counter)
+
+    @contextmanager
+    def stage(self, name: str, command: Optional[str] = None):
+        """Run one stage: yields a dict the stage fills with what it did; on an exception the
+        record gets the error and the exception goes on unchanged."""
+        from rich.console import Console
+
+        console = Console(stderr=True)
+        console.rule(f"[bold]{name}[/]" + (f": {command}" if command else ""))
+        entry: dict = {} if command is None else {"command": command}
+        t0 = time.perf_counter()
+        try:
+            yield entry
+        except KeyboardInterrupt:
+            entry["interrupted"] = True
+            raise
+        except Exception as exc:
+            entry["error"] = f"{type(exc).__name__}: {exc}"
+            console.print(f"[red]stage '{name}' failed[/]: fix it and rerun `softennet reproduce`; "
+                          "finished work is kept")
+            raise
+        finally:
+            self.record[name] = {"seconds": round(time.perf_counter() - t0, 1), **entry}
+            self.write()
+
+    def write(self) -> None:
+        from softennet.runfiles import atomic_write_text
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(self.path, json.dumps(self.record, indent=2))
+
+    def finish(self) -> dict:
+        self.record["total_seconds"] = round(time.perf_counter() - self.started, 1)
+        self.write()
+        return self.record
+
+
+def _cmd(*parts) -> str:
+    """The equivalent command line, for the record (paths portable)."""
+    return " ".join(["softennet", *(portable_path(p) if isinstance(p, Path) else str(p) for p in parts)])
+
+
+def run_sweeps_stage(opts: JobOptions, entry: dict) -> None:
+    """Train what is missing of ``opts.sweeps``; StageError when a run failed, KeyboardInterrupt when
+    interrupted (the runs stay resumable)."""
+    from softennet.sweep.executors import make_executor
+    from softennet.sweep.progress import SweepDisplay
+    from softennet.sweep.scheduler import preflight, run_sweeps
+    from softennet.sweep.spec import load_sweeps
+    from softennet.sweep.store import RunStore
+
+    specs = load_sweeps([Path(p) for p in opts.sweeps])
+    store = RunStore(opts.store)
+    preflight(specs)  # nothing is launched when a data folder is missing
+    executor = make_executor(opts.executor, workers=opts.workers, resources=specs[0].resources)
+    summary = run_sweeps(specs, store, executor, display=SweepDisplay())
+    entry.update(runs=summary.total, already_done=len(summary.already_done), trained=len(summary.trained),
+                 failed=len(summary.failed))
+    if summary.interrupted:
+        raise KeyboardInterrupt
+    if summary.failed:
+        lines = [f"{rid}: {result.get('error')} (log: {portable_path(store.run_dir(rid) / 'log.txt')})"
+                 for rid, result in summary.failed.items()]
+        raise StageError(f"sweeps: {len(summary.failed)} of {summary.total} runs failed:\n  " + "\n  ".join(lines))
+
+
+def report_stage(opts: JobOptions, entry: dict) -> None:
+    """Tables, figures and provenance of ``opts.sweeps`` into ``opts.out``."""
     from rich.console import Console
 
-    from softennet.cli import main as cli_main
+    from softennet.report.build import build_report
 
     console = Console(stderr=True)
-    console.rule(f"[bold]{name}[/]: softennet {' '.join(argv)}")
-    t0 = time.perf_counter()
-    rc = cli_main(argv)
-    timings[name] = {"seconds": round(time.perf_counter() - t0, 1), "command": "softennet " + " ".join(argv),
-                     "exit_code": rc}
-    if rc:
-        raise SystemExit(f"stage '{name}' failed with exit code {rc}; fix it and rerun `softennet reproduce`, "
-                         "finished work is kept")
+    report = build_report(list(opts.sweeps), opts.out, store=opts.store, log=lambda m: console.print(f"[dim]{m}[/]"))
+    entry.update(tables=[t.name for t in report.tables], warnings=len(report.warnings))
 
 
-def _heldout_sequence(sweep_path: str, seed_offset: int = 1000) -> Path:
-    """Render (once) one phantom sequence with an unseen seed and the sweep's rendering parameters."""
+def export_stage(opts: JobOptions, model_dir: Path, entry: dict) -> None:
+    """The export sweep's winner to ``model_dir``; StageError when it fails the parity check."""
+    from rich.console import Console
+
+    from softennet.export import CARD_JSON, export_run, select_run
+
+    console = Console(stderr=True)
+    # the robot needs both outputs, so the winner is taken from the sweep whose variants all predict
+    # depth and lumen (by default Table III: the SoftEnNet family)
+    spec = opts.export_sweep or opts.sweeps[-1]
+    metric = opts.export_metric or None
+    run_dir, source = select_run([spec], metric, opts.export_mode if metric else None, opts.store)
+    sel = source["selection"]
+    console.print(f"winner: {source['label']} (run {run_dir.name}), {sel['metric']} = {sel['value']} ({sel['mode']})")
+    card = export_run(run_dir, model_dir, source=source, exporter=opts.exporter,
+                      latency_repeats=opts.latency_repeats, progress=console.print)
+    entry.update(run_id=run_dir.name, label=source["label"], selection=sel, verified=card["verified"])
+    if not card["verified"]:
+        raise StageError(f"export: the ONNX model of run {run_dir.name} fails the parity check against PyTorch "
+                         f"(see {portable_path(model_dir / CARD_JSON)})")
+
+
+def heldout_sequence(sweep_path: str, seed_offset: int = 1000) -> Path:
+    """Render (once) one phantom sequence with an unseen seed and the sweep's rendering parameters;
+    returns its ``Frames_*`` folder."""
+    from softennet.data.pairs import default_cache_root
     from softennet.data.phantom import ensure_phantom, options_from_config
     from softennet.sweep.spec import load_sweep
 
     spec = load_sweep(sweep_path)
     data_cfg = spec.variants[0].config.data
     phantom = data_cfg.phantom.model_copy(update={"seed": data_cfg.phantom.seed + seed_offset, "sequences": 1})
-    from softennet.data.pairs import default_cache_root
-
     root = ensure_phantom(options_from_config(phantom), default_cache_root(data_cfg))
-    frames = sorted(p for p in Path(root).glob("Frames_*") if p.is_dir())
-    return frames[0]
+    return sorted(p for p in Path(root).glob("Frames_*") if p.is_dir())[0]
+
+
+def predict_stage(model_path: Path, frames: Path, out_dir: Path, entry: dict) -> None:
+    """The exported model on ``frames``, lumen centres compared with the frames' own depth."""
+    from softennet.predict import predict
+
+    summary = predict(model_path, frames, out_dir, reference_depth=frames, progress=True)
+    ref = summary.get("reference") or {}
+    entry.update(frames=summary["frames"], frames_with_lumen=summary["frames_with_lumen"],
+                 median_centre_error_px=ref.get("median_centre_error_px"))
+
+
+def reproduce(opts: JobOptions = JobOptions()) -> dict:
+    """Run the main job's stages; returns the stage record (also in ``<out>/stages.json``).
+
+    Raises what a stage raises (a :class:`~softennet.errors.UserError` with its message for bad input,
+    :class:`StageError` for failed runs or a model that fails parity); KeyboardInterrupt when stopped.
+    """
+    out, sweeps, store = Path(opts.out), [Path(p) for p in opts.sweeps], Path(opts.store)
+    log = StageLog(out / STAGES_FILE)
+    workers = [] if opts.executor == "inline" else ["--workers", opts.workers]
+    with log.stage("sweeps", _cmd("sweep", "run", *sweeps, "--store", store, "--executor", opts.executor,
+                                  *workers)) as entry:
+        run_sweeps_stage(opts, entry)
+    with log.stage("report", _cmd("report", *sweeps, "--store", store, "--out", out)) as entry:
+        report_stage(opts, entry)
+    model_dir = out / "model"
+    metric = ["--metric", opts.export_metric, "--mode", opts.export_mode] if opts.export_metric else []
+    with log.stage("export", _cmd("export", Path(opts.export_sweep) if opts.export_sweep else sweeps[-1],
+                                  "--store", store, "--out", model_dir, *metric)) as entry:
+        export_stage(opts, model_dir, entry)
+    if not opts.skip_predict:
+        with log.stage("render_heldout") as entry:
+            frames = heldout_sequence(opts.sweeps[0], opts.heldout_seed_offset)
+            entry["frames"] = portable_path(frames)
+        predict_out = Path(opts.predict_out or out / "predict")
+        model_path = model_dir / "model.onnx"
+        with log.stage("predict", _cmd("predict", model_path, frames, "--out", predict_out,
+                                       "--reference-depth", frames)) as entry:
+            predict_stage(model_path, frames, predict_out, entry)
+    return log.finish()
 
 
 def _run(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    timings: dict = {}
-    sweeps = list(args.sweeps or DEFAULT_SWEEPS)
-    t_all = time.perf_counter()
-    run_args = ["sweep", "run", *sweeps, "--store", args.store, "--executor", args.executor]
-    if args.executor != "inline":
-        run_args += ["--workers", str(args.workers)]
-    _stage("sweeps", run_args, timings)
-    _stage("report", ["report", *sweeps, "--store", args.store, "--out", str(out)], timings)
-    model_dir = out / "model"
-    # the robot needs both outputs, so the winner is taken from the sweep whose variants all predict
-    # depth and lumen (by default Table III: the SoftEnNet family) under that sweep's selection rule
-    export_spec = args.export_sweep or sweeps[-1]
-    export_args = ["export", export_spec, "--store", args.store, "--out", str(model_dir)]
-    if args.export_metric:
-        export_args += ["--metric", args.export_metric, "--mode", args.export_mode]
-    _stage("export", export_args, timings)
-    if not args.skip_predict:
-        t0 = time.perf_counter()
-        frames = _heldout_sequence(sweeps[0])
-        timings["render_heldout"] = {"seconds": round(time.perf_counter() - t0, 1), "frames": str(frames)}
-        # the held-out sequence has ground-truth depth: predict compares its lumen centres with it
-        predict_out = args.predict_out or str(out / "predict")
-        _stage("predict", ["predict", str(model_dir / "model.onnx"), str(frames), "--out", predict_out,
-                           "--reference-depth", str(frames)], timings)
-    timings["total_seconds"] = round(time.perf_counter() - t_all, 1)
-    from softennet.runfiles import atomic_write_text
+    import signal
 
-    atomic_write_text(out / "stages.json", json.dumps(timings, indent=2))
-    print(json.dumps(timings, indent=2))
+    def _term(signum, frame):  # a batch scheduler's SIGTERM stops as cleanly as Ctrl-C
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
+    opts = JobOptions(sweeps=tuple(args.sweeps or DEFAULT_SWEEPS), store=args.store, out=args.out,
+                      predict_out=args.predict_out, export_sweep=args.export_sweep,
+                      export_metric=args.export_metric or None, export_mode=args.export_mode,
+                      exporter=args.exporter, executor=args.executor, workers=args.workers,
+                      skip_predict=args.skip_predict)
+    print(json.dumps(reproduce(opts), indent=2))
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reproduce", help="the main job: phantom sweeps -> report -> export -> predict",
-                       description=__doc__)
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sweeps", nargs="+", help=f"sweep specs (default: {' '.join(DEFAULT_SWEEPS)})")
     p.add_argument("--store", default="runs", help="run store (default runs/)")
     p.add_argument("--out", default="reports/phantom-cpu", help="report folder (default reports/phantom-cpu)")
@@ -99,6 +243,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="test metric that picks the exported winner (default mean_iou: steering needs the "
                    "lumen; empty string: the sweep's own select rule)")
     p.add_argument("--export-mode", default="max", choices=["min", "max"])
+    p.add_argument("--exporter", default="dynamo", choices=["dynamo", "torchscript"],
+                   help="torch.onnx exporter (default dynamo; torchscript is faster to export)")
     p.add_argument("--executor", default="local", choices=["inline", "local", "ray"])
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--skip-predict", action="store_true")

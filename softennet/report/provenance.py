@@ -57,8 +57,13 @@ def collect(sweeps: list[dict], runs: list[dict], git: dict, now: Optional[_dt.d
 
     ``sweeps``: dicts with name, path, spec_hash, preset, store, data (long description);
     ``runs``: dicts with id, sweep, label, seed, state and, from ``env.json``, commit, dirty, device, host.
+    The sweeps' ``path`` and ``store`` are recorded by :func:`softennet.paths.portable_path`
+    (relative to the working folder where they lie inside it), since reports are committed.
     """
+    from softennet.paths import portable_path
+
     now = now or _dt.datetime.now(_dt.timezone.utc)
+    sweeps = [{**s, "path": portable_path(s["path"]), "store": portable_path(s["store"])} for s in sweeps]
     devices = sorted({r["device"] for r in runs if r.get("device")})
     commits = sorted({r["commit"] for r in runs if r.get("commit")})
     return {

@@ -1,0 +1,105 @@
+"""``softennet reproduce`` end to end on a one-variant phantom sweep (32 px, 2 steps): the stages call
+the library, a failure arrives as an exception with its message (and is recorded), a rerun skips the
+finished runs, and nothing written holds an absolute path of this machine."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from softennet.cli import main
+from softennet.commands.reproduce import STAGES_FILE, JobOptions, StageError, reproduce
+from softennet.errors import UserError
+from softennet.paths import PHANTOM_CACHE_LABEL, holds_absolute_path
+
+REPO = Path(__file__).resolve().parents[1]
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One phantom cache for the module, outside the working folder (as ~/.cache is)."""
+    return tmp_path_factory.mktemp("phantom-cache")
+
+
+@pytest.fixture
+def repo(tmp_path, cache, monkeypatch):
+    """A working folder holding one tiny sweep; the job runs from it, as from the repository."""
+    base = yaml.safe_load((REPO / "sweeps" / "smoke.yaml").read_text())["base"]
+    base["data"]["phantom"]["frames"] = 8
+    (tmp_path / "sweeps").mkdir()
+    spec = {"name": "tiny", "base": base, "variants": [{"label": "softennet", "display": "SoftEnNet"}],
+            "select": {"metric": "abs_rel", "mode": "min"}, "retries": 0, "store": "runs",
+            "report": {"title": "Tiny", "columns": ["abs_rel", "lumen_iou", "mean_iou"]}}
+    (tmp_path / "sweeps" / "tiny.yaml").write_text(yaml.safe_dump(spec))
+    monkeypatch.setenv("SOFTENNET_CACHE", str(cache))
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def options(**kw) -> JobOptions:
+    return JobOptions(**{"sweeps": ("sweeps/tiny.yaml",), "out": "reports/tiny", "executor": "inline",
+                         "exporter": "torchscript", "latency_repeats": 0, **kw})
+
+
+def read_json(path: Path) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def test_the_job_runs_every_stage_and_writes_no_absolute_path(repo):
+    stages = reproduce(options())
+    out = repo / "reports" / "tiny"
+    assert list(stages) == ["sweeps", "report", "export", "render_heldout", "predict", "total_seconds"]
+    assert read_json(out / STAGES_FILE) == stages
+    assert stages["sweeps"]["trained"] == 1 and stages["sweeps"]["failed"] == 0
+    assert stages["sweeps"]["command"] == "softennet sweep run sweeps/tiny.yaml --store runs --executor inline"
+    assert stages["export"]["verified"] is True and stages["export"]["label"] == "softennet"
+    assert stages["predict"]["frames"] == 8
+    frames = stages["render_heldout"]["frames"]
+    assert frames.startswith(f"{PHANTOM_CACHE_LABEL}/") and frames.endswith("/Frames_S1")
+    assert frames in stages["predict"]["command"]
+
+    run_id = stages["export"]["run_id"]
+    card = read_json(out / "model" / "model_card.json")
+    assert card["source"]["run_dir"] == f"runs/{run_id}"
+    predicted = read_json(out / "predict" / "predict.json")
+    assert predicted["input"] == frames and predicted["reference"]["depth_folder"] == frames
+    rows = [json.loads(line) for line in (out / "predict" / "lumen.jsonl").read_text().splitlines()]
+    assert rows[0]["source"] == f"{frames}/FrameBuffer_0000.png"
+    provenance = read_json(out / "report.json")["provenance"]
+    assert provenance["sweeps"][0]["path"] == "sweeps/tiny.yaml" and provenance["sweeps"][0]["store"] == "runs"
+    for record in (stages, card, predicted, provenance, rows):
+        assert holds_absolute_path(record) == []
+    assert holds_absolute_path([(out / "model" / "model_card.md").read_text()]) == []
+
+    # a rerun trains nothing and redoes the quick stages from what is on disk
+    again = reproduce(options(skip_predict=True))
+    assert again["sweeps"]["already_done"] == 1 and again["sweeps"]["trained"] == 0
+    assert "predict" not in again and read_json(out / STAGES_FILE) == again
+
+
+def test_a_failed_run_stops_the_job_with_its_error_and_records_it(repo):
+    spec = yaml.safe_load((repo / "sweeps" / "tiny.yaml").read_text())
+    spec["base"]["data"]["test_sequences"] = ["S9"]  # valid config, but the data set has no such sequence
+    (repo / "sweeps" / "tiny.yaml").write_text(yaml.safe_dump(spec))
+    with pytest.raises(StageError, match=r"(?s)sweeps: 1 of 1 runs failed:.*unknown sequences \['S9'\].*"
+                                         r"\(log: runs/[0-9a-f]{12}/log\.txt\)"):
+        reproduce(options())
+    stages = read_json(repo / "reports" / "tiny" / STAGES_FILE)
+    assert list(stages) == ["sweeps"] and stages["sweeps"]["failed"] == 1
+    assert stages["sweeps"]["error"].startswith("StageError: sweeps: 1 of 1 runs failed")
+    assert not (repo / "reports" / "tiny" / "report.json").exists()
+
+
+def test_bad_input_surfaces_as_the_library_error_and_the_cli_says_it(repo, capsys):
+    missing = repo / "sweeps" / "absent.yaml"
+    with pytest.raises(UserError, match="absent.yaml"):
+        reproduce(options(sweeps=(str(missing),)))
+    stages = read_json(repo / "reports" / "tiny" / STAGES_FILE)
+    assert "absent.yaml" in stages["sweeps"]["error"]
+    assert stages["sweeps"]["command"].startswith("softennet sweep run sweeps/absent.yaml ")
+    rc = main(["reproduce", "--sweeps", "sweeps/absent.yaml", "--out", "reports/tiny", "--executor", "inline"])
+    assert rc == 2 and "absent.yaml" in capsys.readouterr().err
