@@ -1,7 +1,7 @@
 """How much of the photometric error a warp could remove, and how much a trained run removes.
 
-On evenly spaced pairs of a split, prints the photometric error (SPEC 4, eta 0.85, SSIM window 3;
-mean over each frame's ego mask, no validity mask, no clip) of:
+On evenly spaced pairs of a split, prints the photometric error (docs/method.md#photometric-loss,
+eta 0.85, SSIM window 3; mean over each frame's ego mask, no validity mask, no clip) of:
 
 - the unwarped source (``identity``);
 - the source warped with the ground-truth depth and pose (``gt``: what a perfect model reaches);

@@ -1,6 +1,6 @@
 """Metrics of trivial predictions on the test split of a sweep's data (the README's "constant" row).
 
-Depth: a constant prediction (after the per-image median scaling of SPEC 7 it equals the median of
+Depth: a constant prediction (after the per-image median scaling of docs/method.md#depth-metrics it equals the median of
 the ground truth); lumen: every pixel colon wall.
 Usage: ``python scripts/trivial_baseline.py [SWEEP_SPEC | CONFIG]`` (a sweep file, a preset name or a
 run's config.yaml; default sweeps/phantom/table1.yaml).

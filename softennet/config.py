@@ -54,7 +54,7 @@ class DataConfig(_Strict):
     width: int = 64
     hflip: bool = True  # applied only to centred pinhole data
     frame_step: int = 1  # source = target +/- frame_step
-    # explicit split by sequence name; None uses the dataset's own split (UCL 2019: SPEC 1.2;
+    # explicit split by sequence name; None uses the dataset's own split (UCL 2019: docs/method.md#ucl-2019;
     # phantom/SimCol3D: last sequences held out)
     val_sequences: Optional[list[str]] = None
     test_sequences: Optional[list[str]] = None

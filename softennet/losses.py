@@ -1,4 +1,4 @@
-"""SoftEnNet training losses (paper section III, SPEC 4): pure term functions + one orchestrator.
+"""SoftEnNet training losses (paper section III; docs/method.md#losses): pure term functions + one orchestrator.
 
 The trainer calls exactly::
 

@@ -14,7 +14,7 @@ pytestmark = pytest.mark.usefixtures("float64")  # tests/conftest.py
 
 
 def _ds_project_loop(p, cam):
-    """Reference: SPEC 2's double-sphere projection, one point at a time in plain Python."""
+    """Reference: the double-sphere projection of docs/method.md#double-sphere, one point at a time in plain Python."""
     fx, fy, cx, cy, xi, alpha = [float(v) for v in cam]
     x, y, z = [float(v) for v in p]
     d1 = math.sqrt(x * x + y * y + z * z)

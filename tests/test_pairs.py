@@ -297,7 +297,7 @@ def test_phantom_rendered_on_demand_is_geometrically_consistent(tmp_path):
 
 
 def test_ucl2019_split_reproduces_the_papers_frame_counts():
-    """44 sequences x runs 0-79, 185-261, 294-500 -> 12,530 / 1,790 / 1,456 targets (SPEC 1.2)."""
+    """44 sequences x runs 0-79, 185-261, 294-500 -> 12,530 / 1,790 / 1,456 targets (docs/method.md#ucl-2019)."""
     ids = [*range(0, 80), *range(185, 262), *range(294, 501)]
     names = [f"T{t}_L{l}_{k}" for t in (1, 2, 3) for l in (1, 2, 3) for k in range(1, 6)]
     names.remove("T2_L1_4")

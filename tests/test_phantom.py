@@ -1,8 +1,9 @@
 """The embedded phantom: layout, determinism, refusal, and geometry checked by an independent reader.
 
 The reader below is deliberately written from scratch (plain OpenImageIO + numpy, its own
-quaternion and camera formulas from SPEC 1.3 / 2), not ``softennet.data.readers``, so a shared
-misunderstanding of the conventions cannot make writer and reader agree by accident.
+quaternion and camera formulas of docs/method.md#simcol3d and docs/method.md#double-sphere), not
+``softennet.data.readers``, so a shared misunderstanding of the conventions cannot make writer and
+reader agree by accident.
 """
 from __future__ import annotations
 
@@ -67,7 +68,7 @@ def read_sequence(root: Path, name: str):
 
 
 def unproject_np(H, W, cam, model):
-    """(H*W, 3) rays with z = 1 for every pixel (SPEC 2 formulas, numpy)."""
+    """(H*W, 3) rays with z = 1 for every pixel (docs/method.md#double-sphere formulas, numpy)."""
     fx, fy, cx, cy, xi, alpha = cam
     v, u = np.mgrid[0:H, 0:W].astype(np.float64)
     mx, my = ((u - cx) / fx).ravel(), ((v - cy) / fy).ravel()

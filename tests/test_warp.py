@@ -94,8 +94,8 @@ def test_plane_geometric_and_photometric(model):
     z_exact = (d_s / (rays_s[0] @ n_s)).reshape(1, 1, H, W)
     m = mask & ok_r.reshape(1, 1, H, W)
     torch.testing.assert_close(out["depth_in_source"][m], z_exact[m], rtol=1e-9, atol=1e-9)
-    # (1b) geometric through the sampler (SPEC 1.4: well under 1%), away from grazing rays where
-    # bilinear interpolation of a fast-varying depth is inexact
+    # (1b) geometric through the sampler (docs/method.md#the-embedded-phantom: well under 1%), away
+    # from grazing rays where bilinear interpolation of a fast-varying depth is inexact
     near_axis = (rays.reshape(1, H, W, 3)[..., :2].norm(dim=-1) < 1.0).reshape(1, 1, H, W)
     sampled = out["sample"](torch.where(ok_s, depth_s, torch.zeros_like(depth_s)))
     rel = ((out["depth_in_source"] - sampled).abs() / sampled)[mask & near_axis]

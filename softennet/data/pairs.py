@@ -8,7 +8,8 @@
 - ``depth_target``, ``depth_source``: (1, H, W) float32 cm, zeros where unknown; resized with
   ``nearest-exact`` so valid and invalid depths never mix; ``has_depth``: bool tensor;
 - ``lumen_target``, ``lumen_source``: (H, W) int64, 1 where depth >= the 95th percentile of that
-  frame's valid depths (SPEC 1.1, computed on the resized depth), 0 elsewhere, -1 where unknown;
+  frame's valid depths (computed on the resized depth; docs/method.md#samples-and-lumen-labels), 0
+  elsewhere, -1 where unknown;
 - ``cam``: (6,) float32 for (H, W); ``T_t2s``: (4, 4) float32 ``inv(P_s) @ P_t`` from the
   camera-to-world poses (identity when unknown); ``has_pose``: bool tensor; ``index``: int;
 - ``source_after``: bool tensor, True when the source frame comes after the target in time (the pose
@@ -20,9 +21,9 @@ alternates deterministically: item ``i`` in epoch ``e`` takes the earlier neighb
 ``(i + e)`` is even and the later one otherwise, so each target is paired with both sides across
 epochs and half the items of any epoch look each way (``set_epoch`` is called by the training loop).
 Train and val keep only targets that have both neighbours (UCL 2019: the first and last frame of each
-run are dropped, SPEC 1.2); test keeps every frame with at least one neighbour.
+run are dropped, docs/method.md#ucl-2019); test keeps every frame with at least one neighbour.
 
-Splits. UCL 2019: SPEC 1.2's lists. SimCol3D / phantom / frames: ``data.val_sequences`` /
+Splits. UCL 2019: the published lists (docs/method.md#ucl-2019). SimCol3D / phantom / frames: ``data.val_sequences`` /
 ``data.test_sequences`` when set, else the phantom manifest's ``splits``, else the last sequence is
 test and the one before it val (with two sequences: no val; with one: test only). Explicit lists
 always win; a sequence in both explicit val and test lists is an error (a manifest may share
@@ -50,7 +51,7 @@ from softennet.geometry.pose import invert_pose
 
 SPLITS = ("train", "val", "test")
 LUMEN_PERCENTILE = 95.0
-VALID_DEPTH_MIN = 1e-3  # cm; SPEC 7's valid-GT floor
+VALID_DEPTH_MIN = 1e-3  # cm; the valid-GT floor of docs/method.md#depth-metrics
 _FLIP = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))
 
 
@@ -92,7 +93,7 @@ def percentile(values: torch.Tensor, q: float) -> torch.Tensor:
 
 
 def lumen_from_depth(depth: torch.Tensor, q: float = LUMEN_PERCENTILE) -> torch.Tensor:
-    """Lumen labels from z-depth (SPEC 1.1).
+    """Lumen labels from z-depth (docs/method.md#samples-and-lumen-labels).
 
     Args:
         depth: (H, W) depth in cm; values <= 1e-3 or non-finite are unknown.

@@ -8,7 +8,7 @@ Conventions (docs/INTERFACES.md):
   the top-left pixel.
 - Depth is z-depth for both models: :func:`unproject` returns rays scaled to ``z == 1``, so
   ``point = ray * depth``. Points with ``z <= 0`` have no z-depth and are flagged invalid, on top of
-  the double sphere's own valid domains (Usenko et al. 2018, SPEC 2).
+  the double sphere's own valid domains (Usenko et al. 2018; docs/method.md#double-sphere).
 
 Invalid entries carry finite placeholder values (never NaN), so gradients through the valid ones
 stay clean; always combine results with the returned ``valid`` mask.

@@ -1,6 +1,6 @@
 """View synthesis: warp a source frame into the target view from target depth and relative pose.
 
-SPEC 3: ``P_t = unproject(p_t) * D_t``; ``p_s = project(T_t2s P_t)``; ``Î_t = I_s`` sampled
+docs/method.md#view-synthesis: ``P_t = unproject(p_t) * D_t``; ``p_s = project(T_t2s P_t)``; ``Î_t = I_s`` sampled
 bilinearly at ``p_s``. Pixel convention (docs/INTERFACES.md): pixel centres at integers, sampled with
 ``grid_sample(..., align_corners=True)`` after ``x_n = 2u/(W-1) - 1``.
 """

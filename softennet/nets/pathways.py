@@ -1,4 +1,4 @@
-"""Pathways between the depth and lumen decoders (paper section IV, SPEC 5).
+"""Pathways between the depth and lumen decoders (paper section IV; docs/method.md#pathways).
 
 At each configured decoder level (4 = coarsest, H/16 .. 0 = finest, H; see ``decoders.py``) both
 decoders first compute that level's features, then each is refined with the OTHER decoder's features

@@ -1,4 +1,4 @@
-"""Pose decoder on the shared depth encoder (Monodepth2's "shared" pose model; SPEC 5).
+"""Pose decoder on the shared depth encoder (Monodepth2's "shared" pose model; docs/method.md#pose-network).
 
 Each frame goes through the depth encoder; this decoder takes the last feature map of each frame:
 1x1 squeeze (512 -> 256) + ReLU per frame, concatenated (target first, then source), conv3x3
