@@ -41,6 +41,7 @@ from softennet.data.phantom.options import (RENDER_VERSION, PhantomOptions, came
                                             sequence_name, splits)
 from softennet.data.phantom.trajectory import make_trajectory
 from softennet.errors import DataError, UserError
+from softennet.paths import phantom_cache_root
 
 Z_FAR_CM = 30.0       # rays give up here; beyond the depth cap only the image needs the wall
 TEXEL_CM = 0.025
@@ -408,9 +409,8 @@ def render_dataset(out_dir: Union[str, Path], options: PhantomOptions, force: bo
 
 
 def default_cache_root() -> Path:
-    """``$SOFTENNET_CACHE`` or ``~/.cache/softennet/phantom``."""
-    env = os.environ.get("SOFTENNET_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "softennet" / "phantom"
+    """``$SOFTENNET_CACHE`` or ``~/.cache/softennet/phantom`` (the rule lives in :mod:`softennet.paths`)."""
+    return phantom_cache_root()
 
 
 def ensure_phantom(options: PhantomOptions, cache_root: Union[str, Path, None] = None,
