@@ -13,6 +13,7 @@ import pytest
 
 from softennet.sweep import lease as lease_mod
 from softennet.sweep.lease import Lease, is_stale, pid_start_time, read_lease
+from softennet.sweep.state import Attempt, RunState, RunStatus
 from softennet.sweep.store import RunStore
 from softennet.sweep.worker import record_crash
 
@@ -148,14 +149,14 @@ def test_states_from_files(tmp_path):
     d.mkdir()
     (d / "metrics.json").write_text("{not json")
     assert store.state("abc") == "pending"  # done means metrics.json exists AND parses
-    store.write_status("abc", {"state": "failed", "attempts": 2, "error": "boom"})
+    store.write_status("abc", RunStatus(state=RunState.FAILED, attempts=2, error="boom"))
     assert store.state("abc") == "failed"
     st = store.status("abc")
     assert (st["state"], st["attempts"], st["error"], st["lease"]) == ("failed", 2, "boom", None)
     held = store.claim("abc")
     assert store.state("abc") == "running" and store.status("abc")["lease"]["token"] == held.token
     held.release()
-    store.write_status("abc", {"state": "running", "attempts": 3})  # its process died: no live lease
+    store.write_status("abc", RunStatus(state=RunState.RUNNING, attempts=3))  # its process died: no live lease
     assert store.state("abc") == "pending"
     (d / "metrics.json").write_text(json.dumps({"abs_rel": 0.5}))
     assert store.state("abc") == "done" and store.metrics("abc") == {"abs_rel": 0.5}
@@ -166,8 +167,8 @@ def test_record_crash_marks_the_attempt_failed(tmp_path):
     store = RunStore(tmp_path)
     d = store.run_dir("x1")
     d.mkdir()
-    store.write_status("x1", {"state": "running", "attempts": 1,
-                              "history": [{"attempt": 1, "pid": _dead_pid(), "outcome": None}]})
+    store.write_status("x1", RunStatus(state=RunState.RUNNING, attempts=1,
+                                       history=[Attempt(attempt=1, pid=_dead_pid())]))
     (d / "lease.json").write_text(json.dumps({"pid": _dead_pid(), "host": lease_mod.hostname(), "token": "z",
                                               "heartbeat": 0}))
     assert record_crash(store, "x1", "worker process 123 died without a result (killed by signal 9)")
@@ -203,7 +204,7 @@ def test_unreadable_lease_or_status_is_not_trusted(tmp_path, bad):
     d = store.run_dir("q")
     d.mkdir()
     (d / "status.json").write_text(bad)
-    assert store.read_status("q") == {} and store.state("q") == "pending"
+    assert store.read_status("q") == RunStatus() and store.state("q") == "pending"
 
 
 def test_select_winner_over_finished_runs(tmp_path):

@@ -72,6 +72,13 @@ def _console():
 _STATE_STYLE = {"done": "green", "running": "cyan", "failed": "red", "pending": "yellow"}
 
 
+def _state_counts(rows: list[dict]) -> str:
+    """``3 done, 0 running, 1 failed, 2 pending``: every run state, in the enum's order."""
+    from softennet.sweep.state import RunState
+
+    return ", ".join(f"{sum(r['state'] == s for r in rows)} {s}" for s in RunState)
+
+
 def _plan(args: argparse.Namespace) -> int:
     specs, store = _load(args)
     rows = _rows(specs, store)
@@ -92,8 +99,7 @@ def _plan(args: argparse.Namespace) -> int:
         table.add_row(r["id"], escape(r["label"]), f"[{style}]{r['state']}[/]", str(r["attempts"]), escape(diff),
                       escape(", ".join(r["labels"])))
     _console().print(table)
-    print(f"{len(rows)} distinct runs; " + ", ".join(
-        f"{sum(r['state'] == s for r in rows)} {s}" for s in ("done", "running", "failed", "pending")))
+    print(f"{len(rows)} distinct runs; " + _state_counts(rows))
     return 0
 
 
@@ -126,8 +132,7 @@ def _status(args: argparse.Namespace) -> int:
                       *[f"{m[c]:.4f}" if isinstance(m.get(c), (int, float)) else "-" for c in columns],
                       escape(note))
     _console().print(table)
-    print(f"{len(rows)} distinct runs in {store.root}; " + ", ".join(
-        f"{sum(r['state'] == s for r in rows)} {s}" for s in ("done", "running", "failed", "pending")))
+    print(f"{len(rows)} distinct runs in {store.root}; " + _state_counts(rows))
     return 0
 
 
@@ -157,7 +162,7 @@ def _run(args: argparse.Namespace) -> int:
               f"{len(summary.by_others)} finished by another process, {len(summary.failed)} failed "
               f"({summary.wall_s:.1f} s, executor {executor.name}, store {store.root})")
     for rid, result in summary.failed.items():
-        print(f"FAILED {names.get(rid, rid)} ({rid}): {result.get('error')}\n  log: {store.run_dir(rid) / 'log.txt'}"
+        print(f"FAILED {names.get(rid, rid)} ({rid}): {result.error}\n  log: {store.run_dir(rid) / 'log.txt'}"
               f"\n  status: {store.run_dir(rid) / 'status.json'}", file=sys.stderr)
     if summary.interrupted:
         print("interrupted: rerun the same command to resume (finished runs are kept)", file=sys.stderr)

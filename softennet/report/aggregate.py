@@ -24,9 +24,11 @@ from typing import Optional
 
 from softennet.errors import UserError
 from softennet.report.columns import Column, get_columns
+from softennet.sweep.state import RunState
 
-DONE = "done"
-STATES = ("done", "pending", "running", "failed", "missing")
+DONE = RunState.DONE
+MISSING = "missing"  # no run directory: the report's one state beyond the store's
+STATES = (*RunState, MISSING)
 
 
 class IncompleteRunsError(UserError):

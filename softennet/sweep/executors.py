@@ -1,8 +1,10 @@
 """Executors: where :func:`softennet.sweep.worker.run_task` runs. One interface, three kinds.
 
-Every executor has ``name``, ``slots`` (variants it runs at once), ``submit(task)``,
-``wait(timeout) -> list[result]`` (results of tasks that finished, possibly none), ``running()``
-(ids in flight) and ``shutdown(interrupt: bool)``.
+Every executor is an :class:`Executor` (a ``typing.Protocol``): ``name``, ``slots`` (tasks it runs at
+once), ``submit(task: Task)``, ``wait(timeout, on_progress=None) -> list[TaskResult]`` (results of the
+tasks that finished, possibly none; ``on_progress()`` is called while a task trains in this process),
+``running() -> list[str]`` (ids in flight) and ``shutdown(interrupt: bool) -> list[TaskResult]`` (the
+results of the tasks it stopped).
 
 - ``inline``: in this process, one at a time (debugging; a traceback is one ``pdb`` away).
 - ``local``: a pool of worker processes (``workers``), one fresh process per variant started from a
@@ -25,11 +27,13 @@ import subprocess
 import sys
 import time
 import traceback
-from typing import Optional
+from dataclasses import replace
+from typing import Optional, Protocol
 
 from softennet.errors import UserError
 from softennet.sweep.lease import pid_start_time
-from softennet.sweep.worker import run_task
+from softennet.sweep.state import Outcome
+from softennet.sweep.worker import ProgressHook, Task, TaskResult, run_task
 
 EXECUTORS = ("inline", "local", "ray")
 FORWARDED_ENV = ("SOFTENNET_CACHE", "SOFTENNET_UCL2019")
@@ -49,8 +53,23 @@ def cuda_devices() -> list[str]:
     return []
 
 
-def _crash_result(task_id: str, error: str) -> dict:
-    return {"id": task_id, "outcome": "crashed", "error": error}
+class Executor(Protocol):
+    """What the scheduler needs of an executor (see the module docstring)."""
+
+    name: str
+    slots: int
+
+    def submit(self, task: Task) -> None: ...
+
+    def wait(self, timeout: float, on_progress: Optional[ProgressHook] = None) -> list[TaskResult]: ...
+
+    def running(self) -> list[str]: ...
+
+    def shutdown(self, interrupt: bool = False) -> list[TaskResult]: ...
+
+
+def _crash_result(task_id: str, error: str) -> TaskResult:
+    return TaskResult(task_id, Outcome.CRASHED, error=error)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -64,28 +83,29 @@ class InlineExecutor:
     def __init__(self, threads: Optional[int] = None):
         self.slots = 1
         self.threads = threads
-        self.on_progress = None  # set by the scheduler: refresh the display while a run trains here
-        self._queue: list[dict] = []
+        self._queue: list[Task] = []
 
-    def submit(self, task: dict) -> None:
-        self._queue.append({**task, "threads": task.get("threads") or self.threads})
+    def submit(self, task: Task) -> None:
+        self._queue.append(replace(task, threads=task.threads or self.threads))
 
     def running(self) -> list[str]:
-        return [t["id"] for t in self._queue]
+        return [t.id for t in self._queue]
 
-    def wait(self, timeout: float) -> list[dict]:
+    def wait(self, timeout: float, on_progress: Optional[ProgressHook] = None) -> list[TaskResult]:
+        """Run the next task to its end (``on_progress()`` refreshes the display meanwhile)."""
         if not self._queue:
             time.sleep(timeout)
             return []
         task = self._queue.pop(0)
         with contextlib.redirect_stdout(sys.stderr):  # stdout is for the command's own (JSON) output
-            result = run_task(task, on_progress=self.on_progress)
-        if result["outcome"] == "interrupted":
+            result = run_task(task, on_progress=on_progress)
+        if result.outcome == Outcome.INTERRUPTED:
             raise KeyboardInterrupt
         return [result]
 
-    def shutdown(self, interrupt: bool = False) -> None:
+    def shutdown(self, interrupt: bool = False) -> list[TaskResult]:
         self._queue.clear()
+        return []
 
 
 # ---------------------------------------------------------------------------------------------
@@ -126,7 +146,7 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def _child_main(task: dict, conn, env: dict, sweep_pid: int, sweep_start: Optional[str]) -> None:
+def _child_main(task: Task, conn, env: dict, sweep_pid: int, sweep_start: Optional[str]) -> None:
     _die_with_sweep(sweep_pid, sweep_start)
     os.dup2(2, 1)  # a worker's prints (e.g. the phantom renderer's bar) must not mix into `--json` output
     os.environ.update(env)
@@ -135,8 +155,8 @@ def _child_main(task: dict, conn, env: dict, sweep_pid: int, sweep_start: Option
     try:
         result = run_task(task)
     except BaseException as exc:  # run_task records failures itself; this is the store failing
-        result = {"id": task["id"], "outcome": "failed", "error": f"{type(exc).__name__}: {exc}",
-                  "traceback": traceback.format_exc()}
+        result = TaskResult(task.id, Outcome.FAILED, error=f"{type(exc).__name__}: {exc}",
+                            traceback=traceback.format_exc())
     try:
         conn.send(result)
     finally:
@@ -170,22 +190,23 @@ class LocalExecutor:
             env["CUDA_VISIBLE_DEVICES"] = self.devices[slot % len(self.devices)]
         return env
 
-    def submit(self, task: dict) -> None:
+    def submit(self, task: Task) -> None:
         if not self._free:
             raise RuntimeError("LocalExecutor.submit: no free worker slot")
         slot = self._free.pop(0)
-        task = {**task, "threads": task.get("threads") or self.threads}
+        task = replace(task, threads=task.threads or self.threads)
         recv, send = self._ctx.Pipe(duplex=False)
         proc = self._ctx.Process(target=_child_main, args=(task, send, self._env(slot), self._pid, self._pid_start),
-                                 name=f"softennet-sweep-{task['id']}")
+                                 name=f"softennet-sweep-{task.id}")
         proc.start()
         send.close()
-        self._procs[task["id"]] = (proc, recv, slot)
+        self._procs[task.id] = (proc, recv, slot)
 
     def running(self) -> list[str]:
         return list(self._procs)
 
-    def wait(self, timeout: float) -> list[dict]:
+    def wait(self, timeout: float, on_progress: Optional[ProgressHook] = None) -> list[TaskResult]:
+        """Results of the workers that finished within ``timeout`` s (progress is in their files)."""
         if not self._procs:
             time.sleep(timeout)
             return []
@@ -213,7 +234,7 @@ class LocalExecutor:
             results.append(result)
         return results
 
-    def shutdown(self, interrupt: bool = False, grace_s: float = 30.0) -> list[dict]:
+    def shutdown(self, interrupt: bool = False, grace_s: float = 30.0) -> list[TaskResult]:
         """Stop the workers (Ctrl-C each, then terminate after ``grace_s``); return their results."""
         if interrupt:
             for proc, _, _ in self._procs.values():
@@ -240,7 +261,7 @@ class LocalExecutor:
 # ---------------------------------------------------------------------------------------------
 
 
-def _ray_entry(task: dict) -> dict:
+def _ray_entry(task: Task) -> TaskResult:
     # ray.cancel(force=False) raises KeyboardInterrupt in here: run_task records "interrupted"
     return run_task(task)
 
@@ -280,14 +301,15 @@ class RayExecutor:
         self._remote = ray.remote(_ray_entry).options(num_cpus=task_cpus, num_gpus=task_gpus, max_retries=0)
         self._refs: dict = {}  # ObjectRef -> id
 
-    def submit(self, task: dict) -> None:
-        ref = self._remote.remote({**task, "threads": task.get("threads") or self.threads})
-        self._refs[ref] = task["id"]
+    def submit(self, task: Task) -> None:
+        ref = self._remote.remote(replace(task, threads=task.threads or self.threads))
+        self._refs[ref] = task.id
 
     def running(self) -> list[str]:
         return list(self._refs.values())
 
-    def wait(self, timeout: float) -> list[dict]:
+    def wait(self, timeout: float, on_progress: Optional[ProgressHook] = None) -> list[TaskResult]:
+        """Results of the tasks that finished within ``timeout`` s (progress is in their files)."""
         if not self._refs:
             time.sleep(timeout)
             return []
@@ -301,7 +323,7 @@ class RayExecutor:
                 results.append(_crash_result(rid, f"ray task failed: {type(exc).__name__}: {exc}"))
         return results
 
-    def shutdown(self, interrupt: bool = False, grace_s: float = 30.0) -> list[dict]:
+    def shutdown(self, interrupt: bool = False, grace_s: float = 30.0) -> list[TaskResult]:
         results = []
         if interrupt:
             for ref in list(self._refs):
@@ -318,7 +340,7 @@ class RayExecutor:
 
 
 def make_executor(kind: str, workers: int = 1, address: Optional[str] = None, ray_local: bool = False,
-                  ray_cpus: Optional[int] = None, resources=None) -> object:
+                  ray_cpus: Optional[int] = None, resources=None) -> Executor:
     """Build the executor named ``kind`` (``inline``, ``local`` or ``ray``)."""
     if kind == "inline":
         return InlineExecutor()

@@ -1,8 +1,8 @@
 """Train what is missing: schedule a sweep's runs onto an executor, retry failures, report.
 
-:func:`run_sweeps` takes the distinct runs (by id) of the given sweeps, skips the ``done`` ones,
-waits for the ones another live process is training (taking them over if that process dies), and
-submits the rest to the executor as slots free up. A failed run is retried up to its sweep's
+:func:`run_sweeps` (a :class:`Scheduler`, one method per event) takes the distinct runs (by id) of
+the given sweeps, skips the ``done`` ones, waits for the ones another live process is training
+(taking them over if that process dies), and submits the rest to the executor as slots free up. A failed run is retried up to its sweep's
 ``retries`` times in this invocation; the others continue regardless. Ctrl-C stops the workers
 cleanly (each records ``interrupted`` and releases its lease) and leaves resumable state.
 """
@@ -15,9 +15,12 @@ from typing import Optional
 
 from softennet.config import to_dict
 from softennet.errors import UserError
+from softennet.sweep.executors import Executor
+from softennet.sweep.progress import SweepDisplay
 from softennet.sweep.spec import SweepSpec, Variant, unique_variants
+from softennet.sweep.state import Outcome, RunState
 from softennet.sweep.store import RunStore
-from softennet.sweep.worker import record_crash, repair_done
+from softennet.sweep.worker import Task, TaskResult, record_crash, repair_done
 
 
 @dataclass
@@ -26,7 +29,7 @@ class RunSummary:
     already_done: list[str] = field(default_factory=list)
     trained: list[str] = field(default_factory=list)  # finished by this invocation
     by_others: list[str] = field(default_factory=list)  # finished meanwhile by another process
-    failed: dict[str, dict] = field(default_factory=dict)  # id -> last failing result
+    failed: dict[str, TaskResult] = field(default_factory=dict)  # id -> last failing result
     interrupted: bool = False
     wall_s: float = 0.0
 
@@ -38,7 +41,7 @@ class RunSummary:
 
     def to_dict(self) -> dict:
         return {"total": self.total, "already_done": self.already_done, "trained": self.trained,
-                "by_others": self.by_others, "failed": {k: {"error": v.get("error"), "log": v.get("log")}
+                "by_others": self.by_others, "failed": {k: {"error": v.error, "log": v.log}
                                                         for k, v in self.failed.items()},
                 "interrupted": self.interrupted, "wall_s": round(self.wall_s, 3), "exit_code": self.exit_code}
 
@@ -60,119 +63,184 @@ def preflight(specs: list[SweepSpec]) -> None:
         raise UserError("\n".join(unique[:10]) + (f"\n... and {len(unique) - 10} more" if len(unique) > 10 else ""))
 
 
-def make_task(v: Variant, store: RunStore, heartbeat_s: float = 10.0) -> dict:
-    """The plain-data task a worker runs. Paths become absolute: a worker (a Ray task above all)
+def make_task(v: Variant, store: RunStore, heartbeat_s: float = 10.0) -> Task:
+    """The task a worker runs. Paths become absolute: a worker (a Ray task above all)
     may run in another working directory. ``data.root``/``cache_dir`` are not part of the id."""
     config = to_dict(v.config)
     for key in ("root", "cache_dir"):
         if config["data"].get(key):
             config["data"][key] = str(Path(config["data"][key]).expanduser().resolve())
-    return {"id": v.id, "store": str(store.root.resolve()), "config": config, "label": v.label,
-            "lease_timeout": store.lease_timeout, "heartbeat_s": heartbeat_s, "threads": v.config.threads}
+    return Task(id=v.id, store=str(store.root.resolve()), config=config, label=v.label,
+                lease_timeout=store.lease_timeout, heartbeat_s=heartbeat_s, threads=v.config.threads)
 
 
-def run_sweeps(specs: list[SweepSpec], store: RunStore, executor, retries: Optional[int] = None,
-               display=None, poll_s: float = 1.0, heartbeat_s: float = 10.0) -> RunSummary:
-    """Train every run of ``specs`` that is not done; return what happened."""
-    t0 = time.time()
-    variants = unique_variants(specs)
-    allowed = {}
+class Scheduler:
+    """One ``sweep run``: the queue of runs to train, what is in flight, and one method per event.
+
+    :meth:`run` loops: :meth:`submit_ready` fills the executor's free slots from the queue, the
+    executor's results go to :meth:`on_result` (which dispatches on the outcome), the display is
+    refreshed by :meth:`on_progress`, and Ctrl-C ends in :meth:`on_interrupt`. Which queued run may
+    start is :meth:`ready`'s decision (the place for rules such as "after its dependencies").
+    """
+
+    def __init__(self, specs: list[SweepSpec], store: RunStore, executor: Executor, retries: Optional[int] = None,
+                 display: Optional[SweepDisplay] = None, poll_s: float = 1.0, heartbeat_s: float = 10.0):
+        self.store, self.executor, self.display = store, executor, display
+        self.poll_s, self.heartbeat_s = poll_s, heartbeat_s
+        self.variants = unique_variants(specs)
+        self.allowed = _allowed_retries(specs, retries)  # id -> retries after a failure
+        self.names = {v.id: v.label for v in self.variants}
+        self.summary = RunSummary(total=len(self.variants))
+        self.queue: list[Variant] = []
+        self.attempts: dict[str, int] = {}  # id -> attempts submitted by this invocation
+        self.in_flight: dict[str, Variant] = {}
+        self.started: dict[str, float] = {}  # id -> time.time() of its submission
+        self.durations: list[float] = []  # s, of the runs trained by this invocation
+        self._handlers = {Outcome.DONE: self._on_done, Outcome.SKIPPED: self._on_skipped,
+                          Outcome.BUSY: self._on_busy, Outcome.LOST: self._on_busy,
+                          Outcome.INTERRUPTED: self._on_interrupted,
+                          Outcome.FAILED: self._on_failed, Outcome.CRASHED: self._on_failed}
+        store.register(specs)
+
+    # -- the loop ------------------------------------------------------------------------------
+    def run(self) -> RunSummary:
+        """Train every run that is not done; return what happened."""
+        t0 = time.time()
+        self.start()
+        try:
+            while self.queue or self.in_flight:
+                self.submit_ready()
+                timeout = self.poll_s if self.in_flight else min(self.poll_s, 1.0)
+                for result in self.executor.wait(timeout, on_progress=self.on_progress):
+                    self.on_result(result)
+                if self.summary.interrupted:
+                    raise KeyboardInterrupt
+                self.on_progress()
+        except KeyboardInterrupt:
+            self.on_interrupt()
+        else:
+            self.executor.shutdown(interrupt=False)
+        finally:
+            self.summary.wall_s = time.time() - t0
+            if self.display is not None:
+                self.display.stop(self.snapshot())
+        for rid in self.summary.trained:
+            self.summary.failed.pop(rid, None)
+        return self.summary
+
+    def start(self) -> None:
+        """Queue every run that is not done (closing the status of done ones left open)."""
+        for v in self.variants:
+            if self.store.state(v.id) == RunState.DONE:
+                self.summary.already_done.append(v.id)
+                repair_done(self.store, v.id)
+            else:
+                self.queue.append(v)
+        if self.display is not None:
+            self.display.start(self.snapshot())
+
+    # -- events --------------------------------------------------------------------------------
+    def ready(self, v: Variant) -> bool:
+        """Whether queued ``v`` may start now; a run finished meanwhile elsewhere leaves the queue."""
+        state = self.store.state(v.id)
+        if state == RunState.DONE:
+            self.queue.remove(v)
+            self.summary.by_others.append(v.id)
+            return False
+        return state != RunState.RUNNING  # a live process elsewhere holds it: wait (take over if it dies)
+
+    def submit_ready(self) -> None:
+        """Submit queued runs that are ready, in queue order, while the executor has free slots."""
+        for v in list(self.queue):
+            if len(self.in_flight) >= self.executor.slots:
+                break
+            if self.ready(v):
+                self.submit(v)
+
+    def submit(self, v: Variant) -> None:
+        self.queue.remove(v)
+        self.attempts[v.id] = self.attempts.get(v.id, 0) + 1
+        self.in_flight[v.id] = v
+        self.started[v.id] = time.time()
+        self.executor.submit(make_task(v, self.store, self.heartbeat_s))
+        self._event(f"start  {v.label} ({v.id})")
+
+    def on_result(self, result: TaskResult) -> None:
+        """A task ended: hand it to the handler of its outcome."""
+        v = self.in_flight.pop(result.id)
+        self._event(self._handlers[result.outcome](v, result))
+
+    def on_progress(self) -> None:
+        """Refresh the display (also called by an executor while a run trains in this process)."""
+        if self.display is not None:
+            self.display.update(self.snapshot())
+
+    def on_interrupt(self) -> None:
+        """Ctrl-C / SIGTERM: stop the workers (their state stays resumable), keep what finished."""
+        self.summary.interrupted = True
+        self._event("interrupted: stopping workers (their state stays resumable)")
+        for result in self.executor.shutdown(interrupt=True):
+            if result.outcome == Outcome.DONE:
+                self.summary.trained.append(result.id)
+
+    # -- one handler per outcome; each returns the line for the display --------------------------
+    def _on_done(self, v: Variant, result: TaskResult) -> str:
+        took = time.time() - self.started[v.id]
+        self.summary.trained.append(v.id)
+        self.summary.failed.pop(v.id, None)
+        self.durations.append(took)
+        return f"done   {v.label} ({v.id}) in {took:.1f} s"
+
+    def _on_skipped(self, v: Variant, result: TaskResult) -> str:
+        self.summary.by_others.append(v.id)
+        return f"skip   {v.label} ({v.id}): finished by another process"
+
+    def _on_busy(self, v: Variant, result: TaskResult) -> str:
+        self.attempts[v.id] -= 1
+        self.queue.append(v)  # held by another process: wait for it
+        return f"wait   {v.label} ({v.id}): trained by another process"
+
+    def _on_interrupted(self, v: Variant, result: TaskResult) -> str:
+        self.summary.interrupted = True
+        return f"stop   {v.label} ({v.id}): interrupted (resumable)"
+
+    def _on_failed(self, v: Variant, result: TaskResult) -> str:
+        if result.outcome == Outcome.CRASHED:
+            record_crash(self.store, v.id, result.error or "worker crashed")
+            result.log = str(self.store.run_dir(v.id) / "log.txt")
+        self.summary.failed[v.id] = result
+        again = self.attempts[v.id] <= self.allowed.get(v.id, 0)
+        if again:
+            self.queue.append(v)
+        return (f"FAIL   {v.label} ({v.id}): {result.error}"
+                + (f"; retry {self.attempts[v.id]}/{self.allowed[v.id]}" if again else ""))
+
+    # -- display -------------------------------------------------------------------------------
+    def _event(self, msg: str) -> None:
+        if self.display is not None:
+            self.display.event(msg)
+
+    def snapshot(self) -> dict:
+        """What the display shows (see :mod:`softennet.sweep.progress`)."""
+        waiting = [v.id for v in self.queue if self.store.state(v.id) == RunState.RUNNING]
+        s = self.summary
+        return {"total": s.total, "done": len(s.already_done) + len(s.trained) + len(s.by_others),
+                "running": list(self.in_flight), "elsewhere": waiting, "failed": list(s.failed),
+                "pending": len(self.queue) - len(waiting), "names": self.names, "started": self.started,
+                "durations": self.durations, "slots": self.executor.slots, "store": self.store}
+
+
+def _allowed_retries(specs: list[SweepSpec], retries: Optional[int]) -> dict[str, int]:
+    """Retries per run id: ``retries`` when given, else the most that any sweep holding it allows."""
+    allowed: dict[str, int] = {}
     for spec in specs:
         for v in spec.variants:
             allowed[v.id] = max(allowed.get(v.id, 0), spec.retries if retries is None else retries)
-    store.register(specs)
-    summary = RunSummary(total=len(variants))
-    queue: list[Variant] = []
-    for v in variants:
-        if store.state(v.id) == "done":
-            summary.already_done.append(v.id)
-            repair_done(store, v.id)
-        else:
-            queue.append(v)
-    names = {v.id: v.label for v in variants}
-    attempts: dict[str, int] = {}
-    in_flight: dict[str, Variant] = {}
-    started: dict[str, float] = {}
-    durations: list[float] = []
+    return allowed
 
-    def snapshot() -> dict:
-        waiting = [v.id for v in queue if store.state(v.id) == "running"]
-        return {"total": summary.total, "done": len(summary.already_done) + len(summary.trained) + len(summary.by_others),
-                "running": list(in_flight), "elsewhere": waiting, "failed": list(summary.failed),
-                "pending": len(queue) - len(waiting), "names": names, "started": started,
-                "durations": durations, "slots": executor.slots, "store": store}
 
-    if display is not None:
-        display.start(snapshot())
-        if hasattr(executor, "on_progress"):
-            executor.on_progress = lambda: display.update(snapshot())
-    try:
-        while queue or in_flight:
-            for v in list(queue):
-                if len(in_flight) >= executor.slots:
-                    break
-                state = store.state(v.id)
-                if state == "done":
-                    queue.remove(v)
-                    summary.by_others.append(v.id)
-                    continue
-                if state == "running":
-                    continue  # a live process elsewhere holds it: wait (take over if it dies)
-                queue.remove(v)
-                attempts[v.id] = attempts.get(v.id, 0) + 1
-                in_flight[v.id] = v
-                started[v.id] = time.time()
-                executor.submit(make_task(v, store, heartbeat_s))
-                if display is not None:
-                    display.event(f"start  {v.label} ({v.id})")
-            for result in executor.wait(poll_s if in_flight else min(poll_s, 1.0)):
-                rid = result["id"]
-                v = in_flight.pop(rid)
-                outcome = result["outcome"]
-                if outcome == "done":
-                    summary.trained.append(rid)
-                    summary.failed.pop(rid, None)
-                    durations.append(time.time() - started[rid])
-                    msg = f"done   {v.label} ({rid}) in {time.time() - started[rid]:.1f} s"
-                elif outcome == "skipped":
-                    summary.by_others.append(rid)
-                    msg = f"skip   {v.label} ({rid}): finished by another process"
-                elif outcome in ("busy", "lost"):
-                    attempts[rid] -= 1
-                    queue.append(v)  # held by another process: wait for it
-                    msg = f"wait   {v.label} ({rid}): trained by another process"
-                elif outcome == "interrupted":
-                    summary.interrupted = True
-                    msg = f"stop   {v.label} ({rid}): interrupted (resumable)"
-                else:  # failed or crashed
-                    if outcome == "crashed":
-                        record_crash(store, rid, result.get("error", "worker crashed"))
-                        result["log"] = str(store.run_dir(rid) / "log.txt")
-                    summary.failed[rid] = result
-                    again = attempts[rid] <= allowed.get(rid, 0)
-                    if again:
-                        queue.append(v)
-                    msg = (f"FAIL   {v.label} ({rid}): {result.get('error')}"
-                           + (f"; retry {attempts[rid]}/{allowed[rid]}" if again else ""))
-                if display is not None:
-                    display.event(msg)
-            if summary.interrupted:
-                raise KeyboardInterrupt
-            if display is not None:
-                display.update(snapshot())
-    except KeyboardInterrupt:
-        summary.interrupted = True
-        if display is not None:
-            display.event("interrupted: stopping workers (their state stays resumable)")
-        for result in executor.shutdown(interrupt=True) or []:
-            if result.get("outcome") == "done":
-                summary.trained.append(result["id"])
-    else:
-        executor.shutdown(interrupt=False)
-    finally:
-        summary.wall_s = time.time() - t0
-        if display is not None:
-            display.stop(snapshot())
-    for rid in summary.trained:
-        summary.failed.pop(rid, None)
-    return summary
+def run_sweeps(specs: list[SweepSpec], store: RunStore, executor: Executor, retries: Optional[int] = None,
+               display: Optional[SweepDisplay] = None, poll_s: float = 1.0, heartbeat_s: float = 10.0) -> RunSummary:
+    """Train every run of ``specs`` that is not done; return what happened (see :class:`Scheduler`)."""
+    return Scheduler(specs, store, executor, retries=retries, display=display, poll_s=poll_s,
+                     heartbeat_s=heartbeat_s).run()

@@ -3,15 +3,15 @@
 Layout (``root`` is ``runs/`` by default)::
 
     root/index.json          {sweep name: {label (or label@seed=N): run id}}
-    root/<id>/status.json    {"state", "attempts", "lease", "started", "finished", "error",
-                              "traceback", "history": [{attempt, pid, host, started, finished,
-                              outcome, resumed}]}
+    root/<id>/status.json    RunStatus (state.py): {"id", "state", "attempts", "lease", "started",
+                              "finished", "error", "traceback", "wall_s", "history": [{attempt,
+                              pid, host, started, finished, outcome, resumed}]}
     root/<id>/lease.json     present while a process holds the run (see lease.py)
     root/<id>/progress.json  latest step of the run in training (for progress displays)
     root/<id>/...            what train() writes: config.yaml, metrics.json(l), checkpoints/, log.txt, env.json
 
-States, computed from the files (so they are right even after a crash):
-``done`` when ``metrics.json`` exists and parses; else ``running`` while a live process holds the
+States (:class:`~softennet.sweep.state.RunState`), computed from the files (so they are right even
+after a crash): ``done`` when ``metrics.json`` exists and parses; else ``running`` while a live process holds the
 lease; else ``failed`` when the last attempt failed; else ``pending`` (never started, interrupted,
 or its holder died: resumable from its checkpoint).
 
@@ -28,8 +28,7 @@ from typing import Iterator, Optional, Union
 
 from softennet.runfiles import atomic_write_json
 from softennet.sweep.lease import DEFAULT_TIMEOUT_S, Lease, is_stale, read_lease
-
-STATES = ("pending", "running", "done", "failed")
+from softennet.sweep.state import RunState, RunStatus
 
 
 def _read_json(path: Path) -> Optional[dict]:
@@ -62,27 +61,33 @@ class RunStore:
             return None
         return info
 
-    def read_status(self, id: str) -> dict:
-        """``status.json`` as written (empty dict when missing)."""
-        return _read_json(self.run_dir(id) / "status.json") or {}
+    def read_status(self, id: str) -> RunStatus:
+        """``status.json`` as written (a fresh :class:`RunStatus` when missing or unreadable); an
+        unknown state, outcome or key is a :class:`~softennet.errors.DataError` naming the file."""
+        path = self.run_dir(id) / "status.json"
+        data = _read_json(path)
+        return RunStatus() if data is None else RunStatus.from_json(data, path)
 
-    def state(self, id: str) -> str:
+    def state(self, id: str) -> RunState:
+        """The run's state from its files (see the module docstring); new states get their rule here."""
         if self.metrics(id) is not None:
-            return "done"
+            return RunState.DONE
         if self.lease(id) is not None:
-            return "running"
-        if self.read_status(id).get("state") == "failed":
-            return "failed"
-        return "pending"
+            return RunState.RUNNING
+        if self.read_status(id).state == RunState.FAILED:
+            return RunState.FAILED
+        return RunState.PENDING
 
-    def status(self, id: str) -> dict:
+    def run_status(self, id: str) -> RunStatus:
         """``status.json`` with ``state`` recomputed from the files and ``lease`` the live lease."""
         st = self.read_status(id)
-        st.setdefault("attempts", 0)
-        st["state"] = self.state(id)
-        st["lease"] = self.lease(id)
-        st["run_dir"] = str(self.run_dir(id))
+        st.state = self.state(id)
+        st.lease = self.lease(id)
         return st
+
+    def status(self, id: str) -> dict:
+        """:meth:`run_status` as JSON (what ``sweep status --json`` shows), plus ``run_dir``."""
+        return {**self.run_status(id).to_json(), "run_dir": str(self.run_dir(id))}
 
     def progress(self, id: str) -> Optional[dict]:
         return _read_json(self.run_dir(id) / "progress.json")
@@ -93,8 +98,8 @@ class RunStore:
         return sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
 
     # -- writing (lease holder only) ---------------------------------------------------------
-    def write_status(self, id: str, status: dict) -> None:
-        atomic_write_json(self.run_dir(id) / "status.json", status)
+    def write_status(self, id: str, status: RunStatus) -> None:
+        atomic_write_json(self.run_dir(id) / "status.json", status.to_json())
 
     def claim(self, id: str) -> Optional[Lease]:
         """Take the run's lease (free or stale), or None when a live process holds it."""

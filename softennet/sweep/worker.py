@@ -1,28 +1,60 @@
 """Train one variant under its lease: what every executor runs, in whatever process it runs.
 
-``run_task(task) -> result``. ``task`` is plain data (picklable, JSON-able)::
+``run_task(task: Task) -> TaskResult``. Both are plain dataclasses (picklable: they travel through a
+pipe to a worker process or to a Ray task). ``TaskResult.outcome`` is an
+:class:`~softennet.sweep.state.Outcome`: ``done`` (trained now; ``metrics``, ``wall_s``,
+``attempt``, ``resumed``), ``skipped`` (was already done), ``busy`` (another live process holds the
+lease), ``failed`` (``error``, ``traceback``, ``log``), ``interrupted`` (Ctrl-C / SIGTERM;
+resumable) or ``lost`` (the lease was taken over); executors add ``crashed`` for a worker that died
+without reporting.
 
-    {"id": run id, "store": store root, "config": resolved config dict, "label": display name,
-     "lease_timeout": s, "heartbeat_s": s, "threads": int | None, "progress_s": s}
-
-``result``: ``{"id", "outcome", ...}`` with outcome one of
-``done`` (trained now; ``metrics``, ``wall_s``, ``attempt``, ``resumed``), ``skipped`` (was already
-done), ``busy`` (another live process holds the lease), ``failed`` (``error``, ``traceback``),
-``interrupted`` (Ctrl-C / SIGTERM; resumable) or ``lost`` (the lease was taken over).
-
-Every attempt is recorded in ``status.json`` (``attempts``, ``history``) and in ``log.txt``
-(``[sweep] attempt N ...`` lines, a traceback on failure).
+Every attempt is recorded in ``status.json`` (:class:`~softennet.sweep.state.RunStatus`:
+``attempts``, ``history``) and in ``log.txt`` (``[sweep] attempt N ...`` lines, a traceback on failure).
 """
 from __future__ import annotations
 
 import os
 import time
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Callable, Optional
 
-from softennet.sweep.lease import hostname
+from softennet.sweep.lease import Lease, hostname
+from softennet.sweep.state import Attempt, Outcome, RunState, RunStatus
 from softennet.sweep.store import RunStore, now_iso
+
+ProgressHook = Callable[[], None]
+
+
+@dataclass(frozen=True)
+class Task:
+    """What a worker needs to train one run. ``config`` is the resolved config as a plain dict with
+    absolute data paths (a worker may run in another working directory or on another host)."""
+
+    id: str
+    store: str  # run store root (absolute)
+    config: dict
+    label: str  # display name
+    lease_timeout: float = 120.0  # s: heartbeat age after which another host's lease is stale
+    heartbeat_s: float = 10.0
+    threads: Optional[int] = None  # CPU threads for training (None: the config's / executor's)
+    progress_s: float = 1.0  # s between progress.json writes
+
+
+@dataclass
+class TaskResult:
+    """How a task ended (see the module docstring for which fields each outcome sets)."""
+
+    id: str
+    outcome: Outcome
+    attempt: Optional[int] = None
+    error: Optional[str] = None
+    traceback: Optional[str] = None
+    log: Optional[str] = None  # path of the run's log.txt (failures)
+    wall_s: Optional[float] = None
+    resumed: Optional[bool] = None
+    metrics: Optional[dict] = None
 
 
 class LeaseLost(RuntimeError):
@@ -68,76 +100,78 @@ class _Progress:
             self.hook()
 
 
-def _finish_attempt(status: dict, outcome: str, **fields: Any) -> dict:
-    status["history"][-1].update({"finished": now_iso(), "outcome": outcome})
-    status.update(fields)
-    status["lease"] = None
-    return status
+def _open_attempt(store: RunStore, rid: str, lease: Lease) -> tuple[RunStatus, Attempt]:
+    """Record a new attempt (resuming when ``checkpoints/last.pt`` exists) and log its start."""
+    run_dir = store.run_dir(rid)
+    status = store.read_status(rid)
+    resumed = (run_dir / "checkpoints" / "last.pt").exists()
+    attempt = Attempt(attempt=status.attempts + 1, pid=os.getpid(), host=hostname(), started=now_iso(),
+                      resumed=resumed)
+    status.open_attempt(rid, attempt, lease.info)
+    store.write_status(rid, status)
+    taken = (f" (took over the stale lease of pid {lease.previous.get('pid')} on {lease.previous.get('host')})"
+             if lease.previous else "")
+    _log(run_dir, f"attempt {attempt.attempt} pid={os.getpid()} host={hostname()} "
+                  f"{'resuming from checkpoints/last.pt' if resumed else 'from scratch'}{taken}")
+    return status, attempt
 
 
-def run_task(task: dict, on_progress=None) -> dict:
+def _train(task: Task, run_dir: Path, lease: Lease, on_progress: Optional[ProgressHook]) -> dict:
+    from softennet.config import validate
+    from softennet.train import train
+
+    cfg = validate(task.config, f"run {task.id}")
+    if task.threads:
+        cfg.threads = int(task.threads)
+    return train(cfg, run_dir, progress=_Progress(run_dir, lease, task.progress_s, on_progress))
+
+
+def _attempt(task: Task, store: RunStore, lease: Lease, on_progress: Optional[ProgressHook]) -> TaskResult:
+    """One attempt under a held lease: open it, train, close it with its outcome."""
+    rid, run_dir = task.id, store.run_dir(task.id)
+    status, attempt = _open_attempt(store, rid, lease)
+    n = attempt.attempt
+    lease.start_heartbeat(task.heartbeat_s)
+    t0 = time.perf_counter()
+    try:
+        metrics = _train(task, run_dir, lease, on_progress)
+    except KeyboardInterrupt:
+        status.close_attempt(Outcome.INTERRUPTED, RunState.PENDING, now_iso())
+        store.write_status(rid, status)
+        _log(run_dir, f"attempt {n} interrupted; rerun to resume from checkpoints/last.pt")
+        return TaskResult(rid, Outcome.INTERRUPTED, attempt=n)
+    except LeaseLost as exc:
+        _log(run_dir, f"attempt {n} stopped: {exc}")
+        return TaskResult(rid, Outcome.LOST, attempt=n, error=str(exc))
+    except BaseException as exc:  # a failing variant is recorded; the sweep goes on
+        tb = traceback.format_exc()
+        err = f"{type(exc).__name__}: {exc}"
+        status.close_attempt(Outcome.FAILED, RunState.FAILED, now_iso())
+        status.error, status.traceback = err, tb
+        store.write_status(rid, status)
+        _log(run_dir, f"attempt {n} failed: {err}\n{tb}")
+        return TaskResult(rid, Outcome.FAILED, attempt=n, error=err, traceback=tb, log=str(run_dir / "log.txt"))
+    wall = time.perf_counter() - t0
+    status.close_attempt(Outcome.DONE, RunState.DONE, now_iso())
+    status.finished, status.wall_s = attempt.finished, round(wall, 3)
+    store.write_status(rid, status)
+    _log(run_dir, f"attempt {n} done in {wall:.1f} s")
+    return TaskResult(rid, Outcome.DONE, attempt=n, resumed=attempt.resumed, wall_s=wall, metrics=metrics)
+
+
+def run_task(task: Task, on_progress: Optional[ProgressHook] = None) -> TaskResult:
     """Claim, train (resuming when a checkpoint exists), record; never raises for a failed run.
     ``on_progress()`` is called after each progress write (in this process)."""
-    from softennet.config import validate
-
-    store = RunStore(task["store"], lease_timeout=task.get("lease_timeout", 120.0))
-    rid = task["id"]
-    run_dir = store.run_dir(rid)
-    if store.metrics(rid) is not None:
-        return {"id": rid, "outcome": "skipped"}
-    lease = store.claim(rid)
+    store = RunStore(task.store, lease_timeout=task.lease_timeout)
+    if store.metrics(task.id) is not None:
+        return TaskResult(task.id, Outcome.SKIPPED)
+    lease = store.claim(task.id)
     if lease is None:
-        return {"id": rid, "outcome": "busy"}
+        return TaskResult(task.id, Outcome.BUSY)
     try:
-        if store.metrics(rid) is not None:  # finished by another process between the check and the claim
-            return {"id": rid, "outcome": "skipped"}
-        status = store.read_status(rid)
-        history = status.get("history", [])
-        for h in history:
-            if h.get("outcome") is None:
-                h["outcome"] = "lost"  # its process died without recording anything
-                h["finished"] = None
-        resumed = (run_dir / "checkpoints" / "last.pt").exists()
-        attempt = int(status.get("attempts", 0)) + 1
-        history.append({"attempt": attempt, "pid": os.getpid(), "host": hostname(), "started": now_iso(),
-                        "finished": None, "outcome": None, "resumed": resumed})
-        status.update({"id": rid, "state": "running", "attempts": attempt, "lease": lease.info,
-                       "started": history[0]["started"], "finished": None, "error": None, "traceback": None,
-                       "history": history})
-        store.write_status(rid, status)
-        lease.start_heartbeat(task.get("heartbeat_s", 10.0))
-        _log(run_dir, f"attempt {attempt} pid={os.getpid()} host={hostname()} "
-                      f"{'resuming from checkpoints/last.pt' if resumed else 'from scratch'}"
-                      + (f" (took over the stale lease of pid {lease.previous.get('pid')} on "
-                         f"{lease.previous.get('host')})" if lease.previous else ""))
-        t0 = time.perf_counter()
-        try:
-            cfg = validate(task["config"], f"run {rid}")
-            if task.get("threads"):
-                cfg.threads = int(task["threads"])
-            from softennet.train import train
-
-            metrics = train(cfg, run_dir, progress=_Progress(run_dir, lease, task.get("progress_s", 1.0), on_progress))
-        except KeyboardInterrupt:
-            store.write_status(rid, _finish_attempt(status, "interrupted", state="pending"))
-            _log(run_dir, f"attempt {attempt} interrupted; rerun to resume from checkpoints/last.pt")
-            return {"id": rid, "outcome": "interrupted", "attempt": attempt}
-        except LeaseLost as exc:
-            _log(run_dir, f"attempt {attempt} stopped: {exc}")
-            return {"id": rid, "outcome": "lost", "attempt": attempt, "error": str(exc)}
-        except BaseException as exc:  # a failing variant is recorded; the sweep goes on
-            tb = traceback.format_exc()
-            err = f"{type(exc).__name__}: {exc}"
-            store.write_status(rid, _finish_attempt(status, "failed", state="failed", error=err, traceback=tb))
-            _log(run_dir, f"attempt {attempt} failed: {err}\n{tb}")
-            return {"id": rid, "outcome": "failed", "attempt": attempt, "error": err, "traceback": tb,
-                    "log": str(run_dir / "log.txt")}
-        wall = time.perf_counter() - t0
-        store.write_status(rid, _finish_attempt(status, "done", state="done", finished=now_iso(),
-                                                wall_s=round(wall, 3)))
-        _log(run_dir, f"attempt {attempt} done in {wall:.1f} s")
-        return {"id": rid, "outcome": "done", "attempt": attempt, "resumed": resumed, "wall_s": wall,
-                "metrics": metrics}
+        if store.metrics(task.id) is not None:  # finished by another process between the check and the claim
+            return TaskResult(task.id, Outcome.SKIPPED)
+        return _attempt(task, store, lease, on_progress)
     finally:
         lease.release()
 
@@ -152,11 +186,8 @@ def record_crash(store: RunStore, rid: str, error: str) -> bool:
         if store.metrics(rid) is not None:
             return True
         status = store.read_status(rid)
-        history = status.get("history", [])
-        if history and history[-1].get("outcome") is None:
-            history[-1].update({"outcome": "crashed", "finished": now_iso()})
-        status.update({"id": rid, "state": "failed", "error": error, "traceback": None, "lease": None,
-                       "history": history})
+        status.close_attempt(Outcome.CRASHED, RunState.FAILED, now_iso())
+        status.id, status.error, status.traceback = rid, error, None
         store.write_status(rid, status)
         run_dir = store.run_dir(rid)
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -169,20 +200,17 @@ def record_crash(store: RunStore, rid: str, error: str) -> bool:
 def repair_done(store: RunStore, rid: str) -> bool:
     """A run whose ``metrics.json`` exists but whose status was never marked done (its process
     died between the two writes): record the open attempt as done. False when it is held."""
-    if store.read_status(rid).get("state") == "done":
+    if store.read_status(rid).state == RunState.DONE:
         return True
     lease = store.claim(rid)
     if lease is None:
         return False
     try:
         status = store.read_status(rid)
-        if store.metrics(rid) is None or status.get("state") == "done":
+        if store.metrics(rid) is None or status.state == RunState.DONE:
             return True
-        history = status.get("history", [])
-        if history and history[-1].get("outcome") is None:
-            history[-1].update({"outcome": "done", "finished": now_iso()})
-        status.update({"id": rid, "state": "done", "lease": None, "history": history,
-                       "finished": status.get("finished") or now_iso()})
+        status.close_attempt(Outcome.DONE, RunState.DONE, now_iso())
+        status.id, status.finished = rid, status.finished or now_iso()
         store.write_status(rid, status)
         _log(store.run_dir(rid), "status marked done (metrics.json was written before the process died)")
         return True
