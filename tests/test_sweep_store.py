@@ -2,6 +2,7 @@
 import json
 import multiprocessing as mp
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import pytest
 
 from softennet.sweep import lease as lease_mod
 from softennet.sweep.lease import Lease, is_stale, pid_start_time, read_lease
-from softennet.sweep.state import Attempt, RunState, RunStatus
+from softennet.sweep.state import Attempt, Outcome, RunState, RunStatus
 from softennet.sweep.store import RunStore
 from softennet.sweep.worker import record_crash
 
@@ -235,3 +236,90 @@ def test_select_winner_over_finished_runs(tmp_path):
     assert select_winner([spec], store, metric="abs_rel", mode="max")[0].label == "a"
     with pytest.raises(SweepError, match=r"select: metric: unknown metric 'psnr'"):
         select_winner([spec], store, metric="psnr")
+
+
+# ---------------------------------------------------------------------------------------------
+# status.json: one dataclass, one builder
+
+
+def _full_status() -> RunStatus:
+    history = [Attempt(attempt=i + 1, pid=100 + i, host="h", started=f"t{i}", finished=f"t{i}+", outcome=o,
+                       resumed=i > 0)
+               for i, o in enumerate([Outcome.LOST, Outcome.INTERRUPTED, Outcome.CRASHED, Outcome.FAILED])]
+    history.append(Attempt(attempt=5, pid=200, host="h", started="t5"))  # still open
+    return RunStatus(id="abc", state=RunState.RUNNING, attempts=5, lease={"pid": 200, "host": "h", "token": "k"},
+                     started="t0", error=None, traceback=None, history=history)
+
+
+def test_status_round_trips_through_the_dataclass_and_the_file(tmp_path):
+    status = _full_status()
+    data = json.loads(json.dumps(status.to_json()))  # what the file holds: plain strings, no enum names
+    assert data["state"] == "running" and [h["outcome"] for h in data["history"]] == [
+        "lost", "interrupted", "crashed", "failed", None]
+    assert set(data) == {"id", "state", "attempts", "lease", "started", "finished", "error", "traceback",
+                         "wall_s", "history"}
+    back = RunStatus.from_json(data, "x/status.json")
+    assert back == status and isinstance(back.state, RunState) and isinstance(back.history[0].outcome, Outcome)
+    store = RunStore(tmp_path)
+    store.write_status("abc", status)
+    assert json.loads((store.run_dir("abc") / "status.json").read_text()) == data
+    assert store.read_status("abc") == status
+    # a file written before the typing (fewer keys) reads with the defaults
+    old = RunStatus.from_json({"state": "failed", "attempts": 2, "error": "boom",
+                               "history": [{"attempt": 1, "pid": 7, "outcome": None}]}, "old/status.json")
+    assert old == RunStatus(state=RunState.FAILED, attempts=2, error="boom", history=[Attempt(attempt=1, pid=7)])
+
+
+def test_close_attempt_marks_only_the_open_one_and_open_attempt_marks_leftovers_lost():
+    status = RunStatus(attempts=1, history=[Attempt(attempt=1, started="t1")])  # its process died
+    status.open_attempt("abc", Attempt(attempt=2, started="t2", resumed=True), {"token": "k"})
+    assert [h.outcome for h in status.history] == [Outcome.LOST, None]
+    assert (status.state, status.attempts, status.started, status.lease) == (RunState.RUNNING, 2, "t1", {"token": "k"})
+    status.close_attempt(Outcome.DONE, RunState.DONE, "t3")
+    status.close_attempt(Outcome.CRASHED, RunState.FAILED, "t4")  # nothing open any more: the outcome stays
+    assert [(h.outcome, h.finished) for h in status.history] == [(Outcome.LOST, None), (Outcome.DONE, "t3")]
+    assert status.lease is None
+
+
+@pytest.mark.parametrize("content, message", [
+    ({"state": "exploded", "attempts": 1}, r"status\.json: state: unknown RunState 'exploded': expected one of "
+                                           r"done, running, failed, pending"),
+    ({"state": "failed", "history": [{"attempt": 1, "outcome": "vanished"}]},
+     r"status\.json: history\[0\]\.outcome: unknown Outcome 'vanished': expected one of done, skipped, busy, lost, "
+     r"interrupted, failed, crashed"),
+    ({"state": "failed", "colour": "red"}, r"status\.json: colour: unknown key: expected one of id, state"),
+    ({"history": [{"pid": 3}]}, r"status\.json: history\[0\]\.attempt: missing"),
+    ({"history": {"attempt": 1}}, r"status\.json: history: expected a list of attempts"),
+])
+def test_a_bad_status_file_is_an_error_naming_the_file_and_key(tmp_path, content, message):
+    from softennet.errors import DataError
+    from softennet.report.runs import run_state
+
+    store = RunStore(tmp_path)
+    d = store.run_dir("bad")
+    d.mkdir()
+    (d / "status.json").write_text(json.dumps(content))
+    path = re.escape(str(d / "status.json"))
+    for read in (lambda: store.read_status("bad"), lambda: store.state("bad"), lambda: run_state(d),
+                 lambda: run_state(d, store)):
+        with pytest.raises(DataError, match=path.replace(r"status\.json", "") + message):
+            read()
+
+
+def test_the_scheduler_handles_every_outcome_and_the_executors_share_one_interface(tmp_path):
+    import inspect
+
+    from softennet.sweep.executors import Executor, InlineExecutor, LocalExecutor, RayExecutor
+    from softennet.sweep.scheduler import Scheduler
+
+    scheduler = Scheduler([], RunStore(tmp_path), InlineExecutor())
+    assert set(scheduler._handlers) == set(Outcome)
+    assert scheduler.run().exit_code == 0  # nothing to do
+    protocol = {name: inspect.signature(getattr(Executor, name)) for name in ("submit", "wait", "running", "shutdown")}
+    for kind in (InlineExecutor, LocalExecutor, RayExecutor):
+        for name, sig in protocol.items():
+            params = list(inspect.signature(getattr(kind, name)).parameters)
+            assert params[:len(sig.parameters)] == list(sig.parameters), (kind.__name__, name, params)
+    for ex in (InlineExecutor(), LocalExecutor(workers=1, cpus=1, preload=False)):
+        assert isinstance(ex, Executor)
+        assert ex.shutdown(interrupt=False) == [] and ex.wait(0.0, on_progress=lambda: None) == []

@@ -28,7 +28,7 @@ import sys
 import time
 import traceback
 from dataclasses import replace
-from typing import Optional, Protocol
+from typing import Optional, Protocol, runtime_checkable
 
 from softennet.errors import UserError
 from softennet.sweep.lease import pid_start_time
@@ -53,6 +53,7 @@ def cuda_devices() -> list[str]:
     return []
 
 
+@runtime_checkable
 class Executor(Protocol):
     """What the scheduler needs of an executor (see the module docstring)."""
 

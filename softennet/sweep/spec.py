@@ -321,9 +321,9 @@ def _load_base(base: Union[str, dict], spec_path: Path, unset: list) -> tuple[di
     return raw, cfg
 
 
-def load_sweep(path: Union[str, Path]) -> SweepSpec:
-    """Read, validate and expand one sweep file. Raises :class:`SweepError` before anything runs."""
-    path = Path(path)
+def parse_sweep_file(path: Path) -> tuple[SweepFile, list[tuple[str, str]]]:
+    """Read and validate the structure of one sweep file, ``${VAR}`` interpolated; also the unset
+    variables as (key path, VAR) (the base file's are added when it is loaded)."""
     if not path.is_file():
         raise SweepError(f"{path}: sweep spec file does not exist")
     try:
@@ -338,95 +338,145 @@ def load_sweep(path: Union[str, Path]) -> SweepSpec:
     unset: list[tuple[str, str]] = []
     data = _interpolate(data, "", unset)
     try:
-        sf = SweepFile.model_validate(data)
+        return SweepFile.model_validate(data), unset
     except ValidationError as exc:
         raise _pydantic_error(exc, str(path)) from None
 
-    base_raw, base_cfg = _load_base(sf.base, path, unset)
-    name = sf.name or path.stem
+
+def _seeds(sf: SweepFile, base_cfg: Config, path: Path) -> list[int]:
     seeds = sf.seeds if sf.seeds is not None else [base_cfg.seed]
     if not seeds:
         raise SweepError(f"{path}: seeds: empty list: expected at least one integer seed")
     if len(set(seeds)) != len(seeds):
         raise SweepError(f"{path}: seeds: duplicates in {seeds}: expected distinct seeds")
+    return list(seeds)
 
-    top_rows = _axis_rows(sf.grid, sf.zip, str(path), "")
+
+@dataclass
+class SweepRow:
+    """One table row before seeds: its names and its overrides over the base."""
+
+    label: str
+    display: str
+    paper_row: Optional[str]
+    overrides: dict[str, Any]
+    where: str  # its place in the file, for error messages (``variants[2]``)
+
+
+def _row_names(vs: VariantSpec, axes: dict[str, Any], shorts: dict[str, str], where: str) -> tuple:
+    """(label, display, paper_row) of the row of ``vs`` at axis values ``axes``: templates filled,
+    or ``/<short>=<value>,...`` appended when the variant has axes."""
+    auto = ",".join(f"{shorts[k]}={_fmt(v)}" for k, v in axes.items())
+    if vs.label and _has_placeholder(vs.label):
+        label = _render(vs.label, axes, shorts, f"{where}.label")
+    elif vs.label:
+        label = f"{vs.label}/{auto}" if auto else vs.label
+    else:
+        label = auto or "base"
+    if vs.display and _has_placeholder(vs.display):
+        display = _render(vs.display, axes, shorts, f"{where}.display")
+    elif vs.display:
+        display = f"{vs.display} ({auto})" if auto else vs.display
+    else:
+        display = label
+    paper_row = (_render(vs.paper_row, axes, shorts, f"{where}.paper_row")
+                 if _has_placeholder(vs.paper_row) else vs.paper_row)
+    return label, display, paper_row
+
+
+def _variant_rows(sf: SweepFile, vs: VariantSpec, where: str, path: Path, top_rows: list[dict],
+                  ref_rows: Optional[list[str]]) -> list[SweepRow]:
+    """The rows of one variant entry: top-level axes (outer) times its own axes."""
+    listed = sf.variants is not None
     top_keys = list((sf.grid or {}).keys()) + list((sf.zip or {}).keys())
-    if sf.seeds is not None and "seed" in top_keys:
+    own_rows = _axis_rows(vs.grid, vs.zip, str(path), where if listed else "")
+    own_keys = list((vs.grid or {}).keys()) + list((vs.zip or {}).keys())
+    for key in list(vs.overrides) + own_keys:
+        if key in top_keys:
+            raise SweepError(f"{path}: {where}: {key}: also a top-level grid/zip axis: "
+                             "expected each key set in one place")
+        if key == "seed" and sf.seeds is not None:
+            raise SweepError(f"{path}: {where}: seed: set by seeds: expected seeds in one place only")
+    if not top_keys + own_keys and not vs.label and listed:
+        raise SweepError(f"{path}: {where}.label: missing: expected a label (required for a variant "
+                         "without grid or zip axes)")
+    shorts = _short_names(top_keys + own_keys)
+    rows = []
+    for top in top_rows:
+        for own in own_rows:
+            label, display, paper_row = _row_names(vs, {**top, **own}, shorts, f"{path}: {where}")
+            if ref_rows is not None and paper_row is not None and paper_row not in ref_rows:
+                raise SweepError(f"{path}: {where}.paper_row: {paper_row!r} is not a row of reference "
+                                 f"{sf.report.reference}: expected one of {ref_rows}")
+            rows.append(SweepRow(label, display, paper_row, {**top, **vs.overrides, **own}, where))
+    return rows
+
+
+def expand_rows(sf: SweepFile, path: Path) -> list[SweepRow]:
+    """Every table row of the sweep in expansion order (see the module docstring), labels unique."""
+    top_rows = _axis_rows(sf.grid, sf.zip, str(path), "")
+    if sf.seeds is not None and "seed" in {**(sf.grid or {}), **(sf.zip or {})}:
         raise SweepError(f"{path}: grid/zip: seed: set by seeds: expected seeds in one place only")
     vspecs = sf.variants if sf.variants is not None else [VariantSpec()]
     if not vspecs:
         raise SweepError(f"{path}: variants: empty list: expected at least one variant")
     ref_rows = _reference_rows(sf.report.reference) if sf.report.reference else None
-
-    rows: list[tuple[str, str, Optional[str], dict, str]] = []  # label, display, paper_row, overrides, where
+    rows: list[SweepRow] = []
     seen_labels: dict[str, str] = {}
     for i, vs in enumerate(vspecs):
         where = f"variants[{i}]" if sf.variants is not None else "<sweep>"
-        own_rows = _axis_rows(vs.grid, vs.zip, str(path), where if sf.variants is not None else "")
-        own_keys = list((vs.grid or {}).keys()) + list((vs.zip or {}).keys())
-        for key in list(vs.overrides) + own_keys:
-            if key in top_keys:
-                raise SweepError(f"{path}: {where}: {key}: also a top-level grid/zip axis: "
-                                 "expected each key set in one place")
-            if key == "seed" and sf.seeds is not None:
-                raise SweepError(f"{path}: {where}: seed: set by seeds: expected seeds in one place only")
-        axis_keys = top_keys + own_keys
-        if not axis_keys and not vs.label and sf.variants is not None:
-            raise SweepError(f"{path}: {where}.label: missing: expected a label (required for a variant "
-                             "without grid or zip axes)")
-        shorts = _short_names(axis_keys)
-        for top in top_rows:
-            for own in own_rows:
-                axes = {**top, **own}
-                auto = ",".join(f"{shorts[k]}={_fmt(v)}" for k, v in axes.items())
-                if vs.label and _has_placeholder(vs.label):
-                    label = _render(vs.label, axes, shorts, f"{path}: {where}.label")
-                elif vs.label:
-                    label = f"{vs.label}/{auto}" if auto else vs.label
-                else:
-                    label = auto or "base"
-                if vs.display and _has_placeholder(vs.display):
-                    display = _render(vs.display, axes, shorts, f"{path}: {where}.display")
-                elif vs.display:
-                    display = f"{vs.display} ({auto})" if auto else vs.display
-                else:
-                    display = label
-                paper_row = (_render(vs.paper_row, axes, shorts, f"{path}: {where}.paper_row")
-                             if _has_placeholder(vs.paper_row) else vs.paper_row)
-                if ref_rows is not None and paper_row is not None and paper_row not in ref_rows:
-                    raise SweepError(f"{path}: {where}.paper_row: {paper_row!r} is not a row of reference "
-                                     f"{sf.report.reference}: expected one of {ref_rows}")
-                if label in seen_labels:
-                    raise SweepError(f"{path}: {where}.label: duplicate variant label {label!r} "
-                                     f"(also {seen_labels[label]}): expected unique labels")
-                seen_labels[label] = where
-                overrides = {**top, **vs.overrides, **own}
-                rows.append((label, display, paper_row, overrides, where))
+        for row in _variant_rows(sf, vs, where, path, top_rows, ref_rows):
+            if row.label in seen_labels:
+                raise SweepError(f"{path}: {where}.label: duplicate variant label {row.label!r} "
+                                 f"(also {seen_labels[row.label]}): expected unique labels")
+            seen_labels[row.label] = where
+            rows.append(row)
+    return rows
 
+
+def _row_variants(row: SweepRow, seeds: list[int], seeded: bool, base: tuple[dict, Config], name: str,
+                  path: Path) -> list[Variant]:
+    """The runs of one row, one per seed (``seeded``: the sweep lists ``seeds``, so each sets ``seed``)."""
+    base_raw, base_cfg = base
     variants = []
-    for label, display, paper_row, overrides, where in rows:
-        for seed in seeds:
-            ov = dict(overrides)
-            if sf.seeds is not None:
-                ov["seed"] = seed
-            source = f"{path}: {where} ({label})"
-            try:
-                raw = apply_overrides(base_raw, ov, source)
-                cfg = validate(raw, source)
-            except ConfigError as exc:
-                raise SweepError(str(exc)) from None
-            key = label if len(seeds) == 1 else f"{label}@seed={cfg.seed}"
-            variants.append(Variant(label=label, display=display, paper_row=paper_row, seed=cfg.seed,
-                                    id=config_hash(cfg), config=cfg, overrides=config_diff(base_cfg, cfg),
-                                    key=key, sweep=name))
+    for seed in seeds:
+        overrides = {**row.overrides, "seed": seed} if seeded else dict(row.overrides)
+        source = f"{path}: {row.where} ({row.label})"
+        try:
+            cfg = validate(apply_overrides(base_raw, overrides, source), source)
+        except ConfigError as exc:
+            raise SweepError(str(exc)) from None
+        key = row.label if len(seeds) == 1 else f"{row.label}@seed={cfg.seed}"
+        variants.append(Variant(label=row.label, display=row.display, paper_row=row.paper_row, seed=cfg.seed,
+                                id=config_hash(cfg), config=cfg, overrides=config_diff(base_cfg, cfg),
+                                key=key, sweep=name))
+    return variants
 
-    blob = json.dumps({"name": name, "select": sf.select.model_dump(), "report": sf.report.model_dump(),
+
+def spec_hash(name: str, select: SelectSpec, report: ReportSpec, variants: list[Variant]) -> str:
+    """12 hex digits over what a sweep's results mean: its name, selection rule, report, and each
+    run's key, id and names (not its description, store, resources or retries)."""
+    blob = json.dumps({"name": name, "select": select.model_dump(), "report": report.model_dump(),
                        "variants": [[v.key, v.id, v.display, v.paper_row] for v in variants]},
                       sort_keys=True, default=str)
-    return SweepSpec(name=name, path=path, spec_hash=hashlib.sha256(blob.encode()).hexdigest()[:12],
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def load_sweep(path: Union[str, Path]) -> SweepSpec:
+    """Read, validate and expand one sweep file. Raises :class:`SweepError` before anything runs.
+
+    Parsing (:func:`parse_sweep_file`, the base), expansion (:func:`expand_rows` into table rows,
+    then one run per seed) and hashing (:func:`spec_hash`) are separate steps."""
+    path = Path(path)
+    sf, unset = parse_sweep_file(path)
+    base_raw, base_cfg = _load_base(sf.base, path, unset)
+    name = sf.name or path.stem
+    seeds = _seeds(sf, base_cfg, path)
+    variants = [v for row in expand_rows(sf, path)
+                for v in _row_variants(row, seeds, sf.seeds is not None, (base_raw, base_cfg), name, path)]
+    return SweepSpec(name=name, path=path, spec_hash=spec_hash(name, sf.select, sf.report, variants),
                      variants=variants, select=sf.select, report=sf.report, store=Path(sf.store),
-                     resources=sf.resources, retries=sf.retries, seeds=list(seeds), base_config=base_cfg,
+                     resources=sf.resources, retries=sf.retries, seeds=seeds, base_config=base_cfg,
                      description=sf.description, unset_env=unset)
 
 
@@ -464,4 +514,5 @@ def with_data_root(specs: list[SweepSpec], root: Union[str, Path]) -> None:
 
 
 __all__ = ["SweepSpec", "Variant", "SweepError", "SelectSpec", "ReportSpec", "ResourcesSpec", "load_sweep",
-           "load_sweeps", "unique_variants", "with_data_root", "config_diff", "METRIC_NAMES"]
+           "load_sweeps", "parse_sweep_file", "expand_rows", "SweepRow", "spec_hash", "unique_variants", "with_data_root",
+           "config_diff", "METRIC_NAMES"]
