@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Optional
 
 from softennet.errors import DataError
-from softennet.report.aggregate import MISSING, RunResult
+from softennet.report.aggregate import RunResult
 from softennet.sweep.state import RunState, RunStatus
 
 
@@ -36,23 +36,22 @@ def run_state(run_dir: Path, store=None) -> tuple[str, str]:
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        return MISSING, ""
+        return "missing", ""
     if (run_dir / "metrics.json").is_file():
         _read_json(run_dir / "metrics.json")
-        return RunState.DONE, ""
-    path = run_dir / "status.json"
-    raw = _read_json(path)
-    status = RunStatus.from_json(raw or {}, path)  # an unknown state is a DataError naming the file
+        return "done", ""
+    status = _read_json(run_dir / "status.json") or {}
     if store is not None:
         state = store.state(run_dir.name)
     else:
-        state = status.state
+        state = RunStatus.from_json(status, run_dir / "status.json").state  # unknown: a DataError naming it
         if state == RunState.DONE:
-            raise DataError(f"{path}: state 'done' without metrics.json, expected pending, running or failed")
+            raise DataError(f"{run_dir / 'status.json'}: state 'done' without metrics.json, "
+                            "expected pending, running or failed")
     detail = ""
-    if state == RunState.FAILED and status.error:
-        detail = str(status.error).strip().splitlines()[-1][:200]
-    elif state == RunState.PENDING and not raw:
+    if state == "failed" and status.get("error"):
+        detail = str(status["error"]).strip().splitlines()[-1][:200]
+    elif state == "pending" and not status:
         detail = "not started"
     return state, detail
 
