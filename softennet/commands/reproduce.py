@@ -122,7 +122,7 @@ def run_sweeps_stage(opts: JobOptions, entry: dict) -> None:
     if summary.interrupted:
         raise KeyboardInterrupt
     if summary.failed:
-        lines = [f"{rid}: {result.get('error')} (log: {portable_path(store.run_dir(rid) / 'log.txt')})"
+        lines = [f"{rid}: {result.error} (log: {portable_path(store.run_dir(rid) / 'log.txt')})"
                  for rid, result in summary.failed.items()]
         raise StageError(f"sweeps: {len(summary.failed)} of {summary.total} runs failed:\n  " + "\n  ".join(lines))
 

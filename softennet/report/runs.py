@@ -1,4 +1,4 @@
-"""Read what a run directory holds (DESIGN.md "run directory"), for the report; never writes.
+"""Read what a run directory holds (the run directory of docs/INTERFACES.md#run-store-runs), for the report; never writes.
 
 ``status.json`` gives the state; ``metrics.json`` (final test metrics, written last by training)
 the numbers; ``metrics.jsonl`` the training history; ``env.json`` the commit and device.
@@ -10,8 +10,9 @@ from pathlib import Path
 from typing import Optional
 
 from softennet.errors import DataError
-from softennet.report.aggregate import STATES, RunResult
+from softennet.report.aggregate import RunResult
 from softennet.runfiles import read_json
+from softennet.sweep.state import RunState, RunStatus
 
 
 def run_state(run_dir: Path, store=None) -> tuple[str, str]:
@@ -32,9 +33,9 @@ def run_state(run_dir: Path, store=None) -> tuple[str, str]:
     if store is not None:
         state = store.state(run_dir.name)
     else:
-        state = status.get("state", "pending")
-        if state not in STATES or state in ("missing", "done"):
-            raise DataError(f"{run_dir / 'status.json'}: state {state!r} without metrics.json, "
+        state = RunStatus.from_json(status, run_dir / "status.json").state  # unknown: a DataError naming it
+        if state == RunState.DONE:
+            raise DataError(f"{run_dir / 'status.json'}: state 'done' without metrics.json, "
                             "expected pending, running or failed")
     detail = ""
     if state == "failed" and status.get("error"):
