@@ -12,6 +12,7 @@ from types import SimpleNamespace
 
 import pytest
 
+from softennet.runfiles import CorruptFileError
 from softennet.sweep import lease as lease_mod
 from softennet.sweep.lease import Lease, is_stale, pid_start_time, read_lease
 from softennet.sweep.state import Attempt, Outcome, RunState, RunStatus
@@ -100,7 +101,9 @@ def test_heartbeat_refreshes_and_detects_loss(tmp_path):
     time.sleep(0.3)
     assert read_lease(run)["heartbeat"] > before + 0.05
     # another process decided we were dead and took the lease over
-    (run / "lease.json").write_text(json.dumps({**read_lease(run), "token": "theirs"}))
+    theirs = run / ".theirs.tmp"  # written whole, then renamed in, as every lease is
+    theirs.write_text(json.dumps({**read_lease(run), "token": "theirs"}))
+    os.replace(theirs, run / "lease.json")
     time.sleep(0.3)
     assert held.lost
     held.release()
@@ -149,7 +152,12 @@ def test_states_from_files(tmp_path):
     d = store.run_dir("abc")
     d.mkdir()
     (d / "metrics.json").write_text("{not json")
-    assert store.state("abc") == "pending"  # done means metrics.json exists AND parses
+    # every run file is written atomically, so a corrupt one was damaged from outside: an error naming
+    # it, never a silent "pending" that would retrain over it
+    with pytest.raises(CorruptFileError, match=r"abc/metrics\.json: not valid JSON"):
+        store.state("abc")
+    (d / "metrics.json").unlink()
+    assert store.state("abc") == "pending"
     store.write_status("abc", RunStatus(state=RunState.FAILED, attempts=2, error="boom"))
     assert store.state("abc") == "failed"
     st = store.status("abc")
@@ -200,12 +208,20 @@ def test_index_updates_from_concurrent_processes_all_survive(tmp_path):
 
 
 @pytest.mark.parametrize("bad", ["", "{", "[]"])
-def test_unreadable_lease_or_status_is_not_trusted(tmp_path, bad):
+def test_a_corrupt_status_or_lease_is_an_error_naming_it(tmp_path, bad):
+    # both are written whole before they are renamed or linked into place: a corrupt one was damaged
+    # from outside, and guessing its state could retrain over a finished run or steal a live lease
     store = RunStore(tmp_path)
     d = store.run_dir("q")
     d.mkdir()
     (d / "status.json").write_text(bad)
+    with pytest.raises(CorruptFileError, match=r"q/status\.json: .*run status"):
+        store.read_status("q")
+    (d / "status.json").unlink()
     assert store.read_status("q") == RunStatus() and store.state("q") == "pending"
+    (d / "lease.json").write_text(bad)
+    with pytest.raises(CorruptFileError, match=r"q/lease\.json: .*run lease"):
+        store.state("q")
 
 
 def test_select_winner_over_finished_runs(tmp_path):

@@ -28,6 +28,8 @@ import uuid
 from pathlib import Path
 from typing import Optional
 
+from softennet.runfiles import read_json
+
 LEASE_NAME = "lease.json"
 DEFAULT_TIMEOUT_S = 120.0  # heartbeat age after which another host's lease counts as stale
 HEARTBEAT_S = 10.0
@@ -67,15 +69,16 @@ def pid_alive(pid: int, start: Optional[str] = None) -> bool:
 
 
 def read_lease(run_dir: Path) -> Optional[dict]:
-    """The lease of ``run_dir`` as a dict, or None when there is none (or it cannot be parsed).
+    """The lease of ``run_dir`` as a dict, or None when there is none. A lease is written in full
+    before it is linked into place, so a corrupt one raises :class:`~softennet.runfiles.CorruptFileError`.
     ``heartbeat`` is the later of the recorded time and the file's mtime (what heartbeats touch)."""
     path = Path(run_dir) / LEASE_NAME
-    try:
-        info = json.loads(path.read_text())
-        mtime = path.stat().st_mtime
-    except (OSError, ValueError):
+    info = read_json(path, "run lease")
+    if info is None:
         return None
-    if not isinstance(info, dict):
+    try:
+        mtime = path.stat().st_mtime
+    except FileNotFoundError:  # released between the two reads
         return None
     info["heartbeat"] = max(float(info.get("heartbeat", 0.0)), mtime)
     return info
@@ -112,13 +115,9 @@ def _break_stale(path: Path, stale: dict) -> bool:
         return False
     os.close(fd)
     try:
-        current = None
-        try:
-            current = json.loads(path.read_text())
-        except FileNotFoundError:
+        current = read_json(path, "run lease")
+        if current is None:
             return True  # already gone
-        except (OSError, ValueError):
-            return False
         if current.get("token") != stale.get("token"):
             return False  # someone else took it over meanwhile
         path.unlink()

@@ -11,7 +11,8 @@ Layout (``root`` is ``runs/`` by default)::
     root/<id>/...            what train() writes: config.yaml, metrics.json(l), checkpoints/, log.txt, env.json
 
 States (:class:`~softennet.sweep.state.RunState`), computed from the files (so they are right even
-after a crash): ``done`` when ``metrics.json`` exists and parses; else ``running`` while a live process holds the
+after a crash): ``done`` when ``metrics.json`` exists (every file here is written atomically, so a corrupt one was
+damaged from outside: reading it raises :class:`~softennet.runfiles.CorruptFileError` naming it); else ``running`` while a live process holds the
 lease; else ``failed`` when the last attempt failed; else ``pending`` (never started, interrupted,
 or its holder died: resumable from its checkpoint).
 
@@ -21,22 +22,13 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import json
 import time
 from pathlib import Path
 from typing import Iterator, Optional, Union
 
-from softennet.runfiles import atomic_write_json
+from softennet.runfiles import atomic_write_json, read_json
 from softennet.sweep.lease import DEFAULT_TIMEOUT_S, Lease, is_stale, read_lease
 from softennet.sweep.state import RunState, RunStatus
-
-
-def _read_json(path: Path) -> Optional[dict]:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return data if isinstance(data, dict) else None
 
 
 class RunStore:
@@ -52,7 +44,7 @@ class RunStore:
 
     def metrics(self, id: str) -> Optional[dict]:
         """Final test metrics (``metrics.json`` parsed), or None when the run is not done."""
-        return _read_json(self.run_dir(id) / "metrics.json")
+        return read_json(self.run_dir(id) / "metrics.json", "final test metrics")
 
     def lease(self, id: str) -> Optional[dict]:
         """The live lease of the run, or None (no lease, or a stale one)."""
@@ -62,10 +54,10 @@ class RunStore:
         return info
 
     def read_status(self, id: str) -> RunStatus:
-        """``status.json`` as written (a fresh :class:`RunStatus` when missing or unreadable); an
+        """``status.json`` as written (a fresh :class:`RunStatus` when missing); a corrupt file or an
         unknown state, outcome or key is a :class:`~softennet.errors.DataError` naming the file."""
         path = self.run_dir(id) / "status.json"
-        data = _read_json(path)
+        data = read_json(path, "run status")
         return RunStatus() if data is None else RunStatus.from_json(data, path)
 
     def state(self, id: str) -> RunState:
@@ -90,7 +82,7 @@ class RunStore:
         return {**self.run_status(id).to_json(), "run_dir": str(self.run_dir(id))}
 
     def progress(self, id: str) -> Optional[dict]:
-        return _read_json(self.run_dir(id) / "progress.json")
+        return read_json(self.run_dir(id) / "progress.json", "run progress")
 
     def ids(self) -> list[str]:
         if not self.root.is_dir():
@@ -118,7 +110,7 @@ class RunStore:
 
     def index(self) -> dict:
         """``{sweep name: {label: id}}`` of every sweep registered with this store."""
-        return _read_json(self.root / "index.json") or {}
+        return read_json(self.root / "index.json", "run index") or {}
 
     def register(self, specs) -> dict:
         """Record which labels of these sweeps point to which ids (replacing each sweep's entry)."""

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
+from softennet.runfiles import atomic_write_json
 from softennet.sweep.lease import Lease, hostname
 from softennet.sweep.state import Attempt, Outcome, RunState, RunStatus
 from softennet.sweep.store import RunStore, now_iso
@@ -66,15 +67,6 @@ def _log(run_dir: Path, msg: str) -> None:
         fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} [sweep] {msg}\n")
 
 
-def _write_progress(path: Path, data: dict) -> None:
-    # ephemeral display data: an atomic rename, no fsync
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    import json
-
-    tmp.write_text(json.dumps(data))
-    os.replace(tmp, path)
-
-
 class _Progress:
     """train()'s progress callback: writes ``progress.json`` now and then, checks the lease."""
 
@@ -93,7 +85,7 @@ class _Progress:
         if now - self.last < self.every_s and event.get("step") != event.get("total_steps"):
             return
         self.last = now
-        _write_progress(self.path, {"step": event.get("step"), "total_steps": event.get("total_steps"),
+        atomic_write_json(self.path, {"step": event.get("step"), "total_steps": event.get("total_steps"),
                                     "epoch": event.get("epoch"), "pairs_per_s": event.get("pairs_per_s"),
                                     "time": now, "since": self.t0, "pid": os.getpid()})
         if self.hook is not None:
