@@ -1,28 +1,38 @@
-"""Evaluation metrics (SPEC 7): Eigen et al. depth metrics per image, lumen IoU over a split.
+"""Evaluation metrics: Eigen et al. depth metrics per image, lumen IoU over a split.
 
 - :func:`depth_metrics` one image: mask 1e-3 < gt <= 20 cm, per-image median scaling
   ``pred *= median(gt) / median(pred)``, clamp pred to [1e-3, 20], then abs_rel, sq_rel, rmse (cm),
   rmse_log, a1, a2, a3 (and ``scale``, the median ratio).
-- :class:`IoUAccumulator` a confusion matrix over a whole split; ``lumen_iou`` is the IoU of class 1,
-  ``mean_iou`` the mean of both class IoUs.
-- :func:`evaluate` runs a model (docs/INTERFACES.md nets contract) over a dataset's target frames:
-  depth metrics averaged over images, IoU accumulated over all pixels, plus ``scale_median`` /
-  ``scale_std`` of the median-scaling ratios and frame counts.
+- :func:`confusion_counts` per-frame confusion matrices; :class:`IoUAccumulator` one over a whole
+  split; ``lumen_iou`` is the IoU of class 1, ``mean_iou`` the mean of both class IoUs.
+- :func:`evaluate` runs a model (docs/INTERFACES.md nets contract) over a dataset's target frames in
+  three steps: :func:`frame_values` gives one batch's per-frame values (the columns of
+  :data:`softennet.metric_registry.FRAME_COLUMNS`), :class:`FrameTable` collects them (one row per
+  frame) and reduces them to the split's metrics as :data:`softennet.metric_registry.METRICS` says
+  (depth metrics averaged over frames, IoU over all labelled pixels, ``scale_median`` /
+  ``scale_std`` of the median-scaling ratios), :func:`evaluate_frames` drives the loop and progress.
 """
 from __future__ import annotations
 
-import math
-from typing import Any, Callable, Optional, Union
+from typing import Any, Callable, Optional, Sequence, Union
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader, Subset
+
+from softennet.geometry.warp import view_synthesis
+from softennet.losses import photometric_map
+from softennet.metric_registry import METRICS, Metric, frame_columns
 
 MIN_EVAL_DEPTH = 1e-3  # cm
 MAX_EVAL_DEPTH = 20.0  # cm
-DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+# the order evaluate's result dict has always had its groups in (metrics.jsonl lines keep it)
+_RESULT_GROUPS = ("depth", "photometric", "lumen")
 
 
 def _as_numpy(x: Any, name: str) -> np.ndarray:
-    if hasattr(x, "detach"):  # torch tensor, without importing torch here
+    if isinstance(x, torch.Tensor):
         x = x.detach().cpu().numpy()
     arr = np.asarray(x)
     if arr.dtype.kind not in "fiu":
@@ -73,6 +83,30 @@ def depth_metrics(pred: Any, gt: Any, min_depth: float = MIN_EVAL_DEPTH, max_dep
     }
 
 
+def confusion_counts(pred: Any, gt: Any, num_classes: int = 2, ignore_index: int = -1,
+                     where: str = "confusion_counts") -> np.ndarray:
+    """Confusion matrix of each frame: ``pred``, ``gt`` (B, ...) integer label maps of the same shape.
+
+    Returns (B, num_classes, num_classes) int64, ``[b, i, j]`` = pixels of frame b with ground truth i
+    predicted as j; pixels whose ground truth is ``ignore_index`` are not counted. ``where`` names
+    the caller in errors.
+    """
+    p = _as_numpy(pred, "pred")
+    g = _as_numpy(gt, "gt")
+    if p.shape != g.shape or g.ndim == 0:
+        raise ValueError(f"{where}: pred {p.shape} and gt {g.shape} must have the same shape (B, ...)")
+    frames = g.shape[0]
+    frame = np.broadcast_to(np.arange(frames).reshape(frames, *([1] * (g.ndim - 1))), g.shape)
+    keep = g != ignore_index
+    p, g, frame = p[keep].astype(np.int64), g[keep].astype(np.int64), frame[keep]
+    k = num_classes
+    for name, arr in (("pred", p), ("gt", g)):
+        if arr.size and (arr.min() < 0 or arr.max() >= k):
+            raise ValueError(f"{where}: {name} labels must be in 0..{k - 1} "
+                             f"(gt may also be {ignore_index}), got {sorted(set(arr.tolist()))[:5]}")
+    return np.bincount((frame * k + g) * k + p, minlength=frames * k * k).reshape(frames, k, k)
+
+
 class IoUAccumulator:
     """Confusion matrix of integer label maps over many images.
 
@@ -97,14 +131,16 @@ class IoUAccumulator:
         g = _as_numpy(gt, "gt")
         if p.shape != g.shape:
             raise ValueError(f"IoUAccumulator.update: pred {p.shape} and gt {g.shape} must have the same shape")
-        keep = g != self.ignore_index
-        p, g = p[keep].astype(np.int64), g[keep].astype(np.int64)
+        self.confusion += confusion_counts(p.reshape(1, -1), g.reshape(1, -1), self.num_classes, self.ignore_index,
+                                           where="IoUAccumulator.update")[0]
+
+    def add_confusion(self, confusion: Any) -> None:
+        """Add counts already made: a (num_classes, num_classes) or (B, num_classes, num_classes) array."""
+        c = np.asarray(confusion, dtype=np.int64)
         k = self.num_classes
-        for name, arr in (("pred", p), ("gt", g)):
-            if arr.size and (arr.min() < 0 or arr.max() >= k):
-                raise ValueError(f"IoUAccumulator.update: {name} labels must be in 0..{k - 1} "
-                                 f"(gt may also be {self.ignore_index}), got {sorted(set(arr.tolist()))[:5]}")
-        self.confusion += np.bincount(g * k + p, minlength=k * k).reshape(k, k)
+        if c.shape[-2:] != (k, k) or c.ndim not in (2, 3):
+            raise ValueError(f"IoUAccumulator.add_confusion: expected ({k}, {k}) or (B, {k}, {k}) counts, got {c.shape}")
+        self.confusion += c.reshape(-1, k, k).sum(0)
 
     def iou(self) -> np.ndarray:
         """(num_classes,) per-class IoU, NaN where the class is in neither prediction nor ground truth."""
@@ -121,7 +157,7 @@ class IoUAccumulator:
 
 
 # ---------------------------------------------------------------------------------------------
-# evaluation of a model over a split
+# evaluation of a model over a split: per-frame values, their table, the loop
 
 
 def _eval_indices(n: int, max_frames: Optional[int]) -> list[int]:
@@ -131,6 +167,155 @@ def _eval_indices(n: int, max_frames: Optional[int]) -> list[int]:
     if max_frames <= 0:
         raise ValueError(f"max_frames: expected a positive number, got {max_frames}")
     return sorted(set(np.linspace(0, n - 1, max_frames).round().astype(int).tolist()))
+
+
+def _resize(x: torch.Tensor, size) -> torch.Tensor:
+    """(B, C, h, w) float map bilinearly resized to ``size`` (H, W), unchanged when it already is."""
+    x = x.float()
+    if tuple(x.shape[-2:]) != tuple(size):
+        x = F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False)
+    return x
+
+
+def _depth_cm(model, disp: torch.Tensor) -> torch.Tensor:
+    """Depth (B, 1, H, W) cm of disparity ``disp`` (B, 1, H, W) by the model's own conversion."""
+    if hasattr(model, "depth"):
+        return model.depth(disp)
+    from softennet.nets.build import disp_to_depth
+
+    return disp_to_depth(disp, getattr(model, "min_depth", 0.1), getattr(model, "max_depth", 20.0))
+
+
+def _depth_values(model, disp: torch.Tensor, batch: dict) -> dict[str, list]:
+    """Each frame's Eigen metrics and median-scaling ratio; None for a frame without ground truth."""
+    gt = batch["depth_target"]
+    has = batch.get("has_depth")
+    if gt.ndim == 3:
+        gt = gt[:, None]
+    # resize the disparity, not the depth: interpolating depth across an edge would invent
+    # in-between depths that no disparity map produces (Monodepth2's evaluation does the same)
+    depth = _depth_cm(model, _resize(disp, gt.shape[-2:])).cpu().numpy()
+    gt = gt.cpu().numpy()
+    columns: dict[str, list] = {name: [] for name in frame_columns("depth")}
+    for b in range(gt.shape[0]):
+        g = gt[b, 0]
+        valid = (has is None or bool(has[b])) and bool(((g > MIN_EVAL_DEPTH) & (g <= MAX_EVAL_DEPTH)).any())
+        m = depth_metrics(depth[b, 0], g) if valid else {}
+        for name, values in columns.items():
+            values.append(m.get(name))
+    return columns
+
+
+def _photometric_values(model, target: torch.Tensor, disp: torch.Tensor, batch: dict, camera_model: str,
+                        device) -> dict[str, list]:
+    """Each frame's photometric error of the predicted warp and of the unwarped source (see evaluate);
+    None for a frame whose warp lands nowhere in the source."""
+    source = batch["source"].to(device).float()
+    depth = model.depth(_resize(disp, target.shape[-2:]))
+    after = batch.get("source_after")
+    T_t2s = model.pose(target, source, source_after=None if after is None else after.to(device))
+    warped = view_synthesis(source, depth, T_t2s, batch["cam"].to(device).float(), model=camera_model)
+    mask = warped["mask"].float().flatten(1)                          # (B, H*W)
+    support = mask.sum(1)
+    keep = (support > 0).tolist()
+    columns = {}
+    for name, synth in (("photometric", warped["image"]), ("photometric_identity", source)):
+        per_frame = (photometric_map(target, synth).flatten(1) * mask).sum(1) / support.clamp(min=1)
+        columns[name] = [v if k else None for v, k in zip(per_frame.tolist(), keep)]
+    return columns
+
+
+def _lumen_values(logits: torch.Tensor, labels: torch.Tensor) -> dict[str, list]:
+    """Each frame's lumen pixel counts (tp, fp, fn, tn; class 1 is lumen, label -1 not counted) of the
+    argmax of ``logits`` (B, 2, h, w), resized to ``labels`` (B, H, W)."""
+    pred = _resize(logits, labels.shape[-2:]).argmax(1).cpu()
+    c = confusion_counts(pred, labels, num_classes=2, ignore_index=-1, where="lumen")  # (B, gt, pred)
+    return {"tp": c[:, 1, 1].tolist(), "fp": c[:, 0, 1].tolist(), "fn": c[:, 1, 0].tolist(),
+            "tn": c[:, 0, 0].tolist()}
+
+
+def frame_values(model, batch: dict, camera_model: str, device) -> dict[str, list]:
+    """Run ``model`` on one batch; return its per-frame values, not yet averaged.
+
+    Args:
+        model, camera_model, device: as :func:`evaluate` (the model already in eval mode, no_grad).
+        batch: a collated batch of the dataset's items (``target`` (B, 3, H, W), ...).
+
+    Returns:
+        {column of :data:`softennet.metric_registry.FRAME_COLUMNS`: list of B values}, with the columns
+        of what the model and the batch give: depth (``disp``): the Eigen metrics and ``scale`` (None
+        for a frame without valid ground truth); a model with ``pose`` on pairs with ``source`` and
+        ``cam``: ``photometric``, ``photometric_identity`` (None where the warp lands nowhere);
+        lumen (``lumen_logits``): ``tp``, ``fp``, ``fn``, ``tn`` pixel counts.
+    """
+    image = batch["target"].to(device).float()
+    out = model(image)
+    values: dict[str, list] = {}
+    if "disp" in out:
+        values.update(_depth_values(model, out["disp"][0], batch))
+        if hasattr(model, "pose") and "source" in batch and "cam" in batch:
+            values.update(_photometric_values(model, image, out["disp"][0], batch, camera_model, device))
+    if "lumen_logits" in out:
+        values.update(_lumen_values(out["lumen_logits"].float(), batch["lumen_target"]))
+    return values
+
+
+class FrameTable:
+    """The per-frame values of one evaluation: ``index`` (dataset indices) and one list per column,
+    all of the same length (None where a frame has no value), and their reduction to split metrics."""
+
+    def __init__(self) -> None:
+        self.index: list[int] = []
+        self.columns: dict[str, list] = {}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def add(self, values: dict[str, list], index: Sequence[int]) -> None:
+        """Append the frames ``index`` with their ``values`` (as :func:`frame_values` returns)."""
+        n = len(index)
+        for name, column in values.items():
+            if len(column) != n:
+                raise ValueError(f"FrameTable.add: column {name} has {len(column)} values for {n} frames")
+            self.columns.setdefault(name, [None] * len(self.index)).extend(column)
+        for name, column in self.columns.items():
+            if name not in values:
+                column.extend([None] * n)
+        self.index.extend(int(i) for i in index)
+
+    def rows(self) -> list[dict]:
+        """One dict per frame: ``index`` and every column (None where the frame has no value)."""
+        names = list(self.columns)
+        return [{"index": i, **{name: self.columns[name][r] for name in names}} for r, i in enumerate(self.index)]
+
+    def reduce(self, metric: Metric) -> Optional[float]:
+        """The split value of ``metric`` (see its ``reduce``), or None when no frame has its columns."""
+        if any(name not in self.columns for name in metric.of):
+            return None
+        present = [[v for v in self.columns[name] if v is not None] for name in metric.of]
+        if not present[0]:
+            return None
+        if metric.reduce == "pooled_iou":
+            tp, fp, fn, tn = (sum(values) for values in present)
+            iou = IoUAccumulator(num_classes=2)
+            iou.add_confusion([[tn, fp], [fn, tp]])
+            return iou.compute()[metric.name]
+        reducer = {"mean": np.mean, "median": np.median, "std": np.std}[metric.reduce]
+        return float(reducer(present[0]))
+
+    def summary(self) -> dict:
+        """The split's metrics: every registered metric the frames give, ``n_depth_frames`` (frames
+        with depth ground truth, when the model has depth) and ``n_frames``."""
+        result: dict = {}
+        for group in _RESULT_GROUPS:
+            for metric in (m for m in METRICS.values() if m.group == group):
+                value = self.reduce(metric)
+                if value is not None:
+                    result[metric.name] = value
+            if group == "depth" and "scale" in self.columns:
+                result["n_depth_frames"] = sum(v is not None for v in self.columns["scale"])
+        result["n_frames"] = len(self)
+        return result
 
 
 class _Bar:
@@ -168,6 +353,33 @@ class _Bar:
             self.bar.remove_task(self.task)
 
 
+def evaluate_frames(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
+                    progress=None) -> FrameTable:
+    """Run ``model`` over ``dataset``'s target frames (or ``max_frames`` evenly spaced ones) and return
+    their per-frame values (:class:`FrameTable`); arguments as :func:`evaluate`. The model runs in
+    eval mode under no_grad and is put back in its previous mode."""
+    device = torch.device(device)
+    indices = _eval_indices(len(dataset), max_frames)
+    table = FrameTable()
+    if not indices:  # e.g. a data set too small for a val split: nothing to measure
+        return table
+    loader = DataLoader(Subset(dataset, indices), batch_size=int(eval_cfg.batch_size), shuffle=False, num_workers=0)
+    camera_model = getattr(dataset, "camera_model", "pinhole")
+    bar = _Bar(progress, len(indices), getattr(dataset, "split", ""))
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            for batch in loader:
+                n = batch["target"].shape[0]
+                table.add(frame_values(model, batch, camera_model, device), indices[len(table):len(table) + n])
+                bar.advance(len(table))
+    finally:
+        model.train(was_training)
+        bar.close()
+    return table
+
+
 def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None, progress=None) -> dict:
     """Evaluate ``model`` on every target frame of ``dataset`` (or ``max_frames`` evenly spaced ones).
 
@@ -188,131 +400,17 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
         ``lumen_iou``, ``mean_iou`` (lumen task, over labelled pixels); ``n_frames``. An empty
         dataset gives ``{"n_frames": 0}``.
         For a model with a ``pose`` method and pairs with ``source`` and ``cam``: ``photometric``, the
-        photometric error (SPEC 4, eta 0.85, SSIM window 3) of the source warped into the target
-        with the predicted full-resolution depth and pose, averaged over each frame's ego-mask
-        pixels, with no validity mask or clip; ``photometric_identity``, the same for the unwarped
-        source. Unlike the training term (a mean over V, whose support grows as the model learns),
-        both are means over a fixed support, so they are comparable across epochs.
-        The model is run in eval mode under no_grad and put back in its previous mode.
+        photometric error (the training loss's ``photometric_map``: eta 0.85, SSIM window 3) of the
+        source warped into the target with the predicted full-resolution depth and pose, averaged
+        over each frame's ego-mask pixels, with no validity mask or clip; ``photometric_identity``,
+        the same for the unwarped source. Unlike the training term (a mean over V, whose support
+        grows as the model learns), both are means over a fixed support, so they are comparable
+        across epochs. Every key but the counts is a metric of :mod:`softennet.metric_registry`.
     """
-    import torch
-    import torch.nn.functional as F
-    from torch.utils.data import DataLoader, Subset
-
-    device = torch.device(device)
-    indices = _eval_indices(len(dataset), max_frames)
-    if not indices:  # e.g. a data set too small for a val split: nothing to measure
-        return {"n_frames": 0}
-    loader = DataLoader(Subset(dataset, indices), batch_size=int(eval_cfg.batch_size), shuffle=False, num_workers=0)
-
-    per_image: dict[str, list[float]] = {k: [] for k in (*DEPTH_KEYS, "scale")}
-    photo: dict[str, list[float]] = {"photometric": [], "photometric_identity": []}
-    camera_model = getattr(dataset, "camera_model", "pinhole")
-    iou = IoUAccumulator(num_classes=2, ignore_index=-1)
-    saw_depth = saw_lumen = False
-    n_frames = 0
-    bar = _Bar(progress, len(indices), getattr(dataset, "split", ""))
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.no_grad():
-            for batch in loader:
-                image = batch["target"].to(device).float()
-                out = model(image)
-                n_frames += image.shape[0]
-                if "disp" in out:
-                    saw_depth = True
-                    _depth_batch(model, out["disp"][0], batch, per_image, F)
-                    if hasattr(model, "pose") and "source" in batch and "cam" in batch:
-                        _photometric_batch(model, image, out["disp"][0], batch, camera_model, device, photo, F)
-                if "lumen_logits" in out:
-                    saw_lumen = True
-                    logits = out["lumen_logits"].float()
-                    labels = batch["lumen_target"]
-                    if tuple(logits.shape[-2:]) != tuple(labels.shape[-2:]):
-                        logits = F.interpolate(logits, size=tuple(labels.shape[-2:]), mode="bilinear",
-                                               align_corners=False)
-                    iou.update(logits.argmax(1).cpu(), labels)
-                bar.advance(n_frames)
-    finally:
-        model.train(was_training)
-        bar.close()
-
-    result: dict = {}
-    if saw_depth:
-        n_depth = len(per_image["scale"])
-        if n_depth:
-            result.update({k: float(np.mean(per_image[k])) for k in DEPTH_KEYS})
-            result["scale_median"] = float(np.median(per_image["scale"]))
-            result["scale_std"] = float(np.std(per_image["scale"]))
-        result["n_depth_frames"] = n_depth
-        if photo["photometric"]:
-            result.update({k: float(np.mean(v)) for k, v in photo.items()})
-    if saw_lumen:
-        result.update(iou.compute())
-    result["n_frames"] = n_frames
-    return result
-
-
-def _photometric_batch(model, target, disp, batch: dict, camera_model: str, device, photo: dict, F) -> None:
-    """Per-frame photometric error of the predicted warp and of the unwarped source (see evaluate)."""
-    from softennet.geometry.warp import view_synthesis
-    from softennet.losses import photometric_map
-
-    source = batch["source"].to(device).float()
-    disp = disp.float()
-    if tuple(disp.shape[-2:]) != tuple(target.shape[-2:]):
-        disp = F.interpolate(disp, size=tuple(target.shape[-2:]), mode="bilinear", align_corners=False)
-    depth = model.depth(disp)
-    after = batch.get("source_after")
-    T_t2s = model.pose(target, source, source_after=None if after is None else after.to(device))
-    warped = view_synthesis(source, depth, T_t2s, batch["cam"].to(device).float(),
-                            model=camera_model)
-    mask = warped["mask"].float().flatten(1)                          # (B, H*W)
-    support = mask.sum(1)
-    keep = support > 0                                                 # frames whose warp lands nowhere are skipped
-    for key, synth in (("photometric", warped["image"]), ("photometric_identity", source)):
-        per_frame = (photometric_map(target, synth).flatten(1) * mask).sum(1) / support.clamp(min=1)
-        photo[key].extend(per_frame[keep].tolist())
-
-
-def _depth_batch(model, disp, batch: dict, per_image: dict, F) -> None:
-    """Depth metrics of each frame of one batch with ground truth, appended to ``per_image``."""
-    gt = batch["depth_target"]
-    has = batch.get("has_depth")
-    if gt.ndim == 3:
-        gt = gt[:, None]
-    disp = disp.float()
-    if tuple(disp.shape[-2:]) != tuple(gt.shape[-2:]):
-        # resize the disparity, not the depth: interpolating depth across an edge would invent
-        # in-between depths that no disparity map produces (Monodepth2's evaluation does the same)
-        disp = F.interpolate(disp, size=tuple(gt.shape[-2:]), mode="bilinear", align_corners=False)
-    if hasattr(model, "depth"):
-        depth = model.depth(disp)
-    else:
-        from softennet.nets.build import disp_to_depth
-
-        depth = disp_to_depth(disp, getattr(model, "min_depth", 0.1), getattr(model, "max_depth", 20.0))
-    depth = depth.cpu().numpy()
-    gt = gt.cpu().numpy()
-    for b in range(gt.shape[0]):
-        if has is not None and not bool(has[b]):
-            continue
-        g = gt[b, 0]
-        if not ((g > MIN_EVAL_DEPTH) & (g <= MAX_EVAL_DEPTH)).any():
-            continue
-        m = depth_metrics(depth[b, 0], g)
-        for k in per_image:
-            per_image[k].append(m[k])
+    return evaluate_frames(model, dataset, eval_cfg, device, max_frames, progress).summary()
 
 
 def format_metrics(metrics: dict) -> list[tuple[str, str]]:
-    """(name, value) rows in the paper's column order, for tables."""
-    order = (*DEPTH_KEYS, "lumen_iou", "mean_iou", "photometric", "photometric_identity", "scale_median", "scale_std",
-             "n_depth_frames", "n_frames")
-    rows = []
-    for k in order:
-        if k in metrics:
-            v = metrics[k]
-            rows.append((k, f"{v:.4f}" if isinstance(v, float) and math.isfinite(v) else str(v)))
-    return rows
+    """(name, value) rows in the registry's order (the paper's columns first), then the frame counts."""
+    rows = [(m.name, m.format(metrics[m.name])) for m in METRICS.values() if m.name in metrics]
+    return rows + [(k, str(metrics[k])) for k in ("n_depth_frames", "n_frames") if k in metrics]
