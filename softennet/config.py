@@ -22,6 +22,7 @@ PRESET_DIR = Path(__file__).with_name("presets")
 
 
 from softennet.errors import UserError
+from softennet.metric_registry import DEFAULT_METRIC, METRICS, default_metric, get_metric, resolve_mode
 
 
 class ConfigError(UserError, ValueError):
@@ -184,20 +185,33 @@ class TrainConfig(_Strict):
     amp: bool = True  # autocast on CUDA only
 
 
+LAST_CHECKPOINT = "last"  # eval.best_metric: keep the latest evaluation's checkpoint
+
+
 class EvalConfig(_Strict):
     val_split: Literal["val", "test"] = "val"
-    # which validation metric picks checkpoints/best.pt (with best_mode), or "last": the checkpoint of
-    # the latest evaluation (no selection; at small budgets validation noise otherwise picks an early
-    # epoch, before a two-task run's second head has learned)
-    best_metric: str = "abs_rel"
-    best_mode: Literal["min", "max"] = "min"
+    # which validation metric picks checkpoints/best.pt (a name of softennet.metric_registry), or
+    # "last": the checkpoint of the latest evaluation (no selection; at small budgets validation noise
+    # otherwise picks an early epoch, before a two-task run's second head has learned)
+    best_metric: str = DEFAULT_METRIC
+    # min or max; unset: the metric's direction ("min" with best_metric "last", where it is unused)
+    best_mode: Optional[Literal["min", "max"]] = None
     batch_size: int = 8
 
+    @field_validator("best_metric")
+    @classmethod
+    def _known_metric(cls, name: str) -> str:
+        if name != LAST_CHECKPOINT:
+            get_metric(name, also=(LAST_CHECKPOINT,))
+        return name
+
     @model_validator(mode="after")
-    def _check(self) -> "EvalConfig":
-        allowed = (*DEPTH_METRICS, *LUMEN_METRICS, "photometric", "last")
-        if self.best_metric not in allowed:
-            raise ValueError(f"best_metric: expected one of {', '.join(allowed)}, got {self.best_metric!r}")
+    def _resolve_mode(self) -> "EvalConfig":
+        if self.best_mode is None and self.best_metric == LAST_CHECKPOINT:
+            object.__setattr__(self, "best_mode", "min")  # unused; "min" keeps the run ids of such configs
+        elif self.best_mode is None:
+            object.__setattr__(self, "best_mode", resolve_mode(self.best_metric, where="best_metric",
+                                                               mode_key="best_mode"))
         return self
 
 
@@ -215,15 +229,14 @@ class Config(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> "Config":
-        if "depth" not in self.model.tasks and self.eval.best_metric in DEPTH_METRICS:
-            # lumen-only baselines cannot be ranked on a depth metric: rank on lumen IoU
-            object.__setattr__(self.eval, "best_metric", "lumen_iou")
-            object.__setattr__(self.eval, "best_mode", "max")
+        metric = METRICS.get(self.eval.best_metric)
+        if metric is not None and metric.task not in self.model.tasks:
+            # e.g. a lumen-only baseline cannot be ranked on a depth metric: rank on lumen IoU
+            fallback = default_metric(self.model.tasks)
+            object.__setattr__(self.eval, "best_metric", fallback)
+            object.__setattr__(self.eval, "best_mode", resolve_mode(fallback))
         return self
 
-
-DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
-LUMEN_METRICS = ("lumen_iou", "mean_iou")
 
 # Keys that cannot change a run's numbers: excluded from its id.
 NON_RESULT_KEYS = (

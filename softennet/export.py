@@ -523,10 +523,11 @@ def select_run(spec_paths: Sequence[Path], metric: Optional[str] = None, mode: O
                store_root: Optional[Path] = None) -> tuple[Path, dict]:
     """The winner of the sweeps in ``spec_paths``: (run dir, source record for the card).
 
-    Uses the sweep layer's selection rule (``select_winner``); ``metric``/``mode`` override the
-    specs' ``select``; ``store_root`` overrides the specs' run store.
+    Uses the sweep layer's selection rule (``selection_rule``, ``select_winner``): ``metric``/``mode``
+    override the specs' ``select`` (a metric without a mode ranks in its registered direction);
+    ``store_root`` overrides the specs' run store.
     """
-    from softennet.sweep.select import select_winner
+    from softennet.sweep.select import select_winner, selection_rule
     from softennet.sweep.spec import load_sweeps
     from softennet.sweep.store import RunStore
 
@@ -538,10 +539,9 @@ def select_run(spec_paths: Sequence[Path], metric: Optional[str] = None, mode: O
                           f"({', '.join(sorted({str(sp.store) for sp in specs}))}): pass --store")
     root = Path(store_root) if store_root is not None else Path(specs[0].store)
     store = RunStore(root)
-    variant, metrics = select_winner(specs, store, metric=metric, mode=mode)
+    sel_metric, sel_mode = selection_rule(specs, metric, mode)
+    variant, metrics = select_winner(specs, store, metric=sel_metric, mode=sel_mode)
     run_dir = Path(store.run_dir(variant.id))
-    sel_metric = metric or specs[0].select.metric
-    sel_mode = mode or specs[0].select.mode
     source = {"sweeps": [s.name for s in specs], "spec_files": [str(s.path) for s in specs],
               "label": variant.label, "display": variant.display, "seed": variant.seed,
               "selection": {"metric": sel_metric, "mode": sel_mode, "value": (metrics or {}).get(sel_metric)}}

@@ -161,11 +161,12 @@ def check_name(name: str) -> str:
     return name
 
 
-def resolve_mode(name: str, mode: Optional[str] = None, where: str = "") -> str:
+def resolve_mode(name: str, mode: Optional[str] = None, where: str = "", mode_key: str = "a mode") -> str:
     """The mode that ranks metric ``name``: ``mode`` when the user gave one, else its direction.
 
     Raises :class:`MetricError` for an unknown name, a mode other than min/max, or a diagnostic
-    (no direction) named without a mode.
+    (no direction) named without a mode; ``where`` (the key that named the metric) and ``mode_key``
+    (where a mode would go) name the user's keys in the message.
     """
     metric = get_metric(name, where)
     prefix = f"{where}: " if where else ""
@@ -175,7 +176,7 @@ def resolve_mode(name: str, mode: Optional[str] = None, where: str = "") -> str:
         return mode
     if metric.direction is None:
         raise MetricError(f"{prefix}{name} has no direction ({metric.description}): "
-                          "give a mode, min or max, to rank on it")
+                          f"give {mode_key}, min or max, to rank on it")
     return metric.direction
 
 

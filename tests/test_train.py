@@ -130,7 +130,7 @@ def test_best_metric_selects_the_minimum_and_unknown_names_are_refused(tmp_path)
     vals = [v for v in vals if v["kind"] == "val"]
     best = min(vals, key=lambda v: v["abs_rel"])
     assert metrics["best_epoch"] == best["epoch"] and metrics["best_value"] == pytest.approx(best["abs_rel"])
-    with pytest.raises(Exception, match="best_metric: expected one of .*got 'absrel'"):
+    with pytest.raises(Exception, match="eval.best_metric: .*unknown metric 'absrel': expected one of abs_rel.*, last"):
         tiny_config(tmp_path, **{"eval.best_metric": "absrel"})
 
 

@@ -21,6 +21,7 @@ def _parse_set(items: list[str]) -> dict:
 
 def _run(args: argparse.Namespace) -> int:
     from softennet.config import config_hash, load_config
+    from softennet.metric_registry import METRICS, PAPER_COLUMNS
     from softennet.train import train
 
     cfg = load_config(args.config, _parse_set(args.set))
@@ -31,9 +32,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(metrics, indent=2, sort_keys=True))
     else:
-        keys = [k for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "lumen_iou", "mean_iou")
-                if k in metrics]
-        print("test: " + "  ".join(f"{k}={metrics[k]:.4f}" for k in keys))
+        shown = [METRICS[k] for k in PAPER_COLUMNS if k in metrics]
+        print("test: " + "  ".join(f"{m.name}={m.format(metrics[m.name])}" for m in shown))
     return 0
 
 

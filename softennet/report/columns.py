@@ -1,7 +1,6 @@
-"""What each metric column is: its header text per format, its group and its direction.
-
-Directions follow the paper: lower is better for the error metrics, higher for the accuracies and
-IoUs. Columns with no direction (the median-scaling diagnostics) are shown but never ranked.
+"""The report's view of a metric column: headers with direction arrows, the grouped header, the
+direction ranks use. Every fact about a metric comes from :mod:`softennet.metric_registry`;
+metrics with no direction (the median-scaling and photometric diagnostics) are shown but never ranked.
 """
 from __future__ import annotations
 
@@ -9,6 +8,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 from softennet.errors import UserError
+from softennet.metric_registry import GROUP_HEADERS, METRICS, PAPER_COLUMNS, Metric, get_metric
 
 
 @dataclass(frozen=True)
@@ -18,8 +18,12 @@ class Column:
     key: str
     text: str  # plain / Markdown / HTML header, without the arrow
     latex: str  # LaTeX header, without the arrow
-    group: str  # "Depth", "Semantic" or "" (grouped header in LaTeX and HTML)
+    group: str  # grouped header in LaTeX and HTML: "Depth", "Semantic", "Photometric"
     direction: Optional[str]
+
+    @classmethod
+    def of(cls, metric: Metric) -> "Column":
+        return cls(metric.name, metric.text, metric.latex, GROUP_HEADERS[metric.group], metric.direction)
 
     @property
     def arrow(self) -> str:
@@ -37,24 +41,9 @@ class Column:
         return f"{self.latex} {self.latex_arrow}".rstrip()
 
 
-COLUMNS: dict[str, Column] = {
-    c.key: c
-    for c in (
-        Column("abs_rel", "Abs Rel", "Abs Rel", "Depth", "min"),
-        Column("sq_rel", "Sq Rel", "Sq Rel", "Depth", "min"),
-        Column("rmse", "RMSE", "RMSE", "Depth", "min"),
-        Column("rmse_log", "RMSE log", "RMSE log", "Depth", "min"),
-        Column("a1", "δ<1.25", r"$\delta<1.25$", "Depth", "max"),
-        Column("a2", "δ<1.25²", r"$\delta<1.25^2$", "Depth", "max"),
-        Column("a3", "δ<1.25³", r"$\delta<1.25^3$", "Depth", "max"),
-        Column("lumen_iou", "Lumen IoU", "Lumen IoU", "Semantic", "max"),
-        Column("mean_iou", "Mean IoU", "Mean IoU", "Semantic", "max"),
-        Column("scale_median", "Scale median", "Scale median", "", None),
-        Column("scale_std", "Scale std", "Scale std", "", None),
-    )
-}
+COLUMNS: dict[str, Column] = {name: Column.of(metric) for name, metric in METRICS.items()}
 
-DEFAULT_COLUMNS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "lumen_iou", "mean_iou")
+DEFAULT_COLUMNS = PAPER_COLUMNS
 
 
 def get_columns(keys, where: str = "columns") -> list[Column]:
@@ -62,11 +51,7 @@ def get_columns(keys, where: str = "columns") -> list[Column]:
     keys = list(keys)
     if not keys:
         raise UserError(f"{where}: no metric columns given (known: {', '.join(COLUMNS)})")
-    out = []
-    for key in keys:
-        if key not in COLUMNS:
-            raise UserError(f"{where}: unknown metric {key!r}; expected one of {', '.join(COLUMNS)}")
-        out.append(COLUMNS[key])
+    out = [COLUMNS[get_metric(key, where).name] for key in keys]  # MetricError: a UserError
     if len(set(keys)) != len(keys):
         raise UserError(f"{where}: metric listed twice in {keys}")
     return out

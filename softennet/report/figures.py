@@ -20,11 +20,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
+from softennet.metric_registry import CURVE_METRICS  # noqa: E402
 from softennet.report.aggregate import Table  # noqa: E402
 from softennet.report.files import atomic_write_bytes  # noqa: E402
 
-LOSS_KEYS = ("total", "depth", "lumen", "photometric", "consistency", "smoothness")
-VAL_KEYS = ("abs_rel", "rmse", "a1", "lumen_iou", "mean_iou")
+LOSS_KEYS = ("total", "depth", "lumen", "photometric", "consistency", "smoothness")  # train lines' loss terms
 
 
 def _save(fig, path: Path) -> Path:
@@ -75,7 +75,7 @@ def training_curves(history: list[dict], title: str, path: Path, pathways: bool 
     ax.set(title="PAC-alpha", xlabel="step")
     ax = axes[3]
     epochs = [r.get("epoch", i) for i, r in enumerate(val)]
-    for key in VAL_KEYS:
+    for key in CURVE_METRICS:
         ys = [r.get(key) for r in val]
         if any(isinstance(y, (int, float)) for y in ys):
             ax.plot(epochs, [y if isinstance(y, (int, float)) else np.nan for y in ys], marker="o", ms=3, label=key)

@@ -4,26 +4,40 @@ from __future__ import annotations
 import math
 from typing import Optional
 
-from softennet.sweep.spec import METRIC_NAMES, SweepError, SweepSpec, Variant, unique_variants
+from softennet.metric_registry import DIRECTIONS, MetricError, resolve_mode
+from softennet.sweep.spec import SweepError, SweepSpec, Variant, unique_variants
 from softennet.sweep.store import RunStore
+
+
+def selection_rule(specs: list[SweepSpec], metric: Optional[str] = None,
+                   mode: Optional[str] = None) -> tuple[str, str]:
+    """The ``(metric, mode)`` that picks the winner of ``specs``.
+
+    No ``metric``: the first spec's ``select`` (its mode, unless ``mode`` overrides it). A ``metric``
+    without a ``mode``: the metric's direction from :mod:`softennet.metric_registry`. Raises
+    :class:`SweepError` for an unknown metric or mode, or a metric without a direction and no mode.
+    """
+    if not specs:
+        raise SweepError("select_winner: no sweep given")
+    if mode is not None and mode not in DIRECTIONS:
+        raise SweepError(f"select: mode: {mode!r}: expected min or max")
+    if metric is None:
+        return specs[0].select.metric, mode or specs[0].select.mode
+    try:
+        return metric, resolve_mode(metric, mode, where="select: metric")
+    except MetricError as exc:
+        raise SweepError(str(exc)) from None
 
 
 def select_winner(specs: list[SweepSpec], store: RunStore, metric: Optional[str] = None,
                   mode: Optional[str] = None) -> tuple[Variant, dict]:
-    """The finished run with the best ``metric`` (default: the first spec's ``select``).
+    """The finished run with the best ``metric`` (the rule of :func:`selection_rule`).
 
-    Runs without that metric (a lumen-only baseline ranked on abs_rel) or with a non-finite value
-    are not candidates. Ties go to the run listed first. Raises :class:`SweepError` when no run
+    Runs without that metric (a lumen-only baseline ranked on a depth metric) or with a non-finite
+    value are not candidates. Ties go to the run listed first. Raises :class:`SweepError` when no run
     qualifies, saying how many are done.
     """
-    if not specs:
-        raise SweepError("select_winner: no sweep given")
-    metric = metric or specs[0].select.metric
-    mode = mode or specs[0].select.mode
-    if metric not in METRIC_NAMES:
-        raise SweepError(f"select: metric: unknown metric {metric!r}: expected one of {', '.join(METRIC_NAMES)}")
-    if mode not in ("min", "max"):
-        raise SweepError(f"select: mode: {mode!r}: expected min or max")
+    metric, mode = selection_rule(specs, metric, mode)
     best: Optional[tuple[Variant, dict]] = None
     candidates = unique_variants(specs)
     done = 0

@@ -41,18 +41,17 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Optional, Union
+from typing import Annotated, Any, Literal, Optional, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from softennet.config import (DEPTH_METRICS, LUMEN_METRICS, Config, ConfigError, apply_overrides,
-                              config_hash, load_raw, to_dict, validate)
+from softennet.config import Config, ConfigError, apply_overrides, config_hash, load_raw, to_dict, validate
 from softennet.errors import UserError
+from softennet.metric_registry import DEFAULT_METRIC, check_name, resolve_mode
 
-METRIC_NAMES = DEPTH_METRICS + LUMEN_METRICS
 REFERENCE_TABLES = Path(__file__).resolve().parent.parent / "reference" / "paper_tables.yaml"
-Metric = Literal["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "lumen_iou", "mean_iou"]
+MetricName = Annotated[str, AfterValidator(check_name)]  # a name of softennet.metric_registry
 
 
 class SweepError(UserError, ValueError):
@@ -68,10 +67,16 @@ class _Strict(BaseModel):
 
 
 class SelectSpec(_Strict):
-    """How the winner of a sweep is picked: the best ``metric`` of the test metrics, ``min`` or ``max``."""
+    """How the winner of a sweep is picked: the best ``metric`` of the test metrics, ``min`` or ``max``
+    (unset: the metric's direction)."""
 
-    metric: Metric = "abs_rel"
-    mode: Literal["min", "max"] = "min"
+    metric: MetricName = DEFAULT_METRIC
+    mode: Optional[Literal["min", "max"]] = None
+
+    @model_validator(mode="after")
+    def _resolve_mode(self) -> "SelectSpec":
+        self.mode = resolve_mode(self.metric, self.mode, where="metric", mode_key="select.mode")
+        return self
 
 
 class ReportSpec(_Strict):
@@ -79,7 +84,7 @@ class ReportSpec(_Strict):
 
     title: Optional[str] = None
     caption: Optional[str] = None
-    columns: Optional[list[Metric]] = None
+    columns: Optional[list[MetricName]] = None
     reference: Optional[Literal["table1", "table2", "table3"]] = None
 
 
@@ -464,4 +469,4 @@ def with_data_root(specs: list[SweepSpec], root: Union[str, Path]) -> None:
 
 
 __all__ = ["SweepSpec", "Variant", "SweepError", "SelectSpec", "ReportSpec", "ResourcesSpec", "load_sweep",
-           "load_sweeps", "unique_variants", "with_data_root", "config_diff", "METRIC_NAMES"]
+           "load_sweeps", "unique_variants", "with_data_root", "config_diff"]
