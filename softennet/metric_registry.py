@@ -139,6 +139,8 @@ CURVE_METRICS = ("abs_rel", "rmse", "a1", "lumen_iou", "mean_iou")
 # what ranks checkpoints and sweep winners when nobody says (a model without depth: the lumen IoU)
 DEFAULT_METRIC = "abs_rel"
 DEFAULT_LUMEN_METRIC = "lumen_iou"
+# what picks the model `softennet reproduce` exports: steering needs the lumen head
+EXPORT_METRIC = "mean_iou"
 
 
 def known_names(also: Iterable[str] = ()) -> str:
@@ -204,7 +206,7 @@ def _check_table() -> None:
             raise AssertionError(f"metric registry: {m.name}: bad group, direction or reduce")
         if not m.of or any(c not in FRAME_COLUMNS for c in m.of):
             raise AssertionError(f"metric registry: {m.name}: 'of' must name frame columns, got {m.of}")
-    for names in (PAPER_COLUMNS, CURVE_METRICS, (DEFAULT_METRIC, DEFAULT_LUMEN_METRIC)):
+    for names in (PAPER_COLUMNS, CURVE_METRICS, (DEFAULT_METRIC, DEFAULT_LUMEN_METRIC, EXPORT_METRIC)):
         unknown = [n for n in names if n not in METRICS]
         if unknown:
             raise AssertionError(f"metric registry: unregistered names {unknown}")

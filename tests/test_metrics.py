@@ -373,3 +373,81 @@ def test_evaluate_without_pose_has_no_photometric_keys():
     ds = _ConstDepthFrames()
     res = evaluate(_KnownModel(), ds, EvalConfig(batch_size=2), "cpu")
     assert "photometric" not in res and "photometric_identity" not in res
+
+
+# ---------------------------------------------------------------------------------------------
+# the split of evaluate: per-frame values, their table, the registry's reductions
+
+
+class _LabelledPairs(_RotatedPairs):
+    """_RotatedPairs with a lumen label (bright pixels; one unlabelled row) and frame 1 without depth."""
+
+    def __getitem__(self, i):
+        item = super().__getitem__(i)
+        label = (item["target"][0] > 0.5).long()
+        label[0] = -1
+        return {**item, "lumen_target": label, "has_depth": torch.tensor(i != 1)}
+
+
+class _AllTasksModel(_FixedPoseModel):
+    """Depth varying over the image (so the Eigen metrics are not zero), the fixed pose, and lumen
+    where the green channel is bright (disagreeing with the red-channel label on some pixels)."""
+
+    def forward(self, image):
+        ramp = torch.linspace(0.2, 0.4, image.shape[-1]).view(1, 1, 1, -1).expand(image.shape[0], 1, *image.shape[-2:])
+        green = (image[:, 1:2] > 0.5).float()
+        return {"disp": [ramp.contiguous()], "lumen_logits": torch.cat([1 - green, green], 1)}
+
+
+def test_evaluate_gives_every_registered_metric_and_only_those():
+    from softennet.metric_registry import FRAME_COLUMNS, METRICS
+
+    ds = _LabelledPairs(n=5)
+    res = evaluate(_AllTasksModel(_rotation_y(0.03)), ds, EvalConfig(batch_size=2), "cpu")
+    assert set(res) - {"n_frames", "n_depth_frames"} == set(METRICS)
+    assert res["n_frames"] == 5 and res["n_depth_frames"] == 4
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=3)))
+    from softennet.metrics import frame_values
+
+    values = frame_values(_AllTasksModel(torch.eye(4)), batch, "pinhole", torch.device("cpu"))
+    assert list(values) == list(FRAME_COLUMNS) and all(len(v) == 3 for v in values.values())
+    assert values["abs_rel"][1] is None and values["abs_rel"][0] > 0  # frame 1 has no depth
+
+
+def test_frame_table_reduces_to_evaluate_and_pools_lumen_counts():
+    from softennet.metrics import FrameTable, confusion_counts, evaluate_frames
+
+    ds = _LabelledPairs(n=5)
+    model = _AllTasksModel(_rotation_y(0.03))
+    table = evaluate_frames(model, ds, EvalConfig(batch_size=2), "cpu", max_frames=4)
+    res = evaluate(model, ds, EvalConfig(batch_size=3), "cpu", max_frames=4)
+    assert table.summary() == pytest.approx(res, rel=1e-12)
+    rows = table.rows()
+    assert [r["index"] for r in rows] == [0, 1, 3, 4]
+    with_depth = [r for r in rows if r["abs_rel"] is not None]
+    assert res["abs_rel"] == pytest.approx(np.mean([r["abs_rel"] for r in with_depth]), rel=1e-12)
+    assert res["scale_median"] == pytest.approx(np.median([r["scale"] for r in with_depth]), rel=1e-12)
+    # the split's IoU is over the pooled pixels, not a mean of per-frame IoUs
+    iou = IoUAccumulator()
+    for i in (0, 1, 3, 4):
+        item = ds[i]
+        iou.update((item["target"][1] > 0.5).long(), item["lumen_target"])
+    assert res["lumen_iou"] == iou.compute()["lumen_iou"] and res["mean_iou"] == iou.compute()["mean_iou"]
+    assert sum(r["tp"] + r["fp"] + r["fn"] + r["tn"] for r in rows) == 4 * 31 * 32  # row 0 unlabelled
+    assert 0 < res["lumen_iou"] < 1
+    # a table with no frames gives only the count; a column missing in one batch is padded
+    assert FrameTable().summary() == {"n_frames": 0}
+    t = FrameTable()
+    t.add({"scale": [1.0]}, [0])
+    t.add({}, [1])
+    assert t.rows() == [{"index": 0, "scale": 1.0}, {"index": 1, "scale": None}]
+    with pytest.raises(ValueError, match="column scale has 2 values for 1 frames"):
+        t.add({"scale": [1.0, 2.0]}, [2])
+    # per-frame confusion against an explicit loop
+    rng = np.random.default_rng(0)
+    pred, gt = rng.integers(0, 3, (4, 5, 6)), rng.integers(-1, 3, (4, 5, 6))
+    c = confusion_counts(pred, gt, num_classes=3)
+    for b in range(4):
+        for i in range(3):
+            for j in range(3):
+                assert c[b, i, j] == np.sum((gt[b] == i) & (pred[b] == j))
