@@ -23,7 +23,7 @@ from torch.utils.data import DataLoader, Subset
 
 from softennet.geometry.warp import view_synthesis
 from softennet.losses import photometric_map
-from softennet.metric_registry import METRICS, Metric, frame_columns
+from softennet.metric_registry import METRICS, Metric, frame_columns, group_metrics
 
 MIN_EVAL_DEPTH = 1e-3  # cm
 MAX_EVAL_DEPTH = 20.0  # cm
@@ -308,7 +308,7 @@ class FrameTable:
         with depth ground truth, when the model has depth) and ``n_frames``."""
         result: dict = {}
         for group in _RESULT_GROUPS:
-            for metric in (m for m in METRICS.values() if m.group == group):
+            for metric in group_metrics(group):
                 value = self.reduce(metric)
                 if value is not None:
                     result[metric.name] = value

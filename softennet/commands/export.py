@@ -69,7 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("spec", nargs="*", help="sweep spec file(s) whose runs compete")
     p.add_argument("--run", type=Path, help="export this run directory instead of a sweep's winner")
     p.add_argument("--metric", help="rank on this test metric instead of the spec's select.metric")
-    p.add_argument("--mode", choices=["min", "max"], help="with --metric: lower or higher is better")
+    p.add_argument("--mode", choices=["min", "max"], help="lower or higher is better (default: the metric's direction)")
     p.add_argument("--store", type=Path, help="run store folder (default: the spec's store)")
     p.add_argument("--out", type=Path, required=True, help="output folder for the .onnx and the model card")
     p.add_argument("--frames", type=Path, help="folder of real frames for the parity check "
