@@ -27,8 +27,10 @@ GROUPS = ("depth", "lumen", "photometric")
 DIRECTIONS = ("min", "max")
 # grouped header of each group in the LaTeX and HTML tables (the paper calls the lumen group Semantic)
 GROUP_HEADERS = {"depth": "Depth", "lumen": "Semantic", "photometric": "Photometric"}
-# how a split value is made from the frames' values (see softennet.metrics.FrameTable.summary)
-REDUCTIONS = ("mean", "median", "std", "pooled_iou")
+# how a split value is made from the frames' values (see Metric and softennet.metrics.FrameValues)
+REDUCTIONS = ("mean", "median", "std", "pooled_iou", "pooled_mean_iou")
+# the per-frame lumen pixel counts, in this order: class 1 (lumen) is the positive class
+LUMEN_COUNTS = ("lumen_tp", "lumen_fp", "lumen_fn", "lumen_tn")
 
 
 class MetricError(UserError, ValueError):
@@ -47,8 +49,9 @@ class FrameColumn:
 @dataclass(frozen=True)
 class Metric:
     """One split-level metric. ``of``: the :data:`FRAME_COLUMNS` it is computed from; ``reduce``:
-    one of :data:`REDUCTIONS` (``mean``/``median``/``std`` of ``of[0]`` over the frames that have a
-    value; ``pooled_iou``: the IoU from the lumen pixel counts summed over the split)."""
+    one of :data:`REDUCTIONS`: ``mean``/``median``/``std`` of ``of[0]`` over the frames that have a
+    value; from the :data:`LUMEN_COUNTS` summed over the split, ``pooled_iou`` the lumen class's IoU
+    and ``pooled_mean_iou`` the mean of both classes' IoUs (over the classes that occur)."""
 
     name: str
     group: str
@@ -73,7 +76,6 @@ class Metric:
 
 
 _EIGEN = "after per-image median scaling, over the valid ground-truth pixels, averaged over frames"
-_LUMEN_COUNTS = ("tp", "fp", "fn", "tn")
 
 FRAME_COLUMNS: dict[str, FrameColumn] = {
     c.name: c
@@ -89,10 +91,10 @@ FRAME_COLUMNS: dict[str, FrameColumn] = {
         FrameColumn("photometric", "photometric",
                     "photometric error of the source warped with the predicted depth and pose, over the ego mask"),
         FrameColumn("photometric_identity", "photometric", "photometric error of the unwarped source, over the ego mask"),
-        FrameColumn("tp", "lumen", "pixels labelled lumen and predicted lumen"),
-        FrameColumn("fp", "lumen", "pixels labelled background and predicted lumen"),
-        FrameColumn("fn", "lumen", "pixels labelled lumen and predicted background"),
-        FrameColumn("tn", "lumen", "pixels labelled background and predicted background"),
+        FrameColumn(LUMEN_COUNTS[0], "lumen", "pixels labelled lumen and predicted lumen"),
+        FrameColumn(LUMEN_COUNTS[1], "lumen", "pixels labelled background and predicted lumen"),
+        FrameColumn(LUMEN_COUNTS[2], "lumen", "pixels labelled lumen and predicted background"),
+        FrameColumn(LUMEN_COUNTS[3], "lumen", "pixels labelled background and predicted background"),
     )
 }
 
@@ -114,9 +116,9 @@ METRICS: dict[str, Metric] = {
         _eigen("a2", "max", "δ<1.25²", r"$\delta<1.25^2$"),
         _eigen("a3", "max", "δ<1.25³", r"$\delta<1.25^3$"),
         Metric("lumen_iou", "lumen", "max", "Lumen IoU", "Lumen IoU",
-               "IoU of the lumen class over the split's labelled pixels", "pooled_iou", _LUMEN_COUNTS),
+               "IoU of the lumen class over the split's labelled pixels", "pooled_iou", LUMEN_COUNTS),
         Metric("mean_iou", "lumen", "max", "Mean IoU", "Mean IoU",
-               "mean of the lumen and background IoUs (classes that occur)", "pooled_iou", _LUMEN_COUNTS),
+               "mean of the lumen and background IoUs (classes that occur)", "pooled_mean_iou", LUMEN_COUNTS),
         Metric("photometric", "photometric", "min", "Photometric", "Photometric",
                FRAME_COLUMNS["photometric"].description + ", averaged over frames", of=("photometric",)),
         # the data's own motion, the same for every model: a yardstick for photometric, never a ranking
@@ -206,6 +208,8 @@ def _check_table() -> None:
             raise AssertionError(f"metric registry: {m.name}: bad group, direction or reduce")
         if not m.of or any(c not in FRAME_COLUMNS for c in m.of):
             raise AssertionError(f"metric registry: {m.name}: 'of' must name frame columns, got {m.of}")
+        if m.reduce.startswith("pooled") != (m.of == LUMEN_COUNTS):
+            raise AssertionError(f"metric registry: {m.name}: a pooled IoU is made of LUMEN_COUNTS, and only it")
     for names in (PAPER_COLUMNS, CURVE_METRICS, (DEFAULT_METRIC, DEFAULT_LUMEN_METRIC, EXPORT_METRIC)):
         unknown = [n for n in names if n not in METRICS]
         if unknown:

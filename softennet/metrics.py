@@ -6,8 +6,8 @@
 - :func:`confusion_counts` per-frame confusion matrices; :class:`IoUAccumulator` one over a whole
   split; ``lumen_iou`` is the IoU of class 1, ``mean_iou`` the mean of both class IoUs.
 - :func:`evaluate` runs a model (docs/INTERFACES.md nets contract) over a dataset's target frames in
-  three steps: :func:`frame_values` gives one batch's per-frame values (the columns of
-  :data:`softennet.metric_registry.FRAME_COLUMNS`), :class:`FrameTable` collects them (one row per
+  three steps: :func:`batch_frame_values` gives one batch's per-frame values (the columns of
+  :data:`softennet.metric_registry.FRAME_COLUMNS`), :class:`FrameValues` collects them (one row per
   frame) and reduces them to the split's metrics as :data:`softennet.metric_registry.METRICS` says
   (depth metrics averaged over frames, IoU over all labelled pixels, ``scale_median`` /
   ``scale_std`` of the median-scaling ratios), :func:`evaluate_frames` drives the loop and progress.
@@ -23,7 +23,7 @@ from torch.utils.data import DataLoader, Subset
 
 from softennet.geometry.warp import view_synthesis
 from softennet.losses import photometric_map
-from softennet.metric_registry import METRICS, Metric, frame_columns, group_metrics
+from softennet.metric_registry import LUMEN_COUNTS, METRICS, Metric, frame_columns, group_metrics
 
 MIN_EVAL_DEPTH = 1e-3  # cm
 MAX_EVAL_DEPTH = 20.0  # cm
@@ -149,15 +149,19 @@ class IoUAccumulator:
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(union > 0, tp / np.maximum(union, 1), np.nan)
 
-    def compute(self) -> dict:
-        """``lumen_iou`` (class 1) and ``mean_iou`` (mean over the classes that occur)."""
+    def mean_iou(self) -> float:
+        """Mean IoU over the classes that occur (NaN when none does)."""
         iou = self.iou()
         present = iou[~np.isnan(iou)]
-        return {"lumen_iou": float(iou[1]), "mean_iou": float(present.mean()) if present.size else float("nan")}
+        return float(present.mean()) if present.size else float("nan")
+
+    def compute(self) -> dict:
+        """``lumen_iou`` (class 1) and ``mean_iou`` (mean over the classes that occur)."""
+        return {"lumen_iou": float(self.iou()[1]), "mean_iou": self.mean_iou()}
 
 
 # ---------------------------------------------------------------------------------------------
-# evaluation of a model over a split: per-frame values, their table, the loop
+# evaluation of a model over a split: per-frame values, their collection, the loop
 
 
 def _eval_indices(n: int, max_frames: Optional[int]) -> list[int]:
@@ -226,15 +230,16 @@ def _photometric_values(model, target: torch.Tensor, disp: torch.Tensor, batch: 
 
 
 def _lumen_values(logits: torch.Tensor, labels: torch.Tensor) -> dict[str, list]:
-    """Each frame's lumen pixel counts (tp, fp, fn, tn; class 1 is lumen, label -1 not counted) of the
-    argmax of ``logits`` (B, 2, h, w), resized to ``labels`` (B, H, W)."""
+    """Each frame's lumen pixel counts (:data:`~softennet.metric_registry.LUMEN_COUNTS`: tp, fp, fn, tn;
+    class 1 is lumen, label -1 not counted) of the argmax of ``logits`` (B, 2, h, w) resized to
+    ``labels`` (B, H, W)."""
     pred = _resize(logits, labels.shape[-2:]).argmax(1).cpu()
     c = confusion_counts(pred, labels, num_classes=2, ignore_index=-1, where="lumen")  # (B, gt, pred)
-    return {"tp": c[:, 1, 1].tolist(), "fp": c[:, 0, 1].tolist(), "fn": c[:, 1, 0].tolist(),
-            "tn": c[:, 0, 0].tolist()}
+    counts = (c[:, 1, 1], c[:, 0, 1], c[:, 1, 0], c[:, 0, 0])
+    return {name: values.tolist() for name, values in zip(LUMEN_COUNTS, counts)}
 
 
-def frame_values(model, batch: dict, camera_model: str, device) -> dict[str, list]:
+def batch_frame_values(model, batch: dict, camera_model: str, device) -> dict[str, list]:
     """Run ``model`` on one batch; return its per-frame values, not yet averaged.
 
     Args:
@@ -260,33 +265,35 @@ def frame_values(model, batch: dict, camera_model: str, device) -> dict[str, lis
     return values
 
 
-class FrameTable:
-    """The per-frame values of one evaluation: ``index`` (dataset indices) and one list per column,
-    all of the same length (None where a frame has no value), and their reduction to split metrics."""
+class FrameValues:
+    """The per-frame values of one evaluation: ``dataset_index`` (each frame's position in the
+    evaluated dataset) and one list per column of
+    :data:`~softennet.metric_registry.FRAME_COLUMNS`, all of the same length (None where a frame has
+    no value), and their reduction to the split's metrics."""
 
     def __init__(self) -> None:
-        self.index: list[int] = []
+        self.dataset_index: list[int] = []
         self.columns: dict[str, list] = {}
 
     def __len__(self) -> int:
-        return len(self.index)
+        return len(self.dataset_index)
 
-    def add(self, values: dict[str, list], index: Sequence[int]) -> None:
-        """Append the frames ``index`` with their ``values`` (as :func:`frame_values` returns)."""
-        n = len(index)
+    def add(self, values: dict[str, list], dataset_index: Sequence[int]) -> None:
+        """Append the frames at ``dataset_index`` with their ``values`` (as :func:`batch_frame_values` returns)."""
+        n = len(dataset_index)
         for name, column in values.items():
             if len(column) != n:
-                raise ValueError(f"FrameTable.add: column {name} has {len(column)} values for {n} frames")
-            self.columns.setdefault(name, [None] * len(self.index)).extend(column)
+                raise ValueError(f"FrameValues.add: column {name} has {len(column)} values for {n} frames")
+            self.columns.setdefault(name, [None] * len(self.dataset_index)).extend(column)
         for name, column in self.columns.items():
             if name not in values:
                 column.extend([None] * n)
-        self.index.extend(int(i) for i in index)
+        self.dataset_index.extend(int(i) for i in dataset_index)
 
     def rows(self) -> list[dict]:
-        """One dict per frame: ``index`` and every column (None where the frame has no value)."""
-        names = list(self.columns)
-        return [{"index": i, **{name: self.columns[name][r] for name in names}} for r, i in enumerate(self.index)]
+        """One dict per frame: ``dataset_index`` and every column (None where the frame has no value)."""
+        return [{"dataset_index": i, **{name: column[r] for name, column in self.columns.items()}}
+                for r, i in enumerate(self.dataset_index)]
 
     def reduce(self, metric: Metric) -> Optional[float]:
         """The split value of ``metric`` (see its ``reduce``), or None when no frame has its columns."""
@@ -295,11 +302,11 @@ class FrameTable:
         present = [[v for v in self.columns[name] if v is not None] for name in metric.of]
         if not present[0]:
             return None
-        if metric.reduce == "pooled_iou":
-            tp, fp, fn, tn = (sum(values) for values in present)
+        if metric.reduce in ("pooled_iou", "pooled_mean_iou"):
+            tp, fp, fn, tn = (sum(values) for values in present)  # metric.of is LUMEN_COUNTS
             iou = IoUAccumulator(num_classes=2)
             iou.add_confusion([[tn, fp], [fn, tp]])
-            return iou.compute()[metric.name]
+            return float(iou.iou()[1]) if metric.reduce == "pooled_iou" else iou.mean_iou()
         reducer = {"mean": np.mean, "median": np.median, "std": np.std}[metric.reduce]
         return float(reducer(present[0]))
 
@@ -354,15 +361,15 @@ class _Bar:
 
 
 def evaluate_frames(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
-                    progress=None) -> FrameTable:
+                    progress=None) -> FrameValues:
     """Run ``model`` over ``dataset``'s target frames (or ``max_frames`` evenly spaced ones) and return
-    their per-frame values (:class:`FrameTable`); arguments as :func:`evaluate`. The model runs in
+    their per-frame values (:class:`FrameValues`); arguments as :func:`evaluate`. The model runs in
     eval mode under no_grad and is put back in its previous mode."""
     device = torch.device(device)
     indices = _eval_indices(len(dataset), max_frames)
-    table = FrameTable()
+    frames = FrameValues()
     if not indices:  # e.g. a data set too small for a val split: nothing to measure
-        return table
+        return frames
     loader = DataLoader(Subset(dataset, indices), batch_size=int(eval_cfg.batch_size), shuffle=False, num_workers=0)
     camera_model = getattr(dataset, "camera_model", "pinhole")
     bar = _Bar(progress, len(indices), getattr(dataset, "split", ""))
@@ -372,12 +379,12 @@ def evaluate_frames(model, dataset, eval_cfg, device, max_frames: Optional[int] 
         with torch.no_grad():
             for batch in loader:
                 n = batch["target"].shape[0]
-                table.add(frame_values(model, batch, camera_model, device), indices[len(table):len(table) + n])
-                bar.advance(len(table))
+                frames.add(batch_frame_values(model, batch, camera_model, device), indices[len(frames):len(frames) + n])
+                bar.advance(len(frames))
     finally:
         model.train(was_training)
         bar.close()
-    return table
+    return frames
 
 
 def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None, progress=None) -> dict:

@@ -94,17 +94,15 @@ def test_selection_mode_follows_the_metric_unless_given(tmp_path):
         selection_rule([spec], metric="iou")
 
 
-# the check of issue 12: a metric's name is spelled in the registry and at most one more module
-# (evaluation, which computes them); "photometric" is also the training loss term of that name
-LOSS_TERM_HOMONYMS = {"photometric": {"losses.py", "report/figures.py"}}
-
-
 def test_metric_names_are_spelled_in_at_most_two_modules():
+    """A metric's name is spelled in the registry and at most one more module (evaluation, which
+    computes them). ``photometric`` is left out: it is also a group and the training loss term."""
+    names = set(METRICS) - set(GROUPS)
     modules: dict[str, set[str]] = {}
     for path in PACKAGE.rglob("*.py"):
         rel = path.relative_to(PACKAGE).as_posix()
         for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.Constant) and node.value in METRICS and rel not in LOSS_TERM_HOMONYMS.get(node.value, ()):
+            if isinstance(node, ast.Constant) and node.value in names:
                 modules.setdefault(node.value, set()).add(rel)
     assert all("metric_registry.py" in where for where in modules.values())
     too_many = {name: sorted(where) for name, where in modules.items() if len(where) > 2}

@@ -407,23 +407,23 @@ def test_evaluate_gives_every_registered_metric_and_only_those():
     assert set(res) - {"n_frames", "n_depth_frames"} == set(METRICS)
     assert res["n_frames"] == 5 and res["n_depth_frames"] == 4
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=3)))
-    from softennet.metrics import frame_values
+    from softennet.metrics import batch_frame_values
 
-    values = frame_values(_AllTasksModel(torch.eye(4)), batch, "pinhole", torch.device("cpu"))
+    values = batch_frame_values(_AllTasksModel(torch.eye(4)), batch, "pinhole", torch.device("cpu"))
     assert list(values) == list(FRAME_COLUMNS) and all(len(v) == 3 for v in values.values())
     assert values["abs_rel"][1] is None and values["abs_rel"][0] > 0  # frame 1 has no depth
 
 
-def test_frame_table_reduces_to_evaluate_and_pools_lumen_counts():
-    from softennet.metrics import FrameTable, confusion_counts, evaluate_frames
+def test_frame_values_reduce_to_evaluate_and_pool_lumen_counts():
+    from softennet.metrics import FrameValues, confusion_counts, evaluate_frames
 
     ds = _LabelledPairs(n=5)
     model = _AllTasksModel(_rotation_y(0.03))
-    table = evaluate_frames(model, ds, EvalConfig(batch_size=2), "cpu", max_frames=4)
+    frames = evaluate_frames(model, ds, EvalConfig(batch_size=2), "cpu", max_frames=4)
     res = evaluate(model, ds, EvalConfig(batch_size=3), "cpu", max_frames=4)
-    assert table.summary() == pytest.approx(res, rel=1e-12)
-    rows = table.rows()
-    assert [r["index"] for r in rows] == [0, 1, 3, 4]
+    assert frames.summary() == pytest.approx(res, rel=1e-12)
+    rows = frames.rows()
+    assert [r["dataset_index"] for r in rows] == [0, 1, 3, 4]
     with_depth = [r for r in rows if r["abs_rel"] is not None]
     assert res["abs_rel"] == pytest.approx(np.mean([r["abs_rel"] for r in with_depth]), rel=1e-12)
     assert res["scale_median"] == pytest.approx(np.median([r["scale"] for r in with_depth]), rel=1e-12)
@@ -433,14 +433,15 @@ def test_frame_table_reduces_to_evaluate_and_pools_lumen_counts():
         item = ds[i]
         iou.update((item["target"][1] > 0.5).long(), item["lumen_target"])
     assert res["lumen_iou"] == iou.compute()["lumen_iou"] and res["mean_iou"] == iou.compute()["mean_iou"]
-    assert sum(r["tp"] + r["fp"] + r["fn"] + r["tn"] for r in rows) == 4 * 31 * 32  # row 0 unlabelled
+    counts = ("lumen_tp", "lumen_fp", "lumen_fn", "lumen_tn")
+    assert sum(r[c] for r in rows for c in counts) == 4 * 31 * 32  # image row 0 is unlabelled
     assert 0 < res["lumen_iou"] < 1
     # a table with no frames gives only the count; a column missing in one batch is padded
-    assert FrameTable().summary() == {"n_frames": 0}
-    t = FrameTable()
+    assert FrameValues().summary() == {"n_frames": 0}
+    t = FrameValues()
     t.add({"scale": [1.0]}, [0])
     t.add({}, [1])
-    assert t.rows() == [{"index": 0, "scale": 1.0}, {"index": 1, "scale": None}]
+    assert t.rows() == [{"dataset_index": 0, "scale": 1.0}, {"dataset_index": 1, "scale": None}]
     with pytest.raises(ValueError, match="column scale has 2 values for 1 frames"):
         t.add({"scale": [1.0, 2.0]}, [2])
     # per-frame confusion against an explicit loop
