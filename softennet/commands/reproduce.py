@@ -18,8 +18,6 @@ import json
 import time
 from pathlib import Path
 
-from softennet.metric_registry import EXPORT_METRIC
-
 DEFAULT_SWEEPS = ("sweeps/phantom/table1.yaml", "sweeps/phantom/table2.yaml", "sweeps/phantom/table3.yaml")
 
 
@@ -71,7 +69,7 @@ def _run(args: argparse.Namespace) -> int:
     export_spec = args.export_sweep or sweeps[-1]
     export_args = ["export", export_spec, "--store", args.store, "--out", str(model_dir)]
     if args.export_metric:
-        export_args += ["--metric", args.export_metric] + (["--mode", args.export_mode] if args.export_mode else [])
+        export_args += ["--metric", args.export_metric, "--mode", args.export_mode]
     _stage("export", export_args, timings)
     if not args.skip_predict:
         t0 = time.perf_counter()
@@ -97,10 +95,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="reports/phantom-cpu", help="report folder (default reports/phantom-cpu)")
     p.add_argument("--predict-out", help="predict output folder (default: <out>/predict)")
     p.add_argument("--export-sweep", help="sweep whose winner is exported (default: the last of --sweeps)")
-    p.add_argument("--export-metric", default=EXPORT_METRIC,
-                   help=f"test metric that picks the exported winner (default {EXPORT_METRIC}: steering needs the "
+    p.add_argument("--export-metric", default="mean_iou",
+                   help="test metric that picks the exported winner (default mean_iou: steering needs the "
                    "lumen; empty string: the sweep's own select rule)")
-    p.add_argument("--export-mode", choices=["min", "max"], help="default: the metric's direction")
+    p.add_argument("--export-mode", default="max", choices=["min", "max"])
     p.add_argument("--executor", default="local", choices=["inline", "local", "ray"])
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--skip-predict", action="store_true")
