@@ -1,4 +1,4 @@
-"""Evaluation metrics: Eigen et al. depth metrics per image, lumen IoU over a split.
+"""Evaluation metrics (docs/method.md#evaluation): Eigen et al. depth metrics per image, lumen IoU over a split.
 
 - :func:`depth_metrics` one image: mask 1e-3 < gt <= 20 cm, per-image median scaling
   ``pred *= median(gt) / median(pred)``, clamp pred to [1e-3, 20], then abs_rel, sq_rel, rmse (cm),
@@ -40,6 +40,11 @@ def _as_numpy(x: Any, name: str) -> np.ndarray:
     return arr
 
 
+def valid_depth(gt: np.ndarray, min_depth: float = MIN_EVAL_DEPTH, max_depth: float = MAX_EVAL_DEPTH) -> np.ndarray:
+    """Boolean mask of the ground-truth depths (cm) that are scored: ``min_depth < gt <= max_depth``."""
+    return (gt > min_depth) & (gt <= max_depth)
+
+
 def depth_metrics(pred: Any, gt: Any, min_depth: float = MIN_EVAL_DEPTH, max_depth: float = MAX_EVAL_DEPTH) -> dict:
     """Eigen depth metrics of one image after per-image median scaling.
 
@@ -59,7 +64,7 @@ def depth_metrics(pred: Any, gt: Any, min_depth: float = MIN_EVAL_DEPTH, max_dep
     g = _as_numpy(gt, "gt").astype(np.float64)
     if p.shape != g.shape:
         raise ValueError(f"depth_metrics: pred {p.shape} and gt {g.shape} must have the same shape")
-    mask = (g > min_depth) & (g <= max_depth)
+    mask = valid_depth(g, min_depth, max_depth)
     if not mask.any():
         raise ValueError(f"depth_metrics: no valid ground-truth pixel ({min_depth} < gt <= {max_depth} cm)")
     p, g = p[mask], g[mask]
@@ -203,7 +208,7 @@ def _depth_values(model, disp: torch.Tensor, batch: dict) -> dict[str, list]:
     columns: dict[str, list] = {name: [] for name in frame_columns("depth")}
     for b in range(gt.shape[0]):
         g = gt[b, 0]
-        valid = (has is None or bool(has[b])) and bool(((g > MIN_EVAL_DEPTH) & (g <= MAX_EVAL_DEPTH)).any())
+        valid = (has is None or bool(has[b])) and bool(valid_depth(g).any())
         m = depth_metrics(depth[b, 0], g) if valid else {}
         for name, values in columns.items():
             values.append(m.get(name))
@@ -406,7 +411,8 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
         depth task and the split has depth), ``scale_median``, ``scale_std``, ``n_depth_frames``;
         ``lumen_iou``, ``mean_iou`` (lumen task, over labelled pixels); ``n_frames``. An empty
         dataset gives ``{"n_frames": 0}``.
-        For a model with a ``pose`` method and pairs with ``source`` and ``cam``: ``photometric``, the
+        For a model with a ``pose`` method and pairs with ``source`` and ``cam``
+        (docs/method.md#photometric-diagnostics): ``photometric``, the
         photometric error (the training loss's ``photometric_map``: eta 0.85, SSIM window 3) of the
         source warped into the target with the predicted full-resolution depth and pose, averaged
         over each frame's ego-mask pixels, with no validity mask or clip; ``photometric_identity``,
