@@ -1,7 +1,9 @@
 """The metric registry: the one place names and directions live, and everything that ranks reads it."""
 from __future__ import annotations
 
+import ast
 import json
+from pathlib import Path
 
 import pytest
 import yaml
@@ -13,6 +15,8 @@ from softennet.report.aggregate import RunResult, aggregate_table
 from softennet.sweep.select import select_winner, selection_rule
 from softennet.sweep.spec import SweepError, load_sweep
 from softennet.sweep.store import RunStore
+
+PACKAGE = Path(__file__).resolve().parent.parent / "softennet"
 
 
 def test_every_metric_is_complete():
@@ -88,3 +92,18 @@ def test_selection_mode_follows_the_metric_unless_given(tmp_path):
         selection_rule([spec], metric="scale_std")
     with pytest.raises(SweepError, match="select: metric: unknown metric 'iou': expected one of abs_rel"):
         selection_rule([spec], metric="iou")
+
+
+def test_metric_names_are_spelled_in_at_most_two_modules():
+    """A metric's name is spelled in the registry and at most one more module (evaluation, which
+    computes them). ``photometric`` is left out: it is also a group and the training loss term."""
+    names = set(METRICS) - set(GROUPS)
+    modules: dict[str, set[str]] = {}
+    for path in PACKAGE.rglob("*.py"):
+        rel = path.relative_to(PACKAGE).as_posix()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Constant) and node.value in names:
+                modules.setdefault(node.value, set()).add(rel)
+    assert all("metric_registry.py" in where for where in modules.values())
+    too_many = {name: sorted(where) for name, where in modules.items() if len(where) > 2}
+    assert not too_many

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Optional
 
 from softennet.errors import UserError
+from softennet.metric_registry import EXPORT_METRIC
 from softennet.paths import portable_path
 
 DEFAULT_SWEEPS = ("sweeps/phantom/table1.yaml", "sweeps/phantom/table2.yaml", "sweeps/phantom/table3.yaml")
@@ -44,8 +45,8 @@ class JobOptions:
     out: str = "reports/phantom-cpu"
     predict_out: Optional[str] = None  # default: <out>/predict
     export_sweep: Optional[str] = None  # default: the last sweep
-    export_metric: Optional[str] = "mean_iou"  # None: the export sweep's own select rule
-    export_mode: str = "max"
+    export_metric: Optional[str] = EXPORT_METRIC  # None: the export sweep's own select rule
+    export_mode: Optional[str] = None  # None: the metric's direction
     exporter: str = "dynamo"
     latency_repeats: int = 20
     executor: str = "local"
@@ -199,7 +200,8 @@ def reproduce(opts: JobOptions = JobOptions()) -> dict:
     with log.stage("report", _cmd("report", *sweeps, "--store", store, "--out", out)) as entry:
         report_stage(opts, entry)
     model_dir = out / "model"
-    metric = ["--metric", opts.export_metric, "--mode", opts.export_mode] if opts.export_metric else []
+    metric = ["--metric", opts.export_metric] if opts.export_metric else []
+    metric += ["--mode", opts.export_mode] if opts.export_metric and opts.export_mode else []
     with log.stage("export", _cmd("export", Path(opts.export_sweep) if opts.export_sweep else sweeps[-1],
                                   "--store", store, "--out", model_dir, *metric)) as entry:
         export_stage(opts, model_dir, entry)
@@ -239,10 +241,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="reports/phantom-cpu", help="report folder (default reports/phantom-cpu)")
     p.add_argument("--predict-out", help="predict output folder (default: <out>/predict)")
     p.add_argument("--export-sweep", help="sweep whose winner is exported (default: the last of --sweeps)")
-    p.add_argument("--export-metric", default="mean_iou",
-                   help="test metric that picks the exported winner (default mean_iou: steering needs the "
-                   "lumen; empty string: the sweep's own select rule)")
-    p.add_argument("--export-mode", default="max", choices=["min", "max"])
+    p.add_argument("--export-metric", default=EXPORT_METRIC,
+                   help=f"test metric that picks the exported winner (default {EXPORT_METRIC}: steering needs "
+                   "the lumen; empty string: the sweep's own select rule)")
+    p.add_argument("--export-mode", choices=["min", "max"], help="default: the metric's direction")
     p.add_argument("--exporter", default="dynamo", choices=["dynamo", "torchscript"],
                    help="torch.onnx exporter (default dynamo; torchscript is faster to export)")
     p.add_argument("--executor", default="local", choices=["inline", "local", "ray"])

@@ -31,6 +31,7 @@ from typing import Iterable, Mapping, Optional, Protocol, Sequence
 import numpy as np
 
 from softennet.errors import UserError
+from softennet.metric_registry import LUMEN_COUNTS, METRICS, group_metrics
 
 FrameKey = tuple[str, int]  # (sequence name, frame index)
 KEY_COLUMNS = ("sequence", "index")
@@ -242,12 +243,15 @@ class MeanOfParts:
         return _ratio(np.where(defined, stacked, 0.0).sum(axis=-1), count.astype(np.float64))
 
 
-LUMEN_IOU = RatioOfSums(("lumen_tp",), ("lumen_tp", "lumen_fp", "lumen_fn"))
+_TP, _FP, _FN, _TN = LUMEN_COUNTS
+LUMEN_IOU = RatioOfSums((_TP,), (_TP, _FP, _FN))
 # the wall (background) class: its true positives are the lumen's true negatives, and the lumen's
 # false negatives / positives are its false positives / negatives
-WALL_IOU = RatioOfSums(("lumen_tn",), ("lumen_tn", "lumen_fp", "lumen_fn"))
+WALL_IOU = RatioOfSums((_TN,), (_TN, _FP, _FN))
 MEAN_IOU = MeanOfParts((LUMEN_IOU, WALL_IOU))
-COUNT_RULES = {"lumen_iou": LUMEN_IOU, "wall_iou": WALL_IOU, "mean_iou": MEAN_IOU}
+# the registry's lumen metrics by how evaluation reduces them (Metric.reduce), plus the wall IoU
+_POOLED_RULES = {"pooled_iou": LUMEN_IOU, "pooled_mean_iou": MEAN_IOU}
+COUNT_RULES = {**{m.name: _POOLED_RULES[m.reduce] for m in group_metrics("lumen")}, "wall_iou": WALL_IOU}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -298,11 +302,8 @@ def metric_stats(entries: Iterable) -> dict[str, MetricStat]:
 
 
 def default_metric_stats() -> dict[str, MetricStat]:
-    """The report's metric columns (:data:`softennet.report.columns.COLUMNS`) as a metric table."""
-    from softennet.report.columns import COLUMNS
-
-    groups = {"Depth": "depth", "Semantic": "lumen"}
-    return metric_stats((c.key, groups.get(c.group, "depth"), c.direction) for c in COLUMNS.values())
+    """The registry's metrics (:data:`softennet.metric_registry.METRICS`) as a metric table."""
+    return metric_stats(METRICS.values())
 
 
 def get_stat(stats: Optional[Mapping[str, MetricStat]], metric: str, where: str) -> MetricStat:
