@@ -10,17 +10,19 @@ mean over each frame's ego mask, no validity mask, no clip) of:
   ground-truth pose, and the predicted pose against the truth (rotation angle, translation length,
   cosine of the translation directions, forward translation / median depth).
 
-Usage: ``python scripts/photometric_headroom.py CONFIG [CHECKPOINT | --untrained] [--split train|val|test]
-[--pairs N]`` (CONFIG: a preset name or a run's config.yaml; CHECKPOINT: a run's checkpoints/last.pt or
-best.pt; ``--untrained``: the network as initialised by the configuration's seed, the starting point
-of a run).
+Usage: ``python scripts/photometric_headroom.py SOURCE [--checkpoint best|last | --untrained]
+[--split train|val|test] [--pairs N]`` (SOURCE: a run directory, or a preset name or config file;
+``--checkpoint``: that run's checkpoint; ``--untrained``: the network as initialised by the
+configuration's seed, the starting point of a run; neither: the warp baselines only).
 """
 import argparse
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Subset
 
+from softennet.checkpoint import load_run
 from softennet.config import load_config
 from softennet.data.pairs import build_datasets
 from softennet.geometry.warp import view_synthesis
@@ -44,17 +46,34 @@ def rotation_deg(R):
     return torch.rad2deg(torch.acos(cos))
 
 
+def load_model(args, ap):
+    """(config, model or None) for SOURCE: a run's checkpoint, the untrained network, or no model."""
+    run_dir = Path(args.source)
+    if args.checkpoint:
+        if args.untrained:
+            ap.error("give --checkpoint or --untrained, not both")
+        if not run_dir.is_dir():
+            ap.error(f"--checkpoint: {run_dir} is not a run directory")
+        run = load_run(run_dir, args.checkpoint)
+        return run.config, run.model
+    cfg = load_config(str(run_dir / "config.yaml") if run_dir.is_dir() else args.source)
+    if not args.untrained:
+        return cfg, None
+    torch.manual_seed(cfg.seed)
+    return cfg, build_model(cfg.model).eval()
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("config")
-    ap.add_argument("checkpoint", nargs="?")
+    ap.add_argument("source", help="a run directory, or a preset name or config file")
+    ap.add_argument("--checkpoint", choices=["best", "last"], help="the run's checkpoint to measure")
     ap.add_argument("--split", default="train", choices=["train", "val", "test"])
     ap.add_argument("--pairs", type=int, default=64)
     ap.add_argument("--untrained", action="store_true", help="the network at initialisation (config seed)")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
-    cfg = load_config(args.config)
+    cfg, model = load_model(args, ap)
     ds = build_datasets(cfg.data, seed=cfg.seed)[args.split]
     step = max(1, len(ds) // args.pairs)
     idx = list(range(0, len(ds), step))[: args.pairs]
@@ -68,15 +87,8 @@ def main():
     print(f"gt depth + gt pose           {warp_error(b, gt_depth, gt_T, cam_model):.4f}")
     const = torch.full_like(gt_depth, float(gt_depth.median()))
     print(f"constant depth + gt pose     {warp_error(b, const, gt_T, cam_model):.4f}")
-    if args.checkpoint and args.untrained:
-        ap.error("give a checkpoint or --untrained, not both")
-    if not (args.checkpoint or args.untrained):
+    if model is None:
         return
-    torch.manual_seed(cfg.seed)
-    model = build_model(cfg.model)
-    if args.checkpoint:
-        model.load_state_dict(torch.load(args.checkpoint, map_location="cpu", weights_only=False)["model"])
-    model.eval()
     if hasattr(model, "set_alpha"):
         model.set_alpha(cfg.alpha.at(cfg.train.epochs - 1))
     with torch.no_grad():

@@ -51,43 +51,13 @@ class ExportError(UserError):
 
 
 # ---------------------------------------------------------------------------------------------
-# loading a run
+# the run's checkpoint
 
 
-def load_run(run_dir: Path):
-    """Load ``run_dir``'s configuration and best checkpoint into an eval-mode ``InferenceModel``.
-
-    Returns ``(cfg: Config, model: InferenceModel, checkpoint_info: dict)``; raises
-    :class:`ExportError` naming the missing or unreadable file.
-    """
-    import torch
-
-    from softennet.config import load_config
-    from softennet.nets.build import InferenceModel, build_model
-
-    run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.yaml"
-    ckpt_path = run_dir / "checkpoints" / "best.pt"
-    if not cfg_path.is_file():
-        raise ExportError(f"{cfg_path}: run configuration not found (is {run_dir} a run directory?)")
-    if not ckpt_path.is_file():
-        raise ExportError(f"{ckpt_path}: best checkpoint not found (has the run finished?)")
-    cfg = load_config(cfg_path)
-    try:
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises several types for a corrupt file
-        raise ExportError(f"{ckpt_path}: cannot read checkpoint: {exc}") from None
-    if not isinstance(ckpt, dict) or "model" not in ckpt:
-        raise ExportError(f"{ckpt_path}: expected a dict with key 'model' (a state_dict)")
-    net = build_model(cfg.model)
-    missing, unexpected = net.load_state_dict(ckpt["model"], strict=False)
-    if missing or unexpected:
-        raise ExportError(f"{ckpt_path}: checkpoint does not match the configured model: "
-                          f"missing {list(missing)[:5]}, unexpected {list(unexpected)[:5]}")
-    model = InferenceModel(net).eval()
-    info = {"path": str(ckpt_path), "epoch": ckpt.get("epoch"), "step": ckpt.get("step"),
-            "sha256": _sha256(ckpt_path)}
-    return cfg, model, info
+def checkpoint_info(run) -> dict:
+    """The card's ``source.checkpoint``: the file, its :class:`~softennet.checkpoint.CheckpointMeta`
+    fields (``epochs_completed``, ``global_step``, ``best_epoch``, ...) and its sha256."""
+    return {"path": str(run.path), **run.meta.to_dict(), "sha256": _sha256(run.path)}
 
 
 def read_metrics(run_dir: Path) -> dict:
@@ -377,8 +347,8 @@ def render_card_md(card: dict) -> str:
              f"- run id: `{src.get('run_id')}` ({src.get('run_dir')})",
              f"- sweep: {src.get('sweeps') or '-'}; label: {src.get('label') or '-'}",
              f"- selection: {src.get('selection')}",
-             f"- checkpoint: `{src['checkpoint'].get('path')}` (epoch {src['checkpoint'].get('epoch')}, "
-             f"step {src['checkpoint'].get('step')})",
+             f"- checkpoint: `{src['checkpoint'].get('path')}` ({src['checkpoint'].get('epochs_completed')} epochs "
+             f"completed, step {src['checkpoint'].get('global_step')})",
              f"- model: tasks {card['config']['model']['tasks']}, pathway `{card['config']['model']['pathway']}`,"
              f" loss weighting `{card['config']['loss']['weighting']}`",
              f"- ONNX opset {card['opset']}, sha256 `{card['sha256']}`", "",
@@ -459,9 +429,13 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
     """
     import shutil
 
+    from softennet.checkpoint import load_run
+    from softennet.nets.build import InferenceModel
+
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     say = progress or (lambda msg: None)
-    cfg, model, ckpt_info = load_run(run_dir)
+    run = load_run(run_dir, "best")  # a missing or unusable file raises CheckpointError naming it
+    cfg, model, ckpt_info = run.config, InferenceModel(run.model).eval(), checkpoint_info(run)
     height, width = cfg.data.height, cfg.data.width
     metadata = {"softennet.run_id": run_dir.name, "softennet.height": str(height),
                 "softennet.width": str(width), "softennet.min_depth_cm": str(cfg.model.min_depth),

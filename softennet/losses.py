@@ -16,7 +16,8 @@ The trainer calls exactly::
 - ``weighting``: a :class:`TaskWeighting` when ``loss_cfg.weighting == "learned"`` and both tasks are
   on. Its parameters must go into their own optimiser group with ``weight_decay=0`` (decay would pull
   rho to 0, i.e. force g = 1, which is not a prior of the method).
-- ``model_cfg``: gives ``min_depth`` / ``max_depth`` for the disparity-to-depth map (defaults 0.1, 20).
+- ``model_cfg``: a :class:`~softennet.config.ModelConfig` giving ``min_depth`` / ``max_depth`` for the
+  disparity-to-depth map (None: ``ModelConfig()``'s defaults).
 
 Returns a dict of scalar tensors: ``total`` (the one to backpropagate) and, depending on what is on,
 ``depth`` (L_d), ``photometric`` (L_v' averaged over scales, before sigma), ``consistency`` (L_c),
@@ -44,9 +45,14 @@ from __future__ import annotations
 import math
 from typing import Optional
 
+import kornia
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from softennet.config import ModelConfig
+from softennet.geometry.depth import disp_to_depth
+from softennet.geometry.warp import sample_at, view_synthesis
 
 __all__ = [
     "l1_map",
@@ -62,6 +68,7 @@ __all__ = [
     "lumen_loss",
     "depth_scale_terms",
     "TaskWeighting",
+    "build_weighting",
     "combine_tasks",
     "compute_losses",
 ]
@@ -111,8 +118,6 @@ def photometric_map(target: torch.Tensor, synth: torch.Tensor, eta: float = 0.85
     Returns:
         (B, 1, H, W) loss map (unitless, in [0, 1] for images in [0, 1]).
     """
-    import kornia
-
     _check_4d("target", target)
     _check_same("target", target, "synth", synth)
     if ssim_window < 1 or ssim_window % 2 == 0:
@@ -253,8 +258,6 @@ def smoothness_loss(depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     Returns:
         scalar.
     """
-    import kornia
-
     _check_4d("depth", depth, 1)
     _check_4d("image", image)
     _check_same("depth", depth, "image", image, dims=(0, 2, 3))
@@ -343,6 +346,14 @@ class TaskWeighting(nn.Module):
         return (0.5 * torch.exp(-2.0 * rho) * losses + F.softplus(rho)).sum()
 
 
+def build_weighting(loss_cfg, tasks) -> Optional[TaskWeighting]:
+    """The learned task weighting a run trains: a :class:`TaskWeighting` when ``loss_cfg.weighting``
+    is ``"learned"`` and ``tasks`` holds both depth and lumen, else None."""
+    if loss_cfg.weighting == "learned" and {"depth", "lumen"} <= set(tasks):
+        return TaskWeighting(rho_clamp=loss_cfg.rho_clamp)
+    return None
+
+
 def combine_tasks(loss_depth: Optional[torch.Tensor], loss_lumen: Optional[torch.Tensor], loss_cfg,
                   weighting: Optional[TaskWeighting] = None) -> torch.Tensor:
     """The total: a single task's loss unweighted; both: fixed w_d L_d + w_l L_l, or ``weighting``."""
@@ -364,15 +375,9 @@ def combine_tasks(loss_depth: Optional[torch.Tensor], loss_lumen: Optional[torch
 # depth: one scale, all scales
 
 
-def _disp_to_depth(disp: torch.Tensor, min_depth: float, max_depth: float) -> torch.Tensor:
-    from softennet.nets.build import disp_to_depth
-
-    return disp_to_depth(disp, min_depth=min_depth, max_depth=max_depth)
-
-
 def depth_scale_terms(target: torch.Tensor, source: torch.Tensor, disp_t: torch.Tensor, disp_s: torch.Tensor,
                       T_t2s: torch.Tensor, cam: torch.Tensor, camera_model: str, loss_cfg, scale: int,
-                      min_depth: float = 0.1, max_depth: float = 20.0) -> dict:
+                      min_depth: float, max_depth: float) -> dict:
     """The depth-loss terms of one decoder scale.
 
     Args:
@@ -380,13 +385,12 @@ def depth_scale_terms(target: torch.Tensor, source: torch.Tensor, disp_t: torch.
         disp_t, disp_s: (B, 1, H/2^s, W/2^s) sigmoid disparities of the two frames at this scale.
         T_t2s: (B, 4, 4) target -> source; cam: (B, 6) for (H, W); camera_model: model string.
         scale: s, the pyramid level (smoothness is divided by 2^s).
+        min_depth, max_depth: the disparity-to-depth range (cm), ``model.min_depth/max_depth``.
 
     Returns:
         dict of scalars: ``photometric`` (L_v'), and ``consistency`` (L_c) / ``smoothness`` (L_e)
         when switched on, plus ``valid_fraction`` (mean of V, for diagnostics).
     """
-    from softennet.geometry.warp import sample_at, view_synthesis
-
     _check_4d("target", target, 3)
     _check_same("target", target, "source", source)
     _check_4d("disp_t", disp_t, 1)
@@ -394,7 +398,7 @@ def depth_scale_terms(target: torch.Tensor, source: torch.Tensor, disp_t: torch.
     H, W = target.shape[-2:]
     up = lambda d: d if tuple(d.shape[-2:]) == (H, W) else F.interpolate(
         d, size=(H, W), mode="bilinear", align_corners=False)
-    depth_t = _disp_to_depth(up(disp_t), min_depth, max_depth)
+    depth_t = disp_to_depth(up(disp_t), min_depth, max_depth)
     need_dc = loss_cfg.consistency or loss_cfg.occlusion_weight
 
     warp = view_synthesis(source, depth_t, T_t2s, cam, camera_model)
@@ -408,7 +412,7 @@ def depth_scale_terms(target: torch.Tensor, source: torch.Tensor, disp_t: torch.
     out = {"valid_fraction": V.mean()}
     dc = None
     if need_dc:
-        depth_s = _disp_to_depth(up(disp_s), min_depth, max_depth)
+        depth_s = disp_to_depth(up(disp_s), min_depth, max_depth)
         dc = depth_consistency(warp["depth_in_source"], sample_at(depth_s, warp["coords"]))
     if loss_cfg.occlusion_weight:
         lv = occlusion_weight(dc) * lv
@@ -418,15 +422,16 @@ def depth_scale_terms(target: torch.Tensor, source: torch.Tensor, disp_t: torch.
     if loss_cfg.smoothness:
         h, w = disp_t.shape[-2:]
         img = target if (h, w) == (H, W) else F.interpolate(target, size=(h, w), mode="area")
-        out["smoothness"] = smoothness_loss(_disp_to_depth(disp_t, min_depth, max_depth), img) / (2 ** scale)
+        out["smoothness"] = smoothness_loss(disp_to_depth(disp_t, min_depth, max_depth), img) / (2 ** scale)
     return out
 
 
 def compute_losses(batch: dict, outputs_t: dict, outputs_s: dict, T_t2s: Optional[torch.Tensor], loss_cfg,
-                   camera_model: str, weighting: Optional[TaskWeighting] = None, model_cfg=None) -> dict:
+                   camera_model: str, weighting: Optional[TaskWeighting] = None,
+                   model_cfg: Optional[ModelConfig] = None) -> dict:
     """All losses of one batch; see the module docstring for the exact contract."""
-    min_depth = float(getattr(model_cfg, "min_depth", 0.1))
-    max_depth = float(getattr(model_cfg, "max_depth", 20.0))
+    model_cfg = model_cfg if model_cfg is not None else ModelConfig()
+    min_depth, max_depth = float(model_cfg.min_depth), float(model_cfg.max_depth)
     has_depth = "disp" in outputs_t
     has_lumen = "lumen_logits" in outputs_t
     if not (has_depth or has_lumen):

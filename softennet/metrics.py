@@ -222,9 +222,9 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
                 n_frames += image.shape[0]
                 if "disp" in out:
                     saw_depth = True
-                    _depth_batch(model, out["disp"][0], batch, per_image, F)
+                    _depth_batch(model, out["disp"][0], batch, per_image)
                     if hasattr(model, "pose") and "source" in batch and "cam" in batch:
-                        _photometric_batch(model, image, out["disp"][0], batch, camera_model, device, photo, F)
+                        _photometric_batch(model, image, out["disp"][0], batch, camera_model, device, photo)
                 if "lumen_logits" in out:
                     saw_lumen = True
                     logits = out["lumen_logits"].float()
@@ -254,8 +254,10 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
     return result
 
 
-def _photometric_batch(model, target, disp, batch: dict, camera_model: str, device, photo: dict, F) -> None:
+def _photometric_batch(model, target, disp, batch: dict, camera_model: str, device, photo: dict) -> None:
     """Per-frame photometric error of the predicted warp and of the unwarped source (see evaluate)."""
+    import torch.nn.functional as F
+
     from softennet.geometry.warp import view_synthesis
     from softennet.losses import photometric_map
 
@@ -276,8 +278,10 @@ def _photometric_batch(model, target, disp, batch: dict, camera_model: str, devi
         photo[key].extend(per_frame[keep].tolist())
 
 
-def _depth_batch(model, disp, batch: dict, per_image: dict, F) -> None:
+def _depth_batch(model, disp, batch: dict, per_image: dict) -> None:
     """Depth metrics of each frame of one batch with ground truth, appended to ``per_image``."""
+    import torch.nn.functional as F
+
     gt = batch["depth_target"]
     has = batch.get("has_depth")
     if gt.ndim == 3:
@@ -290,9 +294,9 @@ def _depth_batch(model, disp, batch: dict, per_image: dict, F) -> None:
     if hasattr(model, "depth"):
         depth = model.depth(disp)
     else:
-        from softennet.nets.build import disp_to_depth
+        from softennet.geometry.depth import disp_to_depth
 
-        depth = disp_to_depth(disp, getattr(model, "min_depth", 0.1), getattr(model, "max_depth", 20.0))
+        depth = disp_to_depth(disp, model.min_depth, model.max_depth)
     depth = depth.cpu().numpy()
     gt = gt.cpu().numpy()
     for b in range(gt.shape[0]):

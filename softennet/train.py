@@ -4,19 +4,25 @@
 
 - ``config.yaml``   the resolved configuration
 - ``metrics.jsonl`` one JSON object per line: ``{"kind": "train", ...}`` every ``log_every_steps``
-  steps (losses, alpha, lr, g1/g2, pairs/s) and ``{"kind": "val", ...}`` per evaluation
-- ``metrics.json``  final test metrics of the best checkpoint (written last: its presence means done)
+  steps (losses, alpha, lr, g1/g2, pairs/s) and ``{"kind": "val", ...}`` per evaluation; ``epoch``
+  is the 0-based index of the epoch in progress (train) or just evaluated (val), ``step`` the
+  global step
+- ``metrics.json``  final test metrics of the best checkpoint (written last: its presence means done),
+  with ``best_epoch`` (0-based index), ``best_metric``, ``best_value``, ``epochs_completed``,
+  ``global_step``, ``train_wall_s``, ``camera_model``
 - ``checkpoints/last.pt`` and ``checkpoints/best.pt`` (atomic), ``log.txt``, ``env.json``
 
-``best.pt`` holds weights only (model, task weighting, epoch, step, the selection value), since
-nothing resumes from it. ``last.pt`` holds the full training state while the run is in progress;
-once ``metrics.json`` is written it is rewritten to the same weights-only form holding the final
-epoch's weights (``"complete": True``), as a finished run's optimiser state can never be used again
-(another epoch count is another configuration). That keeps a finished two-task run at about a third
-of the disk it would need.
+Checkpoints are written and read through :mod:`softennet.checkpoint` (their layout and the
+meaning of their epoch fields are documented there). ``best.pt`` holds weights only (model, task
+weighting and the metadata: epochs completed, global step, the selection value), since nothing
+resumes from it. ``last.pt`` holds the full training state while the run is in progress; once
+``metrics.json`` is written it is rewritten to the same weights-only form holding the final epoch's
+weights (``complete=True``), as a finished run's optimiser state can never be used again (another
+epoch count is another configuration). That keeps a finished two-task run at about a third of the
+disk it would need.
 
 An interrupted run resumes from ``checkpoints/last.pt``: model, optimiser, schedulers, task weights,
-AMP scaler, RNG states, epoch, position in the epoch's data order and the length of
+AMP scaler, RNG states, epochs completed, position in the epoch's data order and the length of
 ``metrics.jsonl`` at that moment are restored, so a resumed CPU run ends with the same numbers as an
 uninterrupted one.
 """
@@ -32,10 +38,17 @@ from typing import Any, Callable, Optional, Union
 
 import numpy as np
 import torch
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from torch.utils.data import DataLoader, Subset
 
-from softennet.config import Config, config_hash, dump_yaml, load_config, to_dict
+from softennet.checkpoint import CheckpointError, CheckpointMeta, load_weights, read_checkpoint, save_checkpoint
+from softennet.config import Config, config_hash, dump_yaml, load_config
+from softennet.data.pairs import build_datasets
 from softennet.errors import UserError
-from softennet.runfiles import append_jsonl, atomic_write_text, atomic_torch_save, env_info, truncate_jsonl
+from softennet.losses import build_weighting, compute_losses
+from softennet.metrics import evaluate
+from softennet.nets.build import build_model
+from softennet.runfiles import append_jsonl, atomic_write_text, env_info, truncate_jsonl
 
 
 class NonFiniteLossError(RuntimeError):
@@ -77,11 +90,12 @@ def _rng_state() -> dict:
 
 
 def _set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
+    # the generators take CPU byte tensors, wherever the checkpoint was mapped to
+    torch.set_rng_state(state["torch"].cpu())
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
 
 
 def _to_device(batch: dict, device: torch.device) -> dict:
@@ -112,10 +126,6 @@ class Trainer:
     """Holds the state of one training run; :func:`train` is the public entry point."""
 
     def __init__(self, cfg: Config, run_dir: Path, progress: Union[None, bool, ProgressFn] = None):
-        from softennet.data.pairs import build_datasets
-        from softennet.losses import TaskWeighting
-        from softennet.nets.build import build_model
-
         self.cfg = cfg
         self.run_dir = run_dir
         self.ckpt_dir = run_dir / "checkpoints"
@@ -132,10 +142,9 @@ class Trainer:
         self.camera_model = self.datasets["train"].camera_model
         self.model = build_model(cfg.model).to(self.device)
         self.has_depth = "depth" in cfg.model.tasks
-        self.has_lumen = "lumen" in cfg.model.tasks
-        self.weighting = None
-        if cfg.loss.weighting == "learned" and self.has_depth and self.has_lumen:
-            self.weighting = TaskWeighting(rho_clamp=cfg.loss.rho_clamp).to(self.device)
+        self.weighting = build_weighting(cfg.loss, cfg.model.tasks)
+        if self.weighting is not None:
+            self.weighting.to(self.device)
         groups = [{"params": [p for p in self.model.parameters() if p.requires_grad],
                    "weight_decay": cfg.optim.weight_decay}]
         if self.weighting is not None:
@@ -151,7 +160,7 @@ class Trainer:
             raise UserError(f"data: the training split is empty ({cfg.data.dataset} at {cfg.data.root or 'phantom cache'})")
         batches = n_train // cfg.train.batch_size or 1
         self.steps_per_epoch = min(batches, cfg.train.max_steps_per_epoch or batches)
-        self.epoch = 0
+        self.epochs_completed = 0  # also the 0-based index of the epoch in progress
         self.step_in_epoch = 0
         self.global_step = 0
         self.best_value: Optional[float] = None
@@ -159,80 +168,75 @@ class Trainer:
         self.wall_s = 0.0
 
     # -- checkpoints -----------------------------------------------------------------------
-    def _state(self) -> dict:
-        """The full resumable state: the weights plus optimiser, schedulers, RNG and data position."""
+    def _meta(self, complete: bool = False) -> CheckpointMeta:
+        return CheckpointMeta(epochs_completed=self.epochs_completed, global_step=self.global_step,
+                              best_value=self.best_value, best_epoch=self.best_epoch,
+                              config_hash=config_hash(self.cfg), camera_model=self.camera_model,
+                              complete=complete, wall_s=self.wall_s)
+
+    def _weighting_state(self) -> Optional[dict]:
+        return self.weighting.state_dict() if self.weighting is not None else None
+
+    def _training_state(self) -> dict:
+        """What resuming needs beyond the weights: optimiser, schedulers, RNG and data position."""
         return {
-            **self._weights(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
             "rng": _rng_state(),
             "step_in_epoch": self.step_in_epoch,
-            "data_order": epoch_order(len(self.datasets["train"]), self.cfg.seed, self.epoch),
+            "data_order": epoch_order(len(self.datasets["train"]), self.cfg.seed, self.epochs_completed),
             "jsonl_lines": _count_lines(self.jsonl),
-            "wall_s": self.wall_s,
-        }
-
-    def _weights(self) -> dict:
-        """What evaluation, export and prediction need: no optimiser, scheduler or RNG state."""
-        return {
-            "model": self.model.state_dict(),
-            "weighting": self.weighting.state_dict() if self.weighting is not None else None,
-            "epoch": self.epoch,
-            "global_step": self.global_step,
-            "best_value": self.best_value,
-            "best_epoch": self.best_epoch,
-            "config_hash": config_hash(self.cfg),
-            "camera_model": self.camera_model,
         }
 
     def save(self, name: str) -> None:
         """``last``: the full resumable state; ``best``: weights only."""
-        state = self._weights() if name == "best" else self._state()
-        atomic_torch_save(state, self.ckpt_dir / f"{name}.pt")
+        training = self._training_state() if name == "last" else None
+        save_checkpoint(self.ckpt_dir / f"{name}.pt", self._meta(), self.model.state_dict(),
+                        self._weighting_state(), training)
 
-    def _final_weights(self) -> dict:
+    def _final_weights(self) -> tuple[dict, Optional[dict]]:
         """The weights as training left them, copied (loading best.pt afterwards overwrites them in place)."""
-        state = self._weights()
-        state["model"] = {k: v.detach().clone() for k, v in state["model"].items()}
-        if state["weighting"] is not None:
-            state["weighting"] = {k: v.detach().clone() for k, v in state["weighting"].items()}
-        state.update(complete=True, wall_s=self.wall_s)
-        return state
+        clone = lambda state: {k: v.detach().clone() for k, v in state.items()}
+        weighting = self._weighting_state()
+        return clone(self.model.state_dict()), (clone(weighting) if weighting is not None else None)
 
     def try_resume(self) -> bool:
         path = self.ckpt_dir / "last.pt"
         if not path.exists():
             return False
         try:
-            state = torch.load(path, map_location=self.device, weights_only=False)
-        except Exception as exc:  # a corrupt checkpoint is never silently replaced
-            raise UserError(f"{path}: cannot load checkpoint ({exc}); move it away to restart the run") from None
-        if state.get("config_hash") != config_hash(self.cfg):
-            raise UserError(f"{path}: checkpoint belongs to another configuration "
-                            f"({state.get('config_hash')} != {config_hash(self.cfg)})")
-        self.model.load_state_dict(state["model"])
-        if self.weighting is not None and state["weighting"] is not None:
-            self.weighting.load_state_dict(state["weighting"])
-        self.epoch, self.global_step = state["epoch"], state["global_step"]
-        self.best_value, self.best_epoch = state["best_value"], state["best_epoch"]
-        self.wall_s = state.get("wall_s", 0.0)
-        if state.get("complete"):  # a finished run: nothing left to train, only to evaluate again
-            self.log(f"{path}: run already complete at epoch {self.epoch}; evaluating again")
+            ckpt = read_checkpoint(path, map_location=self.device)
+        except CheckpointError as exc:  # a corrupt checkpoint is never silently replaced
+            raise CheckpointError(f"{exc}; move it away to restart the run") from None
+        meta = ckpt.meta
+        if meta.config_hash != config_hash(self.cfg):
+            raise CheckpointError(f"{path}: checkpoint belongs to another configuration "
+                                  f"({meta.config_hash} != {config_hash(self.cfg)})")
+        load_weights(ckpt, self.model, self.weighting)
+        self.epochs_completed, self.global_step = meta.epochs_completed, meta.global_step
+        self.best_value, self.best_epoch = meta.best_value, meta.best_epoch
+        self.wall_s = meta.wall_s or 0.0
+        if meta.complete:  # a finished run: nothing left to train, only to evaluate again
+            self.log(f"{path}: run already complete after {self.epochs_completed} epochs; evaluating again")
             return True
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        self.scaler.load_state_dict(state["scaler"])
-        _set_rng_state(state["rng"])
-        self.step_in_epoch = state["step_in_epoch"]
-        truncate_jsonl(self.jsonl, state["jsonl_lines"])
-        self.log(f"resumed from {path} at epoch {self.epoch} step {self.global_step}")
+        if ckpt.training is None:
+            raise CheckpointError(f"{path}: neither complete nor holding a training state; move it away "
+                                  "to restart the run")
+        self._restore_training(ckpt.training)
+        self.log(f"resumed from {path} after {self.epochs_completed} epochs, step {self.global_step}")
         return True
+
+    def _restore_training(self, training: dict) -> None:
+        self.optimizer.load_state_dict(training["optimizer"])
+        self.scheduler.load_state_dict(training["scheduler"])
+        self.scaler.load_state_dict(training["scaler"])
+        _set_rng_state(training["rng"])
+        self.step_in_epoch = training["step_in_epoch"]
+        truncate_jsonl(self.jsonl, training["jsonl_lines"])
 
     # -- one step --------------------------------------------------------------------------
     def _forward_losses(self, batch: dict) -> dict:
-        from softennet.losses import compute_losses
-
         target, source = batch["target"], batch["source"]
         # both frames in one batch through the networks; the pose decoder reuses their depth encoding
         both = self.model(torch.cat([target, source], 0), return_features=self.has_depth)
@@ -267,8 +271,6 @@ class Trainer:
 
     # -- evaluation --------------------------------------------------------------------------
     def evaluate(self, split: str) -> dict:
-        from softennet.metrics import evaluate
-
         return evaluate(self.model, self.datasets[split], self.cfg.eval, self.device,
                         max_frames=self.cfg.data.max_eval_frames)
 
@@ -283,84 +285,89 @@ class Trainer:
         return value < self.best_value if self.cfg.eval.best_mode == "min" else value > self.best_value
 
     # -- the loop --------------------------------------------------------------------------
-    def _loader(self, order: list[int]):
-        from torch.utils.data import DataLoader
-
+    def _loader(self, order: list[int]) -> DataLoader:
         bs = self.cfg.train.batch_size
         start = self.step_in_epoch * bs
         indices = order[start:self.steps_per_epoch * bs]
         ds = self.datasets["train"]
-        return DataLoader(torch.utils.data.Subset(ds, indices), batch_size=bs, shuffle=False, drop_last=True,
+        return DataLoader(Subset(ds, indices), batch_size=bs, shuffle=False, drop_last=True,
                           num_workers=self.cfg.data.num_workers, pin_memory=self.device.type == "cuda")
 
     def run(self) -> dict:
-        cfg = self.cfg
-        total_steps = cfg.train.epochs * self.steps_per_epoch
-        reporter = _Reporter(self.progress, total_steps, self.global_step)
+        reporter = _Reporter(self.progress, self.cfg.train.epochs * self.steps_per_epoch, self.global_step)
         try:
-            while self.epoch < cfg.train.epochs:
-                alpha = cfg.alpha.at(self.epoch)
-                if hasattr(self.model, "set_alpha"):
-                    self.model.set_alpha(alpha)
-                ds = self.datasets["train"]
-                if hasattr(ds, "set_epoch"):
-                    ds.set_epoch(self.epoch)
-                order = epoch_order(len(ds), cfg.seed, self.epoch)
-                t_last = time.perf_counter()
-                pairs_since = 0
-                for batch in self._loader(order):
-                    t0 = time.perf_counter()
-                    losses = self.train_step(batch)
-                    self.step_in_epoch += 1
-                    self.global_step += 1
-                    pairs_since += batch["target"].shape[0]
-                    self.wall_s += time.perf_counter() - t0
-                    now = time.perf_counter()
-                    pairs_per_s = pairs_since / max(now - t_last, 1e-9)
-                    scalars = {k: _scalar(v) for k, v in losses.items()}
-                    if self.global_step % cfg.train.log_every_steps == 0 or self.step_in_epoch == self.steps_per_epoch:
-                        append_jsonl(self.jsonl, {
-                            "kind": "train", "epoch": self.epoch, "step": self.global_step, "alpha": alpha,
-                            "lr": self.optimizer.param_groups[0]["lr"], **scalars,
-                            "pairs_per_s": round(pairs_per_s, 3)})
-                        t_last, pairs_since = now, 0
-                    reporter.step(self.epoch, self.global_step, scalars, pairs_per_s)
-                    if self.global_step % cfg.train.checkpoint_every_steps == 0:
-                        self.save("last")
-                # end of epoch
-                self.scheduler.step()
-                finished_epoch = self.epoch
-                if (finished_epoch + 1) % cfg.train.eval_every_epochs == 0 or finished_epoch + 1 == cfg.train.epochs:
-                    val = self.evaluate(cfg.eval.val_split)
-                    append_jsonl(self.jsonl, {"kind": "val", "epoch": finished_epoch, "step": self.global_step,
-                                              "split": cfg.eval.val_split, **val})
-                    self.log(f"epoch {finished_epoch} {cfg.eval.val_split}: "
-                             + ", ".join(f"{k}={v:.4f}" for k, v in val.items() if isinstance(v, float)))
-                    if self._is_better(val):
-                        self.best_value = val.get(cfg.eval.best_metric)
-                        self.best_epoch = finished_epoch
-                        self.epoch, self.step_in_epoch = finished_epoch + 1, 0
-                        self.save("best")
-                self.epoch, self.step_in_epoch = finished_epoch + 1, 0
-                self.save("last")
+            while self.epochs_completed < self.cfg.train.epochs:
+                epoch = self.epochs_completed  # the 0-based index of the epoch trained now
+                self._train_epoch(epoch, reporter)
+                self._end_epoch(epoch)
         finally:
             reporter.close()
         return self.finish()
 
+    def _train_epoch(self, epoch: int, reporter: "_Reporter") -> None:
+        """The remaining steps of epoch ``epoch`` (all of them unless resumed mid-epoch)."""
+        cfg = self.cfg
+        alpha = cfg.alpha.at(epoch)
+        if hasattr(self.model, "set_alpha"):
+            self.model.set_alpha(alpha)
+        ds = self.datasets["train"]
+        if hasattr(ds, "set_epoch"):
+            ds.set_epoch(epoch)
+        order = epoch_order(len(ds), cfg.seed, epoch)
+        t_last = time.perf_counter()
+        pairs_since = 0
+        for batch in self._loader(order):
+            t0 = time.perf_counter()
+            losses = self.train_step(batch)
+            self.step_in_epoch += 1
+            self.global_step += 1
+            pairs_since += batch["target"].shape[0]
+            self.wall_s += time.perf_counter() - t0
+            now = time.perf_counter()
+            pairs_per_s = pairs_since / max(now - t_last, 1e-9)
+            scalars = {k: _scalar(v) for k, v in losses.items()}
+            if self.global_step % cfg.train.log_every_steps == 0 or self.step_in_epoch == self.steps_per_epoch:
+                append_jsonl(self.jsonl, {
+                    "kind": "train", "epoch": epoch, "step": self.global_step, "alpha": alpha,
+                    "lr": self.optimizer.param_groups[0]["lr"], **scalars,
+                    "pairs_per_s": round(pairs_per_s, 3)})
+                t_last, pairs_since = now, 0
+            reporter.step(epoch, self.global_step, scalars, pairs_per_s)
+            if self.global_step % cfg.train.checkpoint_every_steps == 0:
+                self.save("last")
+
+    def _end_epoch(self, epoch: int) -> None:
+        """After epoch ``epoch``: step the LR schedule, evaluate when due, keep best.pt, save last.pt."""
+        cfg = self.cfg
+        self.scheduler.step()
+        if (epoch + 1) % cfg.train.eval_every_epochs == 0 or epoch + 1 == cfg.train.epochs:
+            val = self.evaluate(cfg.eval.val_split)
+            append_jsonl(self.jsonl, {"kind": "val", "epoch": epoch, "step": self.global_step,
+                                      "split": cfg.eval.val_split, **val})
+            self.log(f"epoch {epoch} {cfg.eval.val_split}: "
+                     + ", ".join(f"{k}={v:.4f}" for k, v in val.items() if isinstance(v, float)))
+            if self._is_better(val):
+                self.best_value = val.get(cfg.eval.best_metric)
+                self.best_epoch = epoch
+                self.epochs_completed, self.step_in_epoch = epoch + 1, 0
+                self.save("best")
+        self.epochs_completed, self.step_in_epoch = epoch + 1, 0
+        self.save("last")
+
     def finish(self) -> dict:
-        final = self._final_weights()
+        final_model, final_weighting = self._final_weights()
         best = self.ckpt_dir / "best.pt"
         if best.exists():
-            state = torch.load(best, map_location=self.device, weights_only=False)
-            self.model.load_state_dict(state["model"])
+            load_weights(read_checkpoint(best, map_location=self.device), self.model, self.weighting)
         test = self.evaluate("test")
         result = {**test, "best_epoch": self.best_epoch, "best_metric": self.cfg.eval.best_metric,
-                  "best_value": self.best_value, "epochs": self.cfg.train.epochs, "steps": self.global_step,
-                  "train_wall_s": round(self.wall_s, 3), "camera_model": self.camera_model}
+                  "best_value": self.best_value, "epochs_completed": self.epochs_completed,
+                  "global_step": self.global_step, "train_wall_s": round(self.wall_s, 3),
+                  "camera_model": self.camera_model}
         atomic_write_text(self.run_dir / "metrics.json", json.dumps(result, indent=2, sort_keys=True))
         # last.pt becomes the final weights only after metrics.json: a crash before that must still
         # find the full training state
-        atomic_torch_save(final, self.ckpt_dir / "last.pt")
+        save_checkpoint(self.ckpt_dir / "last.pt", self._meta(complete=True), final_model, final_weighting)
         self.log("finished: " + ", ".join(f"{k}={v:.4f}" for k, v in test.items() if isinstance(v, float)))
         return result
 
@@ -380,8 +387,6 @@ class _Reporter:
         self.bar = None
         self.total = total
         if progress is None or progress is True:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
             self.bar = Progress(TextColumn("[bold]train[/] ep {task.fields[epoch]}"), BarColumn(),
                                 MofNCompleteColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
                                 transient=False)

@@ -29,26 +29,24 @@ def tiny_config(cache: Path):
         "data.cache_dir": str(cache), "data.max_eval_frames": 4, "device": "cpu"})
 
 
-def make_run(run_dir: Path, cfg, seed: int = 0) -> None:
+def make_run(run_dir: Path, cfg, write_checkpoint, seed: int = 0) -> None:
     """A run directory as train() leaves it: config.yaml, metrics.json, checkpoints/best.pt."""
     from softennet.nets.build import build_model
 
     torch.manual_seed(seed)
     net = build_model(cfg.model)
     net.set_alpha(0.5)  # guidance well away from 0, so PAC differs from a plain convolution
-    (run_dir / "checkpoints").mkdir(parents=True)
-    (run_dir / "config.yaml").write_text(dump_yaml(cfg))
+    write_checkpoint(run_dir, cfg, net, "best", epochs_completed=3, global_step=42)
     (run_dir / "metrics.json").write_text(json.dumps(METRICS))
-    torch.save({"model": net.state_dict(), "epoch": 3, "step": 42}, run_dir / "checkpoints" / "best.pt")
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
+def exported(tmp_path_factory, write_checkpoint):
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("export")
     cfg = tiny_config(root / "cache")
     run_dir = root / "runs" / "abc123"
-    make_run(run_dir, cfg)
+    make_run(run_dir, cfg, write_checkpoint)
     out = root / "model"
     # the legacy exporter here for speed (about 3x faster); the default one is tested below (slow)
     rc = main(["export", "--run", str(run_dir), "--out", str(out), "--n-frames", "4", "--latency-repeats", "3",
@@ -57,9 +55,10 @@ def exported(tmp_path_factory):
 
 
 def load_inference(run_dir: Path):
-    from softennet.export import load_run
+    from softennet.checkpoint import load_run
+    from softennet.nets.build import InferenceModel
 
-    return load_run(run_dir)[1]
+    return InferenceModel(load_run(run_dir, "best").model).eval()
 
 
 def test_export_passes_parity_and_writes_card(exported):
@@ -73,7 +72,8 @@ def test_export_passes_parity_and_writes_card(exported):
     for s in par["sets"].values():
         assert s["depth_max_rel_err"] <= DEPTH_REL_TOL and s["lumen_argmax_agreement"] >= 0.999
         assert 0 <= s["depth_max_abs_err_cm"] < 1e-2
-    assert card["source"]["run_id"] == "abc123" and card["source"]["checkpoint"]["step"] == 42
+    assert card["source"]["run_id"] == "abc123" and card["source"]["checkpoint"]["global_step"] == 42
+    assert card["source"]["checkpoint"]["epochs_completed"] == 3
     assert card["config"] == exported["cfg"].model_dump(mode="json")
     assert card["metrics"] == METRICS
     assert card["input"]["image"]["shape"] == ["N", 3, 64, 64]
@@ -85,6 +85,7 @@ def test_export_passes_parity_and_writes_card(exported):
     assert lat["speedup"] == pytest.approx(lat["torch_eager"]["median_ms"] / lat["onnxruntime"]["median_ms"])
     md = (out / CARD_MD).read_text()
     assert "**Status: VERIFIED**" in md and "abc123" in md and "| real_frames | 4 |" in md
+    assert "(3 epochs completed, step 42)" in md
     assert not list(out.glob(".*tmp*"))
 
 
@@ -203,7 +204,7 @@ def test_export_errors_name_the_file(exported, tmp_path, capsys):
     run.mkdir()
     (run / "config.yaml").write_text(dump_yaml(exported["cfg"]))
     assert main(["export", "--run", str(run), "--out", str(tmp_path / "o"), "--quiet"]) == 2
-    assert f"{run / 'checkpoints' / 'best.pt'}: best checkpoint not found" in capsys.readouterr().err
+    assert f"{run / 'checkpoints' / 'best.pt'}: no such checkpoint" in capsys.readouterr().err
     junk = tmp_path / "junk.onnx"
     junk.write_bytes(b"not onnx at all")
     assert main(["export", "--run", str(exported["run_dir"]), "--out", str(tmp_path / "o"), "--onnx", str(junk),

@@ -444,13 +444,13 @@ def test_mask_clip_and_occlusion_switches_change_the_photometric_term():
     # with every switch off the photometric term is the plain mean of L_v over all pixels
     bare = run(validity_mask=False, ego_mask=False, clip=False, occlusion_weight=False, consistency=False,
                smoothness=False)
+    from softennet.geometry.depth import disp_to_depth
     from softennet.geometry.warp import view_synthesis
-    from softennet.nets.build import disp_to_depth
 
     ref = 0.0
     for s in range(4):
         d = F.interpolate(out_t["disp"][s], size=(H, W), mode="bilinear", align_corners=False)
-        synth = view_synthesis(batch["source"], disp_to_depth(d), T, batch["cam"], "pinhole")["image"]
+        synth = view_synthesis(batch["source"], disp_to_depth(d, 0.1, 20.0), T, batch["cam"], "pinhole")["image"]
         ref += photometric_map(batch["target"], synth).mean().item() / 4
     assert bare["photometric"].item() == pytest.approx(ref, rel=1e-5)
     assert set(bare) == {"photometric", "valid_fraction", "depth", "total"}

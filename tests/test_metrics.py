@@ -147,7 +147,7 @@ class _KnownModel(nn.Module):
         self.min_depth, self.max_depth = 0.1, 20.0
 
     def depth(self, disp):
-        from softennet.nets.build import disp_to_depth
+        from softennet.geometry.depth import disp_to_depth
 
         return disp_to_depth(disp, self.min_depth, self.max_depth)
 
@@ -237,8 +237,8 @@ def _simcol_fixture(root, names=("S1", "S2", "S3"), n=5, size=32):
 
 
 @pytest.fixture
-def run_dir(tmp_path):
-    from softennet.config import dump_yaml, load_config
+def run_dir(tmp_path, write_checkpoint):
+    from softennet.config import load_config
     from softennet.nets.build import build_model
 
     data = tmp_path / "data"
@@ -247,11 +247,9 @@ def run_dir(tmp_path):
                        "model": {"tasks": ["depth", "lumen"], "pathway": "conv"},
                        "eval": {"batch_size": 4}, "device": "cpu"})
     run = tmp_path / "run"
-    (run / "checkpoints").mkdir(parents=True)
-    (run / "config.yaml").write_text(dump_yaml(cfg))
     torch.manual_seed(0)
     model = build_model(cfg.model)
-    torch.save({"model": model.state_dict(), "epoch": 3}, run / "checkpoints" / "best.pt")
+    write_checkpoint(run, cfg, model, "best", epochs_completed=3, global_step=12)
     return run, cfg, model
 
 
@@ -267,7 +265,8 @@ def test_eval_command_json_matches_direct_evaluate(run_dir, capsys):
     test = build_datasets(cfg.data)["test"]
     direct = evaluate(model, test, cfg.eval, "cpu")
     assert got["n_frames"] == len(test) == 5  # the last sequence is the test split
-    assert got["split"] == "test" and got["checkpoint"] == "best" and got["epochs_trained"] == 3
+    assert got["split"] == "test" and got["checkpoint"] == "best" and got["epochs_completed"] == 3
+    assert got["global_step"] == 12
     for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "lumen_iou", "mean_iou", "scale_median"):
         assert got[k] == pytest.approx(direct[k], rel=1e-6, abs=1e-9)
     assert 0 <= got["a1"] <= got["a2"] <= got["a3"] <= 1
@@ -343,7 +342,7 @@ class _FixedPoseModel(nn.Module):
         self.min_depth, self.max_depth = 0.1, 20.0
 
     def depth(self, disp):
-        from softennet.nets.build import disp_to_depth
+        from softennet.geometry.depth import disp_to_depth
 
         return disp_to_depth(disp, self.min_depth, self.max_depth)
 

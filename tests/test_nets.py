@@ -10,7 +10,8 @@ import torch.nn.functional as F
 import torchvision
 
 from softennet.config import ModelConfig
-from softennet.nets.build import InferenceModel, build_model, count_parameters, disp_to_depth
+from softennet.geometry.depth import disp_to_depth
+from softennet.nets.build import InferenceModel, build_model, count_parameters
 from softennet.nets.decoders import DECODER_CHANNELS, DepthDecoder, LumenDecoder
 from softennet.nets.encoder import PretrainedWeightsError, ResNetEncoder
 from softennet.nets.pathways import SimplePathwayLayer, TFGLayer

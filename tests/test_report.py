@@ -430,7 +430,7 @@ def test_run_state_follows_the_store(tmp_path):
 # the qualitative grid
 
 
-def test_qualitative_grid_from_a_saved_checkpoint(tmp_path):
+def test_qualitative_grid_from_a_saved_checkpoint(tmp_path, write_checkpoint):
     torch = pytest.importorskip("torch")
     import numpy as np
 
@@ -442,9 +442,8 @@ def test_qualitative_grid_from_a_saved_checkpoint(tmp_path):
     cfg = load_config("cpu", {"model.pathway": "none"})  # both tasks, no PAC: cheap on a shared CPU
     torch.manual_seed(0)
     model = build_model(cfg.model)
-    (tmp_path / "checkpoints").mkdir()
-    torch.save({"model": model.state_dict(), "epoch": 1}, tmp_path / "checkpoints" / "best.pt")
-    loaded = load_model(tmp_path, cfg)
+    write_checkpoint(tmp_path, cfg, model, "best")
+    loaded = load_model(tmp_path)
     g = torch.Generator().manual_seed(1)
     dataset = [{"target": torch.rand(3, 32, 32, generator=g),
                 "depth_target": 1 + 10 * torch.rand(1, 32, 32, generator=g),
@@ -467,12 +466,13 @@ def test_qualitative_grid_from_a_saved_checkpoint(tmp_path):
 
 def test_load_model_without_checkpoint_is_a_data_error(tmp_path):
     pytest.importorskip("torch")
-    from softennet.config import load_config
+    from softennet.config import dump_yaml, load_config
     from softennet.errors import DataError
     from softennet.report.qualitative import load_model
 
-    with pytest.raises(DataError, match="best.pt"):
-        load_model(tmp_path, load_config("cpu"))
+    (tmp_path / "config.yaml").write_text(dump_yaml(load_config("cpu")))
+    with pytest.raises(DataError, match=r"best\.pt: no such checkpoint"):
+        load_model(tmp_path)
 
 
 def test_latex_and_markdown_escape_user_text():

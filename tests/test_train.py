@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from softennet.checkpoint import read_checkpoint
 from softennet.config import load_config
 from softennet.train import NonFiniteLossError, Trainer, train
 
@@ -57,14 +58,16 @@ def test_run_files_and_metrics(tmp_path):
     # the cpu preset keeps the last evaluation's checkpoint as best.pt
     assert metrics["best_metric"] == "last" and metrics["best_epoch"] == 1
     # a finished run keeps weights only: no optimiser state in either checkpoint
-    last = torch.load(run / "checkpoints/last.pt", weights_only=False)
-    best = torch.load(run / "checkpoints/best.pt", weights_only=False)
-    assert last["complete"] is True and last["global_step"] == 6 and last["epoch"] == 2
-    assert "optimizer" not in last and "optimizer" not in best and "rng" not in best
-    assert set(best["model"]) == set(last["model"])
+    last = read_checkpoint(run / "checkpoints/last.pt")
+    best = read_checkpoint(run / "checkpoints/best.pt")
+    assert last.meta.complete is True and last.meta.global_step == 6 and last.meta.epochs_completed == 2
+    assert last.training is None and best.training is None and best.meta.complete is False
+    assert best.meta.epochs_completed == best.meta.best_epoch + 1 == 2 and best.meta.camera_model == "pinhole"
+    assert last.weighting is not None and set(best.model) == set(last.model)
+    assert metrics["epochs_completed"] == 2 and metrics["global_step"] == 6
     # training a finished run again trains nothing and reports the same test metrics
     again = train(cfg, run, progress=False)
-    assert again["steps"] == 6
+    assert again["global_step"] == 6
     for key in ("abs_rel", "lumen_iou"):
         assert again[key] == pytest.approx(metrics[key], abs=1e-6), key
     assert len((run / "metrics.jsonl").read_text().splitlines()) == len(lines)
@@ -76,8 +79,9 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
     straight = train(cfg, tmp_path / "straight", progress=False)
     with pytest.raises(KeyboardInterrupt):
         train(cfg, tmp_path / "resumed", progress=_StopAt(5))  # last checkpoint at step 4 (mid epoch 1)
-    state = torch.load(tmp_path / "resumed/checkpoints/last.pt", weights_only=False)
-    assert state["global_step"] == 4 and state["epoch"] == 1 and state["step_in_epoch"] == 1
+    state = read_checkpoint(tmp_path / "resumed/checkpoints/last.pt")
+    assert state.meta.global_step == 4 and state.meta.epochs_completed == 1 and not state.meta.complete
+    assert state.training["step_in_epoch"] == 1
     resumed = train(cfg, tmp_path / "resumed", progress=False)
     for key in ("abs_rel", "rmse", "a1", "lumen_iou", "mean_iou"):
         assert resumed[key] == pytest.approx(straight[key], abs=1e-6), key
@@ -140,13 +144,14 @@ def test_finished_last_pt_holds_the_final_weights_whichever_checkpoint_is_best(t
     for mode in ("min", "max"):
         cfg = tiny_config(tmp_path, **{"eval.best_metric": "abs_rel", "eval.best_mode": mode})
         metrics = train(cfg, tmp_path / mode, progress=False)
-        states[mode] = {name: torch.load(tmp_path / mode / "checkpoints" / f"{name}.pt", weights_only=False)
+        states[mode] = {name: read_checkpoint(tmp_path / mode / "checkpoints" / f"{name}.pt")
                         for name in ("best", "last")}
-        assert states[mode]["last"]["complete"] is True
-        assert states[mode]["best"]["epoch"] == metrics["best_epoch"] + 1
-    assert {states["min"]["best"]["epoch"], states["max"]["best"]["epoch"]} == {1, 2}
-    for key, value in states["min"]["last"]["model"].items():
-        torch.testing.assert_close(states["max"]["last"]["model"][key], value, rtol=0, atol=0)
-    differ = [k for k, v in states["min"]["best"]["model"].items()
-              if v.is_floating_point() and not torch.equal(v, states["max"]["best"]["model"][k])]
+        assert states[mode]["last"].meta.complete is True
+        assert states[mode]["best"].meta.epochs_completed == metrics["best_epoch"] + 1
+        assert states[mode]["best"].meta.best_epoch == metrics["best_epoch"]
+    assert {states["min"]["best"].meta.epochs_completed, states["max"]["best"].meta.epochs_completed} == {1, 2}
+    for key, value in states["min"]["last"].model.items():
+        torch.testing.assert_close(states["max"]["last"].model[key], value, rtol=0, atol=0)
+    differ = [k for k, v in states["min"]["best"].model.items()
+              if v.is_floating_point() and not torch.equal(v, states["max"]["best"].model[k])]
     assert differ, "the two best checkpoints come from different epochs and must differ"

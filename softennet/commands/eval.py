@@ -8,56 +8,28 @@ from pathlib import Path
 
 def evaluate_run(run_dir: Path, split: str = "test", checkpoint: str = "best", device: str | None = None,
                  max_frames: int | None = None, progress=None) -> dict:
-    """Load ``run_dir/config.yaml`` and ``run_dir/checkpoints/<checkpoint>.pt``, rebuild the model and
-    the split's dataset, and return :func:`softennet.metrics.evaluate`'s metrics (plus provenance keys
-    ``split``, ``checkpoint``, ``epochs_trained``, ``camera_model``)."""
-    import torch
-
-    from softennet.config import load_config
+    """Load ``run_dir/config.yaml`` and ``run_dir/checkpoints/<checkpoint>.pt`` (best | last) with
+    :func:`softennet.checkpoint.load_run`, build the split's dataset, and return
+    :func:`softennet.metrics.evaluate`'s metrics plus provenance keys ``split``, ``checkpoint``,
+    ``epochs_completed``, ``global_step`` (the checkpoint's) and ``camera_model``."""
+    from softennet.checkpoint import load_run
     from softennet.data.pairs import build_datasets
     from softennet.errors import DataError, UserError
     from softennet.metrics import evaluate
-    from softennet.nets.build import build_model
     from softennet.train import resolve_device
 
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise UserError(f"{run_dir}: not a run directory (it does not exist)")
-    cfg_file = run_dir / "config.yaml"
-    if not cfg_file.is_file():
-        raise DataError(f"{cfg_file}: missing; is {run_dir} a run directory written by 'softennet train'?")
-    cfg = load_config(str(cfg_file))
-    ckpt = run_dir / "checkpoints" / f"{checkpoint}.pt"
-    if not ckpt.is_file():
-        have = sorted(p.stem for p in (run_dir / "checkpoints").glob("*.pt"))
-        raise DataError(f"{ckpt}: no such checkpoint (available: {', '.join(have) or 'none'})")
-    dev = resolve_device(device or cfg.device)
-    try:
-        # the trainer's checkpoints hold RNG states (numpy objects) next to the weights: a full
-        # unpickle, acceptable for a run directory this tool wrote itself
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise DataError(f"{ckpt}: cannot load checkpoint ({exc})") from None
-    if not isinstance(state, dict) or "model" not in state:
-        raise DataError(f"{ckpt}: expected a dict with key 'model' (a state_dict), got "
-                        f"{sorted(state) if isinstance(state, dict) else type(state).__name__}")
-    model = build_model(cfg.model)
-    try:
-        model.load_state_dict(state["model"])
-    except RuntimeError as exc:
-        first = str(exc).splitlines()[:3]
-        raise DataError(f"{ckpt}: weights do not match the model of {cfg_file}: {' '.join(first)}") from None
-    model.to(dev)
-    datasets = build_datasets(cfg.data, seed=cfg.seed)
+    run = load_run(run_dir, checkpoint)
+    dev = resolve_device(device or run.config.device)
+    run.model.to(dev)
+    datasets = build_datasets(run.config.data, seed=run.config.seed)
     if split not in datasets:
         raise UserError(f"--split: expected one of {', '.join(datasets)}, got {split!r}")
     dataset = datasets[split]
     if len(dataset) == 0:
-        raise DataError(f"data: the {split} split of {cfg.data.dataset} has no frames")
-    metrics = evaluate(model, dataset, cfg.eval, dev, max_frames=max_frames, progress=progress)
-    # the trainer stores the epoch to resume at, i.e. the number of epochs completed
-    metrics.update({"split": split, "checkpoint": checkpoint, "epochs_trained": state.get("epoch"),
-                    "camera_model": getattr(dataset, "camera_model", None)})
+        raise DataError(f"data: the {split} split of {run.config.data.dataset} has no frames")
+    metrics = evaluate(run.model, dataset, run.config.eval, dev, max_frames=max_frames, progress=progress)
+    metrics.update({"split": split, "checkpoint": checkpoint, "epochs_completed": run.meta.epochs_completed,
+                    "global_step": run.meta.global_step, "camera_model": dataset.camera_model})
     return metrics
 
 
@@ -86,7 +58,7 @@ def _run(args: argparse.Namespace) -> int:
         print(json.dumps(metrics, indent=2, sort_keys=True))
     else:
         _print_table(metrics, f"{args.run_dir}: {args.checkpoint}.pt on {args.split} "
-                     f"({metrics.get('epochs_trained')} epochs trained)")
+                     f"({metrics['epochs_completed']} epochs completed, step {metrics['global_step']})")
     return 0
 
 

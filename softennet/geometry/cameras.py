@@ -15,6 +15,8 @@ stay clean; always combine results with the returned ``valid`` mask.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 MODELS = ("pinhole", "double_sphere")
@@ -169,5 +171,4 @@ def cam_to_K(cam: torch.Tensor) -> torch.Tensor:
 
 def fov_focal(size: int, fov_deg: float) -> float:
     """Pinhole focal length (pixels) giving ``fov_deg`` across ``size`` pixels (edge to edge)."""
-    import math
     return size / 2 / math.tan(math.radians(fov_deg) / 2)

@@ -3,18 +3,16 @@ from __future__ import annotations
 
 from typing import Union
 
-from softennet.config import ModelConfig
-from softennet.nets.softennet import InferenceModel, SoftEnNet, count_parameters, disp_to_depth
+from softennet.config import ModelConfig, validate
+from softennet.nets.softennet import InferenceModel, SoftEnNet, count_parameters
 
-__all__ = ["build_model", "SoftEnNet", "InferenceModel", "disp_to_depth", "count_parameters"]
+__all__ = ["build_model", "SoftEnNet", "InferenceModel", "count_parameters"]
 
 
 def build_model(model_cfg: Union[ModelConfig, dict]) -> SoftEnNet:
     """The network a configuration describes: tasks, pathway kind/levels/directions, pretrained
     encoders (local file), depth range. Random initialisation follows torch's current RNG state."""
     if isinstance(model_cfg, dict):
-        from softennet.config import validate
-
         model_cfg = validate({"model": model_cfg}, "<model config>").model
     if not isinstance(model_cfg, ModelConfig):
         raise TypeError(f"build_model: expected a ModelConfig or dict, got {type(model_cfg).__name__}")

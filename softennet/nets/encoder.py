@@ -13,6 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+import torchvision
 from torch import nn
 
 from softennet.errors import UserError
@@ -28,8 +29,6 @@ class PretrainedWeightsError(UserError):
 def load_resnet18_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     """Read a torchvision ``resnet18`` state_dict file (``fc.*`` keys optional) and check its keys and
     shapes against torchvision's ResNet18. Errors name the file and what is wrong."""
-    import torchvision
-
     path = Path(path).expanduser()
     if not path.is_file():
         raise PretrainedWeightsError(f"{path}: pretrained weights file does not exist "
@@ -61,8 +60,6 @@ def load_resnet18_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
 
 def _torchvision_imagenet_resnet18():
     """torchvision's own ImageNet weights (downloaded into the torch hub cache on first use)."""
-    import torchvision
-
     try:
         return torchvision.models.resnet18(weights=torchvision.models.ResNet18_Weights.IMAGENET1K_V1)
     except Exception as exc:  # no network, proxy, corrupt cache...
@@ -80,8 +77,6 @@ class ResNetEncoder(nn.Module):
 
     def __init__(self, pretrained: str | Path | None = None):
         super().__init__()
-        import torchvision
-
         if pretrained is not None and str(pretrained) == TORCHVISION_WEIGHTS:
             net = _torchvision_imagenet_resnet18()
         else:

@@ -13,21 +13,12 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from softennet.geometry.depth import disp_to_depth
 from softennet.geometry.pose import invert_pose
 from softennet.nets.decoders import LEVELS, DepthDecoder, LumenDecoder
 from softennet.nets.encoder import ResNetEncoder
 from softennet.nets.pathways import CrossPathways
 from softennet.nets.pose import PoseDecoder
-
-
-def disp_to_depth(disp: torch.Tensor, min_depth: float = 0.1, max_depth: float = 20.0) -> torch.Tensor:
-    """Sigmoid disparity d in [0, 1] -> depth (cm) = 1 / (1/max_depth + (1/min_depth - 1/max_depth) * d).
-
-    d = 0 gives max_depth, d = 1 gives min_depth. Any shape; the output has the input's shape.
-    """
-    min_disp = 1.0 / max_depth
-    max_disp = 1.0 / min_depth
-    return 1.0 / (min_disp + (max_disp - min_disp) * disp)
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:

@@ -228,8 +228,7 @@ def _qualitative(report: Report, qual, fig_dir: Path, n_frames: int, strict: boo
     try:
         from softennet.report.qualitative import grid_from_runs
 
-        path = grid_from_runs(fig_dir / "qualitative.png", sdir, sv.config,
-                              base[1] if base else None, base[0].config if base else None,
+        path = grid_from_runs(fig_dir / "qualitative.png", sdir, sv.config, base[1] if base else None,
                               n_frames=n_frames, title=f"{sv.display} on {table.data_label} (test frames)")
     except (UserError, ImportError, OSError) as exc:
         msg = f"qualitative grid: not drawn: {exc}"

@@ -11,28 +11,19 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
+import torch
 
+from softennet.checkpoint import load_run
+from softennet.data.pairs import build_datasets
 from softennet.errors import DataError
+from softennet.geometry.depth import disp_to_depth
+from softennet.report.figures import qualitative_grid
 
 
-def load_model(run_dir: Path, config, device: str = "cpu"):
-    """Build the network of ``config`` and load ``run_dir/checkpoints/best.pt`` (its ``model`` entry)."""
-    import torch
-
-    from softennet.nets.build import build_model
-
-    path = Path(run_dir) / "checkpoints" / "best.pt"
-    if not path.is_file():
-        raise DataError(f"{path}: no best checkpoint (the run is not finished)")
-    try:
-        state = torch.load(path, map_location=device, weights_only=False)
-    except Exception as exc:
-        raise DataError(f"{path}: cannot load checkpoint ({exc})") from None
-    if not isinstance(state, dict) or "model" not in state:
-        raise DataError(f"{path}: expected a dict with a 'model' state_dict")
-    model = build_model(config.model)
-    model.load_state_dict(state["model"])
-    return model.to(device).eval()
+def load_model(run_dir: Path, device: str = "cpu"):
+    """The network of ``run_dir`` with its ``checkpoints/best.pt`` weights, in eval mode
+    (:func:`softennet.checkpoint.load_run`; a missing or unusable file raises a ``DataError``)."""
+    return load_run(run_dir, "best", device=device).model
 
 
 def frame_indices(n_items: int, n: int) -> list[int]:
@@ -56,10 +47,6 @@ def _median_scaled(depth: np.ndarray, gt: Optional[np.ndarray], max_depth: float
 def predict_samples(dataset, indices: Sequence[int], softennet, baseline=None, device: str = "cpu") -> list[dict]:
     """Run the models on ``dataset[i]`` for ``i`` in ``indices``; return the dicts that
     :func:`~softennet.report.figures.qualitative_grid` draws (numpy, depth in cm)."""
-    import torch
-
-    from softennet.nets.build import disp_to_depth
-
     def depth_of(model, image):
         out = model(image)
         if "disp" not in out:
@@ -90,16 +77,12 @@ def predict_samples(dataset, indices: Sequence[int], softennet, baseline=None, d
 
 
 def grid_from_runs(path: Path, softennet_dir: Path, softennet_cfg, baseline_dir: Optional[Path] = None,
-                   baseline_cfg=None, n_frames: int = 3, title: str = "") -> Path:
-    """Load the checkpoints, take ``n_frames`` frames of the SoftEnNet run's test split, draw the grid."""
-    import torch
-
-    from softennet.data.pairs import build_datasets
-    from softennet.report.figures import qualitative_grid
-
+                   n_frames: int = 3, title: str = "") -> Path:
+    """Load the runs' best checkpoints, take ``n_frames`` frames of the test split of
+    ``softennet_cfg.data`` (the SoftEnNet run's data, as the sweep resolves it), draw the grid."""
     torch.manual_seed(0)
     test = build_datasets(softennet_cfg.data)["test"]
-    model = load_model(softennet_dir, softennet_cfg)
-    base = load_model(baseline_dir, baseline_cfg) if baseline_dir is not None else None
+    model = load_model(softennet_dir)
+    base = load_model(baseline_dir) if baseline_dir is not None else None
     samples = predict_samples(test, frame_indices(len(test), n_frames), model, base)
     return qualitative_grid(samples, path, title=title)

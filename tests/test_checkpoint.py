@@ -1,0 +1,162 @@
+"""Run checkpoints: the metadata round trip, load_run on a toy run, errors that name the file."""
+import shutil
+
+import pytest
+import torch
+from torch import nn
+
+from softennet.checkpoint import (FORMAT, Checkpoint, CheckpointError, CheckpointMeta, checkpoint_path, load_run,
+                                  load_weights, read_checkpoint, save_checkpoint)
+from softennet.config import config_hash, dump_yaml, load_config
+from softennet.errors import DataError, UserError
+from softennet.losses import TaskWeighting
+from softennet.nets.build import build_model
+
+META = CheckpointMeta(epochs_completed=3, global_step=42, best_value=0.25, best_epoch=2, config_hash="abc123def456",
+                      camera_model="double_sphere", complete=False, wall_s=12.5)
+
+
+def test_meta_round_trips_through_a_dict_and_a_file(tmp_path):
+    assert CheckpointMeta.from_dict(META.to_dict(), tmp_path / "x.pt") == META
+    torch.manual_seed(0)
+    net, weighting = nn.Linear(3, 2), TaskWeighting(rho_clamp=2.0)
+    with torch.no_grad():
+        weighting.rho.copy_(torch.tensor([0.3, -0.2]))
+    training = {"step_in_epoch": 5, "jsonl_lines": 7, "rng": {"torch": torch.get_rng_state()}}
+    path = tmp_path / "checkpoints" / "last.pt"
+    path.parent.mkdir()
+    save_checkpoint(path, META, net.state_dict(), weighting.state_dict(), training)
+    ckpt = read_checkpoint(path)
+    assert ckpt.path == path and ckpt.meta == META
+    assert ckpt.training["step_in_epoch"] == 5 and ckpt.training["jsonl_lines"] == 7
+    assert torch.equal(ckpt.training["rng"]["torch"], training["rng"]["torch"])
+    other, other_w = nn.Linear(3, 2), TaskWeighting(rho_clamp=2.0)
+    load_weights(ckpt, other, other_w)
+    for key, value in net.state_dict().items():
+        assert torch.equal(other.state_dict()[key], value), key
+    assert other_w.rho.tolist() == pytest.approx([0.3, -0.2])
+    assert torch.load(path, weights_only=False)["format"] == FORMAT
+    assert not list(path.parent.glob(".*"))  # the atomic write left no temp file
+
+
+def test_meta_with_missing_or_unknown_keys_names_the_file_and_keys(tmp_path):
+    data = META.to_dict()
+    del data["global_step"]
+    data["epoch"] = 3
+    with pytest.raises(CheckpointError, match=r"x\.pt: checkpoint metadata: missing keys \['global_step'\], "
+                                              r"unknown keys \['epoch'\]"):
+        CheckpointMeta.from_dict(data, tmp_path / "x.pt")
+
+
+def test_flat_layout_of_earlier_checkpoints_is_read(tmp_path):
+    net = nn.Linear(2, 2)
+    flat = {"model": net.state_dict(), "weighting": None, "epoch": 4, "global_step": 40, "best_value": None,
+            "best_epoch": 3, "config_hash": "abc", "camera_model": "pinhole", "optimizer": {"state": {}},
+            "scheduler": {}, "scaler": {}, "rng": {}, "step_in_epoch": 2, "data_order": [1, 0],
+            "jsonl_lines": 9, "wall_s": 3.0}
+    torch.save(flat, tmp_path / "last.pt")
+    ckpt = read_checkpoint(tmp_path / "last.pt")
+    assert ckpt.meta == CheckpointMeta(epochs_completed=4, global_step=40, best_value=None, best_epoch=3,
+                                       config_hash="abc", camera_model="pinhole", complete=False, wall_s=3.0)
+    assert ckpt.training["step_in_epoch"] == 2 and ckpt.training["jsonl_lines"] == 9
+    del flat["optimizer"]
+    flat.update(complete=True)
+    torch.save(flat, tmp_path / "best.pt")
+    done = read_checkpoint(tmp_path / "best.pt")
+    assert done.meta.complete and done.training is None
+
+
+def test_missing_corrupt_or_foreign_checkpoints_name_the_file(tmp_path):
+    ckpts = tmp_path / "checkpoints"
+    ckpts.mkdir()
+    with pytest.raises(CheckpointError, match=rf"{ckpts / 'best.pt'}: no such checkpoint \(available: none\)"):
+        read_checkpoint(ckpts / "best.pt")
+    (ckpts / "last.pt").write_bytes(b"not a torch file")
+    with pytest.raises(CheckpointError, match=rf"{ckpts / 'last.pt'}: cannot load checkpoint"):
+        read_checkpoint(ckpts / "last.pt")
+    with pytest.raises(CheckpointError, match=r"available: last\)"):
+        read_checkpoint(ckpts / "best.pt")
+    save_checkpoint(ckpts / "best.pt", META, nn.Linear(2, 2).state_dict())
+    data = (ckpts / "best.pt").read_bytes()
+    (ckpts / "best.pt").write_bytes(data[: len(data) // 2])  # a truncated file
+    with pytest.raises(CheckpointError, match=rf"{ckpts / 'best.pt'}: cannot load checkpoint"):
+        read_checkpoint(ckpts / "best.pt")
+    torch.save({"weights": {}}, ckpts / "best.pt")
+    with pytest.raises(CheckpointError, match=r"best\.pt: expected a dict with key 'model'"):
+        read_checkpoint(ckpts / "best.pt")
+    torch.save({"model": {}, "format": "someone-else/1"}, ckpts / "best.pt")
+    with pytest.raises(CheckpointError, match=r"best\.pt: unknown checkpoint format 'someone-else/1'"):
+        read_checkpoint(ckpts / "best.pt")
+    assert issubclass(CheckpointError, DataError)
+
+
+def test_weights_that_do_not_fit_name_the_file(tmp_path):
+    path = tmp_path / "best.pt"
+    save_checkpoint(path, META, nn.Linear(3, 2).state_dict(), None)
+    ckpt = read_checkpoint(path)
+    with pytest.raises(CheckpointError, match=rf"{path}: weights do not match the configured model"):
+        load_weights(ckpt, nn.Linear(4, 2))
+    with pytest.raises(CheckpointError, match=rf"{path}: the configuration has learned task weighting but the "
+                                              "checkpoint holds none"):
+        load_weights(ckpt, nn.Linear(3, 2), TaskWeighting())
+    with_w = Checkpoint(path, META, nn.Linear(3, 2).state_dict(), TaskWeighting().state_dict())
+    with pytest.raises(CheckpointError, match="has no learned task weighting but the checkpoint holds one"):
+        load_weights(with_w, nn.Linear(3, 2), None)
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    """A lumen-only network (one encoder: the smallest real model) with best.pt and last.pt."""
+    run = tmp_path_factory.mktemp("ckpt") / "run"
+    cfg = load_config("cpu", {"model.tasks": ["lumen"], "model.pathway": "none", "device": "cpu"})
+    torch.manual_seed(1)
+    model = build_model(cfg.model)
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.yaml").write_text(dump_yaml(cfg))
+    meta = CheckpointMeta(epochs_completed=2, global_step=6, best_value=None, best_epoch=1,
+                          config_hash=config_hash(cfg), camera_model="pinhole", wall_s=1.0)
+    save_checkpoint(run / "checkpoints" / "best.pt", meta, model.state_dict())
+    save_checkpoint(run / "checkpoints" / "last.pt", meta, model.state_dict())
+    return run, cfg, model, meta
+
+
+def test_load_run_gives_config_model_and_meta(toy_run):
+    run, cfg, model, meta = toy_run
+    loaded = load_run(run, "best")
+    assert config_hash(loaded.config) == config_hash(cfg) and loaded.config.model == cfg.model
+    assert loaded.meta == meta and loaded.path == run / "checkpoints" / "best.pt" and loaded.run_dir == run
+    assert loaded.weighting is None  # one task: no learned weighting
+    assert not loaded.model.training
+    state = loaded.model.state_dict()
+    assert set(state) == set(model.state_dict())
+    for key, value in model.state_dict().items():
+        assert torch.equal(state[key], value), key
+    image = torch.rand(1, 3, 32, 32)
+    model.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.model(image)["lumen_logits"], model(image)["lumen_logits"])
+    assert load_run(run, "last").path.name == "last.pt"
+
+
+def test_load_run_errors_name_the_file(toy_run, tmp_path):
+    run, _, _, _ = toy_run
+    with pytest.raises(CheckpointError, match=rf"{tmp_path / 'nope'}: not a run directory"):
+        load_run(tmp_path / "nope")
+    with pytest.raises(UserError, match="checkpoint: expected one of best, last, got 'final'"):
+        load_run(run, "final")
+    with pytest.raises(UserError, match="expected one of best, last"):
+        checkpoint_path(run, "latest")
+    copy = tmp_path / "copy"
+    (copy / "checkpoints").mkdir(parents=True)
+    shutil.copy(run / "config.yaml", copy / "config.yaml")
+    shutil.copy(run / "checkpoints" / "last.pt", copy / "checkpoints" / "last.pt")
+    with pytest.raises(CheckpointError, match=rf"{copy / 'checkpoints' / 'best.pt'}: no such checkpoint "
+                                              r"\(available: last\)"):
+        load_run(copy, "best")
+    (copy / "config.yaml").write_text(dump_yaml(load_config("cpu", {"model.tasks": ["depth"],
+                                                                    "model.pathway": "none"})))
+    with pytest.raises(CheckpointError, match=rf"{copy / 'checkpoints' / 'last.pt'}: weights do not match"):
+        load_run(copy, "last")
+    (copy / "config.yaml").unlink()
+    with pytest.raises(CheckpointError, match=rf"{copy / 'config.yaml'}: missing"):
+        load_run(copy, "last")
