@@ -54,10 +54,18 @@ class ExportError(UserError):
 # the run's checkpoint
 
 
-def checkpoint_info(run) -> dict:
-    """The card's ``source.checkpoint``: the file, its :class:`~softennet.checkpoint.CheckpointMeta`
-    fields (``epochs_completed``, ``global_step``, ``best_epoch``, ...) and its sha256."""
-    return {"path": str(run.path), **run.meta.to_dict(), "sha256": _sha256(run.path)}
+def _best_checkpoint(run_dir: Path):
+    """``(Config, eval-mode InferenceModel, the card's source.checkpoint)`` of ``run_dir``'s best.pt,
+    loaded by :func:`softennet.checkpoint.load_run` (a missing or unusable file raises its
+    ``CheckpointError`` naming the file). The card's entry: the file, the
+    :class:`~softennet.checkpoint.CheckpointMeta` fields (``epochs_completed``, ``global_step``,
+    ``best_epoch``, ...) and the file's sha256."""
+    from softennet.checkpoint import load_run
+    from softennet.nets.build import InferenceModel
+
+    run = load_run(run_dir, "best")
+    info = {"path": str(run.path), **run.meta.to_dict(), "sha256": _sha256(run.path)}
+    return run.config, InferenceModel(run.model).eval(), info
 
 
 def read_metrics(run_dir: Path) -> dict:
@@ -429,13 +437,9 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
     """
     import shutil
 
-    from softennet.checkpoint import load_run
-    from softennet.nets.build import InferenceModel
-
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     say = progress or (lambda msg: None)
-    run = load_run(run_dir, "best")  # a missing or unusable file raises CheckpointError naming it
-    cfg, model, ckpt_info = run.config, InferenceModel(run.model).eval(), checkpoint_info(run)
+    cfg, model, ckpt_info = _best_checkpoint(run_dir)
     height, width = cfg.data.height, cfg.data.width
     metadata = {"softennet.run_id": run_dir.name, "softennet.height": str(height),
                 "softennet.width": str(width), "softennet.min_depth_cm": str(cfg.model.min_depth),
