@@ -33,7 +33,7 @@ from softennet.config import Config, load_config
 from softennet.errors import DataError, UserError
 from softennet.losses import TaskWeighting, build_weighting
 from softennet.nets.build import SoftEnNet, build_model
-from softennet.runfiles import atomic_write
+from softennet.runfiles import atomic_torch_save
 
 FORMAT = "softennet-checkpoint/2"
 WHICH = ("best", "last")
@@ -116,7 +116,7 @@ def save_checkpoint(path: Union[str, Path], meta: CheckpointMeta, model_state: d
     """Write one checkpoint atomically (a crash leaves the previous file intact)."""
     state = {"format": FORMAT, "meta": meta.to_dict(), "model": model_state, "weighting": weighting_state,
              "training": training}
-    atomic_write(Path(path), lambda tmp: torch.save(state, tmp))
+    atomic_torch_save(state, Path(path))
 
 
 def read_checkpoint(path: Union[str, Path], map_location: Device = "cpu") -> Checkpoint:

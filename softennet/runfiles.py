@@ -55,6 +55,12 @@ def atomic_write_json(path: Path, data: Any) -> None:
     atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True, default=str))
 
 
+def atomic_torch_save(obj: Any, path: Path) -> None:
+    import torch
+
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+
 def append_jsonl(path: Path, record: dict) -> None:
     """Append one JSON line and flush it to disk (a crash loses at most the line being written)."""
     with open(path, "a") as fh:
