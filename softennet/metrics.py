@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Subset
 
+from softennet.geometry.depth import disp_to_depth
 from softennet.geometry.warp import view_synthesis
 from softennet.losses import photometric_map
 from softennet.metric_registry import LUMEN_COUNTS, METRICS, Metric, frame_columns, group_metrics
@@ -190,9 +191,7 @@ def _depth_cm(model, disp: torch.Tensor) -> torch.Tensor:
     """Depth (B, 1, H, W) cm of disparity ``disp`` (B, 1, H, W) by the model's own conversion."""
     if hasattr(model, "depth"):
         return model.depth(disp)
-    from softennet.nets.build import disp_to_depth
-
-    return disp_to_depth(disp, getattr(model, "min_depth", 0.1), getattr(model, "max_depth", 20.0))
+    return disp_to_depth(disp, model.min_depth, model.max_depth)
 
 
 def _depth_values(model, disp: torch.Tensor, batch: dict) -> dict[str, list]:
