@@ -43,17 +43,61 @@ class PhantomConfig(_Strict):
     fov_deg: float = 90.0
     xi: float = 0.4  # double-sphere parameters, used only with camera == double_sphere
     ds_alpha: float = 0.55
+    # principal point shift as fractions of the image width and height: cx = (W-1)/2 + dx * W, cy likewise
+    principal_offset: tuple[float, float] = (0.0, 0.0)
+
+
+class CameraConfig(_Strict):
+    """Intrinsics of a ``frames`` data set, in pixels of the stored frames (pixel centres at integers).
+
+    Scaled to ``data.height`` x ``data.width`` like every dataset's camera. With a ``cam.txt`` beside
+    the frames as well, both must give the same fx, fy, cx, cy (the model and xi, alpha come from here).
+    """
+
+    model: Literal["pinhole", "double_sphere"] = "pinhole"
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    xi: Optional[float] = None  # double sphere only
+    alpha: Optional[float] = None
+
+    @model_validator(mode="after")
+    def _check(self) -> "CameraConfig":
+        if not (self.fx > 0 and self.fy > 0):
+            raise ValueError(f"fx, fy: focal lengths must be positive, got {self.fx}, {self.fy}")
+        if self.model == "double_sphere":
+            if self.xi is None or self.alpha is None:
+                raise ValueError("xi, alpha: required for model double_sphere")
+            if not -1.0 < self.xi < 1.0 or not 0.0 <= self.alpha < 1.0:
+                raise ValueError(f"xi, alpha: need -1 < xi < 1 and 0 <= alpha < 1, got {self.xi}, {self.alpha}")
+        elif self.xi or self.alpha:
+            raise ValueError("xi, alpha: only for model double_sphere (a pinhole camera has none)")
+        return self
+
+    def vector(self) -> list[float]:
+        """``[fx, fy, cx, cy, xi, alpha]`` (xi = alpha = 0 for a pinhole)."""
+        return [self.fx, self.fy, self.cx, self.cy, self.xi or 0.0, self.alpha or 0.0]
 
 
 class DataConfig(_Strict):
     dataset: Literal["phantom", "ucl2019", "simcol3d", "frames"] = "phantom"
     root: Optional[str] = None  # data folder; for the phantom: None renders into the cache
-    cache_dir: Optional[str] = None  # phantom cache root (default: $SOFTENNET_CACHE or ~/.cache/softennet)
+    # cache root of rendered phantoms and, under video/, decoded video frames
+    # (default: $SOFTENNET_CACHE or ~/.cache/softennet/phantom)
+    cache_dir: Optional[str] = None
     phantom: PhantomConfig = Field(default_factory=PhantomConfig)
     height: int = 64
     width: int = 64
     hflip: bool = True  # applied only to centred pinhole data
     frame_step: int = 1  # source = target +/- frame_step
+    # frames only: [start, stop) frame indices of each sequence (a video's decoded frame index; an image
+    # folder's position in natural order); stop null = to the end
+    frame_range: Optional[tuple[int, Optional[int]]] = None
+    camera: Optional[CameraConfig] = None  # frames only: intrinsics, when no cam.txt gives them
+    # "none" hides the ground truth from training: train and val items carry no depth, lumen or pose
+    # (as a user's video); the test split keeps it for evaluation
+    train_labels: Literal["dataset", "none"] = "dataset"
     # explicit split by sequence name; None uses the dataset's own split (UCL 2019: SPEC 1.2;
     # phantom/SimCol3D: last sequences held out)
     val_sequences: Optional[list[str]] = None
@@ -68,6 +112,17 @@ class DataConfig(_Strict):
         if v <= 0 or v % 32:
             raise ValueError(f"must be a positive multiple of 32, got {v}")
         return v
+
+    @model_validator(mode="after")
+    def _check(self) -> "DataConfig":
+        for key in ("frame_range", "camera"):
+            if getattr(self, key) is not None and self.dataset != "frames":
+                raise ValueError(f"{key}: only for dataset frames ({self.dataset} brings its own frames and camera)")
+        if self.frame_range is not None:
+            start, stop = self.frame_range
+            if start < 0 or (stop is not None and stop <= start):
+                raise ValueError(f"frame_range: need [start, stop) with 0 <= start < stop, got {list(self.frame_range)}")
+        return self
 
 
 class ModelConfig(_Strict):

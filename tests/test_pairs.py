@@ -232,6 +232,63 @@ def test_off_centre_principal_point_never_flips(tmp_path):
     assert not any(train.will_flip(i) for i in range(len(train)))
 
 
+def test_flip_rule():
+    """Only a centred pinhole is mirrored: never a double sphere, never an off-centre principal point."""
+    W = 40
+    centred = [20.0, 20.0, (W - 1) / 2, 10.0, 0.0, 0.0]
+    assert Pm.flip_allowed("pinhole", centred, W)
+    assert Pm.flip_allowed("pinhole", [20, 20, W / 2, 3, 0, 0], W)  # the cx = W/2 convention
+    assert Pm.flip_allowed("pinhole", [20, 20, 19.5, 30.0, 0, 0], W)  # cy does not matter to a left-right mirror
+    assert not Pm.flip_allowed("pinhole", [20, 20, (W - 1) / 2 + 0.52, 10, 0, 0], W)
+    assert not Pm.flip_allowed("pinhole", [20, 20, (W - 1) / 2 - 0.52, 10, 0, 0], W)
+    assert not Pm.flip_allowed("double_sphere", [20, 20, (W - 1) / 2, 10, 0.4, 0.55], W)  # even when centred
+    assert not Pm.flip_allowed("double_sphere", [20, 20, 25.0, 10, 0.4, 0.55], W)
+
+
+def test_frames_with_off_centre_or_double_sphere_camera_never_flip(tmp_path):
+    for name in ("a", "b", "c"):
+        for i in range(8):
+            I.write_png(tmp_path / name / f"{i}.png", RNG.integers(0, 256, (20, 30, 3)).astype(np.uint8))
+    cams = {"centred pinhole": ({"fx": 15, "fy": 15, "cx": 14.5, "cy": 9.5}, True),
+            "off-centre pinhole": ({"fx": 15, "fy": 15, "cx": 17.0, "cy": 9.5}, False),
+            "centred double sphere": ({"model": "double_sphere", "fx": 15, "fy": 15, "cx": 14.5, "cy": 9.5,
+                                       "xi": 0.3, "alpha": 0.5}, False),
+            "off-centre double sphere": ({"model": "double_sphere", "fx": 15, "fy": 15, "cx": 12.0, "cy": 11.0,
+                                          "xi": 0.3, "alpha": 0.5}, False)}
+    for what, (camera, flips) in cams.items():
+        train = Pm.build_datasets(_cfg(tmp_path, "frames", hflip=True, camera=camera), seed=1)["train"]
+        drawn = []
+        for epoch in range(3):
+            train.set_epoch(epoch)
+            drawn += [train.will_flip(i) for i in range(len(train))]
+            cx = {float(train[i]["cam"][2]) for i in range(len(train))}
+            assert len(cx) == 1 or flips, what  # a mirrored off-centre camera would show a second cx
+        assert any(drawn) == flips, what
+
+
+def test_hidden_labels_leave_the_truth_to_the_test_split(tmp_path):
+    _simcol(tmp_path, ["S1", "S2", "S3"], n=6)
+    shown = Pm.build_datasets(_cfg(tmp_path, "simcol3d", hflip=False))
+    hidden = Pm.build_datasets(_cfg(tmp_path, "simcol3d", hflip=False, train_labels="none"))
+    for split in ("train", "val"):
+        assert len(hidden[split]) == len(shown[split]) > 0
+        for i in range(len(hidden[split])):
+            item, truth = hidden[split][i], shown[split][i]
+            assert bool(truth["has_depth"]) and bool(truth["has_pose"])
+            assert not bool(item["has_depth"]) and not bool(item["has_pose"])
+            assert (item["lumen_target"] == -1).all() and (item["lumen_source"] == -1).all()
+            assert item["depth_target"].abs().sum() == 0 and item["depth_source"].abs().sum() == 0
+            torch.testing.assert_close(item["T_t2s"], torch.eye(4))
+            for key in ("target", "source", "cam"):  # the frames themselves are unchanged
+                torch.testing.assert_close(item[key], truth[key])
+    assert len(hidden["test"]) == len(shown["test"]) > 0
+    for i in range(len(hidden["test"])):
+        item, truth = hidden["test"][i], shown["test"][i]
+        assert bool(item["has_depth"]) and bool(item["has_pose"])
+        for key in ("depth_target", "lumen_target", "T_t2s"):
+            torch.testing.assert_close(item[key], truth[key])
+
+
 def test_flip_is_a_geometric_mirror():
     """Warping mirrored inputs with S T S gives the mirrored warp (the reason the pose is conjugated)."""
     H = W = 32
@@ -257,7 +314,7 @@ def test_frames_without_depth_and_collate(tmp_path):
     for name in ("a", "b", "c"):
         for i in range(4):
             I.write_png(tmp_path / name / f"{i}.png", RNG.integers(0, 256, (20, 30, 3)).astype(np.uint8))
-    ds = Pm.build_datasets(_cfg(tmp_path, "frames"))
+    ds = Pm.build_datasets(_cfg(tmp_path, "frames", camera={"fx": 15, "fy": 15, "cx": 14.5, "cy": 9.5}))
     train = ds["train"]
     item = train[0]
     assert not bool(item["has_depth"]) and (item["lumen_target"] == -1).all()

@@ -474,3 +474,57 @@ def test_photometric_warp_in_albedo_mode(albedo_render):
     unwarped = (I_s - I_t).abs().mean(1)[0][mask].mean()
     assert float(unwarped) > 0.01  # the camera did move
     assert float(warped) <= 0.25 * float(unwarped)
+
+
+# ---------------------------------------------------------------------------------------------
+# off-centre principal point (a CTM-like wide camera)
+
+
+def test_centred_options_keep_their_hash():
+    """The principal_offset option left the hash (the cache folder) of every centred configuration alone:
+    these are the hashes before the option existed."""
+    from softennet.config import PhantomConfig
+
+    assert options_hash(PhantomOptions()) == "ea8d146cd4101f58"
+    assert options_hash(PhantomOptions(sequences=3, frames=5, size=32, camera="double_sphere", fov_deg=110, xi=0.3,
+                                       alpha=0.5)) == "edc24b7f14bbaf87"
+    assert options_hash(options_from_config(PhantomConfig())) == "24157768ab606cfc"
+    assert "principal_offset" not in PhantomOptions().to_dict()
+    shifted = PhantomOptions(principal_offset=[0.05, -0.03])
+    assert shifted.principal_offset == (0.05, -0.03) and shifted.to_dict()["principal_offset"] == [0.05, -0.03]
+    assert PhantomOptions.from_dict(shifted.to_dict()) == shifted
+    assert options_hash(shifted) != options_hash(PhantomOptions())
+    cam = camera_vector(PhantomOptions(size=64, principal_offset=(0.1, -0.05)))
+    assert cam[2] == pytest.approx(31.5 + 6.4) and cam[3] == pytest.approx(31.5 - 3.2)
+    assert cam[0] == pytest.approx(camera_vector(PhantomOptions(size=64))[0])  # the focal length is kept
+    cfg = PhantomConfig(principal_offset=(0.08, 0.05))
+    assert options_from_config(cfg).principal_offset == (0.08, 0.05)
+    for bad in ((0.3, 0.0), (0.0, float("nan")), (0.1,)):
+        with pytest.raises(PhantomOptionsError, match="principal_offset"):
+            PhantomOptions(principal_offset=bad)
+
+
+@pytest.fixture(scope="module")
+def wide_render(tmp_path_factory):
+    """150 deg double sphere (xi 0, alpha 0.3) with its principal point off the centre."""
+    return _small(tmp_path_factory, "wide", camera="double_sphere", fov_deg=150.0, xi=0.0, alpha=0.3,
+                  principal_offset=(0.08, 0.05), seed=2)
+
+
+def test_wide_off_centre_double_sphere_renders_consistent_geometry(wide_render):
+    from softennet.data.readers import read_phantom
+    from softennet.geometry.cameras import unproject
+
+    man = json.loads((wide_render / "manifest.json").read_text())
+    assert man["options"]["principal_offset"] == [0.08, 0.05] and man["fov_deg"] == 150.0
+    cam, model = cam_of(wide_render)
+    assert cam[2] == pytest.approx(31.5 + 0.08 * 64, abs=1e-5) and cam[3] == pytest.approx(31.5 + 0.05 * 64, abs=1e-5)
+    seq = read_phantom(wide_render)[0]
+    np.testing.assert_allclose(seq.cam, cam, atol=1e-6)
+    # the field of view across the image's widest diagonal exceeds 150 deg
+    corners = torch.tensor([[[-0.5, -0.5], [63.5, 63.5], [63.5, -0.5], [-0.5, 63.5]]], dtype=torch.float64)
+    rays, valid = unproject(corners, torch.tensor(cam)[None], model)
+    unit = rays[0] / rays[0].norm(dim=1, keepdim=True)
+    assert bool(valid.all())
+    assert math.degrees(math.acos(float(unit[0] @ unit[1]))) > 150
+    assert _geometric_error(wide_render, 0, 1) < 2e-3

@@ -328,16 +328,71 @@ def test_frames_folder(tmp_path):
         I.write_png(tmp_path / "video" / f"frame{i}.png", _rgb(8, 16, c=4))
     I.write_png(tmp_path / "other" / "a.png", _rgb(8, 16))
     assert R.detect_layout(tmp_path) == "frames"
+    (tmp_path / "cam.txt").write_text("8 0 7.5 0 8 3.5 0 0 1")
     seqs = R.read_frames(tmp_path)
     assert [s.name for s in seqs] == ["other", "video"]
     video = seqs[1]
     assert [p.name for p in video.frames] == ["frame1.png", "frame2.png", "frame10.png"]
     assert video.depths == [None] * 3 and video.poses is None and not video.has_depth
-    assert video.image_size == (8, 16) and video.runs == [[0, 1, 2]]
-    np.testing.assert_allclose(video.cam, [8, 8, 7.5, 3.5, 0, 0])
+    assert video.image_size == (8, 16) and video.runs == [[0, 1, 2]] and video.model == "pinhole"
+    np.testing.assert_allclose(video.cam, [8, 8, 7.5, 3.5, 0, 0])  # the root's cam.txt
     assert R.load_depth(video, 0) is None and R.load_frame(video, 0).shape == (8, 16, 3)
-    (tmp_path / "video" / "cam.txt").write_text("10 0 7 0 11 4 0 0 1")
-    np.testing.assert_allclose(R.read_frames(tmp_path)[1].cam, [10, 11, 7, 4, 0, 0])
+    (tmp_path / "video" / "cam.txt").write_text("10 0 7 0 11 4 0 0 1")  # beside the frames: first
+    seqs = R.read_frames(tmp_path)
+    np.testing.assert_allclose(seqs[1].cam, [10, 11, 7, 4, 0, 0])
+    np.testing.assert_allclose(seqs[0].cam, [8, 8, 7.5, 3.5, 0, 0])
+    # frame_range [start, stop) keeps those positions of every sequence, with their indices
+    (seq,) = R.read_frames(tmp_path / "video", frame_range=(1, None))
+    assert [p.name for p in seq.frames] == ["frame2.png", "frame10.png"] and seq.frame_ids == [1, 2]
+    assert seq.runs == [[0, 1]]
+    (seq,) = R.read_frames(tmp_path / "video", frame_range=(0, 2))
+    assert [p.name for p in seq.frames] == ["frame1.png", "frame2.png"] and seq.frame_ids == [0, 1]
+    with pytest.raises(DataError, match=rf"{tmp_path / 'other'}: data.frame_range \[1, None\] selects no frame "
+                                        "of its 1 frames"):
+        R.read_frames(tmp_path, frame_range=(1, None))
+
+
+def _frames_dir(root, h=8, w=16, n=3):
+    for i in range(n):
+        I.write_png(root / "seq" / f"{i}.png", _rgb(h, w))
+    return root
+
+
+def test_frames_camera_from_cam_txt_or_config(tmp_path):
+    root = _frames_dir(tmp_path)
+    ds = ("double_sphere", [9.0, 9.5, 8.0, 3.0, 0.2, 0.6])
+    seq = R.read_frames(root, camera=ds)[0]
+    assert seq.model == "double_sphere"
+    np.testing.assert_allclose(seq.cam, ds[1])
+    # a cam.txt with the same fx, fy, cx, cy: the configuration adds the model and xi, alpha
+    (root / "seq" / "cam.txt").write_text("9 0 8 0 9.5 3 0 0 1")
+    seq = R.read_frames(root, camera=ds)[0]
+    assert seq.model == "double_sphere"
+    np.testing.assert_allclose(seq.cam, ds[1])
+    seq = R.read_frames(root)[0]  # cam.txt alone: pinhole
+    assert seq.model == "pinhole"
+    np.testing.assert_allclose(seq.cam, [9, 9.5, 8, 3, 0, 0])
+
+
+def test_frames_camera_errors(tmp_path):
+    root = _frames_dir(tmp_path)
+    folder = root / "seq"
+    with pytest.raises(DataError) as err:
+        R.read_frames(root)
+    msg = str(err.value)
+    assert msg.startswith(f"{folder}: no camera intrinsics for these frames")
+    assert f"cam.txt (3x3 K in pixels of the stored frames) in {folder} or {root}" in msg
+    assert "data.camera (model: pinhole | double_sphere, fx, fy, cx, cy, and xi, alpha for double_sphere)" in msg
+    (folder / "cam.txt").write_text("9 0 8 0 9 3 0 0 1")
+    with pytest.raises(DataError) as err:
+        R.read_frames(root, camera=("pinhole", [9.0, 9.0, 7.5, 3.0, 0.0, 0.0]))
+    msg = str(err.value)
+    assert msg.startswith(f"{folder / 'cam.txt'} and data.camera disagree")
+    assert "[9.0, 9.0, 8.0, 3.0]" in msg and "[9.0, 9.0, 7.5, 3.0]" in msg and "neither wins" in msg
+    (folder / "cam.txt").unlink()
+    with pytest.raises(DataError, match=r"data.camera: principal point \(cx, cy\) = \(32, 3\) lies outside the "
+                                        rf"16x8 frames of {folder}"):
+        R.read_frames(root, camera=("pinhole", [9.0, 9.0, 32.0, 3.0, 0.0, 0.0]))
 
 
 def test_layout_errors_name_the_folder(tmp_path):
@@ -356,6 +411,7 @@ def test_layout_errors_name_the_folder(tmp_path):
         R.read_simcol3d(tmp_path / "odd")
     with pytest.raises(DataError, match=f"{tmp_path / 'odd'}: no frames found"):
         R.read_frames(tmp_path / "odd")
+    assert "image or video files (frames)" in str(pytest.raises(DataError, R.detect_layout, tmp_path / "odd").value)
 
 
 def test_runs_from_ids():

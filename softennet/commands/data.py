@@ -12,7 +12,8 @@ def _phantom(args: argparse.Namespace) -> int:
 
     opts = PhantomOptions(seed=args.seed, sequences=args.sequences, frames=args.frames, size=args.size,
                           camera=args.camera, fov_deg=args.fov, xi=args.xi, alpha=args.alpha,
-                          albedo_only=args.albedo_only, step_cm=args.step)
+                          albedo_only=args.albedo_only, step_cm=args.step,
+                          principal_offset=tuple(args.principal_offset))
     timing: dict = {}
     t0 = time.perf_counter()
     man = render_dataset(args.out, opts, force=args.force, progress=not args.quiet, workers=args.workers,
@@ -40,6 +41,8 @@ def _info(args: argparse.Namespace) -> int:
     from softennet.data import readers
 
     layout = args.layout or readers.detect_layout(args.root)
+    if layout == "frames":
+        return _frames_info(args)
     seqs = readers.read_dataset(args.root, layout=layout, check="header")
     rows = [{"name": s.name, "frames": len(s), "size": list(s.image_size), "model": s.model,
              "depth": s.has_depth, "poses": s.poses is not None, "runs": len(s.runs)} for s in seqs]
@@ -57,6 +60,24 @@ def _info(args: argparse.Namespace) -> int:
               f"  depth={'yes' if r['depth'] else 'no'}  poses={'yes' if r['poses'] else 'no'}")
     if info.get("splits"):
         print("splits: " + "; ".join(f"{k}: {', '.join(v)}" for k, v in info["splits"].items()))
+    return 0
+
+
+def _frames_info(args: argparse.Namespace) -> int:
+    """Video files and image folders: frames, size (H x W), fps, camera file; no video is decoded to disk."""
+    from softennet.data import readers
+
+    rows = readers.describe_frames(args.root)
+    info = {"root": str(args.root), "layout": "frames", "sequences": len(rows),
+            "frames": sum(r["frames"] for r in rows), "per_sequence": rows}
+    if args.json:
+        print(json.dumps(info, indent=2, sort_keys=True))
+        return 0
+    print(f"{args.root}: layout frames, {info['sequences']} sequences, {info['frames']} frames")
+    for r in rows:
+        fps = f"  {r['fps']:g} fps" if r["fps"] is not None else ""
+        camera = f"cam.txt {r['cam_txt']}" if r["cam_txt"] else "no cam.txt (set data.camera)"
+        print(f"  {r['name']:>12}  {r['frames']:5d} frames  {r['size'][0]}x{r['size'][1]}  {r['kind']}{fps}  {camera}")
     return 0
 
 
@@ -81,6 +102,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="horizontal field of view in degrees (default 90 pinhole, 120 double sphere)")
     ph.add_argument("--xi", type=float, default=0.4, help="double-sphere xi (default 0.4)")
     ph.add_argument("--alpha", type=float, default=0.55, help="double-sphere alpha (default 0.55)")
+    ph.add_argument("--principal-offset", type=float, nargs=2, default=(0.0, 0.0), metavar=("DX", "DY"),
+                    help="principal point shift from the image centre as fractions of the image size "
+                    "(cx = (W-1)/2 + DX * W; default 0 0)")
     ph.add_argument("--step", type=float, default=0.2, help="mean camera advance per frame in cm (default 0.2)")
     ph.add_argument("--albedo-only", action="store_true",
                     help="write the bare wall albedo (no lights, fall-off or specular): for photometric checks")
@@ -92,10 +116,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     ph.add_argument("--json", action="store_true", help="print a JSON summary")
     ph.set_defaults(func=_phantom)
 
-    info = dsub.add_parser("info", help="summarise a data folder (any supported layout)",
-                           description="Read a data folder (phantom, SimCol3D, UCL 2019 or plain frames) and "
-                           "print its sequences, frame counts and splits.")
-    info.add_argument("root", help="data folder")
+    info = dsub.add_parser("info", help="summarise a data folder or video (any supported layout)",
+                           description="Read a data folder (phantom, SimCol3D, UCL 2019 or plain frames) or a "
+                           "video file and print its sequences, frame counts, sizes (H x W) and splits; for "
+                           "videos also the frame rate (nothing is decoded to disk).")
+    info.add_argument("root", help="data folder or video file")
     info.add_argument("--layout", choices=("phantom", "ucl2019", "simcol3d", "frames"), default=None,
                       help="layout (default: detected)")
     info.add_argument("--json", action="store_true", help="print JSON")

@@ -28,10 +28,15 @@ test and the one before it val (with two sequences: no val; with one: test only)
 always win; a sequence in both explicit val and test lists is an error (a manifest may share
 sequences between splits: the phantom does so for smoke sets of fewer than 3 sequences).
 
-Flips. With ``data.hflip``, training items of a pinhole camera whose principal point is centred
-(``|cx - (W-1)/2| <= 0.51`` px) are mirrored with probability 1/2, drawn from a generator seeded by
+Flips. With ``data.hflip``, training items of a sequence that :func:`flip_allowed` admits (a pinhole
+camera whose principal point is centred, ``|cx - (W-1)/2| <= 0.51`` px; never a double sphere, never
+an off-centre principal point) are mirrored with probability 1/2, drawn from a generator seeded by
 ``(seed, epoch, index)``: target, source, depths, lumen and camera flip together and the pose becomes
 ``S T S`` with ``S = diag(-1, 1, 1, 1)``.
+
+Hidden labels. With ``data.train_labels: none`` the train and val items carry no ground truth, as
+a user's video would: depth zeros and ``has_depth`` False, lumen -1, identity pose and ``has_pose``
+False. The test split keeps the dataset's truth, for evaluation.
 """
 from __future__ import annotations
 
@@ -51,6 +56,7 @@ from softennet.geometry.pose import invert_pose
 SPLITS = ("train", "val", "test")
 LUMEN_PERCENTILE = 95.0
 VALID_DEPTH_MIN = 1e-3  # cm; SPEC 7's valid-GT floor
+FLIP_CX_TOLERANCE = 0.51  # px: how far from (W-1)/2 a principal point may be and still count as centred
 _FLIP = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))
 
 
@@ -198,6 +204,18 @@ def _resize_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(depth[None], size=size, mode="nearest-exact")[0]
 
 
+def flip_allowed(model: str, cam, width: int) -> bool:
+    """Whether frames of this camera may be mirrored left-right: only a pinhole whose principal point
+    is centred, ``|cx - (W-1)/2| <= FLIP_CX_TOLERANCE`` px (``cam`` (6,) in pixels of ``width``-wide
+    frames; half a pixel of slack admits the ``cx = W/2`` convention).
+
+    A mirrored off-centre camera is another camera (``cx -> W-1-cx``): the network would see two
+    principal points in one data set. No double-sphere data set is mirrored, centred or not (the
+    paper flips none of its wide-angle video; the phantom's double-sphere sets never were).
+    """
+    return model == "pinhole" and abs(float(cam[2]) - (width - 1) / 2) <= FLIP_CX_TOLERANCE
+
+
 def _flip_seed(seed: int, epoch: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1)[0])
 
@@ -238,11 +256,18 @@ class PairDataset(Dataset):
         cap = data_cfg.max_train_pairs if split == "train" else data_cfg.max_eval_frames
         self.items = [items[i] for i in evenly_spaced(len(items), cap)]
         if split == "train" and not self.items:
-            names = ", ".join(s.name for s in self.sequences) or "none"
+            if not self.sequences:
+                raise DataError(f"data: the train split has no pairs: val and test hold all of "
+                                f"{', '.join(s.name for s in sequences)} (by default the last sequence is test); "
+                                "set data.test_sequences: [] and data.val_sequences: [] to train on every "
+                                "sequence, e.g. of a single video")
+            names = ", ".join(s.name for s in self.sequences)
             raise DataError(f"data: the train split has no pairs (sequences: {names}); it needs sequences with "
                             f"runs of at least {2 * data_cfg.frame_step + 1} frames (data.frame_step = "
                             f"{data_cfg.frame_step})")
-        self._flip_ok = [self._centred_pinhole(s) for s in self.sequences]
+        self._flip_ok = [flip_allowed(s.model, s.cam, s.image_size[1]) for s in self.sequences]
+        # data.train_labels = none: train and val items carry no ground truth (test keeps it)
+        self.hide_truth = data_cfg.train_labels == "none" and split != "test"
 
     # -- bookkeeping ------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -251,9 +276,6 @@ class PairDataset(Dataset):
     def set_epoch(self, epoch: int) -> None:
         """Select the source side and flip draws of ``epoch`` (0-based)."""
         self.epoch = int(epoch)
-
-    def _centred_pinhole(self, seq: R.Sequence) -> bool:
-        return seq.model == "pinhole" and abs(float(seq.cam[2]) - (seq.image_size[1] - 1) / 2) <= 0.51
 
     def pair(self, index: int) -> tuple[R.Sequence, int, int]:
         """(sequence, target position, source position) of item ``index`` in the current epoch."""
@@ -276,7 +298,7 @@ class PairDataset(Dataset):
     def _frame(self, seq: R.Sequence, pos: int):
         img = torch.from_numpy(R.load_frame(seq, pos)).permute(2, 0, 1).contiguous()
         img = _resize_image(img, self.size)
-        d = R.load_depth(seq, pos)
+        d = None if self.hide_truth else R.load_depth(seq, pos)
         if d is None:
             depth = torch.zeros(1, *self.size)
             lumen = torch.full(self.size, -1, dtype=torch.int64)
@@ -293,7 +315,8 @@ class PairDataset(Dataset):
         img_s, depth_s, lumen_s, has_ds = self._frame(seq, s)
         H0, W0 = seq.image_size
         cam = scale_cam(torch.as_tensor(seq.cam, dtype=torch.float64), self.size[1] / W0, self.size[0] / H0)
-        if seq.poses is not None:
+        has_pose = seq.poses is not None and not self.hide_truth
+        if has_pose:
             P = torch.as_tensor(seq.poses[[t, s]], dtype=torch.float64)
             T = invert_pose(P[1:2]) @ P[0:1]
             T = T[0]
@@ -310,9 +333,14 @@ class PairDataset(Dataset):
             "depth_target": depth_t.float(), "depth_source": depth_s.float(),
             "has_depth": torch.tensor(has_dt and has_ds),
             "lumen_target": lumen_t, "lumen_source": lumen_s,
-            "cam": cam.float(), "T_t2s": T.float(), "has_pose": torch.tensor(seq.poses is not None),
+            "cam": cam.float(), "T_t2s": T.float(), "has_pose": torch.tensor(has_pose),
             "index": index, "source_after": torch.tensor(s > t),
         }
+
+
+def video_cache_root(data_cfg) -> Path:
+    """Where ``frames`` videos are decoded: ``<default_cache_root(data_cfg)>/video``."""
+    return default_cache_root(data_cfg) / "video"
 
 
 def load_sequences(data_cfg):
@@ -321,7 +349,12 @@ def load_sequences(data_cfg):
     layout = data_cfg.dataset
     if layout not in R.READERS:
         raise UserError(f"data.dataset: expected one of {', '.join(R.LAYOUTS)}, got {layout!r}")
-    seqs = R.READERS[layout](root)
+    if layout == "frames":
+        camera = (data_cfg.camera.model, data_cfg.camera.vector()) if data_cfg.camera is not None else None
+        seqs = R.read_frames(root, camera=camera, frame_range=data_cfg.frame_range,
+                             cache_root=video_cache_root(data_cfg))
+    else:
+        seqs = R.READERS[layout](root)
     manifest = R.read_manifest(root) if (Path(root) / "manifest.json").is_file() else None
     return seqs, layout, manifest, root
 

@@ -20,8 +20,10 @@ Layouts:
   ``code / 65280 * 20`` cm. Unity left-handed poses converted with ``F P F``.
 - ``phantom``: the SimCol3D layout plus ``manifest.json`` (``camera``, ``xi``, ``alpha``, ``size``,
   ``sequences``, optional ``splits``), written by :mod:`softennet.data.phantom`.
-- ``frames``: a folder of video frames (or one sub-folder per sequence), no depth, no poses; an
-  optional ``cam.txt`` gives intrinsics, else a 90 deg pinhole is assumed.
+- ``frames``: a video file, or a folder of image files, video files (one sequence each) and/or
+  sub-folders of image files (one sequence each); no depth, no poses. Intrinsics come from a
+  ``cam.txt`` beside the frames or from ``data.camera`` (:func:`frames_camera`); videos are decoded
+  once into a PNG frame cache (:mod:`softennet.data.video`).
 """
 from __future__ import annotations
 
@@ -33,7 +35,7 @@ from typing import Callable, Optional, Union
 
 import numpy as np
 
-from softennet.data import images
+from softennet.data import images, video
 from softennet.errors import DataError
 from softennet.runfiles import natural_key, read_json
 
@@ -62,6 +64,7 @@ class Sequence:
         depth_scale: cm per stored depth code (0 when there is no depth).
         frame_ids: the frame index of each file (from its name).
         depth_bits: bit depth the depth files must have (8 or 16), None without depth.
+        video: the video file the frames were decoded from (``frames`` only), else None.
     """
 
     name: str
@@ -75,6 +78,7 @@ class Sequence:
     depth_scale: float = 0.0
     frame_ids: list[int] = field(default_factory=list)
     depth_bits: Optional[int] = None
+    video: Optional[Path] = None
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -384,7 +388,12 @@ def read_phantom(root: Union[str, Path], check: str = "header") -> list[Sequence
 
 
 # ---------------------------------------------------------------------------------------------
-# plain frames
+# plain frames: image folders and video files
+
+
+CAMERA_MODELS = ("pinhole", "double_sphere")
+CameraSpec = tuple  # (model, [fx, fy, cx, cy, xi, alpha]) in pixels of the stored frames, e.g. from data.camera
+CAM_AGREE_PX = 1e-3  # cam.txt and data.camera agree when fx, fy, cx, cy differ by at most this (pixels)
 
 
 def _image_files(folder: Path) -> list[Path]:
@@ -392,31 +401,174 @@ def _image_files(folder: Path) -> list[Path]:
                    and not p.name.startswith(".")), key=natural_key)
 
 
-def read_frames(root: Union[str, Path], check: str = "header", fov_deg: float = 90.0) -> list[Sequence]:
-    """Video frames without depth: ``root`` holds images (one sequence) or sub-folders of images.
+@dataclass
+class FrameSource:
+    """One sequence of a ``frames`` data set before any pixel is read.
 
-    Intrinsics come from a ``cam.txt`` in the sequence folder or ``root``, else a centred pinhole
-    with ``fov_deg`` field of view is assumed. Frames are ordered by name (natural order) and form
-    one run.
+    name: sequence name (the folder's name, or the video's file stem).
+    files: the image files (natural order), empty for a video.
+    video: the video file, or None for an image folder.
+    cam_dirs: folders searched, in order, for ``cam.txt``.
     """
+
+    name: str
+    files: list[Path]
+    video: Optional[Path]
+    cam_dirs: tuple[Path, ...]
+
+    @property
+    def where(self) -> Path:
+        """The file or folder to name in messages."""
+        return self.video if self.video is not None else self.files[0].parent
+
+
+def frame_sources(root: Union[str, Path]) -> list[FrameSource]:
+    """The sequences of a ``frames`` root, without reading pixels.
+
+    ``root`` is a video file (one sequence), or a folder holding image files (one sequence named
+    after the folder), video files (one sequence each, named by file stem) and/or sub-folders of
+    image files (one sequence each). ``cam.txt`` is looked for beside the frames (the image folder,
+    or the video's folder), then in ``root``.
+    """
+    root = Path(root)
+    if root.is_file() and root.suffix.lower() in video.VIDEO_EXTS:
+        return [FrameSource(root.stem, [], root, (root.parent,))]
     root = _check_root(root)
-    folders = [root] + sorted((p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")),
-                              key=natural_key)
-    seqs = []
-    for folder in folders:
-        files = _image_files(folder)
-        if not files:
-            continue
-        size = _frame_size(files[0]) if check != "none" else images.image_size(files[0])
-        cam_file = next((f / "cam.txt" for f in (folder, root) if (f / "cam.txt").is_file()), None)
-        cam = read_cam_txt(cam_file) if cam_file else pinhole_fov_cam(*size, fov_deg)
-        seqs.append(Sequence(
-            name=folder.name if folder != root else (root.name or "frames"), frames=files,
-            depths=[None] * len(files), poses=None, cam=cam, image_size=size, model="pinhole",
-            runs=[list(range(len(files)))], depth_scale=0.0, frame_ids=list(range(len(files)))))
-    if not seqs:
-        raise DataError(f"{root}: no frames found (expected image files {', '.join(FRAME_EXTS)})")
-    return _finish(seqs, root, check)
+    sources = []
+    own = _image_files(root)
+    if own:
+        sources.append(FrameSource(root.name or "frames", own, None, (root,)))
+    entries = sorted((p for p in root.iterdir() if not p.name.startswith(".")), key=natural_key)
+    for p in entries:
+        if p.is_file() and p.suffix.lower() in video.VIDEO_EXTS:
+            sources.append(FrameSource(p.stem, [], p, (root,)))
+        elif p.is_dir() and (files := _image_files(p)):
+            sources.append(FrameSource(p.name, files, None, (p, root)))
+    seen: dict[str, FrameSource] = {}
+    for s in sources:
+        if s.name in seen:
+            raise DataError(f"{root}: two sequences are named {s.name!r} ({seen[s.name].where}, {s.where}); "
+                            "rename one")
+        seen[s.name] = s
+    if not sources:
+        raise DataError(f"{root}: no frames found (expected image files {', '.join(FRAME_EXTS)} "
+                        f"or video files {', '.join(video.VIDEO_EXTS)})")
+    return sources
+
+
+def find_cam_txt(source: FrameSource) -> Optional[Path]:
+    """The first ``cam.txt`` in ``source.cam_dirs``, or None."""
+    return next((d / "cam.txt" for d in source.cam_dirs if (d / "cam.txt").is_file()), None)
+
+
+def frames_camera(source: FrameSource, size: tuple[int, int],
+                  camera: Optional[CameraSpec] = None) -> tuple[str, np.ndarray]:
+    """(model, cam (6,)) of a frames sequence from its ``cam.txt`` and/or ``data.camera``.
+
+    ``camera``: ``(model, [fx, fy, cx, cy, xi, alpha])`` from the configuration, in pixels of the
+    stored frames, or None. With only one of the two, that one is used. With both, ``cam.txt`` (a
+    3x3 K: pinhole numbers only) must give the same fx, fy, cx, cy within :data:`CAM_AGREE_PX`
+    pixels; the configuration then supplies the model and the double sphere's xi, alpha. When they
+    disagree neither wins: DataError naming both. Neither: DataError naming the folder and both
+    ways to give intrinsics. A principal point outside the frames is refused (the numbers are then
+    almost surely in pixels of another size).
+    """
+    cam_file = find_cam_txt(source)
+    from_file = read_cam_txt(cam_file) if cam_file is not None else None
+    if camera is None and from_file is None:
+        where = " or ".join(str(d) for d in source.cam_dirs)
+        raise DataError(f"{source.where}: no camera intrinsics for these frames: put a cam.txt (3x3 K in pixels "
+                        f"of the stored frames) in {where}, or set data.camera (model: pinhole | double_sphere, "
+                        "fx, fy, cx, cy, and xi, alpha for double_sphere)")
+    if camera is None:
+        model, cam = "pinhole", from_file
+    else:
+        model, cam = camera[0], np.asarray(camera[1], dtype=np.float64).reshape(6)
+        if model not in CAMERA_MODELS:
+            raise DataError(f"data.camera: model must be one of {CAMERA_MODELS}, got {model!r}")
+        if from_file is not None and np.abs(from_file[:4] - cam[:4]).max() > CAM_AGREE_PX:
+            raise DataError(f"{cam_file} and data.camera disagree: cam.txt has fx, fy, cx, cy = "
+                            f"{from_file[:4].tolist()}, data.camera has {cam[:4].tolist()}; neither wins: "
+                            "remove the cam.txt or data.camera, or make them agree")
+    H, W = size
+    if not (0 <= cam[2] <= W - 1 and 0 <= cam[3] <= H - 1):
+        origin = cam_file if camera is None else "data.camera"
+        raise DataError(f"{origin}: principal point (cx, cy) = ({cam[2]:g}, {cam[3]:g}) lies outside the "
+                        f"{W}x{H} frames of {source.where}; intrinsics must be in pixels of the stored frames")
+    return model, cam
+
+
+def _frame_slice(n: int, frame_range: Optional[tuple[int, Optional[int]]], where: Path) -> tuple[int, int]:
+    """[start, stop) clipped to ``n`` frames; a range with no frame raises DataError."""
+    start, stop = (0, None) if frame_range is None else frame_range
+    stop = n if stop is None else min(int(stop), n)
+    if start >= stop:
+        raise DataError(f"{where}: data.frame_range {list(frame_range)} selects no frame of its {n} frames")
+    return int(start), stop
+
+
+def _image_sequence(src: FrameSource, check: str, camera, frame_range) -> Sequence:
+    start, stop = _frame_slice(len(src.files), frame_range, src.where)
+    files = src.files[start:stop]
+    size = _frame_size(files[0]) if check != "none" else images.image_size(files[0])
+    model, cam = frames_camera(src, size, camera)
+    ids = list(range(start, stop))
+    return Sequence(name=src.name, frames=files, depths=[None] * len(files), poses=None, cam=cam, image_size=size,
+                    model=model, runs=runs_from_ids(ids), depth_scale=0.0, frame_ids=ids)
+
+
+def _video_sequence(src: FrameSource, camera, frame_range, cache_root: Path, progress: bool) -> Sequence:
+    start, stop = (0, None) if frame_range is None else frame_range
+    cache = video.ensure_frame_cache(src.video, cache_root, int(start), stop, progress=progress)
+    model, cam = frames_camera(src, cache.size, camera)
+    return Sequence(name=src.name, frames=list(cache.files), depths=[None] * len(cache.files), poses=None, cam=cam,
+                    image_size=cache.size, model=model, runs=runs_from_ids(cache.ids), depth_scale=0.0,
+                    frame_ids=list(cache.ids), video=src.video)
+
+
+def default_video_cache() -> Path:
+    """``<phantom cache root>/video``: where videos are decoded when no cache root is given."""
+    from softennet.data.phantom import default_cache_root
+
+    return Path(default_cache_root()) / "video"
+
+
+def read_frames(root: Union[str, Path], check: str = "header", *,
+                camera: Optional[CameraSpec] = None,
+                frame_range: Optional[tuple[int, Optional[int]]] = None,
+                cache_root: Union[str, Path, None] = None, progress: bool = True) -> list[Sequence]:
+    """Frames without depth or poses: image folders and video files (see :func:`frame_sources`).
+
+    Intrinsics: :func:`frames_camera` (``cam.txt`` and/or ``camera``). ``frame_range`` ``[start, stop)``
+    keeps those frame indices of every sequence (the position in natural order for image folders,
+    the decoded frame index for a video; ``stop`` None or past the end: to the end). A video is
+    decoded once into PNG files under ``cache_root`` (None: :func:`default_video_cache`) by
+    :func:`softennet.data.video.ensure_frame_cache`, whatever ``check`` says. Each sequence is one
+    run of consecutive frame indices.
+    """
+    sources = frame_sources(root)
+    if any(s.video is not None for s in sources):
+        cache_root = Path(cache_root).expanduser() if cache_root is not None else default_video_cache()
+    seqs = [_video_sequence(s, camera, frame_range, cache_root, progress) if s.video is not None
+            else _image_sequence(s, check, camera, frame_range) for s in sources]
+    return _finish(seqs, Path(root), check)
+
+
+def describe_frames(root: Union[str, Path]) -> list[dict]:
+    """One summary per sequence of a ``frames`` root without decoding any video into the cache:
+    ``name``, ``kind`` (``video`` | ``images``), ``frames``, ``size`` [H, W], ``fps`` (video; None for
+    images), ``cam_txt`` (path or None) and ``source`` (the video or folder)."""
+    rows = []
+    for s in frame_sources(root):
+        cam_txt = find_cam_txt(s)
+        if s.video is not None:
+            info = video.probe(s.video)
+            n, size, fps = info.frames, list(info.size), info.fps
+        else:
+            n, size, fps = len(s.files), list(_frame_size(s.files[0])), None
+        rows.append({"name": s.name, "kind": "video" if s.video is not None else "images", "frames": n,
+                     "size": size, "fps": fps, "cam_txt": str(cam_txt) if cam_txt else None, "source": str(s.where)})
+    return rows
 
 
 # ---------------------------------------------------------------------------------------------
@@ -424,7 +576,10 @@ def read_frames(root: Union[str, Path], check: str = "header", fov_deg: float = 
 
 
 def detect_layout(root: Union[str, Path]) -> str:
-    """Name of the layout in ``root``: ``phantom``, ``simcol3d``, ``ucl2019`` or ``frames``."""
+    """Name of the layout in ``root``: ``phantom``, ``simcol3d``, ``ucl2019`` or ``frames`` (also for a
+    video file, or a folder holding video files)."""
+    if Path(root).is_file() and Path(root).suffix.lower() in video.VIDEO_EXTS:
+        return "frames"
     root = _check_root(root)
     entries = [p for p in root.iterdir() if not p.name.startswith(".")]
     if not entries:
@@ -437,10 +592,12 @@ def detect_layout(root: Union[str, Path]) -> str:
     for p in root.rglob("*.png"):
         if _UCL_FLAT.match(p.name) or (_FRAME.match(p.name) and _UCL_SEQ.match(p.parent.name)):
             return "ucl2019"
-    if _image_files(root) or any(_image_files(d) for d in entries if d.is_dir()):
+    if (_image_files(root) or any(p.is_file() and p.suffix.lower() in video.VIDEO_EXTS for p in entries)
+            or any(_image_files(d) for d in entries if d.is_dir())):
         return "frames"
     raise DataError(f"{root}: unknown data layout: expected manifest.json (phantom), Frames_<name>/FrameBuffer_NNNN.png "
-                    "(SimCol3D), C_T<t>_L<l>_<k>_resized/FrameBuffer_NNNN.png (UCL 2019) or image files (frames)")
+                    "(SimCol3D), C_T<t>_L<l>_<k>_resized/FrameBuffer_NNNN.png (UCL 2019), or image or video files "
+                    "(frames)")
 
 
 READERS = {"phantom": read_phantom, "ucl2019": read_ucl2019, "simcol3d": read_simcol3d, "frames": read_frames}

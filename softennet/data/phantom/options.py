@@ -37,6 +37,11 @@ class PhantomOptions:
     depth_cap_cm: depth beyond this is written as the cap (SimCol3D: 20 cm = code 65280).
     materials / lightings: texture and light-rig variants (1..3 each) cycled over the sequences,
         materials fastest: with the defaults, 9 sequences cover all 3 x 3 combinations once.
+    principal_offset: ``(dx, dy)``, the principal point's shift from the image centre as fractions of
+        the image size (``cx = (W-1)/2 + dx * W``), at most 0.25 each; the focal length stays the
+        one ``fov_deg`` gives a centred camera, so the field of view grows on one side and shrinks
+        on the other. ``(0, 0)`` (the default) is left out of :meth:`to_dict`, so the options hash
+        (the cache folder) of every centred configuration is what it was before this option existed.
     """
 
     seed: int = 0
@@ -53,11 +58,17 @@ class PhantomOptions:
     depth_cap_cm: float = 20.0
     materials: tuple[int, ...] = (1, 2, 3)
     lightings: tuple[int, ...] = (1, 2, 3)
+    principal_offset: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self):
         # tuples even when built from JSON/YAML lists, so options stay hashable and comparable
         object.__setattr__(self, "materials", tuple(int(m) for m in self.materials))
         object.__setattr__(self, "lightings", tuple(int(v) for v in self.lightings))
+        offset = tuple(self.principal_offset)
+        if len(offset) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in offset):
+            raise PhantomOptionsError(f"phantom option principal_offset={self.principal_offset!r}: expected two "
+                                      "numbers (dx, dy)")
+        object.__setattr__(self, "principal_offset", (float(offset[0]), float(offset[1])))
         validate(self)
 
     @property
@@ -68,6 +79,10 @@ class PhantomOptions:
         d = asdict(self)
         d["materials"] = list(self.materials)
         d["lightings"] = list(self.lightings)
+        if self.principal_offset == (0.0, 0.0):
+            del d["principal_offset"]  # centred: the same dict, hash and manifest as before the option
+        else:
+            d["principal_offset"] = list(self.principal_offset)
         return d
 
     @classmethod
@@ -117,6 +132,8 @@ def validate(o: PhantomOptions) -> None:
         bad("radius_cm", o.radius_cm, "between 1 and 5 cm")
     if not 1.0 <= o.depth_cap_cm <= 100.0:
         bad("depth_cap_cm", o.depth_cap_cm, "between 1 and 100 cm")
+    if not all(math.isfinite(v) and abs(v) <= 0.25 for v in o.principal_offset):
+        bad("principal_offset", list(o.principal_offset), "two fractions of the image size, each in [-0.25, 0.25]")
     for key in ("materials", "lightings"):
         v = getattr(o, key)
         if not v or any(m not in (1, 2, 3) for m in v) or len(set(v)) != len(v):
@@ -147,7 +164,8 @@ def camera_vector(o: PhantomOptions) -> list[float]:
     """``[fx, fy, cx, cy, xi, alpha]`` for ``o.size`` x ``o.size`` pixels (pixel centres at integers).
 
     The focal length puts the ray at ``fov / 2`` from the axis on the image's left and right edges
-    (``u = -0.5`` and ``u = W - 0.5``); the principal point is the image centre ``(W - 1) / 2``.
+    (``u = -0.5`` and ``u = W - 0.5``) of a centred camera; the principal point is the image centre
+    ``(W - 1) / 2`` shifted by ``principal_offset`` times the image size.
     """
     half = o.size / 2
     theta = math.radians(o.fov) / 2
@@ -166,4 +184,5 @@ def camera_vector(o: PhantomOptions) -> list[float]:
                                       f"camera's domain for xi={xi}, alpha={alpha}")
         f = half * den / x
     c = (o.size - 1) / 2
-    return [f, f, c, c, xi, alpha]
+    dx, dy = o.principal_offset
+    return [f, f, c + dx * o.size, c + dy * o.size, xi, alpha]

@@ -95,7 +95,8 @@ class SequenceRenderer:
         rays, valid = unproject(uv[None], self.cam[None], o.camera)
         if not bool(valid.all()):
             raise UserError(f"phantom: {int((~valid).sum())} pixels have no forward ray for camera={o.camera} "
-                            f"fov_deg={o.fov:g} xi={o.xi} alpha={o.alpha}: lower fov_deg")
+                            f"fov_deg={o.fov:g} xi={o.xi} alpha={o.alpha} principal_offset={list(o.principal_offset)}: "
+                            "lower fov_deg or the offset (a z-depth needs every ray less than 90 deg off the axis)")
         self.grid = march.TileGrid(rays[0], valid[0], o.size, o.size)
         self.rays = self.grid.rays
         self.ray_len = self.rays.norm(dim=1)
@@ -446,4 +447,5 @@ def options_from_config(phantom_cfg) -> PhantomOptions:
     get = phantom_cfg.get if isinstance(phantom_cfg, dict) else lambda k, d=None: getattr(phantom_cfg, k, d)
     return PhantomOptions(seed=int(get("seed", 0)), sequences=int(get("sequences", 9)), frames=int(get("frames", 60)),
                           size=int(get("size", 256)), camera=str(get("camera", "pinhole")),
-                          fov_deg=get("fov_deg", None), xi=float(get("xi", 0.4)), alpha=float(get("ds_alpha", 0.55)))
+                          fov_deg=get("fov_deg", None), xi=float(get("xi", 0.4)), alpha=float(get("ds_alpha", 0.55)),
+                          principal_offset=tuple(get("principal_offset", (0.0, 0.0))))
