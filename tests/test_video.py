@@ -44,7 +44,8 @@ def _index_of(frame: np.ndarray) -> int:
 # ----------------------------------------------------------------------------------- decoding
 
 
-def test_data_info_reports_frames_size_and_fps(clip, capsys):
+def test_data_info_reports_frames_size_and_fps(clip, capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("SOFTENNET_CACHE", str(tmp_path))
     assert main(["data", "info", str(clip), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["layout"] == "frames" and info["sequences"] == 1 and info["frames"] == N
@@ -54,7 +55,7 @@ def test_data_info_reports_frames_size_and_fps(clip, capsys):
     assert main(["data", "info", str(clip)]) == 0
     out = capsys.readouterr().out
     assert f"{N} frames" in out and f"{H}x{W}" in out and "12.5 fps" in out and "set data.camera" in out
-    assert not list(clip.parent.glob("clip-*"))  # info decodes nothing to disk
+    assert R.default_video_cache() == tmp_path / "video" and not list(tmp_path.iterdir())  # nothing decoded
     p = V.probe(clip)
     assert (p.frames, p.size, p.codec) == (N, (H, W), "h264") and p.fps == pytest.approx(FPS)
 

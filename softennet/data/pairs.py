@@ -82,7 +82,8 @@ def resolve_root(data_cfg) -> Path:
         from softennet.data.phantom import ensure_phantom, options_from_config
 
         return Path(ensure_phantom(options_from_config(data_cfg.phantom), default_cache_root(data_cfg)))
-    raise UserError(f"data.root: required for dataset {data_cfg.dataset!r} (the folder holding its files)")
+    what = "the folder holding its files" + (", or a video file" if data_cfg.dataset == "frames" else "")
+    raise UserError(f"data.root: required for dataset {data_cfg.dataset!r} ({what})")
 
 
 def percentile(values: torch.Tensor, q: float) -> torch.Tensor:
