@@ -91,13 +91,6 @@ class DataConfig(_Strict):
     width: int = 64
     hflip: bool = True  # applied only to centred pinhole data
     frame_step: int = 1  # source = target +/- frame_step
-    # frames only: [start, stop) frame indices of each sequence (a video's decoded frame index; an image
-    # folder's position in natural order); stop null = to the end
-    frame_range: Optional[tuple[int, Optional[int]]] = None
-    camera: Optional[CameraConfig] = None  # frames only: intrinsics, when no cam.txt gives them
-    # "none" hides the ground truth from training: train and val items carry no depth, lumen or pose
-    # (as a user's video); the test split keeps it for evaluation
-    train_labels: Literal["dataset", "none"] = "dataset"
     # explicit split by sequence name; None uses the dataset's own split (UCL 2019: SPEC 1.2;
     # phantom/SimCol3D: last sequences held out)
     val_sequences: Optional[list[str]] = None
@@ -105,6 +98,13 @@ class DataConfig(_Strict):
     max_train_pairs: Optional[int] = None  # cap (deterministic subset) for CPU-sized runs
     max_eval_frames: Optional[int] = None
     num_workers: int = 0
+    # frames only: [start, stop) frame indices of each sequence (a video's decoded frame index; an image
+    # folder's position in natural order); stop null = to the end
+    frame_range: Optional[tuple[int, Optional[int]]] = None
+    camera: Optional[CameraConfig] = None  # frames only: intrinsics, when no cam.txt gives them
+    # "none" hides the ground truth from training: train and val items carry no depth, lumen or pose
+    # (as a user's video); the test split keeps it for evaluation
+    train_labels: Literal["dataset", "none"] = "dataset"
 
     @field_validator("height", "width")
     @classmethod

@@ -46,11 +46,11 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from softennet.data.video import VIDEO_EXTS, iter_video, frame_count as video_frame_count  # the one decoder
 from softennet.errors import DataError, UserError
 from softennet.runfiles import natural_key
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr", ".webp", ".tga", ".ppm", ".pgm")
+VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".mpg", ".mpeg", ".m4v", ".wmv")
 COLUMNS = ("frame", "source", "width", "height", "lumen_found", "centre_x", "centre_y", "area_px",
            "area_frac", "confidence", "steer_x", "steer_y", "steer_angle_deg", "offset_px", "regions")
 REFERENCE_COLUMNS = ("gt_lumen_found", "gt_centre_x", "gt_centre_y", "centre_error_px")
@@ -113,6 +113,38 @@ def read_frame(path: Path) -> np.ndarray:
     except ImageReadError as exc:
         raise DataError(f"{path}: unreadable frame: {exc}") from None
     return to_float_rgb(np.asarray(array), str(path))
+
+
+def iter_video(path: Path) -> Iterator[tuple[str, str, np.ndarray]]:
+    """Decode a video with the FFmpeg binary of ``imageio-ffmpeg``: yields (name, source, float32 (H, W, 3))."""
+    import imageio_ffmpeg
+
+    try:
+        reader = imageio_ffmpeg.read_frames(str(path), pix_fmt="rgb24")
+        meta = next(reader)
+    except (OSError, RuntimeError, StopIteration) as exc:
+        raise DataError(f"{path}: unreadable video: {str(exc).strip().splitlines()[-1] if str(exc) else exc}") from None
+    width, height = meta["size"]
+    i = 0
+    try:
+        for buf in reader:
+            frame = np.frombuffer(buf, dtype=np.uint8).reshape(height, width, 3)
+            yield f"frame_{i:06d}", f"{path}#{i}", frame.astype(np.float32) / 255.0
+            i += 1
+    except (OSError, RuntimeError) as exc:
+        raise DataError(f"{path}: video decoding failed at frame {i}: {exc}") from None
+    if i == 0:
+        raise DataError(f"{path}: the video has no frames")
+
+
+def video_frame_count(path: Path) -> Optional[int]:
+    import imageio_ffmpeg
+
+    try:
+        n, _ = imageio_ffmpeg.count_frames_and_secs(str(path))
+        return int(n)
+    except Exception:  # only a progress-bar hint
+        return None
 
 
 def iter_input(path: Path) -> tuple[Iterator[tuple[str, str, np.ndarray]], Optional[int], str]:

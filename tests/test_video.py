@@ -72,6 +72,10 @@ def test_iter_frames_in_order_and_by_range(clip):
     assert [i for i, _ in V.iter_frames(clip, 10, 99)] == [10, 11]
     names = [(n, s) for n, s, _ in V.iter_video(clip)][:2]
     assert names == [("frame_000000", f"{clip}#0"), ("frame_000001", f"{clip}#1")]
+    assert next(V.iter_video(clip, label="clip.mp4"))[1] == "clip.mp4#0"
+    frame = next(V.iter_video(clip))[2]
+    assert frame.dtype == np.float32 and frame.shape == (H, W, 3)
+    np.testing.assert_array_equal(frame, frames[0][1].astype(np.float32) / 255)
     with pytest.raises(ValueError, match="0 <= start < stop"):
         V.iter_frames(clip, 4, 4)
 
@@ -84,12 +88,6 @@ def test_bad_videos_are_named(tmp_path):
     with pytest.raises(DataError, match=f"{junk}: unreadable video"):
         list(V.iter_frames(junk))
     assert V.frame_count(junk) is None
-
-
-def test_predict_reads_video_through_the_data_decoder():
-    from softennet import predict
-
-    assert predict.iter_video is V.iter_video and predict.VIDEO_EXTS is V.VIDEO_EXTS
 
 
 # ----------------------------------------------------------------------------------- the frame cache

@@ -56,7 +56,6 @@ from softennet.geometry.pose import invert_pose
 SPLITS = ("train", "val", "test")
 LUMEN_PERCENTILE = 95.0
 VALID_DEPTH_MIN = 1e-3  # cm; SPEC 7's valid-GT floor
-FLIP_CX_TOLERANCE = 0.51  # px: how far from (W-1)/2 a principal point may be and still count as centred
 _FLIP = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))
 
 
@@ -203,6 +202,9 @@ def _resize_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     if tuple(depth.shape[-2:]) == size:
         return depth
     return F.interpolate(depth[None], size=size, mode="nearest-exact")[0]
+
+
+FLIP_CX_TOLERANCE = 0.51  # px: how far from (W-1)/2 a principal point may be and still count as centred
 
 
 def flip_allowed(model: str, cam, width: int) -> bool:

@@ -1,6 +1,6 @@
 """Video files as frames: the one video decoder of the project (the FFmpeg binary of imageio-ffmpeg).
 
-No torch here (``softennet predict`` uses it). Two ways to read a video:
+No torch here (``softennet predict`` can use it). Two ways to read a video:
 
 - streaming: :func:`iter_frames` yields ``(frame index, uint8 (H, W, 3))`` one frame at a time (a long
   video is never held in memory); :func:`iter_video` is the float form ``softennet predict`` reads;
@@ -146,10 +146,12 @@ def _stream(path: Path, meta: dict, reader, start: int, stop: Optional[int]) -> 
         raise DataError(f"{path}: the video has no frames")
 
 
-def iter_video(path: PathLike) -> Iterator[tuple[str, str, np.ndarray]]:
-    """Every frame as ``(frame_name(i), "<path>#<i>", float32 (H, W, 3) in [0, 1])`` (``softennet predict``)."""
+def iter_video(path: PathLike, label: Optional[str] = None) -> Iterator[tuple[str, str, np.ndarray]]:
+    """Every frame as ``(frame_name(i), "<label>#<i>", float32 (H, W, 3) in [0, 1])`` (``softennet predict``);
+    ``label`` names the video in the second field (default: ``path`` as given)."""
+    label = str(path) if label is None else label
     for i, frame in iter_frames(path):
-        yield frame_name(i), f"{path}#{i}", frame.astype(np.float32) / 255.0
+        yield frame_name(i), f"{label}#{i}", frame.astype(np.float32) / 255.0
 
 
 # ---------------------------------------------------------------------------------------------
