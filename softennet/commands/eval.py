@@ -65,7 +65,7 @@ def _run(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="re-evaluate a run's checkpoint on its test or val split",
                        description="Rebuild the model of RUN_DIR/config.yaml, load RUN_DIR/checkpoints/"
-                       "<checkpoint>.pt and evaluate it: depth metrics (per-image median scaling, SPEC 7) "
+                       "<checkpoint>.pt and evaluate it: depth metrics (per-image median scaling, docs/method.md#depth-metrics) "
                        "and lumen IoU over the split.")
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory written by 'softennet train'")
     p.add_argument("--split", choices=["test", "val"], default="test", help="which split (default: test)")

@@ -4,7 +4,7 @@ Arrays are always ``(H, W, C)`` numpy arrays, as stored (``uint8``, ``uint16``; 
 ``float32``). Writes go to a temporary file in the target folder and are moved into place with
 ``os.replace``, so an interrupted write never leaves a half-written image.
 
-Two OpenImageIO 3.2 pitfalls handled here (SPEC 1.5):
+Two OpenImageIO 3.2 pitfalls handled here (docs/method.md#image-files):
 
 - ``ImageOutput.write_image`` given a 2-D ``(H, W)`` array writes scrambled pixels without an
   error; every array goes to OIIO as ``(H, W, C)``.

@@ -10,11 +10,11 @@ poses are right-handed camera-to-world 4x4 matrices in cm; depth is z-depth in c
 
 Layouts:
 
-- ``ucl2019`` (SPEC 1.2): ``C_T{t}_L{l}_{k}_resized/FrameBuffer_NNNN.png`` + ``Depth_NNNN.png``,
+- ``ucl2019`` (docs/method.md#ucl-2019): ``C_T{t}_L{l}_{k}_resized/FrameBuffer_NNNN.png`` + ``Depth_NNNN.png``,
   also without the ``C_`` prefix or flattened into the file name
   (``C_T1_L1_1_resized_FrameBuffer_0001.png``). Sequence names are ``T{t}_L{l}_{k}``. Depth is 8- or
   16-bit, ``code / max_code * 20`` cm. No poses. Fixed 90 deg pinhole intrinsics.
-- ``simcol3d`` (SPEC 1.3): ``[SyntheticColon_X/]Frames_<name>/FrameBuffer_NNNN.png`` + ``Depth_NNNN.png``,
+- ``simcol3d`` (docs/method.md#simcol3d): ``[SyntheticColon_X/]Frames_<name>/FrameBuffer_NNNN.png`` + ``Depth_NNNN.png``,
   ``SavedPosition_<name>.txt``, ``SavedRotationQuaternion_<name>.txt`` and ``cam.txt`` beside the
   ``Frames_`` folders (or one level up). Sequence names are ``<name>``. 16-bit depth,
   ``code / 65280 * 20`` cm. Unity left-handed poses converted with ``F P F``.
@@ -152,7 +152,7 @@ def simcol_poses(position_file: Path, rotation_file: Path, frame_ids: list[int])
     """Right-handed camera-to-world poses (N, 4, 4) from SimCol3D's Unity position/quaternion files.
 
     Line ``i`` of each file belongs to frame index ``i``. ``P = [R(q) | t]`` is Unity's left-handed
-    camera-to-world pose; the right-handed pose is ``F P F`` with ``F = diag(1, -1, 1, 1)`` (SPEC 1.3).
+    camera-to-world pose; the right-handed pose is ``F P F`` with ``F = diag(1, -1, 1, 1)`` (docs/method.md#simcol3d).
     """
     need = max(frame_ids) + 1
     t = _read_table(position_file, 3, need)[frame_ids]
@@ -242,7 +242,7 @@ def _ucl_name(t: str, l: str, k: str) -> str:
 
 
 def read_ucl2019(root: Union[str, Path], check: str = "header") -> list[Sequence]:
-    """Sequences of the UCL 2019 synthetic colon (SPEC 1.2), in any of its three naming forms.
+    """Sequences of the UCL 2019 synthetic colon (docs/method.md#ucl-2019), in any of its three naming forms.
 
     ``check``: ``"header"`` reads the first frame and depth of each sequence (size, bit depth);
     ``"full"`` reads every file; ``"none"`` only lists files.
@@ -290,7 +290,7 @@ def read_ucl2019(root: Union[str, Path], check: str = "header") -> list[Sequence
     return _finish(seqs, root, check)
 
 
-# SPEC 1.2: the split published for SoftEnNet
+# docs/method.md#ucl-2019: the split published for SoftEnNet
 UCL_TEST = ("T1_L3_2", "T2_L2_3", "T2_L2_4", "T3_L2_1")
 UCL_VAL = ("T1_L2_5", "T1_L3_1", "T2_L2_2", "T3_L1_4", "T3_L3_5")
 
@@ -307,7 +307,7 @@ def _find_cam_txt(frames_dir: Path, root: Path) -> Path:
 
 
 def read_simcol3d(root: Union[str, Path], check: str = "header") -> list[Sequence]:
-    """Sequences of the SimCol3D layout (SPEC 1.3); also the phantom's layout without its manifest."""
+    """Sequences of the SimCol3D layout (docs/method.md#simcol3d); also the phantom's layout without its manifest."""
     root = _check_root(root)
     dirs = sorted((p for p in [root, *root.rglob("Frames_*")] if p.is_dir() and p.name.startswith("Frames_")),
                   key=natural_key)

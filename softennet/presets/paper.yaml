@@ -1,4 +1,4 @@
-# The paper's hyper-parameters (SPEC 6), for GPUs, on UCL 2019 (set data.root or SOFTENNET_UCL2019).
+# The paper's hyper-parameters (docs/method.md#training), for GPUs, on UCL 2019 (set data.root or SOFTENNET_UCL2019).
 # PAC-alpha follows the paper's text literally: 1e-4 doubled every 5 epochs, capped at 1
 # (over 40 epochs it ends at 1e-4 * 2**7 = 0.0128; see preset paper_alpha_to_one for a schedule that reaches 1).
 data:

@@ -4,7 +4,7 @@ Plain data in, plain data out: :func:`aggregate_table` takes :class:`RunResult` 
 run: label, display, seed, id, state, metrics) and returns a :class:`Table` that every renderer
 (Markdown, LaTeX, HTML, CSV, JSON) formats without recomputing anything.
 
-Rules (SPEC 8 and issue 5):
+Rules (docs/method.md#paper-tables):
 - runs sharing a ``label`` are the seeds of one variant; the row shows the mean over the finished
   seeds and, with two or more, the sample standard deviation (n - 1) and n;
 - values are rounded to ``decimals`` (3, as in the paper) and ranked on the *displayed* value, so

@@ -3,7 +3,7 @@
 For a few test frames: input, ground-truth depth (where the data has it), the depth baseline's
 depth, SoftEnNet's depth and its lumen probability (drawn as an overlay by
 :func:`softennet.report.figures.qualitative_grid`). Predicted depths are median-scaled to the
-ground truth like the evaluation (SPEC 7) so the colour scales are comparable.
+ground truth like the evaluation (docs/method.md#depth-metrics) so the colour scales are comparable.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The embedded colon phantom (SPEC 1.4): a procedural colon rendered into the SimCol3D layout.
+"""The embedded colon phantom (docs/method.md#the-embedded-phantom): a procedural colon rendered into the SimCol3D layout.
 
 Modules, one job each: :mod:`.options` (what to render, no torch), :mod:`.colon` (tube geometry),
 :mod:`.trajectory` (camera path), :mod:`.texture` (wall albedo), :mod:`.march` (the renderer's ray

@@ -1,4 +1,4 @@
-"""Render phantom sequences and write them in the SimCol3D layout (SPEC 1.3, 1.4).
+"""Render phantom sequences and write them in the SimCol3D layout (docs/method.md#simcol3d and docs/method.md#the-embedded-phantom).
 
 Layout of ``out_dir``::
 
