@@ -164,7 +164,7 @@ def test_frames_dataset_from_a_video_trains_one_step(clip, tmp_path):
                         "alpha": 0.5},
         "train.epochs": 1, "train.max_steps_per_epoch": 1, "train.batch_size": 2, "device": "cpu"})
     metrics = train(cfg, tmp_path / "run", progress=False)
-    assert metrics["steps"] == 1 and metrics["camera_model"] == "double_sphere"
+    assert metrics["global_step"] == 1 and metrics["camera_model"] == "double_sphere"
     (folder,) = (tmp_path / "cache" / "video").iterdir()
     assert sorted(p.name for p in folder.glob("*.png")) == [f"frame_{i:06d}.png" for i in range(1, 11)]
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
