@@ -122,12 +122,84 @@ def test_shared_softennet_run_has_one_id_across_the_paper_tables():
 
 def test_phantom_twins_share_one_base_and_one_softennet_run():
     specs = load_sweeps(PHANTOM)
-    assert len({s.variant("softennet").id for s in specs}) == 1
+    assert [s.seeds for s in specs] == [[0, 1, 2]] * 3
+    for seed in (0, 1, 2):
+        assert len({s.variant("softennet", seed).id for s in specs}) == 1
     for s in specs:
         for v in s.variants:
             assert v.config.data.dataset == "phantom" and v.config.data.root is None
             assert v.config.train.epochs == specs[0].variants[0].config.train.epochs
-    assert len(unique_variants(specs)) == 14  # Table III adds schedule_to_one
+    assert len(unique_variants(specs)) == 14 * 3  # Table III adds schedule_to_one; three seeds each
+
+
+@pytest.mark.parametrize("paths", [PHANTOM, PAPER], ids=["phantom", "paper"])
+def test_the_papers_four_claims_are_declared(paths):
+    specs = load_sweeps(paths)
+    claims = {c.name: c for s in specs for c in s.claims}
+    depth = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+    one_d, one_l = claims["the pathways beat the depth baseline"], claims["the pathways beat the lumen baseline"]
+    assert (one_d.better, one_d.than, one_d.metrics) == (("simple_pathways", "softennet"), ("baseline_depth",), depth)
+    assert (one_l.better, one_l.than, one_l.metrics) == (("simple_pathways", "softennet"), ("baseline_lumen",),
+                                                         ("lumen_iou", "mean_iou"))
+    two = claims["PAC beats simple pathways"]
+    assert (two.better, two.than) == (("softennet",), ("simple_pathways",))
+    three, four = claims["learned task weights beat each fixed pair"], claims["the alpha schedule beats each fixed alpha"]
+    fixed_weights = [v for v in specs[1].variants if v.config.loss.weighting == "fixed" and v.seed == specs[1].seeds[0]]
+    assert three.than == tuple(v.label for v in fixed_weights) and len(three.than) == 4
+    fixed_alphas = [v for v in specs[2].variants if v.config.alpha.mode == "fixed" and v.seed == specs[2].seeds[0]]
+    assert four.than == tuple(v.label for v in fixed_alphas) == ("alpha=0.0001", "alpha=0.001", "alpha=0.01",
+                                                                  "alpha=0.1", "alpha=1.0")
+    for spec_, claim in ((specs[1], three), (specs[2], four)):
+        assert claim.better == ("softennet",) and spec_.variant("softennet", spec_.seeds[0]).config.loss.weighting == "learned"
+    assert len(one_d.comparisons()) == 14 and one_d.comparisons()[0] == ("simple_pathways", "baseline_depth", "abs_rel")
+
+
+CLAIM = {"name": "PAC beats simple", "better": "soft", "than": "simple", "metrics": ["abs_rel", "lumen_iou"]}
+CLAIM_ROWS = [{"label": "soft"}, {"label": "simple", "overrides": {"model.pathway": "conv"}},
+              {"label": "lumen_only", "overrides": {"model.tasks": ["lumen"], "model.pathway": "none"}},
+              {"label": "a", "overrides": {"alpha.mode": "fixed"}, "grid": {"alpha.value": [0.1, 1.0]}}]
+
+
+def test_claims_accept_lists_and_expanded_labels_and_enter_the_spec_hash(tmp_path):
+    plain = load_sweep(spec(tmp_path, "plain.yaml", variants=CLAIM_ROWS))
+    claimed = load_sweep(spec(tmp_path, "plain.yaml", variants=CLAIM_ROWS, claims=[
+        CLAIM, {"name": "schedule", "better": "soft", "than": ["a/alpha=0.1", "a/alpha=1"], "metrics": ["rmse"]}]))
+    assert [v.id for v in plain.variants] == [v.id for v in claimed.variants]  # claims change no run
+    assert plain.spec_hash != claimed.spec_hash  # but what the report says
+    assert plain.claims == []
+    first, second = claimed.claims
+    assert (first.better, first.than, first.metrics) == (("soft",), ("simple",), ("abs_rel", "lumen_iou"))
+    assert second.comparisons() == [("soft", "a/alpha=0.1", "rmse"), ("soft", "a/alpha=1", "rmse")]
+
+
+_WHERE = r"s\.yaml: claims\[0\] \('PAC beats simple'\)"
+BAD_CLAIMS = [
+    ({"than": "simpel"}, _WHERE + r"\.than: unknown variant label 'simpel': "
+                                  r"expected one of soft, simple, lumen_only, a/alpha=0\.1, a/alpha=1$"),
+    ({"better": ["soft", "a/alpha=0.5"]}, _WHERE + r"\.better: unknown variant label 'a/alpha=0\.5'"),
+    ({"metrics": ["abs_rel", "psnr"]}, _WHERE + r"\.metrics: unknown metric 'psnr': expected one of abs_rel"),
+    ({"metrics": ["scale_median"]}, _WHERE + r"\.metrics: scale_median has no direction"),
+    ({"than": "lumen_only"}, _WHERE + r"\.metrics: abs_rel needs the depth task, which row 'lumen_only' does not have"),
+    ({"than": ["simple", "soft"]}, _WHERE + r": row 'soft' is in both better and than"),
+    ({"than": []}, _WHERE + r"\.than: empty list: expected a variant label or a list of labels"),
+    ({"metrics": []}, _WHERE + r"\.metrics: empty list: expected at least one metric"),
+    ({"metrics": ["rmse", "rmse"]}, _WHERE + r"\.metrics: metric listed twice"),
+    ({"versus": "simple"}, r"s\.yaml: claims\[0\]\.versus: unknown key"),
+    ({"metrics": "rmse"}, r"s\.yaml: claims\[0\]\.metrics: Input should be a valid list"),
+]
+
+
+@pytest.mark.parametrize("change,message", BAD_CLAIMS, ids=[m[-40:] for _, m in BAD_CLAIMS])
+def test_claim_errors_name_the_file_and_the_claim(tmp_path, change, message):
+    path = spec(tmp_path, variants=CLAIM_ROWS, claims=[{**CLAIM, **change}])
+    with pytest.raises(SweepError, match=message):
+        load_sweep(path)
+
+
+def test_claim_names_are_unique(tmp_path):
+    path = spec(tmp_path, variants=CLAIM_ROWS, claims=[CLAIM, dict(CLAIM, metrics=["rmse"])])
+    with pytest.raises(SweepError, match=r"s\.yaml: claims\[1\] \('PAC beats simple'\)\.name: duplicate claim name"):
+        load_sweep(path)
 
 
 def test_cli_plan_json_lists_the_shared_variant_once(capsys, tmp_path):

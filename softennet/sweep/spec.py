@@ -18,6 +18,11 @@ A sweep file::
         zip: {...}
     select: {metric: abs_rel, mode: min}          # how the winner is picked
     report: {title: ..., caption: ..., columns: [rmse, a1], reference: table1}
+    claims:                       # what the report tests (see docs/verdicts.md); one comparison per
+      - name: PAC beats simple pathways   # better x than x metric
+        better: softennet         # a variant label of this sweep (an expanded one, e.g. alpha=0.1), or a list
+        than: simple_pathways     # a label or a list: one comparison each
+        metrics: [abs_rel, lumen_iou]     # registry metrics with a direction, which both rows compute
     resources: {num_cpus: 1, num_gpus: 0}         # per variant, for the ray executor
     retries: 1                    # extra attempts after a failure, per ``sweep run``
     store: runs                   # run store folder (relative to the working directory)
@@ -31,6 +36,11 @@ the grid's cartesian product (keys in file order), top-level axes outermost; the
 overrides are applied as: top-level axes, then the variant's ``overrides``, then its own axes.
 Auto labels: ``<label>/<short>=<value>,...`` (or just ``<short>=<value>`` without a label), where
 ``short`` is the key's last segment (``alpha.value`` -> ``alpha``; full key when two axes clash).
+
+Claims are checked against the expanded rows: every label must be a row of this sweep, ``better``
+and ``than`` must not share one, names are unique, and each metric must have a direction (from
+the metric registry) and a task both rows have (no depth metric against the lumen baseline). Claims
+change no run; they change what the report says, so they enter :func:`spec_hash` (as ``report`` does).
 """
 from __future__ import annotations
 
@@ -48,7 +58,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 
 from softennet.config import Config, ConfigError, apply_overrides, config_hash, load_raw, to_dict, validate
 from softennet.errors import UserError
-from softennet.metric_registry import DEFAULT_METRIC, check_name, resolve_mode
+from softennet.metric_registry import DEFAULT_METRIC, MetricError, check_name, get_metric, resolve_mode
 
 REFERENCE_TABLES = Path(__file__).resolve().parent.parent / "reference" / "paper_tables.yaml"
 MetricName = Annotated[str, AfterValidator(check_name)]  # a name of softennet.metric_registry
@@ -104,6 +114,15 @@ class VariantSpec(_Strict):
     zip: Optional[dict[str, list[Any]]] = None
 
 
+class ClaimSpec(_Strict):
+    """One declared claim as written: each row of ``better`` beats each row of ``than`` on each metric."""
+
+    name: str = Field(min_length=1)
+    better: Union[str, list[str]]
+    than: Union[str, list[str]]
+    metrics: list[str]
+
+
 class SweepFile(_Strict):
     name: Optional[str] = None
     description: Optional[str] = None
@@ -114,6 +133,7 @@ class SweepFile(_Strict):
     variants: Optional[list[VariantSpec]] = None
     select: SelectSpec = Field(default_factory=SelectSpec)
     report: ReportSpec = Field(default_factory=ReportSpec)
+    claims: list[ClaimSpec] = Field(default_factory=list)
     resources: ResourcesSpec = Field(default_factory=ResourcesSpec)
     retries: int = Field(1, ge=0)
     store: str = "runs"
@@ -143,6 +163,20 @@ class Variant:
     sweep: str
 
 
+@dataclass(frozen=True)
+class Claim:
+    """A validated claim: labels of rows of its sweep and registry metrics with a direction."""
+
+    name: str
+    better: tuple[str, ...]
+    than: tuple[str, ...]
+    metrics: tuple[str, ...]
+
+    def comparisons(self) -> list[tuple[str, str, str]]:
+        """(better label, than label, metric) for every pair and metric: pairs outer, metrics inner."""
+        return [(b, t, m) for b in self.better for t in self.than for m in self.metrics]
+
+
 @dataclass
 class SweepSpec:
     name: str
@@ -158,6 +192,7 @@ class SweepSpec:
     base_config: Config
     description: Optional[str] = None
     unset_env: list[tuple[str, str]] = field(default_factory=list)  # (key path, variable)
+    claims: list[Claim] = field(default_factory=list)
 
     def variant(self, label: str, seed: Optional[int] = None) -> Variant:
         """The variant with this label (and seed, required when the sweep has several)."""
@@ -458,12 +493,69 @@ def _row_variants(row: SweepRow, seeds: list[int], seeded: bool, base: tuple[dic
     return variants
 
 
-def spec_hash(name: str, select: SelectSpec, report: ReportSpec, variants: list[Variant]) -> str:
-    """12 hex digits over what a sweep's results mean: its name, selection rule, report, and each
-    run's key, id and names (not its description, store, resources or retries)."""
-    blob = json.dumps({"name": name, "select": select.model_dump(), "report": report.model_dump(),
-                       "variants": [[v.key, v.id, v.display, v.paper_row] for v in variants]},
-                      sort_keys=True, default=str)
+def _labels(value: Union[str, list[str]], where: str, rows: dict[str, list[str]]) -> tuple[str, ...]:
+    """A claim's ``better`` or ``than``: one label or a list of them, each a row of the sweep."""
+    labels = [value] if isinstance(value, str) else list(value)
+    if not labels:
+        raise SweepError(f"{where}: empty list: expected a variant label or a list of labels")
+    for label in labels:
+        if label not in rows:
+            raise SweepError(f"{where}: unknown variant label {label!r}: expected one of {', '.join(rows)}")
+    if len(set(labels)) != len(labels):
+        raise SweepError(f"{where}: label listed twice in {labels}")
+    return tuple(labels)
+
+
+def _claim_metric(name: str, where: str, labels: tuple[str, ...], rows: dict[str, list[str]]) -> str:
+    """A registry metric with a direction that every row of the claim computes."""
+    try:
+        metric = get_metric(name)
+    except MetricError as exc:
+        raise SweepError(f"{where}: {exc}") from None
+    if metric.direction is None:
+        raise SweepError(f"{where}: {name} has no direction ({metric.description}): a claim needs a metric "
+                         "where lower or higher is better")
+    for label in labels:
+        if metric.task not in rows[label]:
+            raise SweepError(f"{where}: {name} needs the {metric.task} task, which row {label!r} does not "
+                             f"have (model.tasks: {rows[label]})")
+    return name
+
+
+def check_claims(claims: list[ClaimSpec], variants: list[Variant], path: Path) -> list[Claim]:
+    """Validate declared claims against the sweep's rows (label -> tasks of its runs); a
+    :class:`SweepError` names the file, the claim and what was expected."""
+    rows = {v.label: list(v.config.model.tasks) for v in variants}
+    out, names = [], set()
+    for i, spec in enumerate(claims):
+        where = f"{path}: claims[{i}] ({spec.name!r})"
+        if spec.name in names:
+            raise SweepError(f"{where}.name: duplicate claim name: expected unique names")
+        names.add(spec.name)
+        better = _labels(spec.better, f"{where}.better", rows)
+        than = _labels(spec.than, f"{where}.than", rows)
+        both = [label for label in better if label in than]
+        if both:
+            raise SweepError(f"{where}: row {both[0]!r} is in both better and than: a row is not compared with itself")
+        if not spec.metrics:
+            raise SweepError(f"{where}.metrics: empty list: expected at least one metric")
+        if len(set(spec.metrics)) != len(spec.metrics):
+            raise SweepError(f"{where}.metrics: metric listed twice in {spec.metrics}")
+        metrics = tuple(_claim_metric(m, f"{where}.metrics", better + than, rows) for m in spec.metrics)
+        out.append(Claim(spec.name, better, than, metrics))
+    return out
+
+
+def spec_hash(name: str, select: SelectSpec, report: ReportSpec, variants: list[Variant],
+              claims: tuple[Claim, ...] = ()) -> str:
+    """12 hex digits over what a sweep's results mean: its name, selection rule, report, claims and
+    each run's key, id and names (not its description, store, resources or retries). A sweep without
+    claims hashes as before claims existed."""
+    content = {"name": name, "select": select.model_dump(), "report": report.model_dump(),
+               "variants": [[v.key, v.id, v.display, v.paper_row] for v in variants]}
+    if claims:
+        content["claims"] = [[c.name, c.better, c.than, c.metrics] for c in claims]
+    blob = json.dumps(content, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -471,7 +563,8 @@ def load_sweep(path: Union[str, Path]) -> SweepSpec:
     """Read, validate and expand one sweep file. Raises :class:`SweepError` before anything runs.
 
     Parsing (:func:`parse_sweep_file`, the base), expansion (:func:`expand_rows` into table rows,
-    then one run per seed) and hashing (:func:`spec_hash`) are separate steps."""
+    then one run per seed), the claims' check (:func:`check_claims`) and hashing (:func:`spec_hash`)
+    are separate steps."""
     path = Path(path)
     sf, unset = parse_sweep_file(path)
     base_raw, base_cfg = _load_base(sf.base, path, unset)
@@ -479,10 +572,11 @@ def load_sweep(path: Union[str, Path]) -> SweepSpec:
     seeds = _seeds(sf, base_cfg, path)
     variants = [v for row in expand_rows(sf, path)
                 for v in _row_variants(row, seeds, sf.seeds is not None, (base_raw, base_cfg), name, path)]
-    return SweepSpec(name=name, path=path, spec_hash=spec_hash(name, sf.select, sf.report, variants),
+    claims = check_claims(sf.claims, variants, path)
+    return SweepSpec(name=name, path=path, spec_hash=spec_hash(name, sf.select, sf.report, variants, tuple(claims)),
                      variants=variants, select=sf.select, report=sf.report, store=Path(sf.store),
                      resources=sf.resources, retries=sf.retries, seeds=seeds, base_config=base_cfg,
-                     description=sf.description, unset_env=unset)
+                     description=sf.description, unset_env=unset, claims=claims)
 
 
 def load_sweeps(paths: list[Union[str, Path]]) -> list[SweepSpec]:
@@ -518,6 +612,7 @@ def with_data_root(specs: list[SweepSpec], root: Union[str, Path]) -> None:
         spec.unset_env = [(k, var) for k, var in spec.unset_env if not k.endswith("data.root")]
 
 
-__all__ = ["SweepSpec", "Variant", "SweepError", "SelectSpec", "ReportSpec", "ResourcesSpec", "load_sweep",
+__all__ = ["SweepSpec", "Variant", "SweepError", "SelectSpec", "ReportSpec", "ResourcesSpec", "Claim", "ClaimSpec",
+           "check_claims", "load_sweep",
            "load_sweeps", "parse_sweep_file", "expand_rows", "SweepRow", "spec_hash", "unique_variants", "with_data_root",
            "config_diff"]

@@ -24,6 +24,19 @@ report:
   caption: Quantitative study of SoftEnNet on UCL 2019 synthetic data
   columns: [abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3, lumen_iou, mean_iou]
   reference: table1
+claims:                       # the paper's claims 1 and 2, tested by the report (docs/verdicts.md)
+  - name: the pathways beat the depth baseline
+    better: [simple_pathways, softennet]
+    than: baseline_depth
+    metrics: [abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3]
+  - name: the pathways beat the lumen baseline
+    better: [simple_pathways, softennet]
+    than: baseline_lumen
+    metrics: [lumen_iou, mean_iou]
+  - name: PAC beats simple pathways
+    better: softennet
+    than: simple_pathways
+    metrics: [abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3, lumen_iou, mean_iou]
 resources: {num_cpus: 4, num_gpus: 1}
 retries: 1
 store: runs

@@ -27,6 +27,11 @@ report:
   caption: Ablation on task weights (w_d, w_l); L = learned (homoscedastic uncertainty)
   columns: [rmse, a1, lumen_iou, mean_iou]
   reference: table2
+claims:                       # the paper's claim 3, tested by the report (docs/verdicts.md)
+  - name: learned task weights beat each fixed pair
+    better: softennet
+    than: ["weights=0.4,0.6", "weights=0.6,0.4", "weights=0.7,0.3", "weights=1.0,1.0"]
+    metrics: [rmse, a1, lumen_iou, mean_iou]
 resources: {num_cpus: 4, num_gpus: 1}
 retries: 1
 store: runs

@@ -2,6 +2,7 @@
 name: phantom-table2
 description: Ablation on task weights (phantom twin of paper Table II)
 base: base.yaml
+seeds: [0, 1, 2]             # every row at three seeds: the tables show mean ± std and CIs
 variants:
   - label: baseline_depth     # the same run as Table I's Baseline Depth
     display: Depth
@@ -27,6 +28,11 @@ report:
   caption: Ablation on task weights (w_d, w_l); L = learned (homoscedastic uncertainty)
   columns: [rmse, a1, lumen_iou, mean_iou]
   reference: table2
+claims:                       # the paper's claim 3, tested by the report (docs/verdicts.md)
+  - name: learned task weights beat each fixed pair
+    better: softennet
+    than: ["weights=0.4,0.6", "weights=0.6,0.4", "weights=0.7,0.3", "weights=1.0,1.0"]
+    metrics: [rmse, a1, lumen_iou, mean_iou]
 resources: {num_cpus: 1, num_gpus: 0}
 retries: 1
 store: runs

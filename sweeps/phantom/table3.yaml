@@ -5,6 +5,7 @@
 name: phantom-table3
 description: Ablation on the TFG PAC-alpha (phantom twin of paper Table III)
 base: base.yaml
+seeds: [0, 1, 2]             # every row at three seeds: the tables show mean ± std and CIs
 variants:
   - label: "alpha={alpha}"
     display: "{alpha}"
@@ -24,6 +25,11 @@ report:
   caption: Ablation on the TFG PAC-alpha
   columns: [rmse, a1, lumen_iou, mean_iou]
   reference: table3
+claims:                       # the paper's claim 4, tested by the report (docs/verdicts.md)
+  - name: the alpha schedule beats each fixed alpha
+    better: softennet
+    than: [alpha=0.0001, alpha=0.001, alpha=0.01, alpha=0.1, alpha=1.0]
+    metrics: [rmse, a1, lumen_iou, mean_iou]
 resources: {num_cpus: 1, num_gpus: 0}
 retries: 1
 store: runs
