@@ -252,7 +252,9 @@ def _write_run(run_dir: Path, state: str, metrics: dict | None, tasks) -> None:
 
 
 @pytest.fixture
-def store(tmp_path):
+def store(tmp_path, write_frames):
+    """A store of the tiny sweep: finished runs with metrics.json and the per-frame metrics that
+    give its values, and one failed run."""
     from softennet.sweep.spec import load_sweep
 
     spec_path = tmp_path / "tiny.yaml"
@@ -260,10 +262,12 @@ def store(tmp_path):
     root = tmp_path / "runs"
     spec = load_sweep(spec_path)
     ids = {}
-    for v in spec.variants:
+    for i, v in enumerate(spec.variants):
         ids[(v.label, v.seed)] = v.id
         metrics = METRICS.get((v.label, v.seed))
         _write_run(root / v.id, "done" if metrics else "failed", metrics, v.config.model.tasks)
+        if metrics:
+            write_frames(root / v.id, metrics, seed=i)
     return spec_path, root, ids
 
 
@@ -283,8 +287,19 @@ def test_report_from_store_writes_every_format(store, tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["figures", "report.html", "report.json", "report.md",
                                                     "runs.csv", "tables.tex"]
     md = (out / "report.md").read_text()
-    assert "| SoftEnNet | phantom | 2 | **0.220 ± 0.014** | **0.850 ± 0.071** | **0.620 ± 0.014** | **0.810 ± 0.014** |" in md
-    assert "| Simple Pathways¹ | phantom | 1/2 | <ins>0.250</ins> | <ins>1.000</ins> | <ins>0.580</ins> | <ins>0.790</ins> |" in md
+    data = json.loads((out / "report.json").read_text())
+    cells = {r["label"]: r["cells"] for r in data["tables"][0]["rows"]}
+    ci = {label: {k: "<br><sub>[{}, {}]</sub>".format(*c["shown_ci"]) if c["shown_ci"] else "" for k, c in row.items()}
+          for label, row in cells.items()}
+    soft, simple = ci["softennet"], ci["simple"]
+    assert (f"| SoftEnNet | phantom | 2 | **0.220 ± 0.014**{soft['abs_rel']} | **0.850 ± 0.071**{soft['rmse']} | "
+            f"**0.620 ± 0.014**{soft['a1']} | **0.810 ± 0.014**{soft['lumen_iou']} |") in md
+    # one seed: no interval; the bootstrap marks what it cannot tell from the best (†)
+    marks = {k: "†" if c["same_as_best"] else "" for k, c in cells["simple"].items()}
+    assert set(simple.values()) == {""} and cells["softennet"]["abs_rel"]["ci"][0] < 0.220 < cells["softennet"]["abs_rel"]["ci"][1]
+    assert (f"| Simple Pathways¹ | phantom | 1/2 | <ins>0.250</ins>{marks['abs_rel']} | <ins>1.000</ins>{marks['rmse']} | "
+            f"<ins>0.580</ins>{marks['a1']} | <ins>0.790</ins>{marks['lumen_iou']} |") in md
+    assert data["tables"][0]["rankings"]["rmse"]["best"] == "softennet"
     assert f"seed 1 (run {ids[('simple', 1)]}) failed (RuntimeError: out of memory)" in md
     assert "| SoftEnNet (paper) | UCL 2019, quoted |  | 0.145 | 0.650 | 0.823 | 0.931 |" in md
     # provenance: spec hash, run ids, commit, data set, preset, device, date
@@ -307,7 +322,6 @@ def test_report_from_store_writes_every_format(store, tmp_path):
     assert got[("base_depth", 0)]["lumen_iou"] == "" and got[("base_depth", 0)]["data"] == "phantom"
     assert all(r["data"] == "UCL 2019" for r in rows if r["source"] == "paper")
 
-    data = json.loads((out / "report.json").read_text())
     table = data["tables"][0]
     soft = next(r for r in table["rows"] if r["label"] == "softennet")
     assert soft["cells"]["rmse"]["mean"] == pytest.approx(0.85) and soft["cells"]["rmse"]["mark"] == "best"

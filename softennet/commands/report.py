@@ -2,7 +2,10 @@
 
 Never trains. Writes report.md, tables.tex, report.html (self-contained, figures embedded),
 runs.csv, report.json and figures/*.png. Missing or unfinished runs are shown as a dash with a
-footnote and a warning; ``--strict`` makes them an error (exit 2).
+footnote and a warning; ``--strict`` makes them an error (exit 2). The claims the sweeps declare
+get verdicts from the runs' per-frame metrics (docs/verdicts.md). ``--readme README.md`` rewrites
+the README's block between <!-- softennet:results:begin --> and <!-- softennet:results:end -->
+from the new report.json.
 """
 from __future__ import annotations
 
@@ -26,7 +29,7 @@ def _run(args: argparse.Namespace) -> int:
         warnings.simplefilter("always", MissingRunWarning)
         report = build_report(args.specs, args.out, store=args.store, strict=args.strict, formats=formats,
                               figures=not args.no_figures, qualitative_frames=args.qualitative_frames,
-                              title=args.title, log=lambda m: console.print(f"[dim]{m}[/]"))
+                              title=args.title, log=lambda m: console.print(f"[dim]{m}[/]"), readme=args.readme)
     for w in caught:
         if issubclass(w.category, MissingRunWarning):
             console.print(f"[yellow]warning:[/] {w.message}")
@@ -55,5 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--qualitative-frames", type=int, default=3,
                    help="test frames in the qualitative grid (0: no grid; it loads checkpoints)")
     p.add_argument("--title", help="page title (default: the sweep names)")
+    p.add_argument("--readme", metavar="README", help="also rewrite this README's results block (between "
+                   "<!-- softennet:results:begin --> and <!-- softennet:results:end -->) from report.json")
     p.add_argument("--json", action="store_true", help="print what was written as JSON")
     p.set_defaults(func=_run)

@@ -9,7 +9,9 @@ Rules (docs/method.md#paper-tables):
   seeds and, with two or more, the sample standard deviation (n - 1) and n;
 - values are rounded to ``decimals`` (3, as in the paper) and ranked on the *displayed* value, so
   rows that display the same number share the mark; best is bold, second best underlined (dense
-  ranking: several rows can share "best", the next distinct value is "second");
+  ranking: several rows can share "best", the next distinct value is "second"). Rounding keeps the
+  order, so the row with the best unrounded mean, which :mod:`softennet.report.table_marks`
+  compares the others with, is always a bold one;
 - a column is ranked only when at least two of our rows have a value in it;
 - rows quoted from the paper (:class:`ReferenceRow`) are shown beside ours and never ranked;
 - a variant with unfinished or missing seeds gets a footnote and a warning, never dropped; a
@@ -61,7 +63,11 @@ class RunResult:
 @dataclass
 class Cell:
     """One table cell. ``text`` is the rounded mean (or ``None`` for a dash); ``std_text`` the
-    rounded sample std when n >= 2; ``mark`` is ``"best"``, ``"second"`` or ``None``."""
+    rounded sample std when n >= 2; ``mark`` is ``"best"``, ``"second"`` or ``None``.
+
+    Set from the runs' per-frame metrics (:mod:`softennet.report.table_marks`), when every seed of
+    the row has them: ``ci`` (n >= 2) the 95% bootstrap interval of the mean and ``ci_text`` its
+    rounded ends; ``same_as_best`` when the bootstrap cannot tell the row from the column's best."""
 
     mean: Optional[float] = None
     std: Optional[float] = None
@@ -70,6 +76,9 @@ class Cell:
     text: Optional[str] = None
     std_text: Optional[str] = None
     mark: Optional[str] = None
+    ci: Optional[tuple[float, float]] = None
+    ci_text: Optional[tuple[str, str]] = None
+    same_as_best: bool = False
 
 
 @dataclass
@@ -123,6 +132,9 @@ class Table:
     notes: list[str] = field(default_factory=list)  # footnote texts, notes[i] is number i + 1
     warnings: list[str] = field(default_factory=list)
     decimals: int = 3
+    # metric -> {"best": label, "indistinguishable": [labels], "untested": [labels]}: the columns the
+    # bootstrap ranked (softennet.report.table_marks); empty without per-frame metrics
+    rankings: dict[str, dict] = field(default_factory=dict)
 
     @property
     def show_n(self) -> bool:
@@ -132,6 +144,10 @@ class Table:
     @property
     def has_std(self) -> bool:
         return any(c.std_text is not None for r in self.rows for c in r.cells.values())
+
+    @property
+    def has_ci(self) -> bool:
+        return any(c.ci_text is not None for r in self.rows for c in r.cells.values())
 
     @property
     def incomplete(self) -> list[RunResult]:

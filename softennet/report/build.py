@@ -1,7 +1,12 @@
 """From sweep specs and the run store to ``reports/<name>/`` (reads runs, never trains).
 
 Outputs (each written atomically): ``report.md``, ``tables.tex``, ``report.html`` (self-contained),
-``runs.csv``, ``report.json`` and ``figures/*.png``.
+``runs.csv``, ``report.json`` and ``figures/*.png``; with ``readme``, the results block of a README
+(:mod:`softennet.report.readme`), made from the ``report.json`` just written.
+
+The statistics (confidence intervals, "indistinguishable from best" marks, the claims' verdicts)
+come from each finished run's per-frame metrics (:mod:`softennet.report.run_frames`); a run without
+them is a warning (an error with ``strict``) and its row keeps only mean ± std.
 """
 from __future__ import annotations
 
@@ -39,11 +44,13 @@ def slug(text: str) -> str:
 
 @dataclass
 class Report:
-    """What :func:`build_report` produced: tables, provenance, files written, warnings."""
+    """What :func:`build_report` produced: tables, provenance, the claims' verdicts
+    (:func:`softennet.report.claims.claims_section`), files written, warnings."""
 
     title: str
     tables: list[Table]
     provenance: dict
+    claims: dict = field(default_factory=dict)
     files: dict[str, Path] = field(default_factory=dict)
     figures: list[tuple[str, Path]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
@@ -108,20 +115,49 @@ def _pick_qualitative(located: list, table: Table):
     return soft, base
 
 
+def _statistics(specs, tables: list[Table], located_by_table: list, log) -> tuple[dict, list[str]]:
+    """CIs and marks on every table, and the claims' verdicts, from the runs' per-frame metrics;
+    also the warnings about runs lacking them."""
+    from softennet.report.claims import claims_section
+    from softennet.report.run_frames import collect_table_frames
+    from softennet.report.table_marks import annotate_table
+
+    frames, warned, cache = [], [], {}
+    for table, located in zip(tables, located_by_table):
+        table_frames = collect_table_frames(table, {v.id: d for v, d in located}, cache)
+        annotate_table(table, table_frames.runs)
+        frames.append(table_frames)
+        warned += table_frames.warnings
+    section = claims_section(specs, tables, frames)
+    if section["claims"] or section["claims_not_evaluated"]:
+        log(f"claims: {len(section['claims'])} comparisons evaluated, "
+            f"{len(section['claims_not_evaluated'])} not evaluated")
+    return section, warned
+
+
 def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional[Union[str, Path]] = None,
                  strict: bool = False, formats=FORMATS, figures: bool = True, qualitative_frames: int = 3,
                  title: Optional[str] = None, now: Optional[_dt.datetime] = None,
-                 log: Optional[Callable[[str], None]] = None) -> Report:
+                 log: Optional[Callable[[str], None]] = None, readme: Optional[Union[str, Path]] = None) -> Report:
     """Aggregate the runs of ``spec_paths`` into ``out_dir``. Missing or unfinished runs give a
-    :class:`MissingRunWarning` (and a dash + footnote); with ``strict`` they raise
-    :class:`IncompleteRunsError` before anything is written."""
+    :class:`MissingRunWarning` (and a dash + footnote), finished runs without per-frame metrics a
+    :class:`~softennet.report.run_frames.MissingFramesWarning`; with ``strict`` either raises
+    :class:`IncompleteRunsError` before anything is written. ``readme``: a README whose results
+    block is rewritten from the new ``report.json`` (needs the ``json`` format)."""
     from softennet.report import provenance as prov_mod
+    from softennet.report.run_frames import MissingFramesWarning
     from softennet.runfiles import git_info
     from softennet.sweep.spec import load_sweeps
 
     bad = [f for f in formats if f not in FORMATS]
     if bad:
         raise UserError(f"--format: unknown format {bad[0]!r}; expected some of {', '.join(FORMATS)}")
+    if readme is not None:
+        from softennet.report.readme import check_readme
+
+        if "json" not in formats:
+            raise UserError("--readme: the README block is made from report.json: keep json in --format")
+        check_readme(Path(readme))
     log = log or (lambda msg: None)
     out_dir = Path(out_dir)
     specs = load_sweeps([Path(p) for p in spec_paths])
@@ -149,14 +185,25 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
     all_warnings = [w for t in tables for w in t.warnings]
     if strict:
         check_strict(tables)
+    claims, frame_warnings = _statistics(specs, tables, located_by_table, log)
+    if strict and frame_warnings:
+        raise IncompleteRunsError("--strict: some finished runs have no usable per-frame test metrics:\n  "
+                                  + "\n  ".join(frame_warnings))
     for w in all_warnings:
         warnings.warn(w, MissingRunWarning, stacklevel=2)
+    for w in frame_warnings:
+        warnings.warn(w, MissingFramesWarning, stacklevel=2)
     provenance = prov_mod.collect(sweeps_prov, runs_prov, git_info(), now=now)
     report = Report(title=title or "SoftEnNet results: " + ", ".join(s.name for s in specs), tables=tables,
-                    provenance=provenance, warnings=list(all_warnings))
+                    provenance=provenance, claims=claims, warnings=list(all_warnings) + frame_warnings)
     if figures:
         _figures(report, specs, located_by_table, out_dir / "figures", reference, qualitative_frames, strict, log)
     _write(report, out_dir, formats)
+    if readme is not None:
+        from softennet.report.readme import update_readme
+
+        report.files["readme"] = update_readme(Path(readme), report.files["json"])
+        log(f"results block of {readme} rewritten from {report.files['json']}")
     return report
 
 
@@ -261,6 +308,8 @@ def _markdown_page(report: Report, out_dir: Path) -> str:
         lines.append("")
     for t in report.tables:
         lines.append(markdown.render_table(t))
+    if _has_claims(report):
+        lines.append(markdown.render_claims(report.claims, heading="##"))
     if report.figures:
         lines += ["## Figures", ""]
         for caption, path in report.figures:
@@ -269,13 +318,21 @@ def _markdown_page(report: Report, out_dir: Path) -> str:
     return "\n".join(lines).rstrip() + "\n"
 
 
+def _has_claims(report: Report) -> bool:
+    """Whether some sweep of the report declares claims (the Claims sections appear only then)."""
+    return bool(report.claims.get("claims") or report.claims.get("claims_not_evaluated"))
+
+
 def _latex_file(report: Report) -> str:
     from softennet.report import latex
     from softennet.report.provenance import summary_lines
 
     head = ["% Generated by `softennet report`; needs \\usepackage{booktabs}."]
     head += [f"% {k}: {v}" for k, v in summary_lines(report.provenance)]
-    return "\n".join(head) + "\n\n" + "\n".join(latex.render_table(t) for t in report.tables)
+    body = "\n".join(latex.render_table(t) for t in report.tables)
+    if _has_claims(report):
+        body += "\n" + latex.render_claims(report.claims)
+    return "\n".join(head) + "\n\n" + body
 
 
 def _write(report: Report, out_dir: Path, formats) -> None:
@@ -290,14 +347,15 @@ def _write(report: Report, out_dir: Path, formats) -> None:
     if "html" in formats:
         figs = [(c, p.read_bytes()) for c, p in report.figures]
         page = html.render_page(report.title, report.tables, summary_lines(report.provenance), figs,
-                                report.warnings)
+                                report.warnings, claims=report.claims if _has_claims(report) else None)
         report.files["html"] = atomic_write_text(out_dir / "report.html", page)
     if "csv" in formats:
         report.files["csv"] = atomic_write_text(out_dir / "runs.csv", rawdata.to_csv(report.tables))
     if "json" in formats:
         prov = dict(report.provenance, warnings=report.warnings,
                     figures=[{"caption": c, "file": str(p)} for c, p in report.figures])
-        report.files["json"] = atomic_write_text(out_dir / "report.json", rawdata.to_json(report.tables, prov))
+        report.files["json"] = atomic_write_text(out_dir / "report.json",
+                                                 rawdata.to_json(report.tables, prov, report.claims))
 
 
 __all__ = ["build_report", "Report", "FORMATS", "IncompleteRunsError", "load_reference", "spec_table"]

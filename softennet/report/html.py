@@ -8,8 +8,12 @@ import base64
 from html import escape
 from typing import Optional
 
+from typing import Mapping
+
 from softennet.report.aggregate import Cell, Table
-from softennet.report.markdown import QUOTED_MARK, legend
+from softennet.report.claims import HEADERS, claim_cells, claims_legend, skipped_cells, verdict_counts
+from softennet.report.markdown import QUOTED_MARK, SAME_MARK, legend
+from softennet.report.verdicts import VERDICTS
 
 STYLE = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2em auto;max-width:1200px;
@@ -26,6 +30,9 @@ table.prov td{padding:2px 10px;vertical-align:top}table.prov td:first-child{font
 .notes{font-size:0.88em;color:#444}.warn{background:#fff4e0;border:1px solid #f0c060;padding:0.6em 1em}
 figure{margin:1.2em 0}figure img{max-width:100%;border:1px solid #ddd}figcaption{font-size:0.9em;color:#444}
 u{text-decoration-thickness:2px}
+table.results small{color:#555}table.claims td{text-align:left}
+table.claims td.num{text-align:right;white-space:nowrap}
+td.supported{color:#1a6b1a;font-weight:600}td.contradicted{color:#a01818;font-weight:600}
 """
 
 
@@ -34,9 +41,13 @@ def cell_html(cell: Cell) -> str:
         return "-"
     text = cell.text if cell.std_text is None else f"{cell.text}&nbsp;±&nbsp;{cell.std_text}"
     if cell.mark == "best":
-        return f"<strong>{text}</strong>"
-    if cell.mark == "second":
-        return f"<u>{text}</u>"
+        text = f"<strong>{text}</strong>"
+    elif cell.mark == "second":
+        text = f"<u>{text}</u>"
+    if cell.same_as_best:
+        text += f"<sup>{SAME_MARK}</sup>"
+    if cell.ci_text is not None:
+        text += f"<br><small>[{cell.ci_text[0]}, {cell.ci_text[1]}]</small>"
     return text
 
 
@@ -86,6 +97,33 @@ def table_html(table: Table) -> str:
     return "\n".join(out)
 
 
+_NUMERIC = {"Diff", "95% CI", "p (Holm)", "Seeds", "Frames"}
+
+
+def claims_html(section: Mapping) -> str:
+    """The claims' verdicts (report.json's claims section) as a heading, a table and its legend."""
+    records, skipped = section.get("claims") or [], section.get("claims_not_evaluated") or []
+    out = ['<h2 id="claims">Claims</h2>']
+    if not records and not skipped:
+        return "\n".join(out + ["<p>No claims are declared in the sweeps of this report.</p>"])
+    if records:
+        out.append(f"<p>{len(records)} comparisons: {escape(verdict_counts(records))}.</p>")
+    out.append('<table class="results claims">')
+    out.append("<tr>" + "".join(f"<th>{escape(h)}</th>" for h in HEADERS) + "</tr>")
+    previous = None
+    for cells in [claim_cells(r) for r in records] + [skipped_cells(r) for r in skipped]:
+        shown = [("" if i < 2 and (cells[0], cells[1]) == previous else c) for i, c in enumerate(cells)]
+        previous = (cells[0], cells[1])
+        tds = []
+        for header, text in zip(HEADERS, shown):
+            css = "num" if header in _NUMERIC else (text if text in VERDICTS and header == "Verdict" else "")
+            tds.append(f'<td class="{css}">{escape(text)}</td>' if css else f"<td>{escape(text)}</td>")
+        out.append("<tr>" + "".join(tds) + "</tr>")
+    out.append("</table>")
+    out.append(f'<p class="notes">{escape(" ".join(claims_legend(section)))}</p>')
+    return "\n".join(out)
+
+
 def figure_html(caption: str, png: bytes) -> str:
     data = base64.b64encode(png).decode("ascii")
     return (f'<figure><img alt="{escape(caption)}" src="data:image/png;base64,{data}">'
@@ -93,8 +131,10 @@ def figure_html(caption: str, png: bytes) -> str:
 
 
 def render_page(title: str, tables: list[Table], provenance_lines: list[tuple[str, str]],
-                figures: Optional[list[tuple[str, bytes]]] = None, warnings: Optional[list[str]] = None) -> str:
-    """The whole page. ``figures``: (caption, PNG bytes) in display order."""
+                figures: Optional[list[tuple[str, bytes]]] = None, warnings: Optional[list[str]] = None,
+                claims: Optional[Mapping] = None) -> str:
+    """The whole page. ``figures``: (caption, PNG bytes) in display order; ``claims``: report.json's
+    claims section (a Claims table after the result tables), or ``None``."""
     parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
              f"<title>{escape(title)}</title><style>{STYLE}</style></head><body>",
              f"<h1>{escape(title)}</h1>", '<table class="prov">']
@@ -104,6 +144,8 @@ def render_page(title: str, tables: list[Table], provenance_lines: list[tuple[st
         parts.append('<div class="warn"><strong>Missing or unfinished runs</strong><ul>'
                      + "".join(f"<li>{escape(w)}</li>" for w in warnings) + "</ul></div>")
     parts += [table_html(t) for t in tables]
+    if claims is not None:
+        parts.append(claims_html(claims))
     if figures:
         parts.append("<h2>Figures</h2>")
         parts += [figure_html(c, png) for c, png in figures]

@@ -1,14 +1,21 @@
-"""Markdown rendering of an aggregated :class:`~softennet.report.aggregate.Table` (for the README).
+"""Markdown rendering of an aggregated :class:`~softennet.report.aggregate.Table` and of the
+claims' verdicts (for ``report.md`` and the README).
 
-Bold is ``**x**``, second best ``<ins>x</ins>`` (GitHub renders it underlined); footnotes are
-superscript digits after the variant name; a dash is a missing or not-applicable value.
+Bold is ``**x**``, second best ``<ins>x</ins>`` (GitHub renders it underlined), :data:`SAME_MARK`
+after a value the bootstrap cannot tell from the column's best; a cell's 95% CI goes on a second
+line (``<br><sub>[low, high]</sub>``); footnotes are superscript digits after the variant name; a
+dash is a missing or not-applicable value.
 """
 from __future__ import annotations
 
+from typing import Mapping
+
 from softennet.report.aggregate import Cell, Table
+from softennet.report.claims import HEADERS, claim_cells, claims_legend, skipped_cells, verdict_counts
 
 _SUPERSCRIPT = str.maketrans("0123456789", "⁰¹²³⁴⁵⁶⁷⁸⁹")
 QUOTED_MARK = "‡"
+SAME_MARK = "†"  # the paired bootstrap cannot tell the row from the column's best
 
 
 def paper_table_name(key) -> str:
@@ -33,10 +40,26 @@ def cell_text(cell: Cell) -> str:
         return "-"
     text = cell.text if cell.std_text is None else f"{cell.text} ± {cell.std_text}"
     if cell.mark == "best":
-        return f"**{text}**"
-    if cell.mark == "second":
-        return f"<ins>{text}</ins>"
+        text = f"**{text}**"
+    elif cell.mark == "second":
+        text = f"<ins>{text}</ins>"
+    if cell.same_as_best:
+        text += SAME_MARK
+    if cell.ci_text is not None:
+        text += f"<br><sub>[{cell.ci_text[0]}, {cell.ci_text[1]}]</sub>"
     return text
+
+
+def ci_sentence() -> str:
+    """What the second line of a cell is."""
+    return ("Under a mean over several seeds: its 95% confidence interval, from a bootstrap over the seeds "
+            "and the test frames.")
+
+
+def same_mark_sentence() -> str:
+    """What :data:`SAME_MARK` means (after the symbol)."""
+    return ("the paired bootstrap cannot tell this row from the column's best (the one with the best "
+            "unrounded mean, always a bold row): the 95% interval of their difference contains 0.")
 
 
 def legend(table: Table) -> list[str]:
@@ -47,8 +70,12 @@ def legend(table: Table) -> list[str]:
     else:
         parts.append("Values are from one run per variant")
     parts[-1] += f", rounded to {table.decimals} decimals."
+    if table.has_ci:
+        parts.append(ci_sentence())
     parts.append("Best of our runs in bold, second best underlined, ranked on the shown (rounded) values, "
                  "so equal values share the mark.")
+    if table.rankings:
+        parts.append(f"{SAME_MARK} {same_mark_sentence()}")
     if table.reference_rows:
         key = paper_table_name(table.reference_key)
         parts.append(f"Rows marked (paper) are quoted from the SoftEnNet paper ({key}), measured there on "
@@ -89,4 +116,26 @@ def render_table(table: Table) -> str:
     for i, note in enumerate(table.notes, 1):
         lines.append(f"{superscript(i)} {escape(note)}  ")
     lines.append(" ".join(escape(p) for p in legend(table)))
+    return "\n".join(lines) + "\n"
+
+
+def render_claims(section: Mapping, heading: str = "###") -> str:
+    """The Markdown of the claims' verdicts (``section``: report.json's ``claims``,
+    ``claims_not_evaluated`` and ``statistics``): a heading, a table, its legend."""
+    records, skipped = section.get("claims") or [], section.get("claims_not_evaluated") or []
+    lines = [f"{heading} Claims", ""]
+    if not records and not skipped:
+        return "\n".join(lines + ["No claims are declared in the sweeps of this report.", ""])
+    if records:
+        lines += [f"{len(records)} comparisons: {verdict_counts(records)}.", ""]
+    lines.append("| " + " | ".join(HEADERS) + " |")
+    lines.append("|" + "|".join([":--"] * 5 + ["--:"] * 5 + [":--"]) + "|")
+    previous = None
+    for cells in [claim_cells(r) for r in records] + [skipped_cells(r) for r in skipped]:
+        shown = list(cells)
+        if (cells[0], cells[1]) == previous:  # the claim's name once per group of its comparisons
+            shown[0] = shown[1] = ""
+        previous = (cells[0], cells[1])
+        lines.append("| " + " | ".join(escape(c) for c in shown) + " |")
+    lines += ["", " ".join(escape(p) for p in claims_legend(section))]
     return "\n".join(lines) + "\n"

@@ -1,0 +1,153 @@
+"""The README's results block, generated from a report's ``report.json`` (``softennet report ...
+--readme README.md``).
+
+The block is the text between :data:`BEGIN` and :data:`END` in the README. It is a pure function
+of ``report.json`` and of where that file lies relative to the README (:func:`results_block`): what
+data the runs are on (so phantom results are never read as UCL 2019 ones), the runs behind it, the
+command that made it, Table I (the table reproducing the paper's Table I, else the first), and the
+claims' verdicts with their confidence intervals. Everything outside the markers is left as it is.
+A test regenerates the block from the committed report and compares, so the README cannot drift
+from the report it cites.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Mapping, Optional
+
+from softennet.errors import UserError
+from softennet.report.files import atomic_write_text
+from softennet.report.claims import verdict_counts
+from softennet.report.markdown import escape, render_claims, render_table
+from softennet.report.rawdata import table_from_dict
+
+BEGIN = "<!-- softennet:results:begin -->"
+END = "<!-- softennet:results:end -->"
+
+
+def _split(text: str, where: str) -> tuple[str, str, str]:
+    """(before BEGIN, the block, from END on); a :class:`UserError` naming ``where`` without one
+    pair of markers in order."""
+    counts = (text.count(BEGIN), text.count(END))
+    if counts != (1, 1) or text.index(BEGIN) > text.index(END):
+        raise UserError(f"{where}: expected one {BEGIN} line and, after it, one {END} line around the "
+                        f"results block (found {counts[0]} and {counts[1]}): add them where the results go")
+    start = text.index(BEGIN) + len(BEGIN)
+    end = text.index(END)
+    return text[:start], text[start:end], text[end:]
+
+
+def check_readme(path: Path) -> None:
+    """Fail early (before a report is built) when ``path`` cannot take a results block."""
+    if not path.is_file():
+        raise UserError(f"--readme: {path} does not exist")
+    _split(path.read_text(encoding="utf-8"), str(path))
+
+
+def current_block(text: str, where: str = "README") -> str:
+    """The text between the markers of a README."""
+    return _split(text, where)[1]
+
+
+def _main_table(report: Mapping) -> Optional[dict]:
+    tables = report.get("tables") or []
+    return next((t for t in tables if (t.get("reference") or {}).get("table") == "table1"), tables[0] if tables else None)
+
+
+def _runs_line(report: Mapping) -> str:
+    """How many runs, seeds and steps the tables hold, and what training cost (from the runs' metrics)."""
+    runs, seeds = {}, set()
+    for table in report.get("tables") or []:
+        for row in table["rows"]:
+            seeds.add(len(row["runs"]))
+            runs.update({run["id"]: run.get("metrics") or {} for run in row["runs"]})
+    done = [m for m in runs.values() if m]
+    steps = sorted({int(m["steps"]) for m in done if isinstance(m.get("steps"), (int, float))})
+    wall = sum(float(m["train_wall_s"]) for m in done if isinstance(m.get("train_wall_s"), (int, float)))
+    seed_text = "/".join(str(n) for n in sorted(seeds)) or "0"
+    line = f"{len(runs)} distinct runs ({len(done)} finished), {seed_text} seed{'s' if seeds != {1} else ''} per row"
+    if steps:
+        line += f", {steps[0] if len(steps) == 1 else f'{steps[0]}-{steps[-1]}'} training steps per run"
+    if wall:
+        line += f", {wall / 60:.1f} minutes of training summed over the runs"
+    return line + "."
+
+
+def _data_line(report: Mapping) -> str:
+    prov = report.get("provenance") or {}
+    datasets = "; ".join(prov.get("datasets") or []) or "unknown data"
+    main = _main_table(report) or {}
+    label = (main.get("data") or "our").capitalize()
+    line = f"**{escape(label)} results**: {escape(datasets)}."
+    if "UCL 2019" not in datasets:
+        line += " These are not UCL 2019 results; the paper's rows are quoted beside them, not reproduced."
+    return line
+
+
+def _provenance_line(report: Mapping) -> str:
+    prov = report.get("provenance") or {}
+    git = prov.get("git") or {}
+    commit = (git.get("commit") or "unknown")[:12] + (" (dirty)" if git.get("dirty") else "")
+    devices = ", ".join(prov.get("devices") or []) or "unknown"
+    return f"Report generated {prov.get('generated', 'at an unknown time')} at commit {commit}; runs on: {devices}."
+
+
+def _command(report: Mapping, report_dir: str, readme_name: str) -> str:
+    specs = " ".join(s["path"] for s in (report.get("provenance") or {}).get("sweeps", []))
+    return f"softennet report {specs} --out {report_dir} --readme {readme_name}"
+
+
+def _claims_part(report: Mapping) -> list[str]:
+    """A summary line per claim, then every comparison (inside a <details> block)."""
+    records = report.get("claims") or []
+    skipped = report.get("claims_not_evaluated") or []
+    if not records and not skipped:
+        return ["### Claims", "", "No claims: the sweeps of this report declared none when it was made.", ""]
+    lines = ["### Claims", "", "| Claim | Table | Comparisons | Verdicts |", "|:--|:--|--:|:--|"]
+    names: dict[tuple[str, str], list] = {}
+    for record in records + skipped:
+        names.setdefault((record["name"], record["table"]), []).append(record)
+    for (name, table), group in names.items():
+        evaluated = [r for r in group if "verdict" in r]
+        verdicts = verdict_counts(evaluated) if evaluated else ""
+        missing = len(group) - len(evaluated)
+        if missing:
+            verdicts += (", " if verdicts else "") + f"{missing} not evaluated"
+        lines.append(f"| {escape(name)} | {escape(table)} | {len(group)} | {verdicts} |")
+    lines += ["", "<details><summary>Every comparison, with its difference and 95% CI</summary>", "",
+              render_claims(report, heading="####").rstrip(), "", "</details>", ""]
+    return lines
+
+
+def results_block(report: Mapping, report_dir: str, readme_name: str = "README.md") -> str:
+    """The block between the markers for ``report`` (a parsed ``report.json``) saved in
+    ``report_dir`` (as the README names it, e.g. ``reports/phantom-cpu``)."""
+    lines = ["", f"<!-- generated from {report_dir}/report.json by the command below; "
+                 "edits between these markers are overwritten -->", "",
+             _data_line(report) + " " + _runs_line(report) + " " + _provenance_line(report), "",
+             "```bash", _command(report, report_dir, readme_name), "```", ""]
+    main = _main_table(report)
+    if main is not None:
+        lines += [render_table(table_from_dict(main)).rstrip(), ""]
+    lines += _claims_part(report)
+    return "\n".join(lines)
+
+
+def update_readme(readme: Path, report_json: Path) -> Path:
+    """Rewrite the results block of ``readme`` from ``report_json`` (atomically; only the block changes)."""
+    readme, report_json = Path(readme), Path(report_json)
+    text = readme.read_text(encoding="utf-8")
+    before, _, after = _split(text, str(readme))
+    try:
+        report = json.loads(report_json.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise UserError(f"{report_json}: cannot read the report ({exc})") from None
+    report_dir = Path(os.path.relpath(report_json.parent.resolve(), readme.parent.resolve())).as_posix()
+    new = before + results_block(report, report_dir, readme.name) + after
+    if new != text:
+        atomic_write_text(readme, new)
+    return readme
+
+
+__all__ = ["BEGIN", "END", "results_block", "update_readme", "check_readme", "current_block"]

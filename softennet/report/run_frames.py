@@ -1,0 +1,98 @@
+"""Each finished run's per-frame test metrics (``runs/<id>/metrics_frames.csv``), for the report's
+statistics: which rows have them, and whether they agree with the run's ``metrics.json``.
+
+A row gets confidence intervals, "indistinguishable from best" marks and claims only when every
+finished seed of it has per-frame metrics; otherwise it keeps its mean ± std from ``metrics.json``
+and the report says which runs lack the file. No torch.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Optional
+
+from softennet.report.aggregate import MissingRunWarning, RunResult, Table
+from softennet.report.frame_metrics import FrameTable, MetricStat, default_metric_stats, read_frame_table
+from softennet.report.table_stats import has_metric
+from softennet.report.verdicts import Runs
+
+FRAMES_FILE = "metrics_frames.csv"
+# metrics.json and the per-frame table must give the same table value to this relative tolerance
+# (both are float64 sums of the same per-frame values; a larger gap means the CSV is stale)
+AGREEMENT_RTOL = 1e-6
+
+
+class MissingFramesWarning(MissingRunWarning):
+    """A finished run has no per-frame metrics, or they disagree with its ``metrics.json``."""
+
+
+def read_run_frames(run_dir: Path) -> Optional[FrameTable]:
+    """The per-frame test metrics of a finished run, ``None`` when it has no ``metrics_frames.csv``.
+
+    The one place the report reads them (a finished run lacking the file could be re-evaluated here).
+    """
+    path = Path(run_dir) / FRAMES_FILE
+    return read_frame_table(path) if path.is_file() else None
+
+
+@dataclass
+class TableFrames:
+    """The per-frame metrics of one table's rows.
+
+    ``runs``: label -> seed -> :class:`FrameTable` for the rows whose every finished seed has them;
+    ``unavailable``: label -> why a row has none (no finished run, or the runs lacking the file);
+    ``warnings``: one line per row with finished runs lacking the file, or per disagreeing run.
+    """
+
+    runs: dict[str, Runs] = field(default_factory=dict)
+    unavailable: dict[str, str] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _disagreement(run: RunResult, frames: FrameTable, stats: Mapping[str, MetricStat]) -> Optional[str]:
+    """The first metric whose ``metrics.json`` value differs from the per-frame table value."""
+    for name, stat in stats.items():
+        value = (run.metrics or {}).get(name)
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not has_metric(frames, stat):
+            continue
+        from_frames = stat.table_value(frames)
+        if not math.isclose(value, from_frames, rel_tol=AGREEMENT_RTOL, abs_tol=AGREEMENT_RTOL):
+            return f"{name} is {value!r} in metrics.json but {from_frames!r} from {FRAMES_FILE}"
+    return None
+
+
+def collect_table_frames(table: Table, run_dirs: Mapping[str, Path],
+                         cache: Optional[dict[str, Optional[FrameTable]]] = None) -> TableFrames:
+    """Read the per-frame metrics of every finished run of ``table`` (``run_dirs``: run id -> its
+    directory; ``cache``: run id -> table, shared by the tables of one report so a run in several
+    tables is read once)."""
+    cache = {} if cache is None else cache
+    stats = default_metric_stats()
+    out = TableFrames()
+    for row in table.rows:
+        usable = [r for r in row.runs if r.usable]
+        if not usable:
+            out.unavailable[row.label] = f"row {row.label!r} has no finished run"
+            continue
+        tables, lacking = {}, []
+        for run in usable:
+            if run.id not in cache:
+                cache[run.id] = read_run_frames(run_dirs[run.id])
+            frames = cache[run.id]
+            if frames is None:
+                lacking.append(run)
+                continue
+            problem = _disagreement(run, frames, stats)
+            if problem:
+                out.warnings.append(f"{table.name}: {row.display}: seed {run.seed} (run {run.id}): {problem}; "
+                                    "the claims use the per-frame values (re-evaluate the run to refresh both)")
+            tables[run.seed] = frames
+        if lacking:
+            runs = ", ".join(f"seed {r.seed} (run {r.id})" for r in lacking)
+            out.unavailable[row.label] = f"no {FRAMES_FILE} in {runs} of row {row.label!r}"
+            out.warnings.append(f"{table.name}: {row.display}: no per-frame test metrics ({FRAMES_FILE}) in {runs}: "
+                                "the row gets no confidence interval and the claims on it are not evaluated")
+        else:
+            out.runs[row.label] = tables
+    return out
