@@ -80,8 +80,11 @@ def claims_section(specs, tables: Sequence[Table], frames: Sequence[TableFrames]
 
 
 def signed(value: float, decimals: int = 4) -> str:
-    """``+0.0123`` / ``-0.0045``; ``nan`` when undefined."""
-    return "nan" if value != value else f"{value:+.{decimals}f}"
+    """``+0.0123`` / ``-0.0045`` (``0.0000`` when it rounds to zero); ``nan`` when undefined."""
+    if value != value:
+        return "nan"
+    text = f"{value:+.{decimals}f}"
+    return text[1:] if float(text) == 0 else text
 
 
 def p_text(p: float) -> str:

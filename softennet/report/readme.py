@@ -80,7 +80,7 @@ def _data_line(report: Mapping) -> str:
     main = _main_table(report) or {}
     label = (main.get("data") or "our").capitalize()
     line = f"**{escape(label)} results**: {escape(datasets)}."
-    if "UCL 2019" not in datasets:
+    if all(t.get("data") != "UCL 2019" for t in report.get("tables") or []):
         line += " These are not UCL 2019 results; the paper's rows are quoted beside them, not reproduced."
     return line
 

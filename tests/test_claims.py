@@ -1,0 +1,260 @@
+"""Declared claims in the report: verdicts recomputed from the runs' metrics_frames.csv, Holm over
+the whole report, runs without per-frame metrics, the Claims tables, report.json read back, and
+the README results block (the committed one against the committed report)."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import warnings
+from pathlib import Path
+
+import pytest
+
+from softennet.report import html, latex, markdown
+from softennet.report.aggregate import IncompleteRunsError
+from softennet.report.build import build_report
+from softennet.report.rawdata import table_dict, table_from_dict
+from softennet.report.readme import BEGIN, END, current_block, results_block, update_readme
+from softennet.report.run_frames import MissingFramesWarning
+from softennet.report.verdicts import holm
+from softennet.sweep.spec import load_sweep
+
+REPO = Path(__file__).resolve().parents[1]
+
+SPEC = """\
+name: tiny
+base: cpu
+seeds: [0, 1]
+variants:
+  - {label: base_depth, display: Baseline Depth, overrides: {model.tasks: [depth], model.pathway: none}}
+  - {label: softennet, display: SoftEnNet}
+  - {label: simple, display: Simple Pathways, overrides: {model.pathway: conv}}
+report: {title: "Tiny", columns: [abs_rel, rmse, lumen_iou]}
+claims:
+  - {name: PAC beats simple pathways, better: softennet, than: simple, metrics: [abs_rel, lumen_iou]}
+  - {name: simple beats PAC, better: simple, than: softennet, metrics: [abs_rel]}
+  - {name: the pathways beat the depth baseline, better: [simple, softennet], than: base_depth, metrics: [rmse]}
+"""
+# (label, seed) -> the run's table values; its frames spread around them (tests/conftest.py)
+VALUES = {
+    ("base_depth", 0): {"abs_rel": 0.300, "rmse": 1.20},
+    ("base_depth", 1): {"abs_rel": 0.310, "rmse": 1.25},
+    ("softennet", 0): {"abs_rel": 0.200, "rmse": 0.90, "lumen_iou": 0.800},
+    ("softennet", 1): {"abs_rel": 0.210, "rmse": 1.30, "lumen_iou": 0.815},
+    ("simple", 0): {"abs_rel": 0.300, "rmse": 1.00, "lumen_iou": 0.810},
+    ("simple", 1): {"abs_rel": 0.320, "rmse": 1.10, "lumen_iou": 0.805},
+}
+N_FRAMES = 12
+
+
+def _write_run(run_dir: Path, metrics: dict, write_frames, seed: int) -> None:
+    """A finished run as the trainer leaves it: status.json, metrics.json and metrics_frames.csv."""
+    run_dir.mkdir(parents=True)
+    (run_dir / "status.json").write_text(json.dumps({"state": "done", "attempts": 1}))
+    (run_dir / "metrics.json").write_text(json.dumps({**metrics, "n_frames": N_FRAMES}))
+    write_frames(run_dir, metrics, seed=seed, n_frames=N_FRAMES)
+
+
+@pytest.fixture
+def store(tmp_path, write_frames):
+    spec_path = tmp_path / "tiny.yaml"
+    spec_path.write_text(SPEC)
+    spec = load_sweep(spec_path)
+    root = tmp_path / "runs"
+    for i, v in enumerate(spec.variants):
+        _write_run(root / v.id, VALUES[v.label, v.seed], write_frames, seed=i)
+    return spec_path, root, {(v.label, v.seed): v.id for v in spec.variants}
+
+
+def _report(spec_paths, out, root, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MissingFramesWarning)  # every run here has its frames
+        return build_report(spec_paths, out, store=root, figures=False, **kw)
+
+
+def _table_value_from_csv(path: Path, metric: str) -> float:
+    """A run's table value by an explicit loop over its CSV rows (the reference)."""
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    if metric == "lumen_iou":
+        tp, fp, fn = (sum(float(r[k]) for r in rows) for k in ("lumen_tp", "lumen_fp", "lumen_fn"))
+        return tp / (tp + fp + fn)
+    values = [float(r[metric]) for r in rows if r.get(metric)]
+    return sum(values) / len(values)
+
+
+def test_claim_diff_is_recomputed_from_the_runs_frames_and_its_ci_holds_it(store, tmp_path):
+    spec_path, root, ids = store
+    report = _report([spec_path], tmp_path / "out", root)
+    data = json.loads((tmp_path / "out" / "report.json").read_text())
+    records = data["claims"]
+    assert records == json.loads(json.dumps(report.claims["claims"]))
+    assert [(r["name"], r["better"], r["than"], r["metric"]) for r in records] == [
+        ("PAC beats simple pathways", "softennet", "simple", "abs_rel"),
+        ("PAC beats simple pathways", "softennet", "simple", "lumen_iou"),
+        ("simple beats PAC", "simple", "softennet", "abs_rel"),
+        ("the pathways beat the depth baseline", "simple", "base_depth", "rmse"),
+        ("the pathways beat the depth baseline", "softennet", "base_depth", "rmse")]
+    for r in records:
+        assert list(r)[:11] == ["name", "metric", "better", "than", "diff", "ci", "p", "p_holm", "n_seeds",
+                                "n_frames", "verdict"]
+        diffs = [_table_value_from_csv(root / ids[r["better"], s] / "metrics_frames.csv", r["metric"])
+                 - _table_value_from_csv(root / ids[r["than"], s] / "metrics_frames.csv", r["metric"]) for s in (0, 1)]
+        assert r["diff"] == pytest.approx(sum(diffs) / 2, abs=1e-6)
+        assert r["ci"][0] <= r["diff"] <= r["ci"][1]
+        assert (r["n_seeds"], r["n_frames"], r["seeds"], r["table"]) == (2, N_FRAMES, [0, 1], "tiny")
+        if r["ci"][0] <= 0 <= r["ci"][1]:
+            assert r["verdict"] == "inconclusive"
+    verdicts = {(r["name"], r["metric"], r["better"]): r["verdict"] for r in records}
+    assert verdicts["PAC beats simple pathways", "abs_rel", "softennet"] == "supported"  # 0.1 lower on every seed
+    assert verdicts["the pathways beat the depth baseline", "rmse", "simple"] == "supported"
+    assert verdicts["simple beats PAC", "abs_rel", "simple"] == "contradicted"
+    assert verdicts["PAC beats simple pathways", "lumen_iou", "softennet"] == "inconclusive"  # 0.800/0.815 vs 0.810/0.805
+    # one seed much better, the other worse: with two seeds the interval spans 0
+    soft_rmse = next(r for r in records if r["better"] == "softennet" and r["metric"] == "rmse")
+    assert soft_rmse["ci"][0] < 0 < soft_rmse["ci"][1] and soft_rmse["verdict"] == "inconclusive"
+    assert [r["p_holm"] for r in records] == pytest.approx(holm([r["p"] for r in records]), abs=0)
+    assert data["statistics"]["n_comparisons"] == 5 and data["claims_not_evaluated"] == []
+
+
+def test_holm_runs_over_every_comparison_of_the_report(store, tmp_path):
+    spec_path, root, ids = store
+    other = tmp_path / "other.yaml"  # a second sweep over the same runs, under other labels
+    other.write_text(SPEC.replace("name: tiny", "name: tiny2").replace("label: simple,", "label: conv,")
+                     .replace("than: simple,", "than: conv,").replace("better: simple,", "better: conv,")
+                     .replace("[simple, softennet]", "[conv, softennet]"))
+    alone = _report([spec_path], tmp_path / "one", root).claims["claims"]
+    both = _report([spec_path, other], tmp_path / "two", root).claims["claims"]
+    assert len(both) == 10 and [r["table"] for r in both] == ["tiny"] * 5 + ["tiny2"] * 5
+    assert [r["p_holm"] for r in both] == pytest.approx(holm([r["p"] for r in both]), abs=0)
+    # the same comparisons, the same bootstrap draws: only the correction changes
+    assert [(r["diff"], r["ci"], r["p"]) for r in both[:5]] == [(r["diff"], r["ci"], r["p"]) for r in alone]
+    assert [r["diff"] for r in both[5:]] == [r["diff"] for r in alone]
+    assert {r["better"] for r in both[5:]} == {"softennet", "conv"}
+    assert all(b["p_holm"] >= a["p_holm"] for a, b in zip(alone, both))
+
+
+def test_a_run_without_frames_is_named_and_its_claims_are_not_evaluated(store, tmp_path):
+    spec_path, root, ids = store
+    (root / ids["simple", 1] / "metrics_frames.csv").unlink()
+    with pytest.warns(MissingFramesWarning, match=rf"tiny: Simple Pathways: no per-frame test metrics "
+                                                  rf"\(metrics_frames.csv\) in seed 1 \(run {ids['simple', 1]}\)"):
+        report = build_report([spec_path], tmp_path / "out", store=root, figures=False)
+    skipped = report.claims["claims_not_evaluated"]
+    assert [(r["name"], r["better"], r["than"], r["metric"]) for r in skipped] == [
+        ("PAC beats simple pathways", "softennet", "simple", "abs_rel"),
+        ("PAC beats simple pathways", "softennet", "simple", "lumen_iou"),
+        ("simple beats PAC", "simple", "softennet", "abs_rel"),
+        ("the pathways beat the depth baseline", "simple", "base_depth", "rmse")]
+    assert all(ids["simple", 1] in r["reason"] for r in skipped)
+    assert [r["better"] for r in report.claims["claims"]] == ["softennet"]  # the one comparison left
+    assert report.claims["statistics"]["n_comparisons"] == 1
+    row = next(r for r in report.tables[0].rows if r.label == "simple")
+    assert all(c.ci is None and not c.same_as_best for c in row.cells.values())  # keeps mean ± std only
+    assert report.tables[0].rankings == {}  # a ranked row the bootstrap cannot see: no marks
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "not evaluated: no metrics\\_frames.csv in seed 1" in md and ids["simple", 1] in md
+    with pytest.raises(IncompleteRunsError, match=ids["simple", 1]):
+        build_report([spec_path], tmp_path / "strict", store=root, figures=False, strict=True)
+    assert not (tmp_path / "strict").exists()
+
+
+def test_stale_frames_that_disagree_with_metrics_json_are_a_warning(store, tmp_path):
+    spec_path, root, ids = store
+    path = root / ids["softennet", 0] / "metrics.json"
+    path.write_text(json.dumps({**VALUES["softennet", 0], "abs_rel": 0.25}))
+    with pytest.warns(MissingFramesWarning, match=rf"seed 0 \(run {ids['softennet', 0]}\): abs_rel is 0.25 in "
+                                                  r"metrics.json but 0.2\d* from metrics_frames.csv"):
+        build_report([spec_path], tmp_path / "out", store=root, figures=False)
+
+
+def test_the_claims_table_in_every_format(store, tmp_path):
+    spec_path, root, ids = store
+    report = _report([spec_path], tmp_path / "out", root)
+    first = report.claims["claims"][0]
+    diff, (low, high) = f"{first['diff']:+.4f}", (f"{v:+.4f}" for v in first["ci"])
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "## Claims" in md and "5 comparisons: 2 supported, 1 contradicted, 2 inconclusive." in md
+    assert (f"| PAC beats simple pathways | tiny | SoftEnNet | Simple Pathways | Abs Rel ↓ | {diff} | "
+            f"[{low}, {high}] | {first['p_holm']:.2g} | 2 | {N_FRAMES} | supported |") in md
+    assert "| | | Simple Pathways | Baseline Depth | RMSE ↓ |" not in md  # the name is once per claim
+    assert "|  |  | SoftEnNet | Simple Pathways | Lumen IoU ↑ |" in md
+    assert "corrected over all 5 comparisons of this report" in md
+    tex = (tmp_path / "out" / "tables.tex").read_text()
+    assert r"\caption{Claims of tiny: paired bootstrap verdicts}" in tex
+    assert f"PAC beats simple pathways & SoftEnNet & Simple Pathways & Abs Rel $\\downarrow$ & {diff} & " in tex
+    assert " & SoftEnNet & Simple Pathways & Lumen IoU $\\uparrow$ & " in tex
+    page = (tmp_path / "out" / "report.html").read_text()
+    assert '<h2 id="claims">Claims</h2>' in page and '<td class="supported">supported</td>' in page
+    assert f'<td class="num">[{low}, {high}]</td>' in page
+
+
+def test_a_report_without_claims_has_no_claims_section(store, tmp_path):
+    spec_path, root, _ = store
+    bare = tmp_path / "bare.yaml"
+    bare.write_text(SPEC.split("claims:")[0])
+    report = _report([bare], tmp_path / "out", root)
+    assert report.claims["claims"] == [] and "Claims" not in (tmp_path / "out" / "report.md").read_text()
+    assert "No claims are declared" in markdown.render_claims(report.claims)
+    assert latex.render_claims(report.claims) == "" and "No claims are declared" in html.claims_html(report.claims)
+
+
+def test_a_table_read_back_from_report_json_renders_the_same(store, tmp_path):
+    spec_path, root, _ = store
+    report = _report([spec_path], tmp_path / "out", root)
+    table = report.tables[0]
+    assert any(c.ci is not None for r in table.rows for c in r.cells.values())
+    back = table_from_dict(json.loads(json.dumps(table_dict(table))))
+    assert markdown.render_table(back) == markdown.render_table(table)
+    assert latex.render_table(back) == latex.render_table(table)
+    assert html.table_html(back) == html.table_html(table)
+
+
+# ---------------------------------------------------------------------------------------------
+# the README block
+
+
+def test_readme_block_is_rewritten_between_the_markers_only(store, tmp_path):
+    spec_path, root, _ = store
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# Title\n\nabove\n\n{BEGIN}\nhand-written verdicts\n{END}\n\nbelow\n")
+    report = _report([spec_path], tmp_path / "reports" / "tiny", root, readme=readme)
+    text = readme.read_text()
+    assert text.startswith(f"# Title\n\nabove\n\n{BEGIN}\n") and text.endswith(f"{END}\n\nbelow\n")
+    assert "hand-written verdicts" not in text
+    block = current_block(text)
+    data = json.loads(report.files["json"].read_text())
+    assert block == results_block(data, "reports/tiny")  # a pure function of report.json
+    assert f"softennet report {spec_path} --out reports/tiny --readme README.md" in block
+    assert "**Phantom results**" in block and "not UCL 2019 results" in block
+    assert "| PAC beats simple pathways | tiny | 2 | 1 supported, 1 inconclusive |" in block
+    first = data["claims"][0]
+    assert f"[{first['ci'][0]:+.4f}, {first['ci'][1]:+.4f}]" in block  # every verdict with its CI
+    assert "### Tiny" in block and "**0.205 ± 0.007**<br><sub>[" in block  # the table, with its CIs
+    update_readme(readme, report.files["json"])
+    assert readme.read_text() == text  # regenerating changes nothing
+
+
+def test_readme_without_markers_is_refused_before_anything_is_written(store, tmp_path):
+    spec_path, root, _ = store
+    readme = tmp_path / "README.md"
+    readme.write_text("# no markers\n")
+    with pytest.raises(Exception, match=r"README\.md: expected one <!-- softennet:results:begin --> line"):
+        build_report([spec_path], tmp_path / "out", store=root, figures=False, readme=readme)
+    assert not (tmp_path / "out").exists() and readme.read_text() == "# no markers\n"
+
+
+def test_committed_readme_block_is_what_the_committed_report_produces():
+    """The README's results come from reports/phantom-cpu/report.json, never by hand: regenerate with
+    the command the block names (`softennet report ... --readme README.md`) after a new report."""
+    report = json.loads((REPO / "reports" / "phantom-cpu" / "report.json").read_text())
+    committed = current_block((REPO / "README.md").read_text(), "README.md")
+    assert committed == results_block(report, "reports/phantom-cpu"), (
+        "README.md's results block differs from reports/phantom-cpu/report.json: run "
+        "`softennet report sweeps/phantom/table1.yaml sweeps/phantom/table2.yaml sweeps/phantom/table3.yaml "
+        "--out reports/phantom-cpu --readme README.md`")
+    assert "Table I" in committed and "not UCL 2019" in committed
+    for record in report.get("claims", []):
+        assert f"[{record['ci'][0]:+.4f}, {record['ci'][1]:+.4f}]" in committed
+        assert not math.isnan(record["diff"])
