@@ -258,3 +258,42 @@ def test_committed_readme_block_is_what_the_committed_report_produces():
     for record in report.get("claims", []):
         assert f"[{record['ci'][0]:+.4f}, {record['ci'][1]:+.4f}]" in committed
         assert not math.isnan(record["diff"])
+
+
+# ---------------------------------------------------------------------------------------------
+# end to end: the smoke sweep at two seeds with a claim, trained and reported
+
+
+@pytest.mark.slow
+def test_smoke_sweep_with_two_seeds_and_a_claim_runs_and_reports(tmp_path):
+    """The issue's check. Needs the trainer to write metrics_frames.csv; until it does, the test
+    trains and then skips (the skip goes once the trainer writes the file)."""
+    import yaml
+
+    from softennet.cli import main
+
+    smoke = yaml.safe_load((REPO / "sweeps" / "smoke.yaml").read_text())
+    smoke.update(name="smoke-claims", seeds=[0, 1], store=str(tmp_path / "runs"),
+                 variants=[v for v in smoke["variants"] if v["label"] in ("softennet", "simple_pathways")],
+                 claims=[{"name": "PAC beats simple pathways", "better": "softennet", "than": "simple_pathways",
+                          "metrics": ["abs_rel", "lumen_iou"]}])
+    spec_path = tmp_path / "smoke-claims.yaml"
+    spec_path.write_text(yaml.safe_dump(smoke, sort_keys=False))
+    assert main(["sweep", "run", str(spec_path), "--executor", "inline", "--quiet"]) == 0
+    spec = load_sweep(spec_path)
+    run_dirs = {(v.label, v.seed): tmp_path / "runs" / v.id for v in spec.variants}
+    if not all((d / "metrics_frames.csv").is_file() for d in run_dirs.values()):
+        pytest.skip("the trainer does not write metrics_frames.csv yet")
+    out = tmp_path / "report"
+    assert main(["report", str(spec_path), "--out", str(out), "--no-figures", "--strict"]) == 0
+    records = json.loads((out / "report.json").read_text())["claims"]
+    assert [(r["metric"], r["n_seeds"]) for r in records] == [("abs_rel", 2), ("lumen_iou", 2)]
+    for r in records:
+        expected = sum(_table_value_from_csv(run_dirs["softennet", s] / "metrics_frames.csv", r["metric"])
+                       - _table_value_from_csv(run_dirs["simple_pathways", s] / "metrics_frames.csv", r["metric"])
+                       for s in (0, 1)) / 2
+        assert r["diff"] == pytest.approx(expected, abs=1e-6)
+        assert r["ci"][0] <= r["diff"] <= r["ci"][1]
+        if r["ci"][0] <= 0 <= r["ci"][1]:
+            assert r["verdict"] == "inconclusive"
+    assert "## Claims" in (out / "report.md").read_text()
