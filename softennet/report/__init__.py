@@ -6,5 +6,12 @@
 - :mod:`~softennet.report.figures` (matplotlib) and :mod:`~softennet.report.qualitative` (torch,
   imported only when the qualitative grid is drawn)
 - :mod:`~softennet.report.runs`, :mod:`~softennet.report.provenance`: what is read from the store
+- :mod:`~softennet.report.frame_metrics`, :mod:`~softennet.report.bootstrap`,
+  :mod:`~softennet.report.verdicts`, :mod:`~softennet.report.table_stats`: the statistics core
+  (per-frame table values, paired bootstrap, Holm, verdicts; docs/verdicts.md)
+- :mod:`~softennet.report.run_frames` (each run's ``metrics_frames.csv``),
+  :mod:`~softennet.report.table_marks` (CIs and "indistinguishable from best" on a table),
+  :mod:`~softennet.report.claims` (the declared claims' verdicts over the whole report)
+- :mod:`~softennet.report.readme`: the README's results block, generated from ``report.json``
 - :mod:`~softennet.report.build`: the glue from sweep specs to ``reports/<name>/``
 """

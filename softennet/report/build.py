@@ -135,6 +135,19 @@ def _statistics(specs, tables: list[Table], located_by_table: list, log) -> tupl
     return section, warned
 
 
+def _check_options(formats, readme: Optional[Union[str, Path]]) -> None:
+    """Refuse unknown formats, and a README that cannot take the results block, before any work."""
+    bad = [f for f in formats if f not in FORMATS]
+    if bad:
+        raise UserError(f"--format: unknown format {bad[0]!r}; expected some of {', '.join(FORMATS)}")
+    if readme is not None:
+        from softennet.report.readme import check_readme
+
+        if "json" not in formats:
+            raise UserError("--readme: the README block is made from report.json: keep json in --format")
+        check_readme(Path(readme))
+
+
 def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional[Union[str, Path]] = None,
                  strict: bool = False, formats=FORMATS, figures: bool = True, qualitative_frames: int = 3,
                  title: Optional[str] = None, now: Optional[_dt.datetime] = None,
@@ -149,15 +162,7 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
     from softennet.runfiles import git_info
     from softennet.sweep.spec import load_sweeps
 
-    bad = [f for f in formats if f not in FORMATS]
-    if bad:
-        raise UserError(f"--format: unknown format {bad[0]!r}; expected some of {', '.join(FORMATS)}")
-    if readme is not None:
-        from softennet.report.readme import check_readme
-
-        if "json" not in formats:
-            raise UserError("--readme: the README block is made from report.json: keep json in --format")
-        check_readme(Path(readme))
+    _check_options(formats, readme)
     log = log or (lambda msg: None)
     out_dir = Path(out_dir)
     specs = load_sweeps([Path(p) for p in spec_paths])
