@@ -182,5 +182,6 @@ def render_claims(section: Mapping, label_prefix: str = "tab:claims-") -> str:
             out.append(_claim_line(metric, cells, keep, cells[0] != previous))
             previous = cells[0]
         out += [r"\bottomrule", r"\end{tabular}", r"\par\smallskip",
-                "{\\footnotesize " + escape(" ".join(claims_legend(section))) + "}", r"\end{table}", ""]
+                "{\\footnotesize " + escape(" ".join(claims_legend(section))).replace("<", "$<$") + "}",
+                r"\end{table}", ""]
     return "\n".join(out)
