@@ -270,6 +270,13 @@ class EvalConfig(_Strict):
         return self
 
 
+class LoggingConfig(_Strict):
+    """What a run writes for people to watch (never part of its id): TensorBoard event files under
+    ``<run_dir>/tb/`` (losses, task weights, alpha, lr, pairs/s, validation metrics and frames)."""
+
+    tensorboard: bool = True
+
+
 class Config(_Strict):
     data: DataConfig = Field(default_factory=DataConfig)
     model: ModelConfig = Field(default_factory=ModelConfig)
@@ -278,6 +285,7 @@ class Config(_Strict):
     optim: OptimConfig = Field(default_factory=OptimConfig)
     train: TrainConfig = Field(default_factory=TrainConfig)
     eval: EvalConfig = Field(default_factory=EvalConfig)
+    logging: LoggingConfig = Field(default_factory=LoggingConfig)
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
     threads: Optional[int] = None  # torch CPU threads; None leaves torch's default
@@ -303,6 +311,7 @@ NON_RESULT_KEYS = (
     "train.log_every_steps",
     "train.checkpoint_every_steps",
     "eval.batch_size",
+    "logging",
 )
 
 
@@ -411,6 +420,19 @@ def apply_overrides(data: dict, overrides: Optional[dict[str, Any]], source: str
                 raise ConfigError(f"{source}: {'.'.join(parts[:i + 1])}: is not a mapping, cannot set {dotted}")
             node = nxt
         node[parts[-1]] = copy.deepcopy(value)
+    return out
+
+
+def flatten(data: dict, prefix: str = "") -> dict[str, Any]:
+    """Nested mappings as dotted keys (the inverse of :func:`apply_overrides`): ``{"a": {"b": 1}}`` ->
+    ``{"a.b": 1}``; an empty mapping stays a value."""
+    out = {}
+    for key, value in data.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, dict) and value:
+            out.update(flatten(value, dotted + "."))
+        else:
+            out[dotted] = value
     return out
 
 

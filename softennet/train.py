@@ -11,6 +11,7 @@
   with ``best_epoch`` (0-based index), ``best_metric``, ``best_value``, ``epochs_completed``,
   ``global_step``, ``train_wall_s``, ``camera_model``
 - ``checkpoints/last.pt`` and ``checkpoints/best.pt`` (atomic), ``log.txt``, ``env.json``
+- ``tb/``           TensorBoard event files (``logging.tensorboard``; :mod:`softennet.tblog`)
 
 Checkpoints are written and read through :mod:`softennet.checkpoint` (their layout and the
 meaning of their epoch fields are documented there). ``best.pt`` holds weights only (model, task
@@ -49,6 +50,7 @@ from softennet.losses import build_weighting, compute_losses
 from softennet.metrics import evaluate
 from softennet.nets.build import build_model
 from softennet.runfiles import append_jsonl, atomic_write_text, env_info, truncate_jsonl
+from softennet.tblog import TrainLog
 
 
 class NonFiniteLossError(RuntimeError):
@@ -132,6 +134,7 @@ class Trainer:
         self.ckpt_dir.mkdir(parents=True, exist_ok=True)
         self.jsonl = run_dir / "metrics.jsonl"
         self.log = _Log(run_dir / "log.txt")
+        self.tb = TrainLog(run_dir / "tb", enabled=cfg.logging.tensorboard)
         self.progress = progress
         self.device = resolve_device(cfg.device)
         if cfg.threads:
@@ -295,6 +298,7 @@ class Trainer:
 
     def run(self) -> dict:
         reporter = _Reporter(self.progress, self.cfg.train.epochs * self.steps_per_epoch, self.global_step)
+        self.tb.begin(self.global_step)
         try:
             while self.epochs_completed < self.cfg.train.epochs:
                 epoch = self.epochs_completed  # the 0-based index of the epoch trained now
@@ -302,6 +306,7 @@ class Trainer:
                 self._end_epoch(epoch)
         finally:
             reporter.close()
+            self.tb.close()
         return self.finish()
 
     def _train_epoch(self, epoch: int, reporter: "_Reporter") -> None:
@@ -327,10 +332,11 @@ class Trainer:
             pairs_per_s = pairs_since / max(now - t_last, 1e-9)
             scalars = {k: _scalar(v) for k, v in losses.items()}
             if self.global_step % cfg.train.log_every_steps == 0 or self.step_in_epoch == self.steps_per_epoch:
-                append_jsonl(self.jsonl, {
-                    "kind": "train", "epoch": epoch, "step": self.global_step, "alpha": alpha,
-                    "lr": self.optimizer.param_groups[0]["lr"], **scalars,
-                    "pairs_per_s": round(pairs_per_s, 3)})
+                record = {"kind": "train", "epoch": epoch, "step": self.global_step, "alpha": alpha,
+                          "lr": self.optimizer.param_groups[0]["lr"], **scalars,
+                          "pairs_per_s": round(pairs_per_s, 3)}
+                append_jsonl(self.jsonl, record)
+                self.tb.train(record)
                 t_last, pairs_since = now, 0
             reporter.step(epoch, self.global_step, scalars, pairs_per_s)
             if self.global_step % cfg.train.checkpoint_every_steps == 0:
@@ -340,6 +346,7 @@ class Trainer:
         """After epoch ``epoch``: step the LR schedule, evaluate when due, keep best.pt, save last.pt."""
         cfg = self.cfg
         self.scheduler.step()
+        val = None
         if (epoch + 1) % cfg.train.eval_every_epochs == 0 or epoch + 1 == cfg.train.epochs:
             val = self.evaluate(cfg.eval.val_split)
             append_jsonl(self.jsonl, {"kind": "val", "epoch": epoch, "step": self.global_step,
@@ -353,6 +360,8 @@ class Trainer:
                 self.save("best")
         self.epochs_completed, self.step_in_epoch = epoch + 1, 0
         self.save("last")
+        if val is not None:  # after last.pt: an attempt stopped before it re-evaluates, never logs twice
+            self.tb.evaluation(self.global_step, val, self.model, self.datasets[cfg.eval.val_split], self.device)
 
     def finish(self) -> dict:
         final_model, final_weighting = self._final_weights()

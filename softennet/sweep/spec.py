@@ -46,7 +46,7 @@ from typing import Annotated, Any, Literal, Optional, Union
 import yaml
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from softennet.config import Config, ConfigError, apply_overrides, config_hash, load_raw, to_dict, validate
+from softennet.config import Config, ConfigError, apply_overrides, config_hash, flatten, load_raw, to_dict, validate
 from softennet.errors import UserError
 from softennet.metric_registry import DEFAULT_METRIC, check_name, resolve_mode
 
@@ -275,20 +275,9 @@ def _axis_rows(grid: Optional[dict], zip_: Optional[dict], source: str, where: s
     return [{**z, **g} for z in zip_rows for g in grid_rows]
 
 
-def _flatten(data: dict, prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for key, value in data.items():
-        dotted = f"{prefix}{key}"
-        if isinstance(value, dict) and value:
-            out.update(_flatten(value, dotted + "."))
-        else:
-            out[dotted] = value
-    return out
-
-
 def config_diff(base: Config, cfg: Config) -> dict[str, Any]:
     """Dotted keys whose resolved value in ``cfg`` differs from ``base`` (``cfg``'s values)."""
-    a, b = _flatten(to_dict(base)), _flatten(to_dict(cfg))
+    a, b = flatten(to_dict(base)), flatten(to_dict(cfg))
     return {k: b.get(k) for k in sorted(set(a) | set(b)) if a.get(k, object()) != b.get(k, object())}
 
 
