@@ -13,7 +13,7 @@ from softennet import __version__
 
 # every name here must be a module of softennet/commands/: a missing one is an error, never skipped,
 # so a typo cannot silently hide a command (tests/test_cli.py imports each one)
-COMMAND_MODULES = ("data", "train", "eval", "sweep", "report", "export", "predict", "reproduce")
+COMMAND_MODULES = ("data", "train", "eval", "sweep", "runs", "report", "export", "predict", "reproduce")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -138,6 +138,8 @@ METRICS: dict[str, Metric] = {
 PAPER_COLUMNS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "lumen_iou", "mean_iou")
 # the short list plotted per epoch in the training-curve figure
 CURVE_METRICS = ("abs_rel", "rmse", "a1", "lumen_iou", "mean_iou")
+# the key metrics a listing of runs shows when no sweep names its columns (`softennet runs ls`)
+KEY_METRICS = CURVE_METRICS
 # what ranks checkpoints and sweep winners when nobody says (a model without depth: the lumen IoU)
 DEFAULT_METRIC = "abs_rel"
 DEFAULT_LUMEN_METRIC = "lumen_iou"
@@ -210,7 +212,7 @@ def _check_table() -> None:
             raise AssertionError(f"metric registry: {m.name}: 'of' must name frame columns, got {m.of}")
         if m.reduce.startswith("pooled") != (m.of == LUMEN_COUNTS):
             raise AssertionError(f"metric registry: {m.name}: a pooled IoU is made of LUMEN_COUNTS, and only it")
-    for names in (PAPER_COLUMNS, CURVE_METRICS, (DEFAULT_METRIC, DEFAULT_LUMEN_METRIC, EXPORT_METRIC)):
+    for names in (PAPER_COLUMNS, CURVE_METRICS, KEY_METRICS, (DEFAULT_METRIC, DEFAULT_LUMEN_METRIC, EXPORT_METRIC)):
         unknown = [n for n in names if n not in METRICS]
         if unknown:
             raise AssertionError(f"metric registry: unregistered names {unknown}")

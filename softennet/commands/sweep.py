@@ -8,21 +8,13 @@ import sys
 
 
 def _load(args):
-    from softennet.errors import UserError
     from softennet.sweep.spec import load_sweeps, with_data_root
-    from softennet.sweep.store import RunStore
+    from softennet.sweep.store import store_for
 
     specs = load_sweeps(args.specs)
     if getattr(args, "data_root", None):
         with_data_root(specs, args.data_root)
-    if args.store:
-        root = args.store
-    else:
-        roots = {str(s.store) for s in specs}
-        if len(roots) > 1:
-            raise UserError(f"store: the sweeps name different stores ({', '.join(sorted(roots))}): pass --store")
-        root = roots.pop()
-    return specs, RunStore(root, lease_timeout=getattr(args, "lease_timeout", None) or 120.0)
+    return specs, store_for(specs, args.store, lease_timeout=getattr(args, "lease_timeout", None) or 120.0)
 
 
 def _rows(specs, store, with_metrics: bool = False) -> list[dict]:

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-from softennet.config import to_dict
+from softennet.config import Config, config_hash, to_dict
 from softennet.errors import UserError
 from softennet.sweep.executors import Executor
 from softennet.sweep.progress import SweepDisplay
@@ -64,14 +64,21 @@ def preflight(specs: list[SweepSpec]) -> None:
 
 
 def make_task(v: Variant, store: RunStore, heartbeat_s: float = 10.0) -> Task:
-    """The task a worker runs. Paths become absolute: a worker (a Ray task above all)
-    may run in another working directory. ``data.root``/``cache_dir`` are not part of the id."""
-    config = to_dict(v.config)
+    """The task a worker runs for variant ``v`` (see :func:`config_task`)."""
+    return config_task(v.config, store, v.label, heartbeat_s, run_id=v.id)
+
+
+def config_task(cfg: Config, store: RunStore, label: str, heartbeat_s: float = 10.0,
+                run_id: Optional[str] = None) -> Task:
+    """The task that trains ``cfg`` into ``store`` under ``run_id`` (default its content id,
+    :func:`~softennet.config.config_hash`). Paths become absolute: a worker (a Ray
+    task above all) may run in another working directory. ``data.root``/``cache_dir`` are not part of the id."""
+    config = to_dict(cfg)
     for key in ("root", "cache_dir"):
         if config["data"].get(key):
             config["data"][key] = str(Path(config["data"][key]).expanduser().resolve())
-    return Task(id=v.id, store=str(store.root.resolve()), config=config, label=v.label,
-                lease_timeout=store.lease_timeout, heartbeat_s=heartbeat_s, threads=v.config.threads)
+    return Task(id=run_id or config_hash(cfg), store=str(store.root.resolve()), config=config, label=label,
+                lease_timeout=store.lease_timeout, heartbeat_s=heartbeat_s, threads=cfg.threads)
 
 
 class Scheduler:

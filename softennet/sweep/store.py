@@ -8,7 +8,8 @@ Layout (``root`` is ``runs/`` by default)::
                               pid, host, started, finished, outcome, resumed}]}
     root/<id>/lease.json     present while a process holds the run (see lease.py)
     root/<id>/progress.json  latest step of the run in training (for progress displays)
-    root/<id>/...            what train() writes: config.yaml, metrics.json(l), checkpoints/, log.txt, env.json
+    root/<id>/...            what train() writes: config.yaml, metrics.json(l), checkpoints/, log.txt, env.json, tb/
+    root/.trash/             runs being deleted (:meth:`RunStore.remove`); names starting with a dot are no runs
 
 States (:class:`~softennet.sweep.state.RunState`), computed from the files (so they are right even
 after a crash): ``done`` when ``metrics.json`` exists (every file here is written atomically, so a corrupt one was
@@ -16,19 +17,28 @@ damaged from outside: reading it raises :class:`~softennet.runfiles.CorruptFileE
 lease; else ``failed`` when the last attempt failed; else ``pending`` (never started, interrupted,
 or its holder died: resumable from its checkpoint).
 
-Only the lease holder writes ``status.json``; the index is updated under an ``flock``.
+Only the lease holder writes ``status.json``; the index is updated under an ``flock``. A run is
+deleted only under its lease: renamed into ``.trash/`` (atomic: readers see the whole run or none),
+its index entries dropped, then the trash copy removed.
 """
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import os
+import shutil
 import time
+import uuid
 from pathlib import Path
-from typing import Iterator, Optional, Union
+from typing import Iterable, Iterator, Optional, Union
 
+from softennet.errors import UserError
 from softennet.runfiles import atomic_write_json, read_json
 from softennet.sweep.lease import DEFAULT_TIMEOUT_S, Lease, is_stale, read_lease
 from softennet.sweep.state import RunState, RunStatus
+
+DEFAULT_ROOT = "runs"  # the store of commands given no sweep and no --store (relative to the working directory)
+TRASH = ".trash"
 
 
 class RunStore:
@@ -125,6 +135,58 @@ class RunStore:
         """``sweep:label`` names that point to ``id`` in the index."""
         return [f"{sweep}:{label}" for sweep, rows in sorted(self.index().items())
                 for label, rid in rows.items() if rid == id]
+
+    def forget(self, ids: Iterable[str]) -> dict:
+        """Drop the index entries that point to ``ids`` (a sweep left without entries goes too)."""
+        gone = set(ids)
+        with self._index_lock():
+            old = self.index()
+            index = {sweep: {label: rid for label, rid in rows.items() if rid not in gone}
+                     for sweep, rows in old.items()}
+            index = {sweep: rows for sweep, rows in index.items() if rows}
+            if index != old:
+                atomic_write_json(self.root / "index.json", index)
+        return index
+
+    # -- deleting ----------------------------------------------------------------------------
+    def remove(self, id: str) -> Optional[dict]:
+        """Delete run ``id`` under its lease (see the module docstring); None when it is gone (or was
+        never there), else the live lease of the process that holds it (nothing is touched)."""
+        run_dir = self.run_dir(id)
+        self._empty_trash()
+        if not run_dir.is_dir():
+            self.forget([id])
+            return None
+        lease = self.claim(id)
+        if lease is None:
+            return self.lease(id) or {"pid": None, "host": None}
+        try:
+            trash = self.root / TRASH / f"{id}.{uuid.uuid4().hex[:8]}"
+            trash.parent.mkdir(exist_ok=True)
+            os.rename(run_dir, trash)
+            self.forget([id])
+            shutil.rmtree(trash)
+        finally:
+            lease.release()  # its file went with the folder: this only stops the lease object
+        return None
+
+    def _empty_trash(self) -> None:
+        """Finish deletions a process left half done (several removers may do this at once)."""
+        trash = self.root / TRASH
+        if trash.is_dir():
+            for entry in trash.iterdir():
+                shutil.rmtree(entry, ignore_errors=True)
+
+
+def store_for(specs, root: Union[str, Path, None] = None, lease_timeout: float = DEFAULT_TIMEOUT_S) -> RunStore:
+    """The run store of these sweeps: ``root`` when given (``--store``), else the one folder their
+    ``store:`` keys name; a :class:`UserError` when they name different ones."""
+    if root is None:
+        roots = {str(s.store) for s in specs}
+        if len(roots) > 1:
+            raise UserError(f"store: the sweeps name different stores ({', '.join(sorted(roots))}): pass --store")
+        root = roots.pop()
+    return RunStore(root, lease_timeout=lease_timeout)
 
 
 def now_iso() -> str:
