@@ -5,8 +5,10 @@ import math
 import pytest
 import torch
 
+from softennet import cli
 from softennet.checkpoint import read_checkpoint
-from softennet.config import load_config
+from softennet.config import config_hash, dump_yaml, load_config
+from softennet.tblog import GRID_FRAMES
 from softennet.train import NonFiniteLossError, Trainer, train
 
 TINY = {
@@ -25,6 +27,19 @@ TINY = {
 
 def tiny_config(tmp_path, **extra):
     return load_config("cpu", {**TINY, "data.cache_dir": str(tmp_path / "cache"), **extra})
+
+
+def tensorboard_events(run_dir):
+    """The run's TensorBoard events as TensorBoard reads them (purged steps dropped)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir / "tb"), size_guidance={"scalars": 0, "images": 0})
+    acc.Reload()
+    return acc
+
+
+def scalar_steps(acc, tag):
+    return [e.step for e in acc.Scalars(tag)]
 
 
 class _StopAt:
@@ -72,11 +87,27 @@ def test_run_files_and_metrics(tmp_path):
         assert again[key] == pytest.approx(metrics[key], abs=1e-6), key
     assert len((run / "metrics.jsonl").read_text().splitlines()) == len(lines)
     assert "run already complete" in (run / "log.txt").read_text()
+    # TensorBoard: every training record's terms, the task weights, alpha, lr, pairs/s; each evaluation
+    tb = tensorboard_events(run)
+    tags = set(tb.Tags()["scalars"])
+    assert {"loss/total", "loss/photometric", "loss/depth", "loss/lumen", "weights/g1", "weights/g2",
+            "train/alpha", "train/lr", "train/pairs_per_s", "val/abs_rel", "val/lumen_iou", "val/mean_iou"} <= tags
+    assert scalar_steps(tb, "loss/total") == [l["step"] for l in train_lines] == list(range(1, 7))
+    assert [e.value for e in tb.Scalars("weights/g1")] == pytest.approx([l["g1"] for l in train_lines])
+    assert [e.value for e in tb.Scalars("train/alpha")] == pytest.approx([l["alpha"] for l in train_lines])
+    assert scalar_steps(tb, "val/abs_rel") == [l["step"] for l in val_lines] == [3, 6]
+    assert [e.value for e in tb.Scalars("val/abs_rel")] == pytest.approx([l["abs_rel"] for l in val_lines])
+    frames = tb.Images("val/frames")
+    # one row per fixed frame (input | depth | lumen), 32 px tiles and 2 px padding
+    assert [e.step for e in frames] == [3, 6]
+    assert frames[0].height == 2 + GRID_FRAMES * 34 and frames[0].width == 2 + 3 * 34
 
 
 def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
     cfg = tiny_config(tmp_path)
-    straight = train(cfg, tmp_path / "straight", progress=False)
+    # TensorBoard off in one of them: logging is no part of the result
+    straight = train(tiny_config(tmp_path, **{"logging.tensorboard": False}), tmp_path / "straight", progress=False)
+    assert not (tmp_path / "straight/tb").exists()
     with pytest.raises(KeyboardInterrupt):
         train(cfg, tmp_path / "resumed", progress=_StopAt(5))  # last checkpoint at step 4 (mid epoch 1)
     state = read_checkpoint(tmp_path / "resumed/checkpoints/last.pt")
@@ -89,6 +120,35 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
     lines_b = (tmp_path / "resumed/metrics.jsonl").read_text().splitlines()
     assert len(lines_a) == len(lines_b)
     assert "resumed from" in (tmp_path / "resumed/log.txt").read_text()
+    # the stopped attempt logged step 5 after its checkpoint at step 4: TensorBoard shows each step once
+    assert len(list((tmp_path / "resumed/tb").glob("events.out.tfevents.*"))) == 2
+    tb = tensorboard_events(tmp_path / "resumed")
+    for tag in ("loss/total", "weights/g2", "train/lr"):
+        assert scalar_steps(tb, tag) == list(range(1, 7)), tag
+    assert scalar_steps(tb, "val/abs_rel") == [3, 6] and [e.step for e in tb.Images("val/frames")] == [3, 6]
+
+
+def test_train_without_run_dir_trains_into_the_store_once(tmp_path, capsys):
+    cfg = tiny_config(tmp_path, **{"train.epochs": 1, "train.max_steps_per_epoch": 2})
+    config_file = tmp_path / "tiny.yaml"
+    config_file.write_text(dump_yaml(cfg))
+    store = tmp_path / "store"
+    run = store / config_hash(cfg)
+    assert cli.main(["train", str(config_file), "--store", str(store), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert f"id {config_hash(cfg)}; run dir {run}" in out and "test: abs_rel=" in out
+    status = json.loads((run / "status.json").read_text())  # trained by the sweep worker, under a lease
+    assert status["state"] == "done" and status["attempts"] == 1 and not (run / "lease.json").exists()
+    assert (run / "metrics.json").is_file() and list((run / "tb").glob("events.out.tfevents.*"))
+    first = (run / "metrics.json").read_text()
+    assert cli.main(["train", str(config_file), "--store", str(store), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    abs_rel = json.loads(first)["abs_rel"]
+    assert f"run {config_hash(cfg)} is already done: {run}" in out and f"abs_rel={abs_rel:.4f}" in out
+    assert (run / "metrics.json").read_text() == first  # not trained, not even re-evaluated
+    assert json.loads((run / "status.json").read_text())["attempts"] == 1
+    assert cli.main(["train", str(config_file), "--store", str(store), "--run-dir", str(tmp_path / "x")]) == 2
+    assert "--store and --run-dir: give one" in capsys.readouterr().err
 
 
 def test_run_dir_with_other_config_is_refused(tmp_path):

@@ -90,9 +90,11 @@ def _show(args: argparse.Namespace) -> int:
     commit = run.commit or "unknown"
     console = _console()
     console.print(f"[bold]{run.id}[/]  {_labels_cell(run.labels)}")
-    console.print(f"state: {_state_cell(run.state)}{' (stale)' if run.stale else ''}, attempts {status['attempts']}, "
-                  f"finished {status['finished'] or '-'} ({fmt_age(run.age_s)} ago), train wall {status['wall_s'] or '-'} s")
-    console.print(f"commit: {commit}{' (dirty)' if run.dirty else ''}; {fmt_size(run.size_bytes)} in {escape(run.run_dir)}")
+    console.print(f"state: {_state_cell(run.state)}{' (stale)' if run.stale else ''}, "
+                  f"attempts {status['attempts']}, finished {status['finished'] or '-'} ({fmt_age(run.age_s)} ago), "
+                  f"train wall {status['wall_s'] or '-'} s")
+    console.print(f"commit: {commit}{' (dirty)' if run.dirty else ''}; "
+                  f"{fmt_size(run.size_bytes)} in {escape(run.run_dir)}")
     if status.get("error"):
         console.print(f"error: {escape(status['error'])} (log: {escape(run.run_dir)}/log.txt)")
     if run.metrics:
@@ -166,7 +168,8 @@ def _compare(args: argparse.Namespace) -> int:
     if args.json:
         return _print_json({"keys": keys, "metrics": metrics, "sort": args.sort,
                             "runs": [{**v.to_json(), "values": vals} for v, vals in zip(views, values)]})
-    table = Table(title=f"{len(views)} runs, {len(keys)} keys differ" + (f", best {args.sort} first" if args.sort else ""))
+    title = f"{len(views)} runs, {len(keys)} keys differ" + (f", best {args.sort} first" if args.sort else "")
+    table = Table(title=title)
     for col in ("id", "sweep:label", "state", *keys, *metrics):
         table.add_column(col)
     for v, vals in zip(views, values):

@@ -125,9 +125,10 @@ def view(store: RunStore, id: str, labels: Optional[list[str]] = None, config: O
     git = (read_json(run_dir / "env.json", "run environment") or {}).get("git") or {}
     config = read_config(run_dir) or config
     seed = config.get("seed") if isinstance(config, dict) else None
+    age = _age_s(status.finished, run_dir, time.time() if now is None else now)
     return RunView(id=id, run_dir=str(run_dir), labels=store.labels(id) if labels is None else labels,
                    seed=seed, state=state, stale=is_stale(state), metrics=store.metrics(id),
-                   finished=status.finished, age_s=_age_s(status.finished, run_dir, time.time() if now is None else now),
+                   finished=status.finished, age_s=age,
                    size_bytes=dir_size(run_dir), commit=git.get("commit"), dirty=git.get("dirty"), config=config)
 
 
