@@ -103,11 +103,9 @@ def _status(args: argparse.Namespace) -> int:
         return 0
     from rich.table import Table
 
-    columns = []
-    for spec in specs:
-        for c in (spec.report.columns or [spec.select.metric]):
-            if c not in columns:
-                columns.append(c)
+    from softennet.sweep.runs_view import key_metrics
+
+    columns = key_metrics(specs)
     table = Table()
     for col in ("id", "label", "state", "attempts", *columns, "note"):
         table.add_column(col)
