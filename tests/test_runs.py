@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -182,6 +183,12 @@ def test_compare_keeps_the_changed_keys_and_sorts_in_the_metrics_direction(store
     assert [v.id for v in views][-1] == orphan
     rc, out = run_cli(["runs", "compare", str(spec.path), "--store", str(store.root), "--sort", "abs_rel"], capsys)
     assert "4 runs, 2 keys differ, best abs_rel first" in out
+    # a run of the sweep not started yet is in the table, configured as the sweep says
+    shutil.rmtree(store.run_dir(ids["pac@seed=1"]))
+    rc, out = run_cli(base, capsys)
+    rows = {r["id"]: r for r in json.loads(out)["runs"]}
+    assert json.loads(out)["keys"] == ["model.pathway", "seed"]
+    assert rows[ids["pac@seed=1"]]["state"] == "pending" and rows[ids["pac@seed=1"]]["values"]["seed"] == 1
 
 
 def test_rm_removes_atomically_drops_the_index_entry_and_never_a_running_run(store_with_runs, capsys):

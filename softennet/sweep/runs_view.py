@@ -46,8 +46,7 @@ def is_stale(state: str) -> bool:
 class RunView:
     """One run as the ``runs`` commands show it. ``labels``: ``sweep:key`` names pointing to it;
     ``age_s``: seconds since it finished (else since its folder last changed); ``size_bytes``: the
-    bytes of its files; ``config``: the resolved configuration (``config.yaml``, or the sweep's when
-    the run has not started)."""
+    bytes of its files; ``config``: the resolved configuration (``config.yaml``, or the sweep's)."""
 
     id: str
     run_dir: str
@@ -117,13 +116,13 @@ def _age_s(finished: Optional[str], run_dir: Path, now: float) -> Optional[float
 
 def view(store: RunStore, id: str, labels: Optional[list[str]] = None, config: Optional[dict] = None,
          now: Optional[float] = None) -> RunView:
-    """Read run ``id`` of ``store``. ``labels`` default to the index's; ``config`` to ``config.yaml``
-    (the fallback when the run has not written one yet)."""
+    """Read run ``id`` of ``store``. ``labels`` default to the index's, ``config`` to the run's
+    ``config.yaml``."""
     run_dir = store.run_dir(id)
     status = store.read_status(id)
     state = str(store.state(id))
     git = (read_json(run_dir / "env.json", "run environment") or {}).get("git") or {}
-    config = read_config(run_dir) or config
+    config = read_config(run_dir) if config is None else config
     seed = config.get("seed") if isinstance(config, dict) else None
     age = _age_s(status.finished, run_dir, time.time() if now is None else now)
     return RunView(id=id, run_dir=str(run_dir), labels=store.labels(id) if labels is None else labels,
@@ -134,7 +133,8 @@ def view(store: RunStore, id: str, labels: Optional[list[str]] = None, config: O
 
 def list_views(store: RunStore, specs: Optional[list[SweepSpec]] = None) -> list[RunView]:
     """Every run of ``store`` (by id), or, given ``specs``, every distinct run of those sweeps in
-    their order (started or not), labelled ``sweep:key`` by the sweeps."""
+    their order (started or not), labelled ``sweep:key`` and configured as the sweeps say (the same
+    result keys as their ``config.yaml``, and the same paths for every run, started or not)."""
     if not specs:
         return [view(store, rid) for rid in store.ids()]
     labels: dict[str, list[str]] = {}
