@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -278,3 +280,21 @@ def test_size_and_age_text():
     assert runs_view.fmt_size(257_400_000) == "257.4 MB" and runs_view.fmt_size(3 * 10**12) == "3000.0 GB"
     assert runs_view.fmt_age(None) == "-" and runs_view.fmt_age(59) == "59s" and runs_view.fmt_age(3 * 3600 + 5) == "3h"
     assert runs_view.fmt_age(2 * 86400) == "2d" and runs_view.fmt_age(61) == "1m"
+
+
+def test_a_run_another_process_trains_is_kept_and_removable_once_that_process_is_gone(store_with_runs):
+    spec, store, ids, orphan = store_with_runs
+    run_dir = store.run_dir(orphan)
+    code = ("import sys, time; from pathlib import Path; from softennet.sweep.lease import Lease; "
+            "lease = Lease.claim(Path(sys.argv[1])); print('held' if lease else 'busy', flush=True); time.sleep(120)")
+    holder = subprocess.Popen([sys.executable, "-c", code, str(run_dir)], stdout=subprocess.PIPE, text=True,
+                              cwd=Path(__file__).resolve().parents[1])
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert store.state(orphan) == "running"
+        held = store.remove(orphan)
+        assert held["pid"] == holder.pid and run_dir.is_dir() and (run_dir / "config.yaml").is_file()
+    finally:
+        holder.kill()
+        holder.wait()
+    assert store.remove(orphan) is None and not run_dir.exists()  # its holder died: the lease is stale
