@@ -325,7 +325,7 @@ def prepare(win: Window) -> Window:
     return Window(rows=out, ds=win.ds, s0=win.s0, u_cam=win.u_cam, base=win.base, count=win.count)
 
 
-def window_bounds(colon) -> "numpy.ndarray":
+def window_bounds(colon):
     """(M, 6) per-sample bound columns of ``colon`` in the order :func:`march` reads them (rows 24..29 of
     a window built by ``raycast.camera_window(..., extra=window_bounds(colon))``)."""
     import numpy as np
