@@ -28,7 +28,10 @@ DIRECTIONS = ("min", "max")
 # grouped header of each group in the LaTeX and HTML tables (the paper calls the lumen group Semantic)
 GROUP_HEADERS = {"depth": "Depth", "lumen": "Semantic", "photometric": "Photometric"}
 # how a split value is made from the frames' values (see Metric and softennet.metrics.FrameValues)
-REDUCTIONS = ("mean", "median", "std", "pooled_iou", "pooled_mean_iou")
+REDUCTIONS = ("mean", "median", "std_over_median", "pooled_iou", "pooled_mean_iou")
+# the columns that name a frame in the per-frame table (metrics_frames.csv): its sequence and the
+# frame index of its file name
+FRAME_KEYS = ("sequence", "index")
 # the per-frame lumen pixel counts, in this order: class 1 (lumen) is the positive class
 LUMEN_COUNTS = ("lumen_tp", "lumen_fp", "lumen_fn", "lumen_tn")
 
@@ -49,9 +52,11 @@ class FrameColumn:
 @dataclass(frozen=True)
 class Metric:
     """One split-level metric. ``of``: the :data:`FRAME_COLUMNS` it is computed from; ``reduce``:
-    one of :data:`REDUCTIONS`: ``mean``/``median``/``std`` of ``of[0]`` over the frames that have a
-    value; from the :data:`LUMEN_COUNTS` summed over the split, ``pooled_iou`` the lumen class's IoU
-    and ``pooled_mean_iou`` the mean of both classes' IoUs (over the classes that occur)."""
+    one of :data:`REDUCTIONS`: ``mean``/``median`` of ``of[0]`` over the frames that have a value,
+    ``std_over_median`` the (population) standard deviation of ``x / median(x)`` over them (the
+    spread of the median-scaling ratios as Monodepth2 reports it); from the :data:`LUMEN_COUNTS`
+    summed over the split, ``pooled_iou`` the lumen class's IoU and ``pooled_mean_iou`` the mean of
+    both classes' IoUs (over the classes that occur)."""
 
     name: str
     group: str
@@ -129,8 +134,11 @@ METRICS: dict[str, Metric] = {
         # it varies between frames
         Metric("scale_median", "depth", None, "Scale median", "Scale median",
                "median over frames of the median-scaling ratio", "median", ("scale",)),
+        # Monodepth2's "std": the spread relative to the median, so that it does not grow with the
+        # data's scale
         Metric("scale_std", "depth", None, "Scale std", "Scale std",
-               "standard deviation over frames of the median-scaling ratio", "std", ("scale",)),
+               "standard deviation over frames of the median-scaling ratio divided by its median "
+               "(std(ratio / median(ratio)))", "std_over_median", ("scale",)),
     )
 }
 

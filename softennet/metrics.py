@@ -1,6 +1,7 @@
 """Evaluation metrics (docs/method.md#evaluation): Eigen et al. depth metrics per image, lumen IoU over a split.
 
-- :func:`depth_metrics` one image: mask 1e-3 < gt <= 20 cm, per-image median scaling
+- :func:`depth_metrics` one image: mask 1e-3 < gt < 20 cm (strict: a depth at the cap means "20 cm or
+  farther", docs/method.md#depth-metrics), per-image median scaling
   ``pred *= median(gt) / median(pred)``, clamp pred to [1e-3, 20], then abs_rel, sq_rel, rmse (cm),
   rmse_log, a1, a2, a3 (and ``scale``, the median ratio).
 - :func:`confusion_counts` per-frame confusion matrices; :class:`IoUAccumulator` one over a whole
@@ -10,7 +11,9 @@
   :data:`softennet.metric_registry.FRAME_COLUMNS`), :class:`FrameValues` collects them (one row per
   frame) and reduces them to the split's metrics as :data:`softennet.metric_registry.METRICS` says
   (depth metrics averaged over frames, IoU over all labelled pixels, ``scale_median`` /
-  ``scale_std`` of the median-scaling ratios), :func:`evaluate_frames` drives the loop and progress.
+  ``scale_std`` of the median-scaling ratios), :func:`evaluate_frames` drives the loop and progress,
+  :func:`frame_table_rows` names each frame by its sequence and frame index (the rows of a run's
+  ``metrics_frames.csv``, :mod:`softennet.frames_csv`).
 """
 from __future__ import annotations
 
@@ -24,7 +27,7 @@ from torch.utils.data import DataLoader, Subset
 from softennet.geometry.depth import disp_to_depth
 from softennet.geometry.warp import view_synthesis
 from softennet.losses import photometric_map
-from softennet.metric_registry import LUMEN_COUNTS, METRICS, Metric, frame_columns, group_metrics
+from softennet.metric_registry import FRAME_KEYS, LUMEN_COUNTS, METRICS, Metric, frame_columns, group_metrics
 
 MIN_EVAL_DEPTH = 1e-3  # cm
 MAX_EVAL_DEPTH = 20.0  # cm
@@ -42,8 +45,12 @@ def _as_numpy(x: Any, name: str) -> np.ndarray:
 
 
 def valid_depth(gt: np.ndarray, min_depth: float = MIN_EVAL_DEPTH, max_depth: float = MAX_EVAL_DEPTH) -> np.ndarray:
-    """Boolean mask of the ground-truth depths (cm) that are scored: ``min_depth < gt <= max_depth``."""
-    return (gt > min_depth) & (gt <= max_depth)
+    """Boolean mask of the ground-truth depths (cm) that are scored: ``min_depth < gt < max_depth``.
+
+    Strict at both ends, as Monodepth2's ``evaluate_depth``: a depth code at its maximum means
+    "``max_depth`` or farther", so scoring it as ``max_depth`` would inflate the far-field errors.
+    """
+    return (gt > min_depth) & (gt < max_depth)
 
 
 def depth_metrics(pred: Any, gt: Any, min_depth: float = MIN_EVAL_DEPTH, max_depth: float = MAX_EVAL_DEPTH) -> dict:
@@ -51,7 +58,8 @@ def depth_metrics(pred: Any, gt: Any, min_depth: float = MIN_EVAL_DEPTH, max_dep
 
     Args:
         pred: predicted depth (cm), numpy array or tensor of any shape.
-        gt: ground-truth depth (cm), the same shape; pixels outside (min_depth, max_depth] are ignored.
+        gt: ground-truth depth (cm), the same shape; pixels outside (min_depth, max_depth) are ignored
+            (see :func:`valid_depth`).
 
     Returns:
         dict of floats: abs_rel, sq_rel, rmse (cm), rmse_log, a1, a2, a3, scale (median ratio applied
@@ -67,7 +75,7 @@ def depth_metrics(pred: Any, gt: Any, min_depth: float = MIN_EVAL_DEPTH, max_dep
         raise ValueError(f"depth_metrics: pred {p.shape} and gt {g.shape} must have the same shape")
     mask = valid_depth(g, min_depth, max_depth)
     if not mask.any():
-        raise ValueError(f"depth_metrics: no valid ground-truth pixel ({min_depth} < gt <= {max_depth} cm)")
+        raise ValueError(f"depth_metrics: no valid ground-truth pixel ({min_depth} < gt < {max_depth} cm)")
     p, g = p[mask], g[mask]
     if not np.isfinite(p).all() or (p <= 0).any():
         raise ValueError("depth_metrics: the prediction must be finite and positive on valid pixels")
@@ -269,6 +277,12 @@ def batch_frame_values(model, batch: dict, camera_model: str, device) -> dict[st
     return values
 
 
+def _std_over_median(values: Sequence[float]) -> float:
+    """std(x / median(x)): the spread of the median-scaling ratios as Monodepth2's evaluation prints it."""
+    x = np.asarray(values, dtype=np.float64)
+    return float(np.std(x / np.median(x)))
+
+
 class FrameValues:
     """The per-frame values of one evaluation: ``dataset_index`` (each frame's position in the
     evaluated dataset) and one list per column of
@@ -311,7 +325,7 @@ class FrameValues:
             iou = IoUAccumulator(num_classes=2)
             iou.add_confusion([[tn, fp], [fn, tp]])
             return float(iou.iou()[1]) if metric.reduce == "pooled_iou" else iou.mean_iou()
-        reducer = {"mean": np.mean, "median": np.median, "std": np.std}[metric.reduce]
+        reducer = {"mean": np.mean, "median": np.median, "std_over_median": _std_over_median}[metric.reduce]
         return float(reducer(present[0]))
 
     def summary(self) -> dict:
@@ -407,12 +421,14 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
 
     Returns:
         dict: the depth metrics averaged over frames with valid ground truth (when the model has the
-        depth task and the split has depth), ``scale_median``, ``scale_std``, ``n_depth_frames``;
+        depth task and the split has depth), ``scale_median`` (median of the median-scaling ratios),
+        ``scale_std`` (std of ratio / median, as Monodepth2), ``n_depth_frames``;
         ``lumen_iou``, ``mean_iou`` (lumen task, over labelled pixels); ``n_frames``. An empty
         dataset gives ``{"n_frames": 0}``.
         For a model with a ``pose`` method and pairs with ``source`` and ``cam``
         (docs/method.md#photometric-diagnostics): ``photometric``, the
-        photometric error (the training loss's ``photometric_map``: eta 0.85, SSIM window 3) of the
+        photometric error (the training loss's ``photometric_map`` at its defaults: eta 0.85, the
+        3x3 box SSIM, whatever the run's ``loss.ssim``, so that runs compare on one yardstick) of the
         source warped into the target with the predicted full-resolution depth and pose, averaged
         over each frame's ego-mask pixels, with no validity mask or clip; ``photometric_identity``,
         the same for the unwarped source. Unlike the training term (a mean over V, whose support
@@ -420,6 +436,21 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
         across epochs. Every key but the counts is a metric of :mod:`softennet.metric_registry`.
     """
     return evaluate_frames(model, dataset, eval_cfg, device, max_frames, progress).summary()
+
+
+def frame_table_rows(frames: FrameValues, dataset) -> list[dict]:
+    """The rows of the per-frame table (:func:`softennet.frames_csv.write_frame_table`): for each
+    frame of ``frames``, ``sequence`` and ``index`` (``dataset.target_frame(i)``, the frame index of
+    its file name, as :meth:`softennet.data.pairs.PairDataset.target_frame` gives) and its values
+    (None where it has none)."""
+    if not hasattr(dataset, "target_frame"):
+        raise TypeError(f"frame_table_rows: {type(dataset).__name__} cannot name its frames "
+                        "(no target_frame(index) -> (sequence, frame index))")
+    rows = []
+    for row in frames.rows():
+        key = dataset.target_frame(row.pop("dataset_index"))
+        rows.append({**dict(zip(FRAME_KEYS, key)), **row})
+    return rows
 
 
 def format_metrics(metrics: dict) -> list[tuple[str, str]]:

@@ -7,6 +7,8 @@
   steps (losses, alpha, lr, g1/g2, pairs/s) and ``{"kind": "val", ...}`` per evaluation; ``epoch``
   is the 0-based index of the epoch in progress (train) or just evaluated (val), ``step`` the
   global step
+- ``metrics_frames.csv`` the same test evaluation per frame (:mod:`softennet.frames_csv`): one row
+  per test frame, whose means are ``metrics.json``'s depth values
 - ``metrics.json``  final test metrics of the best checkpoint (written last: its presence means done),
   with ``best_epoch`` (0-based index), ``best_metric``, ``best_value``, ``epochs_completed``,
   ``global_step``, ``train_wall_s``, ``camera_model``
@@ -46,7 +48,8 @@ from softennet.config import Config, config_hash, dump_yaml, load_config
 from softennet.data.pairs import build_datasets
 from softennet.errors import UserError
 from softennet.losses import build_weighting, compute_losses
-from softennet.metrics import evaluate
+from softennet.frames_csv import FRAMES_FILE, write_frame_table
+from softennet.metrics import evaluate, evaluate_frames, frame_table_rows
 from softennet.nets.build import build_model
 from softennet.runfiles import append_jsonl, atomic_write_text, env_info, truncate_jsonl
 
@@ -359,7 +362,12 @@ class Trainer:
         best = self.ckpt_dir / "best.pt"
         if best.exists():
             load_weights(read_checkpoint(best, map_location=self.device), self.model, self.weighting)
-        test = self.evaluate("test")
+        test_frames = evaluate_frames(self.model, self.datasets["test"], self.cfg.eval, self.device,
+                                      max_frames=self.cfg.data.max_eval_frames)
+        test = test_frames.summary()
+        # the per-frame table first: metrics.json, written last, marks the run done, and its depth
+        # values are the means of these rows
+        write_frame_table(self.run_dir / FRAMES_FILE, frame_table_rows(test_frames, self.datasets["test"]))
         result = {**test, "best_epoch": self.best_epoch, "best_metric": self.cfg.eval.best_metric,
                   "best_value": self.best_value, "epochs_completed": self.epochs_completed,
                   "global_step": self.global_step, "train_wall_s": round(self.wall_s, 3),

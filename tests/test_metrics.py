@@ -35,15 +35,47 @@ def test_depth_metrics_scale_invariance_and_tensors():
 
 
 def test_depth_metrics_mask_and_clamp():
-    # gt 0 and gt 25 are outside (1e-3, 20]: ignored whatever pred says there
-    gt = np.array([10.0, 10.0, 10.0, 20.0, 0.0, 25.0])
-    pred = np.array([1.0, 1.0, 1.0, 100.0, 1e-9, 1e6])
+    # gt 0, gt 20 (the cap: "20 cm or farther") and gt 25 are outside (1e-3, 20): ignored whatever
+    # pred says there
+    gt = np.array([10.0, 10.0, 10.0, 19.9, 0.0, 25.0, 20.0])
+    pred = np.array([1.0, 1.0, 1.0, 100.0, 1e-9, 1e6, 3.0])
     m = depth_metrics(pred, gt)
-    # scale = 10 / 1; the last valid pixel becomes 1000, clamped to 20 = gt
+    # scale = 10 / 1; the last valid pixel becomes 1000, clamped to 20
     assert m["scale"] == pytest.approx(10.0) and m["n_valid"] == 4
-    assert m["abs_rel"] == pytest.approx(0.0, abs=1e-12)
-    # gt exactly 20 is valid, 1e-3 is not
-    assert depth_metrics(np.array([5.0, 5.0]), np.array([1e-3, 20.0]))["n_valid"] == 1
+    assert m["abs_rel"] == pytest.approx((0.1 / 19.9) / 4, rel=1e-12)
+    # the mask is strict at both ends, as Monodepth2's evaluate_depth: gt exactly 20 and 1e-3 are out
+    assert depth_metrics(np.array([5.0, 5.0, 5.0]), np.array([1e-3, 20.0, 19.99]))["n_valid"] == 1
+    with pytest.raises(ValueError, match=r"no valid ground-truth pixel \(0.001 < gt < 20.0 cm\)"):
+        depth_metrics(np.array([5.0, 5.0]), np.array([20.0, 20.0]))
+
+
+def _capped_colon(n=64):
+    """A synthetic frame with a far lumen: true depth 2-40 cm, peaking at the centre, stored capped at
+    20 cm (15.6% of the pixels read exactly 20: "20 cm or farther"); a prediction that compresses the
+    far field (depth ** 0.55, before median scaling)."""
+    yy, xx = np.mgrid[0:n, 0:n]
+    r2 = ((xx - n / 2 + 0.5) ** 2 + (yy - n / 2 + 0.5) ** 2) / (n / 2) ** 2
+    true = 2.0 + 38.0 * np.exp(-r2 / (2 * 0.365 ** 2))
+    return true ** 0.55, np.minimum(true, 20.0)
+
+
+def test_depth_metrics_leave_out_the_depth_cap():
+    pred, gt = _capped_colon()
+    assert np.mean(gt == 20.0) == 640 / 4096 == 0.15625
+    m = depth_metrics(pred, gt)
+    # the reference: the Eigen metrics by hand over the pixels strictly inside (1e-3, 20)
+    keep = (gt > 1e-3) & (gt < 20.0)
+    g, p = gt[keep], pred[keep]
+    p = np.clip(p * np.median(g) / np.median(p), 1e-3, 20.0)
+    assert m["n_valid"] == keep.sum() == 4096 - 640
+    assert m["rmse"] == pytest.approx(math.sqrt(np.mean((g - p) ** 2)), rel=1e-12)
+    assert m["abs_rel"] == pytest.approx(np.mean(np.abs(g - p) / g), rel=1e-12)
+    # scoring the capped pixels as 20 cm (the inclusive mask) inflates the far-field error: RMSE
+    # 2.97 -> 3.52 here (the phantom's measurement: 2.82 -> 3.60)
+    inclusive = depth_metrics(pred, gt, max_depth=np.nextafter(20.0, np.inf))
+    assert inclusive["n_valid"] == 4096
+    assert m["rmse"] == pytest.approx(2.969, abs=1e-3) and inclusive["rmse"] == pytest.approx(3.522, abs=1e-3)
+    assert inclusive["abs_rel"] > m["abs_rel"] and inclusive["a1"] < m["a1"]
 
 
 def test_depth_metrics_threshold_is_strict():
@@ -451,3 +483,22 @@ def test_frame_values_reduce_to_evaluate_and_pool_lumen_counts():
         for i in range(3):
             for j in range(3):
                 assert c[b, i, j] == np.sum((gt[b] == i) & (pred[b] == j))
+
+
+def test_scale_std_is_the_spread_of_ratio_over_median_as_monodepth2():
+    from softennet.metric_registry import METRICS
+    from softennet.metrics import FrameValues
+
+    def spread(scales):
+        frames = FrameValues()
+        frames.add({"scale": list(scales)}, range(len(scales)))
+        return frames.reduce(METRICS["scale_std"]), frames.reduce(METRICS["scale_median"])
+
+    ratios = [0.5, 1.0, 2.0, None]  # a frame without depth has no ratio
+    std, median = spread(ratios)
+    # Monodepth2: np.std(ratios / np.median(ratios)), population std
+    assert median == 1.0 and std == pytest.approx(np.std([0.5, 1.0, 2.0]), rel=1e-12)
+    # relative to the median, so the same spread at another scale; the plain std would double
+    assert spread([1.0, 2.0, 4.0])[0] == pytest.approx(std, rel=1e-12)
+    assert np.std([1.0, 2.0, 4.0]) == pytest.approx(2 * std)
+    assert "median" in METRICS["scale_std"].description

@@ -8,29 +8,12 @@ from pathlib import Path
 
 def evaluate_run(run_dir: Path, split: str = "test", checkpoint: str = "best", device: str | None = None,
                  max_frames: int | None = None, progress=None) -> dict:
-    """Load ``run_dir/config.yaml`` and ``run_dir/checkpoints/<checkpoint>.pt`` (best | last) with
-    :func:`softennet.checkpoint.load_run`, build the split's dataset, and return
-    :func:`softennet.metrics.evaluate`'s metrics plus provenance keys ``split``, ``checkpoint``,
-    ``epochs_completed``, ``global_step`` (the checkpoint's) and ``camera_model``."""
-    from softennet.checkpoint import load_run
-    from softennet.data.pairs import build_datasets
-    from softennet.errors import DataError, UserError
-    from softennet.metrics import evaluate
-    from softennet.train import resolve_device
+    """The metrics of :func:`softennet.run_eval.evaluate_checkpoint`: :func:`softennet.metrics.evaluate`'s
+    metrics of ``run_dir/checkpoints/<checkpoint>.pt`` (best | last) on ``split``, plus provenance keys
+    ``split``, ``checkpoint``, ``epochs_completed``, ``global_step`` (the checkpoint's) and ``camera_model``."""
+    from softennet.run_eval import evaluate_checkpoint
 
-    run = load_run(run_dir, checkpoint)
-    dev = resolve_device(device or run.config.device)
-    run.model.to(dev)
-    datasets = build_datasets(run.config.data, seed=run.config.seed)
-    if split not in datasets:
-        raise UserError(f"--split: expected one of {', '.join(datasets)}, got {split!r}")
-    dataset = datasets[split]
-    if len(dataset) == 0:
-        raise DataError(f"data: the {split} split of {run.config.data.dataset} has no frames")
-    metrics = evaluate(run.model, dataset, run.config.eval, dev, max_frames=max_frames, progress=progress)
-    metrics.update({"split": split, "checkpoint": checkpoint, "epochs_completed": run.meta.epochs_completed,
-                    "global_step": run.meta.global_step, "camera_model": dataset.camera_model})
-    return metrics
+    return evaluate_checkpoint(run_dir, split, checkpoint, device, max_frames, progress).metrics
 
 
 def _print_table(metrics: dict, title: str) -> None:
@@ -47,13 +30,41 @@ def _print_table(metrics: dict, title: str) -> None:
     Console().print(table)
 
 
+def _write_frames(evaluation, path: str | None) -> None:
+    """The per-frame table of what was evaluated (run_eval.write_run_frames); a --max-frames subset
+    only where --frames-csv names a file. Replacing the run's own metrics_frames.csv checks it
+    against metrics.json (a warning where they disagree)."""
+    import sys
+    import warnings
+
+    from softennet.frames_csv import FRAMES_FILE
+    from softennet.run_eval import check_run_frames, write_run_frames
+
+    if evaluation.subset and path is None:
+        print("per-frame table not written: --max-frames evaluates a subset (give --frames-csv FILE)",
+              file=sys.stderr)
+        return
+    written = write_run_frames(evaluation, path)
+    if written == evaluation.run_dir / FRAMES_FILE:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            check_run_frames(evaluation.run_dir)
+        for w in caught:
+            print(f"warning: {w.message}", file=sys.stderr)
+    print(f"per-frame metrics: {written}", file=sys.stderr)
+
+
 def _run(args: argparse.Namespace) -> int:
     from softennet.errors import UserError
+    from softennet.run_eval import evaluate_checkpoint
 
     if args.max_frames is not None and args.max_frames < 1:
         raise UserError(f"--max-frames: expected a positive number, got {args.max_frames}")
-    metrics = evaluate_run(Path(args.run_dir), split=args.split, checkpoint=args.checkpoint, device=args.device,
-                           max_frames=args.max_frames, progress=not (args.json or args.quiet))
+    evaluation = evaluate_checkpoint(Path(args.run_dir), split=args.split, checkpoint=args.checkpoint,
+                                     device=args.device, max_frames=args.max_frames,
+                                     progress=not (args.json or args.quiet))
+    metrics = evaluation.metrics
+    _write_frames(evaluation, args.frames_csv)
     if args.json:
         print(json.dumps(metrics, indent=2, sort_keys=True))
     else:
@@ -74,4 +85,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many (evenly spaced) frames")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--frames-csv", metavar="FILE", default=None,
+                   help="where to write the per-frame metrics (default: RUN_DIR/metrics_frames.csv for the "
+                        "test split with best.pt, RUN_DIR/metrics_frames_<split>[_<checkpoint>].csv otherwise)")
     p.set_defaults(func=_run)

@@ -294,6 +294,17 @@ class PairDataset(Dataset):
         gen = torch.Generator().manual_seed(_flip_seed(self.seed, self.epoch, index))
         return bool(torch.rand(1, generator=gen).item() < 0.5)
 
+    def target_frame(self, index: int) -> tuple[str, int]:
+        """(sequence name, frame index) of item ``index``'s target: the index from the frame's file
+        name (``Sequence.frame_ids``), not its position in the sequence or in this dataset. A target
+        appears once per split, so the pair names one frame of the split."""
+        si, t, _ = self.items[index]
+        seq = self.sequences[si]
+        if len(seq.frame_ids) != len(seq.frames):
+            raise DataError(f"sequence {seq.name}: {len(seq.frame_ids)} frame indices for "
+                            f"{len(seq.frames)} frames; its reader must give each frame's index")
+        return seq.name, int(seq.frame_ids[t])
+
     def describe(self, index: int) -> str:
         seq, t, s = self.pair(index)
         return f"{seq.name} frame {seq.frame_ids[t]} <- {seq.frame_ids[s]}"
