@@ -327,6 +327,72 @@ def test_eval_command_errors_name_the_file(run_dir, tmp_path, capsys):
     assert "config.yaml: missing" in capsys.readouterr().err
 
 
+def test_eval_command_writes_the_frame_table_of_the_split_it_evaluates(run_dir, capsys):
+    import json
+
+    from softennet.cli import main
+    from softennet.report.frame_metrics import default_metric_stats, read_frame_table
+
+    run, _, _ = run_dir
+    assert main(["eval", str(run), "--json"]) == 0
+    out = capsys.readouterr()
+    got = json.loads(out.out)
+    assert f"per-frame metrics: {run / 'metrics_frames.csv'}" in out.err
+    table = read_frame_table(run / "metrics_frames.csv")
+    # the test split is sequence S3; frames are named by the index in their file names
+    assert table.frames == tuple(("S3", i) for i in range(5)) and got["n_frames"] == 5
+    stats = default_metric_stats()
+    for key in ("abs_rel", "rmse", "a1", "lumen_iou", "mean_iou"):
+        assert stats[key].table_value(table) == pytest.approx(got[key], rel=1e-12), key
+    test_bytes = (run / "metrics_frames.csv").read_bytes()
+    # another split never replaces the test table
+    assert main(["eval", str(run), "--split", "val", "--quiet"]) == 0
+    assert read_frame_table(run / "metrics_frames_val.csv").frames == tuple(("S2", i) for i in range(1, 4))
+    assert (run / "metrics_frames.csv").read_bytes() == test_bytes
+    # a --max-frames subset goes only where --frames-csv says
+    assert main(["eval", str(run), "--max-frames", "2", "--quiet"]) == 0
+    assert "per-frame table not written: --max-frames" in capsys.readouterr().err
+    assert (run / "metrics_frames.csv").read_bytes() == test_bytes
+    assert main(["eval", str(run), "--max-frames", "2", "--quiet", "--frames-csv", str(run / "sub.csv")]) == 0
+    assert read_frame_table(run / "sub.csv").frames == (("S3", 0), ("S3", 4))
+
+
+def test_ensure_frame_metrics_re_evaluates_a_finished_run_and_checks_metrics_json(run_dir):
+    import json
+    import warnings
+
+    from softennet.errors import DataError
+    from softennet.run_eval import (FrameMetricsMismatchError, FrameMetricsMismatchWarning, ensure_frame_metrics,
+                                    evaluate_checkpoint)
+
+    run, _, _ = run_dir
+    with pytest.raises(DataError, match="metrics.json: missing; .* is not a finished run"):
+        ensure_frame_metrics(run)
+    assert not (run / "metrics_frames.csv").exists()
+    metrics = evaluate_checkpoint(run, "test").metrics  # what the trainer's final evaluation writes
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        table = ensure_frame_metrics(run, device="cpu")
+        assert table == run / "metrics_frames.csv" and ensure_frame_metrics(run) == table  # the second: a check only
+    written = table.read_bytes()
+    # a metrics.json the frames do not reproduce (another evaluation protocol): a warning naming the
+    # metric and both values, or with strict an error
+    (run / "metrics.json").write_text(json.dumps({**metrics, "abs_rel": metrics["abs_rel"] * 1.01}))
+    with pytest.warns(FrameMetricsMismatchWarning, match=r"metrics_frames.csv does not reproduce .*metrics.json"
+                                                         r".*abs_rel: [0-9.]+ from the frames"):
+        ensure_frame_metrics(run)
+    with pytest.raises(FrameMetricsMismatchError, match="abs_rel"):
+        ensure_frame_metrics(run, strict=True)
+    table.unlink()
+    with pytest.raises(FrameMetricsMismatchError, match="abs_rel"):
+        ensure_frame_metrics(run, strict=True)
+    assert not table.exists()  # strict writes no table that disagrees
+    with pytest.warns(FrameMetricsMismatchWarning, match="abs_rel"):
+        ensure_frame_metrics(run)
+    assert table.read_bytes() == written  # the table is what the checkpoint scores now
+
+
 # the validation photometric error: identity pose equals the unwarped error, the true pose beats it
 
 

@@ -1,7 +1,9 @@
 """The training loop: learns, resumes exactly, stops on non-finite losses, writes its run files."""
 import json
 import math
+import warnings
 
+import numpy as np
 import pytest
 import torch
 
@@ -65,6 +67,7 @@ def test_run_files_and_metrics(tmp_path):
     assert best.meta.epochs_completed == best.meta.best_epoch + 1 == 2 and best.meta.camera_model == "pinhole"
     assert last.weighting is not None and set(best.model) == set(last.model)
     assert metrics["epochs_completed"] == 2 and metrics["global_step"] == 6
+    _check_frame_table(run, on_disk, cfg)
     # training a finished run again trains nothing and reports the same test metrics
     again = train(cfg, run, progress=False)
     assert again["global_step"] == 6
@@ -72,6 +75,30 @@ def test_run_files_and_metrics(tmp_path):
         assert again[key] == pytest.approx(metrics[key], abs=1e-6), key
     assert len((run / "metrics.jsonl").read_text().splitlines()) == len(lines)
     assert "run already complete" in (run / "log.txt").read_text()
+
+
+def _check_frame_table(run, on_disk, cfg):
+    """metrics_frames.csv: one row per test frame, named by sequence and frame index, whose means
+    (and pooled counts) are metrics.json's values; a finished run that lost it gets it back."""
+    from softennet.data.pairs import build_datasets
+    from softennet.report.frame_metrics import default_metric_stats, read_frame_table
+    from softennet.run_eval import ensure_frame_metrics
+
+    table = read_frame_table(run / "metrics_frames.csv")
+    test = build_datasets(cfg.data, seed=cfg.seed)["test"]
+    assert table.n_frames == on_disk["n_frames"] == len(test) == 6
+    assert table.frames == tuple(test.target_frame(i) for i in range(len(test)))
+    stats = default_metric_stats()
+    for key in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "photometric", "lumen_iou", "mean_iou"):
+        assert stats[key].table_value(table) == pytest.approx(on_disk[key], rel=1e-12, abs=1e-15), key
+    assert np.median(table.column("scale")) == pytest.approx(on_disk["scale_median"], rel=1e-12)
+    # re-evaluation without training gives the same table, byte for byte, and agrees with metrics.json
+    first = (run / "metrics_frames.csv").read_bytes()
+    (run / "metrics_frames.csv").unlink()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert ensure_frame_metrics(run, device="cpu") == run / "metrics_frames.csv"
+    assert (run / "metrics_frames.csv").read_bytes() == first
 
 
 def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
@@ -88,6 +115,8 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
     lines_a = (tmp_path / "straight/metrics.jsonl").read_text().splitlines()
     lines_b = (tmp_path / "resumed/metrics.jsonl").read_text().splitlines()
     assert len(lines_a) == len(lines_b)
+    straight_frames = (tmp_path / "straight/metrics_frames.csv").read_bytes()
+    assert straight_frames == (tmp_path / "resumed/metrics_frames.csv").read_bytes()
     assert "resumed from" in (tmp_path / "resumed/log.txt").read_text()
 
 

@@ -31,10 +31,10 @@ from typing import Iterable, Mapping, Optional, Protocol, Sequence
 import numpy as np
 
 from softennet.errors import UserError
-from softennet.metric_registry import LUMEN_COUNTS, METRICS, group_metrics
+from softennet.metric_registry import FRAME_KEYS, LUMEN_COUNTS, METRICS, group_metrics
 
 FrameKey = tuple[str, int]  # (sequence name, frame index)
-KEY_COLUMNS = ("sequence", "index")
+KEY_COLUMNS = FRAME_KEYS  # (sequence name, frame index), as softennet.frames_csv writes them
 DIRECTIONS = ("min", "max")
 
 
