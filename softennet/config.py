@@ -165,6 +165,9 @@ class ModelConfig(_Strict):
 class LossConfig(_Strict):
     eta: float = 0.85
     sigma: tuple[float, float, float] = (1.0, 0.5, 0.001)  # photometric, consistency, smoothness
+    # SSIM window of the photometric loss: "box" (SfMLearner / Monodepth2: a mean over ssim_window x
+    # ssim_window pixels) or "gaussian" (kornia's, sigma 1.5); docs/method.md#photometric-loss
+    ssim: Literal["box", "gaussian"] = "box"
     ssim_window: int = 3
     scales: int = 4
     validity_mask: bool = True
@@ -184,6 +187,13 @@ class LossConfig(_Strict):
     def _pct(cls, v: float) -> float:
         if not 0 < v <= 100:
             raise ValueError(f"must be in (0, 100], got {v}")
+        return v
+
+    @field_validator("ssim_window")
+    @classmethod
+    def _ssim_window(cls, v: int) -> int:
+        if v < 1 or v % 2 == 0:
+            raise ValueError(f"must be a positive odd integer, got {v}")
         return v
 
     @field_validator("scales")

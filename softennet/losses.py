@@ -55,6 +55,8 @@ from softennet.geometry.warp import sample_at, view_synthesis
 
 __all__ = [
     "l1_map",
+    "box_ssim",
+    "dssim_map",
     "photometric_map",
     "validity_mask",
     "percentile_threshold",
@@ -104,25 +106,67 @@ def l1_map(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a - b).abs().mean(1, keepdim=True)
 
 
+SSIM_WINDOWS = ("box", "gaussian")
+SSIM_C1, SSIM_C2 = 0.01 ** 2, 0.03 ** 2  # for images in [0, 1] (data range 1)
+
+
+def box_ssim(x: torch.Tensor, y: torch.Tensor, window: int = 3) -> torch.Tensor:
+    """SSIM map of SfMLearner and Monodepth2: local statistics over a ``window`` x ``window`` box
+    (a mean filter) on reflection-padded images (``reflect``: the edge pixel is not repeated),
+    population (co)variances, ``C1 = 0.01^2``, ``C2 = 0.03^2``.
+
+    Args:
+        x, y: (B, C, H, W) images in [0, 1]; H, W > ``window // 2``.
+        window: odd box size (3: the field's window).
+
+    Returns:
+        (B, C, H, W) SSIM per pixel and channel, in [-1, 1].
+    """
+    mean = lambda t: kornia.filters.box_blur(t, (window, window), border_type="reflect")
+    mu_x, mu_y = mean(x), mean(y)
+    sigma_x = mean(x * x) - mu_x * mu_x
+    sigma_y = mean(y * y) - mu_y * mu_y
+    sigma_xy = mean(x * y) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
+    den = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    return num / den
+
+
+def dssim_map(target: torch.Tensor, synth: torch.Tensor, ssim: str = "box", ssim_window: int = 3) -> torch.Tensor:
+    """Per-pixel, channel-averaged ``clamp((1 - SSIM) / 2, 0, 1)``: (B, C, H, W) x2 -> (B, 1, H, W).
+
+    ``ssim``: ``"box"`` (:func:`box_ssim`, the default: the window of the works the paper follows) or
+    ``"gaussian"`` (kornia's ``ssim_loss``: a Gaussian window of sigma 1.5, reflection padding, the
+    same C1 and C2; about 2% off the box's loss on natural images). ``ssim_window``: odd window size.
+    """
+    if ssim not in SSIM_WINDOWS:
+        raise ValueError(f"ssim: expected one of {', '.join(SSIM_WINDOWS)}, got {ssim!r}")
+    if ssim_window < 1 or ssim_window % 2 == 0:
+        raise ValueError(f"ssim_window: expected a positive odd integer, got {ssim_window}")
+    if ssim == "gaussian":
+        # kornia's ssim_loss with reduction='none' is already clamp((1 - SSIM)/2, 0, 1), per channel
+        return kornia.losses.ssim_loss(target, synth, ssim_window, reduction="none").mean(1, keepdim=True)
+    return ((1 - box_ssim(target, synth, ssim_window)) / 2).clamp(0, 1).mean(1, keepdim=True)
+
+
 def photometric_map(target: torch.Tensor, synth: torch.Tensor, eta: float = 0.85,
-                    ssim_window: int = 3) -> torch.Tensor:
+                    ssim_window: int = 3, ssim: str = "box") -> torch.Tensor:
     """Per-pixel L_v = eta * (1 - SSIM)/2 + (1 - eta) * |I_t - Î_t|, channel-averaged.
 
     Args:
         target: (B, C, H, W) I_t in [0, 1].
         synth: (B, C, H, W) Î_t, the source warped into the target view.
         eta: SSIM weight (paper: 0.85).
-        ssim_window: odd Gaussian window (sigma 1.5) of kornia's SSIM.
+        ssim_window: odd SSIM window size (3).
+        ssim: ``"box"`` (SfMLearner / Monodepth2's 3x3 mean window, the default) or ``"gaussian"``
+            (kornia's, sigma 1.5); see :func:`dssim_map`.
 
     Returns:
         (B, 1, H, W) loss map (unitless, in [0, 1] for images in [0, 1]).
     """
     _check_4d("target", target)
     _check_same("target", target, "synth", synth)
-    if ssim_window < 1 or ssim_window % 2 == 0:
-        raise ValueError(f"ssim_window: expected a positive odd integer, got {ssim_window}")
-    # kornia's ssim_loss with reduction='none' is already clamp((1 - SSIM)/2, 0, 1), per channel
-    dssim = kornia.losses.ssim_loss(target, synth, ssim_window, reduction="none").mean(1, keepdim=True)
+    dssim = dssim_map(target, synth, ssim, ssim_window)
     return eta * dssim + (1.0 - eta) * l1_map(target, synth)
 
 
@@ -405,7 +449,7 @@ def depth_scale_terms(target: torch.Tensor, source: torch.Tensor, disp_t: torch.
     ego = warp["mask"] if loss_cfg.ego_mask else None
     V = validity_mask(target, synth, source, ego=ego, compare=loss_cfg.validity_mask)
 
-    lv = photometric_map(target, synth, eta=loss_cfg.eta, ssim_window=loss_cfg.ssim_window)
+    lv = photometric_map(target, synth, eta=loss_cfg.eta, ssim_window=loss_cfg.ssim_window, ssim=loss_cfg.ssim)
     if loss_cfg.clip:
         lv = clip_loss(lv, V, loss_cfg.clip_percentile)
     out = {"valid_fraction": V.mean()}

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from softennet.config import LossConfig
 from softennet.losses import (
@@ -30,10 +31,11 @@ from softennet.losses import (
 # reference SSIM: explicit loops, 3x3 Gaussian window (sigma 1.5), reflect padding (kornia's border)
 
 
-def _ref_dssim(x: np.ndarray, y: np.ndarray, window: int = 3) -> np.ndarray:
-    """(C, H, W) x2 -> (C, H, W) clamp((1 - SSIM)/2, 0, 1), one pixel at a time."""
+def _ref_dssim(x: np.ndarray, y: np.ndarray, window: int = 3, kind: str = "gaussian") -> np.ndarray:
+    """(C, H, W) x2 -> (C, H, W) clamp((1 - SSIM)/2, 0, 1), one pixel at a time, with a Gaussian
+    (sigma 1.5, kornia's) or a box (SfMLearner / Monodepth2's) window over reflection-padded images."""
     r = window // 2
-    g = np.exp(-np.arange(-r, r + 1) ** 2 / (2 * 1.5 ** 2))
+    g = np.exp(-np.arange(-r, r + 1) ** 2 / (2 * 1.5 ** 2)) if kind == "gaussian" else np.ones(window)
     g /= g.sum()
     w = np.outer(g, g)
     C1, C2 = 0.01 ** 2, 0.03 ** 2
@@ -70,11 +72,53 @@ def test_photometric_eta_zero_is_l1_and_eta_one_is_reference_dssim():
     x = torch.rand(1, 3, 5, 6, generator=g)
     y = (x + 0.2 * torch.rand(1, 3, 5, 6, generator=g)).clamp(0, 1)
     torch.testing.assert_close(photometric_map(x, y, eta=0.0), l1_map(x, y))
-    ref = _ref_dssim(x[0].double().numpy(), y[0].double().numpy()).mean(0)
-    got = photometric_map(x, y, eta=1.0, ssim_window=3)[0, 0].double().numpy()
-    np.testing.assert_allclose(got, ref, atol=2e-5)
+    for kind in ("box", "gaussian"):
+        ref = _ref_dssim(x[0].double().numpy(), y[0].double().numpy(), kind=kind).mean(0)
+        got = photometric_map(x, y, eta=1.0, ssim_window=3, ssim=kind)[0, 0].double().numpy()
+        np.testing.assert_allclose(got, ref, atol=2e-5)
     mixed = photometric_map(x, y, eta=0.85)
     torch.testing.assert_close(mixed, 0.85 * photometric_map(x, y, eta=1.0) + 0.15 * l1_map(x, y))
+    torch.testing.assert_close(photometric_map(x, y), photometric_map(x, y, ssim="box"))  # the default
+
+
+def test_box_ssim_is_skimage_uniform_window_ssim_and_monodepth2s():
+    from skimage.metrics import structural_similarity
+
+    from softennet.losses import box_ssim
+
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(2, 3, 7, 9, generator=g, dtype=torch.float64)
+    y = (x + 0.3 * torch.rand(2, 3, 7, 9, generator=g, dtype=torch.float64)).clamp(0, 1)
+    got = box_ssim(x, y)
+    assert got.shape == x.shape
+    for b in range(2):
+        for c in range(3):
+            # skimage's uniform-window SSIM with population covariances; padding first with numpy's
+            # "reflect" (torch's reflection) and cropping makes its border rule the same as ours
+            a, d = (np.pad(t[b, c].numpy(), 1, mode="reflect") for t in (x, y))
+            _, full = structural_similarity(a, d, win_size=3, gaussian_weights=False, use_sample_covariance=False,
+                                            data_range=1.0, K1=0.01, K2=0.03, full=True)
+            np.testing.assert_allclose(got[b, c].numpy(), full[1:-1, 1:-1], rtol=0, atol=1e-12)
+    # Monodepth2's SSIM module: average pooling over ReflectionPad2d(1)-padded images
+    pad, pool = nn.ReflectionPad2d(1), nn.AvgPool2d(3, 1)
+    xp, yp = pad(x), pad(y)
+    mx, my = pool(xp), pool(yp)
+    sx, sy, sxy = pool(xp ** 2) - mx ** 2, pool(yp ** 2) - my ** 2, pool(xp * yp) - mx * my
+    md = (2 * mx * my + 0.01 ** 2) * (2 * sxy + 0.03 ** 2) / ((mx ** 2 + my ** 2 + 0.01 ** 2) * (sx + sy + 0.03 ** 2))
+    torch.testing.assert_close(got, md, rtol=0, atol=1e-12)
+
+
+def test_box_and_gaussian_ssim_differ_by_a_few_percent_of_the_loss():
+    import skimage.data
+
+    image = torch.from_numpy(skimage.data.astronaut()).permute(2, 0, 1)[None].float() / 255
+    target = F.interpolate(image, size=(64, 64), mode="area")
+    synth = torch.roll(target, 1, -1)  # a one-pixel misregistration
+    box = photometric_map(target, synth, ssim="box")
+    gaussian = photometric_map(target, synth, ssim="gaussian")
+    per_pixel = ((gaussian - box).abs().mean() / box.mean()).item()
+    assert 0.015 < per_pixel < 0.045  # about 2-3% of the loss, pixel by pixel
+    assert abs(gaussian.mean() / box.mean() - 1).item() < 0.02  # the frame means differ less
 
 
 def test_photometric_identical_images_is_zero_and_rejects_bad_window():
@@ -84,6 +128,27 @@ def test_photometric_identical_images_is_zero_and_rejects_bad_window():
         photometric_map(x, x, ssim_window=4)
     with pytest.raises(ValueError, match="matching shapes"):
         photometric_map(x, x[:, :, :4])
+    with pytest.raises(ValueError, match="ssim: expected one of box, gaussian, got 'disk'"):
+        photometric_map(x, x, ssim="disk")
+    from softennet.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match="loss.ssim"):
+        load_config({"loss": {"ssim": "disk"}})
+    with pytest.raises(ConfigError, match="loss.ssim_window.*positive odd integer"):
+        load_config({"loss": {"ssim_window": 4}})
+    assert LossConfig().ssim == "box" and LossConfig().ssim_window == 3
+
+
+def test_compute_losses_uses_the_configured_ssim_window():
+    from softennet.losses import compute_losses
+
+    batch, T = _shift_scene(seed=5)
+    B, _, H, W = batch["target"].shape
+    g = torch.Generator().manual_seed(2)
+    out = {"disp": [0.02 + 0.05 * torch.rand(B, 1, H >> s, W >> s, generator=g) for s in range(4)]}
+    box = compute_losses(batch, out, out, T, LossConfig(), "pinhole")["photometric"]
+    gaussian = compute_losses(batch, out, out, T, LossConfig(ssim="gaussian"), "pinhole")["photometric"]
+    assert box.item() != gaussian.item() and gaussian.item() == pytest.approx(box.item(), rel=0.1)
 
 
 def test_validity_mask_compare_and_ego():
