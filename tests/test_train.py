@@ -184,3 +184,10 @@ def test_finished_last_pt_holds_the_final_weights_whichever_checkpoint_is_best(t
     differ = [k for k, v in states["min"]["best"].model.items()
               if v.is_floating_point() and not torch.equal(v, states["max"]["best"].model[k])]
     assert differ, "the two best checkpoints come from different epochs and must differ"
+
+
+def test_paper_preset_scores_every_row_with_its_last_epoch():
+    """As Monodepth2 evaluates: no validation selection, whichever tasks a row has."""
+    for tasks in (["depth", "lumen"], ["depth"], ["lumen"]):
+        for preset in ("paper", "paper_alpha_to_one"):
+            assert load_config(preset, {"model.tasks": tasks}).eval.best_metric == "last", (preset, tasks)

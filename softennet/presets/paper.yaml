@@ -29,6 +29,8 @@ train:
   epochs: 40
   batch_size: 20
   eval_every_epochs: 1
+# every row is scored with its last epoch's weights, as Monodepth2 evaluates: selecting on a
+# validation metric would pick two-task runs by abs_rel and the lumen baseline by IoU, which biases
+# the lumen columns (docs/method.md#departures-from-the-paper)
 eval:
-  best_metric: abs_rel
-  best_mode: min
+  best_metric: last
