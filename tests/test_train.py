@@ -188,6 +188,7 @@ def test_finished_last_pt_holds_the_final_weights_whichever_checkpoint_is_best(t
 
 def test_paper_preset_scores_every_row_with_its_last_epoch():
     """As Monodepth2 evaluates: no validation selection, whichever tasks a row has."""
-    for tasks in (["depth", "lumen"], ["depth"], ["lumen"]):
+    for tasks, pathway in ((["depth", "lumen"], "pac"), (["depth"], "none"), (["lumen"], "none")):
         for preset in ("paper", "paper_alpha_to_one"):
-            assert load_config(preset, {"model.tasks": tasks}).eval.best_metric == "last", (preset, tasks)
+            cfg = load_config(preset, {"model.tasks": tasks, "model.pathway": pathway})
+            assert cfg.eval.best_metric == "last", (preset, tasks)
