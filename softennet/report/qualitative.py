@@ -17,6 +17,7 @@ from softennet.checkpoint import load_run
 from softennet.data.pairs import build_datasets
 from softennet.errors import DataError
 from softennet.geometry.depth import disp_to_depth
+from softennet.metrics import valid_depth
 from softennet.report.figures import qualitative_grid
 
 
@@ -37,7 +38,7 @@ def frame_indices(n_items: int, n: int) -> list[int]:
 def _median_scaled(depth: np.ndarray, gt: Optional[np.ndarray], max_depth: float) -> np.ndarray:
     if gt is None:
         return depth
-    valid = (gt > 1e-3) & (gt <= max_depth)
+    valid = valid_depth(gt, max_depth=max_depth)  # the evaluation's mask (docs/method.md#depth-metrics)
     if not valid.any():
         return depth
     ratio = np.median(gt[valid]) / max(np.median(depth[valid]), 1e-6)
