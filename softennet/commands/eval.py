@@ -1,4 +1,5 @@
-"""``softennet eval RUN_DIR``: re-evaluate a trained run's checkpoint on its test (or val) split."""
+"""``softennet eval RUN_DIR``: re-evaluate a trained run's checkpoint on its test (or val) split and
+write the per-frame table of what it evaluated (:mod:`softennet.run_eval`)."""
 from __future__ import annotations
 
 import argparse
@@ -77,7 +78,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="re-evaluate a run's checkpoint on its test or val split",
                        description="Rebuild the model of RUN_DIR/config.yaml, load RUN_DIR/checkpoints/"
                        "<checkpoint>.pt and evaluate it: depth metrics (per-image median scaling, docs/method.md#depth-metrics) "
-                       "and lumen IoU over the split.")
+                       "and lumen IoU over the split. Writes the per-frame metrics beside the run's own "
+                       "(docs/method.md#per-frame-metrics).")
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory written by 'softennet train'")
     p.add_argument("--split", choices=["test", "val"], default="test", help="which split (default: test)")
     p.add_argument("--checkpoint", choices=["best", "last"], default="best", help="which checkpoint (default: best)")
