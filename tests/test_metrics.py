@@ -35,15 +35,47 @@ def test_depth_metrics_scale_invariance_and_tensors():
 
 
 def test_depth_metrics_mask_and_clamp():
-    # gt 0 and gt 25 are outside (1e-3, 20]: ignored whatever pred says there
-    gt = np.array([10.0, 10.0, 10.0, 20.0, 0.0, 25.0])
-    pred = np.array([1.0, 1.0, 1.0, 100.0, 1e-9, 1e6])
+    # gt 0, gt 20 (the cap: "20 cm or farther") and gt 25 are outside (1e-3, 20): ignored whatever
+    # pred says there
+    gt = np.array([10.0, 10.0, 10.0, 19.9, 0.0, 25.0, 20.0])
+    pred = np.array([1.0, 1.0, 1.0, 100.0, 1e-9, 1e6, 3.0])
     m = depth_metrics(pred, gt)
-    # scale = 10 / 1; the last valid pixel becomes 1000, clamped to 20 = gt
+    # scale = 10 / 1; the last valid pixel becomes 1000, clamped to 20
     assert m["scale"] == pytest.approx(10.0) and m["n_valid"] == 4
-    assert m["abs_rel"] == pytest.approx(0.0, abs=1e-12)
-    # gt exactly 20 is valid, 1e-3 is not
-    assert depth_metrics(np.array([5.0, 5.0]), np.array([1e-3, 20.0]))["n_valid"] == 1
+    assert m["abs_rel"] == pytest.approx((0.1 / 19.9) / 4, rel=1e-12)
+    # the mask is strict at both ends, as Monodepth2's evaluate_depth: gt exactly 20 and 1e-3 are out
+    assert depth_metrics(np.array([5.0, 5.0, 5.0]), np.array([1e-3, 20.0, 19.99]))["n_valid"] == 1
+    with pytest.raises(ValueError, match=r"no valid ground-truth pixel \(0.001 < gt < 20.0 cm\)"):
+        depth_metrics(np.array([5.0, 5.0]), np.array([20.0, 20.0]))
+
+
+def _capped_colon(n=64):
+    """A synthetic frame with a far lumen: true depth 2-40 cm, peaking at the centre, stored capped at
+    20 cm (15.6% of the pixels read exactly 20: "20 cm or farther"); a prediction that compresses the
+    far field (depth ** 0.55, before median scaling)."""
+    yy, xx = np.mgrid[0:n, 0:n]
+    r2 = ((xx - n / 2 + 0.5) ** 2 + (yy - n / 2 + 0.5) ** 2) / (n / 2) ** 2
+    true = 2.0 + 38.0 * np.exp(-r2 / (2 * 0.365 ** 2))
+    return true ** 0.55, np.minimum(true, 20.0)
+
+
+def test_depth_metrics_leave_out_the_depth_cap():
+    pred, gt = _capped_colon()
+    assert np.mean(gt == 20.0) == 640 / 4096 == 0.15625
+    m = depth_metrics(pred, gt)
+    # the reference: the Eigen metrics by hand over the pixels strictly inside (1e-3, 20)
+    keep = (gt > 1e-3) & (gt < 20.0)
+    g, p = gt[keep], pred[keep]
+    p = np.clip(p * np.median(g) / np.median(p), 1e-3, 20.0)
+    assert m["n_valid"] == keep.sum() == 4096 - 640
+    assert m["rmse"] == pytest.approx(math.sqrt(np.mean((g - p) ** 2)), rel=1e-12)
+    assert m["abs_rel"] == pytest.approx(np.mean(np.abs(g - p) / g), rel=1e-12)
+    # scoring the capped pixels as 20 cm (the inclusive mask) inflates the far-field error: RMSE
+    # 2.97 -> 3.52 here (the phantom's measurement: 2.82 -> 3.60)
+    inclusive = depth_metrics(pred, gt, max_depth=np.nextafter(20.0, np.inf))
+    assert inclusive["n_valid"] == 4096
+    assert m["rmse"] == pytest.approx(2.969, abs=1e-3) and inclusive["rmse"] == pytest.approx(3.522, abs=1e-3)
+    assert inclusive["abs_rel"] > m["abs_rel"] and inclusive["a1"] < m["a1"]
 
 
 def test_depth_metrics_threshold_is_strict():
@@ -295,6 +327,72 @@ def test_eval_command_errors_name_the_file(run_dir, tmp_path, capsys):
     assert "config.yaml: missing" in capsys.readouterr().err
 
 
+def test_eval_command_writes_the_frame_table_of_the_split_it_evaluates(run_dir, capsys):
+    import json
+
+    from softennet.cli import main
+    from softennet.report.frame_metrics import default_metric_stats, read_frame_table
+
+    run, _, _ = run_dir
+    assert main(["eval", str(run), "--json"]) == 0
+    out = capsys.readouterr()
+    got = json.loads(out.out)
+    assert f"per-frame metrics: {run / 'metrics_frames.csv'}" in out.err
+    table = read_frame_table(run / "metrics_frames.csv")
+    # the test split is sequence S3; frames are named by the index in their file names
+    assert table.frames == tuple(("S3", i) for i in range(5)) and got["n_frames"] == 5
+    stats = default_metric_stats()
+    for key in ("abs_rel", "rmse", "a1", "lumen_iou", "mean_iou"):
+        assert stats[key].table_value(table) == pytest.approx(got[key], rel=1e-12), key
+    test_bytes = (run / "metrics_frames.csv").read_bytes()
+    # another split never replaces the test table
+    assert main(["eval", str(run), "--split", "val", "--quiet"]) == 0
+    assert read_frame_table(run / "metrics_frames_val.csv").frames == tuple(("S2", i) for i in range(1, 4))
+    assert (run / "metrics_frames.csv").read_bytes() == test_bytes
+    # a --max-frames subset goes only where --frames-csv says
+    assert main(["eval", str(run), "--max-frames", "2", "--quiet"]) == 0
+    assert "per-frame table not written: --max-frames" in capsys.readouterr().err
+    assert (run / "metrics_frames.csv").read_bytes() == test_bytes
+    assert main(["eval", str(run), "--max-frames", "2", "--quiet", "--frames-csv", str(run / "sub.csv")]) == 0
+    assert read_frame_table(run / "sub.csv").frames == (("S3", 0), ("S3", 4))
+
+
+def test_ensure_frame_metrics_re_evaluates_a_finished_run_and_checks_metrics_json(run_dir):
+    import json
+    import warnings
+
+    from softennet.errors import DataError
+    from softennet.run_eval import (FrameMetricsMismatchError, FrameMetricsMismatchWarning, ensure_frame_metrics,
+                                    evaluate_checkpoint)
+
+    run, _, _ = run_dir
+    with pytest.raises(DataError, match="metrics.json: missing; .* is not a finished run"):
+        ensure_frame_metrics(run)
+    assert not (run / "metrics_frames.csv").exists()
+    metrics = evaluate_checkpoint(run, "test").metrics  # what the trainer's final evaluation writes
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        table = ensure_frame_metrics(run, device="cpu")
+        assert table == run / "metrics_frames.csv" and ensure_frame_metrics(run) == table  # the second: a check only
+    written = table.read_bytes()
+    # a metrics.json the frames do not reproduce (another evaluation protocol): a warning naming the
+    # metric and both values, or with strict an error
+    (run / "metrics.json").write_text(json.dumps({**metrics, "abs_rel": metrics["abs_rel"] * 1.01}))
+    with pytest.warns(FrameMetricsMismatchWarning, match=r"metrics_frames.csv does not reproduce .*metrics.json"
+                                                         r".*abs_rel: [0-9.]+ from the frames"):
+        ensure_frame_metrics(run)
+    with pytest.raises(FrameMetricsMismatchError, match="abs_rel"):
+        ensure_frame_metrics(run, strict=True)
+    table.unlink()
+    with pytest.raises(FrameMetricsMismatchError, match="abs_rel"):
+        ensure_frame_metrics(run, strict=True)
+    assert not table.exists()  # strict writes no table that disagrees
+    with pytest.warns(FrameMetricsMismatchWarning, match="abs_rel"):
+        ensure_frame_metrics(run)
+    assert table.read_bytes() == written  # the table is what the checkpoint scores now
+
+
 # the validation photometric error: identity pose equals the unwarped error, the true pose beats it
 
 
@@ -451,3 +549,22 @@ def test_frame_values_reduce_to_evaluate_and_pool_lumen_counts():
         for i in range(3):
             for j in range(3):
                 assert c[b, i, j] == np.sum((gt[b] == i) & (pred[b] == j))
+
+
+def test_scale_std_is_the_spread_of_ratio_over_median_as_monodepth2():
+    from softennet.metric_registry import METRICS
+    from softennet.metrics import FrameValues
+
+    def spread(scales):
+        frames = FrameValues()
+        frames.add({"scale": list(scales)}, range(len(scales)))
+        return frames.reduce(METRICS["scale_std"]), frames.reduce(METRICS["scale_median"])
+
+    ratios = [0.5, 1.0, 2.0, None]  # a frame without depth has no ratio
+    std, median = spread(ratios)
+    # Monodepth2: np.std(ratios / np.median(ratios)), population std
+    assert median == 1.0 and std == pytest.approx(np.std([0.5, 1.0, 2.0]), rel=1e-12)
+    # relative to the median, so the same spread at another scale; the plain std would double
+    assert spread([1.0, 2.0, 4.0])[0] == pytest.approx(std, rel=1e-12)
+    assert np.std([1.0, 2.0, 4.0]) == pytest.approx(2 * std)
+    assert "median" in METRICS["scale_std"].description
