@@ -26,6 +26,12 @@ from softennet.metric_registry import FRAME_KEYS, LUMEN_COUNTS, frame_columns
 from softennet.runfiles import atomic_write_text
 
 FRAMES_FILE = "metrics_frames.csv"  # the run's test split, of the checkpoint metrics.json describes
+# how far a table value recomputed from the per-frame rows may land from metrics.json (relative, and
+# absolute for values near 0): the trainer writes both from the same values (they agree to rounding);
+# a re-evaluation on another device or thread count moves them by ~1e-6 relative, a change of
+# protocol (or a stale table) by percent
+AGREEMENT_RTOL = 1e-4
+AGREEMENT_ATOL = 1e-6
 TABLE_COLUMNS = (*FRAME_KEYS, *frame_columns())
 Cell = Union[None, str, int, float]
 

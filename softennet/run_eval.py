@@ -24,14 +24,12 @@ from pathlib import Path
 from typing import Any, Optional, Union
 
 from softennet.errors import DataError, UserError
-from softennet.frames_csv import FRAMES_FILE, frames_file_name, read_frame_rows, write_frame_table
+from softennet.frames_csv import (AGREEMENT_ATOL, AGREEMENT_RTOL, FRAMES_FILE, frames_file_name, read_frame_rows,
+                                  write_frame_table)
 from softennet.metric_registry import METRICS, frame_columns
 from softennet.runfiles import read_json
 
-# how far a re-evaluation may land from metrics.json (relative, and absolute for values near 0):
-# another device or thread count moves the metrics by ~1e-6 relative, a change of protocol by percent
-REL_TOL = 1e-4
-ABS_TOL = 1e-6
+REL_TOL, ABS_TOL = AGREEMENT_RTOL, AGREEMENT_ATOL
 
 
 class FrameMetricsMismatchError(UserError):

@@ -266,8 +266,7 @@ def test_committed_readme_block_is_what_the_committed_report_produces():
 
 @pytest.mark.slow
 def test_smoke_sweep_with_two_seeds_and_a_claim_runs_and_reports(tmp_path):
-    """The issue's check. Needs the trainer to write metrics_frames.csv; until it does, the test
-    trains and then skips (the skip goes once the trainer writes the file)."""
+    """The issue's check: two seeds of two smoke rows, one claim, recomputed from the CSVs."""
     import yaml
 
     from softennet.cli import main
@@ -282,10 +281,15 @@ def test_smoke_sweep_with_two_seeds_and_a_claim_runs_and_reports(tmp_path):
     assert main(["sweep", "run", str(spec_path), "--executor", "inline", "--quiet"]) == 0
     spec = load_sweep(spec_path)
     run_dirs = {(v.label, v.seed): tmp_path / "runs" / v.id for v in spec.variants}
-    if not all((d / "metrics_frames.csv").is_file() for d in run_dirs.values()):
-        pytest.skip("the trainer does not write metrics_frames.csv yet")
+    assert all((d / "metrics_frames.csv").is_file() for d in run_dirs.values())
+    # a finished run without its table (trained before the trainer wrote one) gets it from the report
+    # by re-evaluating its final checkpoint: the same bytes as the trainer's
+    lost = run_dirs["softennet", 1] / "metrics_frames.csv"
+    written = lost.read_bytes()
+    lost.unlink()
     out = tmp_path / "report"
     assert main(["report", str(spec_path), "--out", str(out), "--no-figures", "--strict"]) == 0
+    assert lost.read_bytes() == written
     records = json.loads((out / "report.json").read_text())["claims"]
     assert [(r["metric"], r["n_seeds"]) for r in records] == [("abs_rel", 2), ("lumen_iou", 2)]
     for r in records:

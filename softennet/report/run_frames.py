@@ -8,19 +8,17 @@ and the report says which runs lack the file. No torch.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Optional
 
+from softennet.frames_csv import AGREEMENT_ATOL, AGREEMENT_RTOL, FRAMES_FILE
 from softennet.report.aggregate import MissingRunWarning, RunResult, Table
 from softennet.report.frame_metrics import FrameTable, MetricStat, default_metric_stats, read_frame_table
 from softennet.report.table_stats import has_metric
 from softennet.report.verdicts import Runs
 
-FRAMES_FILE = "metrics_frames.csv"
-# metrics.json and the per-frame table must give the same table value to this relative tolerance
-# (both are float64 sums of the same per-frame values; a larger gap means the CSV is stale)
-AGREEMENT_RTOL = 1e-6
 
 
 class MissingFramesWarning(MissingRunWarning):
@@ -28,11 +26,21 @@ class MissingFramesWarning(MissingRunWarning):
 
 
 def read_run_frames(run_dir: Path) -> Optional[FrameTable]:
-    """The per-frame test metrics of a finished run, ``None`` when it has no ``metrics_frames.csv``.
+    """The per-frame test metrics of a finished run; ``None`` when it has no ``metrics_frames.csv``
+    and no checkpoint to make one from.
 
-    The one place the report reads them (a finished run lacking the file could be re-evaluated here).
+    The one place the report reads them. A finished run trained before the trainer wrote the table
+    gets it here by re-evaluating its final checkpoint on the test split (no training; torch is
+    imported only then).
     """
-    path = Path(run_dir) / FRAMES_FILE
+    run_dir = Path(run_dir)
+    path = run_dir / FRAMES_FILE
+    if not path.is_file() and (run_dir / "checkpoints").is_dir():
+        from softennet.run_eval import ensure_frame_metrics
+
+        print(f"{run_dir.name}: no {FRAMES_FILE}: re-evaluating its final checkpoint on the test split",
+              file=sys.stderr)
+        ensure_frame_metrics(run_dir)
     return read_frame_table(path) if path.is_file() else None
 
 
@@ -57,7 +65,7 @@ def _disagreement(run: RunResult, frames: FrameTable, stats: Mapping[str, Metric
         if not isinstance(value, (int, float)) or isinstance(value, bool) or not has_metric(frames, stat):
             continue
         from_frames = stat.table_value(frames)
-        if not math.isclose(value, from_frames, rel_tol=AGREEMENT_RTOL, abs_tol=AGREEMENT_RTOL):
+        if not math.isclose(value, from_frames, rel_tol=AGREEMENT_RTOL, abs_tol=AGREEMENT_ATOL):
             return f"{name} is {value!r} in metrics.json but {from_frames!r} from {FRAMES_FILE}"
     return None
 
