@@ -81,6 +81,38 @@ class CameraConfig(_Strict):
         return [self.fx, self.fy, self.cx, self.cy, self.xi or 0.0, self.alpha or 0.0]
 
 
+PSEUDO_RULES = ("depth_percentile",)  # how a dependency's predictions become lumen labels
+
+
+class LumenLabelsConfig(_Strict):
+    """Lumen labels from another run's predictions (``data.lumen_labels``; docs/method.md#pseudo-labels).
+
+    ``from`` names the run whose depth predictions give the labels: in a sweep, the label of another
+    variant of the same sweep (resolved to that variant's run id, ``run``, when the sweep is
+    expanded); for ``softennet train``, a run directory. ``rule: depth_percentile``: a pixel is lumen
+    where the predicted depth is at or beyond the frame's ``percentile``-th percentile, the rule the
+    data sets' own labels follow (:func:`softennet.data.pairs.lumen_from_depth`). ``checkpoint``: which
+    of that run's checkpoints predicts. The run id hashes ``run``, ``rule``, ``percentile`` and
+    ``checkpoint``; ``from`` (a name) and ``run_dir`` (where the run is) are not part of it.
+    """
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, populate_by_name=True)
+
+    from_: str = Field(alias="from", min_length=1)
+    rule: Literal["depth_percentile"] = "depth_percentile"
+    percentile: float = 95.0
+    checkpoint: Literal["best", "last"] = "best"
+    run: Optional[str] = None  # the dependency's run id (filled in by the sweep's expansion)
+    run_dir: Optional[str] = None  # the dependency's run directory (filled in where the run is trained)
+
+    @field_validator("percentile")
+    @classmethod
+    def _percentile(cls, v: float) -> float:
+        if not 0 < v < 100:
+            raise ValueError(f"must be in (0, 100), got {v}")
+        return v
+
+
 class DataConfig(_Strict):
     dataset: Literal["phantom", "ucl2019", "simcol3d", "frames"] = "phantom"
     root: Optional[str] = None  # data folder; for the phantom: None renders into the cache
@@ -106,6 +138,8 @@ class DataConfig(_Strict):
     # "none" hides the ground truth from training: train and val items carry no depth, lumen or pose
     # (as a user's video); the test split keeps it for evaluation
     train_labels: Literal["dataset", "none"] = "dataset"
+    # train and val lumen labels from another run's depth predictions (default: the dataset's own)
+    lumen_labels: Optional[LumenLabelsConfig] = None
 
     @field_validator("height", "width")
     @classmethod
@@ -303,6 +337,8 @@ class Config(_Strict):
     @model_validator(mode="after")
     def _check(self) -> "Config":
         metric = METRICS.get(self.eval.best_metric)
+        if self.data.lumen_labels is not None and "lumen" not in self.model.tasks:
+            raise ValueError("data.lumen_labels: the model has no lumen task to train on them")
         if metric is not None and metric.task not in self.model.tasks:
             # e.g. a lumen-only baseline cannot be ranked on a depth metric: rank on lumen IoU
             fallback = default_metric(self.model.tasks)
@@ -322,7 +358,11 @@ NON_RESULT_KEYS = (
     "train.checkpoint_every_steps",
     "eval.batch_size",
     "logging",
+    "data.lumen_labels.from",
+    "data.lumen_labels.run_dir",
 )
+# Keys left out of the id while unset, so configurations from before they existed keep their ids.
+OPTIONAL_RESULT_KEYS = ("data.lumen_labels",)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -457,18 +497,27 @@ def load_config(source: Union[str, Path, dict, Config], overrides: Optional[dict
 
 
 def to_dict(cfg: Config) -> dict:
-    return cfg.model_dump(mode="json")
+    return cfg.model_dump(mode="json", by_alias=True)
+
+
+def _pop_key(data: dict, dotted: str, only_none: bool = False) -> None:
+    """Remove ``dotted`` from nested ``data`` (nothing when a level is missing or unset)."""
+    node: Any = data
+    parts = dotted.split(".")
+    for part in parts[:-1]:
+        node = node.get(part) if isinstance(node, dict) else None
+    if isinstance(node, dict) and parts[-1] in node and (not only_none or node[parts[-1]] is None):
+        del node[parts[-1]]
 
 
 def result_dict(cfg: Union[Config, dict]) -> dict:
-    """The resolved configuration minus :data:`NON_RESULT_KEYS` (what a run id hashes)."""
+    """The resolved configuration minus :data:`NON_RESULT_KEYS` and the unset
+    :data:`OPTIONAL_RESULT_KEYS` (what a run id hashes)."""
     data = to_dict(cfg) if isinstance(cfg, Config) else to_dict(validate(cfg))
     for dotted in NON_RESULT_KEYS:
-        node = data
-        parts = dotted.split(".")
-        for part in parts[:-1]:
-            node = node.get(part, {})
-        node.pop(parts[-1], None)
+        _pop_key(data, dotted)
+    for dotted in OPTIONAL_RESULT_KEYS:
+        _pop_key(data, dotted, only_none=True)
     return data
 
 

@@ -52,6 +52,7 @@ from softennet.losses import build_weighting, compute_losses
 from softennet.frames_csv import FRAMES_FILE, write_frame_table
 from softennet.metrics import evaluate, evaluate_frames, frame_table_rows
 from softennet.nets.build import build_model
+from softennet.pseudo import ensure_pseudo_labels, resolve_source
 from softennet.runfiles import append_jsonl, atomic_write_text, env_info, truncate_jsonl
 from softennet.tblog import TrainLog
 
@@ -431,6 +432,7 @@ def train(config: Union[Config, dict, str, Path], run_dir: Union[str, Path],
     one dict per step (epoch, step, total_steps, losses, pairs_per_s).
     """
     cfg = config if isinstance(config, Config) else load_config(config)
+    cfg = resolve_source(cfg)  # data.lumen_labels.from as a run directory: its id and place
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_file = run_dir / "config.yaml"
@@ -440,6 +442,9 @@ def train(config: Union[Config, dict, str, Path], run_dir: Union[str, Path],
             raise UserError(f"{cfg_file}: run directory holds another configuration "
                             f"(id {config_hash(existing)}, asked {config_hash(cfg)}); use a new --run-dir")
     atomic_write_text(cfg_file, dump_yaml(cfg))
+    if cfg.data.lumen_labels is not None:  # computed once, cached in the labels' run directory
+        ensure_pseudo_labels(cfg.data.lumen_labels, progress=False if callable(progress) else progress,
+                             log=_Log(run_dir / "log.txt"), device=resolve_device(cfg.device))
     trainer = Trainer(cfg, run_dir, progress)
     atomic_write_text(run_dir / "env.json", json.dumps(env_info(trainer.device), indent=2, sort_keys=True))
     if not trainer.try_resume():

@@ -19,6 +19,9 @@ def _load(args):
 
 def _rows(specs, store, with_metrics: bool = False) -> list[dict]:
     """One row per distinct run id, with every sweep:label that points to it."""
+    from softennet.sweep.deps import dependency_id, describe
+
+    names = {v.id: v.label for spec in specs for v in spec.variants}
     rows: dict[str, dict] = {}
     for spec in specs:
         for v in spec.variants:
@@ -28,7 +31,8 @@ def _rows(specs, store, with_metrics: bool = False) -> list[dict]:
                 row = rows[v.id] = {
                     "id": v.id, "label": v.label, "display": v.display, "paper_row": v.paper_row, "seed": v.seed,
                     "sweeps": [], "labels": [], "overrides": v.overrides, "state": st["state"],
-                    "attempts": st.get("attempts", 0), "run_dir": st["run_dir"]}
+                    "attempts": st.get("attempts", 0), "run_dir": st["run_dir"],
+                    "depends_on": dependency_id(v), "dependency": describe(v, names)}
                 if with_metrics:
                     row["metrics"] = store.metrics(v.id)
                     row["error"] = st.get("error")
@@ -61,7 +65,7 @@ def _console():
     return Console() if sys.stdout.isatty() else Console(width=240)
 
 
-_STATE_STYLE = {"done": "green", "running": "cyan", "failed": "red", "pending": "yellow"}
+_STATE_STYLE = {"done": "green", "running": "cyan", "failed": "red", "blocked": "magenta", "pending": "yellow"}
 
 
 def _state_counts(rows: list[dict]) -> str:
@@ -82,14 +86,16 @@ def _plan(args: argparse.Namespace) -> int:
     for spec in specs:
         print(f"{spec.name} ({spec.path}): {len(spec.variants)} runs, spec hash {spec.spec_hash}, store {store.root}")
     table = Table(show_lines=False)
-    for col in ("id", "label", "state", "attempts", "differs from base", "in"):
+    after = any(r["dependency"] for r in rows)
+    for col in ("id", "label", "state", "attempts", "differs from base", *(("after",) if after else ()), "in"):
         table.add_column(col)
     for r in rows:
-        diff = ", ".join(f"{k}={_fmt_value(v)}" for k, v in r["overrides"].items()) or "(base)"
+        diff = ", ".join(f"{k}={_fmt_value(v)}" for k, v in r["overrides"].items()
+                         if not k.startswith("data.lumen_labels.")) or "(base)"
         style = _STATE_STYLE.get(r["state"], "")
         # values such as [depth] would otherwise be read as rich markup and vanish
         table.add_row(r["id"], escape(r["label"]), f"[{style}]{r['state']}[/]", str(r["attempts"]), escape(diff),
-                      escape(", ".join(r["labels"])))
+                      *((escape(r["dependency"] or "-"),) if after else ()), escape(", ".join(r["labels"])))
     _console().print(table)
     print(f"{len(rows)} distinct runs; " + _state_counts(rows))
     return 0
@@ -114,6 +120,8 @@ def _status(args: argparse.Namespace) -> int:
         note = ""
         if r["state"] == "failed":
             note = f"{(r.get('error') or '')[:60]} (log: {r['run_dir']}/log.txt)"
+        elif r["state"] == "blocked":
+            note = (r.get("error") or "")[:120]
         elif r["state"] == "running":
             p, lease = r.get("progress") or {}, r.get("lease") or {}
             note = f"step {p.get('step', '?')}/{p.get('total_steps', '?')} pid {lease.get('pid')}@{lease.get('host')}"
@@ -149,11 +157,14 @@ def _run(args: argparse.Namespace) -> int:
         print(json.dumps(summary.to_dict(), indent=2))
     else:
         print(f"{summary.total} runs: {len(summary.already_done)} already done, {len(summary.trained)} trained now, "
-              f"{len(summary.by_others)} finished by another process, {len(summary.failed)} failed "
+              f"{len(summary.by_others)} finished by another process, {len(summary.failed)} failed, "
+              f"{len(summary.blocked)} blocked "
               f"({summary.wall_s:.1f} s, executor {executor.name}, store {store.root})")
     for rid, result in summary.failed.items():
         print(f"FAILED {names.get(rid, rid)} ({rid}): {result.error}\n  log: {store.run_dir(rid) / 'log.txt'}"
               f"\n  status: {store.run_dir(rid) / 'status.json'}", file=sys.stderr)
+    for rid, reason in summary.blocked.items():
+        print(f"BLOCKED {names.get(rid, rid)} ({rid}): {reason}", file=sys.stderr)
     if summary.interrupted:
         print("interrupted: rerun the same command to resume (finished runs are kept)", file=sys.stderr)
     return summary.exit_code

@@ -38,6 +38,11 @@ an off-centre principal point) are mirrored with probability 1/2, drawn from a g
 Hidden labels. With ``data.train_labels: none`` the train and val items carry no ground truth, as
 a user's video would: depth zeros and ``has_depth`` False, lumen -1, identity pose and ``has_pose``
 False. The test split keeps the dataset's truth, for evaluation.
+
+Lumen labels from another run. With ``data.lumen_labels`` the train and val items take their lumen
+labels from that run's pseudo-label masks (:mod:`softennet.data.labels`, resized nearest to
+``(H, W)``) instead of the dataset's; depth and pose follow ``data.train_labels`` as before, and the
+test split keeps the dataset's truth.
 """
 from __future__ import annotations
 
@@ -49,6 +54,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
+from softennet.data import labels as L
 from softennet.data import readers as R
 from softennet.errors import DataError, UserError
 from softennet.geometry.cameras import scale_cam
@@ -190,16 +196,18 @@ def pair_items(seqs: list[R.Sequence], split: str, step: int) -> list[tuple[int,
     return items
 
 
-def _resize_image(img: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """(C, H0, W0) -> (C, H, W) bilinear, antialiased when shrinking, align_corners=False."""
+def resize_image(img: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(C, H0, W0) -> (C, H, W) bilinear, antialiased when shrinking, align_corners=False (how every
+    frame reaches the network)."""
     if tuple(img.shape[-2:]) == size:
         return img
     out = F.interpolate(img[None], size=size, mode="bilinear", align_corners=False, antialias=True)[0]
     return out.clamp_(0, 1)
 
 
-def _resize_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """(1, H0, W0) -> (1, H, W) by nearest-exact (pixel-centre aligned, never mixes valid and invalid)."""
+def resize_nearest(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(1, H0, W0) -> (1, H, W) by nearest-exact (pixel-centre aligned, never mixes valid and invalid):
+    depth, and label masks given as float."""
     if tuple(depth.shape[-2:]) == size:
         return depth
     return F.interpolate(depth[None], size=size, mode="nearest-exact")[0]
@@ -218,6 +226,19 @@ def flip_allowed(model: str, cam, width: int) -> bool:
     paper flips none of its wide-angle video; the phantom's double-sphere sets never were).
     """
     return model == "pinhole" and abs(float(cam[2]) - (width - 1) / 2) <= FLIP_CX_TOLERANCE
+
+
+def _lumen_folder(data_cfg, split: str) -> Optional[Path]:
+    """The pseudo-label folder the ``split``'s lumen labels come from (None: the dataset's own). The
+    train split checks that the set is complete; val and test do not need it to exist (test keeps
+    the dataset's labels), so a finished run can be evaluated after its labels' run is gone."""
+    lumen_cfg = data_cfg.lumen_labels
+    if lumen_cfg is None or split == "test":
+        return None
+    folder = L.labels_folder(L.source_run_dir(lumen_cfg), lumen_cfg)
+    if split == "train":
+        L.read_labels_manifest(folder)
+    return folder
 
 
 def _flip_seed(seed: int, epoch: int, index: int) -> int:
@@ -272,6 +293,7 @@ class PairDataset(Dataset):
         self._flip_ok = [flip_allowed(s.model, s.cam, s.image_size[1]) for s in self.sequences]
         # data.train_labels = none: train and val items carry no ground truth (test keeps it)
         self.hide_truth = data_cfg.train_labels == "none" and split != "test"
+        self.lumen_folder = _lumen_folder(data_cfg, split)
 
     # -- bookkeeping ------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -312,14 +334,17 @@ class PairDataset(Dataset):
     # -- loading ----------------------------------------------------------------------------
     def _frame(self, seq: R.Sequence, pos: int):
         img = torch.from_numpy(R.load_frame(seq, pos)).permute(2, 0, 1).contiguous()
-        img = _resize_image(img, self.size)
+        img = resize_image(img, self.size)
         d = None if self.hide_truth else R.load_depth(seq, pos)
         if d is None:
             depth = torch.zeros(1, *self.size)
             lumen = torch.full(self.size, -1, dtype=torch.int64)
         else:
-            depth = _resize_depth(torch.from_numpy(d)[None], self.size)
+            depth = resize_nearest(torch.from_numpy(d)[None], self.size)
             lumen = lumen_from_depth(depth[0])
+        if self.lumen_folder is not None:
+            mask = torch.from_numpy(L.load_mask(self.lumen_folder, seq.name, seq.frames[pos]))
+            lumen = resize_nearest(mask[None].float(), self.size)[0].to(torch.int64)
         return img, depth, lumen, d is not None
 
     def __getitem__(self, index: int) -> dict:

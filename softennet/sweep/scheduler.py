@@ -15,6 +15,7 @@ from typing import Optional
 
 from softennet.config import Config, config_hash, to_dict
 from softennet.errors import UserError
+from softennet.sweep import deps
 from softennet.sweep.executors import Executor
 from softennet.sweep.progress import SweepDisplay
 from softennet.sweep.spec import SweepSpec, Variant, unique_variants
@@ -30,6 +31,7 @@ class RunSummary:
     trained: list[str] = field(default_factory=list)  # finished by this invocation
     by_others: list[str] = field(default_factory=list)  # finished meanwhile by another process
     failed: dict[str, TaskResult] = field(default_factory=dict)  # id -> last failing result
+    blocked: dict[str, str] = field(default_factory=dict)  # id -> why it could not start (its dependency)
     interrupted: bool = False
     wall_s: float = 0.0
 
@@ -37,13 +39,13 @@ class RunSummary:
     def exit_code(self) -> int:
         if self.interrupted:
             return 130
-        return 1 if self.failed else 0
+        return 1 if self.failed or self.blocked else 0
 
     def to_dict(self) -> dict:
         return {"total": self.total, "already_done": self.already_done, "trained": self.trained,
                 "by_others": self.by_others, "failed": {k: {"error": v.error, "log": v.log}
                                                         for k, v in self.failed.items()},
-                "interrupted": self.interrupted, "wall_s": round(self.wall_s, 3), "exit_code": self.exit_code}
+                "blocked": self.blocked, "interrupted": self.interrupted, "wall_s": round(self.wall_s, 3), "exit_code": self.exit_code}
 
 
 def preflight(specs: list[SweepSpec]) -> None:
@@ -77,6 +79,7 @@ def config_task(cfg: Config, store: RunStore, label: str, heartbeat_s: float = 1
     for key in ("root", "cache_dir"):
         if config["data"].get(key):
             config["data"][key] = str(Path(config["data"][key]).expanduser().resolve())
+    deps.task_config(config, store)  # where the run that gives its lumen labels is
     return Task(id=run_id or config_hash(cfg), store=str(store.root.resolve()), config=config, label=label,
                 lease_timeout=store.lease_timeout, heartbeat_s=heartbeat_s, threads=cfg.threads)
 
@@ -154,7 +157,21 @@ class Scheduler:
             self.queue.remove(v)
             self.summary.by_others.append(v.id)
             return False
-        return state != RunState.RUNNING  # a live process elsewhere holds it: wait (take over if it dies)
+        if state == RunState.RUNNING:  # a live process elsewhere holds it: wait (take over if it dies)
+            return False
+        return self._dependency_ready(v)
+
+    def _dependency_ready(self, v: Variant) -> bool:
+        """After its dependency (:func:`softennet.sweep.deps.gate`): wait for it, or block ``v``."""
+        verdict = deps.gate(v, self.store, {q.id for q in self.queue} | set(self.in_flight), self.names)
+        if verdict is None:
+            return True
+        if verdict != deps.WAIT:
+            self.queue.remove(v)
+            self.summary.blocked[v.id] = verdict
+            deps.record_blocked(self.store, v.id, verdict)
+            self._event(f"BLOCK  {v.label} ({v.id}): {verdict}")
+        return False
 
     def submit_ready(self) -> None:
         """Submit queued runs that are ready, in queue order, while the executor has free slots."""

@@ -59,6 +59,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 from softennet.config import Config, ConfigError, apply_overrides, config_hash, flatten, load_raw, to_dict, validate
 from softennet.errors import UserError
 from softennet.metric_registry import DEFAULT_METRIC, MetricError, check_name, get_metric, resolve_mode
+from softennet.sweep.deps import resolve_dependencies
 
 REFERENCE_TABLES = Path(__file__).resolve().parent.parent / "reference" / "paper_tables.yaml"
 MetricName = Annotated[str, AfterValidator(check_name)]  # a name of softennet.metric_registry
@@ -311,9 +312,10 @@ def _axis_rows(grid: Optional[dict], zip_: Optional[dict], source: str, where: s
 
 
 def config_diff(base: Config, cfg: Config) -> dict[str, Any]:
-    """Dotted keys whose resolved value in ``cfg`` differs from ``base`` (``cfg``'s values)."""
+    """Dotted keys whose resolved value in ``cfg`` differs from ``base`` (``cfg``'s values; a
+    section unset in ``base`` and set in ``cfg`` gives its keys, not the section's ``None``)."""
     a, b = flatten(to_dict(base)), flatten(to_dict(cfg))
-    return {k: b.get(k) for k in sorted(set(a) | set(b)) if a.get(k, object()) != b.get(k, object())}
+    return {k: b[k] for k in sorted(b) if a.get(k, object()) != b[k]}
 
 
 def _pydantic_error(exc: ValidationError, source: str) -> SweepError:
@@ -561,6 +563,7 @@ def load_sweep(path: Union[str, Path]) -> SweepSpec:
     seeds = _seeds(sf, base_cfg, path)
     variants = [v for row in expand_rows(sf, path)
                 for v in _row_variants(row, seeds, sf.seeds is not None, (base_raw, base_cfg), name, path)]
+    resolve_dependencies(variants, base_cfg, path)  # data.lumen_labels.from -> the dependency's id
     claims = check_claims(sf.claims, variants, path)
     return SweepSpec(name=name, path=path, spec_hash=spec_hash(name, sf.select, sf.report, variants, tuple(claims)),
                      variants=variants, select=sf.select, report=sf.report, store=Path(sf.store),

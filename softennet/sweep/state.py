@@ -28,6 +28,7 @@ class RunState(enum.StrEnum):
     DONE = "done"  # metrics.json exists and parses
     RUNNING = "running"  # a live process holds the lease
     FAILED = "failed"  # the last attempt failed (or its worker crashed)
+    BLOCKED = "blocked"  # its dependency failed or cannot finish: not started (status.json says why)
     PENDING = "pending"  # never started, interrupted, or its holder died: resumable from its checkpoint
 
 

@@ -14,7 +14,8 @@ Layout (``root`` is ``runs/`` by default)::
 States (:class:`~softennet.sweep.state.RunState`), computed from the files (so they are right even
 after a crash): ``done`` when ``metrics.json`` exists (every file here is written atomically, so a corrupt one was
 damaged from outside: reading it raises :class:`~softennet.runfiles.CorruptFileError` naming it); else ``running`` while a live process holds the
-lease; else ``failed`` when the last attempt failed; else ``pending`` (never started, interrupted,
+lease; else ``failed`` when the last attempt failed; else ``blocked`` when the scheduler recorded
+that its dependency failed (``sweep/deps.py``); else ``pending`` (never started, interrupted,
 or its holder died: resumable from its checkpoint).
 
 Only the lease holder writes ``status.json``; the index is updated under an ``flock``. A run is
@@ -76,8 +77,9 @@ class RunStore:
             return RunState.DONE
         if self.lease(id) is not None:
             return RunState.RUNNING
-        if self.read_status(id).state == RunState.FAILED:
-            return RunState.FAILED
+        recorded = self.read_status(id).state
+        if recorded in (RunState.FAILED, RunState.BLOCKED):
+            return recorded
         return RunState.PENDING
 
     def run_status(self, id: str) -> RunStatus:
