@@ -1,5 +1,6 @@
 """``softennet eval RUN_DIR``: re-evaluate a trained run's checkpoint on its test (or val) split and
-write the per-frame table of what it evaluated (:mod:`softennet.run_eval`)."""
+write the per-frame table of what it evaluated (:mod:`softennet.run_eval`), or with ``--data
+DATASET:ROOT`` evaluate it on another dataset (:mod:`softennet.eval_data`)."""
 from __future__ import annotations
 
 import argparse
@@ -55,21 +56,42 @@ def _write_frames(evaluation, path: str | None) -> None:
     print(f"per-frame metrics: {written}", file=sys.stderr)
 
 
+def _on_data(args: argparse.Namespace) -> tuple[dict, str]:
+    """``--data DATASET:ROOT``: the run on another dataset, written to RUN_DIR/eval/<dataset>-<digest>/;
+    its metrics and what was evaluated."""
+    from softennet.errors import UserError
+    from softennet.eval_data import EvalTarget, evaluate_on
+
+    if args.frames_csv is not None:
+        raise UserError("--frames-csv: not with --data (its per-frame table goes to RUN_DIR/eval/<dataset>-<digest>/)")
+    target = EvalTarget.parse(args.data, split=args.split, sequences=args.sequences)
+    metrics = evaluate_on(Path(args.run_dir), target, checkpoint=args.checkpoint, device=args.device,
+                          max_frames=args.max_frames, progress=not (args.json or args.quiet))
+    return metrics, f"{target.describe()}, written to {metrics['folder']}"
+
+
 def _run(args: argparse.Namespace) -> int:
     from softennet.errors import UserError
     from softennet.run_eval import evaluate_checkpoint
 
     if args.max_frames is not None and args.max_frames < 1:
         raise UserError(f"--max-frames: expected a positive number, got {args.max_frames}")
-    evaluation = evaluate_checkpoint(Path(args.run_dir), split=args.split, checkpoint=args.checkpoint,
-                                     device=args.device, max_frames=args.max_frames,
-                                     progress=not (args.json or args.quiet))
-    metrics = evaluation.metrics
-    _write_frames(evaluation, args.frames_csv)
+    what = args.split
+    if args.data is not None:
+        metrics, what = _on_data(args)
+    elif args.split == "all" or args.sequences is not None:
+        raise UserError("--split all and --sequences: only with --data DATASET:ROOT (a run's own data is "
+                        "evaluated on its test or val split)")
+    else:
+        evaluation = evaluate_checkpoint(Path(args.run_dir), split=args.split, checkpoint=args.checkpoint,
+                                         device=args.device, max_frames=args.max_frames,
+                                         progress=not (args.json or args.quiet))
+        metrics = evaluation.metrics
+        _write_frames(evaluation, args.frames_csv)
     if args.json:
         print(json.dumps(metrics, indent=2, sort_keys=True))
     else:
-        _print_table(metrics, f"{args.run_dir}: {args.checkpoint}.pt on {args.split} "
+        _print_table(metrics, f"{args.run_dir}: {args.checkpoint}.pt on {what} "
                      f"({metrics['epochs_completed']} epochs completed, step {metrics['global_step']})")
     return 0
 
@@ -79,9 +101,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Rebuild the model of RUN_DIR/config.yaml, load RUN_DIR/checkpoints/"
                        "<checkpoint>.pt and evaluate it: depth metrics (per-image median scaling, docs/method.md#depth-metrics) "
                        "and lumen IoU over the split. Writes the per-frame metrics beside the run's own "
-                       "(docs/method.md#per-frame-metrics).")
+                       "(docs/method.md#per-frame-metrics). With --data DATASET:ROOT it evaluates on another "
+                       "dataset (its own camera, frames resized to the run's input size) and writes the metrics "
+                       "and per-frame metrics to RUN_DIR/eval/<dataset>-<digest>/ (docs/method.md#other-datasets).")
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory written by 'softennet train'")
-    p.add_argument("--split", choices=["test", "val"], default="test", help="which split (default: test)")
+    p.add_argument("--data", metavar="DATASET:ROOT", help="evaluate on another dataset: phantom, simcol3d, ucl2019 "
+                   "or frames, and its folder (e.g. simcol3d:/data/SyntheticColon_I)")
+    p.add_argument("--split", choices=["test", "val", "all"], default="test",
+                   help="which split (default: test; all: every sequence, with --data)")
+    p.add_argument("--sequences", metavar="A,B", help="with --data: these sequences instead of a split")
     p.add_argument("--checkpoint", choices=["best", "last"], default="best", help="which checkpoint (default: best)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="override the configured device")
     p.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many (evenly spaced) frames")

@@ -152,22 +152,37 @@ def _run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _term)
     summary = run_sweeps(specs, store, executor, retries=args.retries, display=display,
                          heartbeat_s=args.heartbeat)
+    extra = None if summary.interrupted else _eval_on(specs, store, args)
     names = {v.id: v.label for s in specs for v in s.variants}
     if args.json:
-        print(json.dumps(summary.to_dict(), indent=2))
+        print(json.dumps({**summary.to_dict(), **({"eval_on": extra.to_dict()} if extra else {})}, indent=2))
     else:
         print(f"{summary.total} runs: {len(summary.already_done)} already done, {len(summary.trained)} trained now, "
               f"{len(summary.by_others)} finished by another process, {len(summary.failed)} failed, "
               f"{len(summary.blocked)} blocked "
               f"({summary.wall_s:.1f} s, executor {executor.name}, store {store.root})")
+        if extra:
+            print(f"eval_on: {len(extra.evaluated)} evaluations now, {extra.already} already made, "
+                  f"{len(extra.skipped)} datasets skipped, {len(extra.failed)} failed")
     for rid, result in summary.failed.items():
         print(f"FAILED {names.get(rid, rid)} ({rid}): {result.error}\n  log: {store.run_dir(rid) / 'log.txt'}"
               f"\n  status: {store.run_dir(rid) / 'status.json'}", file=sys.stderr)
     for rid, reason in summary.blocked.items():
         print(f"BLOCKED {names.get(rid, rid)} ({rid}): {reason}", file=sys.stderr)
+    for name, error in (extra.failed.items() if extra else ()):
+        print(f"FAILED eval {name}: {error}", file=sys.stderr)
     if summary.interrupted:
         print("interrupted: rerun the same command to resume (finished runs are kept)", file=sys.stderr)
-    return summary.exit_code
+    return max(summary.exit_code, 1 if extra and extra.failed else 0)
+
+
+def _eval_on(specs, store, args):
+    """The sweeps' ``eval_on:`` datasets for every finished run (softennet/sweep/eval_on.py), or None."""
+    if not any(spec.eval_on for spec in specs):
+        return None
+    from softennet.sweep.eval_on import run_eval_on
+
+    return run_eval_on(specs, store, log=None if args.quiet else lambda m: print(m, file=sys.stderr))
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -228,19 +228,6 @@ def flip_allowed(model: str, cam, width: int) -> bool:
     return model == "pinhole" and abs(float(cam[2]) - (width - 1) / 2) <= FLIP_CX_TOLERANCE
 
 
-def _lumen_folder(data_cfg, split: str) -> Optional[Path]:
-    """The pseudo-label folder the ``split``'s lumen labels come from (None: the dataset's own). The
-    train split checks that the set is complete; val and test do not need it to exist (test keeps
-    the dataset's labels), so a finished run can be evaluated after its labels' run is gone."""
-    lumen_cfg = data_cfg.lumen_labels
-    if lumen_cfg is None or split == "test":
-        return None
-    folder = L.labels_folder(L.source_run_dir(lumen_cfg), lumen_cfg)
-    if split == "train":
-        L.read_labels_manifest(folder)
-    return folder
-
-
 def _flip_seed(seed: int, epoch: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1)[0])
 
@@ -293,9 +280,23 @@ class PairDataset(Dataset):
         self._flip_ok = [flip_allowed(s.model, s.cam, s.image_size[1]) for s in self.sequences]
         # data.train_labels = none: train and val items carry no ground truth (test keeps it)
         self.hide_truth = data_cfg.train_labels == "none" and split != "test"
-        self.lumen_folder = _lumen_folder(data_cfg, split)
+        # data.lumen_labels: train and val lumen from another run's pseudo-labels (test keeps the truth)
+        self.pseudo_lumen = data_cfg.lumen_labels is not None and split != "test"
+        self._lumen_folder: Optional[Path] = None
 
     # -- bookkeeping ------------------------------------------------------------------------
+    @property
+    def lumen_folder(self) -> Optional[Path]:
+        """The pseudo-label folder this split's lumen labels come from (None: the dataset's own),
+        checked complete on first use (so a dataset whose labels are not needed, e.g. for a look at
+        the test split, never needs them)."""
+        if self.pseudo_lumen and self._lumen_folder is None:
+            lumen_cfg = self.cfg.lumen_labels
+            folder = L.labels_folder(L.source_run_dir(lumen_cfg), lumen_cfg)
+            L.read_labels_manifest(folder)
+            self._lumen_folder = folder
+        return self._lumen_folder
+
     def __len__(self) -> int:
         return len(self.items)
 
@@ -342,7 +343,7 @@ class PairDataset(Dataset):
         else:
             depth = resize_nearest(torch.from_numpy(d)[None], self.size)
             lumen = lumen_from_depth(depth[0])
-        if self.lumen_folder is not None:
+        if self.pseudo_lumen:
             mask = torch.from_numpy(L.load_mask(self.lumen_folder, seq.name, seq.frames[pos]))
             lumen = resize_nearest(mask[None].float(), self.size)[0].to(torch.int64)
         return img, depth, lumen, d is not None

@@ -26,6 +26,12 @@ A sweep file::
     resources: {num_cpus: 1, num_gpus: 0}         # per variant, for the ray executor
     retries: 1                    # extra attempts after a failure, per ``sweep run``
     store: runs                   # run store folder (relative to the working directory)
+    eval_on:                      # extra datasets every finished run is evaluated on (after sweep run)
+      - {dataset: simcol3d, root: ${SIMCOL3D}, split: all}   # also sequences: [..], title: ..
+
+A variant may take its lumen labels from another variant's depth predictions,
+``data.lumen_labels: {from: LABEL, rule: depth_percentile, percentile: 95}``: it is trained after
+that variant, and its id hashes that variant's id (``softennet/sweep/deps.py``).
 
 String values anywhere (also in base files) may use ``${VAR}`` or ``${VAR:-default}``; an unset
 variable without a default gives ``None`` and is listed in :attr:`SweepSpec.unset_env` (``sweep run``
@@ -106,6 +112,24 @@ class ResourcesSpec(_Strict):
     num_gpus: float = Field(0.0, ge=0)
 
 
+class EvalOnSpec(_Strict):
+    """One extra dataset every finished run of the sweep is evaluated on (``softennet eval --data``);
+    ``root`` None (an unset ``${VAR}``) skips it."""
+
+    dataset: Literal["phantom", "ucl2019", "simcol3d", "frames"]
+    root: Optional[str] = None
+    split: Literal["test", "val", "all"] = "test"
+    sequences: Optional[list[str]] = None
+    title: Optional[str] = None
+
+    def target(self):
+        """The :class:`softennet.eval_data.EvalTarget` (needs ``root``)."""
+        from softennet.eval_data import EvalTarget
+
+        return EvalTarget(self.dataset, str(self.root), self.split,
+                          tuple(self.sequences) if self.sequences is not None else None)
+
+
 class VariantSpec(_Strict):
     label: Optional[str] = None
     display: Optional[str] = None
@@ -138,6 +162,7 @@ class SweepFile(_Strict):
     resources: ResourcesSpec = Field(default_factory=ResourcesSpec)
     retries: int = Field(1, ge=0)
     store: str = "runs"
+    eval_on: list[EvalOnSpec] = Field(default_factory=list)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -194,6 +219,7 @@ class SweepSpec:
     description: Optional[str] = None
     unset_env: list[tuple[str, str]] = field(default_factory=list)  # (key path, variable)
     claims: list[Claim] = field(default_factory=list)
+    eval_on: list[EvalOnSpec] = field(default_factory=list)  # extra datasets (not part of spec_hash)
 
     def variant(self, label: str, seed: Optional[int] = None) -> Variant:
         """The variant with this label (and seed, required when the sweep has several)."""
@@ -568,7 +594,7 @@ def load_sweep(path: Union[str, Path]) -> SweepSpec:
     return SweepSpec(name=name, path=path, spec_hash=spec_hash(name, sf.select, sf.report, variants, tuple(claims)),
                      variants=variants, select=sf.select, report=sf.report, store=Path(sf.store),
                      resources=sf.resources, retries=sf.retries, seeds=seeds, base_config=base_cfg,
-                     description=sf.description, unset_env=unset, claims=claims)
+                     description=sf.description, unset_env=unset, claims=claims, eval_on=sf.eval_on)
 
 
 def load_sweeps(paths: list[Union[str, Path]]) -> list[SweepSpec]:
@@ -605,6 +631,6 @@ def with_data_root(specs: list[SweepSpec], root: Union[str, Path]) -> None:
 
 
 __all__ = ["SweepSpec", "Variant", "SweepError", "SelectSpec", "ReportSpec", "ResourcesSpec", "Claim", "ClaimSpec",
-           "check_claims", "load_sweep",
+           "EvalOnSpec", "check_claims", "load_sweep",
            "load_sweeps", "parse_sweep_file", "expand_rows", "SweepRow", "spec_hash", "unique_variants", "with_data_root",
            "config_diff"]
