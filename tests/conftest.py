@@ -87,3 +87,56 @@ def write_frames():
     """``write_frames(run_dir, metrics, seed=0, n_frames=6)``: a ``metrics_frames.csv`` whose table
     values (depth: mean over frames; lumen_iou: from summed counts) are ``metrics``."""
     return _write_frames
+
+
+def _write_png_oiio(path, array):
+    """An 8- or 16-bit PNG written with OpenImageIO directly (not through the package's writers)."""
+    import numpy as np
+    import OpenImageIO as oiio
+
+    array = np.ascontiguousarray(array if array.ndim == 3 else array[..., None])
+    h, w, c = array.shape
+    out = oiio.ImageOutput.create(str(path))
+    out.open(str(path), oiio.ImageSpec(w, h, c, oiio.UINT8 if array.dtype == np.uint8 else oiio.UINT16))
+    out.write_image(array)
+    out.close()
+
+
+def _make_simcol3d(root, sequences=("S1", "S2"), frames=6, height=40, width=48):
+    """A small data set in SimCol3D's layout that no code of this package rendered: per sequence a
+    folder ``Frames_<name>`` of ``FrameBuffer_NNNN.png`` (8-bit RGB) and ``Depth_NNNN.png`` (16-bit,
+    ``round(z / 20 * 65280)``), ``SavedPosition_<name>.txt`` / ``SavedRotationQuaternion_<name>.txt``
+    (the camera moves 0.2 cm along +z per frame, no rotation) beside them, and one ``cam.txt``.
+
+    The scene is drawn by hand: a tunnel whose far end (the lumen) sits off the image centre and
+    moves a little from frame to frame; depth rises from 1.5 cm at the wall to 12 cm there, the
+    brightness falls with depth (inverse square) and a ring texture follows the depth."""
+    from pathlib import Path
+
+    import numpy as np
+
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    fx = width / 2.0
+    (root / "cam.txt").write_text(f"{fx} 0 {(width - 1) / 2}\n0 {fx} {(height - 1) / 2}\n0 0 1\n")
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    for k, name in enumerate(sequences):
+        folder = root / f"Frames_{name}"
+        folder.mkdir(exist_ok=True)
+        for i in range(frames):
+            cu, cv = width * (0.62 - 0.1 * k) + i, height * 0.4 + 0.5 * i
+            r = np.hypot(u - cu, v - cv) / (0.45 * width)
+            z = 1.5 + 10.5 * np.clip(1.0 - r, 0.0, 1.0) ** 2
+            shade = np.clip(4.0 / z ** 2, 0, 1) * (0.75 + 0.25 * np.sin(6.0 * z + 0.7 * k))
+            rgb = np.stack([shade, 0.55 * shade, 0.45 * shade], -1)
+            _write_png_oiio(folder / f"FrameBuffer_{i:04d}.png", np.round(rgb * 255).astype(np.uint8))
+            _write_png_oiio(folder / f"Depth_{i:04d}.png", np.round(z / 20 * 65280).astype(np.uint16))
+        (root / f"SavedPosition_{name}.txt").write_text("".join(f"0 0 {0.2 * i:.3f}\n" for i in range(frames)))
+        (root / f"SavedRotationQuaternion_{name}.txt").write_text("0 0 0 1\n" * frames)
+    return root
+
+
+@pytest.fixture(scope="session")
+def simcol3d_root(tmp_path_factory):
+    """A hand-made SimCol3D-layout folder (two sequences S1, S2 of 6 frames, 40x48 px)."""
+    return _make_simcol3d(tmp_path_factory.mktemp("simcol3d") / "SyntheticColon_I")
