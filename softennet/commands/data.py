@@ -18,6 +18,7 @@ def _phantom(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     man = render_dataset(args.out, opts, force=args.force, progress=not args.quiet, workers=args.workers,
                          timing=timing)
+    videos = _write_videos(args.out, man, args.video_fps) if args.video else None
     elapsed = time.perf_counter() - t0
     n = opts.sequences * opts.frames
     render_s = timing.get("render_s", 0.0)
@@ -25,7 +26,7 @@ def _phantom(args: argparse.Namespace) -> int:
                "size": opts.size, "camera": opts.camera, "seconds": round(elapsed, 3),
                "frames_per_second": round(n / elapsed, 3) if elapsed > 0 else None,
                "render_frames_per_second": round(n / render_s, 3) if render_s > 0 else None,
-               "workers": timing.get("workers"), "splits": man["splits"]}
+               "workers": timing.get("workers"), "splits": man["splits"], "videos": videos}
     if args.json:
         print(json.dumps(summary, indent=2, sort_keys=True))
     else:
@@ -34,7 +35,33 @@ def _phantom(args: argparse.Namespace) -> int:
               f"rendering alone {summary['render_frames_per_second']} frames/s per process, "
               f"{summary['workers']} process{'es' if summary['workers'] != 1 else ''})")
         print("splits: " + "; ".join(f"{k}: {', '.join(v)}" for k, v in man["splits"].items()))
+        if videos:
+            print(f"videos: {', '.join(videos['files'])}; their camera (data.camera): {videos['camera']}")
     return 0
+
+
+def _write_videos(out, man: dict, fps: float) -> dict:
+    """Each rendered sequence also as ``<out>/video/<name>.mp4`` (lossless), with ``camera.yaml``
+    beside them: the ``data.camera`` mapping of the phantom's camera, which a video cannot carry."""
+    from pathlib import Path
+
+    import yaml
+
+    from softennet.data import readers
+    from softennet.data.images import read_rgb
+    from softennet.data.video import write_video
+    from softennet.runfiles import atomic_write_text
+
+    folder = Path(out) / "video"
+    files = []
+    for seq in readers.read_phantom(out, check="none"):
+        files.append(str(write_video(folder / f"{seq.name}.mp4", (read_rgb(f) for f in seq.frames), fps=fps)))
+    fx, fy, cx, cy, xi, alpha = man["cam"]
+    camera = {"model": man["camera"], "fx": fx, "fy": fy, "cx": cx, "cy": cy}
+    if man["camera"] == "double_sphere":
+        camera.update(xi=xi, alpha=alpha)
+    atomic_write_text(folder / "camera.yaml", yaml.safe_dump({"camera": camera}, sort_keys=False))
+    return {"files": files, "camera": camera, "camera_file": str(folder / "camera.yaml")}
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -111,6 +138,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     ph.add_argument("--workers", type=int, default=None,
                     help="processes rendering sequences in parallel (default: 2 on a multi-core machine for "
                     "large jobs, else 1; the files do not depend on it)")
+    ph.add_argument("--video", action="store_true", help="also write each sequence as a video, "
+                    "OUT/video/<name>.mp4 (lossless H.264), with OUT/video/camera.yaml (its data.camera)")
+    ph.add_argument("--video-fps", type=float, default=10.0, help="frame rate of --video (default 10)")
     ph.add_argument("--force", action="store_true", help="replace the phantom files in a non-empty folder")
     ph.add_argument("--quiet", action="store_true", help="no progress bar")
     ph.add_argument("--json", action="store_true", help="print a JSON summary")

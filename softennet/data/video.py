@@ -269,3 +269,40 @@ def _progress(enabled: bool):
 
     return Progress(TextColumn("{task.description}"), MofNCompleteColumn(), TimeElapsedColumn(),
                     disable=not enabled, transient=True)
+
+
+def write_video(path: PathLike, frames, fps: float = 10.0) -> Path:
+    """Encode ``frames`` (an iterable of uint8 (H, W, 3) RGB arrays of one size) as a lossless
+    H.264 video (``-crf 0``, 4:4:4 chroma, so decoding gives back the same pixels up to the
+    RGB-YUV round trip), atomically: a temporary file beside ``path``, renamed when complete."""
+    import imageio_ffmpeg
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp-{uuid.uuid4().hex[:8]}-{path.name}")
+    writer, size, n = None, None, 0
+    try:
+        for frame in frames:
+            frame = np.ascontiguousarray(frame)
+            if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+                raise DataError(f"{path}: frame {n}: expected uint8 (H, W, 3), got {frame.dtype} {frame.shape}")
+            if writer is None:
+                size = frame.shape[:2]
+                writer = imageio_ffmpeg.write_frames(str(tmp), (size[1], size[0]), fps=fps, codec="libx264",
+                                                     quality=None, pix_fmt_out="yuv444p", macro_block_size=1,
+                                                     output_params=["-crf", "0"])
+                writer.send(None)
+            elif frame.shape[:2] != size:
+                raise DataError(f"{path}: frame {n} is {frame.shape[:2]}, the first was {size}")
+            writer.send(frame)
+            n += 1
+        if writer is None:
+            raise DataError(f"{path}: no frames to write")
+        writer.close()
+        os.replace(tmp, path)
+    except BaseException:
+        if writer is not None:
+            writer.close()
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
