@@ -1,0 +1,39 @@
+# A twin of the paper's Colon Training Model (CTM) recipe on the embedded phantom: video with no ground
+# truth from a wide-angle camera whose principal point is off-centre. The phantom renders a double-sphere
+# camera with a 150 deg horizontal field of view (xi 0, alpha 0.3: the default xi 0.4 / alpha 0.55 cannot
+# reach 150 deg with a z-depth for every pixel) and its principal point shifted by (0.08, 0.05) of the
+# image size; its depth, lumen and poses are hidden from training (data.train_labels: none). The recipe:
+# the depth baseline, self-supervised on the frames; its predicted depth gives lumen pseudo-labels (at or
+# beyond each frame's 95th percentile); SoftEnNet trains on the frames with those labels. Beside them,
+# the same SoftEnNet on the phantom's true lumen labels. Every test metric is measured on the hidden
+# ground truth of the test sequence; the report adds the pseudo-labels' IoU against the true lumen.
+# Budget: the phantom tables' (sweeps/phantom/base.yaml: 5 epochs of 30 steps of 4 pairs); about
+# 10 minutes with --workers 2 on 2 cores (depth and true-label SoftEnNet in parallel, then the
+# pseudo-label SoftEnNet). One command: softennet reproduce --sweeps sweeps/phantom/pseudo.yaml --out reports/phantom-pseudo
+name: phantom-pseudo
+description: The paper's pseudo-label recipe for unlabelled video, on a CTM-like double-sphere phantom
+base:
+  extends: base.yaml
+  data:
+    phantom: {seed: 0, sequences: 9, frames: 40, size: 64, camera: double_sphere, fov_deg: 150,
+              xi: 0.0, ds_alpha: 0.3, principal_offset: [0.08, 0.05]}
+    train_labels: none           # the frames only, as a user's video: no depth, lumen or pose in train/val
+  eval: {best_metric: last}      # validation has no depth or lumen to select a checkpoint on
+variants:
+  - label: baseline_depth
+    display: Baseline Depth
+    overrides: {model.tasks: [depth], model.pathway: none}
+  - label: softennet_pseudo
+    display: SoftEnNet (pseudo-labels)
+    overrides: {data.lumen_labels: {from: baseline_depth, rule: depth_percentile, percentile: 95}}
+  - label: softennet_true
+    display: SoftEnNet (true labels)
+    overrides: {data.train_labels: dataset}
+select: {metric: lumen_iou, mode: max}
+report:
+  title: "Pseudo-labels (phantom, CTM-like camera)"
+  caption: The paper's recipe for unlabelled video on a 150 deg double-sphere phantom with an off-centre principal point, ground truth hidden from training and used only for testing
+  columns: [abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3, lumen_iou, mean_iou]
+resources: {num_cpus: 1, num_gpus: 0}
+retries: 1
+store: runs
