@@ -225,15 +225,16 @@ def random_inputs(height: int, width: int, batches: Sequence[int] = (1, 3), seed
 
 
 def real_frames_from_config(cfg, n: int) -> tuple[np.ndarray, str]:
-    """Up to ``n`` evenly spaced target frames (n, 3, H, W) of the run's test split, and a description."""
+    """Up to ``n`` evenly spaced target frames (n, 3, H, W) of the run's test split (its train split
+    when it has no test split: a run trained on all of one video), and a description."""
     from softennet.data.pairs import PairDataset
 
     ds = PairDataset(cfg.data, "test")
     if len(ds) == 0:
-        raise ExportError(f"the run's test split ({cfg.data.dataset}) has no frames")
+        ds = PairDataset(cfg.data, "train")  # raises a DataError naming the data when it is empty too
     idx = np.unique(np.linspace(0, len(ds) - 1, num=min(n, len(ds))).round().astype(int))
     frames = np.stack([ds[int(i)]["target"].numpy() for i in idx]).astype(np.float32)
-    return frames, f"{cfg.data.dataset} test split, items {idx.tolist()} of {len(ds)}"
+    return frames, f"{cfg.data.dataset} {ds.split} split, items {idx.tolist()} of {len(ds)}"
 
 
 def real_frames_from_folder(folder: Path, height: int, width: int, n: int) -> tuple[np.ndarray, str]:

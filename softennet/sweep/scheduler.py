@@ -58,8 +58,9 @@ def preflight(specs: list[SweepSpec]) -> None:
                 env = [var for key, var in spec.unset_env if key.endswith("data.root")]
                 hint = f"set {env[0]} or pass --data-root" if env else "set data.root or pass --data-root"
                 problems.append(f"{spec.path}: {v.label}: data.root: not set for dataset {data.dataset} ({hint})")
-            elif data.root is not None and not Path(data.root).is_dir():
-                problems.append(f"{spec.path}: {v.label}: data.root: folder does not exist: {data.root}")
+            elif data.root is not None and not Path(data.root).expanduser().exists():  # a folder, or a video
+                problems.append(f"{spec.path}: {v.label}: data.root: folder does not exist: {data.root} "
+                                "(expected a data folder, or a video file for dataset frames)")
     if problems:
         unique = list(dict.fromkeys(problems))
         raise UserError("\n".join(unique[:10]) + (f"\n... and {len(unique) - 10} more" if len(unique) > 10 else ""))
