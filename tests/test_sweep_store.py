@@ -299,7 +299,7 @@ def test_close_attempt_marks_only_the_open_one_and_open_attempt_marks_leftovers_
 
 @pytest.mark.parametrize("content, message", [
     ({"state": "exploded", "attempts": 1}, r"status\.json: state: unknown RunState 'exploded': expected one of "
-                                           r"done, running, failed, pending"),
+                                           r"done, running, failed, blocked, pending"),
     ({"state": "failed", "history": [{"attempt": 1, "outcome": "vanished"}]},
      r"status\.json: history\[0\]\.outcome: unknown Outcome 'vanished': expected one of done, skipped, busy, lost, "
      r"interrupted, failed, crashed"),
