@@ -40,9 +40,11 @@ def _print_metrics(metrics: dict, as_json: bool) -> None:
 def _run(args: argparse.Namespace) -> int:
     from softennet.config import config_hash, load_config
     from softennet.errors import UserError
+    from softennet.pseudo import resolve_source
     from softennet.train import train
 
-    cfg = load_config(args.config, _parse_set(args.set))
+    # data.lumen_labels.from as a run directory: its id enters this run's id
+    cfg = resolve_source(load_config(args.config, _parse_set(args.set)))
     if args.device:
         cfg.device = args.device
     if args.run_dir is None:

@@ -34,6 +34,15 @@ report:
   title: "Pseudo-labels (phantom, CTM-like camera)"
   caption: The paper's recipe for unlabelled video on a 150 deg double-sphere phantom with an off-centre principal point, ground truth hidden from training and used only for testing
   columns: [abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3, lumen_iou, mean_iou]
+claims:                          # tested by the report on the per-frame test metrics (docs/verdicts.md)
+  - name: true labels beat pseudo-labels       # what the recipe gives up for having no ground truth
+    better: softennet_true
+    than: softennet_pseudo
+    metrics: [lumen_iou, mean_iou]
+  - name: SoftEnNet on pseudo-labels beats the depth baseline   # the paper's symbiosis, without labels
+    better: softennet_pseudo
+    than: baseline_depth
+    metrics: [abs_rel, rmse, a1]
 resources: {num_cpus: 1, num_gpus: 0}
 retries: 1
 store: runs
