@@ -99,7 +99,7 @@ def test_a_run_evaluated_on_a_hand_made_simcol3d_set(pipeline, simcol3d_root):
 def test_the_report_has_the_pseudo_label_table(pipeline):
     out = pipeline["root"] / "report"
     proc = cli(["report", SPEC, "--store", pipeline["store"].root, "--out", out, "--format", "md,json",
-                "--no-figures", "--strict"], pipeline["env"])
+                "--no-figures"], pipeline["env"])
     assert proc.returncode == 0, proc.stderr
     md = (out / "report.md").read_text()
     assert "pseudo-labels against the true lumen" in md
@@ -108,6 +108,7 @@ def test_the_report_has_the_pseudo_label_table(pipeline):
     tables = json.loads((out / "report.json").read_text())["tables"]
     names = [t["name"] for t in tables]
     assert names == ["smoke-pseudo", "smoke-pseudo-pseudo-labels"]
+    assert "no finished run" not in md  # every row of both tables has its values
 
 
 def test_predict_on_the_twins_double_sphere_video(pipeline):
