@@ -142,19 +142,12 @@ def record_blocked(store, rid: str, reason: str) -> bool:
     """Record in ``status.json`` that run ``rid`` is blocked (state ``blocked``, ``error`` the
     reason). False when another live process holds the run (nothing recorded)."""
     from softennet.sweep.state import RunState
+    from softennet.sweep.worker import update_unfinished_status
 
-    lease = store.claim(rid)
-    if lease is None:
-        return False
-    try:
-        if store.metrics(rid) is not None:
-            return True
-        status = store.read_status(rid)
-        status.id, status.state, status.lease, status.error, status.traceback = rid, RunState.BLOCKED, None, reason, None
-        store.write_status(rid, status)
-        return True
-    finally:
-        lease.release()
+    def blocked(status) -> None:
+        status.state, status.lease, status.error, status.traceback = RunState.BLOCKED, None, reason, None
+
+    return update_unfinished_status(store, rid, blocked)
 
 
 def task_config(config: dict, store) -> dict:

@@ -168,25 +168,33 @@ def run_task(task: Task, on_progress: Optional[ProgressHook] = None) -> TaskResu
         lease.release()
 
 
-def record_crash(store: RunStore, rid: str, error: str) -> bool:
-    """Record a worker that died without reporting (killed, segfault): take its stale lease, mark
-    the attempt failed. False when another live process holds the run (nothing recorded)."""
+def update_unfinished_status(store: RunStore, rid: str, change: Callable[[RunStatus], None]) -> bool:
+    """Under the run's lease (taken when free or stale), apply ``change`` to the ``status.json`` of
+    run ``rid`` and write it, unless the run is done meanwhile. False when another live process
+    holds the run (nothing recorded)."""
     lease = store.claim(rid)
     if lease is None:
         return False
     try:
-        if store.metrics(rid) is not None:
-            return True
-        status = store.read_status(rid)
-        status.close_attempt(Outcome.CRASHED, RunState.FAILED, now_iso())
-        status.id, status.error, status.traceback = rid, error, None
-        store.write_status(rid, status)
-        run_dir = store.run_dir(rid)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        _log(run_dir, f"worker crashed: {error}")
+        if store.metrics(rid) is None:
+            status = store.read_status(rid)
+            change(status)
+            status.id = rid
+            store.write_status(rid, status)
         return True
     finally:
         lease.release()
+
+
+def record_crash(store: RunStore, rid: str, error: str) -> bool:
+    """Record a worker that died without reporting (killed, segfault): take its stale lease, mark
+    the attempt failed. False when another live process holds the run (nothing recorded)."""
+    def crashed(status: RunStatus) -> None:
+        status.close_attempt(Outcome.CRASHED, RunState.FAILED, now_iso())
+        status.error, status.traceback = error, None
+        _log(store.run_dir(rid), f"worker crashed: {error}")
+
+    return update_unfinished_status(store, rid, crashed)
 
 
 def repair_done(store: RunStore, rid: str) -> bool:
