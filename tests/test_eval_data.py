@@ -108,3 +108,45 @@ def test_cli_eval_data_errors(run_dir, args, message, capsys):
 def test_unknown_sequence_is_named(run_dir, simcol3d_root):
     with pytest.raises(UserError, match=r"no sequence S9 \(it has S1, S2\)"):
         evaluate_on(run_dir, EvalTarget("simcol3d", str(simcol3d_root), sequences=("S9",)), progress=False)
+
+
+def test_sweep_eval_on_evaluates_finished_runs_once_and_the_report_shows_them(tmp_path, simcol3d_root,
+                                                                               write_checkpoint, monkeypatch):
+    import yaml
+
+    from softennet.nets.build import build_model
+    from softennet.report.build import build_report
+    from softennet.sweep.eval_on import run_eval_on
+    from softennet.sweep.spec import load_sweep
+    from softennet.sweep.store import RunStore
+
+    monkeypatch.delenv("NO_SUCH_DATA", raising=False)
+    base = {"extends": "cpu", "data": {"height": 32, "width": 32, "cache_dir": str(tmp_path / "cache")},
+            "eval": {"batch_size": 4}, "device": "cpu"}
+    path = tmp_path / "evalon.yaml"
+    path.write_text(yaml.safe_dump({"name": "evalon", "base": base, "store": str(tmp_path / "runs"),
+                                    "variants": [{"label": "soft"}, {"label": "conv",
+                                                                     "overrides": {"model.pathway": "conv"}}],
+                                    "eval_on": [{"dataset": "simcol3d", "root": str(simcol3d_root), "split": "all"},
+                                                {"dataset": "ucl2019", "root": "${NO_SUCH_DATA}"}]}))
+    spec = load_sweep(path)
+    store = RunStore(tmp_path / "runs")
+    soft = spec.variant("soft")
+    torch.manual_seed(0)
+    write_checkpoint(store.run_dir(soft.id), soft.config, build_model(soft.config.model))
+    (store.run_dir(soft.id) / "metrics.json").write_text(json.dumps(OWN_METRICS))  # done; "conv" never ran
+    first = run_eval_on([spec], store)
+    assert first.evaluated == [f"soft ({soft.id}) on simcol3d (all split)"] and first.failed == {}
+    assert len(first.skipped) == 1 and "eval_on[1] (ucl2019): root: not set (NO_SUCH_DATA is unset)" in first.skipped[0]
+    again = run_eval_on([spec], store)
+    assert again.evaluated == [] and again.already == 1
+    from softennet.report.aggregate import MissingRunWarning
+
+    with pytest.warns(MissingRunWarning, match=r"evalon-on-simcol3d-0: conv: no finished run"):
+        report = build_report([path], tmp_path / "report", formats=("md", "json"), figures=False)
+    (table,) = [t for t in report.extra_tables if t.data_label == "simcol3d"]
+    rows = {row.label: row for row in table.rows}
+    saved = json.loads((eval_folder(store.run_dir(soft.id), spec.eval_on[0].target()) / "metrics.json").read_text())
+    assert rows["soft"].cells["abs_rel"].mean == pytest.approx(saved["abs_rel"])
+    assert rows["conv"].cells["abs_rel"].text is None and rows["conv"].note is not None  # not trained: a dash
+    assert "evaluated on simcol3d (all split)" in (tmp_path / "report" / "report.md").read_text()
