@@ -15,6 +15,10 @@
 - ``checkpoints/last.pt`` and ``checkpoints/best.pt`` (atomic), ``log.txt``, ``env.json``
 - ``tb/``           TensorBoard event files (``logging.tensorboard``; :mod:`softennet.tblog`)
 
+With ``data.lumen_labels`` the run's lumen labels are another run's pseudo-labels: ``train`` computes
+them first, or reuses them (:mod:`softennet.pseudo`; a run directory named by ``from`` is resolved to
+its id before this run's id is taken).
+
 Checkpoints are written and read through :mod:`softennet.checkpoint` (their layout and the
 meaning of their epoch fields are documented there). ``best.pt`` holds weights only (model, task
 weighting and the metadata: epochs completed, global step, the selection value), since nothing
