@@ -19,9 +19,7 @@ evaluation has its own folder and evaluating again replaces it.
 """
 from __future__ import annotations
 
-import csv
 import hashlib
-import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -116,26 +114,6 @@ def target_dataset(run_cfg, target: EvalTarget):
     return PairDataset(data_cfg, split, sequences=seqs, layout=layout, manifest=manifest)
 
 
-def frame_rows(frames, dataset) -> list[dict]:
-    """One dict per evaluated frame: ``sequence``, ``index`` (the frame's index in its sequence) and
-    the per-frame values of ``frames`` (a :class:`softennet.metrics.FrameValues`)."""
-    rows = []
-    for row in frames.rows():
-        seq, t, _ = dataset.pair(row.pop("dataset_index"))
-        rows.append({"sequence": seq.name, "index": int(seq.frame_ids[t]), **row})
-    return rows
-
-
-def _csv_text(rows: list[dict]) -> str:
-    columns = list(rows[0]) if rows else ["sequence", "index"]
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
-    writer.writeheader()
-    for row in rows:
-        writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
-    return buf.getvalue()
-
-
 # ---------------------------------------------------------------------------------------------
 # the evaluation
 
@@ -150,8 +128,9 @@ def evaluate_on(run_dir: Union[str, Path], target: EvalTarget, checkpoint: str =
     """
     from softennet.checkpoint import load_run
     from softennet.errors import DataError
-    from softennet.metrics import evaluate_frames
-    from softennet.runfiles import atomic_write_json, atomic_write_text
+    from softennet.frames_csv import FRAMES_FILE, write_frame_table
+    from softennet.metrics import evaluate_frames, frame_table_rows
+    from softennet.runfiles import atomic_write_json
     from softennet.train import resolve_device
 
     run = load_run(run_dir, checkpoint)
@@ -168,6 +147,6 @@ def evaluate_on(run_dir: Union[str, Path], target: EvalTarget, checkpoint: str =
                "run": run.meta.config_hash}
     folder = eval_folder(run_dir, target, checkpoint)
     folder.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(folder / "metrics_frames.csv", _csv_text(frame_rows(frames, dataset)))
+    write_frame_table(folder / FRAMES_FILE, frame_table_rows(frames, dataset))
     atomic_write_json(folder / "metrics.json", metrics)  # last: its presence means the evaluation is complete
     return {**metrics, "folder": str(folder)}

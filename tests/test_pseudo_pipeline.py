@@ -99,7 +99,7 @@ def test_a_run_evaluated_on_a_hand_made_simcol3d_set(pipeline, simcol3d_root):
 def test_the_report_has_the_pseudo_label_table(pipeline):
     out = pipeline["root"] / "report"
     proc = cli(["report", SPEC, "--store", pipeline["store"].root, "--out", out, "--format", "md,json",
-                "--no-figures"], pipeline["env"])
+                "--no-figures", "--strict"], pipeline["env"])
     assert proc.returncode == 0, proc.stderr
     md = (out / "report.md").read_text()
     assert "pseudo-labels against the true lumen" in md
