@@ -38,6 +38,11 @@ an off-centre principal point) are mirrored with probability 1/2, drawn from a g
 Hidden labels. With ``data.train_labels: none`` the train and val items carry no ground truth, as
 a user's video would: depth zeros and ``has_depth`` False, lumen -1, identity pose and ``has_pose``
 False. The test split keeps the dataset's truth, for evaluation.
+
+Lumen labels from another run. With ``data.lumen_labels`` the train and val items take their lumen
+labels from that run's pseudo-label masks (:mod:`softennet.data.labels`, resized nearest to
+``(H, W)``) instead of the dataset's; depth and pose follow ``data.train_labels`` as before, and the
+test split keeps the dataset's truth.
 """
 from __future__ import annotations
 
@@ -49,6 +54,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
+from softennet.data import labels as L
 from softennet.data import readers as R
 from softennet.errors import DataError, UserError
 from softennet.geometry.cameras import scale_cam
@@ -190,16 +196,18 @@ def pair_items(seqs: list[R.Sequence], split: str, step: int) -> list[tuple[int,
     return items
 
 
-def _resize_image(img: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """(C, H0, W0) -> (C, H, W) bilinear, antialiased when shrinking, align_corners=False."""
+def resize_image(img: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(C, H0, W0) -> (C, H, W) bilinear, antialiased when shrinking, align_corners=False (how every
+    frame reaches the network)."""
     if tuple(img.shape[-2:]) == size:
         return img
     out = F.interpolate(img[None], size=size, mode="bilinear", align_corners=False, antialias=True)[0]
     return out.clamp_(0, 1)
 
 
-def _resize_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """(1, H0, W0) -> (1, H, W) by nearest-exact (pixel-centre aligned, never mixes valid and invalid)."""
+def resize_nearest(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(1, H0, W0) -> (1, H, W) by nearest-exact (pixel-centre aligned, never mixes valid and invalid):
+    depth, and label masks given as float."""
     if tuple(depth.shape[-2:]) == size:
         return depth
     return F.interpolate(depth[None], size=size, mode="nearest-exact")[0]
@@ -272,8 +280,23 @@ class PairDataset(Dataset):
         self._flip_ok = [flip_allowed(s.model, s.cam, s.image_size[1]) for s in self.sequences]
         # data.train_labels = none: train and val items carry no ground truth (test keeps it)
         self.hide_truth = data_cfg.train_labels == "none" and split != "test"
+        # data.lumen_labels: train and val lumen from another run's pseudo-labels (test keeps the truth)
+        self.pseudo_lumen = data_cfg.lumen_labels is not None and split != "test"
+        self._lumen_folder: Optional[Path] = None
 
     # -- bookkeeping ------------------------------------------------------------------------
+    @property
+    def lumen_folder(self) -> Optional[Path]:
+        """The pseudo-label folder this split's lumen labels come from (None: the dataset's own),
+        checked complete on first use (so a dataset whose labels are not needed, e.g. for a look at
+        the test split, never needs them)."""
+        if self.pseudo_lumen and self._lumen_folder is None:
+            lumen_cfg = self.cfg.lumen_labels
+            folder = L.labels_folder(L.source_run_dir(lumen_cfg), lumen_cfg)
+            L.read_labels_manifest(folder)
+            self._lumen_folder = folder
+        return self._lumen_folder
+
     def __len__(self) -> int:
         return len(self.items)
 
@@ -312,14 +335,17 @@ class PairDataset(Dataset):
     # -- loading ----------------------------------------------------------------------------
     def _frame(self, seq: R.Sequence, pos: int):
         img = torch.from_numpy(R.load_frame(seq, pos)).permute(2, 0, 1).contiguous()
-        img = _resize_image(img, self.size)
+        img = resize_image(img, self.size)
         d = None if self.hide_truth else R.load_depth(seq, pos)
         if d is None:
             depth = torch.zeros(1, *self.size)
             lumen = torch.full(self.size, -1, dtype=torch.int64)
         else:
-            depth = _resize_depth(torch.from_numpy(d)[None], self.size)
+            depth = resize_nearest(torch.from_numpy(d)[None], self.size)
             lumen = lumen_from_depth(depth[0])
+        if self.pseudo_lumen:
+            mask = torch.from_numpy(L.load_mask(self.lumen_folder, seq.name, seq.frames[pos]))
+            lumen = resize_nearest(mask[None].float(), self.size)[0].to(torch.int64)
         return img, depth, lumen, d is not None
 
     def __getitem__(self, index: int) -> dict:

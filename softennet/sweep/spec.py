@@ -26,6 +26,12 @@ A sweep file::
     resources: {num_cpus: 1, num_gpus: 0}         # per variant, for the ray executor
     retries: 1                    # extra attempts after a failure, per ``sweep run``
     store: runs                   # run store folder (relative to the working directory)
+    eval_on:                      # extra datasets every finished run is evaluated on (after sweep run)
+      - {dataset: simcol3d, root: ${SIMCOL3D}, split: all}   # also sequences: [..], title: ..
+
+A variant may take its lumen labels from another variant's depth predictions,
+``data.lumen_labels: {from: LABEL, rule: depth_percentile, percentile: 95}``: it is trained after
+that variant, and its id hashes that variant's id (``softennet/sweep/deps.py``).
 
 String values anywhere (also in base files) may use ``${VAR}`` or ``${VAR:-default}``; an unset
 variable without a default gives ``None`` and is listed in :attr:`SweepSpec.unset_env` (``sweep run``
@@ -59,6 +65,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 from softennet.config import Config, ConfigError, apply_overrides, config_hash, flatten, load_raw, to_dict, validate
 from softennet.errors import UserError
 from softennet.metric_registry import DEFAULT_METRIC, MetricError, check_name, get_metric, resolve_mode
+from softennet.sweep.deps import resolve_dependencies
 
 REFERENCE_TABLES = Path(__file__).resolve().parent.parent / "reference" / "paper_tables.yaml"
 MetricName = Annotated[str, AfterValidator(check_name)]  # a name of softennet.metric_registry
@@ -105,6 +112,24 @@ class ResourcesSpec(_Strict):
     num_gpus: float = Field(0.0, ge=0)
 
 
+class EvalOnSpec(_Strict):
+    """One extra dataset every finished run of the sweep is evaluated on (``softennet eval --data``);
+    ``root`` None (an unset ``${VAR}``) skips it."""
+
+    dataset: Literal["phantom", "ucl2019", "simcol3d", "frames"]
+    root: Optional[str] = None
+    split: Literal["test", "val", "all"] = "test"
+    sequences: Optional[list[str]] = None
+    title: Optional[str] = None
+
+    def target(self):
+        """The :class:`softennet.eval_data.EvalTarget` (needs ``root``)."""
+        from softennet.eval_data import EvalTarget
+
+        return EvalTarget(self.dataset, str(self.root), self.split,
+                          tuple(self.sequences) if self.sequences is not None else None)
+
+
 class VariantSpec(_Strict):
     label: Optional[str] = None
     display: Optional[str] = None
@@ -137,6 +162,7 @@ class SweepFile(_Strict):
     resources: ResourcesSpec = Field(default_factory=ResourcesSpec)
     retries: int = Field(1, ge=0)
     store: str = "runs"
+    eval_on: list[EvalOnSpec] = Field(default_factory=list)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -193,6 +219,7 @@ class SweepSpec:
     description: Optional[str] = None
     unset_env: list[tuple[str, str]] = field(default_factory=list)  # (key path, variable)
     claims: list[Claim] = field(default_factory=list)
+    eval_on: list[EvalOnSpec] = field(default_factory=list)  # extra datasets (not part of spec_hash)
 
     def variant(self, label: str, seed: Optional[int] = None) -> Variant:
         """The variant with this label (and seed, required when the sweep has several)."""
@@ -311,9 +338,10 @@ def _axis_rows(grid: Optional[dict], zip_: Optional[dict], source: str, where: s
 
 
 def config_diff(base: Config, cfg: Config) -> dict[str, Any]:
-    """Dotted keys whose resolved value in ``cfg`` differs from ``base`` (``cfg``'s values)."""
+    """Dotted keys whose resolved value in ``cfg`` differs from ``base`` (``cfg``'s values; a
+    section unset in ``base`` and set in ``cfg`` gives its keys, not the section's ``None``)."""
     a, b = flatten(to_dict(base)), flatten(to_dict(cfg))
-    return {k: b.get(k) for k in sorted(set(a) | set(b)) if a.get(k, object()) != b.get(k, object())}
+    return {k: b[k] for k in sorted(b) if a.get(k, object()) != b[k]}
 
 
 def _pydantic_error(exc: ValidationError, source: str) -> SweepError:
@@ -561,11 +589,12 @@ def load_sweep(path: Union[str, Path]) -> SweepSpec:
     seeds = _seeds(sf, base_cfg, path)
     variants = [v for row in expand_rows(sf, path)
                 for v in _row_variants(row, seeds, sf.seeds is not None, (base_raw, base_cfg), name, path)]
+    resolve_dependencies(variants, base_cfg, path)  # data.lumen_labels.from -> the dependency's id
     claims = check_claims(sf.claims, variants, path)
     return SweepSpec(name=name, path=path, spec_hash=spec_hash(name, sf.select, sf.report, variants, tuple(claims)),
                      variants=variants, select=sf.select, report=sf.report, store=Path(sf.store),
                      resources=sf.resources, retries=sf.retries, seeds=seeds, base_config=base_cfg,
-                     description=sf.description, unset_env=unset, claims=claims)
+                     description=sf.description, unset_env=unset, claims=claims, eval_on=sf.eval_on)
 
 
 def load_sweeps(paths: list[Union[str, Path]]) -> list[SweepSpec]:
@@ -602,6 +631,6 @@ def with_data_root(specs: list[SweepSpec], root: Union[str, Path]) -> None:
 
 
 __all__ = ["SweepSpec", "Variant", "SweepError", "SelectSpec", "ReportSpec", "ResourcesSpec", "Claim", "ClaimSpec",
-           "check_claims", "load_sweep",
+           "EvalOnSpec", "check_claims", "load_sweep",
            "load_sweeps", "parse_sweep_file", "expand_rows", "SweepRow", "spec_hash", "unique_variants", "with_data_root",
            "config_diff"]
