@@ -132,6 +132,13 @@ class _Log:
 # the loop
 
 
+def check_lumen_supervision(cfg: Config) -> None:
+    """A lumen task needs labels to train on: the dataset's own, or pseudo-labels from another run."""
+    if "lumen" in cfg.model.tasks and cfg.data.train_labels == "none" and cfg.data.lumen_labels is None:
+        raise UserError("data.train_labels: 'none' hides the lumen labels the lumen task trains on; give "
+                        "data.lumen_labels (pseudo-labels from a depth run) or drop the lumen task")
+
+
 class Trainer:
     """Holds the state of one training run; :func:`train` is the public entry point."""
 
@@ -149,6 +156,7 @@ class Trainer:
             torch.set_num_threads(cfg.threads)
 
         seed_everything(cfg.seed)
+        check_lumen_supervision(cfg)
         self.datasets = build_datasets(cfg.data, seed=cfg.seed)
         self.camera_model = self.datasets["train"].camera_model
         self.model = build_model(cfg.model).to(self.device)

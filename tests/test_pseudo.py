@@ -165,3 +165,12 @@ def test_errors_name_the_run(depth_run, tmp_path, write_checkpoint):
     missing = L.labels_folder(tmp_path / "lumen", unlocated)
     with pytest.raises(DataError, match="no pseudo-label for frame FrameBuffer_0003.png of sequence S1"):
         L.load_mask(missing, "S1", "FrameBuffer_0003.png")
+
+
+def test_a_lumen_task_on_hidden_labels_needs_pseudo_labels(tmp_path):
+    from softennet.errors import UserError
+    from softennet.train import train
+
+    # both tasks, the truth hidden, no lumen_labels: the lumen head would learn nothing
+    with pytest.raises(UserError, match=r"data\.train_labels: 'none' hides the lumen labels.*data\.lumen_labels"):
+        train(tiny(tmp_path / "cache"), tmp_path / "run", progress=False)
