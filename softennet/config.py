@@ -484,6 +484,31 @@ def flatten(data: dict, prefix: str = "") -> dict[str, Any]:
         else:
             out[dotted] = value
     return out
+def _submodel(annotation) -> Optional[type]:
+    """The pydantic model a field holds (also through ``Optional[...]``), or None for a value."""
+    import typing
+
+    for candidate in (annotation, *typing.get_args(annotation)):
+        if isinstance(candidate, type) and issubclass(candidate, BaseModel):
+            return candidate
+    return None
+
+
+def check_key(dotted: str, source: str = "<overrides>") -> None:
+    """Raise :class:`ConfigError` naming ``dotted`` when it is not a key of :class:`Config`
+    (``train.epochs`` is; ``train.epoch`` and ``train.epochs.x`` are not)."""
+    model, parts = Config, dotted.split(".")
+    for i, part in enumerate(parts):
+        known = model.model_fields
+        if part not in known:
+            where = ".".join(parts[:i]) or "the top level"
+            raise ConfigError(f"{source}: {dotted}: unknown key {part!r} at {where}: expected one of "
+                              f"{', '.join(known)}")
+        if i == len(parts) - 1:
+            return
+        model = _submodel(known[part].annotation)
+        if model is None:
+            raise ConfigError(f"{source}: {dotted}: {'.'.join(parts[:i + 1])} is a value, not a mapping")
 
 
 def load_config(source: Union[str, Path, dict, Config], overrides: Optional[dict[str, Any]] = None) -> Config:

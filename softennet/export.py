@@ -61,9 +61,10 @@ def _best_checkpoint(run_dir: Path):
     ``best_epoch``, ...) and the file's sha256."""
     from softennet.checkpoint import load_run
     from softennet.nets.build import InferenceModel
+    from softennet.paths import portable_path
 
     run = load_run(run_dir, "best")
-    info = {"path": str(run.path), **run.meta.to_dict(), "sha256": _sha256(run.path)}
+    info = {"path": portable_path(run.path), **run.meta.to_dict(), "sha256": _sha256(run.path)}
     return run.config, InferenceModel(run.model).eval(), info
 
 
@@ -494,25 +495,23 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
 
 
 def select_run(spec_paths: Sequence[Path], metric: Optional[str] = None, mode: Optional[str] = None,
-               store_root: Optional[Path] = None) -> tuple[Path, dict]:
+               store_root: Optional[Path] = None, options=None) -> tuple[Path, dict]:
     """The winner of the sweeps in ``spec_paths``: (run dir, source record for the card).
 
     Uses the sweep layer's selection rule (``selection_rule``, ``select_winner``): ``metric``/``mode``
     override the specs' ``select`` (a metric without a mode ranks in its registered direction);
-    ``store_root`` overrides the specs' run store.
+    ``store_root`` overrides the specs' run store (which must exist); ``options`` is the command
+    line's ``SweepOptions`` (``--set``, ``--seeds``).
     """
     from softennet.sweep.select import select_winner, selection_rule
-    from softennet.sweep.spec import load_sweeps
+    from softennet.sweep.spec import load_sweeps, store_root as common_store
     from softennet.sweep.store import RunStore
 
-    specs = load_sweeps([Path(p) for p in spec_paths])
+    specs = load_sweeps([Path(p) for p in spec_paths], options)
     if not specs:
         raise ExportError("no sweep spec given")
-    if store_root is None and len({str(sp.store) for sp in specs}) > 1:
-        raise ExportError(f"store: the sweeps name different stores "
-                          f"({', '.join(sorted({str(sp.store) for sp in specs}))}): pass --store")
-    root = Path(store_root) if store_root is not None else Path(specs[0].store)
-    store = RunStore(root)
+    store = RunStore(common_store(specs, store_root))
+    store.require("--store" if store_root is not None else f"named by {', '.join(str(s.path) for s in specs)}")
     sel_metric, sel_mode = selection_rule(specs, metric, mode)
     variant, metrics = select_winner(specs, store, metric=sel_metric, mode=sel_mode)
     run_dir = Path(store.run_dir(variant.id))

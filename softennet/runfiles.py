@@ -11,6 +11,7 @@ their readers skip.
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 import platform
@@ -123,6 +124,48 @@ def atomic_torch_save(obj: Any, path: Path) -> None:
     import torch
 
     atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+
+_RENAME_EXCHANGE = 2  # linux/fs.h
+_AT_FDCWD = -100
+
+
+def _renameat2_exchange(a: str, b: str) -> bool:
+    """Swap two paths in one step with Linux ``renameat2(RENAME_EXCHANGE)``; False where the call
+    or the filesystem does not support it (NFS, other systems), an OSError for other failures."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        call = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    call.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if call(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP):
+        return False  # no such call, or a filesystem without exchange
+    raise OSError(err, os.strerror(err), a)
+
+
+def exchange_dirs(a: Union[str, os.PathLike], b: Union[str, os.PathLike]) -> None:
+    """Swap the folders ``a`` and ``b`` (both must exist): afterwards ``b`` holds what ``a`` held and
+    ``a`` the old ``b``. One atomic step where the filesystem can (readers of ``b`` see the old
+    folder or the new one, never none); elsewhere three renames, with a moment in which ``b`` is
+    missing."""
+    a, b = os.fspath(a), os.fspath(b)
+    if _renameat2_exchange(a, b):
+        return
+    parked = f"{b}.old-{os.getpid()}"
+    os.rename(b, parked)
+    try:
+        os.rename(a, b)
+    except BaseException:
+        os.rename(parked, b)
+        raise
+    os.rename(parked, a)
 
 
 def append_jsonl(path: Path, record: dict) -> None:

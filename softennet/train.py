@@ -14,6 +14,7 @@
   ``global_step``, ``train_wall_s``, ``camera_model``
 - ``checkpoints/last.pt`` and ``checkpoints/best.pt`` (atomic), ``log.txt``, ``env.json``
 - ``tb/``           TensorBoard event files (``logging.tensorboard``; :mod:`softennet.tblog`)
+- ``fingerprint.json``  the digests of the code and data the run came from (:mod:`softennet.fingerprint`)
 
 With ``data.lumen_labels`` the run's lumen labels are another run's pseudo-labels: ``train`` computes
 them first, or reuses them (:mod:`softennet.pseudo`; a run directory named by ``from`` is resolved to
@@ -52,6 +53,7 @@ from softennet.checkpoint import CheckpointError, CheckpointMeta, load_weights, 
 from softennet.config import Config, config_hash, dump_yaml, load_config
 from softennet.data.pairs import build_datasets
 from softennet.errors import UserError
+from softennet.fingerprint import run_fingerprint, write_run_fingerprint
 from softennet.losses import build_weighting, compute_losses
 from softennet.frames_csv import FRAMES_FILE, write_frame_table
 from softennet.metrics import evaluate, evaluate_frames, frame_table_rows
@@ -459,6 +461,10 @@ def train(config: Union[Config, dict, str, Path], run_dir: Union[str, Path],
                              log=_Log(run_dir / "log.txt"), device=resolve_device(cfg.device))
     trainer = Trainer(cfg, run_dir, progress)
     atomic_write_text(run_dir / "env.json", json.dumps(env_info(trainer.device), indent=2, sort_keys=True))
+    resuming = (trainer.ckpt_dir / "last.pt").exists()
+    changed = write_run_fingerprint(run_dir, run_fingerprint(cfg), resuming)  # code and data digests (fingerprint.py)
+    if changed:
+        trainer.log(changed)
     if not trainer.try_resume():
         trainer.log(f"train_started id={config_hash(cfg)} device={trainer.device} pid={os.getpid()}")
     return trainer.run()

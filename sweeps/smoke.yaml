@@ -37,4 +37,4 @@ report:
   columns: [abs_rel, rmse, a1, lumen_iou, mean_iou]
 resources: {num_cpus: 1, num_gpus: 0}
 retries: 0
-store: runs
+store: ../runs

@@ -58,12 +58,15 @@ def _write_run(run_dir: Path, metrics: dict, write_frames, seed: int) -> None:
 
 @pytest.fixture
 def store(tmp_path, write_frames):
+    from softennet.fingerprint import run_fingerprint, write_run_fingerprint
+
     spec_path = tmp_path / "tiny.yaml"
     spec_path.write_text(SPEC)
     spec = load_sweep(spec_path)
     root = tmp_path / "runs"
     for i, v in enumerate(spec.variants):
         _write_run(root / v.id, VALUES[v.label, v.seed], write_frames, seed=i)
+        write_run_fingerprint(root / v.id, run_fingerprint(v.config))  # trained by this code: not stale
     return spec_path, root, {(v.label, v.seed): v.id for v in spec.variants}
 
 

@@ -255,6 +255,7 @@ def _write_run(run_dir: Path, state: str, metrics: dict | None, tasks) -> None:
 def store(tmp_path, write_frames):
     """A store of the tiny sweep: finished runs with metrics.json and the per-frame metrics that
     give its values, and one failed run."""
+    from softennet.fingerprint import run_fingerprint, write_run_fingerprint
     from softennet.sweep.spec import load_sweep
 
     spec_path = tmp_path / "tiny.yaml"
@@ -268,6 +269,7 @@ def store(tmp_path, write_frames):
         _write_run(root / v.id, "done" if metrics else "failed", metrics, v.config.model.tasks)
         if metrics:
             write_frames(root / v.id, metrics, seed=i)
+        write_run_fingerprint(root / v.id, run_fingerprint(v.config))  # trained by this code: not stale
     return spec_path, root, ids
 
 

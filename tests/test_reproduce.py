@@ -32,7 +32,7 @@ def repo(tmp_path, cache, monkeypatch):
     base["data"]["phantom"]["frames"] = 8
     (tmp_path / "sweeps").mkdir()
     spec = {"name": "tiny", "base": base, "variants": [{"label": "softennet", "display": "SoftEnNet"}],
-            "select": {"metric": "abs_rel", "mode": "min"}, "retries": 0, "store": "runs",
+            "select": {"metric": "abs_rel", "mode": "min"}, "retries": 0, "store": "../runs",
             "report": {"title": "Tiny", "columns": ["abs_rel", "lumen_iou", "mean_iou"]}}
     (tmp_path / "sweeps" / "tiny.yaml").write_text(yaml.safe_dump(spec))
     monkeypatch.setenv("SOFTENNET_CACHE", str(cache))
@@ -55,7 +55,8 @@ def test_the_job_runs_every_stage_and_writes_no_absolute_path(repo):
     assert list(stages) == ["sweeps", "report", "export", "render_heldout", "predict", "total_seconds"]
     assert read_json(out / STAGES_FILE) == stages
     assert stages["sweeps"]["trained"] == 1 and stages["sweeps"]["failed"] == 0
-    assert stages["sweeps"]["command"] == "softennet sweep run sweeps/tiny.yaml --store runs --executor inline"
+    assert stages["sweeps"]["command"] == "softennet sweep run sweeps/tiny.yaml --executor inline"
+    assert (repo / "runs" / stages["export"]["run_id"] / "metrics.json").is_file()  # the store the spec names
     assert stages["export"]["verified"] is True and stages["export"]["label"] == "softennet"
     assert stages["predict"]["frames"] == 8
     frames = stages["render_heldout"]["frames"]
@@ -83,15 +84,26 @@ def test_the_job_runs_every_stage_and_writes_no_absolute_path(repo):
 
 def test_a_failed_run_stops_the_job_with_its_error_and_records_it(repo):
     spec = yaml.safe_load((repo / "sweeps" / "tiny.yaml").read_text())
-    spec["base"]["data"]["test_sequences"] = ["S9"]  # valid config, but the data set has no such sequence
+    spec["base"]["model"] = {"pretrained": str(repo / "no-such-weights.pth")}  # valid config, fails in training
     (repo / "sweeps" / "tiny.yaml").write_text(yaml.safe_dump(spec))
-    with pytest.raises(StageError, match=r"(?s)sweeps: 1 of 1 runs failed:.*unknown sequences \['S9'\].*"
+    with pytest.raises(StageError, match=r"(?s)sweeps: 1 of 1 runs failed:.*no-such-weights\.pth.*"
                                          r"\(log: runs/[0-9a-f]{12}/log\.txt\)"):
         reproduce(options())
     stages = read_json(repo / "reports" / "tiny" / STAGES_FILE)
     assert list(stages) == ["sweeps"] and stages["sweeps"]["failed"] == 1
     assert stages["sweeps"]["error"].startswith("StageError: sweeps: 1 of 1 runs failed")
     assert not (repo / "reports" / "tiny" / "report.json").exists()
+
+
+def test_unusable_data_stops_the_job_before_any_run(repo):
+    spec = yaml.safe_load((repo / "sweeps" / "tiny.yaml").read_text())
+    spec["base"]["data"]["test_sequences"] = ["S9"]  # valid config, but the data set has no such sequence
+    (repo / "sweeps" / "tiny.yaml").write_text(yaml.safe_dump(spec))
+    with pytest.raises(UserError, match=r"(?s)data check failed, nothing was launched:\n"
+                                        r"phantom \(seed 0, 3 x 8 frames.*unknown sequences \['S9'\].*used by: tiny:softennet"):
+        reproduce(options())
+    assert "data check failed" in read_json(repo / "reports" / "tiny" / STAGES_FILE)["sweeps"]["error"]
+    assert not (repo / "runs").exists()  # nothing launched, no store created
 
 
 def test_bad_input_surfaces_as_the_library_error_and_the_cli_says_it(repo, capsys):
@@ -103,3 +115,25 @@ def test_bad_input_surfaces_as_the_library_error_and_the_cli_says_it(repo, capsy
     assert stages["sweeps"]["command"].startswith("softennet sweep run sweeps/absent.yaml ")
     rc = main(["reproduce", "--sweeps", "sweeps/absent.yaml", "--out", "reports/tiny", "--executor", "inline"])
     assert rc == 2 and "absent.yaml" in capsys.readouterr().err
+
+
+def test_a_job_with_overrides_trains_other_runs_and_keeps_the_default_report(repo, capsys):
+    from softennet.commands.reproduce import DEFAULT_OUT, changes_hash
+
+    committed = repo / DEFAULT_OUT / "report.md"
+    committed.parent.mkdir(parents=True)
+    committed.write_text("the committed results\n")
+    rc = main(["reproduce", "--sweeps", "sweeps/tiny.yaml", "--set", "train.max_steps_per_epoch=1", "--seeds", "3",
+               "--executor", "inline", "--exporter", "torchscript", "--skip-predict"])
+    assert rc == 0
+    out = repo / f"{DEFAULT_OUT}+{changes_hash({'train.max_steps_per_epoch': 1}, (3,))}"
+    assert f"the report goes to {out.relative_to(repo)}" in capsys.readouterr().err
+    assert committed.read_text() == "the committed results\n"  # never replaced unless --out names it
+    stages = read_json(out / STAGES_FILE)
+    assert stages["overrides"] == {"set": {"train.max_steps_per_epoch": 1}, "seeds": [3]}
+    assert stages["sweeps"]["trained"] == 1
+    assert "--set train.max_steps_per_epoch=1 --seeds 3" in stages["sweeps"]["command"]
+    run_id = stages["export"]["run_id"]
+    config = yaml.safe_load((repo / "runs" / run_id / "config.yaml").read_text())
+    assert config["train"]["max_steps_per_epoch"] == 1 and config["seed"] == 3
+    assert read_json(repo / "runs" / run_id / "metrics.json")["global_step"] == 1

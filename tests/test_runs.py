@@ -13,6 +13,7 @@ import pytest
 
 from softennet import cli
 from softennet.config import config_hash, dump_yaml, load_config
+from softennet.fingerprint import read_run_fingerprint, run_fingerprint, write_run_fingerprint
 from softennet.runfiles import atomic_write_json
 from softennet.sweep import runs_view
 from softennet.sweep.lease import Lease
@@ -48,6 +49,7 @@ def make_run(store: RunStore, cfg, metrics=None, payload: int = 1000, name=None)
     status.open_attempt(rid, Attempt(attempt=1, pid=1, host="h", started=now_iso()), lease={})
     if metrics is not None:
         atomic_write_json(run / "metrics.json", metrics)
+        write_run_fingerprint(run, run_fingerprint(cfg), resuming=False)  # trained by this code: not stale
         status.close_attempt(Outcome.DONE, RunState.DONE, now_iso())
         status.finished = status.history[-1].finished
     else:
@@ -248,14 +250,16 @@ def test_gc_lists_unreferenced_runs_as_a_dry_run_and_deletes_them_with_yes(store
     assert "nothing to delete" in out
 
 
-def test_gc_stale_selects_the_runs_the_store_calls_stale(store_with_runs, monkeypatch, capsys):
+def test_gc_stale_selects_the_runs_trained_by_other_code(store_with_runs, capsys):
     spec, store, ids, orphan = store_with_runs
     stale_id = ids["pac@seed=1"]
-    state = RunStore.state
-    # the store's rule for staleness (code digests) is the sweep layer's; gc filters on its answer
-    monkeypatch.setattr(RunStore, "state", lambda self, rid: "stale" if rid == stale_id else state(self, rid))
+    # staleness is the sweep layer's rule (softennet.sweep.stale): a recorded code digest that is not today's
+    recorded = read_run_fingerprint(store.run_dir(stale_id))
+    atomic_write_json(store.run_dir(stale_id) / "fingerprint.json",
+                      {**recorded, "code": {**recorded["code"], "digest": "0" * 16}})
     plan = gc_plan(store, stale=True)
     assert [(item.run.id, item.reasons) for item in plan] == [(stale_id, ["stale"])] and plan[0].run.stale
+    assert plan[0].run.stale_reason.startswith("code changed: digest 0000000000000000")
     both = {item.run.id: item.reasons for item in gc_plan(store, [spec], stale=True)}
     assert both == {stale_id: ["stale"], orphan: ["unreferenced"]}
     rc, out = run_cli(["runs", "gc", "--stale", "--yes", "--store", str(store.root)], capsys)

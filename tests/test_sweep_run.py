@@ -150,7 +150,8 @@ def test_kill_9_mid_way_then_rerun_resumes_and_trains_nothing_twice(tmp_path, en
         assert [h["outcome"] for h in hist[:-1]] == ["lost"] * (len(hist) - 1)
         assert log_count(store, i, r"resumed from .*last\.pt") >= 1
     assert_trained_once(store, ids)
-    assert sorted(p.name for p in store_root.iterdir() if p.is_dir()) == sorted(ids)
+    assert sorted(p.name for p in store_root.iterdir() if p.is_dir() and not p.name.startswith(".")) == sorted(ids)
+    assert not list((store_root / ".markers").iterdir())  # the killed driver's marker went with the next run
     assert not any((store.run_dir(i) / "lease.json").exists() for i in ids)
     # one fresh worker process per attempt; each of the 2 workers got half of the CPUs
     pids = [h["pid"] for i in ids for h in store.status(i)["history"]]

@@ -219,11 +219,31 @@ def test_cli_plan_json_lists_the_shared_variant_once(capsys, tmp_path):
 # data root: env interpolation and --data-root
 
 
+def write_ucl(root, sequences=("T1_L1_1", "T1_L3_2"), frames=3):
+    """A tiny UCL 2019 folder: ``C_<seq>_resized/FrameBuffer_NNNN.png`` + 8-bit ``Depth_NNNN.png``
+    (T1_L3_2 is a test sequence of the published split, T1_L1_1 a training one)."""
+    import numpy as np
+
+    from softennet.data.images import write_png
+
+    rng = np.random.default_rng(0)
+    for name in sequences:
+        for i in range(frames):
+            write_png(root / f"C_{name}_resized" / f"FrameBuffer_{i:04d}.png", rng.integers(0, 255, (8, 8, 3), np.uint8))
+            write_png(root / f"C_{name}_resized" / f"Depth_{i:04d}.png", rng.integers(1, 255, (8, 8, 1), np.uint8))
+    return root
+
+
 def test_env_interpolation_and_unset_variable(tmp_path, monkeypatch):
     monkeypatch.setenv("SOFTENNET_UCL2019", str(tmp_path))
     s = load_sweep(PAPER[0])
     assert s.variants[0].config.data.root == str(tmp_path) and s.unset_env == []
-    preflight([s])  # the folder exists
+    with pytest.raises(UserError, match=r"(?s)data check failed, nothing was launched:\n"
+                       rf"data.root {tmp_path} \(ucl2019\): data folder is empty\n  used by: paper-table1:baseline_depth"):
+        preflight([s])  # the folder exists but holds nothing
+    write_ucl(tmp_path)
+    checks = preflight([s])
+    assert [(c.sequences, c.frames, c.splits) for c in checks] == [(2, 6, {"train": 1, "val": 0, "test": 3})]
     ids = [v.id for v in s.variants]
     monkeypatch.delenv("SOFTENNET_UCL2019")
     s2 = load_sweep(PAPER[0])
@@ -234,7 +254,7 @@ def test_env_interpolation_and_unset_variable(tmp_path, monkeypatch):
                        r"for dataset ucl2019 \(set SOFTENNET_UCL2019 or pass --data-root\)"):
         preflight([s2])
     with_data_root([s2], tmp_path / "nowhere")
-    with pytest.raises(UserError, match=r"data.root: folder does not exist: .*nowhere"):
+    with pytest.raises(UserError, match=r"data.root .*nowhere \(ucl2019\): data folder does not exist"):
         preflight([s2])
     with_data_root([s2], tmp_path)
     preflight([s2])

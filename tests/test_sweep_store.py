@@ -189,7 +189,8 @@ def test_record_crash_marks_the_attempt_failed(tmp_path):
 
 
 def _register(root, name):
-    spec = SimpleNamespace(name=name, variants=[SimpleNamespace(key=f"{name}-{i}", id=f"{name}{i}") for i in range(20)])
+    spec = SimpleNamespace(name=name, index_name=name, partial=False,
+                           variants=[SimpleNamespace(key=f"{name}-{i}", id=f"{name}{i}") for i in range(20)])
     for _ in range(10):
         RunStore(root).register([spec])
 

@@ -17,12 +17,14 @@ def _run(args: argparse.Namespace) -> int:
 
     if bool(args.spec) == bool(args.run):
         raise UserError("export: give sweep spec file(s) or --run RUN_DIR (exactly one of the two)")
-    if args.run and (args.metric or args.mode):
-        raise UserError("export: --metric/--mode select among a sweep's runs; they do not apply with --run")
+    if args.run and (args.metric or args.mode or args.set or args.seeds):
+        raise UserError("export: --metric/--mode/--set/--seeds select among a sweep's runs; they do not apply with --run")
     if args.run:
         run_dir, source = Path(args.run), {"selection": "given explicitly (--run)"}
     else:
-        run_dir, source = select_run(args.spec, args.metric, args.mode, args.store)
+        from softennet.commands.sweep import sweep_options
+
+        run_dir, source = select_run(args.spec, args.metric, args.mode, args.store, options=sweep_options(args))
         sel = source["selection"]
         print(f"winner: {source['label']} (run {run_dir.name}), {sel['metric']} = {sel['value']} "
               f"({sel['mode']})", file=sys.stderr)
@@ -70,7 +72,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run", type=Path, help="export this run directory instead of a sweep's winner")
     p.add_argument("--metric", help="rank on this test metric instead of the spec's select.metric")
     p.add_argument("--mode", choices=["min", "max"], help="lower or higher is better (default: the metric's direction)")
-    p.add_argument("--store", type=Path, help="run store folder (default: the spec's store)")
+    p.add_argument("--store", type=Path, help="run store folder (default: the spec's store, relative to the spec file)")
+    from softennet.commands.sweep import add_sweep_options
+
+    add_sweep_options(p, only=False)
     p.add_argument("--out", type=Path, required=True, help="output folder for the .onnx and the model card")
     p.add_argument("--frames", type=Path, help="folder of real frames for the parity check "
                    "(default: the run's test split)")

@@ -13,11 +13,18 @@ Each stage calls the library function behind its command, so a failure arrives a
 exception and message. What each stage did and how long it took goes to ``<out>/stages.json``
 (rewritten after every stage, a failed one included; paths in it are relative to the working folder
 or the phantom cache).
+
+``--set KEY=VALUE`` and ``--seeds`` change every sweep's runs (a quick job:
+``--set train.max_steps_per_epoch=2``); such a job writes to ``reports/phantom-cpu+<hash>`` (the
+hash of the changes, recorded in stages.json as ``overrides``) unless ``--out`` names a folder, so
+the committed ``reports/phantom-cpu`` is only replaced when asked. The run store is the one the
+sweep files name unless ``--store`` is given.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -29,6 +36,7 @@ from softennet.metric_registry import EXPORT_METRIC
 from softennet.paths import portable_path
 
 DEFAULT_SWEEPS = ("sweeps/phantom/table1.yaml", "sweeps/phantom/table2.yaml", "sweeps/phantom/table3.yaml")
+DEFAULT_OUT = "reports/phantom-cpu"
 STAGES_FILE = "stages.json"
 
 
@@ -41,8 +49,8 @@ class JobOptions:
     """What ``softennet reproduce`` runs; the defaults are the main job's."""
 
     sweeps: tuple[str, ...] = DEFAULT_SWEEPS
-    store: str = "runs"
-    out: str = "reports/phantom-cpu"
+    store: Optional[str] = None  # default: the store the sweep files name
+    out: str = DEFAULT_OUT
     predict_out: Optional[str] = None  # default: <out>/predict
     export_sweep: Optional[str] = None  # default: the last sweep
     export_metric: Optional[str] = EXPORT_METRIC  # None: the export sweep's own select rule
@@ -53,6 +61,14 @@ class JobOptions:
     workers: int = 2
     skip_predict: bool = False
     heldout_seed_offset: int = 1000
+    overrides: dict = field(default_factory=dict)  # --set, over every variant of every sweep
+    seeds: Optional[tuple[int, ...]] = None  # --seeds
+
+    @property
+    def sweep_options(self):
+        from softennet.sweep.spec import SweepOptions
+
+        return SweepOptions(overrides=dict(self.overrides), seeds=self.seeds)
 
 
 @dataclass
@@ -104,22 +120,44 @@ def _cmd(*parts) -> str:
     return " ".join(["softennet", *(portable_path(p) if isinstance(p, Path) else str(p) for p in parts)])
 
 
+def option_args(opts: JobOptions) -> list[str]:
+    """``--set K=V ... --seeds S,...`` of the job, for the recorded command lines."""
+    import json as _json
+
+    out = []
+    for key, value in sorted(opts.overrides.items()):
+        out += ["--set", f"{key}={_json.dumps(value, separators=(',', ':'))}"]
+    if opts.seeds is not None:
+        out += ["--seeds", ",".join(map(str, opts.seeds))]
+    return out
+
+
+def changes_hash(overrides: dict, seeds: Optional[tuple]) -> str:
+    """8 hex digits naming a job's ``--set``/``--seeds`` changes (its default report folder)."""
+    import hashlib
+
+    blob = json.dumps({"set": overrides, "seeds": list(seeds) if seeds is not None else None}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:8]
+
+
 def run_sweeps_stage(opts: JobOptions, entry: dict) -> None:
     """Train what is missing of ``opts.sweeps``; StageError when a run failed, KeyboardInterrupt when
     interrupted (the runs stay resumable)."""
+    from softennet.sweep.datacheck import preflight
     from softennet.sweep.executors import make_executor
     from softennet.sweep.progress import SweepDisplay
-    from softennet.sweep.scheduler import preflight, run_sweeps
-    from softennet.sweep.spec import load_sweeps
+    from softennet.sweep.scheduler import plan_runs, run_sweeps
+    from softennet.sweep.spec import load_sweeps, store_root
     from softennet.sweep.store import RunStore
 
-    specs = load_sweeps([Path(p) for p in opts.sweeps])
-    store = RunStore(opts.store)
-    preflight(specs)  # nothing is launched when a data folder is missing
+    specs = load_sweeps([Path(p) for p in opts.sweeps], opts.sweep_options)
+    store = RunStore(store_root(specs, opts.store))
+    plan = plan_runs(specs, store)
+    preflight(specs, plan.queue)  # nothing is launched when a data source is unusable
     executor = make_executor(opts.executor, workers=opts.workers, resources=specs[0].resources)
-    summary = run_sweeps(specs, store, executor, display=SweepDisplay())
+    summary = run_sweeps(specs, store, executor, display=SweepDisplay(), plan=plan)
     entry.update(runs=summary.total, already_done=len(summary.already_done), trained=len(summary.trained),
-                 failed=len(summary.failed))
+                 failed=len(summary.failed), stale=len(summary.stale))
     if summary.interrupted:
         raise KeyboardInterrupt
     if summary.failed:
@@ -135,7 +173,8 @@ def report_stage(opts: JobOptions, entry: dict) -> None:
     from softennet.report.build import build_report
 
     console = Console(stderr=True)
-    report = build_report(list(opts.sweeps), opts.out, store=opts.store, log=lambda m: console.print(f"[dim]{m}[/]"))
+    report = build_report(list(opts.sweeps), opts.out, store=opts.store, log=lambda m: console.print(f"[dim]{m}[/]"),
+                          options=opts.sweep_options)
     entry.update(tables=[t.name for t in report.tables], warnings=len(report.warnings))
 
 
@@ -150,7 +189,8 @@ def export_stage(opts: JobOptions, model_dir: Path, entry: dict) -> None:
     # depth and lumen (by default Table III: the SoftEnNet family)
     spec = opts.export_sweep or opts.sweeps[-1]
     metric = opts.export_metric or None
-    run_dir, source = select_run([spec], metric, opts.export_mode if metric else None, opts.store)
+    run_dir, source = select_run([spec], metric, opts.export_mode if metric else None, opts.store,
+                                 options=opts.sweep_options)
     sel = source["selection"]
     console.print(f"winner: {source['label']} (run {run_dir.name}), {sel['metric']} = {sel['value']} ({sel['mode']})")
     card = export_run(run_dir, model_dir, source=source, exporter=opts.exporter,
@@ -161,14 +201,14 @@ def export_stage(opts: JobOptions, model_dir: Path, entry: dict) -> None:
                          f"(see {portable_path(model_dir / CARD_JSON)})")
 
 
-def heldout_sequence(sweep_path: str, seed_offset: int = 1000) -> Path:
-    """Render (once) one phantom sequence with an unseen seed and the sweep's rendering parameters;
-    returns its ``Frames_*`` folder."""
+def heldout_sequence(sweep_path: str, seed_offset: int = 1000, options=None) -> Path:
+    """Render (once) one phantom sequence with an unseen seed and the sweep's rendering parameters
+    (with ``options``' ``--set`` applied); returns its ``Frames_*`` folder."""
     from softennet.data.pairs import default_cache_root
     from softennet.data.phantom import ensure_phantom, options_from_config
     from softennet.sweep.spec import load_sweep
 
-    spec = load_sweep(sweep_path)
+    spec = load_sweep(sweep_path, options)
     data_cfg = spec.variants[0].config.data
     phantom = data_cfg.phantom.model_copy(update={"seed": data_cfg.phantom.seed + seed_offset, "sequences": 1})
     root = ensure_phantom(options_from_config(phantom), default_cache_root(data_cfg))
@@ -191,23 +231,27 @@ def reproduce(opts: JobOptions = JobOptions()) -> dict:
     Raises what a stage raises (a :class:`~softennet.errors.UserError` with its message for bad input,
     :class:`StageError` for failed runs or a model that fails parity); KeyboardInterrupt when stopped.
     """
-    out, sweeps, store = Path(opts.out), [Path(p) for p in opts.sweeps], Path(opts.store)
+    out, sweeps = Path(opts.out), [Path(p) for p in opts.sweeps]
+    store = [] if opts.store is None else ["--store", Path(opts.store)]
+    changes = option_args(opts)
     log = StageLog(out / STAGES_FILE)
+    if opts.overrides or opts.seeds is not None:
+        log.record["overrides"] = {"set": opts.overrides, "seeds": list(opts.seeds) if opts.seeds else None}
     workers = [] if opts.executor == "inline" else ["--workers", opts.workers]
-    with log.stage("sweeps", _cmd("sweep", "run", *sweeps, "--store", store, "--executor", opts.executor,
+    with log.stage("sweeps", _cmd("sweep", "run", *sweeps, *store, *changes, "--executor", opts.executor,
                                   *workers)) as entry:
         run_sweeps_stage(opts, entry)
-    with log.stage("report", _cmd("report", *sweeps, "--store", store, "--out", out)) as entry:
+    with log.stage("report", _cmd("report", *sweeps, *store, *changes, "--out", out)) as entry:
         report_stage(opts, entry)
     model_dir = out / "model"
     metric = ["--metric", opts.export_metric] if opts.export_metric else []
     metric += ["--mode", opts.export_mode] if opts.export_metric and opts.export_mode else []
     with log.stage("export", _cmd("export", Path(opts.export_sweep) if opts.export_sweep else sweeps[-1],
-                                  "--store", store, "--out", model_dir, *metric)) as entry:
+                                  *store, *changes, "--out", model_dir, *metric)) as entry:
         export_stage(opts, model_dir, entry)
     if not opts.skip_predict:
         with log.stage("render_heldout") as entry:
-            frames = heldout_sequence(opts.sweeps[0], opts.heldout_seed_offset)
+            frames = heldout_sequence(opts.sweeps[0], opts.heldout_seed_offset, opts.sweep_options)
             entry["frames"] = portable_path(frames)
         predict_out = Path(opts.predict_out or out / "predict")
         model_path = model_dir / "model.onnx"
@@ -217,6 +261,14 @@ def reproduce(opts: JobOptions = JobOptions()) -> dict:
     return log.finish()
 
 
+def default_out(overrides: dict, seeds: Optional[tuple]) -> str:
+    """The report folder of a job: :data:`DEFAULT_OUT`, or ``DEFAULT_OUT+<changes_hash>`` for a job
+    with ``--set``/``--seeds`` (so a quick job never replaces the committed results)."""
+    if not overrides and seeds is None:
+        return DEFAULT_OUT
+    return f"{DEFAULT_OUT}+{changes_hash(overrides, seeds)}"
+
+
 def _run(args: argparse.Namespace) -> int:
     import signal
 
@@ -224,7 +276,14 @@ def _run(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _term)
-    opts = JobOptions(sweeps=tuple(args.sweeps or DEFAULT_SWEEPS), store=args.store, out=args.out,
+    from softennet.commands.sweep import parse_seeds, parse_set
+
+    overrides, seeds = parse_set(args.set), parse_seeds(args.seeds)
+    out = args.out or default_out(overrides, seeds)
+    if out != args.out and out != DEFAULT_OUT:
+        print(f"--set/--seeds change the runs: the report goes to {out} (pass --out to choose)", file=sys.stderr)
+    opts = JobOptions(sweeps=tuple(args.sweeps or DEFAULT_SWEEPS), store=args.store, out=out,
+                      overrides=overrides, seeds=seeds,
                       predict_out=args.predict_out, export_sweep=args.export_sweep,
                       export_metric=args.export_metric or None, export_mode=args.export_mode,
                       exporter=args.exporter, executor=args.executor, workers=args.workers,
@@ -237,8 +296,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reproduce", help="the main job: phantom sweeps -> report -> export -> predict",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sweeps", nargs="+", help=f"sweep specs (default: {' '.join(DEFAULT_SWEEPS)})")
-    p.add_argument("--store", default="runs", help="run store (default runs/)")
-    p.add_argument("--out", default="reports/phantom-cpu", help="report folder (default reports/phantom-cpu)")
+    p.add_argument("--store", help="run store (default: the one the sweep files name, runs/ of the repository)")
+    p.add_argument("--out", help=f"report folder (default {DEFAULT_OUT}; with --set or --seeds: {DEFAULT_OUT}+<hash>)")
     p.add_argument("--predict-out", help="predict output folder (default: <out>/predict)")
     p.add_argument("--export-sweep", help="sweep whose winner is exported (default: the last of --sweeps)")
     p.add_argument("--export-metric", default=EXPORT_METRIC,
@@ -250,4 +309,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--executor", default="local", choices=["inline", "local", "ray"])
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--skip-predict", action="store_true")
+    from softennet.commands.sweep import add_sweep_options
+
+    add_sweep_options(p, only=False)
     p.set_defaults(func=_run)

@@ -95,6 +95,8 @@ def _show(args: argparse.Namespace) -> int:
                   f"train wall {status['wall_s'] or '-'} s")
     console.print(f"commit: {commit}{' (dirty)' if run.dirty else ''}; "
                   f"{fmt_size(run.size_bytes)} in {escape(run.run_dir)}")
+    if run.stale_reason:
+        console.print(f"stale: {escape(run.stale_reason)} (`softennet sweep run --rerun stale` retrains it)")
     if status.get("error"):
         console.print(f"error: {escape(status['error'])} (log: {escape(run.run_dir)}/log.txt)")
     if run.metrics:

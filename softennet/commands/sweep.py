@@ -1,4 +1,10 @@
-"""``softennet sweep plan|run|status SPEC...``: declarative sweeps over the run store."""
+"""``softennet sweep plan|run|status SPEC...``: declarative sweeps over the run store.
+
+Every action takes ``--set KEY=VALUE`` (repeatable; the value is YAML: ``2``, ``[depth]``, ``null``),
+``--only LABEL[,LABEL...]`` (labels or shell patterns) and ``--seeds 0,1``, applied to the sweeps
+before their runs are hashed (so ``--set`` and new seeds give other run ids). The store is the one
+the spec files name (relative to each file), or ``--store`` (relative to the working folder).
+"""
 from __future__ import annotations
 
 import argparse
@@ -7,40 +13,102 @@ import signal
 import sys
 
 
+def parse_set(items) -> dict:
+    """``["train.epochs=2", "model.tasks=[depth]"]`` -> ``{"train.epochs": 2, "model.tasks": ["depth"]}``
+    (values parsed as YAML); a :class:`~softennet.errors.UserError` naming a malformed item."""
+    import yaml
+
+    from softennet.errors import UserError
+
+    out = {}
+    for item in items or []:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise UserError(f"--set {item}: expected KEY=VALUE (a dotted configuration key, e.g. train.epochs=2)")
+        try:
+            out[key.strip()] = yaml.safe_load(text) if text.strip() else None
+        except yaml.YAMLError as exc:
+            raise UserError(f"--set {item}: the value is not valid YAML ({exc})") from None
+    return out
+
+
+def parse_seeds(text):
+    from softennet.errors import UserError
+
+    if text is None:
+        return None
+    try:
+        return tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise UserError(f"--seeds {text}: expected comma-separated integers, e.g. 0,1") from None
+
+
+def sweep_options(args):
+    """The :class:`~softennet.sweep.spec.SweepOptions` of a command's ``--set``/``--seeds``/``--only``."""
+    from softennet.sweep.spec import SweepOptions
+
+    only = tuple(getattr(args, "only", None) or ()) or None
+    return SweepOptions(overrides=parse_set(getattr(args, "set", None)), seeds=parse_seeds(getattr(args, "seeds", None)),
+                        only=only)
+
+
+def add_sweep_options(q, only: bool = True) -> None:
+    """``--set``, ``--seeds`` (and ``--only``) on a parser."""
+    q.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a configuration key in every variant (repeatable; YAML value); changes the ids")
+    q.add_argument("--seeds", metavar="S[,S...]", help="run these seeds instead of the spec's seeds:")
+    if only:
+        q.add_argument("--only", action="append", metavar="LABEL[,LABEL...]",
+                       help="keep these variant labels (or shell patterns such as 'softennet*'; repeatable)")
+
+
 def _load(args):
     from softennet.sweep.spec import load_sweeps, with_data_root
     from softennet.sweep.store import store_for
 
-    specs = load_sweeps(args.specs)
+    specs = load_sweeps(args.specs, sweep_options(args))
     if getattr(args, "data_root", None):
         with_data_root(specs, args.data_root)
     return specs, store_for(specs, args.store, lease_timeout=getattr(args, "lease_timeout", None) or 120.0)
 
 
-def _rows(specs, store, with_metrics: bool = False) -> list[dict]:
-    """One row per distinct run id, with every sweep:label that points to it."""
+def _store_hint(args, specs) -> str:
+    return "--store" if args.store else f"named by {', '.join(str(s.path) for s in specs)}"
+
+
+def _row(v, store, checker, with_metrics: bool, names: dict) -> dict:
     from softennet.sweep.deps import dependency_id, describe
 
+    st = store.status(v.id)
+    stale = checker.check(store.run_dir(v.id), v.config.data) if st["state"] == "done" else None
+    row = {"id": v.id, "label": v.label, "display": v.display, "paper_row": v.paper_row, "seed": v.seed,
+           "sweeps": [], "labels": [], "overrides": v.overrides, "state": st["state"],
+           "stale": stale is not None, "staleness": stale.to_json() if stale else None,
+           "attempts": st.get("attempts", 0), "run_dir": st["run_dir"],
+           "depends_on": dependency_id(v), "dependency": describe(v, names)}
+    if with_metrics:
+        row["metrics"] = store.metrics(v.id)
+        row["error"] = st.get("error")
+        lease = st.get("lease")
+        row["lease"] = {k: lease.get(k) for k in ("pid", "host", "heartbeat")} if lease else None
+        row["progress"] = store.progress(v.id) if st["state"] == "running" else None
+    return row
+
+
+def _rows(specs, store, with_metrics: bool = False) -> list[dict]:
+    """One row per distinct run id, with every sweep:label that points to it, its dependency and
+    its staleness."""
+    from softennet.sweep.stale import StaleChecker
+
+    checker = StaleChecker()
     names = {v.id: v.label for spec in specs for v in spec.variants}
     rows: dict[str, dict] = {}
     for spec in specs:
         for v in spec.variants:
-            row = rows.get(v.id)
-            if row is None:
-                st = store.status(v.id)
-                row = rows[v.id] = {
-                    "id": v.id, "label": v.label, "display": v.display, "paper_row": v.paper_row, "seed": v.seed,
-                    "sweeps": [], "labels": [], "overrides": v.overrides, "state": st["state"],
-                    "attempts": st.get("attempts", 0), "run_dir": st["run_dir"],
-                    "depends_on": dependency_id(v), "dependency": describe(v, names)}
-                if with_metrics:
-                    row["metrics"] = store.metrics(v.id)
-                    row["error"] = st.get("error")
-                    lease = st.get("lease")
-                    row["lease"] = {k: lease.get(k) for k in ("pid", "host", "heartbeat")} if lease else None
-                    row["progress"] = store.progress(v.id) if st["state"] == "running" else None
-            row["sweeps"].append(spec.name)
-            row["labels"].append(f"{spec.name}:{v.key}")
+            if v.id not in rows:
+                rows[v.id] = _row(v, store, checker, with_metrics, names)
+            rows[v.id]["sweeps"].append(spec.name)
+            rows[v.id]["labels"].append(f"{spec.name}:{v.key}")
     return list(rows.values())
 
 
@@ -68,15 +136,39 @@ def _console():
 _STATE_STYLE = {"done": "green", "running": "cyan", "failed": "red", "blocked": "magenta", "pending": "yellow"}
 
 
+def _state_cell(r: dict) -> str:
+    style = "dark_orange" if r["stale"] else _STATE_STYLE.get(r["state"], "")
+    text = r["state"]
+    if r["stale"]:
+        s = r["staleness"]
+        what = "+".join(k for k in ("code", "data") if s[k])
+        text += f" (stale: {what}" + (f", from {s['commit'][:8]}" if s.get("commit") else "") + ")"
+    return f"[{style}]{escape(text)}[/]"
+
+
 def _state_counts(rows: list[dict]) -> str:
-    """``3 done, 0 running, 1 failed, 2 pending``: every run state, in the enum's order."""
+    """``3 done (1 stale), 0 running, 1 failed, 2 pending``: every run state, in the enum's order."""
     from softennet.sweep.state import RunState
 
-    return ", ".join(f"{sum(r['state'] == s for r in rows)} {s}" for s in RunState)
+    parts = []
+    for s in RunState:
+        part = f"{sum(r['state'] == s for r in rows)} {s}"
+        if s == RunState.DONE and any(r["stale"] for r in rows):
+            part += f" ({sum(r['stale'] for r in rows)} stale)"
+        parts.append(part)
+    return ", ".join(parts)
+
+
+def _stale_hint(rows: list[dict]) -> str:
+    n = sum(r["stale"] for r in rows)
+    return (f"\n{n} finished runs are stale (trained by other code or data): `sweep run --rerun stale` "
+            "retrains them" if n else "")
 
 
 def _plan(args: argparse.Namespace) -> int:
     specs, store = _load(args)
+    if not store.exists():
+        print(f"note: run store {store.root} does not exist yet (`sweep run` creates it)", file=sys.stderr)
     rows = _rows(specs, store)
     if args.json:
         print(json.dumps(rows, indent=2, default=str))
@@ -92,17 +184,30 @@ def _plan(args: argparse.Namespace) -> int:
     for r in rows:
         diff = ", ".join(f"{k}={_fmt_value(v)}" for k, v in r["overrides"].items()
                          if not k.startswith("data.lumen_labels.")) or "(base)"
-        style = _STATE_STYLE.get(r["state"], "")
         # values such as [depth] would otherwise be read as rich markup and vanish
-        table.add_row(r["id"], escape(r["label"]), f"[{style}]{r['state']}[/]", str(r["attempts"]), escape(diff),
+        table.add_row(r["id"], escape(r["label"]), _state_cell(r), str(r["attempts"]), escape(diff),
                       *((escape(r["dependency"] or "-"),) if after else ()), escape(", ".join(r["labels"])))
     _console().print(table)
-    print(f"{len(rows)} distinct runs; " + _state_counts(rows))
+    print(f"{len(rows)} distinct runs; " + _state_counts(rows) + _stale_hint(rows))
     return 0
+
+
+def _status_note(r: dict) -> str:
+    if r["state"] == "failed":
+        return f"{(r.get('error') or '')[:60]} (log: {r['run_dir']}/log.txt)"
+    if r["state"] == "blocked":
+        return (r.get("error") or "")[:120]
+    if r["state"] == "running":
+        p, lease = r.get("progress") or {}, r.get("lease") or {}
+        return f"step {p.get('step', '?')}/{p.get('total_steps', '?')} pid {lease.get('pid')}@{lease.get('host')}"
+    if r["stale"]:
+        return r["staleness"]["reason"][:100]
+    return ""
 
 
 def _status(args: argparse.Namespace) -> int:
     specs, store = _load(args)
+    store.require(_store_hint(args, specs))
     rows = _rows(specs, store, with_metrics=True)
     if args.json:
         print(json.dumps(rows, indent=2, default=str))
@@ -117,30 +222,54 @@ def _status(args: argparse.Namespace) -> int:
         table.add_column(col)
     for r in rows:
         m = r.get("metrics") or {}
-        note = ""
-        if r["state"] == "failed":
-            note = f"{(r.get('error') or '')[:60]} (log: {r['run_dir']}/log.txt)"
-        elif r["state"] == "blocked":
-            note = (r.get("error") or "")[:120]
-        elif r["state"] == "running":
-            p, lease = r.get("progress") or {}, r.get("lease") or {}
-            note = f"step {p.get('step', '?')}/{p.get('total_steps', '?')} pid {lease.get('pid')}@{lease.get('host')}"
-        style = _STATE_STYLE.get(r["state"], "")
-        table.add_row(r["id"], escape(r["label"]), f"[{style}]{r['state']}[/]", str(r["attempts"]),
+        table.add_row(r["id"], escape(r["label"]), _state_cell(r), str(r["attempts"]),
                       *[f"{m[c]:.4f}" if isinstance(m.get(c), (int, float)) else "-" for c in columns],
-                      escape(note))
+                      escape(_status_note(r)))
     _console().print(table)
-    print(f"{len(rows)} distinct runs in {store.root}; " + _state_counts(rows))
+    print(f"{len(rows)} distinct runs in {store.root}; " + _state_counts(rows) + _stale_hint(rows))
     return 0
 
 
+def _print_summary(summary, store, executor_name: str, extra) -> None:
+    """What ``sweep run`` did, on stdout (``extra``: the ``eval_on`` evaluations, or None)."""
+    print(f"{summary.total} runs: {len(summary.already_done)} already done, {len(summary.trained)} trained now"
+          + (f" ({len(summary.replaced)} replacing older runs)" if summary.replaced else "")
+          + f", {len(summary.by_others)} finished by another process, {len(summary.failed)} failed, "
+          f"{len(summary.blocked)} blocked ({summary.wall_s:.1f} s, executor {executor_name}, store {store.root})")
+    if summary.stale:
+        print(f"{len(summary.stale)} of the done runs are stale (trained by other code or data) and were reused: "
+              "`sweep run --rerun stale` retrains them")
+    if extra:
+        print(f"eval_on: {len(extra.evaluated)} evaluations now, {extra.already} already made, "
+              f"{len(extra.skipped)} datasets skipped, {len(extra.failed)} failed")
+
+
+def _print_problems(summary, specs, store, extra) -> None:
+    """Failed and blocked runs and failed evaluations, on stderr (also with ``--json``)."""
+    names = {v.id: v.label for s in specs for v in s.variants}
+    for rid, result in summary.failed.items():
+        print(f"FAILED {names.get(rid, rid)} ({rid}): {result.error}\n  log: {result.log or store.run_dir(rid) / 'log.txt'}"
+              f"\n  status: {store.run_dir(rid) / 'status.json'}", file=sys.stderr)
+    for rid, reason in summary.blocked.items():
+        print(f"BLOCKED {names.get(rid, rid)} ({rid}): {reason}", file=sys.stderr)
+    for name, error in (extra.failed.items() if extra else ()):
+        print(f"FAILED eval {name}: {error}", file=sys.stderr)
+
+
 def _run(args: argparse.Namespace) -> int:
+    from softennet.sweep.datacheck import preflight
     from softennet.sweep.executors import make_executor
     from softennet.sweep.progress import SweepDisplay
-    from softennet.sweep.scheduler import preflight, run_sweeps
+    from softennet.sweep.scheduler import plan_runs, run_sweeps
 
     specs, store = _load(args)
-    preflight(specs)  # nothing is launched when a data folder is missing
+    rerun = [r.strip() for item in (args.rerun or []) for r in item.split(",") if r.strip()]
+    plan = plan_runs(specs, store, rerun=rerun)
+    say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    import contextlib
+
+    with contextlib.redirect_stdout(sys.stderr):  # a phantom rendered now must not mix into --json
+        preflight(specs, plan.queue, log=say)  # nothing is launched when a data source is unusable
     resources = specs[0].resources
     executor = make_executor(args.executor, workers=args.workers, address=args.address, ray_local=args.ray_local,
                              ray_cpus=args.ray_cpus, resources=resources)
@@ -151,26 +280,13 @@ def _run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _term)
     summary = run_sweeps(specs, store, executor, retries=args.retries, display=display,
-                         heartbeat_s=args.heartbeat)
+                         heartbeat_s=args.heartbeat, plan=plan)
     extra = None if summary.interrupted else _eval_on(specs, store, args)
-    names = {v.id: v.label for s in specs for v in s.variants}
     if args.json:
         print(json.dumps({**summary.to_dict(), **({"eval_on": extra.to_dict()} if extra else {})}, indent=2))
     else:
-        print(f"{summary.total} runs: {len(summary.already_done)} already done, {len(summary.trained)} trained now, "
-              f"{len(summary.by_others)} finished by another process, {len(summary.failed)} failed, "
-              f"{len(summary.blocked)} blocked "
-              f"({summary.wall_s:.1f} s, executor {executor.name}, store {store.root})")
-        if extra:
-            print(f"eval_on: {len(extra.evaluated)} evaluations now, {extra.already} already made, "
-                  f"{len(extra.skipped)} datasets skipped, {len(extra.failed)} failed")
-    for rid, result in summary.failed.items():
-        print(f"FAILED {names.get(rid, rid)} ({rid}): {result.error}\n  log: {store.run_dir(rid) / 'log.txt'}"
-              f"\n  status: {store.run_dir(rid) / 'status.json'}", file=sys.stderr)
-    for rid, reason in summary.blocked.items():
-        print(f"BLOCKED {names.get(rid, rid)} ({rid}): {reason}", file=sys.stderr)
-    for name, error in (extra.failed.items() if extra else ()):
-        print(f"FAILED eval {name}: {error}", file=sys.stderr)
+        _print_summary(summary, store, executor.name, extra)
+    _print_problems(summary, specs, store, extra)
     if summary.interrupted:
         print("interrupted: rerun the same command to resume (finished runs are kept)", file=sys.stderr)
     return max(summary.exit_code, 1 if extra and extra.failed else 0)
@@ -189,33 +305,41 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sweep", help="plan, run and inspect declarative sweeps (sweeps/*.yaml)",
                        description="Declarative sweeps: a base configuration, variants, grid/zip axes and seeds "
                        "expand into runs identified by the hash of their configuration. Runs shared by several "
-                       "sweeps are trained once; finished runs are never retrained.")
+                       "sweeps are trained once; finished runs are never retrained unless asked (--rerun). "
+                       "A finished run whose code or data has changed since is shown as stale.")
     ss = p.add_subparsers(dest="sweep_command", metavar="ACTION")
 
     def common(q):
         q.add_argument("specs", nargs="+", metavar="SPEC", help="sweep spec files (sweeps/*.yaml)")
-        q.add_argument("--store", help="run store folder (default: the specs' store:, usually runs/)")
+        q.add_argument("--store", help="run store folder (default: the specs' store:, relative to each spec file)")
         q.add_argument("--data-root", help="data folder for every variant (instead of the spec's data.root / "
                        "$SOFTENNET_UCL2019); not part of the run ids")
+        add_sweep_options(q)
         q.add_argument("--json", action="store_true", help="machine-readable output")
 
     q = ss.add_parser("plan", help="list the runs: id, label, keys that differ from the base, state",
                       description="Expand and validate the sweeps without training anything. Runs shared "
-                      "between the given sweeps are listed once.")
+                      "between the given sweeps are listed once; finished runs trained by other code or data "
+                      "are marked stale.")
     common(q)
     q.set_defaults(func=_plan)
 
     q = ss.add_parser("status", help="state, attempts and key metrics of every run",
-                      description="State (pending, running, done, failed), attempts, key test metrics and, "
-                      "for failures, where the log is.")
+                      description="State (pending, running, done, failed; done runs trained by other code or "
+                      "data are marked stale, with their commit), attempts, key test metrics and, for failures, "
+                      "where the log is. An error when the store does not exist.")
     common(q)
     q.set_defaults(func=_status)
 
     q = ss.add_parser("run", help="train every run that is not done yet",
-                      description="Train the runs that are not done, in parallel, resuming interrupted ones "
-                      "from their checkpoints. Safe to run twice at once on one store: each run is trained "
-                      "by one process. Ctrl-C stops cleanly; rerun to resume.")
+                      description="Check each data source once, then train the runs that are not done, in "
+                      "parallel, resuming interrupted ones from their checkpoints. Safe to run twice at once on "
+                      "one store: each run is trained by one process. Ctrl-C stops cleanly; rerun to resume. "
+                      "Creates the store when it does not exist.")
     common(q)
+    q.add_argument("--rerun", action="append", metavar="stale|failed|all",
+                   help="also retrain, from scratch, the stale done runs, the failed runs (instead of resuming "
+                   "them) or every run; the old run directory is replaced only when the new run finishes")
     q.add_argument("--executor", choices=["inline", "local", "ray"], default="local",
                    help="inline (this process), local (worker processes, default) or ray")
     q.add_argument("--workers", type=int, default=1, help="parallel runs (local; ray: cap on parallel tasks)")

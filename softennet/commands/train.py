@@ -13,20 +13,6 @@ import json
 from softennet.sweep.store import DEFAULT_ROOT
 
 
-def _parse_set(items: list[str]) -> dict:
-    import yaml
-
-    from softennet.errors import UserError
-
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise UserError(f"--set {item!r}: expected KEY=VALUE with a dotted key, e.g. model.pathway=conv")
-        key, value = item.split("=", 1)
-        out[key.strip()] = yaml.safe_load(value)
-    return out
-
-
 def _print_metrics(metrics: dict, as_json: bool) -> None:
     from softennet.metric_registry import METRICS, PAPER_COLUMNS
 
@@ -38,13 +24,14 @@ def _print_metrics(metrics: dict, as_json: bool) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from softennet.commands.sweep import parse_set
     from softennet.config import config_hash, load_config
     from softennet.errors import UserError
     from softennet.pseudo import resolve_source
     from softennet.train import train
 
     # data.lumen_labels.from as a run directory: its id enters this run's id
-    cfg = resolve_source(load_config(args.config, _parse_set(args.set)))
+    cfg = resolve_source(load_config(args.config, parse_set(args.set)))
     if args.device:
         cfg.device = args.device
     if args.run_dir is None:

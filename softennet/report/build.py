@@ -26,6 +26,7 @@ from softennet.report.aggregate import (IncompleteRunsError, MissingRunWarning, 
 from softennet.report.columns import DEFAULT_COLUMNS
 from softennet.report.files import atomic_write_text
 from softennet.report.runs import read_env, read_history, read_run
+from softennet.report.stale import check_not_stale, mark_stale, stale_warnings
 
 FORMATS = ("md", "tex", "html", "csv", "json")
 REFERENCE_FILE = Path(__file__).resolve().parent.parent / "reference" / "paper_tables.yaml"
@@ -153,25 +154,30 @@ def _check_options(formats, readme: Optional[Union[str, Path]]) -> None:
 def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional[Union[str, Path]] = None,
                  strict: bool = False, formats=FORMATS, figures: bool = True, qualitative_frames: int = 3,
                  title: Optional[str] = None, now: Optional[_dt.datetime] = None,
-                 log: Optional[Callable[[str], None]] = None, readme: Optional[Union[str, Path]] = None) -> Report:
+                 log: Optional[Callable[[str], None]] = None, readme: Optional[Union[str, Path]] = None,
+                 options=None) -> Report:
     """Aggregate the runs of ``spec_paths`` into ``out_dir``. Missing or unfinished runs give a
-    :class:`MissingRunWarning` (and a dash + footnote), finished runs without per-frame metrics a
-    :class:`~softennet.report.run_frames.MissingFramesWarning`; with ``strict`` either raises
+    :class:`MissingRunWarning` (and a dash + footnote), rows built from stale runs (trained by other
+    code or data) a footnote and a warning, finished runs without per-frame metrics a
+    :class:`~softennet.report.run_frames.MissingFramesWarning`; with ``strict`` any of them raises
     :class:`IncompleteRunsError` before anything is written. ``readme``: a README whose results
-    block is rewritten from the new ``report.json`` (needs the ``json`` format)."""
+    block is rewritten from the new ``report.json`` (needs the ``json`` format). ``options``: the
+    command line's ``SweepOptions`` (``--set``, ``--seeds``). The store must exist."""
     from softennet.report import provenance as prov_mod
     from softennet.report.run_frames import MissingFramesWarning
     from softennet.runfiles import git_info
     from softennet.sweep.spec import load_sweeps
+    from softennet.sweep.store import RunStore
 
     _check_options(formats, readme)
     log = log or (lambda msg: None)
     out_dir = Path(out_dir)
-    specs = load_sweeps([Path(p) for p in spec_paths])
+    specs = load_sweeps([Path(p) for p in spec_paths], options)
     reference = load_reference()
     tables, located_by_table, sweeps_prov, runs_prov, seen, extra_tables = [], [], [], [], set(), []
     for spec in specs:
         root = _store_root(spec, store)
+        RunStore(root).require("--store" if store is not None else f"named by {spec.path}")
         table, located = spec_table(spec, root, reference)
         tables.append(table)
         located_by_table.append(located)
@@ -190,9 +196,14 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
                               "device": env.get("device_name") or env.get("device"), "host": env.get("host")})
         log(f"{spec.name}: {len(spec.variants)} runs read from {root}")
         extra_tables.extend(_extra_tables(spec, root))
-    all_warnings = [w for t in tables + extra_tables for w in t.warnings]
+    stale = mark_stale(tables, located_by_table)
+    for entry in runs_prov:
+        entry["stale"] = stale[entry["id"]].short if entry["id"] in stale else None
+    stale_rows = stale_warnings(tables, stale)
+    all_warnings = [w for t in tables + extra_tables for w in t.warnings] + stale_rows
     if strict:
         check_strict(tables)
+        check_not_stale(stale_rows)
     claims, frame_warnings = _statistics(specs, tables, located_by_table, log)
     if strict and frame_warnings:
         raise IncompleteRunsError("--strict: some finished runs have no usable per-frame test metrics:\n  "
@@ -324,7 +335,7 @@ def _markdown_page(report: Report, out_dir: Path) -> str:
     lines += [f"- **{k}**: {markdown.escape(v)}" for k, v in summary_lines(report.provenance)]
     lines.append("")
     if report.warnings:
-        lines += ["> **Warning: missing or unfinished runs**", ">"]
+        lines += ["> **Warning: missing, unfinished or stale runs**", ">"]
         lines += [f"> - {markdown.escape(w)}" for w in report.warnings]
         lines.append("")
     for t in report.tables + report.extra_tables:

@@ -8,7 +8,8 @@ A run is named by its id, a unique prefix of it, or ``SWEEP:LABEL[@SEED]`` throu
 in every run. :func:`gc_plan` says what ``runs gc`` would delete and why; :func:`remove_runs` deletes
 through :meth:`RunStore.remove` (under each run's lease: a running run is never removed).
 
-Staleness is the store's: a run is stale when ``RunStore.state`` says ``stale`` (:func:`is_stale`);
+Staleness is :mod:`softennet.sweep.stale`'s: a finished run is stale when its ``fingerprint.json``
+differs from the current code or from the data its configuration names (:func:`run_staleness`);
 this module computes no digest of its own. Torch-free.
 """
 from __future__ import annotations
@@ -28,18 +29,20 @@ from softennet.errors import DataError, UserError
 from softennet.metric_registry import KEY_METRICS, METRICS, resolve_mode
 from softennet.runfiles import read_json
 from softennet.sweep.spec import SweepSpec, unique_variants
+from softennet.sweep.stale import StaleChecker, Staleness
 from softennet.sweep.store import RunStore
-
-STALE = "stale"  # the RunStore.state of a finished run whose code or data changed
 
 
 class RunsError(UserError, ValueError):
     """A run reference that names no run (or several), or a request that cannot be carried out."""
 
 
-def is_stale(state: str) -> bool:
-    """Whether a run in ``state`` (``RunStore.state``) was made by other code or data than today's."""
-    return str(state) == STALE
+def run_staleness(store: RunStore, id: str, config: Optional[dict], checker: StaleChecker) -> Optional[Staleness]:
+    """Why finished run ``id`` is stale (None when it is not finished, or up to date), against the data
+    its ``config`` (resolved configuration dict) names."""
+    if store.metrics(id) is None:
+        return None
+    return checker.check(store.run_dir(id), (config or {}).get("data"))
 
 
 @dataclass
@@ -61,6 +64,7 @@ class RunView:
     commit: Optional[str]
     dirty: Optional[bool]
     config: Optional[dict] = field(default=None, repr=False)
+    stale_reason: Optional[str] = None
 
     def to_json(self, with_config: bool = False) -> dict:
         out = asdict(self)
@@ -115,9 +119,9 @@ def _age_s(finished: Optional[str], run_dir: Path, now: float) -> Optional[float
 
 
 def view(store: RunStore, id: str, labels: Optional[list[str]] = None, config: Optional[dict] = None,
-         now: Optional[float] = None) -> RunView:
+         now: Optional[float] = None, checker: Optional[StaleChecker] = None) -> RunView:
     """Read run ``id`` of ``store``. ``labels`` default to the index's, ``config`` to the run's
-    ``config.yaml``."""
+    ``config.yaml``; ``checker`` (shared by a listing) decides staleness."""
     run_dir = store.run_dir(id)
     status = store.read_status(id)
     state = str(store.state(id))
@@ -125,23 +129,26 @@ def view(store: RunStore, id: str, labels: Optional[list[str]] = None, config: O
     config = read_config(run_dir) if config is None else config
     seed = config.get("seed") if isinstance(config, dict) else None
     age = _age_s(status.finished, run_dir, time.time() if now is None else now)
+    stale = run_staleness(store, id, config if isinstance(config, dict) else None, checker or StaleChecker())
     return RunView(id=id, run_dir=str(run_dir), labels=store.labels(id) if labels is None else labels,
-                   seed=seed, state=state, stale=is_stale(state), metrics=store.metrics(id),
+                   seed=seed, state=state, stale=stale is not None, metrics=store.metrics(id),
                    finished=status.finished, age_s=age,
-                   size_bytes=dir_size(run_dir), commit=git.get("commit"), dirty=git.get("dirty"), config=config)
+                   size_bytes=dir_size(run_dir), commit=git.get("commit"), dirty=git.get("dirty"), config=config,
+                   stale_reason=stale.reason if stale else None)
 
 
 def list_views(store: RunStore, specs: Optional[list[SweepSpec]] = None) -> list[RunView]:
     """Every run of ``store`` (by id), or, given ``specs``, every distinct run of those sweeps in
     their order (started or not), labelled ``sweep:key`` and configured as the sweeps say (the same
     result keys as their ``config.yaml``, and the same paths for every run, started or not)."""
+    checker = StaleChecker()
     if not specs:
-        return [view(store, rid) for rid in store.ids()]
+        return [view(store, rid, checker=checker) for rid in store.ids()]
     labels: dict[str, list[str]] = {}
     for spec in specs:
         for v in spec.variants:
             labels.setdefault(v.id, []).append(f"{spec.name}:{v.key}")
-    return [view(store, v.id, labels[v.id], to_dict(v.config)) for v in unique_variants(specs)]
+    return [view(store, v.id, labels[v.id], to_dict(v.config), checker=checker) for v in unique_variants(specs)]
 
 
 def key_metrics(specs: Optional[list[SweepSpec]] = None) -> list[str]:
@@ -264,13 +271,13 @@ def gc_plan(store: RunStore, specs: Optional[list[SweepSpec]] = None, stale: boo
     if not specs and not stale:
         raise RunsError("runs gc: give the sweep specs whose runs to keep, or --stale (or both)")
     keep = {v.id for v in unique_variants(specs)} if specs else None
+    checker = StaleChecker()
     plan = []
     for rid in store.ids():
-        state = str(store.state(rid))
-        reasons = (["unreferenced"] if keep is not None and rid not in keep else []) + \
-                  (["stale"] if stale and is_stale(state) else [])
+        judged_stale = stale and run_staleness(store, rid, read_config(store.run_dir(rid)), checker) is not None
+        reasons = (["unreferenced"] if keep is not None and rid not in keep else []) + (["stale"] if judged_stale else [])
         if reasons:
-            plan.append(GcItem(view(store, rid), reasons))
+            plan.append(GcItem(view(store, rid, checker=checker), reasons))
     return plan
 
 

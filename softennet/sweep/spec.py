@@ -25,7 +25,7 @@ A sweep file::
         metrics: [abs_rel, lumen_iou]     # registry metrics with a direction, which both rows compute
     resources: {num_cpus: 1, num_gpus: 0}         # per variant, for the ray executor
     retries: 1                    # extra attempts after a failure, per ``sweep run``
-    store: runs                   # run store folder (relative to the working directory)
+    store: ../runs                # run store folder, relative to this file (default: runs beside it)
     eval_on:                      # extra datasets every finished run is evaluated on (after sweep run)
       - {dataset: simcol3d, root: ${SIMCOL3D}, split: all}   # also sequences: [..], title: ..
 
@@ -47,9 +47,14 @@ Claims are checked against the expanded rows: every label must be a row of this 
 and ``than`` must not share one, names are unique, and each metric must have a direction (from
 the metric registry) and a task both rows have (no depth metric against the lumen baseline). Claims
 change no run; they change what the report says, so they enter :func:`spec_hash` (as ``report`` does).
+
+The command line adds :class:`SweepOptions`: ``--set KEY=VALUE`` overrides applied over every
+variant (after its own overrides and axes, so ids change; the base is shown with them applied),
+``--seeds`` replacing ``seeds:``, and ``--only`` keeping some labels.
 """
 from __future__ import annotations
 
+import fnmatch
 import hashlib
 import itertools
 import json
@@ -62,7 +67,8 @@ from typing import Annotated, Any, Literal, Optional, Union
 import yaml
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from softennet.config import Config, ConfigError, apply_overrides, config_hash, flatten, load_raw, to_dict, validate
+from softennet.config import (Config, ConfigError, apply_overrides, check_key, config_hash, flatten, load_raw, to_dict,
+                              validate)
 from softennet.errors import UserError
 from softennet.metric_registry import DEFAULT_METRIC, MetricError, check_name, get_metric, resolve_mode
 from softennet.sweep.deps import resolve_dependencies
@@ -203,8 +209,27 @@ class Claim:
         return [(b, t, m) for b in self.better for t in self.than for m in self.metrics]
 
 
+@dataclass(frozen=True)
+class SweepOptions:
+    """What the command line changes in the sweeps it loads: ``overrides`` (``--set``: dotted key ->
+    value, applied to every variant), ``seeds`` (``--seeds``, replacing the file's), ``only``
+    (``--only``: labels or shell patterns to keep)."""
+
+    overrides: dict = field(default_factory=dict)
+    seeds: Optional[tuple[int, ...]] = None
+    only: Optional[tuple[str, ...]] = None
+
+    @property
+    def empty(self) -> bool:
+        return not self.overrides and self.seeds is None and not self.only
+
+
 @dataclass
 class SweepSpec:
+    """One loaded sweep. ``store``: the run store its file names, an absolute path resolved against
+    the file's folder. ``overrides``: the ``--set`` applied; ``extra_seeds``: ``--seeds`` beyond the
+    file's; ``partial``: ``--only`` / ``--seeds`` left some of its runs out."""
+
     name: str
     path: Path
     spec_hash: str
@@ -220,6 +245,18 @@ class SweepSpec:
     unset_env: list[tuple[str, str]] = field(default_factory=list)  # (key path, variable)
     claims: list[Claim] = field(default_factory=list)
     eval_on: list[EvalOnSpec] = field(default_factory=list)  # extra datasets (not part of spec_hash)
+    overrides: dict = field(default_factory=dict)
+    extra_seeds: list[int] = field(default_factory=list)
+    partial: bool = False
+
+    @property
+    def index_name(self) -> str:
+        """The name of this sweep in the store index: its name, or ``name[key=value,...]`` when
+        ``--set`` or new seeds made other runs of it (they must not replace the file's own entry)."""
+        changes = [f"{k}={json.dumps(v, separators=(',', ':'))}" for k, v in sorted(self.overrides.items())]
+        if self.extra_seeds:
+            changes.append("seeds=" + "+".join(map(str, self.seeds)))
+        return f"{self.name}[{','.join(changes)}]" if changes else self.name
 
     def variant(self, label: str, seed: Optional[int] = None) -> Variant:
         """The variant with this label (and seed, required when the sweep has several)."""
@@ -400,13 +437,15 @@ def parse_sweep_file(path: Path) -> tuple[SweepFile, list[tuple[str, str]]]:
         raise _pydantic_error(exc, str(path)) from None
 
 
-def _seeds(sf: SweepFile, base_cfg: Config, path: Path) -> list[int]:
-    seeds = sf.seeds if sf.seeds is not None else [base_cfg.seed]
+def _seeds(sf: SweepFile, base_cfg: Config, path: Path, given: Optional[tuple[int, ...]] = None) -> list[int]:
+    """The seeds to run: ``given`` (``--seeds``) when set, else the file's ``seeds:``, else the base's."""
+    seeds = list(given) if given is not None else sf.seeds if sf.seeds is not None else [base_cfg.seed]
+    where = "--seeds" if given is not None else f"{path}: seeds"
     if not seeds:
-        raise SweepError(f"{path}: seeds: empty list: expected at least one integer seed")
+        raise SweepError(f"{where}: empty list: expected at least one integer seed")
     if len(set(seeds)) != len(seeds):
-        raise SweepError(f"{path}: seeds: duplicates in {seeds}: expected distinct seeds")
-    return list(seeds)
+        raise SweepError(f"{where}: duplicates in {seeds}: expected distinct seeds")
+    return seeds
 
 
 @dataclass
@@ -492,18 +531,22 @@ def expand_rows(sf: SweepFile, path: Path) -> list[SweepRow]:
 
 
 def _row_variants(row: SweepRow, seeds: list[int], seeded: bool, base: tuple[dict, Config], name: str,
-                  path: Path) -> list[Variant]:
-    """The runs of one row, one per seed (``seeded``: the sweep lists ``seeds``, so each sets ``seed``)."""
+                  path: Path, cli: Optional[dict] = None, multi_seed: Optional[bool] = None) -> list[Variant]:
+    """The runs of one row, one per seed (``seeded``: the sweep lists ``seeds``, so each sets ``seed``).
+    ``cli``: ``--set`` overrides, applied last; ``multi_seed``: index keys carry ``@seed=N``
+    (default: when there are several seeds)."""
     base_raw, base_cfg = base
+    multi_seed = len(seeds) > 1 if multi_seed is None else multi_seed
     variants = []
     for seed in seeds:
         overrides = {**row.overrides, "seed": seed} if seeded else dict(row.overrides)
+        overrides.update(cli or {})
         source = f"{path}: {row.where} ({row.label})"
         try:
             cfg = validate(apply_overrides(base_raw, overrides, source), source)
         except ConfigError as exc:
             raise SweepError(str(exc)) from None
-        key = row.label if len(seeds) == 1 else f"{row.label}@seed={cfg.seed}"
+        key = f"{row.label}@seed={cfg.seed}" if multi_seed else row.label
         variants.append(Variant(label=row.label, display=row.display, paper_row=row.paper_row, seed=cfg.seed,
                                 id=config_hash(cfg), config=cfg, overrides=config_diff(base_cfg, cfg),
                                 key=key, sweep=name))
@@ -576,38 +619,108 @@ def spec_hash(name: str, select: SelectSpec, report: ReportSpec, variants: list[
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
-def load_sweep(path: Union[str, Path]) -> SweepSpec:
+def _apply_cli_overrides(base: tuple[dict, Config], overrides: dict, path: Path) -> tuple[dict, Config]:
+    """The base with ``--set`` applied (so the table's "differs from base" leaves them out)."""
+    if not overrides:
+        return base
+    for key in overrides:
+        if key == "seed":
+            raise SweepError("--set seed: the seeds of a sweep are set with --seeds 0,1,...")
+        try:
+            check_key(key, "--set")
+        except ConfigError as exc:
+            raise SweepError(str(exc)) from None
+    raw = apply_overrides(base[0], overrides, "--set")
+    try:
+        return raw, validate(raw, f"{path}: base with --set")
+    except ConfigError as exc:
+        raise SweepError(str(exc)) from None
+
+
+def load_sweep(path: Union[str, Path], options: Optional[SweepOptions] = None) -> SweepSpec:
     """Read, validate and expand one sweep file. Raises :class:`SweepError` before anything runs.
 
     Parsing (:func:`parse_sweep_file`, the base), expansion (:func:`expand_rows` into table rows,
     then one run per seed), the claims' check (:func:`check_claims`) and hashing (:func:`spec_hash`)
-    are separate steps."""
+    are separate steps. ``options``: the command line's ``--set`` and ``--seeds`` (``--only`` is
+    applied by :func:`load_sweeps`)."""
     path = Path(path)
+    options = options or SweepOptions()
     sf, unset = parse_sweep_file(path)
-    base_raw, base_cfg = _load_base(sf.base, path, unset)
+    base_raw, base_cfg = _apply_cli_overrides(_load_base(sf.base, path, unset), options.overrides, path)
     name = sf.name or path.stem
-    seeds = _seeds(sf, base_cfg, path)
+    declared = _seeds(sf, base_cfg, path)
+    seeds = _seeds(sf, base_cfg, path, options.seeds)
+    seeded = sf.seeds is not None or options.seeds is not None
     variants = [v for row in expand_rows(sf, path)
-                for v in _row_variants(row, seeds, sf.seeds is not None, (base_raw, base_cfg), name, path)]
+                for v in _row_variants(row, seeds, seeded, (base_raw, base_cfg), name, path, options.overrides,
+                                       multi_seed=len(declared) > 1 or len(seeds) > 1)]
     resolve_dependencies(variants, base_cfg, path)  # data.lumen_labels.from -> the dependency's id
     claims = check_claims(sf.claims, variants, path)
+    extra_seeds = sorted(set(seeds) - set(declared))
     return SweepSpec(name=name, path=path, spec_hash=spec_hash(name, sf.select, sf.report, variants, tuple(claims)),
-                     variants=variants, select=sf.select, report=sf.report, store=Path(sf.store),
+                     variants=variants, select=sf.select, report=sf.report, store=store_path(path, sf.store),
                      resources=sf.resources, retries=sf.retries, seeds=seeds, base_config=base_cfg,
-                     description=sf.description, unset_env=unset, claims=claims, eval_on=sf.eval_on)
+                     description=sf.description, unset_env=unset, claims=claims, eval_on=sf.eval_on,
+                     overrides=dict(options.overrides), extra_seeds=extra_seeds, partial=set(seeds) < set(declared))
 
 
-def load_sweeps(paths: list[Union[str, Path]]) -> list[SweepSpec]:
-    """Load several sweeps; their names must be distinct (they key the store index)."""
+def store_path(spec_path: Path, store: str) -> Path:
+    """The run store a spec names: ``store`` relative to the spec file's folder (absolute as given)."""
+    return Path(os.path.abspath(Path(spec_path).parent / Path(store).expanduser()))
+
+
+def store_root(specs: list[SweepSpec], explicit: Union[str, Path, None] = None) -> Path:
+    """The one run store of ``specs``: ``explicit`` (``--store``, relative to the working folder) when
+    given, else the store their files name (a :class:`SweepError` when they name different ones)."""
+    if explicit is not None:
+        return Path(os.path.abspath(Path(explicit).expanduser()))
+    roots = {s.store for s in specs}
+    if len(roots) > 1:
+        named = ", ".join(f"{s.path}: {s.store}" for s in specs)
+        raise SweepError(f"store: the sweeps name different stores ({named}): pass --store")
+    return roots.pop()
+
+
+def _label_matches(pattern: str, labels: list[str]) -> list[str]:
+    return [lb for lb in labels if lb == pattern or fnmatch.fnmatchcase(lb, pattern)]
+
+
+def only_labels(specs: list[SweepSpec], only: tuple[str, ...]) -> None:
+    """Keep the variants whose label is one of ``only`` (exact labels or shell patterns such as
+    ``softennet*``; an entry may also be a comma-separated list); a :class:`SweepError` listing the
+    labels for an entry that matches none."""
+    labels = list(dict.fromkeys(v.label for s in specs for v in s.variants))
+    patterns = []
+    for entry in only:
+        # a label may itself hold commas (auto labels: name/a=1,b=2): whole entry first
+        patterns += [entry] if _label_matches(entry, labels) else [p.strip() for p in entry.split(",") if p.strip()]
+    unknown = [p for p in patterns if not _label_matches(p, labels)]
+    if unknown:
+        raise SweepError(f"--only: unknown label {unknown[0]!r}: expected one of {', '.join(labels)}")
+    keep = {lb for p in patterns for lb in _label_matches(p, labels)}
+    for spec in specs:
+        kept = [v for v in spec.variants if v.label in keep]
+        if len(kept) != len(spec.variants):
+            spec.variants, spec.partial = kept, True
+            spec.spec_hash = spec_hash(spec.name, spec.select, spec.report, kept, tuple(spec.claims))
+
+
+def load_sweeps(paths: list[Union[str, Path]], options: Optional[SweepOptions] = None) -> list[SweepSpec]:
+    """Load several sweeps (their names must be distinct: they key the store index), with the
+    command line's ``options`` (``--set``, ``--seeds``, ``--only``)."""
     if not paths:
         raise SweepError("no sweep spec given: expected at least one sweeps/*.yaml file")
-    specs = [load_sweep(p) for p in paths]
+    options = options or SweepOptions()
+    specs = [load_sweep(p, options) for p in paths]
     by_name: dict[str, Path] = {}
     for spec in specs:
         if spec.name in by_name:
             raise SweepError(f"{spec.path}: name: {spec.name!r} is also the name of {by_name[spec.name]}: "
                              "expected distinct sweep names (set name: in one of them)")
         by_name[spec.name] = spec.path
+    if options.only:
+        only_labels(specs, options.only)
     return specs
 
 
@@ -630,7 +743,7 @@ def with_data_root(specs: list[SweepSpec], root: Union[str, Path]) -> None:
         spec.unset_env = [(k, var) for k, var in spec.unset_env if not k.endswith("data.root")]
 
 
-__all__ = ["SweepSpec", "Variant", "SweepError", "SelectSpec", "ReportSpec", "ResourcesSpec", "Claim", "ClaimSpec",
-           "EvalOnSpec", "check_claims", "load_sweep",
-           "load_sweeps", "parse_sweep_file", "expand_rows", "SweepRow", "spec_hash", "unique_variants", "with_data_root",
-           "config_diff"]
+__all__ = ["SweepSpec", "SweepOptions", "Variant", "SweepError", "SelectSpec", "ReportSpec", "ResourcesSpec", "Claim",
+           "ClaimSpec", "EvalOnSpec", "check_claims", "load_sweep", "load_sweeps", "parse_sweep_file", "expand_rows",
+           "SweepRow", "spec_hash", "unique_variants", "with_data_root", "config_diff", "store_path", "store_root",
+           "only_labels"]

@@ -43,6 +43,7 @@ class Outcome(enum.StrEnum):
     INTERRUPTED = "interrupted"  # Ctrl-C / SIGTERM: resumable
     FAILED = "failed"  # training raised; error and traceback recorded
     CRASHED = "crashed"  # the worker process died without reporting (killed, segfault)
+    NO_STORE = "no_store"  # the task's node does not see the driver's run store (marker.py): nothing run
 
 
 def _enum(kind: type[enum.StrEnum], value: Any, source: str, key: str) -> Any:

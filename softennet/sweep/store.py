@@ -96,6 +96,16 @@ class RunStore:
     def progress(self, id: str) -> Optional[dict]:
         return read_json(self.run_dir(id) / "progress.json", "run progress")
 
+    def exists(self) -> bool:
+        return self.root.is_dir()
+
+    def require(self, hint: str = "") -> None:
+        """Raise :class:`~softennet.errors.UserError` when the store folder does not exist (only
+        ``sweep run`` creates one); ``hint`` says where the path came from."""
+        if not self.exists():
+            raise UserError(f"{self.root}: run store does not exist{f' ({hint})' if hint else ''}; "
+                            "`softennet sweep run` creates it, or pass --store to read another one")
+
     def ids(self) -> list[str]:
         if not self.root.is_dir():
             return []
@@ -125,11 +135,15 @@ class RunStore:
         return read_json(self.root / "index.json", "run index") or {}
 
     def register(self, specs) -> dict:
-        """Record which labels of these sweeps point to which ids (replacing each sweep's entry)."""
+        """Record which labels of these sweeps point to which ids, under each sweep's ``index_name``
+        (its name, or ``name[key=value,...]`` for ``--set``): replacing its entry, or adding to it when
+        ``--only`` / ``--seeds`` left runs out (``spec.partial``)."""
         with self._index_lock():
             index = self.index()
             for spec in specs:
-                index[spec.name] = {v.key: v.id for v in spec.variants}
+                rows = {v.key: v.id for v in spec.variants}
+                name = spec.index_name
+                index[name] = {**index.get(name, {}), **rows} if spec.partial else rows
             atomic_write_json(self.root / "index.json", index)
         return index
 
@@ -181,14 +195,12 @@ class RunStore:
 
 
 def store_for(specs, root: Union[str, Path, None] = None, lease_timeout: float = DEFAULT_TIMEOUT_S) -> RunStore:
-    """The run store of these sweeps: ``root`` when given (``--store``), else the one folder their
-    ``store:`` keys name; a :class:`UserError` when they name different ones."""
-    if root is None:
-        roots = {str(s.store) for s in specs}
-        if len(roots) > 1:
-            raise UserError(f"store: the sweeps name different stores ({', '.join(sorted(roots))}): pass --store")
-        root = roots.pop()
-    return RunStore(root, lease_timeout=lease_timeout)
+    """The run store of these sweeps: ``root`` when given (``--store``, relative to the working
+    folder), else the one folder their ``store:`` keys name (each relative to its spec file); a
+    :class:`UserError` when they name different ones (:func:`softennet.sweep.spec.store_root`)."""
+    from softennet.sweep.spec import store_root
+
+    return RunStore(store_root(specs, root), lease_timeout=lease_timeout)
 
 
 def now_iso() -> str:

@@ -5,8 +5,14 @@ pipe to a worker process or to a Ray task). ``TaskResult.outcome`` is an
 :class:`~softennet.sweep.state.Outcome`: ``done`` (trained now; ``metrics``, ``wall_s``,
 ``attempt``, ``resumed``), ``skipped`` (was already done), ``busy`` (another live process holds the
 lease), ``failed`` (``error``, ``traceback``, ``log``), ``interrupted`` (Ctrl-C / SIGTERM;
-resumable) or ``lost`` (the lease was taken over); executors add ``crashed`` for a worker that died
-without reporting.
+resumable), ``lost`` (the lease was taken over) or ``no_store`` (this node does not see the
+driver's run store: :mod:`softennet.sweep.marker`; nothing is touched); executors add ``crashed``
+for a worker that died without reporting.
+
+A task with ``replace`` set retrains its run from scratch (``sweep run --rerun``): under the run's
+lease it trains into ``<store>/.rerun/<id>/`` (where an interrupted rerun resumes), and only when
+that run is done swaps the folder into place (:func:`softennet.runfiles.exchange_dirs`) and deletes
+the old one; until then every reader keeps seeing the old run.
 
 Every attempt is recorded in ``status.json`` (:class:`~softennet.sweep.state.RunStatus`:
 ``attempts``, ``history``) and in ``log.txt`` (``[sweep] attempt N ...`` lines, a traceback on failure).
@@ -14,14 +20,16 @@ Every attempt is recorded in ``status.json`` (:class:`~softennet.sweep.state.Run
 from __future__ import annotations
 
 import os
+import shutil
 import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
-from softennet.runfiles import atomic_write_json
-from softennet.sweep.lease import Lease, hostname
+from softennet.runfiles import atomic_write_json, exchange_dirs
+from softennet.sweep.lease import LEASE_NAME, Lease, hostname
+from softennet.sweep.marker import check_marker
 from softennet.sweep.state import Attempt, Outcome, RunState, RunStatus
 from softennet.sweep.store import RunStore, now_iso
 
@@ -41,6 +49,8 @@ class Task:
     heartbeat_s: float = 10.0
     threads: Optional[int] = None  # CPU threads for training (None: the config's / executor's)
     progress_s: float = 1.0  # s between progress.json writes
+    marker: Optional[str] = None  # nonce of the driver's store marker, checked first (marker.py)
+    replace: Optional[str] = None  # retrain from scratch, replacing the run whose replace_token this is
 
 
 @dataclass
@@ -108,25 +118,27 @@ def _open_attempt(store: RunStore, rid: str, lease: Lease) -> tuple[RunStatus, A
     return status, attempt
 
 
-def _train(task: Task, run_dir: Path, lease: Lease, on_progress: Optional[ProgressHook]) -> dict:
+def _train(task: Task, run_dir: Path, lease: Lease, on_progress: Optional[ProgressHook], progress_dir: Path) -> dict:
     from softennet.config import validate
     from softennet.train import train
 
     cfg = validate(task.config, f"run {task.id}")
     if task.threads:
         cfg.threads = int(task.threads)
-    return train(cfg, run_dir, progress=_Progress(run_dir, lease, task.progress_s, on_progress))
+    return train(cfg, run_dir, progress=_Progress(progress_dir, lease, task.progress_s, on_progress))
 
 
-def _attempt(task: Task, store: RunStore, lease: Lease, on_progress: Optional[ProgressHook]) -> TaskResult:
-    """One attempt under a held lease: open it, train, close it with its outcome."""
+def _attempt(task: Task, store: RunStore, lease: Lease, on_progress: Optional[ProgressHook],
+             progress_dir: Optional[Path] = None) -> TaskResult:
+    """One attempt under a held lease: open it, train, close it with its outcome (``progress.json``
+    goes to ``progress_dir``, default the run's folder)."""
     rid, run_dir = task.id, store.run_dir(task.id)
     status, attempt = _open_attempt(store, rid, lease)
     n = attempt.attempt
     lease.start_heartbeat(task.heartbeat_s)
     t0 = time.perf_counter()
     try:
-        metrics = _train(task, run_dir, lease, on_progress)
+        metrics = _train(task, run_dir, lease, on_progress, progress_dir or run_dir)
     except KeyboardInterrupt:
         status.close_attempt(Outcome.INTERRUPTED, RunState.PENDING, now_iso())
         store.write_status(rid, status)
@@ -151,16 +163,57 @@ def _attempt(task: Task, store: RunStore, lease: Lease, on_progress: Optional[Pr
     return TaskResult(rid, Outcome.DONE, attempt=n, resumed=attempt.resumed, wall_s=wall, metrics=metrics)
 
 
+RERUN_DIR = ".rerun"  # <store>/.rerun/<id>/: a from-scratch rerun until it is swapped into place
+
+
+def replace_token(store: RunStore, rid: str) -> str:
+    """What a from-scratch rerun of ``rid`` expects to replace: the run as recorded now (done or its
+    recorded state, attempts, finish time). A worker that finds another token skips the rerun: the
+    run was replaced or finished meanwhile by another process."""
+    status = store.read_status(rid)
+    state = RunState.DONE if store.metrics(rid) is not None else status.state
+    return f"{state}|{status.attempts}|{status.finished}"
+
+
+def _swap_in(fresh_dir: Path, run_dir: Path, lease: Lease) -> None:
+    """Put the finished rerun in ``fresh_dir`` in place of ``run_dir``, still under our lease."""
+    os.link(lease.path, fresh_dir / LEASE_NAME)  # the new folder arrives holding our lease
+    exchange_dirs(fresh_dir, run_dir)
+    _log(run_dir, "this run directory replaced the previous one (sweep run --rerun)")
+    shutil.rmtree(fresh_dir, ignore_errors=True)  # now the previous run
+
+
+def _rerun(task: Task, store: RunStore, lease: Lease, on_progress: Optional[ProgressHook]) -> TaskResult:
+    """Retrain ``task`` from scratch into ``.rerun/<id>`` and swap it in when it is done."""
+    if replace_token(store, task.id) != task.replace:
+        return TaskResult(task.id, Outcome.SKIPPED)
+    fresh = RunStore(store.root / RERUN_DIR, lease_timeout=store.lease_timeout)
+    fresh_dir = fresh.run_dir(task.id)
+    fresh_dir.mkdir(parents=True, exist_ok=True)
+    _log(fresh_dir, f"rerun from scratch of {store.run_dir(task.id)} (was {task.replace})")
+    result = _attempt(task, fresh, lease, on_progress, progress_dir=store.run_dir(task.id))
+    if result.outcome == Outcome.DONE:
+        _swap_in(fresh_dir, store.run_dir(task.id), lease)
+    return result
+
+
 def run_task(task: Task, on_progress: Optional[ProgressHook] = None) -> TaskResult:
     """Claim, train (resuming when a checkpoint exists), record; never raises for a failed run.
-    ``on_progress()`` is called after each progress write (in this process)."""
+    ``on_progress()`` is called after each progress write (in this process). The driver's store
+    marker is checked before anything is read or written."""
+    if task.marker is not None:
+        problem = check_marker(task.store, task.marker)
+        if problem is not None:
+            return TaskResult(task.id, Outcome.NO_STORE, error=f"StoreNotShared: {problem}")
     store = RunStore(task.store, lease_timeout=task.lease_timeout)
-    if store.metrics(task.id) is not None:
+    if task.replace is None and store.metrics(task.id) is not None:
         return TaskResult(task.id, Outcome.SKIPPED)
     lease = store.claim(task.id)
     if lease is None:
         return TaskResult(task.id, Outcome.BUSY)
     try:
+        if task.replace is not None:
+            return _rerun(task, store, lease, on_progress)
         if store.metrics(task.id) is not None:  # finished by another process between the check and the claim
             return TaskResult(task.id, Outcome.SKIPPED)
         return _attempt(task, store, lease, on_progress)
@@ -186,13 +239,14 @@ def update_unfinished_status(store: RunStore, rid: str, change: Callable[[RunSta
         lease.release()
 
 
-def record_crash(store: RunStore, rid: str, error: str) -> bool:
-    """Record a worker that died without reporting (killed, segfault): take its stale lease, mark
-    the attempt failed. False when another live process holds the run (nothing recorded)."""
+def record_crash(store: RunStore, rid: str, error: str, what: str = "worker crashed") -> bool:
+    """Record a worker that died without reporting (killed, segfault), or a task that could not
+    reach the store (``what`` says which, in log.txt): take its stale lease, mark the attempt
+    failed. False when another live process holds the run (nothing recorded)."""
     def crashed(status: RunStatus) -> None:
         status.close_attempt(Outcome.CRASHED, RunState.FAILED, now_iso())
         status.error, status.traceback = error, None
-        _log(store.run_dir(rid), f"worker crashed: {error}")
+        _log(store.run_dir(rid), f"{what}: {error}")
 
     return update_unfinished_status(store, rid, crashed)
 

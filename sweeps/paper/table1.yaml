@@ -39,4 +39,4 @@ claims:                       # the paper's claims 1 and 2, tested by the report
     metrics: [abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3, lumen_iou, mean_iou]
 resources: {num_cpus: 4, num_gpus: 1}
 retries: 1
-store: runs
+store: ../../runs

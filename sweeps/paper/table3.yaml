@@ -31,4 +31,4 @@ claims:                       # the paper's claim 4, tested by the report (docs/
     metrics: [rmse, a1, lumen_iou, mean_iou]
 resources: {num_cpus: 4, num_gpus: 1}
 retries: 1
-store: runs
+store: ../../runs

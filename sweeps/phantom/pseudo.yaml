@@ -45,4 +45,4 @@ claims:                          # tested by the report on the per-frame test me
     metrics: [abs_rel, rmse, a1]
 resources: {num_cpus: 1, num_gpus: 0}
 retries: 1
-store: runs
+store: ../../runs

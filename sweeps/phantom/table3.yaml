@@ -32,4 +32,4 @@ claims:                       # the paper's claim 4, tested by the report (docs/
     metrics: [rmse, a1, lumen_iou, mean_iou]
 resources: {num_cpus: 1, num_gpus: 0}
 retries: 1
-store: runs
+store: ../../runs

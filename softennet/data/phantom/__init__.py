@@ -5,14 +5,14 @@ Modules, one job each: :mod:`.options` (what to render, no torch), :mod:`.colon`
 casting: plane march, coarse to fine), :mod:`.raycast` (camera-frame windows and the z-march, its
 fallback and test reference), :mod:`.shading` (lights), :mod:`.render` (frames, files, cache).
 
-``render_dataset``, ``ensure_phantom``, ``options_from_config`` and ``default_cache_root`` are
-loaded on first access, so importing this package (or its options) does not import torch.
+``render_dataset``, ``ensure_phantom`` and ``default_cache_root`` are loaded on first access, so
+importing this package (or its options, ``options_from_config`` among them) does not import torch.
 """
-from softennet.data.phantom.options import PhantomOptions, PhantomOptionsError, options_hash
+from softennet.data.phantom.options import PhantomOptions, PhantomOptionsError, options_from_config, options_hash
 
-_LAZY = ("render_dataset", "ensure_phantom", "options_from_config", "default_cache_root", "OutputNotEmptyError")
+_LAZY = ("render_dataset", "ensure_phantom", "default_cache_root", "OutputNotEmptyError")
 
-__all__ = ["PhantomOptions", "PhantomOptionsError", "options_hash", *_LAZY]
+__all__ = ["PhantomOptions", "PhantomOptionsError", "options_from_config", "options_hash", *_LAZY]
 
 
 def __getattr__(name):

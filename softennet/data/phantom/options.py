@@ -186,3 +186,12 @@ def camera_vector(o: PhantomOptions) -> list[float]:
     c = (o.size - 1) / 2
     dx, dy = o.principal_offset
     return [f, f, c + dx * o.size, c + dy * o.size, xi, alpha]
+
+
+def options_from_config(phantom_cfg) -> PhantomOptions:
+    """:class:`PhantomOptions` from a ``softennet.config.PhantomConfig`` (or a dict of its fields)."""
+    get = phantom_cfg.get if isinstance(phantom_cfg, dict) else lambda k, d=None: getattr(phantom_cfg, k, d)
+    return PhantomOptions(seed=int(get("seed", 0)), sequences=int(get("sequences", 9)), frames=int(get("frames", 60)),
+                          size=int(get("size", 256)), camera=str(get("camera", "pinhole")),
+                          fov_deg=get("fov_deg", None), xi=float(get("xi", 0.4)), alpha=float(get("ds_alpha", 0.55)),
+                          principal_offset=tuple(get("principal_offset", (0.0, 0.0))))

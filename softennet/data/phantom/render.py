@@ -37,8 +37,8 @@ from softennet import __version__
 from softennet.data.phantom import colon as _colon
 from softennet.data.phantom import march, raycast, shading, texture
 from softennet.data import images
-from softennet.data.phantom.options import (RENDER_VERSION, PhantomOptions, camera_vector, options_hash,
-                                            sequence_name, splits)
+from softennet.data.phantom.options import (RENDER_VERSION, PhantomOptions, camera_vector,  # noqa: F401
+                                            options_from_config, options_hash, sequence_name, splits)
 from softennet.data.phantom.trajectory import make_trajectory
 from softennet.errors import DataError, UserError
 from softennet.paths import phantom_cache_root
@@ -440,12 +440,3 @@ def ensure_phantom(options: PhantomOptions, cache_root: Union[str, Path, None] =
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return final
-
-
-def options_from_config(phantom_cfg) -> PhantomOptions:
-    """:class:`PhantomOptions` from a ``softennet.config.PhantomConfig`` (or a dict of its fields)."""
-    get = phantom_cfg.get if isinstance(phantom_cfg, dict) else lambda k, d=None: getattr(phantom_cfg, k, d)
-    return PhantomOptions(seed=int(get("seed", 0)), sequences=int(get("sequences", 9)), frames=int(get("frames", 60)),
-                          size=int(get("size", 256)), camera=str(get("camera", "pinhole")),
-                          fov_deg=get("fov_deg", None), xi=float(get("xi", 0.4)), alpha=float(get("ds_alpha", 0.55)),
-                          principal_offset=tuple(get("principal_offset", (0.0, 0.0))))
