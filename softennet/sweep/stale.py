@@ -37,7 +37,7 @@ class Staleness:
         """A few words for a table footnote: what changed, since which commit."""
         since = f" since commit {self.commit[:8]}" if self.commit else ""
         if self.reason.startswith("no fingerprint"):
-            return f"no code digest recorded (trained{' at commit ' + self.commit[:8] if self.commit else ''})"
+            return "no code digest recorded" + (f" (trained at commit {self.commit[:8]})" if self.commit else "")
         what = " and ".join(k for k in ("code", "data") if getattr(self, k))
         return f"{what} changed{since}"
 
