@@ -49,11 +49,13 @@ PACKAGE_ROOT = Path(__file__).resolve().parent
 FINGERPRINT_FILE = "fingerprint.json"
 DIGEST_LENGTH = 16
 
-# paths relative to the package root; a folder means every *.py below it
+# paths relative to the package root; a folder means every source file below it (CODE_SUFFIXES)
 CODE_DEPENDENCIES = (
     "nets", "geometry", "data", "losses.py", "metrics.py", "metric_registry.py", "train.py",
-    "checkpoint.py", "config.py",
+    "checkpoint.py", "config.py", "run_eval.py", "frames_csv.py", "pseudo.py",
 )
+# Python is digested by its syntax; any other source (a C++ kernel) by its bytes
+CODE_SUFFIXES = (".py", ".cpp")
 CODE_EXCLUDED = ("data/phantom",)  # covered by RENDER_VERSION in the data fingerprint
 
 DATA_SUFFIXES = frozenset((".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr", ".txt", ".json",
@@ -108,8 +110,8 @@ def code_files(root: Union[str, Path, None] = None) -> list[Path]:
     for dep in CODE_DEPENDENCIES:
         path = root / dep
         if path.is_dir():
-            files += [p for p in path.rglob("*.py")
-                      if not any(p.relative_to(root).as_posix().startswith(ex + "/") for ex in CODE_EXCLUDED)]
+            files += [p for p in path.rglob("*") if p.suffix in CODE_SUFFIXES
+                      and not any(p.relative_to(root).as_posix().startswith(ex + "/") for ex in CODE_EXCLUDED)]
         elif path.is_file():
             files.append(path)
         else:
@@ -122,7 +124,10 @@ def _code_digest(root: Path, stamp: tuple) -> str:
     h = hashlib.sha256()
     for rel in code_files(root):
         h.update(rel.as_posix().encode() + b"\0")
-        h.update(source_digest((root / rel).read_text(encoding="utf-8"), str(root / rel)).encode() + b"\n")
+        path = root / rel
+        digest = (source_digest(path.read_text(encoding="utf-8"), str(path)) if rel.suffix == ".py"
+                  else hashlib.sha256(path.read_bytes()).hexdigest())
+        h.update(digest.encode() + b"\n")
     return h.hexdigest()[:DIGEST_LENGTH]
 
 

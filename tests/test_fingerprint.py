@@ -51,6 +51,12 @@ def test_the_code_digest_follows_a_statement_in_a_copy_of_the_package(tmp_path):
     losses.write_text(text)
     (copy / "report" / "build.py").write_text((copy / "report" / "build.py").read_text() + "\n_X = 2\n")
     assert F.code_digest(copy) == digest  # the report is not a code dependency of a run
+    kernel = copy / "nets" / "kernel.cpp"  # a native source is digested by its bytes
+    kernel.write_text("// v1\n")
+    with_kernel = F.code_digest(copy)
+    assert with_kernel != digest and "nets/kernel.cpp" in {p.as_posix() for p in F.code_files(copy)}
+    kernel.write_text("// v2\n")
+    assert F.code_digest(copy) != with_kernel
 
 
 def test_phantom_fingerprint_follows_its_options_and_render_version(monkeypatch):
