@@ -17,11 +17,12 @@ from pathlib import Path
 from typing import Optional
 
 from softennet.data import labels as L
+from softennet.metric_registry import group_metrics
 from softennet.report.aggregate import MISSING, RunResult, Table, aggregate_table
 from softennet.runfiles import read_json
 from softennet.sweep.state import RunState
 
-LABEL_COLUMNS = ["lumen_iou", "mean_iou"]
+LABEL_COLUMNS = [m.name for m in group_metrics("lumen")]  # the IoUs of the labels against the truth
 SPLIT_ORDER = ("train", "val", "test")
 
 
