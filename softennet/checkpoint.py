@@ -5,9 +5,15 @@ A checkpoint file holds one dict::
     {"format": FORMAT, "meta": CheckpointMeta as a dict, "model": the network's state_dict,
      "weighting": the TaskWeighting's state_dict or None, "training": dict or None}
 
-``training`` is the trainer's resumable state (optimiser, LR scheduler, AMP scaler, RNG states,
+``training`` is the trainer's resumable state (optimiser, LR scheduler, gradient scaler, RNG states,
 position in the epoch, length of ``metrics.jsonl``); only an unfinished ``last.pt`` has it.
 ``best.pt`` and a finished ``last.pt`` (``meta.complete``) hold weights only.
+
+A file may hold no weights of its own but name a sibling that holds the same weights
+(``"weights_of": "best"``, ``"model": None``): a finished ``last.pt`` whose final weights are
+``best.pt``'s (every run with ``eval.best_metric: last``, or whose last evaluation was its best) so
+that a finished run does not store its weights twice. :func:`read_checkpoint` resolves it, checking
+that the sibling is from the same step.
 
 Epochs have one meaning each:
 
@@ -18,7 +24,8 @@ Epochs have one meaning each:
   ``epochs_completed == best_epoch + 1``).
 
 Checkpoints of the earlier flat layout (keys ``epoch`` (= epochs completed), ``global_step``,
-``best_value``, ... beside ``model``) are read as well.
+``best_value``, ... beside ``model``) and of format ``softennet-checkpoint/2`` (no ``weights_of``,
+no ``precision``) are read as well.
 """
 from __future__ import annotations
 
@@ -35,7 +42,8 @@ from softennet.losses import TaskWeighting, build_weighting
 from softennet.nets.build import SoftEnNet, build_model
 from softennet.runfiles import atomic_torch_save
 
-FORMAT = "softennet-checkpoint/2"
+FORMAT = "softennet-checkpoint/3"
+_READABLE_FORMATS = ("softennet-checkpoint/2", FORMAT)
 WHICH = ("best", "last")
 # the resumable state of the flat layout, moved under "training" by this one
 _FLAT_TRAINING_KEYS = ("optimizer", "scheduler", "scaler", "rng", "step_in_epoch", "data_order", "jsonl_lines")
@@ -58,8 +66,9 @@ class CheckpointMeta:
     best_epoch: Optional[int]       # 0-based index of the evaluated epoch kept as best.pt (None: none yet)
     config_hash: str                # the run's id, config_hash of its configuration
     camera_model: str               # "pinhole" | "double_sphere", the training data's camera
-    complete: bool = False          # training finished and metrics.json written; weights only
+    complete: bool = False          # training finished (every epoch trained); weights only
     wall_s: Optional[float] = None  # training wall time so far (s); None where a flat-layout file lacks it
+    precision: Optional[str] = None  # fp32 | bf16 | fp16 the weights were trained in; None: older files
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -86,6 +95,7 @@ class Checkpoint:
     model: dict                      # SoftEnNet state_dict
     weighting: Optional[dict]        # TaskWeighting state_dict, None without learned weighting
     training: Optional[dict] = None  # the trainer's resumable state (unfinished last.pt only)
+    weights_path: Optional[Path] = None  # the file the weights were read from, when not ``path``
 
 
 @dataclass
@@ -111,11 +121,23 @@ def checkpoint_path(run_dir: Union[str, Path], which: str) -> Path:
     return Path(run_dir) / "checkpoints" / f"{which}.pt"
 
 
-def save_checkpoint(path: Union[str, Path], meta: CheckpointMeta, model_state: dict,
-                    weighting_state: Optional[dict] = None, training: Optional[dict] = None) -> None:
-    """Write one checkpoint atomically (a crash leaves the previous file intact)."""
+def save_checkpoint(path: Union[str, Path], meta: CheckpointMeta, model_state: Optional[dict],
+                    weighting_state: Optional[dict] = None, training: Optional[dict] = None, *,
+                    weights_of: Optional[str] = None) -> None:
+    """Write one checkpoint atomically (a crash leaves the previous file intact).
+
+    ``weights_of`` ("best" | "last"): instead of ``model_state`` / ``weighting_state`` (both None then),
+    the sibling checkpoint in the same folder that holds these weights (written at the same step).
+    """
+    if (model_state is None) == (weights_of is None):
+        raise ValueError("save_checkpoint: give either model_state or weights_of, not both or neither")
+    if weights_of is not None:
+        if weights_of not in WHICH or Path(path).stem == weights_of:
+            raise ValueError(f"save_checkpoint: weights_of must name the other checkpoint of {WHICH}, got {weights_of!r}")
+        if weighting_state is not None:
+            raise ValueError("save_checkpoint: weights_of takes the task weighting from the sibling too")
     state = {"format": FORMAT, "meta": meta.to_dict(), "model": model_state, "weighting": weighting_state,
-             "training": training}
+             "training": training, "weights_of": weights_of}
     atomic_torch_save(state, Path(path))
 
 
@@ -136,12 +158,29 @@ def read_checkpoint(path: Union[str, Path], map_location: Device = "cpu") -> Che
     if not isinstance(state, dict) or "model" not in state:
         got = sorted(state) if isinstance(state, dict) else type(state).__name__
         raise CheckpointError(f"{path}: expected a dict with key 'model' (a state_dict), got {got}")
-    if state.get("format") == FORMAT:
+    if state.get("format") in _READABLE_FORMATS:
         meta = CheckpointMeta.from_dict(state.get("meta"), path)
+        if state.get("weights_of"):
+            return _with_sibling_weights(path, meta, state, map_location)
         return Checkpoint(path, meta, state["model"], state.get("weighting"), state.get("training"))
     if "format" not in state and "epoch" in state:
         return _from_flat_layout(path, state)
     raise CheckpointError(f"{path}: unknown checkpoint format {state.get('format')!r} (expected {FORMAT!r})")
+
+
+def _with_sibling_weights(path: Path, meta: CheckpointMeta, state: dict, map_location: Device) -> Checkpoint:
+    """A checkpoint whose weights are its sibling's (``weights_of``): read them from there, after
+    checking that the sibling holds weights of the same step."""
+    sibling_path = path.with_name(f"{state['weights_of']}.pt")
+    if not sibling_path.is_file():
+        raise CheckpointError(f"{path}: its weights are in {sibling_path.name}, which is missing")
+    sibling = read_checkpoint(sibling_path, map_location)
+    if sibling.weights_path is not None or (sibling.meta.global_step, sibling.meta.epochs_completed) != (
+            meta.global_step, meta.epochs_completed):
+        raise CheckpointError(f"{path}: its weights are in {sibling_path.name}, but that file holds the weights "
+                              f"of step {sibling.meta.global_step} (epochs {sibling.meta.epochs_completed}), not "
+                              f"step {meta.global_step} (epochs {meta.epochs_completed})")
+    return Checkpoint(path, meta, sibling.model, sibling.weighting, state.get("training"), weights_path=sibling_path)
 
 
 def _from_flat_layout(path: Path, state: dict) -> Checkpoint:

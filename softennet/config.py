@@ -131,6 +131,8 @@ class DataConfig(_Strict):
     max_train_pairs: Optional[int] = None  # cap (deterministic subset) for CPU-sized runs
     max_eval_frames: Optional[int] = None
     num_workers: int = 0
+    # decoded frames kept in memory per split (MiB; 0: decode every item from its files)
+    frame_cache_mb: int = Field(default=1024, ge=0)
     # frames only: [start, stop) frame indices of each sequence (a video's decoded frame index; an image
     # folder's position in natural order); stop null = to the end
     frame_range: Optional[tuple[int, Optional[int]]] = None
@@ -281,7 +283,18 @@ class TrainConfig(_Strict):
     eval_every_epochs: int = 1
     checkpoint_every_steps: int = 200
     log_every_steps: int = 10
-    amp: bool = True  # autocast on CUDA only
+    # the networks' autocast dtype (softennet/precision.py): fp32 | bf16 | fp16 (CUDA only, with a
+    # gradient scaler) | auto (bf16 where the CPU or GPU has it natively, else fp16 on CUDA, else fp32).
+    # Part of the run id; the resolved choice is recorded in env.json
+    precision: Literal["fp32", "bf16", "fp16", "auto"] = "auto"
+
+    @model_validator(mode="before")
+    @classmethod
+    def _removed_amp(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "amp" in data:
+            raise ValueError("amp: removed; use train.precision: fp32 | bf16 | fp16 | auto (amp: true was "
+                             "float16 autocast on CUDA only: precision fp16 on CUDA; amp: false: precision fp32)")
+        return data
 
 
 LAST_CHECKPOINT = "last"  # eval.best_metric: keep the latest evaluation's checkpoint
@@ -352,6 +365,7 @@ NON_RESULT_KEYS = (
     "data.root",
     "data.cache_dir",
     "data.num_workers",
+    "data.frame_cache_mb",
     "device",
     "threads",
     "train.log_every_steps",

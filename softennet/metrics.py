@@ -17,6 +17,7 @@
 """
 from __future__ import annotations
 
+import inspect
 from typing import Any, Callable, Optional, Sequence, Union
 
 import numpy as np
@@ -223,13 +224,15 @@ def _depth_values(model, disp: torch.Tensor, batch: dict) -> dict[str, list]:
 
 
 def _photometric_values(model, target: torch.Tensor, disp: torch.Tensor, batch: dict, camera_model: str,
-                        device) -> dict[str, list]:
+                        device, target_features: Optional[torch.Tensor] = None) -> dict[str, list]:
     """Each frame's photometric error of the predicted warp and of the unwarped source (see evaluate);
-    None for a frame whose warp lands nowhere in the source."""
+    None for a frame whose warp lands nowhere in the source. ``target_features``: the target's depth
+    encoding from the forward pass, so the pose does not encode the target a second time."""
     source = batch["source"].to(device).float()
     depth = model.depth(_resize(disp, target.shape[-2:]))
     after = batch.get("source_after")
-    T_t2s = model.pose(target, source, source_after=None if after is None else after.to(device))
+    reuse = {} if target_features is None else {"target_features": target_features}
+    T_t2s = model.pose(target, source, source_after=None if after is None else after.to(device), **reuse)
     warped = view_synthesis(source, depth, T_t2s, batch["cam"].to(device).float(), model=camera_model)
     mask = warped["mask"].float().flatten(1)                          # (B, H*W)
     support = mask.sum(1)
@@ -251,6 +254,14 @@ def _lumen_values(logits: torch.Tensor, labels: torch.Tensor) -> dict[str, list]
     return {name: values.tolist() for name, values in zip(LUMEN_COUNTS, counts)}
 
 
+def _takes(fn: Callable, name: str) -> bool:
+    """Whether the callable ``fn`` has a parameter ``name`` (models of the nets contract may not)."""
+    try:
+        return name in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 def batch_frame_values(model, batch: dict, camera_model: str, device) -> dict[str, list]:
     """Run ``model`` on one batch; return its per-frame values, not yet averaged.
 
@@ -266,12 +277,16 @@ def batch_frame_values(model, batch: dict, camera_model: str, device) -> dict[st
         lumen (``lumen_logits``): ``tp``, ``fp``, ``fn``, ``tn`` pixel counts.
     """
     image = batch["target"].to(device).float()
-    out = model(image)
+    with_pose = hasattr(model, "pose") and "source" in batch and "cam" in batch
+    reuse = with_pose and _takes(model.forward, "return_features") and _takes(model.pose, "target_features")
+    out = dict(model(image, return_features=True) if reuse else model(image))
+    features = out.pop("pose_features", None)
     values: dict[str, list] = {}
     if "disp" in out:
         values.update(_depth_values(model, out["disp"][0], batch))
-        if hasattr(model, "pose") and "source" in batch and "cam" in batch:
-            values.update(_photometric_values(model, image, out["disp"][0], batch, camera_model, device))
+        if with_pose:
+            values.update(_photometric_values(model, image, out["disp"][0], batch, camera_model, device,
+                                              target_features=features))
     if "lumen_logits" in out:
         values.update(_lumen_values(out["lumen_logits"].float(), batch["lumen_target"]))
     return values

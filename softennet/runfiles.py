@@ -199,8 +199,13 @@ def git_info(start: Path | None = None) -> dict:
     return {"commit": commit or None, "dirty": dirty if commit else None}
 
 
-def env_info(device: Any = None) -> dict:
-    """Versions, host and device of this process: what ``env.json`` records."""
+def env_info(device: Any = None, precision: Optional[dict] = None) -> dict:
+    """Versions, host and device of this process: what ``env.json`` records.
+
+    Also ``torch_threads`` (torch's CPU thread count), ``cpu_features`` (the instruction sets that
+    matter for numerics, :func:`softennet.precision.cpu_features`) and, when given, ``precision``
+    (the run's resolved training precision: ``name``, ``requested``, ``reason``).
+    """
     import importlib.metadata as md
 
     versions = {}
@@ -212,6 +217,11 @@ def env_info(device: Any = None) -> dict:
     info = {"git": git_info(), "python": platform.python_version(), "platform": platform.platform(),
             "host": socket.gethostname(), "cpu_count": os.cpu_count(), "versions": versions,
             "device": str(device) if device is not None else None}
+    if precision is not None:
+        info["precision"] = dict(precision)
+    from softennet.precision import cpu_features
+
+    info["cpu_features"] = cpu_features()
     try:
         import torch
 

@@ -21,18 +21,27 @@ them first, or reuses them (:mod:`softennet.pseudo`; a run directory named by ``
 its id before this run's id is taken).
 
 Checkpoints are written and read through :mod:`softennet.checkpoint` (their layout and the
-meaning of their epoch fields are documented there). ``best.pt`` holds weights only (model, task
-weighting and the metadata: epochs completed, global step, the selection value), since nothing
-resumes from it. ``last.pt`` holds the full training state while the run is in progress; once
-``metrics.json`` is written it is rewritten to the same weights-only form holding the final epoch's
-weights (``complete=True``), as a finished run's optimiser state can never be used again (another
-epoch count is another configuration). That keeps a finished two-task run at about a third of the
-disk it would need.
+meaning of their epoch fields are documented there). The policy (what resuming and evaluation need,
+no more):
+
+- ``last.pt`` with the full training state every ``train.checkpoint_every_steps`` steps and at the
+  end of every epoch but the last, never twice for one step;
+- ``best.pt`` (weights only: model, task weighting, metadata) when an evaluation is the best so far;
+  with ``eval.best_metric: last`` only at the final evaluation (it always wins, so an earlier
+  ``best.pt`` would only be overwritten);
+- at the end of the last epoch ``last.pt`` becomes weights only (``complete=True``, before the test
+  evaluation), as a finished run's optimiser state can never be used again (another epoch count is
+  another configuration); where those final weights are ``best.pt``'s it holds none of its own but
+  names ``best.pt`` (``weights_of``), so a finished run stores its weights once.
+
+Precision (:mod:`softennet.precision`, ``train.precision``): the networks run under autocast at the
+resolved precision; their outputs are cast to float32 before view synthesis and the losses, and the
+weights, task weights, optimiser state and evaluation stay float32. Evaluation runs in float32.
 
 An interrupted run resumes from ``checkpoints/last.pt``: model, optimiser, schedulers, task weights,
-AMP scaler, RNG states, epochs completed, position in the epoch's data order and the length of
-``metrics.jsonl`` at that moment are restored, so a resumed CPU run ends with the same numbers as an
-uninterrupted one.
+gradient scaler, RNG states, epochs completed, position in the epoch's data order, the precision and
+the length of ``metrics.jsonl`` at that moment are restored, so a resumed CPU run ends with the same
+numbers as an uninterrupted one.
 """
 from __future__ import annotations
 
@@ -50,7 +59,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch.utils.data import DataLoader, Subset
 
 from softennet.checkpoint import CheckpointError, CheckpointMeta, load_weights, read_checkpoint, save_checkpoint
-from softennet.config import Config, config_hash, dump_yaml, load_config
+from softennet.config import LAST_CHECKPOINT, Config, config_hash, dump_yaml, load_config
 from softennet.data.pairs import build_datasets
 from softennet.errors import UserError
 from softennet.fingerprint import run_fingerprint, write_run_fingerprint
@@ -59,6 +68,7 @@ from softennet.frames_csv import FRAMES_FILE, write_frame_table
 from softennet.metrics import evaluate, evaluate_frames, frame_table_rows
 from softennet.nets.build import build_model
 from softennet.pseudo import ensure_pseudo_labels, resolve_source
+from softennet.precision import Precision, PrecisionError, network_autocast, resolve_precision, to_float32
 from softennet.runfiles import append_jsonl, atomic_write_text, env_info, truncate_jsonl
 from softennet.tblog import TrainLog
 
@@ -161,6 +171,8 @@ class Trainer:
         check_lumen_supervision(cfg)
         self.datasets = build_datasets(cfg.data, seed=cfg.seed)
         self.camera_model = self.datasets["train"].camera_model
+        if cfg.data.num_workers > 0:  # decoded once here, shared by the forked DataLoader workers
+            self.datasets["train"].preload()
         self.model = build_model(cfg.model).to(self.device)
         self.has_depth = "depth" in cfg.model.tasks
         self.weighting = build_weighting(cfg.loss, cfg.model.tasks)
@@ -173,8 +185,7 @@ class Trainer:
         self.optimizer = torch.optim.Adam(groups, lr=cfg.optim.lr)
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
             self.optimizer, milestones=cfg.optim.lr_milestones, gamma=cfg.optim.lr_gamma)
-        self.use_amp = cfg.train.amp and self.device.type == "cuda"
-        self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
+        self._set_precision(resolve_precision(cfg.train.precision, self.device.type))
 
         n_train = len(self.datasets["train"])
         if n_train == 0:
@@ -188,12 +199,17 @@ class Trainer:
         self.best_epoch: Optional[int] = None
         self.wall_s = 0.0
 
+    def _set_precision(self, precision: Precision) -> None:
+        """Use ``precision`` for the networks (a gradient scaler only for fp16)."""
+        self.precision = precision
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=precision.uses_scaler)
+
     # -- checkpoints -----------------------------------------------------------------------
     def _meta(self, complete: bool = False) -> CheckpointMeta:
         return CheckpointMeta(epochs_completed=self.epochs_completed, global_step=self.global_step,
                               best_value=self.best_value, best_epoch=self.best_epoch,
                               config_hash=config_hash(self.cfg), camera_model=self.camera_model,
-                              complete=complete, wall_s=self.wall_s)
+                              complete=complete, wall_s=self.wall_s, precision=self.precision.name)
 
     def _weighting_state(self) -> Optional[dict]:
         return self.weighting.state_dict() if self.weighting is not None else None
@@ -216,11 +232,14 @@ class Trainer:
         save_checkpoint(self.ckpt_dir / f"{name}.pt", self._meta(), self.model.state_dict(),
                         self._weighting_state(), training)
 
-    def _final_weights(self) -> tuple[dict, Optional[dict]]:
-        """The weights as training left them, copied (loading best.pt afterwards overwrites them in place)."""
-        clone = lambda state: {k: v.detach().clone() for k, v in state.items()}
-        weighting = self._weighting_state()
-        return clone(self.model.state_dict()), (clone(weighting) if weighting is not None else None)
+    def save_final(self, weights_in_best: bool) -> None:
+        """``last.pt`` once every epoch is trained: weights only (``complete``), or, when
+        ``weights_in_best`` (best.pt was just written from these weights), a reference to best.pt."""
+        path = self.ckpt_dir / "last.pt"
+        if weights_in_best:
+            save_checkpoint(path, self._meta(complete=True), None, weights_of="best")
+        else:
+            save_checkpoint(path, self._meta(complete=True), self.model.state_dict(), self._weighting_state())
 
     def try_resume(self) -> bool:
         path = self.ckpt_dir / "last.pt"
@@ -238,7 +257,8 @@ class Trainer:
         self.epochs_completed, self.global_step = meta.epochs_completed, meta.global_step
         self.best_value, self.best_epoch = meta.best_value, meta.best_epoch
         self.wall_s = meta.wall_s or 0.0
-        if meta.complete:  # a finished run: nothing left to train, only to evaluate again
+        self._keep_precision(meta.precision, path)
+        if meta.complete:  # training finished: nothing left to train, only to evaluate (again)
             self.log(f"{path}: run already complete after {self.epochs_completed} epochs; evaluating again")
             return True
         if ckpt.training is None:
@@ -247,6 +267,19 @@ class Trainer:
         self._restore_training(ckpt.training)
         self.log(f"resumed from {path} after {self.epochs_completed} epochs, step {self.global_step}")
         return True
+
+    def _keep_precision(self, trained_in: Optional[str], path: Path) -> None:
+        """A resumed run goes on in the precision it was trained in (``auto`` may resolve otherwise
+        on another machine); an explicit ``train.precision`` never differs (it is part of the id)."""
+        if trained_in is None or trained_in == self.precision.name:
+            return
+        try:
+            kept = resolve_precision(trained_in, self.device.type)
+        except PrecisionError as exc:
+            raise CheckpointError(f"{path}: trained in {trained_in}, which this device cannot continue ({exc})") from None
+        self.log(f"train.precision {self.cfg.train.precision}: keeping {trained_in}, the precision {path} was "
+                 f"trained in (this machine would pick {self.precision.name})")
+        self._set_precision(Precision(trained_in, self.cfg.train.precision, f"kept from {path.name}"))
 
     def _restore_training(self, training: dict) -> None:
         self.optimizer.load_state_dict(training["optimizer"])
@@ -257,18 +290,26 @@ class Trainer:
         truncate_jsonl(self.jsonl, training["jsonl_lines"])
 
     # -- one step --------------------------------------------------------------------------
-    def _forward_losses(self, batch: dict) -> dict:
+    def _forward_networks(self, batch: dict) -> tuple[dict, dict, Optional[torch.Tensor]]:
+        """The networks on one batch, under autocast at the run's precision: (outputs of the targets,
+        of the sources, T_t2s (B, 4, 4) or None), every floating tensor cast to float32."""
         target, source = batch["target"], batch["source"]
-        # both frames in one batch through the networks; the pose decoder reuses their depth encoding
-        both = self.model(torch.cat([target, source], 0), return_features=self.has_depth)
-        n = target.shape[0]
-        outputs_t = {k: ([d[:n] for d in v] if isinstance(v, list) else v[:n]) for k, v in both.items()}
-        outputs_s = {k: ([d[n:] for d in v] if isinstance(v, list) else v[n:]) for k, v in both.items()}
-        T_t2s = None
-        if self.has_depth:
-            T_t2s = self.model.pose(target, source, target_features=outputs_t.pop("pose_features"),
-                                    source_features=outputs_s.pop("pose_features"),
-                                    source_after=batch.get("source_after"))
+        with network_autocast(self.precision, self.device.type):
+            # both frames in one batch through the networks; the pose decoder reuses their depth encoding
+            both = self.model(torch.cat([target, source], 0), return_features=self.has_depth)
+            n = target.shape[0]
+            outputs_t = {k: ([d[:n] for d in v] if isinstance(v, list) else v[:n]) for k, v in both.items()}
+            outputs_s = {k: ([d[n:] for d in v] if isinstance(v, list) else v[n:]) for k, v in both.items()}
+            T_t2s = None
+            if self.has_depth:  # the pose decoder's convolutions autocast, its geometry float32
+                T_t2s = self.model.pose(target, source, target_features=outputs_t.pop("pose_features"),
+                                        source_features=outputs_s.pop("pose_features"),
+                                        source_after=batch.get("source_after"))
+        return to_float32(outputs_t), to_float32(outputs_s), T_t2s
+
+    def _forward_losses(self, batch: dict) -> dict:
+        outputs_t, outputs_s, T_t2s = self._forward_networks(batch)
+        # outside autocast: view synthesis, the losses and the task weights in float32
         return compute_losses(batch, outputs_t, outputs_s, T_t2s, self.cfg.loss, self.camera_model,
                               weighting=self.weighting, model_cfg=self.cfg.model)
 
@@ -281,8 +322,7 @@ class Trainer:
     def train_step(self, batch: dict) -> dict:
         self.model.train()
         batch = _to_device(batch, self.device)
-        with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.use_amp):
-            losses = self._forward_losses(batch)
+        losses = self._forward_losses(batch)
         self._check_finite(losses)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(losses["total"]).backward()
@@ -357,15 +397,19 @@ class Trainer:
                 self.tb.train(record)
                 t_last, pairs_since = now, 0
             reporter.step(epoch, self.global_step, scalars, pairs_per_s)
-            if self.global_step % cfg.train.checkpoint_every_steps == 0:
+            # the epoch's last step is saved by _end_epoch
+            if self.global_step % cfg.train.checkpoint_every_steps == 0 and self.step_in_epoch < self.steps_per_epoch:
                 self.save("last")
 
     def _end_epoch(self, epoch: int) -> None:
-        """After epoch ``epoch``: step the LR schedule, evaluate when due, keep best.pt, save last.pt."""
+        """After epoch ``epoch``: step the LR schedule, evaluate when due, keep best.pt, save last.pt
+        (the checkpoint policy of the module docstring)."""
         cfg = self.cfg
+        final = epoch + 1 == cfg.train.epochs
+        best_saved = False
         self.scheduler.step()
         val = None
-        if (epoch + 1) % cfg.train.eval_every_epochs == 0 or epoch + 1 == cfg.train.epochs:
+        if (epoch + 1) % cfg.train.eval_every_epochs == 0 or final:
             val = self.evaluate(cfg.eval.val_split)
             append_jsonl(self.jsonl, {"kind": "val", "epoch": epoch, "step": self.global_step,
                                       "split": cfg.eval.val_split, **val})
@@ -375,14 +419,18 @@ class Trainer:
                 self.best_value = val.get(cfg.eval.best_metric)
                 self.best_epoch = epoch
                 self.epochs_completed, self.step_in_epoch = epoch + 1, 0
-                self.save("best")
+                if final or cfg.eval.best_metric != LAST_CHECKPOINT:
+                    self.save("best")
+                    best_saved = True
         self.epochs_completed, self.step_in_epoch = epoch + 1, 0
-        self.save("last")
+        if final:
+            self.save_final(weights_in_best=best_saved)
+        else:
+            self.save("last")
         if val is not None:  # after last.pt: an attempt stopped before it re-evaluates, never logs twice
             self.tb.evaluation(self.global_step, val, self.model, self.datasets[cfg.eval.val_split], self.device)
 
     def finish(self) -> dict:
-        final_model, final_weighting = self._final_weights()
         best = self.ckpt_dir / "best.pt"
         if best.exists():
             load_weights(read_checkpoint(best, map_location=self.device), self.model, self.weighting)
@@ -397,9 +445,6 @@ class Trainer:
                   "global_step": self.global_step, "train_wall_s": round(self.wall_s, 3),
                   "camera_model": self.camera_model}
         atomic_write_text(self.run_dir / "metrics.json", json.dumps(result, indent=2, sort_keys=True))
-        # last.pt becomes the final weights only after metrics.json: a crash before that must still
-        # find the full training state
-        save_checkpoint(self.ckpt_dir / "last.pt", self._meta(complete=True), final_model, final_weighting)
         self.log("finished: " + ", ".join(f"{k}={v:.4f}" for k, v in test.items() if isinstance(v, float)))
         return result
 
@@ -460,11 +505,14 @@ def train(config: Union[Config, dict, str, Path], run_dir: Union[str, Path],
         ensure_pseudo_labels(cfg.data.lumen_labels, progress=False if callable(progress) else progress,
                              log=_Log(run_dir / "log.txt"), device=resolve_device(cfg.device))
     trainer = Trainer(cfg, run_dir, progress)
-    atomic_write_text(run_dir / "env.json", json.dumps(env_info(trainer.device), indent=2, sort_keys=True))
     resuming = (trainer.ckpt_dir / "last.pt").exists()
     changed = write_run_fingerprint(run_dir, run_fingerprint(cfg), resuming)  # code and data digests (fingerprint.py)
     if changed:
         trainer.log(changed)
     if not trainer.try_resume():
-        trainer.log(f"train_started id={config_hash(cfg)} device={trainer.device} pid={os.getpid()}")
+        trainer.log(f"train_started id={config_hash(cfg)} device={trainer.device} pid={os.getpid()} "
+                    f"precision={trainer.precision.name}")
+    # after resuming: a resumed run records the precision it goes on in
+    env = env_info(trainer.device, precision=trainer.precision.to_dict())
+    atomic_write_text(run_dir / "env.json", json.dumps(env, indent=2, sort_keys=True))
     return trainer.run()

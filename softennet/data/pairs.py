@@ -43,6 +43,10 @@ Lumen labels from another run. With ``data.lumen_labels`` the train and val item
 labels from that run's pseudo-label masks (:mod:`softennet.data.labels`, resized nearest to
 ``(H, W)``) instead of the dataset's; depth and pose follow ``data.train_labels`` as before, and the
 test split keeps the dataset's truth.
+
+Decoding. Each frame is decoded, resized and labelled once per dataset and kept as tensors
+(:class:`FrameCache`, up to ``data.frame_cache_mb`` MiB; frames beyond it are decoded per item), so an
+epoch after the first reads no image file. Items are copies: changing one never changes the cache.
 """
 from __future__ import annotations
 
@@ -228,6 +232,26 @@ def flip_allowed(model: str, cam, width: int) -> bool:
     return model == "pinhole" and abs(float(cam[2]) - (width - 1) / 2) <= FLIP_CX_TOLERANCE
 
 
+class FrameCache:
+    """Decoded frames of one dataset, ``(image (3, H, W) float32, depth (1, H, W) float32 cm, lumen
+    (H, W) int8, has_depth)`` by ``(sequence index, position)``, kept until ``budget_bytes`` are held."""
+
+    def __init__(self, budget_bytes: int):
+        self.budget_bytes = int(budget_bytes)
+        self.frames: dict[tuple[int, int], tuple] = {}
+        self.bytes = 0
+
+    def get(self, key: tuple[int, int]) -> Optional[tuple]:
+        return self.frames.get(key)
+
+    def put(self, key: tuple[int, int], image: torch.Tensor, depth: torch.Tensor, lumen: torch.Tensor,
+            has_depth: bool) -> None:
+        size = image.nbytes + depth.nbytes + lumen.numel()  # lumen kept as int8
+        if self.bytes + size <= self.budget_bytes:
+            self.frames[key] = (image, depth, lumen.to(torch.int8), has_depth)
+            self.bytes += size
+
+
 def _flip_seed(seed: int, epoch: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1)[0])
 
@@ -283,6 +307,7 @@ class PairDataset(Dataset):
         # data.lumen_labels: train and val lumen from another run's pseudo-labels (test keeps the truth)
         self.pseudo_lumen = data_cfg.lumen_labels is not None and split != "test"
         self._lumen_folder: Optional[Path] = None
+        self.frame_cache = FrameCache(int(data_cfg.frame_cache_mb) * 2**20)
 
     # -- bookkeeping ------------------------------------------------------------------------
     @property
@@ -333,6 +358,22 @@ class PairDataset(Dataset):
         return f"{seq.name} frame {seq.frame_ids[t]} <- {seq.frame_ids[s]}"
 
     # -- loading ----------------------------------------------------------------------------
+    def preload(self) -> None:
+        """Decode every frame the items use into the cache now (within its budget), e.g. before
+        DataLoader workers fork, so that they share it instead of each decoding its own."""
+        for si, t, srcs in self.items:
+            for pos in (t, *srcs):
+                self._cached_frame(si, pos)
+
+    def _cached_frame(self, si: int, pos: int):
+        """Frame ``pos`` of sequence ``si`` (see :meth:`_frame`), from the cache when it is there."""
+        hit = self.frame_cache.get((si, pos))
+        if hit is None:
+            hit = self._frame(self.sequences[si], pos)
+            self.frame_cache.put((si, pos), *hit)
+        img, depth, lumen, has = hit
+        return img.clone(), depth.clone(), lumen.to(torch.int64, copy=True), has
+
     def _frame(self, seq: R.Sequence, pos: int):
         img = torch.from_numpy(R.load_frame(seq, pos)).permute(2, 0, 1).contiguous()
         img = resize_image(img, self.size)
@@ -352,8 +393,9 @@ class PairDataset(Dataset):
         if not 0 <= index < len(self.items):
             raise IndexError(f"index {index} out of range for {len(self.items)} {self.split} pairs")
         seq, t, s = self.pair(index)
-        img_t, depth_t, lumen_t, has_dt = self._frame(seq, t)
-        img_s, depth_s, lumen_s, has_ds = self._frame(seq, s)
+        si = self.items[index][0]
+        img_t, depth_t, lumen_t, has_dt = self._cached_frame(si, t)
+        img_s, depth_s, lumen_s, has_ds = self._cached_frame(si, s)
         H0, W0 = seq.image_size
         cam = scale_cam(torch.as_tensor(seq.cam, dtype=torch.float64), self.size[1] / W0, self.size[0] / H0)
         has_pose = seq.poses is not None and not self.hide_truth

@@ -36,6 +36,8 @@ class PoseDecoder(nn.Module):
         return out[:, :3], out[:, 3:]
 
     def matrix(self, *features: torch.Tensor) -> torch.Tensor:
-        """The same as forward, as a (B, 4, 4) rigid transform."""
+        """The same as forward, as a (B, 4, 4) float32 rigid transform: the convolutions run in the
+        caller's autocast dtype, the rotation (and whatever geometry follows) in float32."""
         axis_angle, translation = self(*features)
-        return pose_vec_to_matrix(axis_angle, translation)
+        with torch.autocast(device_type=axis_angle.device.type, enabled=False):
+            return pose_vec_to_matrix(axis_angle.float(), translation.float())

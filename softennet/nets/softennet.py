@@ -125,8 +125,9 @@ class SoftEnNet(nn.Module):
         a4 = after.view(-1, 1, 1, 1)
         earlier = torch.where(a4, f_t, f_s)
         later = torch.where(a4, f_s, f_t)
-        T_forward = self.pose_decoder.matrix(earlier, later)  # T_{earlier -> later}
-        return torch.where(after.view(-1, 1, 1), T_forward, invert_pose(T_forward))
+        T_forward = self.pose_decoder.matrix(earlier, later)  # T_{earlier -> later}, float32
+        with torch.autocast(device_type=T_forward.device.type, enabled=False):  # geometry stays float32
+            return torch.where(after.view(-1, 1, 1), T_forward, invert_pose(T_forward))
 
     def depth(self, disp: torch.Tensor) -> torch.Tensor:
         """Disparity -> depth (cm) with this model's min/max depth."""

@@ -56,7 +56,8 @@ def collect(sweeps: list[dict], runs: list[dict], git: dict, now: Optional[_dt.d
     """Assemble the provenance record.
 
     ``sweeps``: dicts with name, path, spec_hash, preset, store, data (long description);
-    ``runs``: dicts with id, sweep, label, seed, state and, from ``env.json``, commit, dirty, device, host.
+    ``runs``: dicts with id, sweep, label, seed, state and, from ``env.json``, commit, dirty, device, host,
+    precision (the resolved training precision, fp32 | bf16 | fp16; None for runs that predate it).
     The sweeps' ``path`` and ``store`` are recorded by :func:`softennet.paths.portable_path`
     (relative to the working folder where they lie inside it), since reports are committed.
     """
@@ -65,6 +66,7 @@ def collect(sweeps: list[dict], runs: list[dict], git: dict, now: Optional[_dt.d
     now = now or _dt.datetime.now(_dt.timezone.utc)
     sweeps = [{**s, "path": portable_path(s["path"]), "store": portable_path(s["store"])} for s in sweeps]
     devices = sorted({r["device"] for r in runs if r.get("device")})
+    precisions = sorted({r["precision"] for r in runs if r.get("precision")})
     commits = sorted({r["commit"] for r in runs if r.get("commit")})
     return {
         "generated": now.isoformat(timespec="seconds"),
@@ -74,6 +76,7 @@ def collect(sweeps: list[dict], runs: list[dict], git: dict, now: Optional[_dt.d
         "datasets": sorted({s["data"] for s in sweeps}),
         "presets": sorted({s["preset"] for s in sweeps if s.get("preset")}),
         "devices": devices,
+        "precisions": precisions,
         "run_commits": commits,
         "runs": runs,
         "reference": "SoftEnNet paper (Mathew et al. 2023), Tables I-III, UCL 2019 synthetic test split; "
@@ -95,6 +98,7 @@ def summary_lines(prov: dict) -> list[tuple[str, str]]:
         ("Data (our runs)", "; ".join(prov["datasets"])),
         ("Preset", ", ".join(prov["presets"]) or "-"),
         ("Device", ", ".join(prov["devices"]) or "-"),
+        ("Training precision", ", ".join(prov.get("precisions") or []) or "-"),
         ("Runs", f"{len(prov['runs'])} ({n_done} done); trained at commit "
                  + (", ".join(c[:12] for c in prov["run_commits"]) or "-")),
         ("Paper numbers", prov["reference"]),
