@@ -1,8 +1,20 @@
-"""Training-step throughput (pairs/s) of the paper's variants, FLOPs per pair, and the fraction of this
-machine's measured matmul peak that a training step achieves.
+"""Training-step throughput (pairs/s) per pathway, size and precision, FLOPs per pair, and the
+fraction of this machine's measured matmul peak (of the same precision) that a training step reaches.
 
 The step timed is ``softennet.train.Trainer.train_step`` (the real one: both frames through the
-networks, pose, every loss, backward, Adam) on batches of the phantom.
+networks under the precision's autocast, pose, every loss in float32, backward, Adam) on a batch of
+the phantom, for the two-task model with each pathway (``none``: two disconnected networks, ``conv``:
+simple pathways, ``pac``: SoftEnNet). Rows: 64x64 (batch 8) and 256x256 (batch 4) on a CPU, in fp32
+and bf16; on CUDA 256x256 batch 20 (the paper's) in fp32 and the precision ``auto`` picks there
+(bf16, or fp16 with a gradient scaler), with the seconds one paper-scale epoch (12,530 pairs) takes.
+
+The peak of a precision is the best time of an n x n matmul in that dtype (:func:`matmul_peak_flops`),
+measured the same way for each. FLOPs come from ``torch.utils.flop_counter`` over one training step
+(matmuls and convolutions, forward and backward), so the fraction says how much of the step is
+dense-math-bound work running at the matmul rate; elementwise passes (PAC's kernels, the losses,
+the optimiser) count no FLOPs and only take time.
+
+CPU runs use one torch thread by default (what each of the sweep's two workers gets on 2 cores).
 """
 from __future__ import annotations
 
@@ -12,40 +24,45 @@ from pathlib import Path
 
 import torch
 
-VARIANTS = {
-    "baseline_depth": {"model.tasks": ["depth"], "model.pathway": "none"},
-    "simple_pathways": {"model.pathway": "conv"},
-    "softennet": {"model.pathway": "pac"},
+PATHWAYS = {
+    "none": {"model.pathway": "none"},
+    "conv": {"model.pathway": "conv"},
+    "pac": {"model.pathway": "pac"},
 }
+PAPER_EPOCH_PAIRS = 12530
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
-def matmul_peak_flops(device: str, n: int = 1024, repeats: int = 10) -> float:
-    """Float32 matmul FLOP/s measured here (the best of several runs of an n x n product)."""
-    a = torch.randn(n, n, device=device)
-    b = torch.randn(n, n, device=device)
+def _sync(device: str) -> None:
+    if device == "cuda":
+        torch.cuda.synchronize()
+
+
+def matmul_peak_flops(device: str, n: int = 1024, repeats: int = 10, dtype: torch.dtype = torch.float32) -> float:
+    """Matmul FLOP/s in ``dtype`` measured here (the best of ``repeats`` runs of an n x n product)."""
+    a = torch.randn(n, n, device=device).to(dtype)
+    b = torch.randn(n, n, device=device).to(dtype)
     for _ in range(2):
         a @ b
     best = float("inf")
     for _ in range(repeats):
-        if device == "cuda":
-            torch.cuda.synchronize()
+        _sync(device)
         t0 = time.perf_counter()
         a @ b
-        if device == "cuda":
-            torch.cuda.synchronize()
+        _sync(device)
         best = min(best, time.perf_counter() - t0)
     return 2 * n**3 / best
 
 
-def _trainer(size: int, batch: int, overrides: dict, device: str, root: Path):
+def _trainer(pathway: str, size: int, batch: int, precision: str, device: str, root: Path):
     from softennet.config import load_config
     from softennet.train import Trainer
 
     cfg = load_config("cpu", {
         "data.phantom": {"seed": 0, "sequences": 3, "frames": max(8, batch + 4), "size": size},
         "data.height": size, "data.width": size, "data.cache_dir": str(root / "cache"),
-        "train.batch_size": batch, "device": device, **overrides})
-    return Trainer(cfg, root / "run", progress=False)
+        "train.batch_size": batch, "train.precision": precision, "device": device, **PATHWAYS[pathway]})
+    return Trainer(cfg, root / f"run_{pathway}_{size}_{precision}", progress=False)
 
 
 def step_flops(trainer, batch: dict) -> float:
@@ -56,43 +73,88 @@ def step_flops(trainer, batch: dict) -> float:
     return float(counter.get_total_flops())
 
 
-def time_steps(trainer, batch: dict, steps: int, device: str) -> float:
-    """Median seconds per training step over ``steps`` steps (after one warm-up step)."""
+def time_steps(trainer, batch: dict, steps: int, device: str) -> tuple[float, float]:
+    """Median (wall, CPU) seconds per training step over ``steps`` steps (after one warm-up step).
+    The CPU seconds (this process) of a one-thread CPU step estimate its wall time on an idle core."""
     trainer.train_step(batch)
-    times = []
+    times, cpu = [], []
     for _ in range(steps):
-        if device == "cuda":
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
+        _sync(device)
+        t0, c0 = time.perf_counter(), time.process_time()
         trainer.train_step(batch)
-        if device == "cuda":
-            torch.cuda.synchronize()
+        _sync(device)
         times.append(time.perf_counter() - t0)
-    times.sort()
-    return times[len(times) // 2]
+        cpu.append(time.process_time() - c0)
+    return sorted(times)[len(times) // 2], sorted(cpu)[len(cpu) // 2]
 
 
-def run(quick: bool = False, device: str = "cpu") -> dict:
-    sizes = [(32, 2)] if quick else ([(64, 8), (256, 4)] if device == "cpu" else [(256, 20)])
+def _plan(quick: bool, device: str) -> tuple[list[tuple[int, int]], list[str]]:
+    """(size, batch) pairs and precisions to measure."""
+    from softennet.precision import resolve_precision
+
+    if device == "cuda":
+        auto = resolve_precision("auto", "cuda").name
+        return ([(64, 4)] if quick else [(256, 20)]), sorted({"fp32", auto}, key=list(DTYPES).index)
+    return ([(32, 2)] if quick else [(64, 8), (256, 4)]), ["fp32", "bf16"]
+
+
+def _row(trainer, batch: dict, pathway: str, size: int, precision: str, steps: int, device: str,
+         peaks: dict) -> dict:
+    batch_size = batch["target"].shape[0]
+    flops = step_flops(trainer, batch)
+    sec, cpu_sec = time_steps(trainer, batch, steps, device)
+    row = {"pathway": pathway, "size": size, "batch": batch_size, "precision": trainer.precision.name,
+           "pairs_per_s": round(batch_size / sec, 3), "step_s": round(sec, 4), "step_cpu_s": round(cpu_sec, 4),
+           "gflop_per_pair": round(flops / batch_size / 1e9, 3), "achieved_gflops": round(flops / sec / 1e9, 2),
+           "fraction_of_peak": round(flops / sec / peaks[trainer.precision.name], 3)}
+    if device == "cuda":
+        row["paper_epoch_s"] = round(PAPER_EPOCH_PAIRS / row["pairs_per_s"], 1)
+    return row
+
+
+def run(quick: bool = False, device: str = "cpu", threads: int | None = 1) -> dict:
+    """``threads``: torch CPU threads while measuring (restored after); None keeps torch's setting."""
+    previous = torch.get_num_threads()
+    if threads is not None and device == "cpu":
+        torch.set_num_threads(threads)
+    try:
+        return _run(quick, device)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _run(quick: bool, device: str) -> dict:
+    sizes, precisions = _plan(quick, device)
     steps = 2 if quick else 5
-    peak = matmul_peak_flops(device, n=256 if quick else 1024)
+    n = 256 if quick else (4096 if device == "cuda" else 1024)
+    peaks = {p: matmul_peak_flops(device, n=n, dtype=DTYPES[p]) for p in precisions}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for size, batch_size in sizes:
-            for name, overrides in VARIANTS.items():
-                trainer = _trainer(size, batch_size, overrides, device, Path(tmp) / f"{name}_{size}")
-                loader = torch.utils.data.DataLoader(trainer.datasets["train"], batch_size=batch_size)
-                batch = next(iter(loader))
-                flops = step_flops(trainer, batch)
-                sec = time_steps(trainer, batch, steps, device)
-                rows.append({"variant": name, "size": size, "batch": batch_size,
-                             "pairs_per_s": round(batch_size / sec, 3), "step_s": round(sec, 4),
-                             "gflop_per_pair": round(flops / batch_size / 1e9, 3),
-                             "achieved_gflops": round(flops / sec / 1e9, 2),
-                             "fraction_of_matmul_peak": round(flops / sec / peak, 3)})
-    out = {"rows": rows, "matmul_peak_gflops": round(peak / 1e9, 2), "device": device,
-           "torch_threads": torch.get_num_threads()}
-    if device == "cuda" and not quick:
-        sm = next(r for r in rows if r["variant"] == "softennet")
-        out["seconds_per_epoch_12530_pairs"] = round(12530 / sm["pairs_per_s"], 1)
+            for precision in precisions:
+                for pathway in PATHWAYS:
+                    trainer = _trainer(pathway, size, batch_size, precision, device, Path(tmp))
+                    loader = torch.utils.data.DataLoader(trainer.datasets["train"], batch_size=batch_size)
+                    rows.append(_row(trainer, next(iter(loader)), pathway, size, precision, steps, device, peaks))
+    out = {"rows": rows, "device": device, "torch_threads": torch.get_num_threads(),
+           **{f"matmul_peak_gflops_{p}": round(v / 1e9, 2) for p, v in peaks.items()},
+           "best_fraction_of_peak": max(r["fraction_of_peak"] for r in rows), "goal_fraction_of_peak": 0.4}
+    if "bf16" in precisions and "fp32" in precisions:
+        by = {(r["pathway"], r["size"], r["precision"]): r["pairs_per_s"] for r in rows}
+        out["bf16_speedup"] = {f"{p} {s}": round(by[(p, s, "bf16")] / by[(p, s, "fp32")], 3)
+                               for (p, s, prec) in by if prec == "fp32" and (p, s, "bf16") in by}
+    if device == "cuda":
+        out["gpu"] = torch.cuda.get_device_name(0)
     return out
+
+
+if __name__ == "__main__":
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_train", description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    print(json.dumps(run(args.quick, args.device, args.threads), indent=1))

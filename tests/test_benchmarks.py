@@ -5,6 +5,8 @@ Nothing here asserts a speed: only that each benchmark still works and reports i
 import json
 import math
 
+import pytest
+
 from benchmarks.__main__ import discover, main
 
 
@@ -23,7 +25,7 @@ def _positive_numbers(obj):
 
 def test_all_benchmarks_run_in_quick_mode(tmp_path):
     names = discover()
-    assert {"pac", "train", "inference", "phantom", "sweep"} <= set(names)
+    assert {"pac", "train", "inference", "phantom", "sweep", "overhead", "precision"} <= set(names)
     rc = main(["--quick", "--out", str(tmp_path)])
     results = json.loads((tmp_path / "results.json").read_text())
     failed = {n: r["error"].splitlines()[-1] for n, r in results["benchmarks"].items() if "error" in r}
@@ -31,9 +33,24 @@ def test_all_benchmarks_run_in_quick_mode(tmp_path):
     assert set(results["benchmarks"]) == set(names)
     assert results["machine"]["cpu_count"] >= 1 and "torch" in results["machine"]
     train = results["benchmarks"]["train"]
-    assert {r["variant"] for r in train["rows"]} == {"baseline_depth", "simple_pathways", "softennet"}
+    assert {(r["pathway"], r["precision"]) for r in train["rows"]} == {
+        (p, q) for p in ("none", "conv", "pac") for q in ("fp32", "bf16")}
     for row in train["rows"]:
-        assert row["pairs_per_s"] > 0 and row["gflop_per_pair"] > 0 and 0 < row["fraction_of_matmul_peak"]
+        assert row["pairs_per_s"] > 0 and row["gflop_per_pair"] > 0 and 0 < row["fraction_of_peak"]
+    # each precision's fraction is against that precision's own measured matmul peak
+    assert train["matmul_peak_gflops_fp32"] > 0 and train["matmul_peak_gflops_bf16"] > 0
+    row = train["rows"][-1]
+    assert row["fraction_of_peak"] == pytest.approx(
+        row["achieved_gflops"] / train[f"matmul_peak_gflops_{row['precision']}"], abs=2e-3)
+    overhead = results["benchmarks"]["overhead"]
+    phases = {r["phase"]: r for r in overhead["rows"]}
+    assert set(phases) == {"startup", "setup", "train_steps", "data", "val_eval", "test_eval", "checkpoints", "other"}
+    assert phases["train_steps"]["calls"] == overhead["steps"] == 4 and phases["val_eval"]["calls"] == 2
+    assert sum(r["share"] for r in overhead["rows"]) == pytest.approx(1.0, abs=0.01)
+    # a finished cpu-preset run (best_metric last) keeps its weights once: last.pt refers to best.pt
+    assert overhead["checkpoint_MB"]["last.pt"] < 0.1 < overhead["checkpoint_MB"]["best.pt"]
+    precision = results["benchmarks"]["precision"]
+    assert [r["precision"] for r in precision["rows"]] == ["fp32", "bf16"] and precision["speedup"] > 0
     _positive_numbers({k: v for k, v in results["benchmarks"].items()})
     md = (tmp_path / "results.md").read_text()
     for name in names:
