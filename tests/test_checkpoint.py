@@ -160,3 +160,43 @@ def test_load_run_errors_name_the_file(toy_run, tmp_path):
     (copy / "config.yaml").unlink()
     with pytest.raises(CheckpointError, match=rf"{copy / 'config.yaml'}: missing"):
         load_run(copy, "last")
+
+
+def test_a_checkpoint_can_name_its_siblings_weights(tmp_path):
+    """A finished last.pt whose weights are best.pt's holds none of its own; reading it gives best.pt's
+    weights, and a sibling from another step is refused (never the wrong weights silently)."""
+    torch.manual_seed(0)
+    net, weighting = nn.Linear(3, 2), TaskWeighting()
+    ckpts = tmp_path / "checkpoints"
+    ckpts.mkdir()
+    meta = CheckpointMeta(epochs_completed=2, global_step=6, best_value=None, best_epoch=1, config_hash="abc",
+                          camera_model="pinhole", complete=True, wall_s=1.0, precision="bf16")
+    save_checkpoint(ckpts / "best.pt", meta, net.state_dict(), weighting.state_dict())
+    save_checkpoint(ckpts / "last.pt", meta, None, weights_of="best")
+    assert (ckpts / "last.pt").stat().st_size < (ckpts / "best.pt").stat().st_size
+    last = read_checkpoint(ckpts / "last.pt")
+    assert last.meta == meta and last.meta.precision == "bf16" and last.weights_path == ckpts / "best.pt"
+    for key, value in net.state_dict().items():
+        assert torch.equal(last.model[key], value), key
+    assert torch.equal(last.weighting["rho"], weighting.state_dict()["rho"])
+    save_checkpoint(ckpts / "best.pt", CheckpointMeta(**{**meta.to_dict(), "global_step": 4}), net.state_dict(),
+                    weighting.state_dict())
+    with pytest.raises(CheckpointError, match=r"last\.pt: its weights are in best\.pt, but that file holds the "
+                                              r"weights of step 4 \(epochs 2\), not step 6"):
+        read_checkpoint(ckpts / "last.pt")
+    (ckpts / "best.pt").unlink()
+    with pytest.raises(CheckpointError, match=r"last\.pt: its weights are in best\.pt, which is missing"):
+        read_checkpoint(ckpts / "last.pt")
+    with pytest.raises(ValueError, match="either model_state or weights_of"):
+        save_checkpoint(ckpts / "last.pt", meta, net.state_dict(), weights_of="best")
+    with pytest.raises(ValueError, match="weights_of must name the other checkpoint"):
+        save_checkpoint(ckpts / "best.pt", meta, None, weights_of="best")
+
+
+def test_format_2_checkpoints_are_still_read(tmp_path):
+    net = nn.Linear(3, 2)
+    meta = {k: v for k, v in META.to_dict().items() if k != "precision"}
+    torch.save({"format": "softennet-checkpoint/2", "meta": meta, "model": net.state_dict(), "weighting": None,
+                "training": None}, tmp_path / "best.pt")
+    ckpt = read_checkpoint(tmp_path / "best.pt")
+    assert ckpt.meta.precision is None and ckpt.meta.global_step == 42 and ckpt.weights_path is None

@@ -327,6 +327,54 @@ def test_frames_without_depth_and_collate(tmp_path):
         train[len(train)]
 
 
+def test_frames_are_decoded_once_and_items_equal_the_uncached_ones(ucl, monkeypatch):
+    calls = {"frame": 0, "depth": 0}
+    real_frame, real_depth = R.load_frame, R.load_depth
+
+    def count(kind, fn):
+        def wrapped(*args, **kwargs):
+            calls[kind] += 1
+            return fn(*args, **kwargs)
+        return wrapped
+
+    monkeypatch.setattr(R, "load_frame", count("frame", real_frame))
+    monkeypatch.setattr(R, "load_depth", count("depth", real_depth))
+    cached = Pm.build_datasets(_cfg(ucl, "ucl2019"))["train"]
+    uncached = Pm.build_datasets(_cfg(ucl, "ucl2019", frame_cache_mb=0))["train"]
+    frames_used = {(si, pos) for si, t, srcs in cached.items for pos in (t, *srcs)}
+    for epoch in (0, 1):  # both source sides and other flips: the same frames
+        for ds in (cached, uncached):
+            ds.set_epoch(epoch)
+        for i in range(len(cached)):
+            a, b = cached[i], uncached[i]
+            for key, value in a.items():
+                assert torch.equal(torch.as_tensor(value), torch.as_tensor(b[key])), (epoch, i, key)
+    assert len(cached.frame_cache.frames) == len(frames_used)
+    per_uncached_item = 2 * 2 * len(cached)  # two frames per item, two epochs
+    assert calls["frame"] == len(frames_used) + per_uncached_item and calls["depth"] == calls["frame"]
+    # an item is a copy: changing it leaves the cache (and the next item) as decoded
+    item = cached[0]
+    item["target"].zero_()
+    item["lumen_target"].fill_(7)
+    assert torch.equal(cached[0]["target"], uncached[0]["target"])
+    assert torch.equal(cached[0]["lumen_target"], uncached[0]["lumen_target"])
+    # preload (before DataLoader workers fork) decodes everything up front; items then read no file
+    fresh = Pm.build_datasets(_cfg(ucl, "ucl2019"))["train"]
+    fresh.preload()
+    fresh.set_epoch(1)  # as uncached
+    before = dict(calls)
+    assert torch.equal(fresh[1]["source"], uncached[1]["source"]) and calls["frame"] == before["frame"] + 2
+
+
+def test_frame_cache_keeps_to_its_budget():
+    cache = Pm.FrameCache(budget_bytes=3 * 4 * 4 * 4 + 4 * 4 * 4 + 16)  # one 4x4 frame exactly
+    img, depth, lumen = torch.rand(3, 4, 4), torch.rand(1, 4, 4), torch.ones(4, 4, dtype=torch.int64)
+    cache.put((0, 0), img, depth, lumen, True)
+    cache.put((0, 1), img, depth, lumen, True)
+    assert list(cache.frames) == [(0, 0)] and cache.bytes == cache.budget_bytes
+    assert cache.get((0, 0))[2].dtype == torch.int8 and cache.get((0, 1)) is None
+
+
 # ----------------------------------------------------------------------------------- the phantom, end to end
 
 

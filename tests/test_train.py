@@ -239,6 +239,9 @@ def test_finished_last_pt_holds_the_final_weights_whichever_checkpoint_is_best(t
         assert states[mode]["best"].meta.epochs_completed == metrics["best_epoch"] + 1
         assert states[mode]["best"].meta.best_epoch == metrics["best_epoch"]
     assert {states["min"]["best"].meta.epochs_completed, states["max"]["best"].meta.epochs_completed} == {1, 2}
+    for mode, ckpts in states.items():  # the final weights are stored once: in best.pt when they are best's
+        final_is_best = ckpts["best"].meta.epochs_completed == 2
+        assert (ckpts["last"].weights_path == tmp_path / mode / "checkpoints" / "best.pt") == final_is_best, mode
     for key, value in states["min"]["last"].model.items():
         torch.testing.assert_close(states["max"]["last"].model[key], value, rtol=0, atol=0)
     differ = [k for k, v in states["min"]["best"].model.items()
@@ -252,3 +255,58 @@ def test_paper_preset_scores_every_row_with_its_last_epoch():
         for preset in ("paper", "paper_alpha_to_one"):
             cfg = load_config(preset, {"model.tasks": tasks, "model.pathway": pathway})
             assert cfg.eval.best_metric == "last", (preset, tasks)
+
+
+def test_checkpoint_policy_writes_each_state_once_and_a_finished_run_stores_its_weights_once(tmp_path, monkeypatch):
+    import softennet.train as train_mod
+
+    writes = []
+    real_save = train_mod.save_checkpoint
+
+    def counting_save(path, meta, model_state, weighting_state=None, training=None, **kw):
+        form = "ref" if kw.get("weights_of") else ("full" if training is not None else "weights")
+        writes.append((path.name, meta.global_step, form))
+        return real_save(path, meta, model_state, weighting_state, training, **kw)
+
+    monkeypatch.setattr(train_mod, "save_checkpoint", counting_save)
+    train(tiny_config(tmp_path), tmp_path / "run", progress=False)  # 2 epochs x 3 steps, every 2 steps
+    # step 2 (mid epoch 0), 3 (end of epoch 0), 4 (mid epoch 1); step 6 ends the run: best.pt (the cpu
+    # preset keeps the last evaluation, so epoch 0's evaluation wrote none) and last.pt naming it
+    assert writes == [("last.pt", 2, "full"), ("last.pt", 3, "full"), ("last.pt", 4, "full"),
+                      ("best.pt", 6, "weights"), ("last.pt", 6, "ref")]
+    files = sorted(p.name for p in (tmp_path / "run/checkpoints").iterdir())
+    assert files == ["best.pt", "last.pt"]
+    best, last = ((tmp_path / "run/checkpoints" / n).stat().st_size for n in files)
+    n_params = sum(v.numel() for v in read_checkpoint(tmp_path / "run/checkpoints/best.pt").model.values())
+    assert last < 4096 and n_params * 4 < best < n_params * 4 * 1.05  # weights once, float32, no optimiser
+
+
+def test_a_run_killed_during_its_test_evaluation_only_evaluates_again(tmp_path, monkeypatch):
+    cfg = tiny_config(tmp_path)
+    straight = train(cfg, tmp_path / "straight", progress=False)
+    real_evaluate = Trainer.evaluate
+
+    def dies_on_test(self, split):
+        if split == "test":
+            raise KeyboardInterrupt
+        return real_evaluate(self, split)
+
+    monkeypatch.setattr(Trainer, "evaluate", dies_on_test)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, tmp_path / "killed", progress=False)
+    assert not (tmp_path / "killed/metrics.json").exists()
+    assert read_checkpoint(tmp_path / "killed/checkpoints/last.pt").meta.complete
+    monkeypatch.setattr(Trainer, "evaluate", real_evaluate)
+    again = train(cfg, tmp_path / "killed", progress=False)
+    for key in ("abs_rel", "rmse", "lumen_iou"):
+        assert again[key] == pytest.approx(straight[key], abs=1e-6), key
+    assert "run already complete" in (tmp_path / "killed/log.txt").read_text()
+    env = json.loads((tmp_path / "killed/env.json").read_text())
+    assert env["precision"]["name"] == again_precision(cfg) and env["precision"]["requested"] == "auto"
+    assert "avx2" in env["cpu_features"] and env["torch_threads"] >= 1
+
+
+def again_precision(cfg):
+    from softennet.precision import resolve_precision
+
+    return resolve_precision(cfg.train.precision, "cpu").name
