@@ -37,4 +37,6 @@ train:
   max_steps_per_epoch: 50
   eval_every_epochs: 1
   checkpoint_every_steps: 50
+  # bf16 autocast of the networks where the CPU has native bfloat16 (AVX512-BF16 / AMX), else fp32
+  precision: auto
 device: auto

@@ -1,7 +1,10 @@
 # Base configuration of the CPU-sized phantom sweeps (a config file, not a sweep: the tables extend
 # it). Every budget key lives here, so the three tables stay comparable and their shared SoftEnNet
-# run is one run. Budget: the three phantom tables (14 distinct runs, 150 steps of 4 pairs each) in about
-# 30 minutes on 2 cores (29.0 measured). The model, loss and PAC-alpha schedule come from the cpu preset.
+# run is one run. Budget: 150 steps of 8 pairs (1,200 training pairs per run) in bf16 where the CPU
+# has it (train.precision auto, from the cpu preset); the three phantom tables with three seeds
+# (42 runs) estimated at about 55 minutes on 2 idle cores (two workers, one thread each) from
+# `python -m benchmarks --only train overhead`. The model, loss and PAC-alpha schedule come from the
+# cpu preset.
 extends: cpu
 data:
   dataset: phantom
@@ -11,7 +14,7 @@ data:
   max_eval_frames: 40
 train:
   epochs: 5
-  batch_size: 4
+  batch_size: 8
   max_steps_per_epoch: 30
   eval_every_epochs: 2
   checkpoint_every_steps: 30
