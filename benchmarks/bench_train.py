@@ -15,6 +15,9 @@ dense-math-bound work running at the matmul rate; elementwise passes (PAC's kern
 the optimiser) count no FLOPs and only take time.
 
 CPU runs use one torch thread by default (what each of the sweep's two workers gets on 2 cores).
+On a CPU each row also has ``pairs_per_cpu_s`` and ``fraction_of_peak_cpu``: the same figures timed
+by this process's CPU seconds (the peak too), which a shared, busy machine distorts far less than
+wall time; on an idle machine the two agree.
 """
 from __future__ import annotations
 
@@ -38,8 +41,11 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def matmul_peak_flops(device: str, n: int = 1024, repeats: int = 10, dtype: torch.dtype = torch.float32) -> float:
-    """Matmul FLOP/s in ``dtype`` measured here (the best of ``repeats`` runs of an n x n product)."""
+def matmul_peak_flops(device: str, n: int = 1024, repeats: int = 10, dtype: torch.dtype = torch.float32,
+                      clock=time.perf_counter) -> float:
+    """Matmul FLOP/s in ``dtype`` measured here (the best of ``repeats`` runs of an n x n product),
+    timed by ``clock`` (``time.process_time``: this process's CPU seconds, the figure a busy shared
+    machine distorts least for a one-thread run)."""
     a = torch.randn(n, n, device=device).to(dtype)
     b = torch.randn(n, n, device=device).to(dtype)
     for _ in range(2):
@@ -47,11 +53,11 @@ def matmul_peak_flops(device: str, n: int = 1024, repeats: int = 10, dtype: torc
     best = float("inf")
     for _ in range(repeats):
         _sync(device)
-        t0 = time.perf_counter()
+        t0 = clock()
         a @ b
         _sync(device)
-        best = min(best, time.perf_counter() - t0)
-    return 2 * n**3 / best
+        best = min(best, clock() - t0)
+    return 2 * n**3 / max(best, 1e-9)
 
 
 def _trainer(pathway: str, size: int, batch: int, precision: str, device: str, root: Path):
@@ -109,6 +115,9 @@ def _row(trainer, batch: dict, pathway: str, size: int, precision: str, steps: i
            "fraction_of_peak": round(flops / sec / peaks[trainer.precision.name], 3)}
     if device == "cuda":
         row["paper_epoch_s"] = round(PAPER_EPOCH_PAIRS / row["pairs_per_s"], 1)
+    else:  # CPU seconds of the one-thread step: what it takes on an idle core, load mostly aside
+        row["pairs_per_cpu_s"] = round(batch_size / cpu_sec, 3)
+        row["fraction_of_peak_cpu"] = round(flops / cpu_sec / peaks[f"{trainer.precision.name}_cpu"], 3)
     return row
 
 
@@ -128,6 +137,9 @@ def _run(quick: bool, device: str) -> dict:
     steps = 2 if quick else 5
     n = 256 if quick else (4096 if device == "cuda" else 1024)
     peaks = {p: matmul_peak_flops(device, n=n, dtype=DTYPES[p]) for p in precisions}
+    if device == "cpu":
+        peaks.update({f"{p}_cpu": matmul_peak_flops(device, n=n, dtype=DTYPES[p], clock=time.process_time)
+                      for p in precisions})
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for size, batch_size in sizes:
@@ -138,11 +150,15 @@ def _run(quick: bool, device: str) -> dict:
                     rows.append(_row(trainer, next(iter(loader)), pathway, size, precision, steps, device, peaks))
     out = {"rows": rows, "device": device, "torch_threads": torch.get_num_threads(),
            **{f"matmul_peak_gflops_{p}": round(v / 1e9, 2) for p, v in peaks.items()},
-           "best_fraction_of_peak": max(r["fraction_of_peak"] for r in rows), "goal_fraction_of_peak": 0.4}
+           "best_fraction_of_peak": {p: max(r["fraction_of_peak"] for r in rows if r["precision"] == p)
+                                     for p in precisions},
+           "goal_fraction_of_peak": 0.4}
     if "bf16" in precisions and "fp32" in precisions:
-        by = {(r["pathway"], r["size"], r["precision"]): r["pairs_per_s"] for r in rows}
-        out["bf16_speedup"] = {f"{p} {s}": round(by[(p, s, "bf16")] / by[(p, s, "fp32")], 3)
-                               for (p, s, prec) in by if prec == "fp32" and (p, s, "bf16") in by}
+        for key, name in (("pairs_per_s", "bf16_speedup"), ("pairs_per_cpu_s", "bf16_speedup_cpu")):
+            by = {(r["pathway"], r["size"], r["precision"]): r[key] for r in rows if key in r}
+            if by:
+                out[name] = {f"{p} {s}": round(by[(p, s, "bf16")] / by[(p, s, "fp32")], 3)
+                             for (p, s, prec) in by if prec == "fp32" and (p, s, "bf16") in by}
     if device == "cuda":
         out["gpu"] = torch.cuda.get_device_name(0)
     return out
