@@ -284,19 +284,21 @@ def test_checkpoint_policy_writes_each_state_once_and_a_finished_run_stores_its_
 def test_a_run_killed_during_its_test_evaluation_only_evaluates_again(tmp_path, monkeypatch):
     cfg = tiny_config(tmp_path)
     straight = train(cfg, tmp_path / "straight", progress=False)
-    real_evaluate = Trainer.evaluate
+    import softennet.train as train_mod
 
-    def dies_on_test(self, split):
-        if split == "test":
+    real_evaluate_frames = train_mod.evaluate_frames
+
+    def dies_on_test(model, dataset, *args, **kwargs):
+        if dataset.split == "test":
             raise KeyboardInterrupt
-        return real_evaluate(self, split)
+        return real_evaluate_frames(model, dataset, *args, **kwargs)
 
-    monkeypatch.setattr(Trainer, "evaluate", dies_on_test)
+    monkeypatch.setattr(train_mod, "evaluate_frames", dies_on_test)
     with pytest.raises(KeyboardInterrupt):
         train(cfg, tmp_path / "killed", progress=False)
     assert not (tmp_path / "killed/metrics.json").exists()
     assert read_checkpoint(tmp_path / "killed/checkpoints/last.pt").meta.complete
-    monkeypatch.setattr(Trainer, "evaluate", real_evaluate)
+    monkeypatch.setattr(train_mod, "evaluate_frames", real_evaluate_frames)
     again = train(cfg, tmp_path / "killed", progress=False)
     for key in ("abs_rel", "rmse", "lumen_iou"):
         assert again[key] == pytest.approx(straight[key], abs=1e-6), key
