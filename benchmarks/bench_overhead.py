@@ -29,7 +29,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import torch
+from benchmarks.threads import torch_threads
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE = ROOT / "sweeps" / "phantom" / "base.yaml"
@@ -127,16 +127,10 @@ def profile_run(config, overrides: dict, root: Path) -> dict:
 
 def breakdown(config=BASE, overrides: dict | None = None, threads: int | None = 1) -> dict:
     """Startup plus one profiled run; rows of (phase, seconds, share of startup + run)."""
-    previous = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads) as used_threads:
         startup, startup_cpu = startup_seconds()
         with tempfile.TemporaryDirectory() as tmp:
             prof = profile_run(config, dict(overrides or {}), Path(tmp))
-        used_threads = torch.get_num_threads()
-    finally:
-        torch.set_num_threads(previous)
     seconds = {"startup": startup, **prof["seconds"]}
     cpu = {"startup": startup_cpu, **prof["cpu"]}
     whole, whole_cpu = startup + prof["run_s"], startup_cpu + prof["run_cpu_s"]

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import torch
 
+from benchmarks.threads import torch_threads
+
 PATHWAYS = {
     "none": {"model.pathway": "none"},
     "conv": {"model.pathway": "conv"},
@@ -123,13 +125,8 @@ def _row(trainer, batch: dict, pathway: str, size: int, precision: str, steps: i
 
 def run(quick: bool = False, device: str = "cpu", threads: int | None = 1) -> dict:
     """``threads``: torch CPU threads while measuring (restored after); None keeps torch's setting."""
-    previous = torch.get_num_threads()
-    if threads is not None and device == "cpu":
-        torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads if device == "cpu" else None):
         return _run(quick, device)
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _run(quick: bool, device: str) -> dict:
