@@ -75,10 +75,10 @@ def compare(config: str = str(BASE), overrides: dict | None = None, repeats: int
                 raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
             rows.append({"precision": precision, "wall_s": round(wall, 2), "order": i})
     median = {p: statistics.median(r["wall_s"] for r in rows if r["precision"] == p) for p in PRECISIONS}
-    return {"rows": rows, "config": os.path.relpath(config, ROOT) if Path(config).is_absolute() else config,
-            "set": overrides, "device": device, "median_wall_s": median,
+    shown = os.path.relpath(config, ROOT) if Path(config).is_absolute() else config  # no machine paths in reports
+    return {"rows": rows, "config": shown, "set": overrides, "device": device, "median_wall_s": median,
             "speedup": round(median["fp32"] / median["bf16"], 3), "goal_speedup": 1.25,
-            "command": " ".join(_command(config, overrides, "P", Path("DIR"), device)[1:])}
+            "command": " ".join(["python", *_command(shown, overrides, "P", Path("DIR"), device)[1:]])}
 
 
 def run(quick: bool = False, device: str = "cpu") -> dict:
