@@ -10,8 +10,11 @@ phases, and reports seconds and shares of the run's wall time for:
   use), the networks, the optimiser;
 - ``train_steps``: :meth:`Trainer.train_step` (forward, losses, backward, Adam);
 - ``data``: waiting for the DataLoader's batches (decoding frames, collating);
-- ``val_eval`` / ``test_eval``: evaluation during training and the final test evaluation;
-- ``checkpoints``: writing ``last.pt`` / ``best.pt``; and ``other`` (logging, LR schedule, the rest).
+- ``val_eval`` / ``test_eval``: evaluation during training, and the end of the run (the test
+  evaluation, the per-frame table, ``metrics.json``);
+- ``checkpoints``: writing ``last.pt`` / ``best.pt``; ``tensorboard``: the event files (scalars and
+  each evaluation's frame grid, ``logging.tensorboard``); and ``other`` (metrics.jsonl, the LR
+  schedule, the rest).
 
 ``python -m benchmarks.bench_overhead [--config FILE] [--steps N] [--set KEY=VALUE ...]``: ``--steps``
 caps ``train.max_steps_per_epoch`` (the overheads stay those of the full configuration; only the
@@ -36,7 +39,7 @@ BASE = ROOT / "sweeps" / "phantom" / "base.yaml"
 QUICK = {"data.phantom": {"seed": 0, "sequences": 3, "frames": 10, "size": 32, "camera": "pinhole"},
          "data.height": 32, "data.width": 32, "data.max_eval_frames": 4, "train.epochs": 2,
          "train.batch_size": 2, "train.max_steps_per_epoch": 2, "train.checkpoint_every_steps": 2}
-PHASES = ("startup", "setup", "train_steps", "data", "val_eval", "test_eval", "checkpoints", "other")
+PHASES = ("startup", "setup", "train_steps", "data", "val_eval", "test_eval", "checkpoints", "tensorboard", "other")
 
 
 def startup_seconds(repeats: int = 2) -> tuple[float, float]:
@@ -92,10 +95,14 @@ class _Timers:
 
 
 def _instrument(trainer, timers: _Timers) -> None:
-    test_split = "test"
     trainer.train_step = timers.wrap(trainer.train_step, "train_steps")
-    trainer.evaluate = timers.wrap(trainer.evaluate, lambda split: "test_eval" if split == test_split else "val_eval")
+    trainer.evaluate = timers.wrap(trainer.evaluate, "val_eval")  # the trainer's validation
+    trainer.finish = timers.wrap(trainer.finish, "test_eval")  # test evaluation, per-frame table, metrics.json
     trainer.save = timers.wrap(trainer.save, "checkpoints")
+    tb = getattr(trainer, "tb", None)
+    if tb is not None:  # TensorBoard event files (logging.tensorboard)
+        tb.train = timers.wrap(tb.train, "tensorboard")
+        tb.evaluation = timers.wrap(tb.evaluation, "tensorboard")
     if hasattr(trainer, "save_final"):  # (absent before the checkpoint policy of issue 13)
         trainer.save_final = timers.wrap(trainer.save_final, "checkpoints")
     make_loader = trainer._loader

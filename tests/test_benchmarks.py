@@ -44,8 +44,10 @@ def test_all_benchmarks_run_in_quick_mode(tmp_path):
         row["achieved_gflops"] / train[f"matmul_peak_gflops_{row['precision']}"], abs=2e-3)
     overhead = results["benchmarks"]["overhead"]
     phases = {r["phase"]: r for r in overhead["rows"]}
-    assert set(phases) == {"startup", "setup", "train_steps", "data", "val_eval", "test_eval", "checkpoints", "other"}
+    assert set(phases) == {"startup", "setup", "train_steps", "data", "val_eval", "test_eval", "checkpoints",
+                           "tensorboard", "other"}
     assert phases["train_steps"]["calls"] == overhead["steps"] == 4 and phases["val_eval"]["calls"] == 2
+    assert phases["test_eval"]["calls"] == 1 and phases["test_eval"]["seconds"] > 0
     assert sum(r["share"] for r in overhead["rows"]) == pytest.approx(1.0, abs=0.01)
     # a finished cpu-preset run (best_metric last) keeps its weights once: last.pt refers to best.pt
     assert overhead["checkpoint_MB"]["last.pt"] < 0.1 < overhead["checkpoint_MB"]["best.pt"]
