@@ -312,3 +312,23 @@ def again_precision(cfg):
     from softennet.precision import resolve_precision
 
     return resolve_precision(cfg.train.precision, "cpu").name
+
+
+def test_a_resumed_auto_run_keeps_the_precision_it_started_in(tmp_path, monkeypatch):
+    import softennet.train as train_mod
+    from softennet.precision import resolve_precision
+
+    cfg = tiny_config(tmp_path)  # train.precision auto: bf16 on this CPU, fp32 on one without bf16
+    started_in = resolve_precision("auto", "cpu").name
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, tmp_path / "run", progress=_StopAt(3))  # last checkpoint at step 2
+    assert read_checkpoint(tmp_path / "run/checkpoints/last.pt").meta.precision == started_in
+    other = "fp32" if started_in == "bf16" else "bf16"
+    # another machine, where auto picks the other precision
+    monkeypatch.setattr(train_mod, "resolve_precision",
+                        lambda requested, device_type: resolve_precision(other if requested == "auto" else requested,
+                                                                         device_type))
+    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    assert trainer.precision.name == other
+    assert trainer.try_resume() and trainer.precision.name == started_in
+    assert f"keeping {started_in}" in (tmp_path / "run/log.txt").read_text()
