@@ -67,8 +67,8 @@ from softennet.losses import build_weighting, compute_losses
 from softennet.frames_csv import FRAMES_FILE, write_frame_table
 from softennet.metrics import evaluate, evaluate_frames, frame_table_rows
 from softennet.nets.build import build_model
-from softennet.pseudo import ensure_pseudo_labels, resolve_source
 from softennet.precision import Precision, PrecisionError, network_autocast, resolve_precision, to_float32
+from softennet.pseudo import ensure_pseudo_labels, resolve_source
 from softennet.runfiles import append_jsonl, atomic_write_text, env_info, truncate_jsonl
 from softennet.tblog import TrainLog
 
