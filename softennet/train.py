@@ -261,7 +261,8 @@ class Trainer:
         self.wall_s = meta.wall_s or 0.0
         self._keep_precision(meta.precision, path)
         if meta.complete:  # training finished: nothing left to train, only to evaluate (again)
-            self.log(f"{path}: run already complete after {self.epochs_completed} epochs; evaluating again")
+            self.log(f"resumed from {path}: run already complete after {self.epochs_completed} epochs; "
+                     "evaluating again")
             return True
         if ckpt.training is None:
             raise CheckpointError(f"{path}: neither complete nor holding a training state; move it away "
