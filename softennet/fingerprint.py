@@ -37,7 +37,6 @@ from __future__ import annotations
 import ast
 import functools
 import hashlib
-import json
 import os
 from pathlib import Path
 from typing import Any, Optional, Union

@@ -277,7 +277,7 @@ class Trainer:
         if trained_in is None or trained_in == self.precision.name:
             return
         try:
-            kept = resolve_precision(trained_in, self.device.type)
+            resolve_precision(trained_in, self.device.type)  # only: can this device continue it?
         except PrecisionError as exc:
             raise CheckpointError(f"{path}: trained in {trained_in}, which this device cannot continue ({exc})") from None
         self.log(f"train.precision {self.cfg.train.precision}: keeping {trained_in}, the precision {path} was "

@@ -9,7 +9,7 @@ import yaml
 from softennet.cli import main
 from softennet.config import config_hash, load_config
 from softennet.errors import UserError
-from softennet.sweep.scheduler import preflight
+from softennet.sweep.datacheck import preflight
 from softennet.sweep.spec import SweepError, load_sweep, load_sweeps, unique_variants, with_data_root
 
 REPO = Path(__file__).resolve().parents[1]

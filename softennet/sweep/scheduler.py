@@ -24,7 +24,6 @@ from typing import Optional
 from softennet.config import Config, config_hash, to_dict
 from softennet.errors import UserError
 from softennet.sweep import deps
-from softennet.sweep.datacheck import preflight  # noqa: F401  (it lived here before the data check)
 from softennet.sweep.executors import Executor
 from softennet.sweep.marker import remove_marker, write_marker
 from softennet.sweep.progress import SweepDisplay

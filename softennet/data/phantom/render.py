@@ -37,8 +37,8 @@ from softennet import __version__
 from softennet.data.phantom import colon as _colon
 from softennet.data.phantom import march, raycast, shading, texture
 from softennet.data import images
-from softennet.data.phantom.options import (RENDER_VERSION, PhantomOptions, camera_vector,  # noqa: F401
-                                            options_from_config, options_hash, sequence_name, splits)
+from softennet.data.phantom.options import (RENDER_VERSION, PhantomOptions, camera_vector, options_hash,
+                                            sequence_name, splits)
 from softennet.data.phantom.trajectory import make_trajectory
 from softennet.errors import DataError, UserError
 from softennet.paths import phantom_cache_root
