@@ -22,8 +22,9 @@ from softennet.data.phantom import PhantomOptions, PhantomOptionsError, options_
 from softennet.data.phantom import colon as colon_mod
 from softennet.data.phantom import march, raycast
 from softennet.data.phantom.options import camera_vector, splits
+from softennet.data.phantom.options import options_from_config
 from softennet.data.phantom.render import (OutputNotEmptyError, ensure_phantom, matrix_to_quaternion_xyzw,
-                                           options_from_config, render_dataset)
+                                           render_dataset)
 
 F = np.diag([1.0, -1.0, 1.0, 1.0])
 
