@@ -22,9 +22,12 @@ cat and conv: it traces to ONNX (opset >= 11) with dynamic batch/size and runs i
 
 Training form (``pac_conv2d`` outside tracing): the same sum with a hand-written backward that
 recomputes the slices, so autograd keeps x, f, the weight and the k^2 kernel maps instead of k^2
-copies of the activation. Maps larger than 32 pixels go offset by offset through one slice-sized
-buffer; tiny maps put all slices in one buffer for one GEMM. Kernels are computed once per symmetric
-pair of offsets. Costs are in benchmarks/bench_pac.py.
+copies of the activation. On CPU it is the fused kernel of ``softennet.nets.pac_cpu`` (C++, built on
+first use: tiles of pixels whose k^2 weighted slices stay in cache, one GEMM per tile; float32,
+float64, bfloat16 and float16). Elsewhere (CUDA, or where that kernel cannot be built) it is the eager
+form below: maps larger than 32 pixels go offset by offset through one slice-sized buffer; tiny maps
+put all slices in one buffer for one GEMM; kernels are computed once per symmetric pair of offsets.
+Costs are in benchmarks/bench_pac.py.
 ``pac_conv2d_unfold`` is the naive ``F.unfold`` formulation, a reference for tests and benchmarks.
 """
 from __future__ import annotations
@@ -34,6 +37,8 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from softennet.nets import pac_cpu
 
 
 # Kernel values below this are set to 0 (in both forms). They are far below float32 resolution next
@@ -291,8 +296,10 @@ def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
 
     Under ONNX tracing, TorchScript or torch.export / torch.compile this is :func:`pac_conv2d_slices`
     (the export form); otherwise the same maths through a memory-lean autograd function (the k^2
-    slices are recomputed in backward rather than stored). The forms agree to float rounding.
-    Under autocast the layer runs in the autocast dtype.
+    slices are recomputed in backward rather than stored): the fused kernel on CPU, the eager form
+    elsewhere. The forms agree to float rounding. Under autocast the layer runs in the autocast dtype,
+    like a convolution (its output has that dtype; on CPU float32 inputs are converted inside the
+    kernel and their gradients come back in float32).
     """
     if _exporting():
         return pac_conv2d_slices(x, guidance, weight, bias, kernel_size)
@@ -304,6 +311,9 @@ def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
         dtype = torch.get_autocast_dtype(device_type)
     else:
         dtype = torch.promote_types(x.dtype, weight.dtype)
+    if pac_cpu.available(x, dtype):
+        with torch.autocast(device_type, enabled=False):
+            return pac_cpu.pac_fused(x, guidance, weight, bias, k, dtype, KERNEL_FLOOR)
     x, guidance, weight = x.to(dtype).contiguous(), guidance.to(dtype).contiguous(), weight.to(dtype)
     bias = bias.to(dtype) if bias is not None else None
     with torch.autocast(device_type, enabled=False):
