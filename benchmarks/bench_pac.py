@@ -1,11 +1,15 @@
-"""PAC cost: the shifted-slice PAC (``softennet.nets.pac.pac_conv2d``) against ``nn.Conv2d`` of the same
-shape (k = 3, C -> C, zero padding) and against the naive unfold PAC, forward + backward, at the shape
-of each decoder level (where the TFG layers sit) for a 256x256 input, batch 4.
+"""PAC cost: ``softennet.nets.pac.pac_conv2d`` against ``nn.Conv2d`` of the same shape (k = 3, C -> C,
+zero padding), forward + backward, at the shape of each decoder level (where the TFG layers sit).
 
-Reported per level: median seconds of one forward+backward (gradients w.r.t. input, guidance and
-weights; the conv has no guidance), the ratios pac/conv and unfold/pac (medians of per-round ratios,
-the methods interleaved), and the bytes autograd saves for backward (the activation memory each form
-holds per layer). ``quick``: 64x64 input, batch 1. The guidance is random with |f_i - f_j|^2 ~ 2.
+Two inputs: the phantom training shape (64x64, batch 8) and the paper's (256x256, batch 4); two
+precisions: float32, and bfloat16 under ``torch.autocast("cpu")`` around both layers (float32 leaves,
+as when autocast wraps a network); 1 and 2 torch threads. Per row: median milliseconds of one
+forward + backward (gradients w.r.t. input, guidance, weight and bias; the conv has no guidance), and
+pac/conv, the median of the per-round ratios (the two interleaved in each round, so that load
+changes on a shared machine hit both alike). The float32, 1-thread rows also time the naive unfold
+PAC and give the bytes autograd saves for backward. ``kernel`` says whether the fused CPU kernel ran
+and the seconds this process spent building or loading it (paid once per machine / per process).
+``quick``: 64x64 input, batch 1, 1 thread. The guidance is random with |f_i - f_j|^2 ~ 2.
 """
 from __future__ import annotations
 
@@ -24,6 +28,7 @@ def _conv(x, g, w, b):
 
 
 METHODS = {"conv": _conv, "pac": pac_conv2d, "pac_unfold": pac_conv2d_unfold}
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
 
 
 def _inputs(batch: int, channels: int, size: int, device: str, seed: int = 0):
@@ -41,24 +46,27 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def _once(fn, args, device: str) -> float:
+def _once(fn, args, device: str, dtype: torch.dtype | None = None) -> float:
     for a in args:
         a.grad = None
     _sync(device)
     t0 = time.perf_counter()
-    out = fn(*args)
-    out.backward(torch.ones_like(out))
+    with torch.autocast(device, dtype=dtype or torch.bfloat16, enabled=dtype is not None):
+        out = fn(*args)
+    out.float().backward(torch.ones(out.shape, device=out.device))
     _sync(device)
     return time.perf_counter() - t0
 
 
-def time_interleaved(methods: dict, args, repeats: int, device: str) -> dict[str, list[float]]:
+def time_interleaved(methods: dict, args, repeats: int, device: str,
+                     dtype: torch.dtype | None = None) -> dict[str, list[float]]:
     """Seconds of forward + backward of each method, ``repeats`` times, the methods interleaved in
-    each round (after one warm-up round) so that load changes on a shared machine hit all alike."""
+    each round (after one warm-up round) so that load changes on a shared machine hit all alike.
+    ``dtype``: autocast dtype around each call (None: no autocast)."""
     times: dict[str, list[float]] = {name: [] for name in methods}
     for i in range(repeats + 1):
         for name, fn in methods.items():
-            dt = _once(fn, args, device)
+            dt = _once(fn, args, device, dtype)
             if i:
                 times[name].append(dt)
     return times
@@ -84,53 +92,62 @@ def saved_bytes(fn, args) -> int:
     return total
 
 
-def run(quick: bool = False, device: str = "cpu", threads: int | None = 1) -> dict:
-    """``threads``: torch CPU threads while timing (restored after). One thread by default: on a
-    shared, oversubscribed machine the many small parallel ops of PAC wait on descheduled threads,
-    which measures the machine's load rather than the layer. None keeps torch's setting."""
-    previous = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
-        return _run(quick, device)
-    finally:
-        torch.set_num_threads(previous)
+def _kernel_status(device: str) -> dict:
+    from softennet.nets import pac_cpu
+
+    if device != "cpu":
+        return {"fused_cpu_kernel": False}
+    t0 = time.perf_counter()
+    ok = pac_cpu.kernel() is not None
+    return {"fused_cpu_kernel": ok, "build_or_load_s": round(time.perf_counter() - t0, 2)}
 
 
-def _run(quick: bool, device: str) -> dict:
-    size, batch, repeats = (64, 1, 3) if quick else (256, 4, 7)
+def _row(level: int, batch: int, size: int, precision: str, threads: int, repeats: int, device: str) -> dict:
+    channels, side = DECODER_CHANNELS[level], size >> level
+    args = _inputs(batch, channels, side, device, seed=level)
+    full = precision == "fp32" and threads == 1  # the reference rows: also the unfold PAC and memory
+    methods = METHODS if full else {k: METHODS[k] for k in ("conv", "pac")}
+    times = time_interleaved(methods, args, repeats, device, PRECISIONS[precision])
+    row = {"input": f"{size}x{size} b{batch}", "precision": precision, "threads": threads, "level": level,
+           "shape": f"{batch}x{channels}x{side}x{side}"}
+    for name in methods:
+        row[f"{name}_ms"] = 1e3 * statistics.median(times[name])
+    # median of the per-round ratios: robust to load that changes between rounds
+    row["pac/conv"] = statistics.median(p / c for p, c in zip(times["pac"], times["conv"]))
+    if full:
+        row["unfold/pac"] = statistics.median(u / p for u, p in zip(times["pac_unfold"], times["pac"]))
+        for name in methods:
+            row[f"{name}_saved_MB"] = saved_bytes(methods[name], args) / 2**20
+        with torch.no_grad():  # sanity: the two PAC forms agree
+            row["max_abs_diff_pac_vs_unfold"] = (pac_conv2d(*args) - pac_conv2d_unfold(*args)).abs().max().item()
+    return row
+
+
+def run(quick: bool = False, device: str = "cpu", threads: tuple[int, ...] | None = None) -> dict:
+    """``threads``: the torch CPU thread counts to time (restored after); default (1, 2), quick (1,)."""
     from rich.progress import track
 
+    inputs = [(64, 1)] if quick else [(64, 8), (256, 4)]
+    repeats = 3 if quick else 7
+    threads = threads or ((1,) if quick else (1, 2))
+    configs = [(size, batch, prec, n, level) for size, batch in inputs for prec in PRECISIONS for n in threads
+               for level in range(len(DECODER_CHANNELS))]
+    previous = torch.get_num_threads()
+    status = _kernel_status(device)
     rows = []
-    for level in track((0, 1, 2, 3, 4), description="PAC vs conv, per decoder level", transient=True,
-                       console=_stderr_console()):
-        channels, side = DECODER_CHANNELS[level], size >> level
-        args = _inputs(batch, channels, side, device, seed=level)
-        ref = _conv(*args)
-        row = {"level": level, "shape": f"{batch}x{channels}x{side}x{side}"}
-        with torch.no_grad():  # sanity: the two PAC forms agree
-            err = (pac_conv2d(*args) - pac_conv2d_unfold(*args)).abs().max().item()
-        times = time_interleaved(METHODS, args, repeats, device)
-        for name, fn in METHODS.items():
-            row[f"{name}_s"] = statistics.median(times[name])
-        for name, fn in METHODS.items():
-            row[f"{name}_saved_MB"] = saved_bytes(fn, args) / 2**20
-        # median of the per-round ratios: robust to load that changes between rounds
-        row["pac/conv"] = statistics.median(p / c for p, c in zip(times["pac"], times["conv"]))
-        row["unfold/pac"] = statistics.median(u / p for u, p in zip(times["pac_unfold"], times["pac"]))
-        row["max_abs_diff_pac_vs_unfold"] = err
-        del ref
-        rows.append(row)
-    total = {name: sum(r[f"{name}_s"] for r in rows) for name in METHODS}
-    return {
-        "input": f"{size}x{size}, batch {batch}, k=3, C->C per decoder level",
-        "device": device,
-        "threads": torch.get_num_threads(),
-        "rows": rows,
-        "pac_over_conv_all_levels": total["pac"] / total["conv"],
-        "unfold_over_pac_all_levels": total["pac_unfold"] / total["pac"],
-        "pac_over_conv_max": max(r["pac/conv"] for r in rows),
-    }
+    try:
+        for size, batch, prec, n, level in track(configs, description="PAC vs conv, per decoder level",
+                                                 transient=True, console=_stderr_console()):
+            torch.set_num_threads(n)
+            rows.append(_row(level, batch, size, prec, n, repeats, device))
+    finally:
+        torch.set_num_threads(previous)
+    worst = {}
+    for r in rows:
+        key = f"{r['input']} {r['precision']} {r['threads']} thread(s)"
+        worst[key] = max(worst.get(key, 0.0), r["pac/conv"])
+    return {"inputs": ", ".join(f"{s}x{s} batch {b}" for s, b in inputs) + ", k=3, C->C per decoder level",
+            "device": device, "kernel": status, "rows": rows, "pac_over_conv_max": worst}
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""PAC: against an explicit per-pixel loop, the conv limit, gradients, and ONNX export."""
+"""PAC: against an explicit per-pixel loop, the conv limit, gradients, autocast, and ONNX export."""
 from __future__ import annotations
 
 import math
@@ -8,19 +8,32 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from softennet.nets import pac_cpu
 from softennet.nets.pac import KERNEL_FLOOR, PacConv2d, pac_conv2d, pac_conv2d_slices, pac_conv2d_unfold
 from benchmarks.bench_pac import saved_bytes
 
 FORMS = {"fused": pac_conv2d, "slices": pac_conv2d_slices, "unfold": pac_conv2d_unfold}
+needs_kernel = pytest.mark.skipif(pac_cpu.kernel() is None, reason="the fused PAC CPU kernel cannot be built here")
 
 
-@pytest.fixture(params=["columns", "taps"])
+@pytest.fixture(params=["kernel", "kernel-1-row-tiles", "eager-columns", "eager-taps"])
 def strategy(request, monkeypatch):
-    """Run a test with each strategy of the fused form (all slices in one GEMM / offset by offset)."""
+    """Run a test with each implementation of ``pac_conv2d``: the fused CPU kernel (with its usual
+    tiles, and with one image row per tile, so that every tile border and shared gradient row is
+    exercised), and the eager form with each of its strategies (all slices in one GEMM / offset by
+    offset), which CUDA and machines without a compiler use."""
     import softennet.nets.pac as pac
 
-    use = request.param == "columns"
-    monkeypatch.setattr(pac, "_use_columns", lambda x, k: use)
+    if request.param.startswith("kernel"):
+        if pac_cpu.kernel() is None:
+            pytest.skip("the fused PAC CPU kernel cannot be built here")
+        if request.param == "kernel-1-row-tiles":
+            monkeypatch.setattr(pac_cpu, "TILE_BYTES", 1)
+            monkeypatch.setattr(pac_cpu, "MIN_TILE_PIXELS", 1)
+    else:
+        monkeypatch.setattr(pac_cpu, "available", lambda x, dtype: False)
+        use = request.param == "eager-columns"
+        monkeypatch.setattr(pac, "_use_columns", lambda x, k: use)
     return request.param
 
 
@@ -106,7 +119,7 @@ def test_bad_inputs_raise_clear_errors():
 
 @pytest.mark.parametrize("form", ["fused", "slices"])
 def test_gradcheck_float64(form, strategy):
-    if form == "slices" and strategy == "taps":
+    if form == "slices" and strategy != "eager-columns":
         pytest.skip("the slice form has one strategy")
     g = torch.Generator().manual_seed(5)
     x = torch.randn(2, 2, 3, 4, generator=g, dtype=torch.float64, requires_grad=True)
@@ -159,17 +172,80 @@ def test_kernel_floor_only_drops_negligible_weights(strategy):
         torch.testing.assert_close(form(x, f, w, None), centre)
 
 
-def test_autocast_bfloat16_cpu(strategy):
-    torch.manual_seed(2)
-    m = PacConv2d(4, 4, 3)
-    x, f = torch.randn(1, 4, 8, 8, requires_grad=True), 0.3 * torch.randn(1, 4, 8, 8)
-    ref = m(x, f)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+def _bf16_case(seed: int, batch: int = 2, channels: int = 16, size: tuple[int, int] = (20, 13)):
+    g = torch.Generator().manual_seed(seed)
+    m = PacConv2d(channels, channels, 3)
+    with torch.no_grad():
+        m.weight.copy_(0.2 * torch.randn(m.weight.shape, generator=g))
+        m.bias.copy_(0.1 * torch.randn(channels, generator=g))
+    x = torch.randn(batch, channels, *size, generator=g).requires_grad_()
+    f = (torch.randn(batch, channels, *size, generator=g) / channels**0.5).requires_grad_()
+    return m, x, f
+
+
+def _forward_backward(m, x, f, autocast: bool):
+    for t in (x, f, m.weight, m.bias):
+        t.grad = None
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
         out = m(x, f)
-    assert out.dtype == torch.bfloat16
-    torch.testing.assert_close(out.float(), ref, atol=0.1, rtol=0.05)
-    out.float().sum().backward()
-    assert x.grad is not None and m.weight.grad.dtype == torch.float32
+    gout = torch.cos(torch.arange(out.numel(), dtype=torch.float32)).view(out.shape)
+    out.float().backward(gout)
+    return out, [t.grad.clone() for t in (x, f, m.weight, m.bias)]
+
+
+def test_autocast_bfloat16_close_to_float32(strategy):
+    """bf16 autocast through PAC: the output in bf16 within bf16 rounding of the float32 result, the
+    gradients in their parameters' / inputs' float32 within 2% (relative norm)."""
+    m, x, f = _bf16_case(2)
+    ref, ref_grads = _forward_backward(m, x, f, autocast=False)
+    out, grads = _forward_backward(m, x, f, autocast=True)
+    assert ref.dtype == torch.float32 and out.dtype == torch.bfloat16
+    scale = ref.abs().max()
+    assert (out.float() - ref).abs().max() <= 0.02 * scale
+    for name, got, want in zip(("x", "guidance", "weight", "bias"), grads, ref_grads):
+        assert got.dtype == torch.float32, name
+        assert (got - want).norm() <= 0.02 * want.norm(), name
+
+
+def test_autocast_bfloat16_inputs_already_bf16(strategy):
+    """Inside a bf16 network the inputs arrive in bf16: the same result as float32 inputs, and the
+    gradients come back in bf16 to those bf16 inputs."""
+    m, x, f = _bf16_case(3)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        from_f32 = m(x, f)
+        xb, fb = x.detach().bfloat16().requires_grad_(), f.detach().bfloat16().requires_grad_()
+        from_bf16 = m(xb, fb)
+    torch.testing.assert_close(from_bf16.float(), from_f32.float(), atol=0.02, rtol=0.02)
+    from_bf16.float().sum().backward()
+    assert xb.grad.dtype == torch.bfloat16 and fb.grad.dtype == torch.bfloat16
+    assert torch.isfinite(xb.grad).all() and torch.isfinite(fb.grad).all()
+
+
+@needs_kernel
+def test_kernel_threads_and_tiles_agree(monkeypatch):
+    """The fused kernel splits images over threads and images into tiles: 1 and 2 threads, whole-image
+    tiles and 1-row tiles give the same float64 result and gradients."""
+    g = torch.Generator().manual_seed(9)
+    inputs = [torch.randn(3, 5, 11, 7, generator=g, dtype=torch.float64),
+              0.6 * torch.randn(3, 4, 11, 7, generator=g, dtype=torch.float64),
+              torch.randn(6, 5, 3, 3, generator=g, dtype=torch.float64),
+              torch.randn(6, generator=g, dtype=torch.float64)]
+    results = []
+    threads = torch.get_num_threads()
+    try:
+        for n_threads, tile_bytes in [(1, 1 << 20), (2, 1 << 20), (1, 1), (2, 1)]:
+            torch.set_num_threads(n_threads)
+            monkeypatch.setattr(pac_cpu, "TILE_BYTES", tile_bytes)
+            monkeypatch.setattr(pac_cpu, "MIN_TILE_PIXELS", 1)
+            leaves = [t.clone().requires_grad_() for t in inputs]
+            out = pac_conv2d(*leaves)
+            out.backward(torch.sin(torch.arange(out.numel(), dtype=out.dtype)).view_as(out))
+            results.append([out.detach()] + [t.grad for t in leaves])
+    finally:
+        torch.set_num_threads(threads)
+    for other in results[1:]:
+        for a, b in zip(results[0], other):
+            torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
 
 
 def test_onnx_export_matches_onnxruntime(tmp_path):
