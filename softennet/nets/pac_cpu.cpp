@@ -16,6 +16,7 @@
 
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
+#include <ATen/native/CPUBlas.h>
 
 #include <immintrin.h>
 
@@ -184,36 +185,83 @@ void tile_kernels(const Shape& s, const Tile& t, const X* f, A floor, A* K_all) 
   for_images(s, t, [&](int64_t b, int64_t lo, int64_t hi, int64_t) { kernels_range<X, A>(s, b, lo, hi, f, floor, K_all); });
 }
 
-// cols (C*kk, P): cols[c*kk + o, p] = K_o(p) x_c(p + s_o) for the tile's pixels p (row stride P).
-template <typename X, typename T, typename A>
-void tile_columns(const Shape& s, const Tile& t, const X* x, const A* K_all, T* cols) {
-  const int64_t HW = s.HW(), kk = s.kk(), P = t.pixels(s);
-  std::vector<A> row(std::is_same_v<T, A> ? 0 : (t.h1 - t.h0) * s.W);
+// ---- columns: row r = c*kk + o of a tile's weighted neighbour slices, K_o(p) x_c(p + s_o)
+
+// row (P values of the compute type A) for the tile's pixels; zero for padding rows r >= C*kk.
+template <typename X, typename A>
+void column_row(const Shape& s, const Tile& t, const X* x, const A* K_all, int64_t r, A* row) {
+  const int64_t HW = s.HW(), kk = s.kk();
+  if (r >= s.C * kk) {
+    std::fill(row, row + t.pixels(s), A(0));
+    return;
+  }
+  const int64_t c = r / kk, o = r % kk, sh = s.shift(o);
   for_images(s, t, [&](int64_t b, int64_t lo, int64_t hi, int64_t col0) {
-    const X* xb = x + b * s.C * HW;
-    for (int64_t o = 0; o < kk; ++o) {
-      const A* K = K_all + (b * kk + o) * HW;
-      int64_t from, to;
-      s.range(o, lo, hi, &from, &to);
-      const int64_t sh = s.shift(o);
-      for (int64_t c = 0; c < s.C; ++c) {
-        T* dst = cols + (c * kk + o) * P + col0 - lo;
-        const X* xc = xb + c * HW + sh;
-        std::fill(dst + lo, dst + from, T(0));
-        if constexpr (std::is_same_v<T, A>) {
+    const A* K = K_all + (b * kk + o) * HW;
+    const X* xc = x + (b * s.C + c) * HW + sh;
+    A* dst = row + col0 - lo;
+    int64_t from, to;
+    s.range(o, lo, hi, &from, &to);
+    std::fill(dst + lo, dst + from, A(0));
 #pragma omp simd
-          for (int64_t i = from; i < to; ++i) dst[i] = K[i] * load<A>(xc[i]);
-        } else {  // in float, then converted in one pass
-          A* tmp = row.data() - from;
-#pragma omp simd
-          for (int64_t i = from; i < to; ++i) tmp[i] = K[i] * load<A>(xc[i]);
-          store_row(dst + from, row.data(), to - from);
-        }
-        std::fill(dst + to, dst + hi, T(0));
-      }
-    }
+    for (int64_t i = from; i < to; ++i) dst[i] = K[i] * load<A>(xc[i]);
+    std::fill(dst + to, dst + hi, A(0));
   });
 }
+
+// cols (rows, ld): the first `rows` column rows of the tile, columns [P, ld) zero.
+template <typename X, typename T, typename A>
+void tile_columns(const Shape& s, const Tile& t, const X* x, const A* K_all, int64_t rows, int64_t ld, T* cols,
+                  std::vector<A>& tmp) {
+  const int64_t P = t.pixels(s);
+  tmp.resize(P);
+  for (int64_t r = 0; r < rows; ++r) {
+    T* dst = cols + r * ld;
+    if constexpr (std::is_same_v<T, A>) {
+      column_row(s, t, x, K_all, r, dst);
+    } else {
+      column_row(s, t, x, K_all, r, tmp.data());
+      store_row(dst, tmp.data(), P);
+    }
+    std::fill(dst + P, dst + ld, T(0));
+  }
+}
+
+// ---- bfloat16 pairs for AMX ("VNNI" layout: a K x N matrix as [K/2][N][2])
+
+inline uint32_t bf16_pair(c10::BFloat16 lo, c10::BFloat16 hi) {
+  return static_cast<uint32_t>(lo.x) | (static_cast<uint32_t>(hi.x) << 16);
+}
+
+// dst[j] = (bf16(a[j]), bf16(b[j])), j < n.
+inline void store_pairs(const float* a, const float* b, int64_t n, uint32_t* dst) {
+  int64_t j = 0;
+#ifdef __AVX512BF16__
+  const __m512i interleave = _mm512_set_epi16(31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22,
+                                              6, 21, 5, 20, 4, 19, 3, 18, 2, 17, 1, 16, 0);
+  for (; j + 16 <= n; j += 16) {  // words 0-15 from a, 16-31 from b, then interleaved
+    const __m512bh v = _mm512_cvtne2ps_pbh(_mm512_loadu_ps(b + j), _mm512_loadu_ps(a + j));
+    _mm512_storeu_si512(dst + j, _mm512_permutexvar_epi16(interleave, (__m512i)v));
+  }
+#endif
+  for (; j < n; ++j) dst[j] = bf16_pair(store<c10::BFloat16>(a[j]), store<c10::BFloat16>(b[j]));
+}
+
+// colsV ((Kp/2) x P pairs): the tile's columns with rows paired, Kp = C*kk rounded up to even.
+template <typename X>
+void tile_columns_pairs(const Shape& s, const Tile& t, const X* x, const float* K_all, int64_t Kp, uint32_t* colsV,
+                        std::vector<float>& ta, std::vector<float>& tb) {
+  const int64_t P = t.pixels(s);
+  ta.resize(P);
+  tb.resize(P);
+  for (int64_t q = 0; q < Kp / 2; ++q) {
+    column_row(s, t, x, K_all, 2 * q, ta.data());
+    column_row(s, t, x, K_all, 2 * q + 1, tb.data());
+    store_pairs(ta.data(), tb.data(), P, colsV + q * P);
+  }
+}
+
+// ---- NCHW tiles in and out
 
 // The tile's pixels of NCHW `img` (B, Cs, HW) into a contiguous (Cs, P) matrix `m`.
 template <typename T>
@@ -224,23 +272,44 @@ void gather_tile(const Shape& s, const Tile& t, const T* img, int64_t Cs, T* m) 
       std::memcpy(m + c * P + j * n, img + ((t.b + j) * Cs + c) * s.HW() + t.h0 * s.W, n * sizeof(T));
 }
 
-// The reverse, adding bias[c] (if given): img[b, c, tile pixels] = m[c, :] + bias[c].
-template <typename T>
-void scatter_tile(const Shape& s, const Tile& t, const T* m, int64_t Cs, const T* bias, T* img) {
+// img[b, c, tile pixels] = m[c, :] + bias[c] (bias may be null), m (Cs, P) of any type.
+template <typename T, typename M>
+void scatter_tile(const Shape& s, const Tile& t, const M* m, int64_t Cs, const T* bias, T* img) {
   using A = at::opmath_type<T>;
   const int64_t n = (t.h1 - t.h0) * s.W, P = t.pixels(s);
   for (int64_t j = 0; j < t.images; ++j) {
     for (int64_t c = 0; c < Cs; ++c) {
       T* d = img + ((t.b + j) * Cs + c) * s.HW() + t.h0 * s.W;
-      const T* src = m + c * P + j * n;
-      if (bias == nullptr) {
-        std::memcpy(d, src, n * sizeof(T));
-        continue;
-      }
-      const A add = load<A>(bias[c]);
+      const M* src = m + c * P + j * n;
+      const A add = bias ? load<A>(bias[c]) : A(0);
 #pragma omp simd
       for (int64_t i = 0; i < n; ++i) d[i] = store<T>(load<A>(src[i]) + add);
     }
+  }
+}
+
+// gm (Cs, P) bf16 -> channel pairs ((Cs+1)/2, P) and pixel pairs ((P+1)/2, Cs), zero padded.
+inline void pair_channels(const c10::BFloat16* gm, int64_t Cs, int64_t P, uint32_t* dst) {
+  const c10::BFloat16 zero(0.0f);
+  for (int64_t q = 0; q < (Cs + 1) / 2; ++q) {
+    const c10::BFloat16* a = gm + 2 * q * P;
+    const c10::BFloat16* b = 2 * q + 1 < Cs ? a + P : nullptr;
+    uint32_t* d = dst + q * P;
+    if (b) {
+#pragma omp simd
+      for (int64_t j = 0; j < P; ++j) d[j] = bf16_pair(a[j], b[j]);
+    } else {
+      for (int64_t j = 0; j < P; ++j) d[j] = bf16_pair(a[j], zero);
+    }
+  }
+}
+
+inline void pair_pixels(const c10::BFloat16* gm, int64_t Cs, int64_t P, uint32_t* dst) {
+  const c10::BFloat16 zero(0.0f);
+  for (int64_t c = 0; c < Cs; ++c) {
+    const c10::BFloat16* a = gm + c * P;
+    for (int64_t q = 0; q < P / 2; ++q) dst[q * Cs + c] = bf16_pair(a[2 * q], a[2 * q + 1]);
+    if (P % 2) dst[(P / 2) * Cs + c] = bf16_pair(a[P - 1], zero);
   }
 }
 
@@ -257,6 +326,83 @@ void dispatch(at::ScalarType input, at::ScalarType compute, Fn fn) {
     }
   });
 }
+
+// bfloat16 GEMMs go through cpublas::brgemm (oneDNN's AMX micro-kernels, float accumulation) where
+// the CPU has AMX: 2-5x faster than at::mm at these shapes (few channels, a tile of pixels).
+template <typename T>
+bool use_amx() {
+  if constexpr (std::is_same_v<T, c10::BFloat16>) {
+    static const bool ok = at::native::cpublas::could_pack(at::kBFloat16);
+    return ok;
+  }
+  return false;
+}
+
+constexpr int64_t GEMM_BLOCK_M = 64, GEMM_BLOCK_N = 256;  // brgemm call blocks
+
+struct Needs {
+  bool x, f, w;
+};
+
+// ---- forward
+
+template <typename X, typename T>
+struct Forward {
+  using A = at::opmath_type<T>;
+  const Shape& s;
+  const X* x;
+  const X* f;
+  const Tensor& w;  // (Co, C*kk)
+  const T* bias;
+  A floor;
+  A* K;
+  T* out;
+  Tensor wp;  // AMX: w with C*kk padded to even, bf16
+  int64_t Kc() const { return s.C * s.kk(); }
+  int64_t Kp() const { return (Kc() + 1) / 2 * 2; }
+
+  void prepare() {
+    if (use_amx<T>()) wp = at::constant_pad_nd(w, {0, Kp() - Kc()}).contiguous();
+  }
+
+  // one thread's tiles
+  void run(const std::vector<Tile>& tiles, int64_t t0, int64_t t1) {
+    std::vector<A> tmp, tb;
+    std::vector<uint32_t> colsV;
+    std::vector<float> outF;
+    Tensor cols, obuf;
+    for (int64_t ti = t0; ti < t1; ++ti) {
+      const Tile& t = tiles[ti];
+      const int64_t P = t.pixels(s);
+      tile_kernels<X, A>(s, t, f, floor, K);
+      if constexpr (std::is_same_v<T, c10::BFloat16>) {
+        if (use_amx<T>()) {
+          colsV.resize(Kp() / 2 * P);
+          outF.resize(s.Co * P);
+          tile_columns_pairs<X>(s, t, x, K, Kp(), colsV.data(), tmp, tb);
+          const auto* B = reinterpret_cast<const c10::BFloat16*>(colsV.data());
+          const auto* Am = wp.data_ptr<c10::BFloat16>();
+          for (int64_t m0 = 0; m0 < s.Co; m0 += GEMM_BLOCK_M)
+            for (int64_t n0 = 0; n0 < P; n0 += GEMM_BLOCK_N)
+              at::native::cpublas::brgemm(std::min(GEMM_BLOCK_M, s.Co - m0), std::min(GEMM_BLOCK_N, P - n0), Kp(),
+                                          Kp(), P, P, false, Am + m0 * Kp(), B + 2 * n0, outF.data() + m0 * P + n0);
+          scatter_tile<T, float>(s, t, outF.data(), s.Co, bias, out);
+          continue;
+        }
+      }
+      if (!cols.defined() || cols.numel() < Kc() * P) {
+        cols = at::empty({Kc() * P}, w.options());
+        obuf = at::empty({s.Co * P}, w.options());
+      }
+      Tensor cols_t = cols.narrow(0, 0, Kc() * P).view({Kc(), P});
+      tile_columns<X, T, A>(s, t, x, K, Kc(), P, cols_t.data_ptr<T>(), tmp);
+      Tensor o = obuf.narrow(0, 0, s.Co * P).view({s.Co, P});
+      at::mm_out(o, w, cols_t);  // into a contiguous buffer: strided outputs make oneDNN copy
+      scatter_tile<T, T>(s, t, o.data_ptr<T>(), s.Co, bias, out);
+    }
+    if (use_amx<T>()) at::native::cpublas::brgemm_release();
+  }
+};
 
 }  // namespace
 
@@ -278,42 +424,25 @@ std::vector<Tensor> pac_forward(const Tensor& x_in, const Tensor& f_in, const Te
   Tensor K = at::empty({s.B, s.kk(), s.H, s.W}, w.options().dtype(at::toOpMathType(w.scalar_type())));
   dispatch(x.scalar_type(), w.scalar_type(), [&](auto x_type, auto t_type) {
     using X = decltype(x_type);
-    using scalar_t = decltype(t_type);
-    using A = at::opmath_type<scalar_t>;
-    const auto tiles = plan_tiles(s, 0, s.B, sizeof(scalar_t));
-    at::parallel_for(0, tiles.size(), 1, [&](int64_t t0, int64_t t1) {
-      Tensor cols, obuf;
-      for (int64_t ti = t0; ti < t1; ++ti) {
-        const Tile& t = tiles[ti];
-        const int64_t P = t.pixels(s);
-        if (!cols.defined() || cols.numel() < s.kk() * s.C * P) {
-          cols = at::empty({s.kk() * s.C * P}, w.options());
-          obuf = at::empty({s.Co, P}, w.options());
-        }
-        tile_kernels<X, A>(s, t, f.data_ptr<X>(), A(floor), K.data_ptr<A>());
-        Tensor cols_t = cols.narrow(0, 0, s.kk() * s.C * P).view({s.kk() * s.C, P});
-        tile_columns<X, scalar_t, A>(s, t, x.data_ptr<X>(), K.data_ptr<A>(), cols_t.data_ptr<scalar_t>());
-        Tensor o = obuf.view({-1}).narrow(0, 0, s.Co * P).view({s.Co, P});
-        at::mm_out(o, w, cols_t);  // into a contiguous buffer: strided outputs make oneDNN copy
-        scatter_tile<scalar_t>(s, t, o.data_ptr<scalar_t>(), s.Co, bias.defined() ? bias.data_ptr<scalar_t>() : nullptr,
-                               out.data_ptr<scalar_t>());
-      }
-    });
+    using T = decltype(t_type);
+    using A = at::opmath_type<T>;
+    Forward<X, T> fw{s, x.data_ptr<X>(), f.data_ptr<X>(), w, bias.defined() ? bias.data_ptr<T>() : nullptr,
+                     A(floor), K.data_ptr<A>(), out.data_ptr<T>(), Tensor()};
+    fw.prepare();
+    const auto tiles = plan_tiles(s, 0, s.B, sizeof(T));
+    at::parallel_for(0, tiles.size(), 1, [&](int64_t t0, int64_t t1) { fw.run(tiles, t0, t1); });
   });
   return {out, K};
 }
 
 namespace {
 
-struct Needs {
-  bool x, f, w;
-};
-
-// x-side gradients of one tile from dcols = W^T g (C*kk, P): u_o(p) = K_o(p) sum_c dcols[c*kk + o, p] x_c(p + s_o)
-// (dL/dK_o(p) times K_o(p), into U (images, kk, HW)) and gx_c(p + s_o) += K_o(p) dcols[c*kk + o, p]
-// (into GX (images, C, HW) in float). U and GX hold the tile's images, starting at image t.b.
-template <typename X, typename T, typename A>
-void tile_input_grads(const Shape& s, const Tile& t, const X* x, const A* K_all, const T* dcols, A* GX, A* U) {
+// x-side gradients of one tile from dcols = W^T g (rows c*kk + o, row stride P; D float or the compute
+// type): u_o(p) = K_o(p) sum_c dcols[c*kk + o, p] x_c(p + s_o) (dL/dK_o(p) times K_o(p), into U
+// (images, kk, HW)) and gx_c(p + s_o) += K_o(p) dcols[c*kk + o, p] (into GX (images, C, HW) in float).
+// U and GX hold the tile's images, starting at image t.b.
+template <typename X, typename D, typename A>
+void tile_input_grads(const Shape& s, const Tile& t, const X* x, const A* K_all, const D* dcols, A* GX, A* U) {
   const int64_t HW = s.HW(), kk = s.kk(), P = t.pixels(s);
   for_images(s, t, [&](int64_t b, int64_t lo, int64_t hi, int64_t col0) {
     const X* xb = x + b * s.C * HW;
@@ -324,7 +453,7 @@ void tile_input_grads(const Shape& s, const Tile& t, const X* x, const A* K_all,
       const int64_t sh = s.shift(o);
       A* u = U ? U + ((b - t.b) * kk + o) * HW : nullptr;
       for (int64_t c = 0; c < s.C; ++c) {
-        const T* dc = dcols + (c * kk + o) * P + col0 - lo;
+        const D* dc = dcols + (c * kk + o) * P + col0 - lo;
         const X* xc = xb + c * HW + sh;
         A* g = GX ? GX + ((b - t.b) * s.C + c) * HW + sh : nullptr;
         if (u && g) {
@@ -389,59 +518,130 @@ void image_guidance_grad(const Shape& s, int64_t b, const X* f, const A* K_all, 
   }
 }
 
-// Backward over images [b0, b1) (one thread, so the gradient rows that tiles share are not contended).
+// ---- backward
+
+// Backward over images [b0, b1) by one thread (so the gradient rows that tiles share are not
+// contended): weight gradient into gw (Co, C*kk) (float), x gradient into gx, guidance gradient into gf.
 template <typename X, typename T>
-void backward_images(const Shape& s, int64_t b0, int64_t b1, const Tensor& g, const Tensor& x, const Tensor& f,
-                     const Tensor& w, const Tensor& K, Needs need, Tensor gw, Tensor gx, Tensor gf) {
+struct Backward {
   using A = at::opmath_type<T>;
-  const int64_t kk = s.kk(), C = s.C, HW = s.HW();
-  const auto tiles = plan_tiles(s, b0, b1, sizeof(T));
-  const A* Kp = K.data_ptr<A>();
-  const int64_t max_images = tiles.empty() ? 1 : tiles.front().images;
-  const int64_t max_pixels = tiles.empty() ? 1 : tiles.front().pixels(s);
-  const auto opts = w.options();
-  Tensor cols = at::empty({kk * C, max_pixels}, opts), dcols = at::empty({kk * C, max_pixels}, opts);
-  Tensor gbuf = at::empty({s.Co, max_pixels}, opts);
-  Tensor gw_tile = (need.w && !std::is_same<T, A>::value) ? at::empty({s.Co, kk * C}, opts) : Tensor();
-  bool first = true;  // gw is written by the first tile's GEMM, then accumulated
-  std::vector<A> GX(need.x ? max_images * C * HW : 0), U(need.f ? max_images * kk * HW : 0);
-  for (const Tile& t : tiles) {
+  const Shape& s;
+  const Tensor& g;  // (B, Co, H, W), compute type
+  const X* x;
+  const X* f;
+  const Tensor& w;   // (Co, C*kk)
+  const Tensor& wT;  // AMX: (Kp, Cop) = w^T padded to even sizes
+  const A* K;
+  Needs need;
+  X* gx;
+  X* gf;
+  int64_t Kc() const { return s.C * s.kk(); }
+  int64_t Kp() const { return (Kc() + 1) / 2 * 2; }
+  int64_t Cop() const { return (s.Co + 1) / 2 * 2; }
+
+  // buffers of one thread
+  std::vector<A> tmp, tb, GX, U;
+  std::vector<T> gm, colsT;
+  std::vector<uint32_t> gpairs;
+  std::vector<float> dcolsF, gwF;  // AMX: float dcols, weight gradient (Kp, Co)
+  Tensor cols, dcols, gw_tile;
+  bool first = true;
+
+  void weight_grad_mm(const Tile& t, const Tensor& gt, Tensor& gw) {
     const int64_t P = t.pixels(s);
-    Tensor gt = gbuf.view({-1}).narrow(0, 0, s.Co * P).view({s.Co, P});
-    gather_tile<T>(s, t, g.data_ptr<T>(), s.Co, gt.data_ptr<T>());
-    Tensor cols_t = cols.narrow(1, 0, P), dcols_t = dcols.narrow(1, 0, P);
-    if (P < max_pixels) {  // a shorter last tile: keep the buffers' row stride equal to P
-      cols_t = cols.view({-1}).narrow(0, 0, kk * C * P).view({kk * C, P});
-      dcols_t = dcols.view({-1}).narrow(0, 0, kk * C * P).view({kk * C, P});
-    }
-    if (t.h0 == 0) {  // a tile starting new images: clear their accumulators
-      std::fill(GX.begin(), GX.end(), A(0));
-      std::fill(U.begin(), U.end(), A(0));
-    }
-    if (need.w) {
-      tile_columns<X, T, A>(s, t, x.data_ptr<X>(), Kp, cols_t.data_ptr<T>());
-      if (std::is_same<T, A>::value) {
-        if (first) at::mm_out(gw, gt, cols_t.t());
-        else gw.addmm_(gt, cols_t.t());
-      } else {  // a low-precision GEMM per tile, summed in float
-        at::mm_out(gw_tile, gt, cols_t.t());
-        if (first) gw.copy_(gw_tile);
-        else gw.add_(gw_tile);
-      }
-      first = false;
-    }
-    if (!(need.x || need.f)) continue;
-    at::mm_out(dcols_t, w.t(), gt);
-    tile_input_grads<X, T, A>(s, t, x.data_ptr<X>(), Kp, dcols_t.data_ptr<T>(), need.x ? GX.data() : nullptr,
-                           need.f ? U.data() : nullptr);
-    if (t.h1 < s.H) continue;  // the image is not finished
-    for (int64_t j = 0; j < t.images; ++j) {
-      const int64_t b = t.b + j;
-      if (need.x) store_row(gx.data_ptr<X>() + b * C * HW, GX.data() + j * C * HW, C * HW);
-      if (need.f) image_guidance_grad<X, A>(s, b, f.data_ptr<X>(), Kp, U.data() + j * kk * HW, gf.data_ptr<X>());
+    if (!cols.defined() || cols.numel() < Kc() * P) cols = at::empty({Kc() * P}, w.options());
+    Tensor cols_t = cols.narrow(0, 0, Kc() * P).view({Kc(), P});
+    tile_columns<X, T, A>(s, t, x, K, Kc(), P, cols_t.data_ptr<T>(), tmp);
+    if constexpr (std::is_same_v<T, A>) {
+      if (first) at::mm_out(gw, gt, cols_t.t());
+      else gw.addmm_(gt, cols_t.t());
+    } else {  // a low-precision GEMM per tile, summed in float
+      if (!gw_tile.defined()) gw_tile = at::empty({s.Co, Kc()}, w.options());
+      at::mm_out(gw_tile, gt, cols_t.t());
+      if (first) gw.copy_(gw_tile);
+      else gw.add_(gw_tile);
     }
   }
-}
+
+  // AMX: gwF (Kp, Co) += cols (Kp, Pp) @ g^T, with g's pixels paired.
+  void weight_grad_amx(const Tile& t) {
+    const int64_t P = t.pixels(s), Pp = (P + 1) / 2 * 2;
+    colsT.resize(Kp() * Pp);
+    tile_columns<X, T, A>(s, t, x, K, Kp(), Pp, colsT.data(), tmp);
+    gpairs.resize(Pp / 2 * s.Co);
+    pair_pixels(reinterpret_cast<const c10::BFloat16*>(gm.data()), s.Co, P, gpairs.data());
+    const auto* B = reinterpret_cast<const c10::BFloat16*>(gpairs.data());
+    const auto* Am = reinterpret_cast<const c10::BFloat16*>(colsT.data());
+    for (int64_t m0 = 0; m0 < Kp(); m0 += GEMM_BLOCK_M)
+      at::native::cpublas::brgemm(std::min(GEMM_BLOCK_M, Kp() - m0), s.Co, Pp, Pp, s.Co, s.Co, !first,
+                                  Am + m0 * Pp, B, gwF.data() + m0 * s.Co);
+  }
+
+  // AMX: dcolsF (Kp, P) = w^T g, with g's channels paired.
+  void input_side_amx(const Tile& t) {
+    const int64_t P = t.pixels(s);
+    dcolsF.resize(Kp() * P);
+    gpairs.resize(Cop() / 2 * P);
+    pair_channels(reinterpret_cast<const c10::BFloat16*>(gm.data()), s.Co, P, gpairs.data());
+    const auto* B = reinterpret_cast<const c10::BFloat16*>(gpairs.data());
+    const auto* Am = wT.data_ptr<c10::BFloat16>();
+    for (int64_t m0 = 0; m0 < Kp(); m0 += GEMM_BLOCK_M)
+      for (int64_t n0 = 0; n0 < P; n0 += GEMM_BLOCK_N)
+        at::native::cpublas::brgemm(std::min(GEMM_BLOCK_M, Kp() - m0), std::min(GEMM_BLOCK_N, P - n0), Cop(), Cop(),
+                                    P, P, false, Am + m0 * Cop(), B + 2 * n0, dcolsF.data() + m0 * P + n0);
+  }
+
+  void finish_images(const Tile& t) {
+    const int64_t HW = s.HW(), kk = s.kk();
+    for (int64_t j = 0; j < t.images; ++j) {
+      const int64_t b = t.b + j;
+      if (need.x) store_row(gx + b * s.C * HW, GX.data() + j * s.C * HW, s.C * HW);
+      if (need.f) image_guidance_grad<X, A>(s, b, f, K, U.data() + j * kk * HW, gf);
+    }
+  }
+
+  void run(int64_t b0, int64_t b1, Tensor gw) {
+    const auto tiles = plan_tiles(s, b0, b1, sizeof(T));
+    if (tiles.empty()) return;
+    const bool amx = use_amx<T>();
+    const int64_t images = tiles.front().images, HW = s.HW();
+    GX.resize(need.x ? images * s.C * HW : 0);
+    U.resize(need.f ? images * s.kk() * HW : 0);
+    if (amx && need.w) gwF.assign(Kp() * s.Co, 0.0f);
+    for (const Tile& t : tiles) {
+      const int64_t P = t.pixels(s);
+      gm.resize(s.Co * P);
+      gather_tile<T>(s, t, g.data_ptr<T>(), s.Co, gm.data());
+      if (t.h0 == 0) {  // a tile starting new images: clear their accumulators
+        std::fill(GX.begin(), GX.end(), A(0));
+        std::fill(U.begin(), U.end(), A(0));
+      }
+      Tensor gt = at::from_blob(gm.data(), {s.Co, P}, w.options());
+      if (need.w) {
+        if (amx) weight_grad_amx(t);
+        else weight_grad_mm(t, gt, gw);
+        first = false;
+      }
+      if (!(need.x || need.f)) continue;
+      A* gxa = need.x ? GX.data() : nullptr;
+      A* ua = need.f ? U.data() : nullptr;
+      if (amx) {
+        input_side_amx(t);
+        tile_input_grads<X, float, A>(s, t, x, K, dcolsF.data(), gxa, ua);
+      } else {
+        if (!dcols.defined() || dcols.numel() < Kc() * P) dcols = at::empty({Kc() * P}, w.options());
+        Tensor dcols_t = dcols.narrow(0, 0, Kc() * P).view({Kc(), P});
+        at::mm_out(dcols_t, w.t(), gt);
+        tile_input_grads<X, T, A>(s, t, x, K, dcols_t.data_ptr<T>(), gxa, ua);
+      }
+      if (t.h1 == s.H) finish_images(t);
+    }
+    if (amx) {
+      at::native::cpublas::brgemm_release();
+      if (need.w) gw.copy_(at::from_blob(gwF.data(), {Kp(), s.Co}, at::kFloat).narrow(0, 0, Kc()).t());
+    }
+  }
+};
 
 }  // namespace
 
@@ -464,12 +664,18 @@ std::vector<Tensor> pac_backward(const Tensor& g_in, const Tensor& x_in, const T
   Tensor gw_threads = need_w ? at::empty({threads, s.Co, s.kk() * s.C}, K.options()) : Tensor();
   dispatch(x.scalar_type(), w.scalar_type(), [&](auto x_type, auto t_type) {
     using X = decltype(x_type);
-    using scalar_t = decltype(t_type);
+    using T = decltype(t_type);
+    Tensor wT;
+    if (use_amx<T>()) {
+      const int64_t Kc = s.C * s.kk();
+      wT = at::constant_pad_nd(w.t(), {0, s.Co % 2, 0, Kc % 2}).contiguous();
+    }
     // images split evenly over the threads: each thread owns whole images
     at::parallel_for(0, threads, 1, [&](int64_t t0, int64_t t1) {
       for (int64_t ti = t0; ti < t1; ++ti) {
-        const int64_t b0 = s.B * ti / threads, b1 = s.B * (ti + 1) / threads;
-        backward_images<X, scalar_t>(s, b0, b1, g, x, f, w, K, need, need_w ? gw_threads[ti] : Tensor(), gx, gf);
+        Backward<X, T> bw{s, g, x.data_ptr<X>(), f.data_ptr<X>(), w, wT, K.data_ptr<at::opmath_type<T>>(), need,
+                          need_x ? gx.data_ptr<X>() : nullptr, need_f ? gf.data_ptr<X>() : nullptr};
+        bw.run(s.B * ti / threads, s.B * (ti + 1) / threads, need_w ? gw_threads[ti] : Tensor());
       }
     });
   });
