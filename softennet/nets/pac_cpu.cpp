@@ -110,6 +110,18 @@ inline void store_row<c10::BFloat16, float>(c10::BFloat16* dst, const float* src
 
 constexpr int64_t BLOCK = 512;  // pixels per block of the per-pixel loops (their rows stay in L1)
 
+// Per-thread scratch buffers, kept from call to call (fresh large allocations cost page faults).
+// Slots: 0-9 for the float compute type's buffers, 10-15 for buffers of the GEMM operand type.
+enum Slot { kTmp, kTmpB, kOut, kDcols, kGw, kGx, kU, kDist, kUt, kAcc, kG = 10, kCols, kCols2, kObuf, kDcolsT, kGwTile };
+
+template <typename V>
+V* scratch(int slot, int64_t n) {
+  thread_local std::vector<std::vector<V>> buffers(16);
+  std::vector<V>& b = buffers[slot];
+  if (static_cast<int64_t>(b.size()) < n) b.resize(n);
+  return b.data();
+}
+
 // ---- tiles: rows [h0, h1) of image b, or whole images b .. b + images - 1
 
 struct Tile {
@@ -146,18 +158,18 @@ template <typename X, typename A>
 void kernels_range(const Shape& s, int64_t b, int64_t lo, int64_t hi, const X* f, A floor, A* K_all) {
   const int64_t HW = s.HW(), kk = s.kk();
   const X* fb = f + b * s.Cf * HW;
-  std::vector<A> D(kk * BLOCK);
+  A* D = scratch<A>(kDist, kk * BLOCK);
   std::vector<int64_t> from(kk), to(kk), column(BLOCK);
   for (int64_t i0 = lo; i0 < hi; i0 += BLOCK) {
     const int64_t i1 = std::min(hi, i0 + BLOCK), n = i1 - i0;
-    std::fill(D.begin(), D.end(), A(0));
+    std::fill(D, D + kk * BLOCK, A(0));
     for (int64_t o = 0; o < kk; ++o) s.range(o, i0, i1, &from[o], &to[o]);
     for (int64_t c = 0; c < s.Cf; ++c) {
       const X* fc = fb + c * HW;
       for (int64_t o = 0; o < kk; ++o) {
         if (o == kk / 2) continue;
         const int64_t sh = s.shift(o);
-        A* d = D.data() + o * BLOCK - i0;
+        A* d = D + o * BLOCK - i0;
 #pragma omp simd
         for (int64_t i = from[o]; i < to[o]; ++i) {
           const A e = load<A>(fc[i + sh]) - load<A>(fc[i]);
@@ -168,7 +180,7 @@ void kernels_range(const Shape& s, int64_t b, int64_t lo, int64_t hi, const X* f
     for (int64_t j = 0, w = i0 % s.W; j < n; ++j, w = (w + 1 == s.W ? 0 : w + 1)) column[j] = w;
     for (int64_t o = 0; o < kk; ++o) {
       A* K = K_all + (b * kk + o) * HW + i0;
-      const A* d = D.data() + o * BLOCK;
+      const A* d = D + o * BLOCK;
       const int64_t dx = s.dx(o), a = from[o] - i0, z = to[o] - i0;
 #pragma omp simd
       for (int64_t j = 0; j < n; ++j) {
@@ -211,17 +223,16 @@ void column_row(const Shape& s, const Tile& t, const X* x, const A* K_all, int64
 
 // cols (rows, ld): the first `rows` column rows of the tile, columns [P, ld) zero.
 template <typename X, typename T, typename A>
-void tile_columns(const Shape& s, const Tile& t, const X* x, const A* K_all, int64_t rows, int64_t ld, T* cols,
-                  std::vector<A>& tmp) {
+void tile_columns(const Shape& s, const Tile& t, const X* x, const A* K_all, int64_t rows, int64_t ld, T* cols) {
   const int64_t P = t.pixels(s);
-  tmp.resize(P);
+  A* tmp = scratch<A>(kTmp, P);
   for (int64_t r = 0; r < rows; ++r) {
     T* dst = cols + r * ld;
     if constexpr (std::is_same_v<T, A>) {
       column_row(s, t, x, K_all, r, dst);
     } else {
-      column_row(s, t, x, K_all, r, tmp.data());
-      store_row(dst, tmp.data(), P);
+      column_row(s, t, x, K_all, r, tmp);
+      store_row(dst, tmp, P);
     }
     std::fill(dst + P, dst + ld, T(0));
   }
@@ -249,15 +260,14 @@ inline void store_pairs(const float* a, const float* b, int64_t n, uint32_t* dst
 
 // colsV ((Kp/2) x P pairs): the tile's columns with rows paired, Kp = C*kk rounded up to even.
 template <typename X>
-void tile_columns_pairs(const Shape& s, const Tile& t, const X* x, const float* K_all, int64_t Kp, uint32_t* colsV,
-                        std::vector<float>& ta, std::vector<float>& tb) {
+void tile_columns_pairs(const Shape& s, const Tile& t, const X* x, const float* K_all, int64_t Kp, uint32_t* colsV) {
   const int64_t P = t.pixels(s);
-  ta.resize(P);
-  tb.resize(P);
+  float* ta = scratch<float>(kTmp, P);
+  float* tb = scratch<float>(kTmpB, P);
   for (int64_t q = 0; q < Kp / 2; ++q) {
-    column_row(s, t, x, K_all, 2 * q, ta.data());
-    column_row(s, t, x, K_all, 2 * q + 1, tb.data());
-    store_pairs(ta.data(), tb.data(), P, colsV + q * P);
+    column_row(s, t, x, K_all, 2 * q, ta);
+    column_row(s, t, x, K_all, 2 * q + 1, tb);
+    store_pairs(ta, tb, P, colsV + q * P);
   }
 }
 
@@ -367,36 +377,28 @@ struct Forward {
 
   // one thread's tiles
   void run(const std::vector<Tile>& tiles, int64_t t0, int64_t t1) {
-    std::vector<A> tmp, tb;
-    std::vector<uint32_t> colsV;
-    std::vector<float> outF;
-    Tensor cols, obuf;
     for (int64_t ti = t0; ti < t1; ++ti) {
       const Tile& t = tiles[ti];
       const int64_t P = t.pixels(s);
       tile_kernels<X, A>(s, t, f, floor, K);
       if constexpr (std::is_same_v<T, c10::BFloat16>) {
         if (use_amx<T>()) {
-          colsV.resize(Kp() / 2 * P);
-          outF.resize(s.Co * P);
-          tile_columns_pairs<X>(s, t, x, K, Kp(), colsV.data(), tmp, tb);
-          const auto* B = reinterpret_cast<const c10::BFloat16*>(colsV.data());
+          uint32_t* colsV = scratch<uint32_t>(0, Kp() / 2 * P);
+          float* outF = scratch<float>(kOut, s.Co * P);
+          tile_columns_pairs<X>(s, t, x, K, Kp(), colsV);
+          const auto* B = reinterpret_cast<const c10::BFloat16*>(colsV);
           const auto* Am = wp.data_ptr<c10::BFloat16>();
           for (int64_t m0 = 0; m0 < s.Co; m0 += GEMM_BLOCK_M)
             for (int64_t n0 = 0; n0 < P; n0 += GEMM_BLOCK_N)
               at::native::cpublas::brgemm(std::min(GEMM_BLOCK_M, s.Co - m0), std::min(GEMM_BLOCK_N, P - n0), Kp(),
-                                          Kp(), P, P, false, Am + m0 * Kp(), B + 2 * n0, outF.data() + m0 * P + n0);
-          scatter_tile<T, float>(s, t, outF.data(), s.Co, bias, out);
+                                          Kp(), P, P, false, Am + m0 * Kp(), B + 2 * n0, outF + m0 * P + n0);
+          scatter_tile<T, float>(s, t, outF, s.Co, bias, out);
           continue;
         }
       }
-      if (!cols.defined() || cols.numel() < Kc() * P) {
-        cols = at::empty({Kc() * P}, w.options());
-        obuf = at::empty({s.Co * P}, w.options());
-      }
-      Tensor cols_t = cols.narrow(0, 0, Kc() * P).view({Kc(), P});
-      tile_columns<X, T, A>(s, t, x, K, Kc(), P, cols_t.data_ptr<T>(), tmp);
-      Tensor o = obuf.narrow(0, 0, s.Co * P).view({s.Co, P});
+      Tensor cols_t = at::from_blob(scratch<T>(kCols, Kc() * P), {Kc(), P}, w.options());
+      tile_columns<X, T, A>(s, t, x, K, Kc(), P, cols_t.data_ptr<T>());
+      Tensor o = at::from_blob(scratch<T>(kObuf, s.Co * P), {s.Co, P}, w.options());
       at::mm_out(o, w, cols_t);  // into a contiguous buffer: strided outputs make oneDNN copy
       scatter_tile<T, T>(s, t, o.data_ptr<T>(), s.Co, bias, out);
     }
@@ -429,7 +431,7 @@ std::vector<Tensor> pac_forward(const Tensor& x_in, const Tensor& f_in, const Te
     Forward<X, T> fw{s, x.data_ptr<X>(), f.data_ptr<X>(), w, bias.defined() ? bias.data_ptr<T>() : nullptr,
                      A(floor), K.data_ptr<A>(), out.data_ptr<T>(), Tensor()};
     fw.prepare();
-    const auto tiles = plan_tiles(s, 0, s.B, sizeof(T));
+    const auto tiles = plan_tiles(s, 0, s.B, std::max<int64_t>(sizeof(T), 4));
     at::parallel_for(0, tiles.size(), 1, [&](int64_t t0, int64_t t1) { fw.run(tiles, t0, t1); });
   });
   return {out, K};
@@ -488,7 +490,8 @@ void image_guidance_grad(const Shape& s, int64_t b, const X* f, const A* K_all, 
   const X* fb = f + b * s.Cf * HW;
   const A* Kb = K_all + b * kk * HW;
   X* gfb = gf + b * s.Cf * HW;
-  std::vector<A> UT(kk * BLOCK), acc(BLOCK);
+  A* UT = scratch<A>(kUt, kk * BLOCK);
+  A* acc = scratch<A>(kAcc, BLOCK);
   std::vector<int64_t> from(kk), to(kk);
   for (int64_t i0 = 0; i0 < HW; i0 += BLOCK) {
     const int64_t i1 = std::min(HW, i0 + BLOCK);
@@ -498,22 +501,22 @@ void image_guidance_grad(const Shape& s, int64_t b, const X* f, const A* K_all, 
       const A* K = Kb + o * HW;
       const A* uo = U + o * HW;
       const A* um = U + (kk - 1 - o) * HW + s.shift(o);
-      A* ut = UT.data() + o * BLOCK - i0;
+      A* ut = UT + o * BLOCK - i0;
 #pragma omp simd
       for (int64_t i = from[o]; i < to[o]; ++i) ut[i] = K[i] != A(0) ? uo[i] + um[i] : A(0);
     }
     for (int64_t c = 0; c < s.Cf; ++c) {
       const X* fc = fb + c * HW;
-      A* a = acc.data() - i0;
-      std::fill(acc.begin(), acc.end(), A(0));
+      A* a = acc - i0;
+      std::fill(acc, acc + BLOCK, A(0));
       for (int64_t o = 0; o < kk; ++o) {
         if (o == kk / 2) continue;
         const int64_t sh = s.shift(o);
-        const A* ut = UT.data() + o * BLOCK - i0;
+        const A* ut = UT + o * BLOCK - i0;
 #pragma omp simd
         for (int64_t i = from[o]; i < to[o]; ++i) a[i] += ut[i] * (load<A>(fc[i + sh]) - load<A>(fc[i]));
       }
-      store_row(gfb + c * HW + i0, acc.data(), i1 - i0);
+      store_row(gfb + c * HW + i0, acc, i1 - i0);
     }
   }
 }
@@ -539,24 +542,21 @@ struct Backward {
   int64_t Kp() const { return (Kc() + 1) / 2 * 2; }
   int64_t Cop() const { return (s.Co + 1) / 2 * 2; }
 
-  // buffers of one thread
-  std::vector<A> tmp, tb, GX, U;
-  std::vector<T> gm, colsT;
-  std::vector<uint32_t> gpairs;
-  std::vector<float> dcolsF, gwF;  // AMX: float dcols, weight gradient (Kp, Co)
-  Tensor cols, dcols, gw_tile;
+  A* GX = nullptr;  // the x gradient of the current tile's images, (images, C, HW)
+  A* U = nullptr;   // u of the current tile's images, (images, kk, HW)
+  T* gm = nullptr;  // g of the current tile, (Co, P)
+  float* gwF = nullptr;  // AMX: the weight gradient transposed, (Kp, Co)
   bool first = true;
 
   void weight_grad_mm(const Tile& t, const Tensor& gt, Tensor& gw) {
     const int64_t P = t.pixels(s);
-    if (!cols.defined() || cols.numel() < Kc() * P) cols = at::empty({Kc() * P}, w.options());
-    Tensor cols_t = cols.narrow(0, 0, Kc() * P).view({Kc(), P});
-    tile_columns<X, T, A>(s, t, x, K, Kc(), P, cols_t.data_ptr<T>(), tmp);
+    Tensor cols_t = at::from_blob(scratch<T>(kCols, Kc() * P), {Kc(), P}, w.options());
+    tile_columns<X, T, A>(s, t, x, K, Kc(), P, cols_t.data_ptr<T>());
     if constexpr (std::is_same_v<T, A>) {
       if (first) at::mm_out(gw, gt, cols_t.t());
       else gw.addmm_(gt, cols_t.t());
     } else {  // a low-precision GEMM per tile, summed in float
-      if (!gw_tile.defined()) gw_tile = at::empty({s.Co, Kc()}, w.options());
+      Tensor gw_tile = at::from_blob(scratch<T>(kGwTile, s.Co * Kc()), {s.Co, Kc()}, w.options());
       at::mm_out(gw_tile, gt, cols_t.t());
       if (first) gw.copy_(gw_tile);
       else gw.add_(gw_tile);
@@ -566,71 +566,71 @@ struct Backward {
   // AMX: gwF (Kp, Co) += cols (Kp, Pp) @ g^T, with g's pixels paired.
   void weight_grad_amx(const Tile& t) {
     const int64_t P = t.pixels(s), Pp = (P + 1) / 2 * 2;
-    colsT.resize(Kp() * Pp);
-    tile_columns<X, T, A>(s, t, x, K, Kp(), Pp, colsT.data(), tmp);
-    gpairs.resize(Pp / 2 * s.Co);
-    pair_pixels(reinterpret_cast<const c10::BFloat16*>(gm.data()), s.Co, P, gpairs.data());
-    const auto* B = reinterpret_cast<const c10::BFloat16*>(gpairs.data());
-    const auto* Am = reinterpret_cast<const c10::BFloat16*>(colsT.data());
+    T* colsT = scratch<T>(kCols2, Kp() * Pp);
+    tile_columns<X, T, A>(s, t, x, K, Kp(), Pp, colsT);
+    uint32_t* gpairs = scratch<uint32_t>(1, Pp / 2 * s.Co);
+    pair_pixels(reinterpret_cast<const c10::BFloat16*>(gm), s.Co, P, gpairs);
+    const auto* B = reinterpret_cast<const c10::BFloat16*>(gpairs);
+    const auto* Am = reinterpret_cast<const c10::BFloat16*>(colsT);
     for (int64_t m0 = 0; m0 < Kp(); m0 += GEMM_BLOCK_M)
       at::native::cpublas::brgemm(std::min(GEMM_BLOCK_M, Kp() - m0), s.Co, Pp, Pp, s.Co, s.Co, !first,
-                                  Am + m0 * Pp, B, gwF.data() + m0 * s.Co);
+                                  Am + m0 * Pp, B, gwF + m0 * s.Co);
   }
 
   // AMX: dcolsF (Kp, P) = w^T g, with g's channels paired.
-  void input_side_amx(const Tile& t) {
+  float* input_side_amx(const Tile& t) {
     const int64_t P = t.pixels(s);
-    dcolsF.resize(Kp() * P);
-    gpairs.resize(Cop() / 2 * P);
-    pair_channels(reinterpret_cast<const c10::BFloat16*>(gm.data()), s.Co, P, gpairs.data());
-    const auto* B = reinterpret_cast<const c10::BFloat16*>(gpairs.data());
+    float* dcolsF = scratch<float>(kDcols, Kp() * P);
+    uint32_t* gpairs = scratch<uint32_t>(1, Cop() / 2 * P);
+    pair_channels(reinterpret_cast<const c10::BFloat16*>(gm), s.Co, P, gpairs);
+    const auto* B = reinterpret_cast<const c10::BFloat16*>(gpairs);
     const auto* Am = wT.data_ptr<c10::BFloat16>();
     for (int64_t m0 = 0; m0 < Kp(); m0 += GEMM_BLOCK_M)
       for (int64_t n0 = 0; n0 < P; n0 += GEMM_BLOCK_N)
         at::native::cpublas::brgemm(std::min(GEMM_BLOCK_M, Kp() - m0), std::min(GEMM_BLOCK_N, P - n0), Cop(), Cop(),
-                                    P, P, false, Am + m0 * Cop(), B + 2 * n0, dcolsF.data() + m0 * P + n0);
+                                    P, P, false, Am + m0 * Cop(), B + 2 * n0, dcolsF + m0 * P + n0);
+    return dcolsF;
   }
 
   void finish_images(const Tile& t) {
     const int64_t HW = s.HW(), kk = s.kk();
     for (int64_t j = 0; j < t.images; ++j) {
       const int64_t b = t.b + j;
-      if (need.x) store_row(gx + b * s.C * HW, GX.data() + j * s.C * HW, s.C * HW);
-      if (need.f) image_guidance_grad<X, A>(s, b, f, K, U.data() + j * kk * HW, gf);
+      if (need.x) store_row(gx + b * s.C * HW, GX + j * s.C * HW, s.C * HW);
+      if (need.f) image_guidance_grad<X, A>(s, b, f, K, U + j * kk * HW, gf);
     }
   }
 
   void run(int64_t b0, int64_t b1, Tensor gw) {
-    const auto tiles = plan_tiles(s, b0, b1, sizeof(T));
+    const auto tiles = plan_tiles(s, b0, b1, std::max<int64_t>(sizeof(T), 4));
     if (tiles.empty()) return;
     const bool amx = use_amx<T>();
     const int64_t images = tiles.front().images, HW = s.HW();
-    GX.resize(need.x ? images * s.C * HW : 0);
-    U.resize(need.f ? images * s.kk() * HW : 0);
-    if (amx && need.w) gwF.assign(Kp() * s.Co, 0.0f);
+    const int64_t nGX = need.x ? images * s.C * HW : 0, nU = need.f ? images * s.kk() * HW : 0;
+    GX = scratch<A>(kGx, nGX);
+    U = scratch<A>(kU, nU);
+    if (amx && need.w) gwF = scratch<float>(kGw, Kp() * s.Co);
     for (const Tile& t : tiles) {
       const int64_t P = t.pixels(s);
-      gm.resize(s.Co * P);
-      gather_tile<T>(s, t, g.data_ptr<T>(), s.Co, gm.data());
+      gm = scratch<T>(kG, s.Co * P);
+      gather_tile<T>(s, t, g.data_ptr<T>(), s.Co, gm);
       if (t.h0 == 0) {  // a tile starting new images: clear their accumulators
-        std::fill(GX.begin(), GX.end(), A(0));
-        std::fill(U.begin(), U.end(), A(0));
+        std::fill(GX, GX + nGX, A(0));
+        std::fill(U, U + nU, A(0));
       }
-      Tensor gt = at::from_blob(gm.data(), {s.Co, P}, w.options());
+      Tensor gt = at::from_blob(gm, {s.Co, P}, w.options());
       if (need.w) {
         if (amx) weight_grad_amx(t);
         else weight_grad_mm(t, gt, gw);
         first = false;
       }
       if (!(need.x || need.f)) continue;
-      A* gxa = need.x ? GX.data() : nullptr;
-      A* ua = need.f ? U.data() : nullptr;
+      A* gxa = need.x ? GX : nullptr;
+      A* ua = need.f ? U : nullptr;
       if (amx) {
-        input_side_amx(t);
-        tile_input_grads<X, float, A>(s, t, x, K, dcolsF.data(), gxa, ua);
+        tile_input_grads<X, float, A>(s, t, x, K, input_side_amx(t), gxa, ua);
       } else {
-        if (!dcols.defined() || dcols.numel() < Kc() * P) dcols = at::empty({Kc() * P}, w.options());
-        Tensor dcols_t = dcols.narrow(0, 0, Kc() * P).view({Kc(), P});
+        Tensor dcols_t = at::from_blob(scratch<T>(kDcolsT, Kc() * P), {Kc(), P}, w.options());
         at::mm_out(dcols_t, w.t(), gt);
         tile_input_grads<X, T, A>(s, t, x, K, dcols_t.data_ptr<T>(), gxa, ua);
       }
@@ -638,7 +638,7 @@ struct Backward {
     }
     if (amx) {
       at::native::cpublas::brgemm_release();
-      if (need.w) gw.copy_(at::from_blob(gwF.data(), {Kp(), s.Co}, at::kFloat).narrow(0, 0, Kc()).t());
+      if (need.w) gw.copy_(at::from_blob(gwF, {Kp(), s.Co}, at::kFloat).narrow(0, 0, Kc()).t());
     }
   }
 };
