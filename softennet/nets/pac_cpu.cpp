@@ -548,18 +548,25 @@ struct Backward {
   float* gwF = nullptr;  // AMX: the weight gradient transposed, (Kp, Co)
   bool first = true;
 
-  void weight_grad_mm(const Tile& t, const Tensor& gt, Tensor& gw) {
+  // The weight gradient transposed, (Kc, Co), runs faster with few output channels (measured: 1.5x
+  // at Co = 16, equal from Co = 64); it is transposed back once at the end.
+  bool transposed_gw() const { return s.Co <= 32; }
+
+  // gw (Co, Kc), or gwT (Kc, Co) under transposed_gw(), += g cols^T (float sums).
+  void weight_grad_mm(const Tile& t, const Tensor& gt, Tensor& acc) {
     const int64_t P = t.pixels(s);
     Tensor cols_t = at::from_blob(scratch<T>(kCols, Kc() * P), {Kc(), P}, w.options());
     tile_columns<X, T, A>(s, t, x, K, Kc(), P, cols_t.data_ptr<T>());
+    const bool tr = transposed_gw();
+    const Tensor a = tr ? cols_t : gt, b = tr ? gt.t() : cols_t.t();
     if constexpr (std::is_same_v<T, A>) {
-      if (first) at::mm_out(gw, gt, cols_t.t());
-      else gw.addmm_(gt, cols_t.t());
+      if (first) at::mm_out(acc, a, b);
+      else acc.addmm_(a, b);
     } else {  // a low-precision GEMM per tile, summed in float
-      Tensor gw_tile = at::from_blob(scratch<T>(kGwTile, s.Co * Kc()), {s.Co, Kc()}, w.options());
-      at::mm_out(gw_tile, gt, cols_t.t());
-      if (first) gw.copy_(gw_tile);
-      else gw.add_(gw_tile);
+      Tensor part = at::from_blob(scratch<T>(kGwTile, s.Co * Kc()), acc.sizes(), w.options());
+      at::mm_out(part, a, b);
+      if (first) acc.copy_(part);
+      else acc.add_(part);
     }
   }
 
@@ -610,6 +617,9 @@ struct Backward {
     GX = scratch<A>(kGx, nGX);
     U = scratch<A>(kU, nU);
     if (amx && need.w) gwF = scratch<float>(kGw, Kp() * s.Co);
+    Tensor gw_acc = gw;  // the mm path's weight-gradient sum, (Co, Kc) or transposed
+    if (!amx && need.w && transposed_gw())
+      gw_acc = at::from_blob(scratch<A>(kGw, Kc() * s.Co), {Kc(), s.Co}, gw.options());
     for (const Tile& t : tiles) {
       const int64_t P = t.pixels(s);
       gm = scratch<T>(kG, s.Co * P);
@@ -621,7 +631,7 @@ struct Backward {
       Tensor gt = at::from_blob(gm, {s.Co, P}, w.options());
       if (need.w) {
         if (amx) weight_grad_amx(t);
-        else weight_grad_mm(t, gt, gw);
+        else weight_grad_mm(t, gt, gw_acc);
         first = false;
       }
       if (!(need.x || need.f)) continue;
@@ -639,6 +649,8 @@ struct Backward {
     if (amx) {
       at::native::cpublas::brgemm_release();
       if (need.w) gw.copy_(at::from_blob(gwF, {Kp(), s.Co}, at::kFloat).narrow(0, 0, Kc()).t());
+    } else if (need.w && transposed_gw()) {
+      gw.copy_(gw_acc.t());
     }
   }
 };
