@@ -306,3 +306,9 @@ def test_dynamo_onnx_export_uses_slice_form(tmp_path):
     (y,) = sess.run(None, {names[0]: x.numpy(), names[1]: f.numpy()})
     with torch.no_grad():
         np.testing.assert_allclose(y, m(x, f).numpy(), atol=1e-5, rtol=0)
+
+
+def test_kernel_can_be_switched_off(monkeypatch):
+    """SOFTENNET_PAC_KERNEL=eager makes the loader decline (pac_conv2d then uses the eager form)."""
+    monkeypatch.setenv(pac_cpu.ENV_SWITCH, "eager")
+    assert pac_cpu.kernel.__wrapped__() is None
