@@ -6,7 +6,8 @@ precisions: float32, and bfloat16 under ``torch.autocast("cpu")`` around both la
 as when autocast wraps a network); 1 and 2 torch threads. Per row: median milliseconds of one
 forward + backward (gradients w.r.t. input, guidance, weight and bias; the conv has no guidance), and
 pac/conv, the median of the per-round ratios (the two interleaved in each round, so that load
-changes on a shared machine hit both alike). The float32, 1-thread rows also time the naive unfold
+changes on a shared machine hit both alike; at least 7 rounds and 0.25 s of each), and pac/conv_best,
+the ratio of the fastest rounds. The float32, 1-thread rows also time the naive unfold
 PAC and give the bytes autograd saves for backward. ``kernel`` says whether the fused CPU kernel ran
 and the seconds this process spent building or loading it (paid once per machine / per process).
 ``quick``: 64x64 input, batch 1, 1 thread. The guidance is random with |f_i - f_j|^2 ~ 2.
@@ -58,17 +59,20 @@ def _once(fn, args, device: str, dtype: torch.dtype | None = None) -> float:
     return time.perf_counter() - t0
 
 
-def time_interleaved(methods: dict, args, repeats: int, device: str,
-                     dtype: torch.dtype | None = None) -> dict[str, list[float]]:
-    """Seconds of forward + backward of each method, ``repeats`` times, the methods interleaved in
-    each round (after one warm-up round) so that load changes on a shared machine hit all alike.
+def time_interleaved(methods: dict, args, repeats: int, device: str, dtype: torch.dtype | None = None,
+                     min_seconds: float = 0.0, max_repeats: int = 60) -> dict[str, list[float]]:
+    """Seconds of forward + backward of each method, the methods interleaved in each round (after one
+    warm-up round) so that load changes on a shared machine hit all alike: ``repeats`` rounds, more
+    (up to ``max_repeats``) until every method has run ``min_seconds`` in all.
     ``dtype``: autocast dtype around each call (None: no autocast)."""
     times: dict[str, list[float]] = {name: [] for name in methods}
-    for i in range(repeats + 1):
+    i = 0
+    while i <= repeats or (i <= max_repeats and min(sum(t) for t in times.values()) < min_seconds):
         for name, fn in methods.items():
             dt = _once(fn, args, device, dtype)
             if i:
                 times[name].append(dt)
+        i += 1
     return times
 
 
@@ -107,13 +111,16 @@ def _row(level: int, batch: int, size: int, precision: str, threads: int, repeat
     args = _inputs(batch, channels, side, device, seed=level)
     full = precision == "fp32" and threads == 1  # the reference rows: also the unfold PAC and memory
     methods = METHODS if full else {k: METHODS[k] for k in ("conv", "pac")}
-    times = time_interleaved(methods, args, repeats, device, PRECISIONS[precision])
+    times = time_interleaved(methods, args, repeats, device, PRECISIONS[precision], min_seconds=0.25)
     row = {"input": f"{size}x{size} b{batch}", "precision": precision, "threads": threads, "level": level,
            "shape": f"{batch}x{channels}x{side}x{side}"}
     for name in methods:
         row[f"{name}_ms"] = 1e3 * statistics.median(times[name])
-    # median of the per-round ratios: robust to load that changes between rounds
+    # median of the per-round ratios: robust to load that changes between rounds; and the ratio of the
+    # fastest rounds (load only ever adds time)
     row["pac/conv"] = statistics.median(p / c for p, c in zip(times["pac"], times["conv"]))
+    row["pac/conv_best"] = min(times["pac"]) / min(times["conv"])
+    row["rounds"] = len(times["pac"])
     if full:
         row["unfold/pac"] = statistics.median(u / p for u, p in zip(times["pac_unfold"], times["pac"]))
         for name in methods:
