@@ -542,7 +542,10 @@ struct Backward {
   int64_t Kp() const { return (Kc() + 1) / 2 * 2; }
   int64_t Cop() const { return (s.Co + 1) / 2 * 2; }
 
-  A* GX = nullptr;  // the x gradient of the current tile's images, (images, C, HW)
+  // The x gradient of the current tile's images, (images, C, HW) in float: gx itself where x is
+  // float, else a scratch buffer converted into gx when the images are done.
+  static constexpr bool direct_gx = std::is_same_v<X, A>;
+  A* GX = nullptr;
   A* U = nullptr;   // u of the current tile's images, (images, kk, HW)
   T* gm = nullptr;  // g of the current tile, (Co, P)
   float* gwF = nullptr;  // AMX: the weight gradient transposed, (Kp, Co)
@@ -603,7 +606,7 @@ struct Backward {
     const int64_t HW = s.HW(), kk = s.kk();
     for (int64_t j = 0; j < t.images; ++j) {
       const int64_t b = t.b + j;
-      if (need.x) store_row(gx + b * s.C * HW, GX + j * s.C * HW, s.C * HW);
+      if (need.x && !direct_gx) store_row(gx + b * s.C * HW, GX + j * s.C * HW, s.C * HW);
       if (need.f) image_guidance_grad<X, A>(s, b, f, K, U + j * kk * HW, gf);
     }
   }
@@ -613,9 +616,8 @@ struct Backward {
     if (tiles.empty()) return;
     const bool amx = use_amx<T>();
     const int64_t images = tiles.front().images, HW = s.HW();
-    const int64_t nGX = need.x ? images * s.C * HW : 0, nU = need.f ? images * s.kk() * HW : 0;
-    GX = scratch<A>(kGx, nGX);
-    U = scratch<A>(kU, nU);
+    U = scratch<A>(kU, need.f ? images * s.kk() * HW : 0);
+    A* gx_scratch = direct_gx ? nullptr : scratch<A>(kGx, need.x ? images * s.C * HW : 0);
     if (amx && need.w) gwF = scratch<float>(kGw, Kp() * s.Co);
     Tensor gw_acc = gw;  // the mm path's weight-gradient sum, (Co, Kc) or transposed
     if (!amx && need.w && transposed_gw())
@@ -624,9 +626,14 @@ struct Backward {
       const int64_t P = t.pixels(s);
       gm = scratch<T>(kG, s.Co * P);
       gather_tile<T>(s, t, g.data_ptr<T>(), s.Co, gm);
+      if constexpr (direct_gx) {
+        GX = need.x ? reinterpret_cast<A*>(gx) + t.b * s.C * HW : nullptr;
+      } else {
+        GX = gx_scratch;
+      }
       if (t.h0 == 0) {  // a tile starting new images: clear their accumulators
-        std::fill(GX, GX + nGX, A(0));
-        std::fill(U, U + nU, A(0));
+        if (need.x) std::fill(GX, GX + t.images * s.C * HW, A(0));
+        if (need.f) std::fill(U, U + t.images * s.kk() * HW, A(0));
       }
       Tensor gt = at::from_blob(gm, {s.Co, P}, w.options());
       if (need.w) {
