@@ -315,12 +315,24 @@ inline void pair_channels(const c10::BFloat16* gm, int64_t Cs, int64_t P, uint32
 }
 
 inline void pair_pixels(const c10::BFloat16* gm, int64_t Cs, int64_t P, uint32_t* dst) {
-  const c10::BFloat16 zero(0.0f);
-  for (int64_t c = 0; c < Cs; ++c) {
-    const c10::BFloat16* a = gm + c * P;
-    for (int64_t q = 0; q < P / 2; ++q) dst[q * Cs + c] = bf16_pair(a[2 * q], a[2 * q + 1]);
-    if (P % 2) dst[(P / 2) * Cs + c] = bf16_pair(a[P - 1], zero);
+  // a transpose of the (Cs, P/2) matrix of 32-bit pixel pairs, in 16 x 16 blocks that stay in L1
+  const int64_t Q = P / 2;
+  for (int64_t q0 = 0; q0 < Q; q0 += 16) {
+    for (int64_t c0 = 0; c0 < Cs; c0 += 16) {
+      for (int64_t q = q0; q < std::min(Q, q0 + 16); ++q) {
+        for (int64_t c = c0; c < std::min(Cs, c0 + 16); ++c) {
+          uint32_t pair;  // two adjacent bfloat16 (rows of odd length leave it unaligned)
+          std::memcpy(&pair, gm + c * P + 2 * q, sizeof(pair));
+          dst[q * Cs + c] = pair;
+        }
+      }
+    }
   }
+  if (P % 2) {
+    const c10::BFloat16 zero(0.0f);
+    for (int64_t c = 0; c < Cs; ++c) dst[Q * Cs + c] = bf16_pair(gm[c * P + P - 1], zero);
+  }
+}
 }
 
 // Calls fn(X{}, T{}) with T the compute type (the weight's: the GEMMs and the output) and X the type
