@@ -312,3 +312,20 @@ def test_kernel_can_be_switched_off(monkeypatch):
     """SOFTENNET_PAC_KERNEL=eager makes the loader decline (pac_conv2d then uses the eager form)."""
     monkeypatch.setenv(pac_cpu.ENV_SWITCH, "eager")
     assert pac_cpu.kernel.__wrapped__() is None
+
+
+def test_kernel_builds_where_a_compiler_is_present():
+    """The kernel tests skip where the kernel cannot be built; where a C++ compiler and ninja are
+    present (as on the project's machines) it must build, so a broken source fails here."""
+    import platform
+    import shutil
+
+    if platform.machine().lower() not in ("x86_64", "amd64") or not (shutil.which("c++") or shutil.which("g++")):
+        pytest.skip("no x86-64 C++ toolchain here")
+    try:
+        from torch.utils.cpp_extension import verify_ninja_availability
+
+        verify_ninja_availability()
+    except RuntimeError:
+        pytest.skip("ninja is not installed")
+    assert pac_cpu.kernel() is not None

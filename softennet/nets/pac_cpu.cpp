@@ -333,7 +333,6 @@ inline void pair_pixels(const c10::BFloat16* gm, int64_t Cs, int64_t P, uint32_t
     for (int64_t c = 0; c < Cs; ++c) dst[Q * Cs + c] = bf16_pair(gm[c * P + P - 1], zero);
   }
 }
-}
 
 // Calls fn(X{}, T{}) with T the compute type (the weight's: the GEMMs and the output) and X the type
 // of x and f (T, or float32 under a lower-precision T: converted as the columns are formed).
