@@ -199,6 +199,13 @@ void tile_kernels(const Shape& s, const Tile& t, const X* f, A floor, A* K_all) 
 
 // ---- columns: row r = c*kk + o of a tile's weighted neighbour slices, K_o(p) x_c(p + s_o)
 
+// dst[i] = K[i] x[i], i in [i0, i1).
+template <typename X, typename A>
+inline void scale_row(A* __restrict__ dst, const A* __restrict__ K, const X* __restrict__ x, int64_t i0, int64_t i1) {
+#pragma omp simd
+  for (int64_t i = i0; i < i1; ++i) dst[i] = K[i] * load<A>(x[i]);
+}
+
 // row (P values of the compute type A) for the tile's pixels; zero for padding rows r >= C*kk.
 template <typename X, typename A>
 void column_row(const Shape& s, const Tile& t, const X* x, const A* K_all, int64_t r, A* row) {
@@ -215,8 +222,7 @@ void column_row(const Shape& s, const Tile& t, const X* x, const A* K_all, int64
     int64_t from, to;
     s.range(o, lo, hi, &from, &to);
     std::fill(dst + lo, dst + from, A(0));
-#pragma omp simd
-    for (int64_t i = from; i < to; ++i) dst[i] = K[i] * load<A>(xc[i]);
+    scale_row<X, A>(dst, K, xc, from, to);
     std::fill(dst + to, dst + hi, A(0));
   });
 }
@@ -454,6 +460,27 @@ namespace {
 // type): u_o(p) = K_o(p) sum_c dcols[c*kk + o, p] x_c(p + s_o) (dL/dK_o(p) times K_o(p), into U
 // (images, kk, HW)) and gx_c(p + s_o) += K_o(p) dcols[c*kk + o, p] (into GX (images, C, HW) in float).
 // U and GX hold the tile's images, starting at image t.b.
+// The innermost loops, as functions of restrict pointers (inside the lambdas the compiler otherwise
+// reloads captured pointers every iteration): u += d x and g += K d over pixels [i0, i1).
+template <typename D, typename X, typename A>
+inline void accumulate_ug(A* __restrict__ u, A* __restrict__ g, const A* __restrict__ K, const D* __restrict__ dc,
+                          const X* __restrict__ xs, int64_t i0, int64_t i1) {
+  if (u && g) {
+#pragma omp simd
+    for (int64_t i = i0; i < i1; ++i) {
+      const A d = load<A>(dc[i]);
+      u[i] += d * load<A>(xs[i]);
+      g[i] += K[i] * d;
+    }
+  } else if (u) {
+#pragma omp simd
+    for (int64_t i = i0; i < i1; ++i) u[i] += load<A>(dc[i]) * load<A>(xs[i]);
+  } else {
+#pragma omp simd
+    for (int64_t i = i0; i < i1; ++i) g[i] += K[i] * load<A>(dc[i]);
+  }
+}
+
 template <typename X, typename D, typename A>
 void tile_input_grads(const Shape& s, const Tile& t, const X* x, const A* K_all, const D* dcols, A* GX, A* U) {
   const int64_t HW = s.HW(), kk = s.kk(), P = t.pixels(s);
@@ -469,20 +496,7 @@ void tile_input_grads(const Shape& s, const Tile& t, const X* x, const A* K_all,
         const D* dc = dcols + (c * kk + o) * P + col0 - lo;
         const X* xc = xb + c * HW + sh;
         A* g = GX ? GX + ((b - t.b) * s.C + c) * HW + sh : nullptr;
-        if (u && g) {
-#pragma omp simd
-          for (int64_t i = from; i < to; ++i) {
-            const A d = load<A>(dc[i]);
-            u[i] += d * load<A>(xc[i]);
-            g[i] += K[i] * d;
-          }
-        } else if (u) {
-#pragma omp simd
-          for (int64_t i = from; i < to; ++i) u[i] += load<A>(dc[i]) * load<A>(xc[i]);
-        } else {
-#pragma omp simd
-          for (int64_t i = from; i < to; ++i) g[i] += K[i] * load<A>(dc[i]);
-        }
+        accumulate_ug<D, X, A>(u, g, K, dc, xc, from, to);
       }
       if (u) {
 #pragma omp simd
@@ -490,6 +504,14 @@ void tile_input_grads(const Shape& s, const Tile& t, const X* x, const A* K_all,
       }
     }
   });
+}
+
+// a[i] += w[i] (y[i] - z[i]), i in [i0, i1).
+template <typename X, typename A>
+inline void add_weighted_difference(A* __restrict__ a, const A* __restrict__ w, const X* __restrict__ y,
+                                    const X* __restrict__ z, int64_t i0, int64_t i1) {
+#pragma omp simd
+  for (int64_t i = i0; i < i1; ++i) a[i] += w[i] * (load<A>(y[i]) - load<A>(z[i]));
 }
 
 // dL/df of image b from U (kk, HW) of that image: the pair (p, p + s_o) has one kernel, shared by
@@ -524,8 +546,7 @@ void image_guidance_grad(const Shape& s, int64_t b, const X* f, const A* K_all, 
         if (o == kk / 2) continue;
         const int64_t sh = s.shift(o);
         const A* ut = UT + o * BLOCK - i0;
-#pragma omp simd
-        for (int64_t i = from[o]; i < to[o]; ++i) a[i] += ut[i] * (load<A>(fc[i + sh]) - load<A>(fc[i]));
+        add_weighted_difference<X, A>(a, ut, fc + sh, fc, from[o], to[o]);
       }
       store_row(gfb + c * HW + i0, acc, i1 - i0);
     }
