@@ -8,10 +8,14 @@
 // where the neighbour lies outside the image.
 //
 // Work goes tile by tile (a block of rows of one image, or several whole small images), sized so that
-// its "columns" (the k*k weighted neighbour slices, C*k*k x P for P pixels, row c*k*k + o) fit a core's L2 cache; one
-// GEMM per tile applies the weight. Nothing k*k times the activation's size ever goes to memory. In
-// a flattened image, the neighbour at offset o is pixel i + shift_o; every loop runs along pixels,
-// contiguous in NCHW, so it vectorises, and K = 0 masks the neighbours that wrap across a row end.
+// its "columns" (the k*k weighted neighbour slices, C*k*k x P for P pixels, row c*k*k + o) fit a
+// core's L2 cache; one GEMM per tile applies the weight. Nothing k*k times the activation's size ever
+// goes to memory. In a flattened image, the neighbour at offset o is pixel i + shift_o; every loop
+// runs along pixels, contiguous in NCHW, so it vectorises, and K = 0 masks the neighbours that wrap
+// across a row end. GEMMs: at::mm (MKL) for float32/float64; for bfloat16 on CPUs with AMX,
+// cpublas::brgemm on operands packed in bfloat16 pairs, accumulating in float32. Images are split
+// over the torch threads (the backward) or tiles are (the forward); the float32 compute and the saved
+// kernel maps are float32 in every precision.
 #include <torch/extension.h>
 
 #include <ATen/OpMathType.h>
