@@ -14,8 +14,8 @@
 // runs along pixels, contiguous in NCHW, so it vectorises, and K = 0 masks the neighbours that wrap
 // across a row end. GEMMs: at::mm (MKL) for float32/float64; for bfloat16 on CPUs with AMX,
 // cpublas::brgemm on operands packed in bfloat16 pairs, accumulating in float32. Images are split
-// over the torch threads (the backward) or tiles are (the forward); the float32 compute and the saved
-// kernel maps are float32 in every precision.
+// over the torch threads (the backward) or tiles are (the forward). Below float32 the elementwise work
+// and the saved kernel maps stay in float32.
 #include <torch/extension.h>
 
 #include <ATen/OpMathType.h>
