@@ -31,6 +31,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from softennet.errors import DataError, UserError
+from softennet.onnxrt import make_session
 from softennet.runfiles import atomic_write_json, atomic_write_text
 
 OPSET = 18  # pinned: the torch.export-based exporter's native opset, run by onnxruntime >= 1.16
@@ -156,19 +157,6 @@ def export_onnx(model, path: Path, height: int, width: int, opset: int = OPSET,
     return path
 
 
-def ort_session(onnx_path: Path, threads: Optional[int] = None):
-    """An onnxruntime CPU session for ``onnx_path``; a file that is not ONNX raises ExportError."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    if threads:
-        opts.intra_op_num_threads = int(threads)
-    try:
-        return ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
-    except Exception as exc:
-        raise ExportError(f"{onnx_path}: not a loadable ONNX model: {exc}") from None
-
-
 # ---------------------------------------------------------------------------------------------
 # parity
 
@@ -219,7 +207,7 @@ def parity_check(onnx_path: Path, model, inputs: dict[str, np.ndarray],
     import torch
 
     names = tuple(getattr(model, "output_names", OUTPUT_NAMES))
-    sess = ort_session(onnx_path)
+    sess = make_session(onnx_path)
     have = [o.name for o in sess.get_outputs()]
     if sorted(have) != sorted(names):
         raise ExportError(f"{onnx_path}: graph outputs {have} do not match the model's {list(names)}")
@@ -302,7 +290,7 @@ def measure_latency(onnx_path: Path, model, height: int, width: int, repeats: in
     threads = torch.get_num_threads()
     x = np.random.default_rng(1).random((1, 3, height, width), dtype=np.float32)
     xt = torch.from_numpy(x)
-    sess = ort_session(onnx_path, threads=threads)
+    sess = make_session(onnx_path, threads=threads)
 
     def run_torch():
         with torch.no_grad():
@@ -482,7 +470,7 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
         onnx_path = Path(onnx_path)
         if not onnx_path.is_file():
             raise ExportError(f"{onnx_path}: ONNX file not found")
-        ort_session(onnx_path)  # a file that is not ONNX fails here, naming it, before anything is written
+        make_session(onnx_path)  # a file that is not ONNX fails here, naming it, before anything is written
         if onnx_path.resolve() != target.resolve():
             out_dir.mkdir(parents=True, exist_ok=True)
             tmp = target.with_name(f".{target.name}.tmp")

@@ -47,6 +47,7 @@ from typing import Iterator, Optional
 import numpy as np
 
 from softennet.errors import DataError, UserError
+from softennet.onnxrt import OnnxModelError, make_session
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr", ".webp", ".tga", ".ppm", ".pgm")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".mpg", ".mpeg", ".m4v", ".wmv")
@@ -56,8 +57,8 @@ REFERENCE_COLUMNS = ("gt_lumen_found", "gt_centre_x", "gt_centre_y", "centre_err
 LUMEN_PERCENTILE = 95.0  # SPEC 1.1: lumen = depth at or above the 95th percentile of valid depth
 
 
-class ModelFileError(UserError):
-    """The model file is missing, not ONNX, or not a SoftEnNet export."""
+class ModelFileError(OnnxModelError):
+    """The model file is not a SoftEnNet export (missing or not ONNX: :class:`OnnxModelError`)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -195,20 +196,10 @@ class OnnxModel:
     outputs: tuple[str, ...] = ("depth", "lumen")
 
     @classmethod
-    def load(cls, path: Path, threads: Optional[int] = None) -> "OnnxModel":
-        import onnxruntime as ort
-
+    def load(cls, path: Path, threads: Optional[int] = None, spinning: bool = True) -> "OnnxModel":
+        """Open ``path`` (through :func:`softennet.onnxrt.make_session`) and check it is a SoftEnNet export."""
         path = Path(path)
-        if not path.is_file():
-            raise ModelFileError(f"{path}: model file not found")
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = int(threads)
-        try:
-            sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise ModelFileError(f"{path}: not a valid ONNX model ({first})") from None
+        sess = make_session(path, threads, spinning=spinning)
         inputs = {i.name: i for i in sess.get_inputs()}
         outputs = {o.name for o in sess.get_outputs()}
         if "image" not in inputs or not outputs & {"depth", "lumen"} or outputs - {"depth", "lumen"}:
@@ -415,113 +406,243 @@ def reference_centre(depth_path: Path, centre: dict, height: int, width: int) ->
 
 
 # ---------------------------------------------------------------------------------------------
+# one frame
+
+
+@dataclass
+class FramePrediction:
+    """One frame's outputs at the frame's own size and its line of ``lumen.csv`` / ``lumen.jsonl``.
+
+    ``frame`` (H, W, 3) float32 in [0, 1] (for the overlay); ``depth`` (H, W) cm or None (lumen-only
+    model); ``mask`` (H, W) bool lumen; ``row`` the :data:`COLUMNS` values (and, with reference depth,
+    :data:`REFERENCE_COLUMNS`); ``index`` the frame's 0-based position in the input.
+    """
+
+    index: int
+    name: str
+    frame: np.ndarray
+    depth: Optional[np.ndarray]
+    mask: np.ndarray
+    row: dict
+
+
+def frame_prediction(index: int, name: str, source: str, frame: np.ndarray, depth: Optional[np.ndarray],
+                     lumen_prob: Optional[np.ndarray]) -> FramePrediction:
+    """The per-frame step, pure: model-size outputs -> frame-size depth, lumen mask, centre and steering.
+
+    ``depth`` (h, w) cm and ``lumen_prob`` (h, w) lumen probability at the model's size (either may be
+    None, not both); ``frame`` (H, W, 3). A depth-only model gets its lumen by the training data's rule
+    on the predicted depth (no confidence).
+    """
+    height, width = frame.shape[:2]
+    d = depth_back(depth, height, width) if depth is not None else None
+    if lumen_prob is not None:
+        p = prob_back(lumen_prob, height, width)
+        mask = p > 0.5  # = argmax of the two softmax channels
+    elif d is not None:
+        p, mask = None, lumen_from_depth(d)
+    else:
+        raise ValueError("frame_prediction: needs the depth or the lumen probability")
+    centre = lumen_centre(mask, p)
+    row = {"frame": name, "source": source, "width": width, "height": height, **centre}
+    return FramePrediction(index, name, frame, d, mask, row)
+
+
+class BatchPredictor:
+    """``__call__(items)``: items (index, name, source, frame (H, W, 3)) -> one :class:`FramePrediction`
+    each, with one onnxruntime call for the batch. Keeps the time inside onnxruntime per batch
+    (``inference_s``) and the number of frames with a lumen (``frames_with_lumen``)."""
+
+    def __init__(self, model: OnnxModel):
+        self.model = model
+        self.inference_s: list[float] = []
+        self.frames_with_lumen = 0
+
+    def __call__(self, items: list[tuple[int, str, str, np.ndarray]]) -> list[FramePrediction]:
+        m = self.model
+        x = np.stack([resize_image(f, m.height, m.width).transpose(2, 0, 1) for *_, f in items])
+        t0 = time.perf_counter()
+        out = m.run(x)
+        self.inference_s.append(time.perf_counter() - t0)
+        preds = []
+        for k, (index, name, source, frame) in enumerate(items):
+            pred = frame_prediction(index, name, source, frame,
+                                    out["depth"][k, 0] if "depth" in out else None,
+                                    out["lumen"][k, 1] if "lumen" in out else None)
+            self.frames_with_lumen += bool(pred.row["lumen_found"])
+            preds.append(pred)
+        return preds
+
+
+# ---------------------------------------------------------------------------------------------
+# reference and files out
+
+
+class ReferenceScorer:
+    """Ground-truth lumen centres from a folder of depth images (``*Depth_NNNN*``), matched to frames by
+    the last number in the frame's name, or by the frame index for video; :meth:`score` adds
+    :data:`REFERENCE_COLUMNS` to a prediction's row, :meth:`summary` sums them up."""
+
+    def __init__(self, folder: Path, kind: str):
+        self.folder = Path(folder)
+        self.refs = reference_depths(self.folder)
+        self.kind = kind
+        self.errors: list[float] = []
+        self.agreement = {"missed": 0, "spurious": 0, "both_empty": 0}  # lumen by gt only / model only / neither
+
+    def score(self, pred: FramePrediction) -> None:
+        idx = pred.index if self.kind == "video" else _frame_index(pred.name)
+        ref_path = self.refs.get(idx) if idx is not None else None
+        if ref_path is None:
+            raise DataError(f"{self.folder}: no reference depth for frame {pred.name} (index {idx})")
+        row = pred.row
+        ref = reference_centre(ref_path, row, row["height"], row["width"])
+        row.update(ref)
+        if ref["centre_error_px"] is not None:
+            self.errors.append(ref["centre_error_px"])
+        elif ref["gt_lumen_found"]:
+            self.agreement["missed"] += 1
+        elif row["lumen_found"]:
+            self.agreement["spurious"] += 1
+        else:
+            self.agreement["both_empty"] += 1
+
+    def summary(self) -> dict:
+        e = self.errors
+        return {"depth_folder": str(self.folder), "frames_compared": len(e),
+                "frames_missed": self.agreement["missed"], "frames_spurious": self.agreement["spurious"],
+                "frames_both_empty": self.agreement["both_empty"],
+                "median_centre_error_px": float(np.median(e)) if e else None,
+                "mean_centre_error_px": float(np.mean(e)) if e else None}
+
+
+class PredictionWriter:
+    """Writes each :class:`FramePrediction` under ``out_dir`` (see the module doc): the per-frame PNGs
+    (and EXR) at once, the lines of ``lumen.csv`` and ``lumen.jsonl`` into temp files renamed into
+    place by :meth:`commit` (:meth:`abort` removes them), so a failed run leaves no half line file."""
+
+    def __init__(self, out_dir: Path, columns: tuple[str, ...], depth: bool, exr: bool = False):
+        self.out_dir, self.columns, self.depth, self.exr = Path(out_dir), columns, depth, exr
+        for sub in (("depth",) if depth else ()) + ("lumen", "overlay"):
+            (self.out_dir / sub).mkdir(parents=True, exist_ok=True)
+        self.csv_out = _AtomicLines(self.out_dir / "lumen.csv")
+        self.jsonl_out = _AtomicLines(self.out_dir / "lumen.jsonl")
+        self._buf = io.StringIO()
+        self._csv = csv.writer(self._buf, lineterminator="\n")
+        self._csv_line(columns)
+
+    def _csv_line(self, values) -> None:
+        self._buf.seek(0)
+        self._buf.truncate()
+        self._csv.writerow(values)
+        self.csv_out.write(self._buf.getvalue())
+
+    def write(self, pred: FramePrediction) -> None:
+        from softennet.data.images import write_exr, write_png
+
+        out, name = self.out_dir, pred.name
+        if self.depth and pred.depth is not None:
+            write_png(out / "depth" / f"{name}.png", encode_depth_png(pred.depth))
+            if self.exr:
+                write_exr(out / "depth" / f"{name}.exr", pred.depth.astype(np.float32)[..., None])
+        write_png(out / "lumen" / f"{name}.png", (pred.mask.astype(np.uint8) * 255)[..., None])
+        write_png(out / "overlay" / f"{name}.png", overlay(pred.frame, pred.mask, pred.row))
+        self._csv_line([_csv_value(pred.row.get(c)) for c in self.columns])
+        self.jsonl_out.write(json.dumps({c: pred.row.get(c) for c in self.columns}) + "\n")
+
+    def commit(self) -> None:
+        self.csv_out.commit()
+        self.jsonl_out.commit()
+
+    def abort(self) -> None:
+        self.csv_out.abort()
+        self.jsonl_out.abort()
+
+
+# ---------------------------------------------------------------------------------------------
 # the whole run
 
+LATENCY_DEFINITION = ("per frame, from the frame being decoded to its lumen centre and steering being "
+                      "computed (waiting in the decode queue, resizing, onnxruntime and the steering "
+                      "included; writing files excluded)")
 
-def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = False, batch_size: int = 4,
-            reference_depth: Optional[Path] = None, threads: Optional[int] = None,
-            progress: bool = True) -> dict:
+
+def predict(model_path: Path, input_path: Path, out_dir: Optional[Path] = None, *, exr: bool = False,
+            batch_size: int = 1, reference_depth: Optional[Path] = None, threads: Optional[int] = None,
+            progress: bool = True, write: bool = True, queue_size: int = 8) -> dict:
     """Run the model on every frame of ``input_path`` and write the outputs listed in the module doc.
 
-    ``reference_depth``: a folder of ground-truth depth images (``*Depth_NNNN*``, matched to frames by
-    the last number in the name, or the frame index for video); adds ground-truth lumen centres
-    (SPEC 1.1 rule) and the centre error in pixels. Returns the summary written to ``predict.json``.
+    Decoding, inference and writing overlap (:func:`softennet.pipeline.run_stream`: bounded queues of
+    ``queue_size`` frames, output order = input order). ``write=False`` writes no per-frame file and
+    measures decoding, inference and steering alone; ``predict.json`` is still written when ``out_dir``
+    is given. ``reference_depth``: a folder of ground-truth depth images (``*Depth_NNNN*``, matched to
+    frames by the last number in the name, or the frame index for video); adds ground-truth lumen
+    centres (the training data's rule) and the centre error in pixels. Returns the summary of
+    ``predict.json``: frames/s, per-frame latency p50/p95 (:data:`LATENCY_DEFINITION`), time in
+    onnxruntime per batch.
     """
-    from softennet.data.images import write_exr, write_png
+    from softennet.pipeline import run_stream
     from softennet.runfiles import atomic_write_json
 
     if batch_size < 1:
         raise UserError(f"--batch-size must be >= 1, got {batch_size}")
+    if write and out_dir is None:
+        raise UserError("predict: an output folder (--out) is needed unless nothing is written (--no-write)")
     model = OnnxModel.load(model_path, threads=threads)
     frames, total, kind = iter_input(Path(input_path))
-    refs = reference_depths(reference_depth) if reference_depth is not None else None
-    out_dir = Path(out_dir)
-    for sub in (("depth",) if "depth" in model.outputs else ()) + ("lumen", "overlay"):
-        (out_dir / sub).mkdir(parents=True, exist_ok=True)
-    columns = COLUMNS + (REFERENCE_COLUMNS if refs is not None else ())
-    csv_out, jsonl_out = _AtomicLines(out_dir / "lumen.csv"), _AtomicLines(out_dir / "lumen.jsonl")
-    csv_buf = io.StringIO()
-    writer = csv.writer(csv_buf, lineterminator="\n")
-    writer.writerow(columns)
-    csv_out.write(csv_buf.getvalue())
-
-    errors: list[float] = []
-    agreement = {"missed": 0, "spurious": 0, "both_empty": 0}  # lumen found by gt only / model only / neither
-    n_done, n_found = 0, 0
-    infer_s = 0.0  # time inside onnxruntime only
-
-    def handle(batch: list[tuple[str, str, np.ndarray]], order: int) -> None:
-        nonlocal n_done, n_found, infer_s
-        x = np.stack([resize_image(f, model.height, model.width).transpose(2, 0, 1) for _, _, f in batch])
-        t_run = time.perf_counter()
-        out = model.run(x)
-        infer_s += time.perf_counter() - t_run
-        for k, (name, source, frame) in enumerate(batch):
-            h, w = frame.shape[:2]
-            d = depth_back(out["depth"][k, 0], h, w) if "depth" in out else None
-            if "lumen" in out:
-                p = prob_back(out["lumen"][k, 1], h, w)
-                mask = p > 0.5  # = argmax of the two softmax channels
-            else:  # depth-only model: the SPEC 1.1 rule on the predicted depth, no probability
-                p, mask = None, lumen_from_depth(d)
-            centre = lumen_centre(mask, p)
-            row = {"frame": name, "source": source, "width": w, "height": h, **centre}
-            if refs is not None:
-                idx = (order + k) if kind == "video" else _frame_index(name)
-                ref_path = refs.get(idx) if idx is not None else None
-                if ref_path is None:
-                    raise DataError(f"{reference_depth}: no reference depth for frame {name} (index {idx})")
-                ref = reference_centre(ref_path, centre, h, w)
-                row.update(ref)
-                if ref["centre_error_px"] is not None:
-                    errors.append(ref["centre_error_px"])
-                elif ref["gt_lumen_found"]:
-                    agreement["missed"] += 1
-                elif centre["lumen_found"]:
-                    agreement["spurious"] += 1
-                else:
-                    agreement["both_empty"] += 1
-            if d is not None:
-                write_png(out_dir / "depth" / f"{name}.png", encode_depth_png(d))
-                if exr:
-                    write_exr(out_dir / "depth" / f"{name}.exr", d.astype(np.float32)[..., None])
-            write_png(out_dir / "lumen" / f"{name}.png", (mask.astype(np.uint8) * 255)[..., None])
-            write_png(out_dir / "overlay" / f"{name}.png", overlay(frame, mask, centre))
-            csv_buf.seek(0)
-            csv_buf.truncate()
-            writer.writerow([_csv_value(row.get(c)) for c in columns])
-            csv_out.write(csv_buf.getvalue())
-            jsonl_out.write(json.dumps({c: row.get(c) for c in columns}) + "\n")
-            n_done += 1
-            n_found += bool(centre["lumen_found"])
-
-    t0 = time.perf_counter()
+    scorer = ReferenceScorer(reference_depth, kind) if reference_depth is not None else None
+    columns = COLUMNS + (REFERENCE_COLUMNS if scorer is not None else ())
+    writer = PredictionWriter(out_dir, columns, "depth" in model.outputs, exr) if write else None
+    predictor = BatchPredictor(model)
     try:
         with _progress(progress) as bar:
             task = bar.add_task(f"predict {Path(input_path).name}", total=total)
-            batch: list[tuple[str, str, np.ndarray]] = []
-            start = 0
-            for item in frames:
-                batch.append(item)
-                if len(batch) == batch_size:
-                    handle(batch, start)
-                    start += len(batch)
-                    bar.advance(task, len(batch))
-                    batch = []
-            if batch:
-                handle(batch, start)
-                bar.advance(task, len(batch))
-        csv_out.commit()
-        jsonl_out.commit()
+            stats = run_stream(((i, *item) for i, item in enumerate(frames)), predictor,
+                               _consumer(scorer, writer), batch_size=batch_size, queue_size=queue_size,
+                               on_batch=lambda n: bar.advance(task, n))
+        if writer is not None:
+            writer.commit()
     except BaseException:
-        csv_out.abort()
-        jsonl_out.abort()
+        if writer is not None:
+            writer.abort()
         raise
-    seconds = time.perf_counter() - t0
-    summary = {
-        "model": str(model_path), "input": str(input_path), "input_kind": kind, "frames": n_done,
-        "frames_with_lumen": n_found, "seconds": seconds, "fps": n_done / seconds if seconds > 0 else None,
-        "inference_fps": n_done / infer_s if infer_s > 0 else None, "batch_size": batch_size,
+    summary = _summary(model, Path(input_path), kind, stats, predictor, batch_size, queue_size, write)
+    if scorer is not None:
+        summary["reference"] = scorer.summary()
+    if out_dir is not None:
+        atomic_write_json(Path(out_dir) / "predict.json", summary)
+    return summary
+
+
+def _consumer(scorer: Optional[ReferenceScorer], writer: Optional[PredictionWriter]):
+    """What the writer thread does with each prediction (None: no writer thread)."""
+    if scorer is None and writer is None:
+        return None
+
+    def consume(pred: FramePrediction) -> None:
+        if scorer is not None:
+            scorer.score(pred)
+        if writer is not None:
+            writer.write(pred)
+
+    return consume
+
+
+def _summary(model: OnnxModel, input_path: Path, kind: str, stats, predictor: BatchPredictor,
+             batch_size: int, queue_size: int, write: bool) -> dict:
+    from softennet.pipeline import percentiles_ms
+
+    timing = stats.summary()
+    infer_s = sum(predictor.inference_s)
+    return {
+        "model": str(model.path), "input": str(input_path), "input_kind": kind, "frames": stats.items,
+        "frames_with_lumen": predictor.frames_with_lumen, "seconds": stats.seconds, "fps": timing["fps"],
+        "inference_fps": stats.items / infer_s if infer_s > 0 else None,
+        "latency_ms": timing["latency_ms"], "latency_definition": LATENCY_DEFINITION,
+        "processing_ms": timing["processing_ms"],
+        "inference_ms_per_batch": percentiles_ms(predictor.inference_s),
+        "batch_size": batch_size, "queue_size": queue_size, "written": write,
+        "threads": model.session.get_session_options().intra_op_num_threads,
         "model_input_size": [model.height, model.width],
         "depth_png": {"encoding": "round(depth_cm / 20 * 65280), clipped to 65535 (SimCol3D convention)",
                       "cm_per_code": DEPTH_PNG_CM_PER_CODE, "model_max_depth_cm": model.max_depth,
@@ -534,15 +655,6 @@ def predict(model_path: Path, input_path: Path, out_dir: Path, *, exr: bool = Fa
                     "angle = atan2(-dy, dx) in degrees: 0 right, 90 up, 180 left, -90 down",
         "confidence": "mean lumen probability over the largest lumen region",
     }
-    if refs is not None:
-        summary["reference"] = {
-            "depth_folder": str(reference_depth), "frames_compared": len(errors),
-            "frames_missed": agreement["missed"], "frames_spurious": agreement["spurious"],
-            "frames_both_empty": agreement["both_empty"],
-            "median_centre_error_px": float(np.median(errors)) if errors else None,
-            "mean_centre_error_px": float(np.mean(errors)) if errors else None}
-    atomic_write_json(out_dir / "predict.json", summary)
-    return summary
 
 
 class _NoProgress:

@@ -208,7 +208,7 @@ def test_export_errors_name_the_file(exported, tmp_path, capsys):
     junk.write_bytes(b"not onnx at all")
     assert main(["export", "--run", str(exported["run_dir"]), "--out", str(tmp_path / "o"), "--onnx", str(junk),
                  "--quiet"]) == 2
-    assert f"{junk}: not a loadable ONNX model" in capsys.readouterr().err
+    assert f"{junk}: not a valid ONNX model" in capsys.readouterr().err
     assert not (tmp_path / "o" / MODEL_FILE).exists()
     assert main(["export", "--out", str(tmp_path / "o")]) == 2
     assert "exactly one of the two" in capsys.readouterr().err

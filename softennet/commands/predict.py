@@ -13,14 +13,18 @@ def _run(args: argparse.Namespace) -> int:
     from softennet.predict import predict
 
     summary = predict(args.model, args.input, args.out, exr=args.exr, batch_size=args.batch_size,
-                      reference_depth=args.reference_depth, threads=args.threads, progress=not args.quiet)
+                      reference_depth=args.reference_depth, threads=args.threads, progress=not args.quiet,
+                      write=not args.no_write, queue_size=args.queue_size)
     if args.json:
         print(json.dumps(summary, indent=2, sort_keys=True))
     else:
-        fps = summary["fps"]
+        lat = summary["latency_ms"] or {}
+        where = f"outputs in {args.out}" if not args.no_write else \
+            (f"summary in {args.out / 'predict.json'}" if args.out else "nothing written")
         print(f"{summary['frames']} frames ({summary['frames_with_lumen']} with lumen) in "
-              f"{summary['seconds']:.2f} s: {fps:.1f} fps end to end ({summary['inference_fps']:.1f} fps in "
-              f"onnxruntime); outputs in {args.out}")
+              f"{summary['seconds']:.2f} s: {summary['fps']:.1f} fps end to end ({summary['inference_fps']:.1f} fps "
+              f"in onnxruntime); latency per frame p50 {lat.get('p50', float('nan')):.1f} ms, "
+              f"p95 {lat.get('p95', float('nan')):.1f} ms (batch {summary['batch_size']}); {where}")
         ref = summary.get("reference")
         if ref:
             med = ref["median_centre_error_px"]
@@ -36,12 +40,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Run MODEL.onnx (from `softennet export`) on a folder of frames, one image or a video. "
         "Writes per frame depth/<name>.png (16-bit), lumen/<name>.png, overlay/<name>.png, and one line "
         "per frame in lumen.csv and lumen.jsonl with the lumen centre, its area, a confidence and the "
-        "steering direction (see softennet/predict.py for the conventions); predict.json sums up.")
+        "steering direction (see softennet/predict.py for the conventions); predict.json sums up, with "
+        "frames/s and the per-frame latency p50/p95. Decoding, inference and writing run overlapped "
+        "(bounded queues, frame order kept).")
     p.add_argument("model", type=Path, help="the exported .onnx file")
     p.add_argument("input", type=Path, help="a folder of frames, an image, or a video file")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--out", type=Path, help="output folder (required unless --no-write)")
     p.add_argument("--exr", action="store_true", help="also write depth/<name>.exr (float32 cm)")
-    p.add_argument("--batch-size", type=int, default=4, help="frames per onnxruntime call (default 4)")
+    p.add_argument("--batch-size", type=int, default=1,
+                   help="frames per onnxruntime call (default 1: the lowest latency per frame)")
+    p.add_argument("--no-write", action="store_true",
+                   help="write no per-frame outputs: measure decoding, inference and steering alone "
+                   "(predict.json still goes to --out when given)")
+    p.add_argument("--queue-size", type=int, default=8,
+                   help="frames held between decoding, inference and writing (default 8)")
     p.add_argument("--reference-depth", type=Path, help="folder of ground-truth depth (Depth_NNNN.png): "
                    "adds ground-truth lumen centres and the centre error in pixels")
     p.add_argument("--threads", type=int, help="onnxruntime intra-op threads (default: all cores)")
