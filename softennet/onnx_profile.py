@@ -136,7 +136,8 @@ def profile_graph(onnx_path: Path, runs: int = 10, warmup: int = 2, threads: Opt
     """Profile ``onnx_path`` on ``runs`` random inputs (batch ``batch``, after ``warmup`` untimed runs).
 
     Returns ``{"runs", "threads", "optimization", "input_shape", "total_ms", "by_op": {op: ms},
-    "by_part": {part: ms}, "nodes": {op: count}}``; times are per run, each node's median over the runs.
+    "by_part": {part: ms}, "nodes": {op: count}, "by_part_op": {part: {op: ms}}}``; times are per run,
+    each node's median over the runs.
     """
     import onnx
 
@@ -159,6 +160,7 @@ def profile_graph(onnx_path: Path, runs: int = 10, warmup: int = 2, threads: Opt
         parts = optimised_parts(exported, onnx.load(str(opt_path), load_external_data=False))
     by_op: dict[str, float] = defaultdict(float)
     by_part: dict[str, float] = defaultdict(float)
+    by_part_op: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
     count: dict[str, int] = defaultdict(int)
     for name, events in nodes.items():
         timed = [us for _, us in events[warmup:]] or [us for _, us in events]
@@ -166,12 +168,14 @@ def profile_graph(onnx_path: Path, runs: int = 10, warmup: int = 2, threads: Opt
         op = events[0][0]
         by_op[op] += ms
         by_part[parts.get(name, "other")] += ms
+        by_part_op[parts.get(name, "other")][op] += ms
         count[op] += 1
     ordered = lambda d: dict(sorted(d.items(), key=lambda kv: -kv[1]))  # noqa: E731
     return {"runs": runs, "threads": sess.get_session_options().intra_op_num_threads,
             "optimization": optimization, "input_shape": shape, "total_ms": sum(by_op.values()),
             "by_op": ordered(by_op), "by_part": dict(sorted(by_part.items(), key=_part_order)),
-            "nodes": dict(sorted(count.items()))}
+            "nodes": dict(sorted(count.items())),
+            "by_part_op": {k: ordered(v) for k, v in by_part_op.items()}}
 
 
 def _part_order(item) -> tuple:

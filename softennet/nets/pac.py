@@ -14,11 +14,22 @@ Padding: zero padding of both ``x`` and ``f`` by ``k // 2`` ("same" output size,
 Because padded ``x`` is zero, the value of the padded guidance never reaches the output; padding it
 the same way only keeps the shifted slices aligned.
 
-Export form (``pac_conv2d_slices``, what ONNX tracing records): take the k^2 shifted slices of
-padded ``x`` and ``f``, weight each slice of ``x`` by its kernel, concatenate the k^2 weighted slices
-along channels (offset-major), and apply one 1x1 convolution whose weight is the (out, in, k, k)
-weight permuted to (out, k, k, in) and reshaped from its own parameter shape. Only slicing, exp, mul,
-cat and conv: it traces to ONNX (opset >= 11) with dynamic batch/size and runs in onnxruntime.
+Export forms (what ONNX export records):
+
+- ``pac_conv2d_slices`` (TorchScript tracing): take the k^2 shifted slices of padded ``x`` and ``f``,
+  weight each slice of ``x`` by its kernel, concatenate the k^2 weighted slices along channels
+  (offset-major), and apply one 1x1 convolution whose weight is the (out, in, k, k) weight permuted
+  to (out, k, k, in) and reshaped from its own parameter shape. Only slicing, exp, mul, cat and conv:
+  it traces to ONNX (opset >= 11) with dynamic batch/size and runs in onnxruntime.
+- ``pac_conv2d_fold`` (torch.export, the default ONNX exporter; opset >= 18, fixed H and W): the same
+  sum scattered instead of gathered, so that ``x`` is never sliced. With s_o the offset of tap o and
+  o' its mirror (s_o' = -s_o), out(p) = sum_o K_o(p) W_o x(p + s_o) = sum_o V_o(p - s_o) where
+  V_o(q) = K_o(q) (W_o' x)(q) (the kernel is symmetric: K_o'(q + s_o) = K_o(q)). So one matrix
+  product gives every W_o' x (k^2 C_out channels), one broadcast multiply weights them by the kernel
+  maps, and ``Col2Im`` (``F.fold``) adds the k^2 shifted maps. The kernel maps are computed in a
+  padded-row layout (the padded guidance flattened per channel, where a shift is a contiguous window),
+  half of them from the other half by symmetry. In onnxruntime this graph avoids the k^2 strided
+  slices and the channel concatenation of the slice form (docs/inference.md has the profile).
 
 Training form (``pac_conv2d`` outside tracing): the same sum with a hand-written backward that
 recomputes the slices, so autograd keeps x, f, the weight and the k^2 kernel maps instead of k^2
@@ -106,6 +117,55 @@ def pac_conv2d_slices(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Ten
     c_out, c_in, kh, kw = weight.shape
     w1x1 = weight.permute(0, 2, 3, 1).reshape(c_out, kh * kw * c_in, 1, 1)
     return F.conv2d(stacked, w1x1, bias)
+
+
+def _kernel_maps_rows(guidance: torch.Tensor, k: int) -> torch.Tensor:
+    """Kernel maps (B, k*k, H, W), offset-major as in :func:`_kernels`, for the export form.
+
+    The guidance is zero-padded and flattened per channel (rows of W + 2p values), so a shift by
+    (dy, dx) is the window starting at dy * (W + 2p) + dx; the last p columns of each output row are
+    discarded at the end. Only the first half of the offsets is computed: the mirrored map is the same
+    map read |shift| values further on (the windows run that much longer for it).
+    """
+    p, kk = k // 2, k * k
+    H, W = guidance.shape[-2:]
+    row = W + 2 * p
+    n = H * row
+    longest = p * row + p  # the largest mirror shift
+    flat = F.pad(guidance, (p, p, p, 2 * p + 2)).flatten(2)
+    centre = p * row + p
+    f_centre = flat[:, :, centre:centre + n + longest]
+    maps: list[torch.Tensor | None] = [None] * kk
+    maps[kk // 2] = torch.ones_like(f_centre[:, :1, :n])
+    for o in range(kk // 2):
+        dy, dx = divmod(o, k)
+        start = dy * row + dx
+        diff = flat[:, :, start:start + n + longest] - f_centre
+        kern = torch.exp(-0.5 * (diff * diff).sum(dim=1, keepdim=True))
+        kern = torch.where(kern >= KERNEL_FLOOR, kern, torch.zeros((), dtype=kern.dtype))
+        maps[o] = kern[:, :, :n]
+        shift = centre - start
+        maps[kk - 1 - o] = kern[:, :, shift:shift + n]
+    return torch.cat(maps, dim=1).unflatten(2, (H, row))[..., :W]
+
+
+def pac_conv2d_fold(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
+                    bias: torch.Tensor | None = None, kernel_size: int | None = None) -> torch.Tensor:
+    """PAC in the scatter form torch.export records for ONNX (see the module doc; ``Col2Im``, opset 18).
+
+    x (B, C_in, H, W), guidance (B, C_f, H, W), weight (C_out, C_in, k, k), bias (C_out,) or None
+    -> (B, C_out, H, W). H and W must be fixed numbers (not symbolic) when exporting.
+    """
+    k = _resolve_k(x, guidance, weight, bias, kernel_size)
+    p, kk = k // 2, k * k
+    H, W = x.shape[-2:]
+    c_out, c_in = weight.shape[:2]
+    kern = _kernel_maps_rows(guidance, k).flatten(2).unsqueeze(1)  # (B, 1, k*k, H*W)
+    # row (c, o) of the product is W_o' x: the spatially flipped weight, tap-major per output channel
+    w_taps = weight.flip(-2, -1).permute(0, 2, 3, 1).reshape(c_out * kk, c_in)
+    taps = torch.matmul(w_taps, x.flatten(2)).unflatten(1, (c_out, kk))  # (B, C_out, k*k, H*W)
+    out = F.fold((taps * kern).flatten(1, 2), (H, W), k, padding=p)
+    return out if bias is None else out + bias.view(1, -1, 1, 1)
 
 
 def _offsets(k: int):
@@ -282,6 +342,14 @@ def _exporting() -> bool:
     return torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling()
 
 
+def _export_form():
+    """The export form for the tracer at work: the scatter form under torch.export / dynamo, the
+    slice form under TorchScript (whose tracer records sizes as tensors, which ``Col2Im`` cannot take)."""
+    if torch.compiler.is_compiling() and not (torch.jit.is_tracing() or torch.jit.is_scripting()):
+        return pac_conv2d_fold
+    return pac_conv2d_slices
+
+
 def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
                bias: torch.Tensor | None = None, kernel_size: int | None = None) -> torch.Tensor:
     """Pixel-adaptive convolution (stride 1, "same" zero padding).
@@ -289,13 +357,13 @@ def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
     x (B, C_in, H, W), guidance (B, C_f, H, W), weight (C_out, C_in, k, k), bias (C_out,) or None
     -> (B, C_out, H, W).
 
-    Under ONNX tracing, TorchScript or torch.export / torch.compile this is :func:`pac_conv2d_slices`
-    (the export form); otherwise the same maths through a memory-lean autograd function (the k^2
+    Under TorchScript (tracing or scripting) this is :func:`pac_conv2d_slices`, under torch.export /
+    torch.compile :func:`pac_conv2d_fold` (the export forms); otherwise the same maths through a memory-lean autograd function (the k^2
     slices are recomputed in backward rather than stored). The forms agree to float rounding.
     Under autocast the layer runs in the autocast dtype.
     """
     if _exporting():
-        return pac_conv2d_slices(x, guidance, weight, bias, kernel_size)
+        return _export_form()(x, guidance, weight, bias, kernel_size)
     k = _resolve_k(x, guidance, weight, bias, kernel_size)
     device_type = x.device.type
     if torch.is_autocast_enabled(device_type):

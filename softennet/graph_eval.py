@@ -1,0 +1,92 @@
+"""Accuracy of an exported graph on a split of its run's data, run by onnxruntime.
+
+What an fp32 graph's parity check cannot vouch for (an int8 graph, say) is measured here the way
+evaluation measures the PyTorch model (``softennet/metrics.py``): per frame, the depth metrics after
+median scaling on the pixels with 1e-3 < gt <= 20 cm, averaged over frames with ground truth; lumen
+IoU from one confusion matrix over the split's labelled pixels; and, per frame where both the
+prediction and the ground truth have a lumen, the distance in pixels between the centres of their
+largest regions (:func:`softennet.predict.lumen_centre`, the centre the robot steers to). Frames and
+labels are the split's own (:class:`softennet.data.pairs.PairDataset`, at the model's input size).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from softennet.metrics import MAX_EVAL_DEPTH, MIN_EVAL_DEPTH, IoUAccumulator, depth_metrics
+from softennet.onnxrt import make_session
+
+ACCURACY_KEYS = ("abs_rel", "rmse", "lumen_iou", "centre_error_px")
+
+
+class _Tally:
+    """Running sums of the per-frame figures."""
+
+    def __init__(self):
+        self.depth: dict[str, list[float]] = {"abs_rel": [], "rmse": []}
+        self.iou = IoUAccumulator(num_classes=2, ignore_index=-1)
+        self.centre_errors: list[float] = []
+        self.centre_missed = 0  # ground truth has a lumen, the prediction none
+        self.frames = 0
+        self.saw_lumen = False
+
+    def add_depth(self, pred: np.ndarray, gt: np.ndarray, has_depth: bool) -> None:
+        if has_depth and ((gt > MIN_EVAL_DEPTH) & (gt <= MAX_EVAL_DEPTH)).any():
+            m = depth_metrics(pred, gt)
+            for k in self.depth:
+                self.depth[k].append(m[k])
+
+    def add_lumen(self, prob: np.ndarray, labels: np.ndarray) -> None:
+        from softennet.predict import lumen_centre
+
+        self.saw_lumen = True
+        pred = prob.argmax(0)
+        self.iou.update(pred, labels)
+        if not (labels == 1).any():
+            return
+        mine, truth = lumen_centre(pred == 1), lumen_centre(labels == 1)
+        if mine["lumen_found"]:
+            self.centre_errors.append(math.hypot(mine["centre_x"] - truth["centre_x"],
+                                                 mine["centre_y"] - truth["centre_y"]))
+        else:
+            self.centre_missed += 1
+
+    def result(self) -> dict:
+        out: dict = {"n_frames": self.frames, "n_depth_frames": len(self.depth["abs_rel"])}
+        for k, v in self.depth.items():
+            out[k] = float(np.mean(v)) if v else None
+        if self.saw_lumen:
+            out["lumen_iou"] = self.iou.compute()["lumen_iou"]
+            e = self.centre_errors
+            out["centre_error_px"] = float(np.mean(e)) if e else None
+            out["n_centre_frames"] = len(e)
+            out["n_centre_missed"] = self.centre_missed
+        return out
+
+
+def graph_accuracy(onnx_path: Path, data_cfg, split: str = "test", batch_size: int = 8,
+                   threads: Optional[int] = None, max_frames: Optional[int] = None) -> dict:
+    """``{abs_rel, rmse (cm), lumen_iou, centre_error_px, n_frames, ...}`` of the graph at ``onnx_path``
+    on the ``split`` frames of ``data_cfg`` (the split's own frame cap, or ``max_frames``); figures a
+    graph lacks (no depth or lumen output) are absent or None."""
+    from softennet.data.pairs import PairDataset, evenly_spaced
+
+    sess = make_session(onnx_path, threads)
+    outputs = [o.name for o in sess.get_outputs()]
+    ds = PairDataset(data_cfg, split)
+    tally = _Tally()
+    indices = [int(i) for i in evenly_spaced(len(ds), max_frames)]
+    for start in range(0, len(indices), batch_size):
+        items = [ds[i] for i in indices[start:start + batch_size]]
+        x = np.stack([it["target"].numpy() for it in items]).astype(np.float32)
+        got = dict(zip(outputs, sess.run(outputs, {"image": x})))
+        for k, it in enumerate(items):
+            tally.frames += 1
+            if "depth" in got:
+                tally.add_depth(got["depth"][k, 0], it["depth_target"][0].numpy(), bool(it["has_depth"]))
+            if "lumen" in got:
+                tally.add_lumen(got["lumen"][k], it["lumen_target"].numpy())
+    return tally.result()
