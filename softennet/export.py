@@ -36,6 +36,7 @@ from softennet.runfiles import atomic_write_json, atomic_write_text
 
 OPSET = 18  # pinned: the torch.export-based exporter's native opset, run by onnxruntime >= 1.16
 EXPORTERS = ("dynamo", "torchscript")
+PRECISIONS = ("fp32", "int8")
 INPUT_NAME = "image"
 OUTPUT_NAMES = ("depth", "lumen")
 DEPTH_REL_TOL = 1e-4
@@ -268,7 +269,7 @@ def real_frames_from_folder(folder: Path, height: int, width: int, n: int) -> tu
 
 
 def median_latency_ms(fn: Callable[[], Any], repeats: int, warmup: int = 2) -> dict:
-    """Call ``fn`` ``warmup`` times untimed, then ``repeats`` times; median and spread in milliseconds."""
+    """Call ``fn`` ``warmup`` times untimed, then ``repeats`` times; median (= p50), p95 and spread in ms."""
     if repeats < 1:
         raise UserError(f"latency repeats must be >= 1, got {repeats}")
     for _ in range(max(0, warmup)):
@@ -278,33 +279,47 @@ def median_latency_ms(fn: Callable[[], Any], repeats: int, warmup: int = 2) -> d
         t0 = time.perf_counter()
         fn()
         times.append((time.perf_counter() - t0) * 1e3)
-    return {"median_ms": statistics.median(times), "min_ms": min(times), "max_ms": max(times),
+    return {"median_ms": statistics.median(times), "p50_ms": float(np.percentile(times, 50)),
+            "p95_ms": float(np.percentile(times, 95)), "min_ms": min(times), "max_ms": max(times),
             "repeats": repeats, "warmup": warmup}
 
 
+# Idle worker threads of one engine spin for a while after a call (onnxruntime's pool, PyTorch's
+# OpenMP); timing the other engine at once would share the cores with them.
+SETTLE_S = 0.2
+
+
 def measure_latency(onnx_path: Path, model, height: int, width: int, repeats: int = 20,
-                    warmup: int = 3) -> dict:
-    """Batch-1 latency of PyTorch eager (no_grad) versus onnxruntime (CPU), same thread count."""
+                    warmup: int = 3, int8_path: Optional[Path] = None) -> dict:
+    """Batch-1 latency of PyTorch eager (no_grad) versus onnxruntime (CPU), same thread count; with
+    ``int8_path`` also the int8 graph. Engines are timed one after the other, :data:`SETTLE_S` apart."""
     import torch
 
     threads = torch.get_num_threads()
     x = np.random.default_rng(1).random((1, 3, height, width), dtype=np.float32)
     xt = torch.from_numpy(x)
-    sess = make_session(onnx_path, threads=threads)
 
     def run_torch():
         with torch.no_grad():
             model(xt)
 
-    torch_t = median_latency_ms(run_torch, repeats, warmup)
-    ort_t = median_latency_ms(lambda: sess.run(None, {INPUT_NAME: x}), repeats, warmup)
-    return {
-        "batch": 1, "height": height, "width": width, "threads": threads,
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                    "cpu_count": os.cpu_count()},
-        "torch_eager": torch_t, "onnxruntime": ort_t,
-        "speedup": torch_t["median_ms"] / ort_t["median_ms"] if ort_t["median_ms"] > 0 else None,
-    }
+    engines = {"torch_eager": run_torch}
+    for key, path in (("onnxruntime", onnx_path), ("onnxruntime_int8", int8_path)):
+        if path is not None:
+            sess = make_session(path, threads=threads)
+            engines[key] = (lambda s=sess: s.run(None, {INPUT_NAME: x}))
+    timed = {}
+    for key, fn in engines.items():
+        time.sleep(SETTLE_S)
+        timed[key] = median_latency_ms(fn, repeats, warmup)
+    eager = timed["torch_eager"]["median_ms"]
+    out = {"batch": 1, "height": height, "width": width, "threads": threads,
+           "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                       "cpu_count": os.cpu_count()}, **timed}
+    out["speedup"] = eager / timed["onnxruntime"]["median_ms"]
+    if "onnxruntime_int8" in timed:
+        out["speedup_int8"] = eager / timed["onnxruntime_int8"]["median_ms"]
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -357,11 +372,24 @@ def io_spec(height: int, width: int, min_depth: float, max_depth: float,
 
 def render_card_md(card: dict) -> str:
     """The Markdown twin of the JSON card."""
-    src, par, lat = card["source"], card["parity"], card.get("latency")
-    status = "VERIFIED" if card["verified"] else "NOT VERIFIED (parity failed)"
-    lines = [f"# SoftEnNet ONNX model card: `{card['model_file']}`", "",
-             f"**Status: {status}**", "",
-             "## Source",
+    if card["verified"]:
+        status = "VERIFIED"
+    else:
+        status = "NOT VERIFIED (parity failed)" if not card["parity"]["passed"] else \
+            "NOT VERIFIED (int8 graph outside its accuracy tolerance)"
+    lines = [f"# SoftEnNet ONNX model card: `{card['model_file']}`", "", f"**Status: {status}**", ""]
+    lines += _md_source(card) + _md_io(card) + _md_parity(card["parity"])
+    if card.get("int8"):
+        lines += _md_int8(card["int8"])
+    if card.get("latency"):
+        lines += _md_latency(card["latency"])
+    lines += ["", f"Created {card['created']} with {card['versions']}.", ""]
+    return "\n".join(lines)
+
+
+def _md_source(card: dict) -> list[str]:
+    src = card["source"]
+    lines = ["## Source",
              f"- run id: `{src.get('run_id')}` ({src.get('run_dir')})",
              f"- sweep: {src.get('sweeps') or '-'}; label: {src.get('label') or '-'}",
              f"- selection: {src.get('selection')}",
@@ -369,7 +397,7 @@ def render_card_md(card: dict) -> str:
              f"step {src['checkpoint'].get('step')})",
              f"- model: tasks {card['config']['model']['tasks']}, pathway `{card['config']['model']['pathway']}`,"
              f" loss weighting `{card['config']['loss']['weighting']}`",
-             f"- ONNX opset {card['opset']}, sha256 `{card['sha256']}`", "",
+             f"- ONNX opset {card['opset']}, {card.get('exporter')} exporter, sha256 `{card['sha256']}`", "",
              "## Metrics (the run's test split)", ""]
     metrics = card.get("metrics") or {}
     scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float))}
@@ -378,22 +406,30 @@ def render_card_md(card: dict) -> str:
         lines += [f"| {k} | {v:.4f} |" for k, v in scalars.items()]
     else:
         lines.append("(no metrics.json in the run directory)")
+    return lines
+
+
+def _md_io(card: dict) -> list[str]:
     spec_in = card["input"][INPUT_NAME]
-    lines += ["", "## Input",
-              f"- `{INPUT_NAME}`: {spec_in['shape']} {spec_in['dtype']}, {spec_in['channels']} in "
-              f"[0, 1]; N (batch) is dynamic",
-              f"- normalisation: {spec_in['normalisation']['where']}", f"- {spec_in['resize']}", "",
-              "## Outputs"]
+    lines = ["", "## Input",
+             f"- `{INPUT_NAME}`: {spec_in['shape']} {spec_in['dtype']}, {spec_in['channels']} in "
+             f"[0, 1]; N (batch) is dynamic",
+             f"- normalisation: {spec_in['normalisation']['where']}", f"- {spec_in['resize']}", "",
+             "## Outputs"]
     for name, spec in card["outputs"].items():
         unit = f" {spec['units']}" if "units" in spec else ""
         lines.append(f"- `{name}`: {spec['shape']} {spec['dtype']}{unit}: {spec['semantics']}")
+    return lines
+
+
+def _md_parity(par: dict) -> list[str]:
     crit = par["criteria"]
-    lines += ["", "## Parity (onnxruntime vs PyTorch)",
-              f"Criteria: depth max relative error <= {crit['depth_max_rel_err']:g}, lumen argmax "
-              f"agreement >= {crit['lumen_argmax_agreement_min']:.3%}. Result: "
-              f"**{'passed' if par['passed'] else 'FAILED'}**.", "",
-              "| input set | N | depth max abs err (cm) | depth max rel err | lumen prob max abs err "
-              "| lumen argmax agreement |", "|---|---|---|---|---|---|"]
+    lines = ["", "## Parity (onnxruntime vs PyTorch)",
+             f"Criteria: depth max relative error <= {crit['depth_max_rel_err']:g}, lumen argmax "
+             f"agreement >= {crit['lumen_argmax_agreement_min']:.3%}. Result: "
+             f"**{'passed' if par['passed'] else 'FAILED'}**.", "",
+             "| input set | N | depth max abs err (cm) | depth max rel err | lumen prob max abs err "
+             "| lumen argmax agreement |", "|---|---|---|---|---|---|"]
 
     def fmt(s: dict, key: str, pct: bool = False) -> str:
         if s.get(key) is None:
@@ -408,20 +444,59 @@ def render_card_md(card: dict) -> str:
             lines.append(f"\n{name}: onnxruntime could not run the graph: {s['error']}")
     if par.get("real_frames"):
         lines.append(f"\nReal frames: {par['real_frames']}")
-    if lat:
-        lines += ["", "## Latency (batch 1, this machine)",
-                  f"{lat['height']}x{lat['width']}, {lat['threads']} threads, {lat['machine']['processor']} "
-                  f"({lat['machine']['cpu_count']} CPUs); median of {lat['torch_eager']['repeats']} runs "
-                  f"after {lat['torch_eager']['warmup']} warm-up runs.", "",
-                  "| engine | median ms | min ms | max ms | fps |", "|---|---|---|---|---|"]
-        for key, label in (("torch_eager", "PyTorch eager"), ("onnxruntime", "onnxruntime")):
-            t = lat[key]
-            lines.append(f"| {label} | {t['median_ms']:.2f} | {t['min_ms']:.2f} | {t['max_ms']:.2f} "
-                         f"| {1e3 / t['median_ms']:.1f} |")
-        if lat.get("speedup"):
-            lines.append(f"\nonnxruntime speed-up over PyTorch eager: {lat['speedup']:.2f}x")
-    lines += ["", f"Created {card['created']} with {card['versions']}.", ""]
-    return "\n".join(lines)
+    return lines
+
+
+def _md_int8(q: dict) -> list[str]:
+    acc, ok = q["accuracy"], q["acceptance"]
+    lines = ["", f"## int8 graph: `{q['model_file']}`",
+             f"**{'Accepted (verified)' if ok['accepted'] else 'NOT VERIFIED: outside the tolerance'}**; "
+             f"sha256 `{q['sha256']}`.", "",
+             f"onnxruntime static quantization ({q['format']}): weights {q['weights']}, activations "
+             f"{q['activations']}; quantized operators {', '.join(q['quantized_ops'])}; kept in float: "
+             f"{', '.join(q['float_parts'])} ({q['float_nodes']} nodes). Calibration: {q['calibration']}.", "",
+             f"Accuracy on the test split ({acc['fp32'].get('n_frames')} frames), both graphs run by "
+             "onnxruntime:", "",
+             "| metric | fp32 | int8 | int8 - fp32 | allowed |", "|---|---|---|---|---|"]
+    for key in ("abs_rel", "rmse", "lumen_iou", "centre_error_px"):
+        a, b = acc["fp32"].get(key), acc["int8"].get(key)
+        if a is None and b is None:
+            continue
+        allowed = ok["tolerance"].get(key)
+        bound = "-" if allowed is None else f"worse by <= {allowed:g}"
+        delta = "-" if a is None or b is None else f"{b - a:+.4f}"
+        lines.append(f"| {key} | {_num(a)} | {_num(b)} | {delta} | {bound} |")
+    if ok["failed"]:
+        lines.append(f"\nOutside the tolerance: {', '.join(ok['failed'])}.")
+    return lines
+
+
+def _num(v) -> str:
+    return "-" if v is None else f"{v:.4f}"
+
+
+def _md_latency(lat: dict) -> list[str]:
+    t0 = lat["torch_eager"]
+    lines = ["", "## Latency (batch 1, this machine)",
+             f"{lat['height']}x{lat['width']}, {lat['threads']} threads, {lat['machine']['processor']} "
+             f"({lat['machine']['cpu_count']} CPUs); {t0['repeats']} timed runs per engine after "
+             f"{t0['warmup']} warm-up runs.", "",
+             "| engine | p50 ms | p95 ms | min ms | max ms | fps (p50) |", "|---|---|---|---|---|---|"]
+    for key, label in (("torch_eager", "PyTorch eager"), ("onnxruntime", "onnxruntime fp32"),
+                       ("onnxruntime_int8", "onnxruntime int8")):
+        t = lat.get(key)
+        if t:
+            p50 = t.get("p50_ms", t["median_ms"])
+            lines.append(f"| {label} | {p50:.2f} | {_ms(t.get('p95_ms'))} | {t['min_ms']:.2f} | {t['max_ms']:.2f} "
+                         f"| {1e3 / p50:.1f} |")
+    if lat.get("speedup"):
+        lines.append(f"\nonnxruntime speed-up over PyTorch eager: {lat['speedup']:.2f}x"
+                     + (f" (int8: {lat['speedup_int8']:.2f}x)" if lat.get("speedup_int8") else ""))
+    return lines
+
+
+def _ms(v) -> str:
+    return "-" if v is None else f"{v:.2f}"
 
 
 def write_card(out_dir: Path, card: dict) -> tuple[Path, Path]:
@@ -438,73 +513,107 @@ def write_card(out_dir: Path, card: dict) -> tuple[Path, Path]:
 def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
                frames_dir: Optional[Path] = None, n_frames: int = 8, latency_repeats: int = 20,
                latency_warmup: int = 3, onnx_path: Optional[Path] = None, exporter: str = "dynamo",
-               progress=None) -> dict:
+               precision: str = "fp32", calibration_frames: Optional[int] = None,
+               int8_tolerance: Optional[dict] = None, progress=None) -> dict:
     """Export ``run_dir``'s best checkpoint to ``out_dir``/model.onnx, check parity, write the card.
 
     ``onnx_path`` given: verify that existing file against the checkpoint instead of exporting
     (it is copied to ``out_dir`` when it lives elsewhere). Real frames come from ``frames_dir`` or, by
-    default, from the run's test split. Returns the card (``card["verified"]`` tells parity).
+    default, from the run's test split. ``precision="int8"``: also write ``model_int8.onnx``
+    (:mod:`softennet.int8`, calibrated on ``calibration_frames`` training frames), measure both
+    graphs on the test split and accept the int8 one within ``int8_tolerance`` (default
+    :data:`softennet.int8.TOLERANCE`). Returns the card: ``card["verified"]`` is true when the fp32 graph passed
+    parity and, with int8, the int8 graph is within its tolerance.
     """
-    import shutil
+    from softennet.int8 import INT8_FILE
 
+    if precision not in PRECISIONS:
+        raise UserError(f"precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     say = progress or (lambda msg: None)
     cfg, model, ckpt_info = load_run(run_dir)
     height, width = cfg.data.height, cfg.data.width
-    metadata = {"softennet.run_id": run_dir.name, "softennet.height": str(height),
-                "softennet.width": str(width), "softennet.min_depth_cm": str(cfg.model.min_depth),
-                "softennet.max_depth_cm": str(cfg.model.max_depth), "softennet.card": CARD_JSON}
     target = out_dir / MODEL_FILE
     say("loading real test frames")  # before exporting: a missing data set fails fast
     if frames_dir is not None:
         real, real_desc = real_frames_from_folder(Path(frames_dir), height, width, n_frames)
     else:
         real, real_desc = real_frames_from_config(cfg, n_frames)
-    for stale in (out_dir / CARD_JSON, out_dir / CARD_MD):  # an old card must not describe a new model
-        if stale.exists():
+    for stale in (out_dir / CARD_JSON, out_dir / CARD_MD, out_dir / INT8_FILE):
+        if stale.exists():  # an old card or int8 graph must not sit beside a new model
             stale.unlink()
-    if onnx_path is None:
-        say(f"exporting {run_dir.name} at {height}x{width}, opset {OPSET} ({exporter} exporter)")
-        export_onnx(model, target, height, width, metadata=metadata, exporter=exporter)
-    else:
-        onnx_path = Path(onnx_path)
-        if not onnx_path.is_file():
-            raise ExportError(f"{onnx_path}: ONNX file not found")
-        make_session(onnx_path)  # a file that is not ONNX fails here, naming it, before anything is written
-        if onnx_path.resolve() != target.resolve():
-            out_dir.mkdir(parents=True, exist_ok=True)
-            tmp = target.with_name(f".{target.name}.tmp")
-            shutil.copyfile(onnx_path, tmp)
-            os.replace(tmp, target)
-
-    inputs = {"real_frames": real, **random_inputs(height, width)}
+    _place_graph(model, target, onnx_path, exporter, _graph_metadata(run_dir.name, cfg), say)
     say("checking parity with onnxruntime")
-    parity = parity_check(target, model, inputs)
+    parity = parity_check(target, model, {"real_frames": real, **random_inputs(height, width)})
     parity["real_frames"] = real_desc
+    int8 = _int8_section(cfg, target, out_dir, calibration_frames, int8_tolerance, say) \
+        if precision == "int8" else None
     latency = None
     if latency_repeats > 0:
         say(f"timing batch 1 ({latency_repeats} runs each)")
-        latency = measure_latency(target, model, height, width, latency_repeats, latency_warmup)
-
+        latency = measure_latency(target, model, height, width, latency_repeats, latency_warmup,
+                                  int8_path=out_dir / INT8_FILE if int8 else None)
     card = {
-        "format": CARD_FORMAT,
-        "model_file": MODEL_FILE,
-        "sha256": _sha256(target),
-        "verified": bool(parity["passed"]),
+        "format": CARD_FORMAT, "model_file": MODEL_FILE, "sha256": _sha256(target),
+        "verified": bool(parity["passed"]) and (int8 is None or int8["verified"]),
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "versions": _versions(),
-        "opset": OPSET,
+        "versions": _versions(), "opset": OPSET, "precision": precision,
         "exporter": exporter if onnx_path is None else f"existing file {onnx_path}",
         "source": {"run_id": run_dir.name, "run_dir": str(run_dir.resolve()), "checkpoint": ckpt_info,
                    **(source or {})},
         "config": cfg.model_dump(mode="json"),
         "metrics": read_metrics(run_dir),
         **io_spec(height, width, cfg.model.min_depth, cfg.model.max_depth, model.output_names),
-        "parity": parity,
-        "latency": latency,
+        "parity": parity, "int8": int8, "latency": latency,
     }
     write_card(out_dir, card)
     return card
+
+
+def _graph_metadata(run_id: str, cfg) -> dict[str, str]:
+    """What the exported graph carries in ``metadata_props`` (read back by predict)."""
+    return {"softennet.run_id": run_id, "softennet.height": str(cfg.data.height),
+            "softennet.width": str(cfg.data.width), "softennet.min_depth_cm": str(cfg.model.min_depth),
+            "softennet.max_depth_cm": str(cfg.model.max_depth), "softennet.card": CARD_JSON,
+            "softennet.precision": "fp32"}
+
+
+def _place_graph(model, target: Path, onnx_path: Optional[Path], exporter: str, metadata: dict, say) -> None:
+    """Export ``model`` to ``target``, or copy the existing ``onnx_path`` there (checked to load first)."""
+    import shutil
+
+    height, width = int(metadata["softennet.height"]), int(metadata["softennet.width"])
+    if onnx_path is None:
+        say(f"exporting {metadata['softennet.run_id']} at {height}x{width}, opset {OPSET} ({exporter} exporter)")
+        export_onnx(model, target, height, width, metadata=metadata, exporter=exporter)
+        return
+    onnx_path = Path(onnx_path)
+    if not onnx_path.is_file():
+        raise ExportError(f"{onnx_path}: ONNX file not found")
+    make_session(onnx_path)  # a file that is not ONNX fails here, naming it, before anything is written
+    if onnx_path.resolve() != target.resolve():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.tmp")
+        shutil.copyfile(onnx_path, tmp)
+        os.replace(tmp, target)
+
+
+def _int8_section(cfg, fp32_path: Path, out_dir: Path, n_calibration: Optional[int],
+                  tolerance: Optional[dict], say) -> dict:
+    """Quantize ``fp32_path`` beside it, measure both graphs on the test split, apply the tolerance."""
+    from softennet.graph_eval import graph_accuracy
+    from softennet.int8 import CALIBRATION_FRAMES, INT8_FILE, accept, calibration_frames, quantize_int8
+
+    n = CALIBRATION_FRAMES if n_calibration is None else int(n_calibration)
+    say(f"quantizing to int8, calibrated on {n} training frames")
+    frames, desc = calibration_frames(cfg.data, n)
+    path = out_dir / INT8_FILE
+    info = quantize_int8(fp32_path, path, frames)
+    say("measuring the fp32 and int8 graphs on the test split")
+    accuracy = {"fp32": graph_accuracy(fp32_path, cfg.data), "int8": graph_accuracy(path, cfg.data)}
+    acceptance = accept(accuracy["fp32"], accuracy["int8"], tolerance)
+    return {**info, "sha256": _sha256(path), "calibration": desc, "accuracy": accuracy,
+            "acceptance": acceptance, "verified": acceptance["accepted"]}
 
 
 def select_run(spec_paths: Sequence[Path], metric: Optional[str] = None, mode: Optional[str] = None,

@@ -29,8 +29,10 @@ from softennet.errors import UserError
 INT8_FILE = "model_int8.onnx"
 QUANTIZED_OPS = ("Conv", "Add", "MaxPool")
 FLOAT_PARTS = ("pathways", "depth decoder heads", "lumen decoder head", "outputs")
-# int8 minus fp32 on the test split: abs_rel may rise by at most 0.005, lumen IoU fall by at most 0.01
-TOLERANCE = {"abs_rel": 0.005, "lumen_iou": -0.01}
+# how much worse than the fp32 graph the int8 graph may be on the test split: abs_rel up by at most
+# 0.005, lumen IoU down by at most 0.01 (the other figures are reported, not gated)
+TOLERANCE = {"abs_rel": 0.005, "lumen_iou": 0.01}
+HIGHER_IS_BETTER = {"abs_rel": False, "rmse": False, "lumen_iou": True, "centre_error_px": False}
 CALIBRATION_FRAMES = 64
 
 
@@ -107,7 +109,8 @@ def quantize_int8(fp32_path: Path, out_path: Path, frames: np.ndarray) -> dict:
         q = onnx.load(str(staged))
         for prop in exported.metadata_props:  # the run id, input size and depth range travel along
             entry = q.metadata_props.add()
-            entry.key, entry.value = prop.key, prop.value
+            entry.key = prop.key
+            entry.value = "int8" if prop.key == "softennet.precision" else prop.value
         onnx.save_model(q, str(staged))
         os.replace(staged, out_path)
     counts = {op: sum(n.op_type == op for n in q.graph.node) for op in ("QuantizeLinear", "DequantizeLinear")}
@@ -118,13 +121,19 @@ def quantize_int8(fp32_path: Path, out_path: Path, frames: np.ndarray) -> dict:
 
 
 def accept(fp32: dict, int8: dict, tolerance: Optional[dict] = None) -> dict:
-    """Compare test-split accuracies (:func:`softennet.graph_eval.graph_accuracy` results) against the
-    tolerance ``{metric: allowed int8 - fp32}`` (positive: may rise by at most; negative: may fall by at
-    most). Returns ``{"accepted": bool, "tolerance": ..., "deltas": {metric: int8 - fp32}, "failed": [...]}``;
-    a metric neither graph has is skipped; one the int8 graph lacks, or a non-finite int8 figure, fails."""
+    """Compare test-split accuracies (:func:`softennet.graph_eval.graph_accuracy` results) against
+    ``tolerance`` ``{metric: how much worse int8 may be}`` (worse = higher for abs_rel, rmse and the
+    centre error, lower for lumen IoU; a negative tolerance demands an improvement).
+
+    Returns ``{"accepted", "tolerance", "deltas": {metric: int8 - fp32}, "worse_by": {metric: ...},
+    "failed": [...]}``. A metric neither graph has is skipped; one the int8 graph lacks, or a
+    non-finite int8 figure, fails.
+    """
     tolerance = dict(TOLERANCE if tolerance is None else tolerance)
-    deltas, failed = {}, []
+    deltas, worse_by, failed = {}, {}, []
     for key, allowed in tolerance.items():
+        if key not in HIGHER_IS_BETTER:
+            raise UserError(f"int8 tolerance: unknown metric {key!r} (expected one of {', '.join(HIGHER_IS_BETTER)})")
         a, b = fp32.get(key), int8.get(key)
         if a is None and b is None:
             continue
@@ -132,6 +141,8 @@ def accept(fp32: dict, int8: dict, tolerance: Optional[dict] = None) -> dict:
             failed.append(key)
             continue
         deltas[key] = b - a
-        if (allowed >= 0 and b - a > allowed) or (allowed < 0 and b - a < allowed):
+        worse_by[key] = (a - b) if HIGHER_IS_BETTER[key] else (b - a)
+        if worse_by[key] > allowed:
             failed.append(key)
-    return {"accepted": not failed, "tolerance": tolerance, "deltas": deltas, "failed": failed}
+    return {"accepted": not failed, "tolerance": tolerance, "deltas": deltas, "worse_by": worse_by,
+            "failed": failed}
