@@ -43,7 +43,9 @@ def _scopes(node) -> list[str]:
             except (ValueError, SyntaxError):
                 return []
     if node.name.startswith("/"):  # TorchScript exporter: /model/depth_encoder/layer1/layer1.0/conv1/Conv
-        parts = [p for p in node.name.split("/")[1:-1]]
+        parts = node.name.split("/")[1:-1]
+        if not parts:  # a top-level operation (/Mul): outside every module, like torch.export's ['', 'mul']
+            return ["", node.name.strip("/")]
         return ["", *(".".join(parts[:i + 1]) for i in range(len(parts)))]
     return []
 

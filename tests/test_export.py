@@ -15,6 +15,7 @@ import torch
 import yaml
 
 from softennet.cli import main
+from softennet.errors import UserError
 from softennet.config import dump_yaml, load_config
 from softennet.export import (CARD_JSON, CARD_MD, DEPTH_REL_TOL, MODEL_FILE, compare_outputs, median_latency_ms,
                               select_run)
@@ -98,6 +99,12 @@ def test_default_dynamo_export_passes_parity(exported, tmp_path):
     model = onnx.load(str(tmp_path / "dyn" / MODEL_FILE))
     assert model.graph.input[0].type.tensor_type.shape.dim[0].dim_param
     assert {o.domain: o.version for o in model.opset_import}[""] == 18
+    assert sum(n.op_type == "Col2Im" for n in model.graph.node) == 10  # PAC's scatter form, 5 levels x 2
+    from softennet.onnx_profile import profile_graph
+
+    parts = set(profile_graph(tmp_path / "dyn" / MODEL_FILE, runs=1, warmup=1, threads=1)["by_part"])
+    assert {f"{t} decoder L{i}" for t in ("depth", "lumen") for i in range(5)} <= parts
+    assert {"depth encoder", "lumen encoder", "outputs"} | {f"pathways L{i}" for i in range(5)} <= parts
 
 
 def test_graph_is_inference_only_with_dynamic_batch(exported):
@@ -258,3 +265,86 @@ def test_median_latency_counts_calls():
     calls = []
     t = median_latency_ms(lambda: calls.append(1), repeats=5, warmup=2)
     assert len(calls) == 7 and t["repeats"] == 5 and t["min_ms"] <= t["median_ms"] <= t["max_ms"]
+
+
+def test_int8_export_records_accuracy_and_tolerance(exported, tmp_path, capsys):
+    from softennet.int8 import INT8_FILE, TOLERANCE
+    from softennet.predict import OnnxModel
+
+    out = tmp_path / "int8"
+    args = ["export", "--run", str(exported["run_dir"]), "--out", str(out), "--onnx",
+            str(exported["out"] / MODEL_FILE), "--precision", "int8", "--calibration-frames", "4",
+            "--n-frames", "2", "--latency-repeats", "2"]
+    assert main(args + ["--quiet"]) == 0
+    assert "int8 (test split, fp32 -> int8)" in capsys.readouterr().out
+    card = json.loads((out / CARD_JSON).read_text())
+    q = card["int8"]
+    assert card["verified"] and card["precision"] == "int8" and q["verified"] and q["model_file"] == INT8_FILE
+    assert q["acceptance"]["tolerance"] == TOLERANCE and not q["acceptance"]["failed"]
+    assert q["calibration_frames"] == 4 and "train split" in q["calibration"]
+    for graph in ("fp32", "int8"):
+        acc = q["accuracy"][graph]
+        assert acc["n_frames"] == 4 and 0 < acc["abs_rel"] < 1 and acc["rmse"] > 0 and 0 <= acc["lumen_iou"] <= 1
+    assert q["acceptance"]["deltas"]["abs_rel"] == pytest.approx(
+        q["accuracy"]["int8"]["abs_rel"] - q["accuracy"]["fp32"]["abs_rel"])
+    graph = onnx.load(str(out / INT8_FILE))
+    ops = {n.op_type for n in graph.graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops and q["quantize_nodes"] > 0
+    assert {p.key: p.value for p in graph.metadata_props}["softennet.precision"] == "int8"
+    lat = card["latency"]
+    assert lat["onnxruntime_int8"]["p95_ms"] >= lat["onnxruntime_int8"]["p50_ms"] > 0 and lat["speedup_int8"] > 0
+    md = (out / CARD_MD).read_text()
+    assert "## int8 graph" in md and "| abs_rel |" in md and "worse by <= 0.005" in md
+    assert OnnxModel.load(out / INT8_FILE).outputs == ("depth", "lumen")  # predict takes it
+    # a tolerance no graph meets (int8 must beat fp32 by 1.0 abs_rel): not verified, exit 1
+    assert main(args + ["--latency-repeats", "0", "--int8-tolerance", "abs_rel=-1", "--quiet"]) == 1
+    card = json.loads((out / CARD_JSON).read_text())
+    assert not card["verified"] and not card["int8"]["verified"] and card["int8"]["acceptance"]["failed"] == ["abs_rel"]
+    assert card["parity"]["passed"] and "outside its accuracy tolerance" in (out / CARD_MD).read_text()
+    assert "OUTSIDE the tolerance (abs_rel)" in capsys.readouterr().out
+
+
+def test_int8_acceptance_against_hand_values():
+    from softennet.int8 import accept
+
+    fp32 = {"abs_rel": 0.20, "rmse": 2.0, "lumen_iou": 0.50, "centre_error_px": 3.0}
+    ok = accept(fp32, {"abs_rel": 0.204, "rmse": 9.0, "lumen_iou": 0.495, "centre_error_px": 3.0})
+    assert ok["accepted"] and ok["worse_by"]["abs_rel"] == pytest.approx(0.004)
+    assert ok["worse_by"]["lumen_iou"] == pytest.approx(0.005)  # rmse is reported, not gated
+    bad = accept(fp32, {"abs_rel": 0.206, "lumen_iou": 0.48})
+    assert not bad["accepted"] and bad["failed"] == ["abs_rel", "lumen_iou"]
+    assert accept(fp32, {"abs_rel": float("nan"), "lumen_iou": 0.5})["failed"] == ["abs_rel"]
+    assert accept({"abs_rel": 0.2}, {"abs_rel": 0.2})["accepted"]  # a depth-only model: no IoU to compare
+    assert accept(fp32, {"lumen_iou": 0.5})["failed"] == ["abs_rel"]  # the int8 graph lost an output
+    with pytest.raises(UserError, match="unknown metric 'iou'"):
+        accept(fp32, fp32, {"iou": 0.1})
+
+
+def test_graph_accuracy_equals_pytorch_evaluation(exported):
+    """The fp32 graph run by onnxruntime scores like PyTorch's evaluate on the same test split."""
+    from softennet.data.pairs import PairDataset
+    from softennet.graph_eval import graph_accuracy
+    from softennet.metrics import evaluate
+
+    cfg = exported["cfg"]
+    ours = graph_accuracy(exported["out"] / MODEL_FILE, cfg.data, batch_size=3)
+    net = load_inference(exported["run_dir"]).model
+    ref = evaluate(net, PairDataset(cfg.data, "test"), cfg.eval, "cpu")
+    assert ours["n_frames"] == ref["n_frames"] == 4 and ours["n_depth_frames"] == ref["n_depth_frames"]
+    for key in ("abs_rel", "rmse", "lumen_iou"):
+        assert ours[key] == pytest.approx(ref[key], rel=1e-4, abs=1e-6), key
+
+
+def test_profile_sums_nodes_by_operator_and_part(exported):
+    from softennet.onnx_profile import profile_graph, profile_table
+
+    prof = profile_graph(exported["out"] / MODEL_FILE, runs=2, warmup=1, threads=1)
+    assert prof["input_shape"] == [1, 3, 64, 64] and prof["threads"] == 1 and prof["total_ms"] > 0
+    assert sum(prof["by_op"].values()) == pytest.approx(prof["total_ms"])
+    assert sum(prof["by_part"].values()) == pytest.approx(prof["total_ms"])
+    parts = set(prof["by_part"])
+    assert {"depth encoder", "lumen encoder", "outputs"} <= parts
+    assert {f"pathways L{i}" for i in range(5)} <= parts and {f"decoders L{i}" for i in range(5)} <= parts
+    assert "Conv" in prof["by_op"] and prof["nodes"]["Conv"] >= 40
+    table = "\n".join(profile_table(prof))
+    assert "| pathways L0 |" in table and "| Conv |" in table

@@ -323,3 +323,59 @@ def test_depth_only_model_derives_lumen_from_depth(tmp_path):
     assert lines[0]["lumen_found"] and lines[0]["confidence"] is None
     assert lines[0]["centre_x"] == pytest.approx(8.5) and lines[0]["centre_y"] == pytest.approx(22.5)
     assert lines[0]["area_px"] == 60 and (tmp_path / "out" / "lumen" / "a.png").is_file()
+
+
+def test_pipelined_predict_keeps_order_and_reports_latency(model, tmp_path):
+    d = tmp_path / "many"
+    d.mkdir()
+    centres = []
+    for i in range(11):  # more frames than the queues hold; names sort naturally, not as strings
+        col = 2 + 2 * i
+        write_png(d / f"img_{i}.png", frame_with_rect(H, W, slice(8, 16), slice(col, col + 4)))
+        centres.append(col + 1.5)
+    out = tmp_path / "out"
+    summary = predict(model, d, out, batch_size=3, queue_size=2, progress=False)
+    _, lines, _ = read_rows(out)
+    assert [j["frame"] for j in lines] == [f"img_{i}" for i in range(11)]
+    assert [j["centre_x"] for j in lines] == pytest.approx(centres)
+    info = json.loads((out / "predict.json").read_text())
+    assert info == json.loads(json.dumps(summary))
+    assert info["frames"] == 11 and info["written"] is True and info["batch_size"] == 3 and info["queue_size"] == 2
+    lat, proc = info["latency_ms"], info["processing_ms"]
+    assert lat["n"] == 11 and 0 < lat["p50"] <= lat["p95"] <= lat["max"]
+    assert proc["p50"] <= lat["p50"] + 1e-9  # latency includes the wait in the decode queue
+    assert info["inference_ms_per_batch"]["n"] == 4 and info["fps"] > 0
+    assert "decoded" in info["latency_definition"]
+
+
+def test_no_write_measures_without_per_frame_files(model, frames, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(["predict", str(model), str(frames), "--out", str(out), "--no-write", "--quiet"])
+    assert rc == 0
+    assert sorted(p.name for p in out.iterdir()) == ["predict.json"]
+    info = json.loads((out / "predict.json").read_text())
+    assert info["written"] is False and info["frames"] == 3 and info["frames_with_lumen"] == 2
+    assert info["latency_ms"]["p95"] >= info["latency_ms"]["p50"] > 0
+    assert "latency per frame p50" in capsys.readouterr().out
+    # without --out nothing is written at all; with writing on, --out is required
+    assert main(["predict", str(model), str(frames), "--no-write", "--quiet", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == 3
+    assert main(["predict", str(model), str(frames), "--quiet"]) == 2
+    assert "--out" in capsys.readouterr().err
+
+
+def test_frame_prediction_is_pure_and_maps_back_to_the_frame():
+    from softennet.predict import frame_prediction
+
+    frame = np.zeros((8, 12, 3), np.float32)
+    prob = np.zeros((4, 6), np.float32)
+    prob[1:3, 3:5] = 0.9  # lumen in the model's 4x6 output: rows 2..5, cols 6..9 of the 8x12 frame
+    depth = np.full((4, 6), 5.0, np.float32)
+    pred = frame_prediction(7, "f", "src", frame, depth, prob)
+    assert pred.index == 7 and pred.depth.shape == (8, 12) and pred.mask.shape == (8, 12)
+    np.testing.assert_allclose(pred.depth, 5.0, rtol=1e-6)
+    assert pred.row["lumen_found"] and (pred.row["width"], pred.row["height"]) == (12, 8)
+    assert pred.row["centre_x"] == pytest.approx(7.5, abs=0.3) and pred.row["centre_y"] == pytest.approx(3.5, abs=0.3)
+    assert np.array_equal(frame, np.zeros((8, 12, 3), np.float32))  # inputs untouched
+    with pytest.raises(ValueError, match="needs the depth or the lumen"):
+        frame_prediction(0, "f", "src", frame, None, None)
