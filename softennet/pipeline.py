@@ -7,9 +7,12 @@ Both queues are bounded (``queue_size`` items), so a fast reader or a slow write
 than that many frames in memory; results reach ``consume`` in input order (one writer thread, FIFO
 queues). The first exception of any stage stops the others and is re-raised in the calling thread.
 
-Timing per item (seconds, ``time.perf_counter``): ``ready`` when the reader has it, ``start`` when its
-batch begins processing, ``done`` when ``process`` returned. Latency = done - ready (queue wait
-included: what a consumer of a live stream sees); processing = done - start. No torch here.
+Timing per item (seconds, ``time.perf_counter``): ``decode`` the time the reader spent producing it,
+``ready`` when it had it, ``start`` when its batch began processing, ``done`` when ``process``
+returned. Latency = decode + (done - start): what a live stream that the pipeline keeps up with would
+see from a frame's arrival to its result. The time an item waited in the queue (start - ready) is
+reported apart: reading files, the reader runs ahead and items wait, which a camera feed that arrives
+in real time would not do. No torch here.
 """
 from __future__ import annotations
 
@@ -33,14 +36,17 @@ class StreamStats:
     items: int = 0
     seconds: float = 0.0
     latency_s: list[float] = field(default_factory=list)
+    decode_s: list[float] = field(default_factory=list)
     processing_s: list[float] = field(default_factory=list)
+    wait_s: list[float] = field(default_factory=list)
     batch_s: list[float] = field(default_factory=list)
 
     def summary(self) -> dict:
-        """Frames/s and the p50/p95/max latency and processing time in milliseconds."""
+        """Frames/s and the p50/p95/max of each timing in milliseconds."""
         out: dict[str, Any] = {"frames": self.items, "seconds": self.seconds,
                                "fps": self.items / self.seconds if self.seconds > 0 else None}
-        for key, values in (("latency_ms", self.latency_s), ("processing_ms", self.processing_s),
+        for key, values in (("latency_ms", self.latency_s), ("decode_ms", self.decode_s),
+                            ("processing_ms", self.processing_s), ("queue_wait_ms", self.wait_s),
                             ("batch_ms", self.batch_s)):
             out[key] = percentiles_ms(values)
         return out
@@ -93,8 +99,13 @@ def _get(q: "queue.Queue", failure: _Failure):
 
 def _read(items: Iterator, q: "queue.Queue", failure: _Failure) -> None:
     try:
-        for item in items:
-            if not _put(q, (item, time.perf_counter()), failure):
+        while True:
+            t0 = time.perf_counter()
+            item = next(items, _END)
+            t1 = time.perf_counter()
+            if item is _END:
+                break
+            if not _put(q, (item, t1 - t0, t1), failure):
                 return
     except BaseException as exc:  # a bad frame: re-raised in the calling thread
         failure.set(exc)
@@ -112,16 +123,16 @@ def _write(consume: Callable[[Any], None], q: "queue.Queue", failure: _Failure) 
         failure.set(exc)
 
 
-def _next_batch(q: "queue.Queue", batch_size: int, failure: _Failure) -> tuple[list, list[float], bool]:
-    """Up to ``batch_size`` (item, ready time) pairs; the flag says the stream ended."""
-    items, ready = [], []
+def _next_batch(q: "queue.Queue", batch_size: int, failure: _Failure) -> tuple[list, list, bool]:
+    """Up to ``batch_size`` items and their (decode time, ready time); the flag says the stream ended."""
+    items, times = [], []
     while len(items) < batch_size:
         got = _get(q, failure)
         if got is _END:
-            return items, ready, True
+            return items, times, True
         items.append(got[0])
-        ready.append(got[1])
-    return items, ready, False
+        times.append(got[1:])
+    return items, times, False
 
 
 def run_stream(items: Iterable, process: Callable[[list], list], consume: Optional[Callable[[Any], None]] = None,
@@ -149,7 +160,7 @@ def run_stream(items: Iterable, process: Callable[[list], list], consume: Option
     try:
         ended = False
         while not ended and not failure.stop.is_set():
-            batch, ready, ended = _next_batch(q_in, batch_size, failure)
+            batch, times, ended = _next_batch(q_in, batch_size, failure)
             if not batch:
                 break
             start = time.perf_counter()
@@ -158,7 +169,9 @@ def run_stream(items: Iterable, process: Callable[[list], list], consume: Option
             if len(results) != len(batch):
                 raise RuntimeError(f"run_stream: process returned {len(results)} results for {len(batch)} items")
             stats.batch_s.append(done - start)
-            stats.latency_s += [done - r for r in ready]
+            stats.decode_s += [d for d, _ in times]
+            stats.latency_s += [d + done - start for d, _ in times]
+            stats.wait_s += [start - ready for _, ready in times]
             stats.processing_s += [done - start] * len(batch)
             stats.items += len(batch)
             if consume is not None:

@@ -562,9 +562,10 @@ class PredictionWriter:
 # ---------------------------------------------------------------------------------------------
 # the whole run
 
-LATENCY_DEFINITION = ("per frame, from the frame being decoded to its lumen centre and steering being "
-                      "computed (waiting in the decode queue, resizing, onnxruntime and the steering "
-                      "included; writing files excluded)")
+LATENCY_DEFINITION = ("per frame: decoding it plus processing its batch (resizing, onnxruntime, lumen "
+                      "centre and steering), i.e. from a frame's arrival to its steering when frames "
+                      "arrive no faster than they are processed; the time a frame waited in the decode "
+                      "queue is queue_wait_ms, writing files is not included")
 
 
 def predict(model_path: Path, input_path: Path, out_dir: Optional[Path] = None, *, exr: bool = False,
@@ -588,7 +589,8 @@ def predict(model_path: Path, input_path: Path, out_dir: Optional[Path] = None, 
         raise UserError(f"--batch-size must be >= 1, got {batch_size}")
     if write and out_dir is None:
         raise UserError("predict: an output folder (--out) is needed unless nothing is written (--no-write)")
-    model = OnnxModel.load(model_path, threads=threads)
+    # onnxruntime's idle threads sleep instead of spinning: the decoder and writer threads share the cores
+    model = OnnxModel.load(model_path, threads=threads, spinning=False)
     frames, total, kind = iter_input(Path(input_path))
     scorer = ReferenceScorer(reference_depth, kind) if reference_depth is not None else None
     columns = COLUMNS + (REFERENCE_COLUMNS if scorer is not None else ())
@@ -639,7 +641,8 @@ def _summary(model: OnnxModel, input_path: Path, kind: str, stats, predictor: Ba
         "frames_with_lumen": predictor.frames_with_lumen, "seconds": stats.seconds, "fps": timing["fps"],
         "inference_fps": stats.items / infer_s if infer_s > 0 else None,
         "latency_ms": timing["latency_ms"], "latency_definition": LATENCY_DEFINITION,
-        "processing_ms": timing["processing_ms"],
+        "decode_ms": timing["decode_ms"], "processing_ms": timing["processing_ms"],
+        "queue_wait_ms": timing["queue_wait_ms"],
         "inference_ms_per_batch": percentiles_ms(predictor.inference_s),
         "batch_size": batch_size, "queue_size": queue_size, "written": write,
         "threads": model.session.get_session_options().intra_op_num_threads,

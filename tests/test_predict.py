@@ -345,7 +345,8 @@ def test_pipelined_predict_keeps_order_and_reports_latency(model, tmp_path):
     assert lat["n"] == 11 and 0 < lat["p50"] <= lat["p95"] <= lat["max"]
     assert proc["p50"] <= lat["p50"] + 1e-9  # latency includes the wait in the decode queue
     assert info["inference_ms_per_batch"]["n"] == 4 and info["fps"] > 0
-    assert "decoded" in info["latency_definition"]
+    assert "decoding" in info["latency_definition"] and info["queue_wait_ms"]["n"] == 11
+    assert lat["p50"] >= info["decode_ms"]["p50"] > 0
 
 
 def test_no_write_measures_without_per_frame_files(model, frames, tmp_path, capsys):
