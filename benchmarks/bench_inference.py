@@ -10,8 +10,9 @@ within-round ratio (x ResNet18, speed-up over eager), so a machine whose load dr
 still gives comparable ratios. GFLOPs are counted on the PyTorch model (``torch.utils.flop_counter``:
 convolutions and matrix products); the exported graphs compute the same network.
 
-Also reported: the parity of the fp32 graph on the timed input, and onnxruntime's profile of the fp32
-graph per network part (``softennet.onnx_profile``).
+Also reported: the fp32 graph with onnxruntime's idle threads sleeping instead of spinning, the
+parity of the fp32 graph on the timed input, and onnxruntime's profile of the fp32 graph per network
+part (``softennet.onnx_profile``).
 """
 from __future__ import annotations
 
@@ -67,6 +68,8 @@ def _engines(size: int, tmp: Path, threads: int, calibration: int) -> tuple[dict
                 parameters=int(sum(p.numel() for p in net.parameters())), preset=SIZES[size],
                 gflops={"softennet": _gflops(lambda: model(xt)), "resnet18": _gflops(lambda: resnet(xt))})
     sessions = {k: make_session(p, threads) for k, p in (("onnxruntime fp32", fp32), ("onnxruntime int8", int8))}
+    # idle intra-op threads sleep instead of spinning (what predict uses beside its decoder and writer)
+    sessions["onnxruntime fp32, no spinning"] = make_session(fp32, threads, spinning=False)
 
     def eager(m):
         def call():
