@@ -471,8 +471,8 @@ def _md_int8(q: dict) -> list[str]:
     return lines
 
 
-def _num(v) -> str:
-    return "-" if v is None else f"{v:.4f}"
+def _num(v, spec: str = ".4f") -> str:
+    return "-" if v is None else format(v, spec)
 
 
 def _md_latency(lat: dict) -> list[str]:
@@ -487,16 +487,12 @@ def _md_latency(lat: dict) -> list[str]:
         t = lat.get(key)
         if t:
             p50 = t.get("p50_ms", t["median_ms"])
-            lines.append(f"| {label} | {p50:.2f} | {_ms(t.get('p95_ms'))} | {t['min_ms']:.2f} | {t['max_ms']:.2f} "
+            lines.append(f"| {label} | {p50:.2f} | {_num(t.get('p95_ms'), '.2f')} | {t['min_ms']:.2f} | {t['max_ms']:.2f} "
                          f"| {1e3 / p50:.1f} |")
     if lat.get("speedup"):
         lines.append(f"\nonnxruntime speed-up over PyTorch eager: {lat['speedup']:.2f}x"
                      + (f" (int8: {lat['speedup_int8']:.2f}x)" if lat.get("speedup_int8") else ""))
     return lines
-
-
-def _ms(v) -> str:
-    return "-" if v is None else f"{v:.2f}"
 
 
 def write_card(out_dir: Path, card: dict) -> tuple[Path, Path]:
