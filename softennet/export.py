@@ -10,7 +10,10 @@ The exported graph is the inference path only (depth and lumen sub-networks, no 
 
 A model is marked verified only when onnxruntime reproduces PyTorch on real test frames and on random
 inputs within :data:`DEPTH_REL_TOL` (max relative depth error) and :data:`LUMEN_AGREEMENT_MIN` (share
-of pixels whose lumen argmax agrees). Everything is written atomically.
+of pixels whose lumen argmax agrees). With ``precision="int8"`` an int8 graph (``softennet/int8.py``)
+is written beside it; parity cannot vouch for that one, so both graphs are measured on the test split
+and the int8 graph counts as verified only within its declared tolerance. Everything is written
+atomically. Sessions come from :func:`softennet.onnxrt.make_session`.
 """
 from __future__ import annotations
 
