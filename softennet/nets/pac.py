@@ -132,7 +132,8 @@ def _kernel_maps_rows(guidance: torch.Tensor, k: int) -> torch.Tensor:
     row = W + 2 * p
     n = H * row
     longest = p * row + p  # the largest mirror shift
-    flat = F.pad(guidance, (p, p, p, 2 * p + 2)).flatten(2)
+    # p + 1 rows below: the longest window ends at (H + 2p) * row + 2p < (H + 2p + 1) * row
+    flat = F.pad(guidance, (p, p, p, p + 1)).flatten(2)
     centre = p * row + p
     f_centre = flat[:, :, centre:centre + n + longest]
     maps: list[torch.Tensor | None] = [None] * kk
@@ -358,8 +359,8 @@ def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
     -> (B, C_out, H, W).
 
     Under TorchScript (tracing or scripting) this is :func:`pac_conv2d_slices`, under torch.export /
-    torch.compile :func:`pac_conv2d_fold` (the export forms); otherwise the same maths through a memory-lean autograd function (the k^2
-    slices are recomputed in backward rather than stored). The forms agree to float rounding.
+    torch.compile :func:`pac_conv2d_fold` (the export forms); otherwise the same maths through a
+    memory-lean autograd function (the k^2 slices are recomputed in backward rather than stored). The forms agree to float rounding.
     Under autocast the layer runs in the autocast dtype.
     """
     if _exporting():
