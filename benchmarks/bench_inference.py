@@ -25,7 +25,6 @@ import numpy as np
 import torch
 
 SIZES = {64: "cpu", 256: "paper"}
-SETTLE_S = 0.2
 
 
 def _gflops(fn) -> float:
@@ -84,17 +83,13 @@ def _engines(size: int, tmp: Path, threads: int, calibration: int) -> tuple[dict
 
 def _time_rounds(engines: dict, rounds: int, calls: int) -> dict[str, list[float]]:
     """Per engine, the median milliseconds of each round (engines take turns within a round)."""
+    from softennet.export import SETTLE_S, median_latency_ms
+
     per_round: dict[str, list[float]] = {k: [] for k in engines}
     for _ in range(rounds):
         for name, fn in engines.items():
             time.sleep(SETTLE_S)
-            fn()
-            times = []
-            for _ in range(calls):
-                t0 = time.perf_counter()
-                fn()
-                times.append((time.perf_counter() - t0) * 1e3)
-            per_round[name].append(statistics.median(times))
+            per_round[name].append(median_latency_ms(fn, calls, warmup=1)["median_ms"])
     return per_round
 
 
