@@ -33,6 +33,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from softennet.errors import UserError
+from softennet.metric_registry import GRAPH_FIGURES
 from softennet.onnxrt import make_session
 from softennet.runfiles import atomic_write_json, atomic_write_text, read_json
 
@@ -434,7 +435,7 @@ def _md_int8(q: dict) -> list[str]:
              f"Accuracy on the test split ({acc['fp32'].get('n_frames')} frames), both graphs run by "
              "onnxruntime:", "",
              "| metric | fp32 | int8 | int8 - fp32 | allowed |", "|---|---|---|---|---|"]
-    for key in ("abs_rel", "rmse", "lumen_iou", "centre_error_px"):
+    for key in GRAPH_FIGURES:
         a, b = acc["fp32"].get(key), acc["int8"].get(key)
         if a is None and b is None:
             continue

@@ -2,7 +2,7 @@
 
 What an fp32 graph's parity check cannot vouch for (an int8 graph, say) is measured here the way
 evaluation measures the PyTorch model (``softennet/metrics.py``): per frame, the depth metrics after
-median scaling on the pixels with 1e-3 < gt <= 20 cm, averaged over frames with ground truth; lumen
+median scaling on the pixels :func:`softennet.metrics.valid_depth` scores, averaged over frames with ground truth; lumen
 IoU from one confusion matrix over the split's labelled pixels; and, per frame where both the
 prediction and the ground truth have a lumen, the distance in pixels between the centres of their
 largest regions (:func:`softennet.predict.lumen_centre`, the centre the robot steers to). Frames and
@@ -16,17 +16,20 @@ from typing import Optional
 
 import numpy as np
 
-from softennet.metrics import MAX_EVAL_DEPTH, MIN_EVAL_DEPTH, IoUAccumulator, depth_metrics
+from softennet.metric_registry import CENTRE_ERROR, GRAPH_ACCURACY, GRAPH_FIGURES, METRICS
+from softennet.metrics import IoUAccumulator, depth_metrics, valid_depth
 from softennet.onnxrt import make_session
 
-ACCURACY_KEYS = ("abs_rel", "rmse", "lumen_iou", "centre_error_px")
+ACCURACY_KEYS = GRAPH_FIGURES
+DEPTH_FIGURES = tuple(n for n in GRAPH_ACCURACY if METRICS[n].group == "depth")
+LUMEN_FIGURES = tuple(n for n in GRAPH_ACCURACY if METRICS[n].group == "lumen")
 
 
 class _Tally:
     """Running sums of the per-frame figures."""
 
     def __init__(self):
-        self.depth: dict[str, list[float]] = {"abs_rel": [], "rmse": []}
+        self.depth: dict[str, list[float]] = {name: [] for name in DEPTH_FIGURES}
         self.iou = IoUAccumulator(num_classes=2, ignore_index=-1)
         self.centre_errors: list[float] = []
         self.centre_missed = 0  # ground truth has a lumen, the prediction none
@@ -34,7 +37,7 @@ class _Tally:
         self.saw_lumen = False
 
     def add_depth(self, pred: np.ndarray, gt: np.ndarray, has_depth: bool) -> None:
-        if has_depth and ((gt > MIN_EVAL_DEPTH) & (gt <= MAX_EVAL_DEPTH)).any():
+        if has_depth and valid_depth(gt).any():
             m = depth_metrics(pred, gt)
             for k in self.depth:
                 self.depth[k].append(m[k])
@@ -55,13 +58,14 @@ class _Tally:
             self.centre_missed += 1
 
     def result(self) -> dict:
-        out: dict = {"n_frames": self.frames, "n_depth_frames": len(self.depth["abs_rel"])}
+        out: dict = {"n_frames": self.frames, "n_depth_frames": len(self.depth[DEPTH_FIGURES[0]])}
         for k, v in self.depth.items():
             out[k] = float(np.mean(v)) if v else None
         if self.saw_lumen:
-            out["lumen_iou"] = self.iou.compute()["lumen_iou"]
+            ious = self.iou.compute()
+            out.update({name: ious[name] for name in LUMEN_FIGURES})
             e = self.centre_errors
-            out["centre_error_px"] = float(np.mean(e)) if e else None
+            out[CENTRE_ERROR] = float(np.mean(e)) if e else None
             out["n_centre_frames"] = len(e)
             out["n_centre_missed"] = self.centre_missed
         return out

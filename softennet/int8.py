@@ -25,14 +25,14 @@ from typing import Optional
 import numpy as np
 
 from softennet.errors import UserError
+from softennet.metric_registry import GRAPH_FIGURES, INT8_TOLERANCE, figure_direction
 
 INT8_FILE = "model_int8.onnx"
 QUANTIZED_OPS = ("Conv", "Add", "MaxPool")
 FLOAT_PARTS = ("pathways", "depth decoder heads", "lumen decoder head", "outputs")
-# how much worse than the fp32 graph the int8 graph may be on the test split: abs_rel up by at most
-# 0.005, lumen IoU down by at most 0.01 (the other figures are reported, not gated)
-TOLERANCE = {"abs_rel": 0.005, "lumen_iou": 0.01}
-HIGHER_IS_BETTER = {"abs_rel": False, "rmse": False, "lumen_iou": True, "centre_error_px": False}
+# how much worse than the fp32 graph the int8 graph may be on the test split (the other figures are
+# reported, not gated); a figure's direction comes from the metric registry
+TOLERANCE = INT8_TOLERANCE
 CALIBRATION_FRAMES = 64
 
 
@@ -132,8 +132,8 @@ def accept(fp32: dict, int8: dict, tolerance: Optional[dict] = None) -> dict:
     tolerance = dict(TOLERANCE if tolerance is None else tolerance)
     deltas, worse_by, failed = {}, {}, []
     for key, allowed in tolerance.items():
-        if key not in HIGHER_IS_BETTER:
-            raise UserError(f"int8 tolerance: unknown metric {key!r} (expected one of {', '.join(HIGHER_IS_BETTER)})")
+        if key not in GRAPH_FIGURES:
+            raise UserError(f"int8 tolerance: unknown metric {key!r} (expected one of {', '.join(GRAPH_FIGURES)})")
         a, b = fp32.get(key), int8.get(key)
         if a is None and b is None:
             continue
@@ -141,7 +141,7 @@ def accept(fp32: dict, int8: dict, tolerance: Optional[dict] = None) -> dict:
             failed.append(key)
             continue
         deltas[key] = b - a
-        worse_by[key] = (a - b) if HIGHER_IS_BETTER[key] else (b - a)
+        worse_by[key] = (a - b) if figure_direction(key) == "max" else (b - a)
         if worse_by[key] > allowed:
             failed.append(key)
     return {"accepted": not failed, "tolerance": tolerance, "deltas": deltas, "worse_by": worse_by,

@@ -153,6 +153,23 @@ DEFAULT_METRIC = "abs_rel"
 DEFAULT_LUMEN_METRIC = "lumen_iou"
 # what picks the model `softennet reproduce` exports: steering needs the lumen head
 EXPORT_METRIC = "mean_iou"
+# an exported graph's accuracy on the test split, run by onnxruntime (the model card, the int8
+# acceptance): these registry metrics plus the lumen-centre error in pixels the robot steers by (lower
+# is better; not an evaluation metric: softennet.graph_eval measures it)
+CENTRE_ERROR = "centre_error_px"
+GRAPH_ACCURACY = ("abs_rel", "rmse", "lumen_iou")
+GRAPH_FIGURES = (*GRAPH_ACCURACY, CENTRE_ERROR)
+# how much worse than the fp32 graph an int8 graph may be (abs_rel up, lumen IoU down) and still be verified
+INT8_TOLERANCE = {"abs_rel": 0.005, "lumen_iou": 0.01}
+
+
+def figure_direction(name: str) -> str:
+    """``min`` or ``max`` for one of :data:`GRAPH_FIGURES` (the centre error: ``min``)."""
+    if name == CENTRE_ERROR:
+        return "min"
+    if name not in GRAPH_ACCURACY:
+        raise MetricError(f"unknown graph figure {name!r}: expected one of {', '.join(GRAPH_FIGURES)}")
+    return resolve_mode(name)
 
 
 def known_names(also: Iterable[str] = ()) -> str:

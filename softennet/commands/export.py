@@ -92,7 +92,9 @@ def _p(t: dict) -> str:
 def _print_int8(q: dict) -> None:
     acc, ok = q["accuracy"], q["acceptance"]
     rows = []
-    for key in ("abs_rel", "rmse", "lumen_iou", "centre_error_px"):
+    from softennet.metric_registry import GRAPH_FIGURES
+
+    for key in GRAPH_FIGURES:
         a, b = acc["fp32"].get(key), acc["int8"].get(key)
         if a is not None and b is not None:
             rows.append(f"{key} {a:.4f} -> {b:.4f}")
