@@ -1,6 +1,92 @@
-"""Shared pytest fixtures."""
+"""Shared pytest fixtures: the toy configuration, sweep and trained run, hand-made run folders and
+data sets."""
+import copy
+from pathlib import Path
+from typing import NamedTuple
+
 import pytest
 import torch
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "sweeps" / "smoke.yaml"
+
+
+def sweep_base(name: str = "smoke") -> dict:
+    """The ``base`` of ``sweeps/<name>.yaml`` (a fresh dict). The smoke sweep's is the toy
+    configuration: a 32 px pinhole phantom (3 sequences of 12 frames), one epoch of 2 steps of
+    batch 2, 4 evaluation frames, on the CPU."""
+    return yaml.safe_load((REPO / "sweeps" / f"{name}.yaml").read_text())["base"]
+
+
+@pytest.fixture(scope="session")
+def phantom_cache(tmp_path_factory):
+    """One phantom cache for the session (rendered on first use, keyed by the phantom's options):
+    ``data.cache_dir`` of :func:`tiny_config`, and ``$SOFTENNET_CACHE`` where a test sets it."""
+    return tmp_path_factory.mktemp("phantom-cache")
+
+
+@pytest.fixture(scope="session")
+def tiny_config(phantom_cache):
+    """``tiny_config(**overrides) -> Config``: the toy configuration (the smoke sweep's base, its
+    phantom cached in :func:`phantom_cache`) with dotted-key overrides, applied in order:
+    ``tiny_config(**{"train.epochs": 2, "data.phantom.seed": 3})``."""
+    from softennet.config import load_config
+
+    base = sweep_base()
+
+    def make(**overrides):
+        return load_config(base, {"data.cache_dir": str(phantom_cache), **overrides})
+
+    return make
+
+
+class TinyRun(NamedTuple):
+    config: object  # softennet.config.Config
+    run_dir: Path
+    metrics: dict  # what train() returned (a copy per call)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_config, tmp_path_factory):
+    """``tiny_run(**overrides) -> TinyRun``: a finished run of ``tiny_config(**overrides)``, trained
+    on first use and shared by every later call with the same configuration in the session. Read
+    its folder only (a test that changes it copies it first)."""
+    from softennet.config import config_hash, dump_yaml
+    from softennet.train import train
+
+    root = tmp_path_factory.mktemp("tiny-runs")
+    runs = {}
+
+    def get(**overrides):
+        cfg = tiny_config(**overrides)
+        key = dump_yaml(cfg)  # every key, also those a run id leaves out (logging, checkpoints)
+        if key not in runs:
+            run_dir = root / f"{config_hash(cfg)}-{len(runs)}"
+            runs[key] = TinyRun(cfg, run_dir, train(cfg, run_dir, progress=False))
+        run = runs[key]
+        return run._replace(metrics=copy.deepcopy(run.metrics))
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def tiny_sweep():
+    """``tiny_sweep(folder, variants, name="tiny", base=None, base_overrides=None, retries=0, **fields)
+    -> Path``: writes ``folder/<name>.yaml``, a sweep of ``variants`` on ``base`` (default: the toy
+    configuration, the smoke sweep's base) with dotted-key ``base_overrides`` applied to it and
+    ``fields`` (seeds, store, select, report, ...) at its top level."""
+    from softennet.config import apply_overrides
+
+    def write(folder, variants, name="tiny", base=None, base_overrides=None, retries=0, **fields):
+        base = apply_overrides(sweep_base() if base is None else base, base_overrides)
+        path = Path(folder) / f"{name}.yaml"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(yaml.safe_dump({"name": name, "base": base, "variants": variants, "retries": retries,
+                                        **fields}))
+        return path
+
+    return write
 
 
 @pytest.fixture
@@ -15,8 +101,6 @@ def float64():
 def _write_checkpoint(run_dir, cfg, model, which="best", epochs_completed=1, global_step=1):
     """A run directory as the trainer leaves it: ``config.yaml`` and ``checkpoints/<which>.pt`` with
     ``model``'s weights (and an initial task weighting where ``cfg`` has one)."""
-    from pathlib import Path
-
     from softennet.checkpoint import CheckpointMeta, checkpoint_path, save_checkpoint
     from softennet.config import config_hash, dump_yaml
     from softennet.losses import build_weighting
@@ -45,7 +129,6 @@ def _write_frames(run_dir, metrics, seed=0, n_frames=6, sequence="S1"):
     each depth metric the mean of its frames' values (spread around it, differently per ``seed``),
     ``lumen_iou`` (up to 3 decimals) from the frames' summed confusion counts. Returns the path."""
     import csv
-    from pathlib import Path
 
     import numpy as np
 
@@ -111,8 +194,6 @@ def _make_simcol3d(root, sequences=("S1", "S2"), frames=6, height=40, width=48):
     The scene is drawn by hand: a tunnel whose far end (the lumen) sits off the image centre and
     moves a little from frame to frame; depth rises from 1.5 cm at the wall to 12 cm there, the
     brightness falls with depth (inverse square) and a ring texture follows the depth."""
-    from pathlib import Path
-
     import numpy as np
 
     root = Path(root)

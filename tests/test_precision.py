@@ -70,20 +70,21 @@ def test_to_float32_casts_nested_outputs_and_leaves_integers():
     assert out["n"].dtype == torch.int64 and out["x"] == 3 and isinstance(out["pair"], tuple)
 
 
-def _trainer(tmp_path, precision):
+@pytest.fixture
+def make_trainer(tiny_config, tmp_path):
+    """``make_trainer(precision)``: a Trainer of the toy configuration at that ``train.precision``."""
     from softennet.train import Trainer
-    from tests.test_train import tiny_config
 
-    return Trainer(tiny_config(tmp_path, **{"train.precision": precision}), tmp_path / f"run_{precision}",
-                   progress=False)
+    return lambda precision: Trainer(tiny_config(**{"train.precision": precision}), tmp_path / f"run_{precision}",
+                                     progress=False)
 
 
-def test_networks_run_in_bf16_and_everything_after_them_in_float32(tmp_path, monkeypatch):
+def test_networks_run_in_bf16_and_everything_after_them_in_float32(make_trainer, monkeypatch):
     """Under bf16 the networks' convolutions compute in bfloat16, while the losses receive float32
     tensors, the pose is float32 and computed outside autocast, and weights and Adam state stay float32."""
     import softennet.train as train_mod
 
-    trainer = _trainer(tmp_path, "bf16")
+    trainer = make_trainer("bf16")
     assert trainer.precision.name == "bf16" and not trainer.scaler.is_enabled()
     seen = {}
     conv_dtypes = set()
@@ -112,10 +113,10 @@ def test_networks_run_in_bf16_and_everything_after_them_in_float32(tmp_path, mon
     assert states and {s["exp_avg"].dtype for s in states} == {torch.float32}
 
 
-def test_fp32_runs_no_autocast_and_gives_other_numbers_than_bf16(tmp_path):
+def test_fp32_runs_no_autocast_and_gives_other_numbers_than_bf16(make_trainer):
     results = {}
     for precision in ("fp32", "bf16"):
-        trainer = _trainer(tmp_path, precision)
+        trainer = make_trainer(precision)
         conv_dtypes = set()
         hooks = [m.register_forward_hook(lambda mod, inp, out: conv_dtypes.add(out.dtype))
                  for m in trainer.model.modules() if isinstance(m, torch.nn.Conv2d)]
@@ -138,19 +139,19 @@ def test_network_autocast_is_a_no_op_for_fp32():
         assert conv(torch.rand(1, 3, 8, 8)).dtype == torch.bfloat16
 
 
-def test_fp16_run_on_cpu_is_refused_before_training(tmp_path):
+def test_fp16_run_on_cpu_is_refused_before_training(make_trainer):
     from softennet.errors import UserError
 
     with pytest.raises(UserError, match="fp16 needs a CUDA device"):
-        _trainer(tmp_path, "fp16")
+        make_trainer("fp16")
 
 
-def test_the_fp16_branch_scales_gradients_and_steps(tmp_path):
+def test_the_fp16_branch_scales_gradients_and_steps(make_trainer):
     """The CUDA fp16 path (autocast float16 + GradScaler) exercised on the CPU, where torch has both:
     the scaler is on, its scale is saved with the training state, and the step updates the weights."""
     from softennet.precision import Precision
 
-    trainer = _trainer(tmp_path, "fp32")
+    trainer = make_trainer("fp32")
     trainer._set_precision(Precision("fp16", "fp16", "test: the CUDA branch on a CPU"))
     assert trainer.scaler.is_enabled()
     before = {k: v.clone() for k, v in trainer.model.state_dict().items() if v.is_floating_point()}

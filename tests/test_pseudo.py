@@ -12,7 +12,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from softennet.config import config_hash, load_config
+from softennet.config import config_hash
 from softennet.data import labels as L
 from softennet.data import readers as R
 from softennet.data.images import read_image
@@ -23,36 +23,45 @@ PHANTOM = {"seed": 0, "sequences": 3, "frames": 12, "size": 32, "camera": "doubl
            "xi": 0.0, "ds_alpha": 0.3, "principal_offset": [0.08, 0.05]}
 
 
-def tiny(cache, **overrides):
-    return load_config("cpu", {"data.phantom": PHANTOM, "data.height": 32, "data.width": 32,
-                               "data.cache_dir": str(cache), "data.max_eval_frames": 4, "data.train_labels": "none",
-                               "train.epochs": 1, "train.batch_size": 2, "train.max_steps_per_epoch": 2,
-                               "eval.batch_size": 4, "eval.best_metric": "last", "device": "cpu", **overrides})
+@pytest.fixture(scope="module")
+def tiny(tiny_config):
+    """``tiny(**overrides)``: the toy configuration on :data:`PHANTOM` with its labels hidden."""
+    return lambda **overrides: tiny_config(**{"data.phantom": PHANTOM, "data.train_labels": "none",
+                                              "eval.best_metric": "last", **overrides})
 
 
 @pytest.fixture(scope="module")
-def depth_run(tmp_path_factory):
+def depth_run(tmp_path_factory, tiny):
+    """The depth-only run the pseudo-labels come from (its folder gets the labels: not shared)."""
     from softennet.train import train
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("pseudo")
-    cfg = tiny(root / "cache", **{"model.tasks": ["depth"], "model.pathway": "none"})
+    cfg = tiny(**{"model.tasks": ["depth"], "model.pathway": "none"})
     train(cfg, root / "runs" / "depth", progress=False)
     return {"root": root, "run_dir": root / "runs" / "depth", "cfg": cfg}
 
 
-def dependent(depth_run, **lumen):
-    cfg = tiny(depth_run["root"] / "cache", **{"data.lumen_labels": {"from": str(depth_run["run_dir"]), **lumen}})
-    return resolve_source(cfg)
+@pytest.fixture(scope="module")
+def dependent(depth_run, tiny):
+    """``dependent(**lumen)``: a configuration whose lumen labels come from the depth run."""
+    return lambda **lumen: resolve_source(tiny(**{"data.lumen_labels": {"from": str(depth_run["run_dir"]), **lumen}}))
 
 
-def test_resolve_source_fills_in_the_run_id_and_place(depth_run, tmp_path):
-    cfg = dependent(depth_run)
+def phantom_sequences(cfg):
+    """The sequences of the phantom ``cfg`` trains on (rendered in the cache)."""
+    from softennet.data.pairs import resolve_root
+
+    return R.read_phantom(resolve_root(cfg.data))
+
+
+def test_resolve_source_fills_in_the_run_id_and_place(depth_run, dependent, tiny):
+    cfg = dependent()
     lumen = cfg.data.lumen_labels
     assert lumen.run == config_hash(depth_run["cfg"]) and lumen.run_dir == str(depth_run["run_dir"].resolve())
     with pytest.raises(UserError, match=r"'nowhere' is not a run directory"):
-        resolve_source(tiny(tmp_path, **{"data.lumen_labels": {"from": "nowhere"}}))
-    wrong = tiny(tmp_path, **{"data.lumen_labels": {"from": str(depth_run["run_dir"]), "run": "0" * 12}})
+        resolve_source(tiny(**{"data.lumen_labels": {"from": "nowhere"}}))
+    wrong = tiny(**{"data.lumen_labels": {"from": str(depth_run["run_dir"]), "run": "0" * 12}})
     with pytest.raises(UserError, match=f"holds run {lumen.run}, expected run 000000000000"):
         resolve_source(wrong)
 
@@ -74,11 +83,11 @@ def _expected_masks(run_dir, seqs):
     return out
 
 
-def test_labels_are_the_percentile_rule_on_the_predicted_depth(depth_run):
-    cfg = dependent(depth_run)
+def test_labels_are_the_percentile_rule_on_the_predicted_depth(depth_run, dependent):
+    cfg = dependent()
     folder = ensure_pseudo_labels(cfg.data.lumen_labels, progress=False)
     assert folder == depth_run["run_dir"] / "pseudo_labels" / L.rule_hash(cfg.data.lumen_labels)
-    seqs = R.read_phantom(next((depth_run["root"] / "cache").iterdir()))
+    seqs = phantom_sequences(depth_run["cfg"])
     expected = _expected_masks(depth_run["run_dir"], seqs)
     files = sorted(folder.rglob("*.png"))
     assert len(files) == len(expected) == 36
@@ -94,13 +103,13 @@ def test_labels_are_the_percentile_rule_on_the_predicted_depth(depth_run):
     assert not list(folder.parent.glob(".tmp-*"))
 
 
-def test_agreement_with_the_true_lumen_is_recomputed_from_the_masks(depth_run):
+def test_agreement_with_the_true_lumen_is_recomputed_from_the_masks(depth_run, dependent):
     from softennet.data.pairs import lumen_from_depth, resize_nearest
     from softennet.metrics import IoUAccumulator
 
-    folder = ensure_pseudo_labels(dependent(depth_run).data.lumen_labels, progress=False)
+    folder = ensure_pseudo_labels(dependent().data.lumen_labels, progress=False)
     manifest = json.loads((folder / "manifest.json").read_text())
-    seqs = {s.name: s for s in R.read_phantom(next((depth_run["root"] / "cache").iterdir()))}
+    seqs = {s.name: s for s in phantom_sequences(depth_run["cfg"])}
     for split, want in manifest["truth_agreement"].items():
         iou = IoUAccumulator()
         for name in want["sequences"]:
@@ -112,8 +121,8 @@ def test_agreement_with_the_true_lumen_is_recomputed_from_the_masks(depth_run):
     assert sorted(manifest["truth_agreement"]) == ["test", "train", "val"]
 
 
-def test_the_set_is_written_once_and_reused(depth_run, monkeypatch):
-    lumen = dependent(depth_run).data.lumen_labels
+def test_the_set_is_written_once_and_reused(depth_run, dependent, monkeypatch):
+    lumen = dependent().data.lumen_labels
     folder = ensure_pseudo_labels(lumen, progress=False)
     stamps = {p: p.stat().st_mtime_ns for p in folder.rglob("*")}
 
@@ -123,17 +132,17 @@ def test_the_set_is_written_once_and_reused(depth_run, monkeypatch):
     monkeypatch.setattr("softennet.pseudo.compute_pseudo_labels", recompute)
     assert ensure_pseudo_labels(lumen, progress=False) == folder
     assert {p: p.stat().st_mtime_ns for p in folder.rglob("*")} == stamps
-    other = dependent(depth_run, percentile=90).data.lumen_labels  # another rule: another set
+    other = dependent(percentile=90).data.lumen_labels  # another rule: another set
     with pytest.raises(AssertionError, match="computed again"):
         ensure_pseudo_labels(other, progress=False)
     assert not L.labels_folder(depth_run["run_dir"], other).exists()
     assert not list(folder.parent.glob(".tmp-*"))  # the failed computation left nothing behind
 
 
-def test_a_dependent_trains_on_the_masks_and_tests_on_the_truth(depth_run):
+def test_a_dependent_trains_on_the_masks_and_tests_on_the_truth(depth_run, dependent):
     from softennet.data.pairs import build_datasets
 
-    cfg = dependent(depth_run)
+    cfg = dependent()
     folder = ensure_pseudo_labels(cfg.data.lumen_labels, progress=False)
     ds = build_datasets(cfg.data)
     item = ds["train"][0]
@@ -148,18 +157,18 @@ def test_a_dependent_trains_on_the_masks_and_tests_on_the_truth(depth_run):
     assert torch.equal(test["lumen_target"], lumen_from_depth(test["depth_target"][0]))
 
 
-def test_errors_name_the_run(depth_run, tmp_path, write_checkpoint):
+def test_errors_name_the_run(depth_run, tmp_path, write_checkpoint, tiny, tiny_config):
     from softennet.nets.build import build_model
 
-    lumen_only = load_config("cpu", {"model.tasks": ["lumen"], "model.pathway": "none"})
+    lumen_only = tiny_config(**{"model.tasks": ["lumen"], "model.pathway": "none"})
     write_checkpoint(tmp_path / "lumen", lumen_only, build_model(lumen_only.model))
-    cfg = tiny(tmp_path, **{"data.lumen_labels": {"from": str(tmp_path / "lumen")}})
+    cfg = tiny(**{"data.lumen_labels": {"from": str(tmp_path / "lumen")}})
     with pytest.raises(DataError, match="is not finished"):
         ensure_pseudo_labels(resolve_source(cfg).data.lumen_labels, progress=False)
     (tmp_path / "lumen" / "metrics.json").write_text("{}")
     with pytest.raises(DataError, match="has no depth task"):
         ensure_pseudo_labels(resolve_source(cfg).data.lumen_labels, progress=False)
-    unlocated = tiny(tmp_path, **{"data.lumen_labels": {"from": "depth", "run": "abc"}}).data.lumen_labels
+    unlocated = tiny(**{"data.lumen_labels": {"from": "depth", "run": "abc"}}).data.lumen_labels
     with pytest.raises(DataError, match="run_dir is unset"):
         ensure_pseudo_labels(unlocated, progress=False)
     missing = L.labels_folder(tmp_path / "lumen", unlocated)
@@ -167,10 +176,10 @@ def test_errors_name_the_run(depth_run, tmp_path, write_checkpoint):
         L.load_mask(missing, "S1", "FrameBuffer_0003.png")
 
 
-def test_a_lumen_task_on_hidden_labels_needs_pseudo_labels(tmp_path):
+def test_a_lumen_task_on_hidden_labels_needs_pseudo_labels(tmp_path, tiny):
     from softennet.errors import UserError
     from softennet.train import train
 
     # both tasks, the truth hidden, no lumen_labels: the lumen head would learn nothing
     with pytest.raises(UserError, match=r"data\.train_labels: 'none' hides the lumen labels.*data\.lumen_labels"):
-        train(tiny(tmp_path / "cache"), tmp_path / "run", progress=False)
+        train(tiny(), tmp_path / "run", progress=False)

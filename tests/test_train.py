@@ -1,6 +1,7 @@
 """The training loop: learns, resumes exactly, stops on non-finite losses, writes its run files."""
 import json
 import math
+import shutil
 import warnings
 
 import numpy as np
@@ -13,22 +14,21 @@ from softennet.config import config_hash, dump_yaml, load_config
 from softennet.tblog import GRID_FRAMES
 from softennet.train import NonFiniteLossError, Trainer, train
 
-TINY = {
-    "data.phantom": {"seed": 3, "sequences": 3, "frames": 10, "size": 32, "camera": "pinhole"},
-    "data.height": 32,
-    "data.width": 32,
+# the toy configuration (tests/conftest.py) at 2 epochs of 3 steps, a checkpoint every 2 steps
+TRAIN = {
+    "data.phantom.seed": 3,
+    "data.phantom.frames": 10,
     "data.max_eval_frames": 6,
     "train.epochs": 2,
-    "train.batch_size": 2,
     "train.max_steps_per_epoch": 3,
     "train.checkpoint_every_steps": 2,
-    "train.log_every_steps": 1,
-    "device": "cpu",
 }
 
 
-def tiny_config(tmp_path, **extra):
-    return load_config("cpu", {**TINY, "data.cache_dir": str(tmp_path / "cache"), **extra})
+@pytest.fixture
+def train_config(tiny_config):
+    """``train_config(**extra)``: the toy configuration with :data:`TRAIN` and ``extra``."""
+    return lambda **extra: tiny_config(**{**TRAIN, **extra})
 
 
 def tensorboard_events(run_dir):
@@ -53,10 +53,10 @@ class _StopAt:
             raise KeyboardInterrupt
 
 
-def test_run_files_and_metrics(tmp_path):
-    cfg = tiny_config(tmp_path)
-    metrics = train(cfg, tmp_path / "run", progress=False)
+def test_run_files_and_metrics(tmp_path, tiny_run):
+    cfg, trained, metrics = tiny_run(**TRAIN)
     run = tmp_path / "run"
+    shutil.copytree(trained, run)  # trained again and re-evaluated below: a copy of the shared run
     for name in ("config.yaml", "metrics.jsonl", "metrics.json", "log.txt", "env.json",
                  "checkpoints/last.pt", "checkpoints/best.pt"):
         assert (run / name).exists(), name
@@ -130,10 +130,10 @@ def _check_frame_table(run, on_disk, cfg):
     assert (run / "metrics_frames.csv").read_bytes() == first
 
 
-def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
-    cfg = tiny_config(tmp_path)
+def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path, train_config):
+    cfg = train_config()
     # TensorBoard off in one of them: logging is no part of the result
-    straight = train(tiny_config(tmp_path, **{"logging.tensorboard": False}), tmp_path / "straight", progress=False)
+    straight = train(train_config(**{"logging.tensorboard": False}), tmp_path / "straight", progress=False)
     assert not (tmp_path / "straight/tb").exists()
     with pytest.raises(KeyboardInterrupt):
         train(cfg, tmp_path / "resumed", progress=_StopAt(5))  # last checkpoint at step 4 (mid epoch 1)
@@ -157,8 +157,8 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
     assert scalar_steps(tb, "val/abs_rel") == [3, 6] and [e.step for e in tb.Images("val/frames")] == [3, 6]
 
 
-def test_train_without_run_dir_trains_into_the_store_once(tmp_path, capsys):
-    cfg = tiny_config(tmp_path, **{"train.epochs": 1, "train.max_steps_per_epoch": 2})
+def test_train_without_run_dir_trains_into_the_store_once(tmp_path, capsys, train_config):
+    cfg = train_config(**{"train.epochs": 1, "train.max_steps_per_epoch": 2})
     config_file = tmp_path / "tiny.yaml"
     config_file.write_text(dump_yaml(cfg))
     store = tmp_path / "store"
@@ -180,14 +180,14 @@ def test_train_without_run_dir_trains_into_the_store_once(tmp_path, capsys):
     assert "--store and --run-dir: give one" in capsys.readouterr().err
 
 
-def test_run_dir_with_other_config_is_refused(tmp_path):
-    train(tiny_config(tmp_path, **{"train.epochs": 1, "train.max_steps_per_epoch": 1}), tmp_path / "r", progress=False)
+def test_run_dir_with_other_config_is_refused(tmp_path, train_config):
+    train(train_config(**{"train.epochs": 1, "train.max_steps_per_epoch": 1}), tmp_path / "r", progress=False)
     with pytest.raises(Exception, match="another configuration"):
-        train(tiny_config(tmp_path, **{"model.pathway": "conv", "train.epochs": 1}), tmp_path / "r", progress=False)
+        train(train_config(**{"model.pathway": "conv", "train.epochs": 1}), tmp_path / "r", progress=False)
 
 
-def test_non_finite_loss_names_step_and_term(tmp_path):
-    trainer = Trainer(tiny_config(tmp_path), tmp_path / "run", progress=False)
+def test_non_finite_loss_names_step_and_term(tmp_path, train_config):
+    trainer = Trainer(train_config(), tmp_path / "run", progress=False)
     batch = next(iter(torch.utils.data.DataLoader(trainer.datasets["train"], batch_size=2)))
     batch["target"][0, :, 4:8, 4:8] = float("nan")
     with pytest.raises(NonFiniteLossError, match=r"step 0: loss term '\w+' is not finite"):
@@ -199,8 +199,8 @@ def test_non_finite_loss_names_step_and_term(tmp_path):
     {"model.tasks": ["lumen"], "model.pathway": "none"},
     {"model.pathway": "conv", "loss.weighting": "fixed", "loss.w_depth": 0.6, "loss.w_lumen": 0.4},
 ])
-def test_paper_variants_train(tmp_path, variant):
-    metrics = train(tiny_config(tmp_path, **{"train.epochs": 1, "train.max_steps_per_epoch": 2, **variant}),
+def test_paper_variants_train(tmp_path, variant, train_config):
+    metrics = train(train_config(**{"train.epochs": 1, "train.max_steps_per_epoch": 2, **variant}),
                     tmp_path / "run", progress=False)
     has_depth = "depth" in variant.get("model.tasks", ["depth", "lumen"])
     has_lumen = "lumen" in variant.get("model.tasks", ["depth", "lumen"])
@@ -208,30 +208,29 @@ def test_paper_variants_train(tmp_path, variant):
     assert ("lumen_iou" in metrics) == has_lumen
 
 
-def test_double_sphere_trains(tmp_path):
-    cfg = tiny_config(tmp_path, **{"data.phantom": {**TINY["data.phantom"], "camera": "double_sphere"},
-                                   "train.epochs": 1, "train.max_steps_per_epoch": 2})
+def test_double_sphere_trains(tmp_path, train_config):
+    cfg = train_config(**{"data.phantom.camera": "double_sphere", "train.epochs": 1, "train.max_steps_per_epoch": 2})
     metrics = train(cfg, tmp_path / "run", progress=False)
     assert metrics["camera_model"] == "double_sphere"
     assert math.isfinite(metrics["abs_rel"])
 
 
-def test_best_metric_selects_the_minimum_and_unknown_names_are_refused(tmp_path):
-    cfg = tiny_config(tmp_path, **{"eval.best_metric": "abs_rel", "train.epochs": 3})
+def test_best_metric_selects_the_minimum_and_unknown_names_are_refused(tmp_path, train_config):
+    cfg = train_config(**{"eval.best_metric": "abs_rel", "train.epochs": 3})
     metrics = train(cfg, tmp_path / "run", progress=False)
     vals = [json.loads(l) for l in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
     vals = [v for v in vals if v["kind"] == "val"]
     best = min(vals, key=lambda v: v["abs_rel"])
     assert metrics["best_epoch"] == best["epoch"] and metrics["best_value"] == pytest.approx(best["abs_rel"])
     with pytest.raises(Exception, match="eval.best_metric: .*unknown metric 'absrel': expected one of abs_rel.*, last"):
-        tiny_config(tmp_path, **{"eval.best_metric": "absrel"})
+        train_config(**{"eval.best_metric": "absrel"})
 
 
-def test_finished_last_pt_holds_the_final_weights_whichever_checkpoint_is_best(tmp_path):
+def test_finished_last_pt_holds_the_final_weights_whichever_checkpoint_is_best(tmp_path, train_config):
     # the same seed trains the same weights; only the selection differs (min vs max abs_rel)
     states = {}
     for mode in ("min", "max"):
-        cfg = tiny_config(tmp_path, **{"eval.best_metric": "abs_rel", "eval.best_mode": mode})
+        cfg = train_config(**{"eval.best_metric": "abs_rel", "eval.best_mode": mode})
         metrics = train(cfg, tmp_path / mode, progress=False)
         states[mode] = {name: read_checkpoint(tmp_path / mode / "checkpoints" / f"{name}.pt")
                         for name in ("best", "last")}
@@ -257,7 +256,8 @@ def test_paper_preset_scores_every_row_with_its_last_epoch():
             assert cfg.eval.best_metric == "last", (preset, tasks)
 
 
-def test_checkpoint_policy_writes_each_state_once_and_a_finished_run_stores_its_weights_once(tmp_path, monkeypatch):
+def test_checkpoint_policy_writes_each_state_once_and_a_finished_run_stores_its_weights_once(tmp_path, monkeypatch,
+                                                                                             train_config):
     import softennet.train as train_mod
 
     writes = []
@@ -269,7 +269,7 @@ def test_checkpoint_policy_writes_each_state_once_and_a_finished_run_stores_its_
         return real_save(path, meta, model_state, weighting_state, training, **kw)
 
     monkeypatch.setattr(train_mod, "save_checkpoint", counting_save)
-    train(tiny_config(tmp_path), tmp_path / "run", progress=False)  # 2 epochs x 3 steps, every 2 steps
+    train(train_config(), tmp_path / "run", progress=False)  # 2 epochs x 3 steps, every 2 steps
     # step 2 (mid epoch 0), 3 (end of epoch 0), 4 (mid epoch 1); step 6 ends the run: best.pt (the cpu
     # preset keeps the last evaluation, so epoch 0's evaluation wrote none) and last.pt naming it
     assert writes == [("last.pt", 2, "full"), ("last.pt", 3, "full"), ("last.pt", 4, "full"),
@@ -281,9 +281,8 @@ def test_checkpoint_policy_writes_each_state_once_and_a_finished_run_stores_its_
     assert last < 4096 and n_params * 4 < best < n_params * 4 * 1.05  # weights once, float32, no optimiser
 
 
-def test_a_run_killed_during_its_test_evaluation_only_evaluates_again(tmp_path, monkeypatch):
-    cfg = tiny_config(tmp_path)
-    straight = train(cfg, tmp_path / "straight", progress=False)
+def test_a_run_killed_during_its_test_evaluation_only_evaluates_again(tmp_path, monkeypatch, tiny_run):
+    cfg, _, straight = tiny_run(**TRAIN)  # trained before evaluate_frames is replaced below
     import softennet.train as train_mod
 
     real_evaluate_frames = train_mod.evaluate_frames
@@ -314,11 +313,11 @@ def again_precision(cfg):
     return resolve_precision(cfg.train.precision, "cpu").name
 
 
-def test_a_resumed_auto_run_keeps_the_precision_it_started_in(tmp_path, monkeypatch):
+def test_a_resumed_auto_run_keeps_the_precision_it_started_in(tmp_path, monkeypatch, train_config):
     import softennet.train as train_mod
     from softennet.precision import resolve_precision
 
-    cfg = tiny_config(tmp_path)  # train.precision auto: bf16 on this CPU, fp32 on one without bf16
+    cfg = train_config()  # train.precision auto: bf16 on this CPU, fp32 on one without bf16
     started_in = resolve_precision("auto", "cpu").name
     with pytest.raises(KeyboardInterrupt):
         train(cfg, tmp_path / "run", progress=_StopAt(3))  # last checkpoint at step 2
