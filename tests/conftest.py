@@ -28,15 +28,14 @@ def phantom_cache(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_config(phantom_cache):
-    """``tiny_config(**overrides) -> Config``: the toy configuration (the smoke sweep's base, its
-    phantom cached in :func:`phantom_cache`) with dotted-key overrides, applied in order:
-    ``tiny_config(**{"train.epochs": 2, "data.phantom.seed": 3})``."""
+    """``tiny_config(base_from="smoke", **overrides) -> Config``: the toy configuration (the base of
+    ``sweeps/<base_from>.yaml``, its phantom cached in :func:`phantom_cache`) with dotted-key
+    overrides, applied in order: ``tiny_config(**{"train.epochs": 2, "data.phantom.seed": 3})``.
+    ``base_from="smoke_pseudo"``: the pseudo-label recipe's (a 150 deg double-sphere phantom, labels hidden)."""
     from softennet.config import load_config
 
-    base = sweep_base()
-
-    def make(**overrides):
-        return load_config(base, {"data.cache_dir": str(phantom_cache), **overrides})
+    def make(base_from="smoke", **overrides):
+        return load_config(sweep_base(base_from), {"data.cache_dir": str(phantom_cache), **overrides})
 
     return make
 
@@ -72,14 +71,14 @@ def tiny_run(tiny_config, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_sweep():
-    """``tiny_sweep(folder, variants, name="tiny", base=None, base_overrides=None, retries=0, **fields)
-    -> Path``: writes ``folder/<name>.yaml``, a sweep of ``variants`` on ``base`` (default: the toy
-    configuration, the smoke sweep's base) with dotted-key ``base_overrides`` applied to it and
-    ``fields`` (seeds, store, select, report, ...) at its top level."""
+    """``tiny_sweep(folder, variants, name="tiny", base_from="smoke", base_overrides=None, retries=0,
+    **fields) -> Path``: writes ``folder/<name>.yaml``, a sweep of ``variants`` on the base of
+    ``sweeps/<base_from>.yaml`` (the smoke sweep's: the toy configuration) with dotted-key
+    ``base_overrides`` applied, and ``fields`` (seeds, store, select, report, ...) at its top level."""
     from softennet.config import apply_overrides
 
-    def write(folder, variants, name="tiny", base=None, base_overrides=None, retries=0, **fields):
-        base = apply_overrides(sweep_base() if base is None else base, base_overrides)
+    def write(folder, variants, name="tiny", base_from="smoke", base_overrides=None, retries=0, **fields):
+        base = apply_overrides(sweep_base(base_from), base_overrides)
         path = Path(folder) / f"{name}.yaml"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(yaml.safe_dump({"name": name, "base": base, "variants": variants, "retries": retries,

@@ -7,7 +7,7 @@ from torch import nn
 
 from softennet.checkpoint import (FORMAT, Checkpoint, CheckpointError, CheckpointMeta, checkpoint_path, load_run,
                                   load_weights, read_checkpoint, save_checkpoint)
-from softennet.config import config_hash, dump_yaml, load_config
+from softennet.config import config_hash, dump_yaml
 from softennet.errors import DataError, UserError
 from softennet.losses import TaskWeighting
 from softennet.nets.build import build_model
@@ -105,18 +105,14 @@ def test_weights_that_do_not_fit_name_the_file(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def toy_run(tmp_path_factory):
+def toy_run(tmp_path_factory, tiny_config, write_checkpoint):
     """A lumen-only network (one encoder: the smallest real model) with best.pt and last.pt."""
     run = tmp_path_factory.mktemp("ckpt") / "run"
-    cfg = load_config("cpu", {"model.tasks": ["lumen"], "model.pathway": "none", "device": "cpu"})
+    cfg = tiny_config(**{"model.tasks": ["lumen"], "model.pathway": "none"})
     torch.manual_seed(1)
     model = build_model(cfg.model)
-    (run / "checkpoints").mkdir(parents=True)
-    (run / "config.yaml").write_text(dump_yaml(cfg))
-    meta = CheckpointMeta(epochs_completed=2, global_step=6, best_value=None, best_epoch=1,
-                          config_hash=config_hash(cfg), camera_model="pinhole", wall_s=1.0)
-    save_checkpoint(run / "checkpoints" / "best.pt", meta, model.state_dict())
-    save_checkpoint(run / "checkpoints" / "last.pt", meta, model.state_dict())
+    meta = write_checkpoint(run, cfg, model, "best", epochs_completed=2, global_step=6)
+    write_checkpoint(run, cfg, model, "last", epochs_completed=2, global_step=6)
     return run, cfg, model, meta
 
 
@@ -138,7 +134,7 @@ def test_load_run_gives_config_model_and_meta(toy_run):
     assert load_run(run, "last").path.name == "last.pt"
 
 
-def test_load_run_errors_name_the_file(toy_run, tmp_path):
+def test_load_run_errors_name_the_file(toy_run, tmp_path, tiny_config):
     run, _, _, _ = toy_run
     with pytest.raises(CheckpointError, match=rf"{tmp_path / 'nope'}: not a run directory"):
         load_run(tmp_path / "nope")
@@ -153,8 +149,7 @@ def test_load_run_errors_name_the_file(toy_run, tmp_path):
     with pytest.raises(CheckpointError, match=rf"{copy / 'checkpoints' / 'best.pt'}: no such checkpoint "
                                               r"\(available: last\)"):
         load_run(copy, "best")
-    (copy / "config.yaml").write_text(dump_yaml(load_config("cpu", {"model.tasks": ["depth"],
-                                                                    "model.pathway": "none"})))
+    (copy / "config.yaml").write_text(dump_yaml(tiny_config(**{"model.tasks": ["depth"], "model.pathway": "none"})))
     with pytest.raises(CheckpointError, match=rf"{copy / 'checkpoints' / 'last.pt'}: weights do not match"):
         load_run(copy, "last")
     (copy / "config.yaml").unlink()

@@ -5,10 +5,8 @@ sweep whose dependency fails: its dependent is blocked with the reason, the rest
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
-import yaml
 
 from softennet.cli import main
 from softennet.config import config_hash
@@ -17,8 +15,6 @@ from softennet.sweep.spec import SweepError, load_sweep
 from softennet.sweep.state import Attempt, Outcome, RunState, RunStatus
 from softennet.sweep.store import RunStore
 
-REPO = Path(__file__).resolve().parents[1]
-BASE = yaml.safe_load((REPO / "sweeps" / "smoke_pseudo.yaml").read_text())["base"]
 DEPTH = {"label": "depth", "overrides": {"model.tasks": ["depth"], "model.pathway": "none"}}
 
 
@@ -26,14 +22,15 @@ def pseudo(label: str, source: str, **extra) -> dict:
     return {"label": label, "overrides": {"data.lumen_labels": {"from": source, **extra}}}
 
 
-def spec_file(tmp_path: Path, variants: list, name: str = "deps", **top) -> Path:
-    path = tmp_path / f"{name}.yaml"
-    path.write_text(yaml.safe_dump({"name": name, "base": BASE, "variants": variants, "retries": 0, **top}))
-    return path
+@pytest.fixture
+def spec_file(tiny_sweep, tmp_path):
+    """``spec_file(variants, name="deps", **top) -> Path``: a sweep on the pseudo-label smoke sweep's base."""
+    return lambda variants, name="deps", **top: tiny_sweep(tmp_path, variants, name=name, base_from="smoke_pseudo",
+                                                           **top)
 
 
-def test_from_resolves_to_the_dependencys_id_which_the_dependent_hashes(tmp_path):
-    spec = load_sweep(spec_file(tmp_path, [pseudo("soft", "depth"), DEPTH]))
+def test_from_resolves_to_the_dependencys_id_which_the_dependent_hashes(spec_file):
+    spec = load_sweep(spec_file([pseudo("soft", "depth"), DEPTH]))
     soft, depth = spec.variant("soft"), spec.variant("depth")
     lumen = soft.config.data.lumen_labels
     assert lumen.run == depth.id and lumen.from_ == "depth" and lumen.run_dir is None
@@ -45,30 +42,30 @@ def test_from_resolves_to_the_dependencys_id_which_the_dependent_hashes(tmp_path
     assert config_hash(other_run) != soft.id
 
 
-def test_the_id_follows_the_dependency_not_the_label(tmp_path):
-    ref = load_sweep(spec_file(tmp_path, [pseudo("soft", "depth"), DEPTH], name="a")).variant("soft").id
+def test_the_id_follows_the_dependency_not_the_label(spec_file):
+    ref = load_sweep(spec_file([pseudo("soft", "depth"), DEPTH], name="a")).variant("soft").id
     longer = {**DEPTH, "overrides": {**DEPTH["overrides"], "train.max_steps_per_epoch": 3}}
-    changed = load_sweep(spec_file(tmp_path, [pseudo("soft", "depth"), longer], name="b"))
+    changed = load_sweep(spec_file([pseudo("soft", "depth"), longer], name="b"))
     assert changed.variant("soft").id != ref  # new depth, new labels, new dependent
-    renamed = load_sweep(spec_file(tmp_path, [pseudo("soft", "d2"), {**DEPTH, "label": "d2"}], name="c"))
+    renamed = load_sweep(spec_file([pseudo("soft", "d2"), {**DEPTH, "label": "d2"}], name="c"))
     assert renamed.variant("soft").id == ref  # a label is a name: the same runs
-    extra = load_sweep(spec_file(tmp_path, [pseudo("soft", "depth"), DEPTH, {"label": "plain"}], name="d"))
+    extra = load_sweep(spec_file([pseudo("soft", "depth"), DEPTH, {"label": "plain"}], name="d"))
     assert extra.variant("soft").id == ref
-    rule = load_sweep(spec_file(tmp_path, [pseudo("soft", "depth", percentile=90), DEPTH], name="e"))
+    rule = load_sweep(spec_file([pseudo("soft", "depth", percentile=90), DEPTH], name="e"))
     assert rule.variant("soft").id != ref
 
 
-def test_seeds_pair_each_dependent_with_the_dependency_of_its_seed(tmp_path):
-    spec = load_sweep(spec_file(tmp_path, [pseudo("soft", "depth"), DEPTH], seeds=[0, 1]))
+def test_seeds_pair_each_dependent_with_the_dependency_of_its_seed(spec_file):
+    spec = load_sweep(spec_file([pseudo("soft", "depth"), DEPTH], seeds=[0, 1]))
     for seed in (0, 1):
         assert spec.variant("soft", seed).config.data.lumen_labels.run == spec.variant("depth", seed).id
     assert spec.variant("soft", 0).id != spec.variant("soft", 1).id
 
 
-def test_chains_resolve_in_dependency_order(tmp_path):
+def test_chains_resolve_in_dependency_order(spec_file):
     # c takes its labels from b, b from a: b must be resolved before c hashes it
     full = {"label": "a"}
-    spec = load_sweep(spec_file(tmp_path, [pseudo("c", "b"), pseudo("b", "a"), full]))
+    spec = load_sweep(spec_file([pseudo("c", "b"), pseudo("b", "a"), full]))
     assert spec.variant("b").config.data.lumen_labels.run == spec.variant("a").id
     assert spec.variant("c").config.data.lumen_labels.run == spec.variant("b").id
 
@@ -84,13 +81,13 @@ def test_chains_resolve_in_dependency_order(tmp_path):
                                    "data.lumen_labels": {"from": "x"}}}], r"the model has no lumen task"),
     ([pseudo("soft", "depth", rule="median"), DEPTH], r"data.lumen_labels.rule"),
 ])
-def test_spec_errors_name_the_labels(tmp_path, variants, message):
+def test_spec_errors_name_the_labels(variants, message, spec_file):
     with pytest.raises(SweepError, match=message):
-        load_sweep(spec_file(tmp_path, variants))
+        load_sweep(spec_file(variants))
 
 
-def test_sweep_plan_shows_the_dependency(tmp_path, capsys):
-    path = spec_file(tmp_path, [pseudo("soft", "depth"), DEPTH])
+def test_sweep_plan_shows_the_dependency(tmp_path, capsys, spec_file):
+    path = spec_file([pseudo("soft", "depth"), DEPTH])
     spec = load_sweep(path)
     assert main(["sweep", "plan", str(path), "--store", str(tmp_path / "runs"), "--json"]) == 0
     rows = {r["label"]: r for r in json.loads(capsys.readouterr().out)}
@@ -115,8 +112,8 @@ def _set_state(store: RunStore, rid: str, state: RunState, error: str = None) ->
                                       history=[Attempt(attempt=1, outcome=outcome)]))
 
 
-def test_gate_waits_goes_and_blocks(tmp_path):
-    spec = load_sweep(spec_file(tmp_path, [pseudo("soft", "depth"), DEPTH]))
+def test_gate_waits_goes_and_blocks(tmp_path, spec_file):
+    spec = load_sweep(spec_file([pseudo("soft", "depth"), DEPTH]))
     soft, depth = spec.variant("soft"), spec.variant("depth")
     store, names = RunStore(tmp_path / "runs"), {depth.id: "depth"}
     assert deps.gate(depth, store, set(), names) is None  # no dependency
@@ -132,10 +129,10 @@ def test_gate_waits_goes_and_blocks(tmp_path):
     assert deps.gate(soft, store, set(), names) is None
 
 
-def test_task_config_locates_the_dependency_in_the_store(tmp_path):
+def test_task_config_locates_the_dependency_in_the_store(tmp_path, spec_file):
     from softennet.sweep.scheduler import make_task
 
-    spec = load_sweep(spec_file(tmp_path, [pseudo("soft", "depth"), DEPTH]))
+    spec = load_sweep(spec_file([pseudo("soft", "depth"), DEPTH]))
     store = RunStore(tmp_path / "runs")
     task = make_task(spec.variant("soft"), store)
     assert task.config["data"]["lumen_labels"]["run_dir"] == str((store.run_dir(spec.variant("depth").id)).resolve())
@@ -143,12 +140,13 @@ def test_task_config_locates_the_dependency_in_the_store(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_failed_dependency_blocks_its_dependent_and_the_rest_goes_on(tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("SOFTENNET_CACHE", str(tmp_path / "cache"))
+def test_a_failed_dependency_blocks_its_dependent_and_the_rest_goes_on(tmp_path, monkeypatch, capsys, spec_file,
+                                                                         phantom_cache):
+    monkeypatch.setenv("SOFTENNET_CACHE", str(phantom_cache))
     broken = {"label": "depth", "overrides": {**DEPTH["overrides"], "model.pretrained": str(tmp_path / "none.pt")}}
     lumen = {"label": "lumen", "overrides": {"model.tasks": ["lumen"], "model.pathway": "none",
                                              "data.train_labels": "dataset"}}
-    path = spec_file(tmp_path, [pseudo("soft", "depth"), pseudo("after_soft", "soft"), broken, lumen])
+    path = spec_file([pseudo("soft", "depth"), pseudo("after_soft", "soft"), broken, lumen])
     spec = load_sweep(path)
     ids = {label: spec.variant(label).id for label in ("soft", "after_soft", "depth", "lumen")}
     store_root = tmp_path / "runs"

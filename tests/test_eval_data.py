@@ -13,7 +13,6 @@ import pytest
 import torch
 
 from softennet.cli import main
-from softennet.config import load_config
 from softennet.eval_data import EvalTarget, eval_folder, evaluate_on, target_dataset
 from softennet.errors import UserError
 from softennet.metrics import IoUAccumulator
@@ -22,13 +21,12 @@ OWN_METRICS = {"abs_rel": 0.5, "lumen_iou": 0.25}
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, write_checkpoint):
+def run_dir(tmp_path_factory, write_checkpoint, tiny_config):
     from softennet.nets.build import build_model
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("evaldata")
-    cfg = load_config("cpu", {"data.height": 32, "data.width": 32, "data.cache_dir": str(root / "cache"),
-                              "eval.batch_size": 4, "device": "cpu"})
+    cfg = tiny_config()  # 32 x 32 inputs
     torch.manual_seed(0)
     run_dir = root / "runs" / "abc"
     write_checkpoint(run_dir, cfg, build_model(cfg.model))
@@ -110,10 +108,8 @@ def test_unknown_sequence_is_named(run_dir, simcol3d_root):
         evaluate_on(run_dir, EvalTarget("simcol3d", str(simcol3d_root), sequences=("S9",)), progress=False)
 
 
-def test_sweep_eval_on_evaluates_finished_runs_once_and_the_report_shows_them(tmp_path, simcol3d_root,
+def test_sweep_eval_on_evaluates_finished_runs_once_and_the_report_shows_them(tmp_path, simcol3d_root, tiny_sweep,
                                                                                write_checkpoint, monkeypatch):
-    import yaml
-
     from softennet.nets.build import build_model
     from softennet.report.build import build_report
     from softennet.sweep.eval_on import run_eval_on
@@ -121,14 +117,11 @@ def test_sweep_eval_on_evaluates_finished_runs_once_and_the_report_shows_them(tm
     from softennet.sweep.store import RunStore
 
     monkeypatch.delenv("NO_SUCH_DATA", raising=False)
-    base = {"extends": "cpu", "data": {"height": 32, "width": 32, "cache_dir": str(tmp_path / "cache")},
-            "eval": {"batch_size": 4}, "device": "cpu"}
-    path = tmp_path / "evalon.yaml"
-    path.write_text(yaml.safe_dump({"name": "evalon", "base": base, "store": str(tmp_path / "runs"),
-                                    "variants": [{"label": "soft"}, {"label": "conv",
-                                                                     "overrides": {"model.pathway": "conv"}}],
-                                    "eval_on": [{"dataset": "simcol3d", "root": str(simcol3d_root), "split": "all"},
-                                                {"dataset": "ucl2019", "root": "${NO_SUCH_DATA}"}]}))
+    path = tiny_sweep(tmp_path, [{"label": "soft"}, {"label": "conv", "overrides": {"model.pathway": "conv"}}],
+                      name="evalon", base_overrides={"data.cache_dir": str(tmp_path / "cache")},
+                      store=str(tmp_path / "runs"),
+                      eval_on=[{"dataset": "simcol3d", "root": str(simcol3d_root), "split": "all"},
+                               {"dataset": "ucl2019", "root": "${NO_SUCH_DATA}"}])
     spec = load_sweep(path)
     store = RunStore(tmp_path / "runs")
     soft = spec.variant("soft")

@@ -19,15 +19,11 @@ from softennet.data.images import read_image
 from softennet.errors import DataError, UserError
 from softennet.pseudo import ensure_pseudo_labels, resolve_source
 
-PHANTOM = {"seed": 0, "sequences": 3, "frames": 12, "size": 32, "camera": "double_sphere", "fov_deg": 150,
-           "xi": 0.0, "ds_alpha": 0.3, "principal_offset": [0.08, 0.05]}
-
-
 @pytest.fixture(scope="module")
 def tiny(tiny_config):
-    """``tiny(**overrides)``: the toy configuration on :data:`PHANTOM` with its labels hidden."""
-    return lambda **overrides: tiny_config(**{"data.phantom": PHANTOM, "data.train_labels": "none",
-                                              "eval.best_metric": "last", **overrides})
+    """``tiny(**overrides)``: the pseudo-label smoke sweep's base (a 150 deg double-sphere phantom with an
+    off-centre principal point, 3 x 12 frames at 32 px, labels hidden; 2 steps) with ``overrides``."""
+    return lambda **overrides: tiny_config(base_from="smoke_pseudo", **overrides)
 
 
 @pytest.fixture(scope="module")

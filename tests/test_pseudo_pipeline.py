@@ -34,9 +34,9 @@ def cli(args, env, timeout=600) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def pipeline(tmp_path_factory):
+def pipeline(tmp_path_factory, phantom_cache):
     root = tmp_path_factory.mktemp("pipeline")
-    env = {**os.environ, "SOFTENNET_CACHE": str(root / "cache"), "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "SOFTENNET_CACHE": str(phantom_cache), "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     store = root / "runs"
     t0 = time.perf_counter()
     proc = cli(["sweep", "run", SPEC, "--store", store, "--workers", "2", "--quiet", "--json"], env)

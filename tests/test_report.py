@@ -448,16 +448,15 @@ def test_run_state_follows_the_store(tmp_path):
 # the qualitative grid
 
 
-def test_qualitative_grid_from_a_saved_checkpoint(tmp_path, write_checkpoint):
+def test_qualitative_grid_from_a_saved_checkpoint(tmp_path, write_checkpoint, tiny_config):
     torch = pytest.importorskip("torch")
     import numpy as np
 
-    from softennet.config import load_config
     from softennet.nets.build import build_model
     from softennet.report.figures import qualitative_grid
     from softennet.report.qualitative import frame_indices, load_model, predict_samples
 
-    cfg = load_config("cpu", {"model.pathway": "none"})  # both tasks, no PAC: cheap on a shared CPU
+    cfg = tiny_config(**{"model.pathway": "none"})  # both tasks, no PAC: cheap on a shared CPU
     torch.manual_seed(0)
     model = build_model(cfg.model)
     write_checkpoint(tmp_path, cfg, model, "best")

@@ -14,28 +14,17 @@ from softennet.commands.reproduce import STAGES_FILE, JobOptions, StageError, re
 from softennet.errors import UserError
 from softennet.paths import PHANTOM_CACHE_LABEL, holds_absolute_path
 
-REPO = Path(__file__).resolve().parents[1]
-
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """One phantom cache for the module, outside the working folder (as ~/.cache is)."""
-    return tmp_path_factory.mktemp("phantom-cache")
-
-
 @pytest.fixture
-def repo(tmp_path, cache, monkeypatch):
-    """A working folder holding one tiny sweep; the job runs from it, as from the repository."""
-    base = yaml.safe_load((REPO / "sweeps" / "smoke.yaml").read_text())["base"]
-    base["data"]["phantom"]["frames"] = 8
-    (tmp_path / "sweeps").mkdir()
-    spec = {"name": "tiny", "base": base, "variants": [{"label": "softennet", "display": "SoftEnNet"}],
-            "select": {"metric": "abs_rel", "mode": "min"}, "retries": 0, "store": "../runs",
-            "report": {"title": "Tiny", "columns": ["abs_rel", "lumen_iou", "mean_iou"]}}
-    (tmp_path / "sweeps" / "tiny.yaml").write_text(yaml.safe_dump(spec))
-    monkeypatch.setenv("SOFTENNET_CACHE", str(cache))
+def repo(tmp_path, phantom_cache, tiny_sweep, monkeypatch):
+    """A working folder holding one tiny sweep; the job runs from it, as from the repository, with the
+    phantom cache outside it (as ~/.cache is)."""
+    tiny_sweep(tmp_path / "sweeps", [{"label": "softennet", "display": "SoftEnNet"}], name="tiny",
+               base_overrides={"data.phantom.frames": 8}, select={"metric": "abs_rel", "mode": "min"},
+               store="../runs", report={"title": "Tiny", "columns": ["abs_rel", "lumen_iou", "mean_iou"]})
+    monkeypatch.setenv("SOFTENNET_CACHE", str(phantom_cache))
     monkeypatch.chdir(tmp_path)
     return tmp_path
 

@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
 
 from softennet.cli import main
 from softennet.sweep.spec import load_sweep
@@ -22,15 +21,9 @@ SMOKE = REPO / "sweeps" / "smoke.yaml"
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """One phantom cache for the whole module (rendered on first use by the sweep itself)."""
-    return tmp_path_factory.mktemp("phantom-cache")
-
-
 @pytest.fixture
-def env(cache, monkeypatch):
-    monkeypatch.setenv("SOFTENNET_CACHE", str(cache))
+def env(phantom_cache, monkeypatch):
+    monkeypatch.setenv("SOFTENNET_CACHE", str(phantom_cache))
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     e = dict(os.environ)
     e["PYTHONUNBUFFERED"] = "1"
@@ -56,16 +49,8 @@ def assert_trained_once(store: RunStore, ids):
         assert {"abs_rel", "lumen_iou"} & set(store.metrics(rid))
 
 
-def tiny_spec(tmp_path, variants, retries=0, **extra) -> Path:
-    """The smoke sweep's base with other variants (lumen-only ones are the cheapest to train)."""
-    base = yaml.safe_load(SMOKE.read_text())["base"]
-    path = tmp_path / "tiny.yaml"
-    path.write_text(yaml.safe_dump({"name": "tiny", "base": base, "variants": variants, "retries": retries, **extra}))
-    return path
-
-
-def test_inline_failure_is_recorded_others_continue_retries_and_rerun_skips(tmp_path, env, capsys):
-    path = tiny_spec(tmp_path, [
+def test_inline_failure_is_recorded_others_continue_retries_and_rerun_skips(tmp_path, env, capsys, tiny_sweep):
+    path = tiny_sweep(tmp_path, [
         {"label": "broken", "overrides": {"model.tasks": ["lumen"], "model.pathway": "none",
                                           "model.pretrained": str(tmp_path / "no-such-weights.pt")}},
         {"label": "lumen", "overrides": {"model.tasks": ["lumen"], "model.pathway": "none"}},
@@ -163,9 +148,9 @@ def test_kill_9_mid_way_then_rerun_resumes_and_trains_nothing_twice(tmp_path, en
     assert {r["state"] for r in json.loads(plan.stdout)} == {"done"}
 
 
-def test_two_concurrent_sweep_runs_train_each_variant_once(tmp_path, env):
-    path = tiny_spec(tmp_path, [{"label": "lumen", "overrides": {"model.tasks": ["lumen"], "model.pathway": "none"}}],
-                     seeds=[0, 1, 2, 3])
+def test_two_concurrent_sweep_runs_train_each_variant_once(tmp_path, env, tiny_sweep):
+    path = tiny_sweep(tmp_path, [{"label": "lumen", "overrides": {"model.tasks": ["lumen"], "model.pathway": "none"}}],
+                      seeds=[0, 1, 2, 3])
     store_root = tmp_path / "runs"
     cmd = [sys.executable, "-m", "softennet.cli", "sweep", "run", str(path), "--store", str(store_root),
            "--workers", "1", "--json", "--quiet"]
@@ -206,9 +191,9 @@ def test_smoke_sweep_through_ray_on_a_local_two_cpu_cluster(tmp_path, env):
     assert sorted(store.index()["smoke"].values()) == sorted(planned)
 
 
-def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path, env):
-    path = tiny_spec(tmp_path, [{"label": "lumen", "overrides": {"model.tasks": ["lumen"], "model.pathway": "none",
-                                                                 "train.max_steps_per_epoch": 3}}])
+def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path, env, tiny_sweep):
+    path = tiny_sweep(tmp_path, [{"label": "lumen", "overrides": {"model.tasks": ["lumen"], "model.pathway": "none",
+                                                                  "train.max_steps_per_epoch": 3}}])
     rid = load_sweep(path).variants[0].id
     store_root = tmp_path / "runs"
     store = RunStore(store_root)

@@ -153,16 +153,15 @@ def test_read_frames_from_a_video_and_a_folder_of_videos(clip, tmp_path):
         R.read_frames(root, cache_root=tmp_path / "cache", progress=False)
 
 
-def test_frames_dataset_from_a_video_trains_one_step(clip, tmp_path):
-    from softennet.config import load_config
+def test_frames_dataset_from_a_video_trains_one_step(clip, tmp_path, tiny_config):
     from softennet.train import train
 
-    cfg = load_config("cpu", {
+    cfg = tiny_config(**{
         "data.dataset": "frames", "data.root": str(clip), "data.cache_dir": str(tmp_path / "cache"),
-        "data.frame_range": [1, 11], "data.test_sequences": [], "data.height": 32, "data.width": 64,
+        "data.frame_range": [1, 11], "data.test_sequences": [], "data.width": 64,
         "data.camera": {"model": "double_sphere", "fx": 30, "fy": 30, "cx": 36.0, "cy": 25.0, "xi": 0.2,
                         "alpha": 0.5},
-        "train.epochs": 1, "train.max_steps_per_epoch": 1, "train.batch_size": 2, "device": "cpu"})
+        "train.max_steps_per_epoch": 1})
     metrics = train(cfg, tmp_path / "run", progress=False)
     assert metrics["global_step"] == 1 and metrics["camera_model"] == "double_sphere"
     (folder,) = (tmp_path / "cache" / "video").iterdir()
