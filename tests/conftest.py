@@ -9,7 +9,6 @@ import torch
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "sweeps" / "smoke.yaml"
 
 
 def sweep_base(name: str = "smoke") -> dict:
@@ -48,7 +47,7 @@ class TinyRun(NamedTuple):
 
 @pytest.fixture(scope="session")
 def tiny_run(tiny_config, tmp_path_factory):
-    """``tiny_run(**overrides) -> TinyRun``: a finished run of ``tiny_config(**overrides)``, trained
+    """``tiny_run(**kwargs) -> TinyRun``: a finished run of ``tiny_config(**kwargs)``, trained
     on first use and shared by every later call with the same configuration in the session. Read
     its folder only (a test that changes it copies it first)."""
     from softennet.config import config_hash, dump_yaml
@@ -57,8 +56,8 @@ def tiny_run(tiny_config, tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny-runs")
     runs = {}
 
-    def get(**overrides):
-        cfg = tiny_config(**overrides)
+    def get(**kwargs):
+        cfg = tiny_config(**kwargs)
         key = dump_yaml(cfg)  # every key, also those a run id leaves out (logging, checkpoints)
         if key not in runs:
             run_dir = root / f"{config_hash(cfg)}-{len(runs)}"
