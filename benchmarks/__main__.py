@@ -39,6 +39,11 @@ def machine() -> dict:
         pass
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(0)
+    from softennet.precision import cpu_features, cpu_has_native_bf16
+
+    features = cpu_features()
+    info["cpu_features"] = sorted(k for k, v in features.items() if v)
+    info["cpu_native_bf16"] = cpu_has_native_bf16(features)
     try:
         with open("/proc/cpuinfo") as fh:
             for line in fh:

@@ -32,11 +32,11 @@ QUICK_SET = {"data.height": 32, "data.width": 32, "data.phantom": {"seed": 0, "s
 PRECISIONS = ("fp32", "bf16")
 
 
-def _order(repeats: int) -> list[str]:
+def _order(repeats: int, precisions: tuple[str, ...] = PRECISIONS) -> list[str]:
     """fp32, bf16, bf16, fp32, fp32, bf16, ...: each precision ``repeats`` times, alternating."""
     order: list[str] = []
     for i in range(repeats):
-        order += list(PRECISIONS) if i % 2 == 0 else list(reversed(PRECISIONS))
+        order += list(precisions) if i % 2 == 0 else list(reversed(precisions))
     return order
 
 
@@ -58,15 +58,16 @@ def _command(config: str, overrides: dict, precision: str, run_dir: Path, device
             "--device", device, *[a for s in sets for a in ("--set", s)]]
 
 
-def compare(config: str = str(BASE), overrides: dict | None = None, repeats: int = 1, device: str = "cpu") -> dict:
-    """Time the fp32 and bf16 commands (see the module docstring); rows per command and the speedup.
-    ``overrides``: the ``--set`` keys (None: :data:`DEFAULT_SET`)."""
+def compare(config: str = str(BASE), overrides: dict | None = None, repeats: int = 1, device: str = "cpu",
+            precisions: tuple[str, ...] = PRECISIONS) -> dict:
+    """Time the fp32 and bf16 commands (see the module docstring); rows per command and the speedup
+    (None unless both precisions ran). ``overrides``: the ``--set`` keys (None: :data:`DEFAULT_SET`)."""
     overrides = dict(DEFAULT_SET if overrides is None else overrides)
     _warm_phantom(config, overrides)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for i, precision in enumerate(_order(repeats)):
+        for i, precision in enumerate(_order(repeats, precisions)):
             cmd = _command(config, overrides, precision, Path(tmp) / f"{i}_{precision}", device)
             t0 = time.perf_counter()
             proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
@@ -74,10 +75,10 @@ def compare(config: str = str(BASE), overrides: dict | None = None, repeats: int
             if proc.returncode != 0:
                 raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
             rows.append({"precision": precision, "wall_s": round(wall, 2), "order": i})
-    median = {p: statistics.median(r["wall_s"] for r in rows if r["precision"] == p) for p in PRECISIONS}
+    median = {p: statistics.median(r["wall_s"] for r in rows if r["precision"] == p) for p in precisions}
     shown = os.path.relpath(config, ROOT) if Path(config).is_absolute() else config  # no machine paths in reports
     return {"rows": rows, "config": shown, "set": overrides, "device": device, "median_wall_s": median,
-            "speedup": round(median["fp32"] / median["bf16"], 3), "goal_speedup": 1.25,
+            "speedup": round(median["fp32"] / median["bf16"], 3) if len(median) == 2 else None, "goal_speedup": 1.25,
             "command": " ".join(["python", *_command(shown, overrides, "P", Path("DIR"), device)[1:]])}
 
 
@@ -85,6 +86,13 @@ def run(quick: bool = False, device: str = "cpu") -> dict:
     if quick:
         with tempfile.TemporaryDirectory() as tmp:
             return compare("cpu", {**QUICK_SET, "data.cache_dir": str(Path(tmp) / "cache")}, device=device)
+    from softennet.precision import cpu_has_native_bf16
+
+    if device == "cpu" and not cpu_has_native_bf16():
+        # emulated bf16 runs about 20x slower than fp32 here: a whole bf16 command would take an hour
+        return {**compare(device=device, precisions=("fp32",)),
+                "note": "this CPU has no native bfloat16 (train.precision auto trains fp32 here): the bf16 "
+                        "command was not run; the goal applies to CPUs with avx512_bf16 or amx_bf16"}
     return compare(device=device)
 
 

@@ -96,14 +96,28 @@ def time_steps(trainer, batch: dict, steps: int, device: str) -> tuple[float, fl
     return sorted(times)[len(times) // 2], sorted(cpu)[len(cpu) // 2]
 
 
-def _plan(quick: bool, device: str) -> tuple[list[tuple[int, int]], list[str]]:
-    """(size, batch) pairs and precisions to measure."""
-    from softennet.precision import resolve_precision
+EMULATED_BF16_PLAN = ((64, 2), 1)  # (size, batch), steps: bf16 rows where the CPU has no native bf16
 
+
+def _plan(quick: bool, device: str) -> list[tuple[int, int, str, int]]:
+    """(size, batch, precision, timed steps) rows to measure.
+
+    On a CPU without native bfloat16 (no ``avx512_bf16``/``amx_bf16``; ``auto`` trains fp32 there)
+    bf16 is emulated, about 20x slower than fp32 (measured on an AVX2-only AMD EPYC): the full run
+    then times bf16 once, at 64x64 batch 2, to show the cost, instead of spending hours on it."""
+    from softennet.precision import cpu_has_native_bf16, resolve_precision
+
+    steps = 2 if quick else 5
     if device == "cuda":
         auto = resolve_precision("auto", "cuda").name
-        return ([(64, 4)] if quick else [(256, 20)]), sorted({"fp32", auto}, key=list(DTYPES).index)
-    return ([(32, 2)] if quick else [(64, 8), (256, 4)]), ["fp32", "bf16"]
+        sizes = [(64, 4)] if quick else [(256, 20)]
+        return [(s, b, p, steps) for s, b in sizes for p in sorted({"fp32", auto}, key=list(DTYPES).index)]
+    sizes = [(32, 2)] if quick else [(64, 8), (256, 4)]
+    rows = [(s, b, p, steps) for s, b in sizes for p in ("fp32", "bf16")]
+    if quick or cpu_has_native_bf16():
+        return rows
+    (size, batch), emulated_steps = EMULATED_BF16_PLAN
+    return [r for r in rows if r[2] == "fp32"] + [(size, batch, "bf16", emulated_steps)]
 
 
 def _row(trainer, batch: dict, pathway: str, size: int, precision: str, steps: int, device: str,
@@ -130,8 +144,8 @@ def run(quick: bool = False, device: str = "cpu", threads: int | None = 1) -> di
 
 
 def _run(quick: bool, device: str) -> dict:
-    sizes, precisions = _plan(quick, device)
-    steps = 2 if quick else 5
+    plan = _plan(quick, device)
+    precisions = sorted({p for _, _, p, _ in plan}, key=list(DTYPES).index)
     n = 256 if quick else (4096 if device == "cuda" else 1024)
     peaks = {p: matmul_peak_flops(device, n=n, dtype=DTYPES[p]) for p in precisions}
     if device == "cpu":
@@ -139,12 +153,11 @@ def _run(quick: bool, device: str) -> dict:
                       for p in precisions})
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for size, batch_size in sizes:
-            for precision in precisions:
-                for pathway in PATHWAYS:
-                    trainer = _trainer(pathway, size, batch_size, precision, device, Path(tmp))
-                    loader = torch.utils.data.DataLoader(trainer.datasets["train"], batch_size=batch_size)
-                    rows.append(_row(trainer, next(iter(loader)), pathway, size, precision, steps, device, peaks))
+        for size, batch_size, precision, steps in plan:
+            for pathway in PATHWAYS:
+                trainer = _trainer(pathway, size, batch_size, precision, device, Path(tmp))
+                loader = torch.utils.data.DataLoader(trainer.datasets["train"], batch_size=batch_size)
+                rows.append(_row(trainer, next(iter(loader)), pathway, size, precision, steps, device, peaks))
     out = {"rows": rows, "device": device, "torch_threads": torch.get_num_threads(),
            **{f"matmul_peak_gflops_{p}": round(v / 1e9, 2) for p, v in peaks.items()},
            "best_fraction_of_peak": {p: max(r["fraction_of_peak"] for r in rows if r["precision"] == p)
@@ -158,6 +171,10 @@ def _run(quick: bool, device: str) -> dict:
                              for (p, s, prec) in by if prec == "fp32" and (p, s, "bf16") in by}
     if device == "cuda":
         out["gpu"] = torch.cuda.get_device_name(0)
+    else:
+        from softennet.precision import cpu_has_native_bf16
+
+        out["cpu_native_bf16"] = cpu_has_native_bf16()  # False: the bf16 rows are emulated (and few)
     return out
 
 
