@@ -57,3 +57,20 @@ def test_all_benchmarks_run_in_quick_mode(tmp_path):
     md = (tmp_path / "results.md").read_text()
     for name in names:
         assert f"## {name}" in md
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_train_plan_times_emulated_bf16_once(monkeypatch, native):
+    """Without native bf16 (emulated, ~20x slower than fp32) the full train benchmark times bf16 once,
+    small; with it, every size in both precisions."""
+    import softennet.precision
+    from benchmarks.bench_train import EMULATED_BF16_PLAN, _plan
+
+    monkeypatch.setattr(softennet.precision, "cpu_has_native_bf16", lambda features=None: native)
+    plan = _plan(quick=False, device="cpu")
+    fp32 = [(s, b) for s, b, p, _ in plan if p == "fp32"]
+    bf16 = [(s, b, n) for s, b, p, n in plan if p == "bf16"]
+    assert fp32 == [(64, 8), (256, 4)]
+    (size, batch), steps = EMULATED_BF16_PLAN
+    assert bf16 == ([(64, 8, 5), (256, 4, 5)] if native else [(size, batch, steps)])
+    assert {p for _, _, p, _ in _plan(quick=True, device="cpu")} == {"fp32", "bf16"}  # quick: always both
