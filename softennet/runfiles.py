@@ -186,14 +186,22 @@ def truncate_jsonl(path: Path, n_lines: int) -> None:
         atomic_write_text(path, "".join(lines[:n_lines]))
 
 
+OUTPUT_DIRS = ("reports", "runs")  # folders of the repository the harness writes results into
+
+
 def git_info(start: Path | None = None) -> dict:
-    """Commit and dirty flag of the repository holding this package (or ``start``), if any."""
+    """Commit and dirty flag of the repository holding this package (or ``start``), if any.
+
+    Dirty means a tracked file differs from the commit, outside :data:`OUTPUT_DIRS`: what the
+    harness itself writes there (``reproduce`` rewrites ``reports/...`` while its runs train) does
+    not make the code that trained them uncommitted."""
     here = Path(start or Path(__file__).resolve().parent)
+    outside_outputs = [":/"] + [f":(top,exclude){d}" for d in OUTPUT_DIRS]
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
                                 timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                               capture_output=True, text=True, timeout=10).stdout.strip() != ""
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", *outside_outputs],
+                               cwd=here, capture_output=True, text=True, timeout=10).stdout.strip() != ""
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
     return {"commit": commit or None, "dirty": dirty if commit else None}

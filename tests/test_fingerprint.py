@@ -152,3 +152,29 @@ def test_stale_checker_compares_code_and_data_and_names_the_commit(tmp_path):
     assert s.short == "code changed since commit 12345678"
     unreadable = load_config("cpu", {"data.dataset": "ucl2019", "data.root": str(tmp_path / "elsewhere")}).data
     assert checker.current_data(unreadable) is None  # data that cannot be read now is not held against a run
+
+
+def test_git_dirty_ignores_the_harness_outputs(tmp_path):
+    """A changed tracked file makes the checkout dirty, except under reports/ and runs/, which the
+    harness itself rewrites while runs train (reproduce's stages.json)."""
+    import shutil
+    import subprocess
+
+    from softennet.runfiles import OUTPUT_DIRS, git_info
+
+    if shutil.which("git") is None:
+        pytest.skip("git not installed")
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(tmp_path)]
+    for d in ("softennet", *OUTPUT_DIRS):
+        (tmp_path / d).mkdir()
+        (tmp_path / d / "f.txt").write_text("a\n")
+    subprocess.run([*git, "init", "-q"], check=True)
+    subprocess.run([*git, "add", "-A"], check=True)
+    subprocess.run([*git, "commit", "-qm", "init"], check=True)
+    assert git_info(tmp_path / "softennet")["dirty"] is False
+    for d in OUTPUT_DIRS:
+        (tmp_path / d / "f.txt").write_text("b\n")
+    assert git_info(tmp_path / "softennet")["dirty"] is False
+    (tmp_path / "softennet" / "f.txt").write_text("b\n")
+    info = git_info(tmp_path / "softennet")
+    assert info["dirty"] is True and len(info["commit"]) == 40
