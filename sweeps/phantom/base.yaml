@@ -2,9 +2,11 @@
 # it). Every budget key lives here, so the three tables stay comparable and their shared SoftEnNet
 # run is one run. Budget: 150 steps of 8 pairs (1,200 training pairs per run) in bf16 where the CPU
 # has it (train.precision auto, from the cpu preset); the three phantom tables with three seeds
-# (42 runs) estimated at about 55 minutes on 2 idle cores (two workers, one thread each) from
-# `python -m benchmarks --only train overhead`. The model, loss and PAC-alpha schedule come from the
-# cpu preset.
+# (42 runs) estimated at about 55 minutes on 2 idle Xeon cores with AMX (two workers, one thread
+# each) from `python -m benchmarks --only train overhead`. Measured on a 2-core AMD EPYC with AVX2 only
+# (fp32, no native bf16), one thread per run: depth baseline 265-273 s, lumen baseline 206-216 s,
+# two-task runs 513-694 s, so about 3 hours for the 42 runs. The model, loss and PAC-alpha schedule
+# come from the cpu preset.
 extends: cpu
 data:
   dataset: phantom
