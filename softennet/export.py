@@ -377,10 +377,11 @@ def _md_source(card: dict) -> list[str]:
              f"- ONNX opset {card['opset']}, {card.get('exporter')} exporter, sha256 `{card['sha256']}`", "",
              "## Metrics (the run's test split)", ""]
     metrics = card.get("metrics") or {}
-    scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float))}
+    scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
     if scalars:
         lines += ["| metric | value |", "|---|---|"]
-        lines += [f"| {k} | {v:.4f} |" for k, v in scalars.items()]
+        # counts (frames, epochs, steps) as integers, measurements to 4 decimals
+        lines += [f"| {k} | {v if isinstance(v, int) else f'{v:.4f}'} |" for k, v in scalars.items()]
     else:
         lines.append("(no metrics.json in the run directory)")
     return lines
