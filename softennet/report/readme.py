@@ -57,16 +57,22 @@ def _main_table(report: Mapping) -> Optional[dict]:
 
 def _runs_line(report: Mapping) -> str:
     """How many runs, seeds and steps the tables hold, and what training cost (from the runs' metrics)."""
-    runs, seeds = {}, set()
+    runs, declared, finished = {}, set(), set()
     for table in report.get("tables") or []:
         for row in table["rows"]:
-            seeds.add(len(row["runs"]))
+            declared.add(len(row["runs"]))
+            finished.add(sum(1 for run in row["runs"] if run.get("metrics")))
             runs.update({run["id"]: run.get("metrics") or {} for run in row["runs"]})
     done = [m for m in runs.values() if m]
     steps = sorted({int(m["steps"]) for m in done if isinstance(m.get("steps"), (int, float))})
     wall = sum(float(m["train_wall_s"]) for m in done if isinstance(m.get("train_wall_s"), (int, float)))
-    seed_text = "/".join(str(n) for n in sorted(seeds)) or "0"
-    line = f"{len(runs)} distinct runs ({len(done)} finished), {seed_text} seed{'s' if seeds != {1} else ''} per row"
+    seed_text = "/".join(str(n) for n in sorted(finished)) or "0"
+    plural = "s" if finished != {1} else ""
+    if finished == declared:
+        line = f"{len(runs)} distinct runs ({len(done)} finished), {seed_text} seed{plural} per row"
+    else:  # some rows lack seeds: say how many each has of how many the specs declare
+        line = (f"{len(runs)} distinct runs ({len(done)} finished), {seed_text} finished seed{plural} per row "
+                f"of {'/'.join(str(n) for n in sorted(declared))} declared")
     if steps:
         line += f", {steps[0] if len(steps) == 1 else f'{steps[0]}-{steps[-1]}'} training steps per run"
     if wall:
