@@ -171,10 +171,6 @@ def _run(quick: bool, device: str) -> dict:
                              for (p, s, prec) in by if prec == "fp32" and (p, s, "bf16") in by}
     if device == "cuda":
         out["gpu"] = torch.cuda.get_device_name(0)
-    else:
-        from softennet.precision import cpu_has_native_bf16
-
-        out["cpu_native_bf16"] = cpu_has_native_bf16()  # False: the bf16 rows are emulated (and few)
     return out
 
 
