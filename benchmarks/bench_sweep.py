@@ -7,10 +7,11 @@
    harness's cost is isolated: (sweep wall - the train() time the worker records in status.json)
    - (the CLI's own start-up: interpreter + imports, which ``softennet train`` pays as well);
    overhead = that / the best ``softennet train`` wall. The raw wall ratio is reported beside it.
-2. Speed-up: four small variants with ``--workers 1`` and with ``--workers 2`` (each worker then gets
-   half the CPU threads), each into a fresh store. Speed-up = wall(1) / wall(2).
+2. Speed-up: four small variants (``quick``: two) with ``--workers 1`` and with ``--workers 2``
+   (each worker then gets half the CPU threads), each into a fresh store. Speed-up = wall(1) / wall(2).
 
-An untimed warm-up run renders the phantom into a shared cache first, so rendering is not counted.
+An untimed warm-up renders the phantom into a shared cache first, so rendering is not counted: a
+``softennet train`` run (which also warms the page cache), in ``quick`` the renderer called here.
 """
 from __future__ import annotations
 
@@ -62,6 +63,18 @@ def _python(code: list[str], env: dict) -> float:
     return time.perf_counter() - t0
 
 
+def _warm_up(cfg_file: Path, tmp: Path, env: dict, quick: bool) -> None:
+    """Untimed: render the phantom into the shared cache (full: through a ``softennet train`` run,
+    which also warms the page cache; quick: the renderer in this process, without a CLI start-up)."""
+    if not quick:
+        _cli(["train", str(cfg_file), "--run-dir", str(tmp / "warmup"), "--quiet"], env)
+        return
+    from softennet.config import load_config
+    from softennet.data.phantom import ensure_phantom, options_from_config
+
+    ensure_phantom(options_from_config(load_config(cfg_file).data.phantom), env["SOFTENNET_CACHE"], progress=False)
+
+
 def _write(path: Path, data: dict) -> Path:
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
@@ -70,18 +83,19 @@ def _write(path: Path, data: dict) -> Path:
 def run(quick: bool = True) -> dict:
     base = TINY_BASE if quick else FULL_BASE
     repeats = 1 if quick else 2
+    variants = FOUR[::3] if quick else FOUR  # quick: the depth baseline and SoftEnNet
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
         tmp = Path(tmp)
         env = {**os.environ, "SOFTENNET_CACHE": str(tmp / "cache"), "PYTHONUNBUFFERED": "1"}
         cfg_file = _write(tmp / "variant.yaml", {**base, "model": {"pathway": "pac"}})
         one = _write(tmp / "one.yaml", {"name": "one", "base": "variant.yaml", "variants": [{"label": "softennet"}]})
-        four = _write(tmp / "four.yaml", {"name": "four", "base": {k: v for k, v in base.items()}, "variants": FOUR})
+        several = _write(tmp / "several.yaml", {"name": "several", "base": {k: v for k, v in base.items()},
+                                                "variants": variants})
 
         from softennet.sweep.spec import load_sweep
 
         spec_id = load_sweep(one).variants[0].id
-        # warm-up (untimed): renders the phantom into the shared cache, warms the page cache
-        _cli(["train", str(cfg_file), "--run-dir", str(tmp / "warmup"), "--quiet"], env)
+        _warm_up(cfg_file, tmp, env, quick)
 
         train_runs, sweep_runs, around, startup = [], [], [], []
         for r in range(repeats):  # interleaved, so load changes on a shared machine hit both alike
@@ -91,8 +105,8 @@ def run(quick: bool = True) -> dict:
             inner = json.loads((tmp / f"store{r}" / spec_id / "status.json").read_text())["wall_s"]
             around.append(sweep_runs[-1] - inner)  # everything the sweep path spends outside train()
             startup.append(_python(["import softennet.cli, softennet.config, softennet.train"], env))
-        w1 = _cli(["sweep", "run", str(four), "--store", str(tmp / "w1"), "--workers", "1", "--quiet"], env)
-        w2 = _cli(["sweep", "run", str(four), "--store", str(tmp / "w2"), "--workers", "2", "--quiet"], env)
+        w1 = _cli(["sweep", "run", str(several), "--store", str(tmp / "w1"), "--workers", "1", "--quiet"], env)
+        w2 = _cli(["sweep", "run", str(several), "--store", str(tmp / "w2"), "--workers", "2", "--quiet"], env)
     t_train, t_sweep = min(train_runs), min(sweep_runs)
     # `softennet train` also pays interpreter + torch start-up before train(); what the harness adds
     # beyond that is the cost around train() in the sweep path minus the CLI's own start-up
@@ -107,8 +121,8 @@ def run(quick: bool = True) -> dict:
              "runs_s": [round(x, 2) for x in around]},
             {"what": "CLI start-up: import softennet.cli/config/train", "best_s": round(min(startup), 2),
              "runs_s": [round(x, 2) for x in startup]},
-            {"what": "4 variants: sweep run --workers 1 (wall)", "best_s": round(w1, 2)},
-            {"what": "4 variants: sweep run --workers 2 (wall)", "best_s": round(w2, 2)},
+            {"what": f"{len(variants)} variants: sweep run --workers 1 (wall)", "best_s": round(w1, 2)},
+            {"what": f"{len(variants)} variants: sweep run --workers 2 (wall)", "best_s": round(w2, 2)},
         ],
         "harness_added_s": round(added, 3),
         "harness_overhead_fraction": round(added / t_train, 4),

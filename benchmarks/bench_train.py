@@ -127,7 +127,7 @@ def _row(trainer, batch: dict, pathway: str, size: int, precision: str, steps: i
     sec, cpu_sec = time_steps(trainer, batch, steps, device)
     row = {"pathway": pathway, "size": size, "batch": batch_size, "precision": trainer.precision.name,
            "pairs_per_s": round(batch_size / sec, 3), "step_s": round(sec, 4), "step_cpu_s": round(cpu_sec, 4),
-           "gflop_per_pair": round(flops / batch_size / 1e9, 3), "achieved_gflops": round(flops / sec / 1e9, 2),
+           "gflop_per_pair": round(flops / batch_size / 1e9, 3), "achieved_gflops": round(flops / sec / 1e9, 3),
            "fraction_of_peak": round(flops / sec / peaks[trainer.precision.name], 3)}
     if device == "cuda":
         row["paper_epoch_s"] = round(PAPER_EPOCH_PAIRS / row["pairs_per_s"], 1)
@@ -159,7 +159,7 @@ def _run(quick: bool, device: str) -> dict:
                 loader = torch.utils.data.DataLoader(trainer.datasets["train"], batch_size=batch_size)
                 rows.append(_row(trainer, next(iter(loader)), pathway, size, precision, steps, device, peaks))
     out = {"rows": rows, "device": device, "torch_threads": torch.get_num_threads(),
-           **{f"matmul_peak_gflops_{p}": round(v / 1e9, 2) for p, v in peaks.items()},
+           **{f"matmul_peak_gflops_{p}": round(v / 1e9, 3) for p, v in peaks.items()},
            "best_fraction_of_peak": {p: max(r["fraction_of_peak"] for r in rows if r["precision"] == p)
                                      for p in precisions},
            "goal_fraction_of_peak": 0.4}

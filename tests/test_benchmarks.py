@@ -40,8 +40,9 @@ def test_all_benchmarks_run_in_quick_mode(tmp_path):
     # each precision's fraction is against that precision's own measured matmul peak
     assert train["matmul_peak_gflops_fp32"] > 0 and train["matmul_peak_gflops_bf16"] > 0
     row = train["rows"][-1]
-    assert row["fraction_of_peak"] == pytest.approx(
-        row["achieved_gflops"] / train[f"matmul_peak_gflops_{row['precision']}"], abs=2e-3)
+    peak = train[f"matmul_peak_gflops_{row['precision']}"]
+    # the three figures are each rounded to 3 decimals: that bounds how far the ratio can drift
+    assert row["fraction_of_peak"] == pytest.approx(row["achieved_gflops"] / peak, abs=1e-3 + 1e-3 / peak)
     overhead = results["benchmarks"]["overhead"]
     phases = {r["phase"]: r for r in overhead["rows"]}
     assert set(phases) == {"startup", "setup", "train_steps", "data", "val_eval", "test_eval", "checkpoints",
