@@ -90,7 +90,7 @@ Baseline Depth & phantom & 2 & 0.210\,$\pm$\,0.014 & 0.710\,$\pm$\,0.014 & - \\
 Baseline Lumen & phantom & 2 & - & - & \underline{0.905\,$\pm$\,0.007} \\
 Simple Pathways & phantom & 2 & \underline{0.150\,$\pm$\,0.000} & \underline{0.810\,$\pm$\,0.000} & \textbf{0.931\,$\pm$\,0.000} \\
 SoftEnNet & phantom & 2 & \textbf{0.145\,$\pm$\,0.001} & \textbf{0.821\,$\pm$\,0.001} & \textbf{0.931\,$\pm$\,0.001} \\
-L->D only\textsuperscript{1} & phantom & 1/2 & 0.300 & 0.600 & 0.800 \\
+L-\textgreater{}D only\textsuperscript{1} & phantom & 1/2 & 0.300 & 0.600 & 0.800 \\
 No clip\textsuperscript{2} & phantom & 0/2 & - & - & - \\
 \midrule
 \multicolumn{6}{l}{\textit{Quoted from the paper (UCL 2019 synthetic data), not ranked}} \\
@@ -495,6 +495,7 @@ def test_load_model_without_checkpoint_is_a_data_error(tmp_path):
 def test_latex_and_markdown_escape_user_text():
     assert latex.escape("α = 0.01 → 1, a_b & 50% #1") == r"$\alpha$ = 0.01 $\rightarrow$ 1, a\_b \& 50\% \#1"
     assert latex.escape("{x}~^\\") == r"\{x\}\textasciitilde{}\textasciicircum{}\textbackslash{}"
+    assert latex.escape("1e-4 -> 1, a<b|c") == r"1e-4 -\textgreater{} 1, a\textless{}b\textbar{}c"
     assert markdown.escape("w|l *x* a_b") == r"w\|l \*x\* a\_b"
     runs = [_run("a", "w_d | w_l", 0, "done", rmse=0.5)]
     md = markdown.render_table(aggregate_table("t", runs, ["rmse"], data_label="phantom"))

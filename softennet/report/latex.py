@@ -27,6 +27,10 @@ _SPECIALS = {
     "}": r"\}",
     "~": r"\textasciitilde{}",
     "^": r"\textasciicircum{}",
+    # without T1 font encoding (LaTeX's default OT1) these three print as other glyphs (¡ ¿ —)
+    "<": r"\textless{}",
+    ">": r"\textgreater{}",
+    "|": r"\textbar{}",
     "±": r"$\pm$",
     "→": r"$\rightarrow$",
     "−": "-",
