@@ -10,6 +10,19 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 
+# The two files that take minutes run first: under pytest-xdist (tox: one worker per CPU, a file per
+# worker) they then start at once on two workers, instead of one worker being left alone with them
+# at the end while the others idle.
+SLOW_FILES_FIRST = ("test_benchmarks.py", "test_sweep_stale.py")
+
+
+def pytest_collection_modifyitems(items):
+    def rank(item):
+        name = item.path.name
+        return SLOW_FILES_FIRST.index(name) if name in SLOW_FILES_FIRST else len(SLOW_FILES_FIRST)
+
+    items.sort(key=rank)  # stable: every file keeps its tests' order
+
 
 def sweep_base(name: str = "smoke") -> dict:
     """The ``base`` of ``sweeps/<name>.yaml`` (a fresh dict). The smoke sweep's is the toy
