@@ -11,8 +11,9 @@ still gives comparable ratios. GFLOPs are counted on the PyTorch model (``torch.
 convolutions and matrix products); the exported graphs compute the same network.
 
 Also reported: the fp32 graph with onnxruntime's idle threads sleeping instead of spinning, the
-parity of the fp32 graph on the timed input, and onnxruntime's profile of the fp32 graph per network
-part (``softennet.onnx_profile``).
+parity of the fp32 graph on the timed input, onnxruntime's profile of the fp32 graph per network
+part (``softennet.onnx_profile``), and per pathway level two other PAC forms in onnxruntime beside
+the exported one (``pac_forms``: DeformConv, and the GEMM alone; ``benchmarks/pac_graphs.py``).
 """
 from __future__ import annotations
 
@@ -108,6 +109,18 @@ def _rows(size: int, per_round: dict[str, list[float]], gflops: dict) -> list[di
     return rows
 
 
+def _pac_forms(size: int, threads: int, calls: int, by_part: dict) -> list[dict]:
+    """Per level, PAC as DeformConv and the scatter form's GEMM alone (``benchmarks/pac_graphs.py``),
+    beside what the exported graph's pathways of that level took in its profile."""
+    from benchmarks.pac_graphs import level_rows
+    from softennet.nets.decoders import DECODER_CHANNELS
+
+    rows = level_rows(size, DECODER_CHANNELS, threads, calls)
+    for row in rows:
+        row["export_form_profile_ms"] = round(by_part.get(f"pathways L{row['level']}", 0.0), 2)
+    return rows
+
+
 def run(quick: bool = False, device: str = "cpu") -> dict:
     from softennet.onnx_profile import profile_graph
     from softennet.onnxrt import default_threads
@@ -131,6 +144,7 @@ def run(quick: bool = False, device: str = "cpu") -> dict:
             prof = profile_graph(Path(tmp) / f"model_{size}.onnx", runs=3 if quick else 10, threads=threads)
             info["profile_fp32_ms_by_part"] = {k: round(v, 2) for k, v in prof["by_part"].items()}
             info["profile_fp32_ms_by_op"] = {k: round(v, 2) for k, v in list(prof["by_op"].items())[:8]}
+            info["pac_forms"] = _pac_forms(size, threads, calls + 2, prof["by_part"])
             details[f"{size}x{size}"] = info
     return {
         "rows": rows, "checks": checks, "details": details, "threads": threads, "batch": 1,

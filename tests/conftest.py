@@ -1,6 +1,7 @@
 """Shared pytest fixtures: the toy configuration, sweep and trained run, hand-made run folders and
 data sets."""
 import copy
+import math
 from pathlib import Path
 from typing import NamedTuple
 
@@ -10,10 +11,11 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 
-# The two files that take minutes run first: under pytest-xdist (tox: one worker per CPU, a file per
-# worker) they then start at once on two workers, instead of one worker being left alone with them
-# at the end while the others idle.
-SLOW_FILES_FIRST = ("test_benchmarks.py", "test_sweep_stale.py")
+# The files that take minutes run first, slowest first: under pytest-xdist (tox: one worker per CPU,
+# a file per worker) they then start at once on separate workers, instead of one worker being left
+# alone with a long file at the end while the others idle.
+SLOW_FILES_FIRST = ("test_bench_sweep.py", "test_sweep_stale.py", "test_bench_train.py",
+                    "test_bench_inference.py", "test_benchmarks.py")
 
 
 def pytest_collection_modifyitems(items):
@@ -50,6 +52,44 @@ def tiny_config(phantom_cache):
         return load_config(sweep_base(base_from), {"data.cache_dir": str(phantom_cache), **overrides})
 
     return make
+
+
+def _non_negative_numbers(obj):
+    if isinstance(obj, bool):
+        return
+    if isinstance(obj, (int, float)):
+        assert math.isfinite(obj) and obj >= 0, obj
+    elif isinstance(obj, dict):
+        for v in obj.values():
+            _non_negative_numbers(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            _non_negative_numbers(v)
+
+
+@pytest.fixture
+def quick_benchmarks(tmp_path):
+    """``quick_benchmarks(*names) -> results.json as a dict``: the named benchmarks in quick mode
+    through the one runner (``python -m benchmarks --quick --only ...``), into ``tmp_path``. Fails
+    unless every one of them ran without error, wrote its Markdown section, and reported only finite,
+    non-negative numbers."""
+    import json
+
+    from benchmarks.__main__ import main
+
+    def run(*names):
+        rc = main(["--quick", "--only", *names, "--out", str(tmp_path)])
+        results = json.loads((tmp_path / "results.json").read_text())
+        failed = {n: r["error"].splitlines()[-1] for n, r in results["benchmarks"].items() if "error" in r}
+        assert rc == 0 and not failed, failed
+        assert set(results["benchmarks"]) == set(names)
+        md = (tmp_path / "results.md").read_text()
+        for name in names:
+            assert f"## {name}" in md
+        _non_negative_numbers(results["benchmarks"])
+        return results
+
+    return run
 
 
 class TinyRun(NamedTuple):

@@ -1,48 +1,33 @@
-"""Every benchmark runs in quick mode through the one runner and writes its JSON and Markdown.
+"""The benchmark runner, and the light benchmarks in quick mode through it.
 
-Nothing here asserts a speed: only that each benchmark still works and reports its figures.
+The three that take minutes in quick mode (train, inference, sweep) have a file each
+(test_bench_*.py), so that pytest-xdist runs them on separate workers. Nothing here asserts a speed:
+only that each benchmark still works and reports its figures.
 """
-import json
-import math
-
 import pytest
 
-from benchmarks.__main__ import discover, main
+from benchmarks.__main__ import discover
+
+# benchmark -> the test file that runs it in quick mode
+QUICK_TESTS = {"pac": "test_benchmarks.py", "phantom": "test_benchmarks.py", "overhead": "test_benchmarks.py",
+               "precision": "test_benchmarks.py", "train": "test_bench_train.py",
+               "inference": "test_bench_inference.py", "sweep": "test_bench_sweep.py"}
+LIGHT = sorted(n for n, f in QUICK_TESTS.items() if f == "test_benchmarks.py")
 
 
-def _positive_numbers(obj):
-    if isinstance(obj, bool):
-        return
-    if isinstance(obj, (int, float)):
-        assert math.isfinite(obj) and obj >= 0, obj
-    elif isinstance(obj, dict):
-        for v in obj.values():
-            _positive_numbers(v)
-    elif isinstance(obj, list):
-        for v in obj:
-            _positive_numbers(v)
+def test_every_benchmark_has_a_quick_mode_test():
+    from pathlib import Path
+
+    assert set(discover()) == set(QUICK_TESTS)
+    here = Path(__file__).parent
+    for name, file in QUICK_TESTS.items():
+        assert f'quick_benchmarks("{name}"' in (here / file).read_text() or (
+            file == "test_benchmarks.py" and name in LIGHT), (name, file)
 
 
-def test_all_benchmarks_run_in_quick_mode(tmp_path):
-    names = discover()
-    assert {"pac", "train", "inference", "phantom", "sweep", "overhead", "precision"} <= set(names)
-    rc = main(["--quick", "--out", str(tmp_path)])
-    results = json.loads((tmp_path / "results.json").read_text())
-    failed = {n: r["error"].splitlines()[-1] for n, r in results["benchmarks"].items() if "error" in r}
-    assert rc == 0 and not failed, failed
-    assert set(results["benchmarks"]) == set(names)
+def test_light_benchmarks_run_in_quick_mode(quick_benchmarks):
+    results = quick_benchmarks(*LIGHT)
     assert results["machine"]["cpu_count"] >= 1 and "torch" in results["machine"]
-    train = results["benchmarks"]["train"]
-    assert {(r["pathway"], r["precision"]) for r in train["rows"]} == {
-        (p, q) for p in ("none", "conv", "pac") for q in ("fp32", "bf16")}
-    for row in train["rows"]:
-        assert row["pairs_per_s"] > 0 and row["gflop_per_pair"] > 0 and 0 < row["fraction_of_peak"]
-    # each precision's fraction is against that precision's own measured matmul peak
-    assert train["matmul_peak_gflops_fp32"] > 0 and train["matmul_peak_gflops_bf16"] > 0
-    row = train["rows"][-1]
-    peak = train[f"matmul_peak_gflops_{row['precision']}"]
-    # the three figures are each rounded to 3 decimals: that bounds how far the ratio can drift
-    assert row["fraction_of_peak"] == pytest.approx(row["achieved_gflops"] / peak, abs=1e-3 + 1e-3 / peak)
     overhead = results["benchmarks"]["overhead"]
     phases = {r["phase"]: r for r in overhead["rows"]}
     assert set(phases) == {"startup", "setup", "train_steps", "data", "val_eval", "test_eval", "checkpoints",
@@ -54,10 +39,7 @@ def test_all_benchmarks_run_in_quick_mode(tmp_path):
     assert overhead["checkpoint_MB"]["last.pt"] < 0.1 < overhead["checkpoint_MB"]["best.pt"]
     precision = results["benchmarks"]["precision"]
     assert [r["precision"] for r in precision["rows"]] == ["fp32", "bf16"] and precision["speedup"] > 0
-    _positive_numbers({k: v for k, v in results["benchmarks"].items()})
-    md = (tmp_path / "results.md").read_text()
-    for name in names:
-        assert f"## {name}" in md
+    assert results["benchmarks"]["pac"]["rows"] and results["benchmarks"]["phantom"]["rows"]
 
 
 @pytest.mark.parametrize("native", [True, False])
