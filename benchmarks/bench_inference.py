@@ -144,7 +144,7 @@ def run(quick: bool = False, device: str = "cpu") -> dict:
             prof = profile_graph(Path(tmp) / f"model_{size}.onnx", runs=3 if quick else 10, threads=threads)
             info["profile_fp32_ms_by_part"] = {k: round(v, 2) for k, v in prof["by_part"].items()}
             info["profile_fp32_ms_by_op"] = {k: round(v, 2) for k, v in list(prof["by_op"].items())[:8]}
-            info["pac_forms"] = _pac_forms(size, threads, calls + 2, prof["by_part"])
+            info["pac_forms"] = _pac_forms(size, threads, 3 if quick else 10, prof["by_part"])
             details[f"{size}x{size}"] = info
     return {
         "rows": rows, "checks": checks, "details": details, "threads": threads, "batch": 1,

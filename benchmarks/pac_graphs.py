@@ -3,14 +3,16 @@ benchmark (not what the exporter writes; see docs/inference.md, "What bounds the
 
 - ``DeformConv`` (ONNX opset 19, in onnxruntime's CPU provider since 2026): with zero offsets and
   the kernel maps as its mask it computes PAC exactly, out(p) = sum_o mask_o(p) W_o x(p + s_o) + b.
-  The mask is an input here: the time excludes computing the kernel maps.
+  The mask is a constant here: the time excludes computing the kernel maps.
 - The ``MatMul`` of the export's scatter form alone (every W_o' x: (k^2 C, C) by (C, H*W)): the
   GEMM every PAC form has to do, so its time bounds any rewrite of the element-wise work around it.
+
+Times are onnxruntime's kernel times (``softennet.onnx_profile``), comparable with the exported
+graph's profile.
 """
 from __future__ import annotations
 
-import statistics
-import time
+from pathlib import Path
 
 import numpy as np
 
@@ -28,17 +30,19 @@ def _model(nodes, inputs: dict[str, tuple], initializers: dict[str, np.ndarray])
     return oh.make_model(graph, opset_imports=[oh.make_opsetid("", OPSET)])
 
 
-def deformconv_pac_model(weight: np.ndarray, bias: np.ndarray, height: int, width: int):
-    """PAC as ``DeformConv`` with zero offsets: inputs ``x`` (N, C_in, H, W) and ``mask`` (N, k*k, H, W),
-    the kernel maps offset-major (tap dy * k + dx); weight (C_out, C_in, k, k), bias (C_out,)."""
+def deformconv_pac_model(weight: np.ndarray, bias: np.ndarray, mask: np.ndarray):
+    """PAC as ``DeformConv`` with zero offsets: input ``x`` (1, C_in, H, W); ``mask`` (1, k*k, H, W), the
+    kernel maps offset-major (tap dy * k + dx), a constant here; weight (C_out, C_in, k, k), bias (C_out,)."""
     import onnx.helper as oh
 
     k = weight.shape[-1]
     node = oh.make_node("DeformConv", ["x", "w", "offset", "b", "mask"], ["y"], kernel_shape=[k, k],
                         pads=[k // 2] * 4)
-    offsets = np.zeros((1, 2 * k * k, height, width), np.float32)  # batch 1: the benchmark's batch
-    return _model([node], {"x": (1, weight.shape[1], height, width), "mask": (1, k * k, height, width)},
-                  {"w": weight.astype(np.float32), "b": bias.astype(np.float32), "offset": offsets})
+    height, width = mask.shape[-2:]
+    offsets = np.zeros((1, 2 * k * k, height, width), np.float32)
+    return _model([node], {"x": (1, weight.shape[1], height, width)},
+                  {"w": weight.astype(np.float32), "b": bias.astype(np.float32), "offset": offsets,
+                   "mask": mask.astype(np.float32)})
 
 
 def tap_matmul_model(channels: int, pixels: int, k: int = 3, seed: int = 0):
@@ -50,32 +54,33 @@ def tap_matmul_model(channels: int, pixels: int, k: int = 3, seed: int = 0):
     return _model([oh.make_node("MatMul", ["taps", "x"], ["y"])], {"x": (1, channels, pixels)}, {"taps": taps})
 
 
-def _median_ms(session, feed: dict, calls: int) -> float:
-    session.run(None, feed)
-    times = []
-    for _ in range(calls):
-        t0 = time.perf_counter()
-        session.run(None, feed)
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
+def _kernel_ms(model, path: Path, threads: int, runs: int) -> float:
+    """The graph's time inside onnxruntime's kernels (its profiler: no input or output copies)."""
+    import onnx
+
+    from softennet.onnx_profile import profile_graph
+
+    onnx.save_model(model, str(path))
+    return profile_graph(path, runs=runs, threads=threads)["total_ms"]
 
 
-def level_rows(size: int, channels: tuple[int, ...], threads: int, calls: int) -> list[dict]:
-    """Per decoder level (level i: ``channels[i]`` at size / 2^i), the time of both directions' PAC as
-    DeformConv and of the scatter form's two MatMuls, with the MatMul's GFLOP/s."""
-    from softennet.onnxrt import make_session
+def level_rows(size: int, channels: tuple[int, ...], threads: int, runs: int) -> list[dict]:
+    """Per decoder level (level i: ``channels[i]`` at size / 2^i), the kernel time of both directions'
+    PAC as DeformConv and of the scatter form's two MatMuls, with the MatMul's GFLOP/s."""
+    import tempfile
 
     rng = np.random.default_rng(0)
     rows = []
-    for level in range(len(channels) - 1, -1, -1):
-        c, s = channels[level], size // 2 ** level
-        weight = (rng.standard_normal((c, c, 3, 3)) * 0.05).astype(np.float32)
-        deform = make_session(deformconv_pac_model(weight, np.zeros(c), s, s).SerializeToString(), threads)
-        feed = {"x": rng.random((1, c, s, s), dtype=np.float32), "mask": rng.random((1, 9, s, s), dtype=np.float32)}
-        deform_ms = 2 * _median_ms(deform, feed, calls)
-        matmul = make_session(tap_matmul_model(c, s * s).SerializeToString(), threads)
-        matmul_ms = 2 * _median_ms(matmul, {"x": feed["x"].reshape(1, c, s * s)}, calls)
-        gflop = 2 * 2 * 9 * c * c * s * s / 1e9  # two directions, multiply-add = 2 flops
-        rows.append({"level": level, "channels": c, "size": f"{s}x{s}", "deformconv_both_ms": round(deform_ms, 2),
-                     "tap_matmul_both_ms": round(matmul_ms, 2), "tap_matmul_gflop_per_s": round(gflop / matmul_ms * 1e3, 1)})
+    with tempfile.TemporaryDirectory(prefix="pac-forms-") as tmp:
+        for level in range(len(channels) - 1, -1, -1):
+            c, s = channels[level], size // 2 ** level
+            weight = (rng.standard_normal((c, c, 3, 3)) * 0.05).astype(np.float32)
+            mask = rng.random((1, 9, s, s), dtype=np.float32)
+            deform_ms = 2 * _kernel_ms(deformconv_pac_model(weight, np.zeros(c), mask), Path(tmp) / "d.onnx",
+                                       threads, runs)
+            matmul_ms = 2 * _kernel_ms(tap_matmul_model(c, s * s), Path(tmp) / "m.onnx", threads, runs)
+            gflop = 2 * 2 * 9 * c * c * s * s / 1e9  # two directions, multiply-add = 2 flops
+            rows.append({"level": level, "channels": c, "size": f"{s}x{s}",
+                         "deformconv_both_ms": round(deform_ms, 2), "tap_matmul_both_ms": round(matmul_ms, 2),
+                         "tap_matmul_gflop_per_s": round(gflop / matmul_ms * 1e3, 1)})
     return rows

@@ -7,8 +7,8 @@ Per frame it writes, under ``out_dir``:
   scale-ambiguous like the model's output;
   ``depth/<name>.exr`` (float32 cm, one channel ``Z``) with ``exr=True``;
 - ``lumen/<name>.png``: 8-bit mask, 255 = lumen, 0 = wall;
-- ``overlay/<name>.png``: the frame with lumen tinted green, the image centre (white cross), the lumen
-  centre (red dot) and the steering direction (yellow line from the centre to the lumen centre);
+- ``overlay/<name>.png``: the frame with lumen tinted green, the steering origin (white cross), the
+  lumen centre (red dot) and the steering direction (yellow line from the origin to the lumen centre);
 - one line in ``lumen.csv`` and ``lumen.jsonl`` (see :data:`COLUMNS`).
 
 Conventions (pixel centres at integer coordinates, x = column, y = row, y pointing down):
@@ -16,10 +16,15 @@ Conventions (pixel centres at integer coordinates, x = column, y = row, y pointi
 - lumen centre: centroid of the largest 8-connected lumen region (``skimage.measure``), in the
   ORIGINAL frame's pixels; ``area_px`` its pixel count, ``area_frac`` that over H*W;
 - ``confidence``: mean lumen probability over that region's pixels (in [0.5, 1]);
-- steering: ``v = (centre_x - (W-1)/2, centre_y - (H-1)/2)``; ``steer_x, steer_y = v / |v|`` (image
+- steering origin ``(o_x, o_y)``: the image centre ``((W-1)/2, (H-1)/2)`` by default, or the camera's
+  principal point (``principal_point``, ``--principal-point CX CY``, in the input frames' pixels): the
+  point the optical axis goes through, which is where the tip points. On a camera whose principal
+  point is off the image centre (a real endoscope's often is), steering from the image centre is
+  biased by that shift.
+- steering: ``v = (centre_x - o_x, centre_y - o_y)``; ``steer_x, steer_y = v / |v|`` (image
   axes, y down); ``steer_angle_deg = atan2(-v_y, v_x)`` in degrees, in (-180, 180]: 0 = right,
   90 = up, -90 = down, 180 = left (counter-clockwise positive as seen on screen); ``offset_px = |v|``.
-  A centre exactly at the image centre gives steer 0, 0 and a null angle.
+  A centre exactly at the origin gives steer 0, 0 and a null angle.
 - A frame with no lumen pixel has ``lumen_found = false`` and nulls for every lumen field.
 
 A single-task export works too: a depth-only model gets its lumen from the predicted depth by the
@@ -207,9 +212,18 @@ def prob_back(prob: np.ndarray, height: int, width: int) -> np.ndarray:
 # lumen centre and steering
 
 
-def steering(cx: float, cy: float, width: int, height: int) -> dict:
-    """Unit vector and angle from the image centre ((W-1)/2, (H-1)/2) to (cx, cy); see the module doc."""
-    vx, vy = cx - (width - 1) / 2.0, cy - (height - 1) / 2.0
+def steering_origin(width: int, height: int, principal_point: Optional[tuple[float, float]] = None) -> tuple[float, float]:
+    """Where steering starts, in pixels (x, y): ``principal_point`` when given, else the image centre."""
+    if principal_point is None:
+        return (width - 1) / 2.0, (height - 1) / 2.0
+    return float(principal_point[0]), float(principal_point[1])
+
+
+def steering(cx: float, cy: float, width: int, height: int,
+             principal_point: Optional[tuple[float, float]] = None) -> dict:
+    """Unit vector and angle from the steering origin (:func:`steering_origin`) to (cx, cy); see the module doc."""
+    ox, oy = steering_origin(width, height, principal_point)
+    vx, vy = cx - ox, cy - oy
     norm = math.hypot(vx, vy)
     if norm == 0.0:
         return {"steer_x": 0.0, "steer_y": 0.0, "steer_angle_deg": None, "offset_px": 0.0}
@@ -219,10 +233,12 @@ def steering(cx: float, cy: float, width: int, height: int) -> dict:
     return {"steer_x": vx / norm, "steer_y": vy / norm, "steer_angle_deg": angle, "offset_px": norm}
 
 
-def lumen_centre(mask: np.ndarray, prob: Optional[np.ndarray] = None) -> dict:
+def lumen_centre(mask: np.ndarray, prob: Optional[np.ndarray] = None,
+                 principal_point: Optional[tuple[float, float]] = None) -> dict:
     """Centre of the largest 8-connected region of ``mask`` (H, W) bool, with area, confidence, steering.
 
     ``prob`` (H, W): lumen probability, for the confidence (its mean over the region); None -> null.
+    ``principal_point`` (x, y) pixels: the steering origin (default: the image centre).
     Returns the lumen fields of :data:`COLUMNS` (nulls and ``lumen_found = False`` for an empty mask).
     """
     from skimage.measure import label, regionprops
@@ -246,7 +262,7 @@ def lumen_centre(mask: np.ndarray, prob: Optional[np.ndarray] = None) -> dict:
         conf = float(np.asarray(prob)[labels == best.label].mean())
     return {"lumen_found": True, "centre_x": cx, "centre_y": cy, "area_px": int(best.area),
             "area_frac": float(best.area) / (height * width), "confidence": conf,
-            **steering(cx, cy, width, height), "regions": len(regions)}
+            **steering(cx, cy, width, height, principal_point), "regions": len(regions)}
 
 
 def lumen_from_depth(depth: np.ndarray, percentile: float = LUMEN_PERCENTILE) -> np.ndarray:
@@ -266,8 +282,10 @@ def lumen_from_depth(depth: np.ndarray, percentile: float = LUMEN_PERCENTILE) ->
 # outputs
 
 
-def overlay(frame: np.ndarray, mask: np.ndarray, centre: dict) -> np.ndarray:
-    """uint8 (H, W, 3): frame with lumen tinted green, centre cross, lumen centre dot and steering line."""
+def overlay(frame: np.ndarray, mask: np.ndarray, centre: dict,
+            principal_point: Optional[tuple[float, float]] = None) -> np.ndarray:
+    """uint8 (H, W, 3): frame with lumen tinted green, a cross at the steering origin, lumen centre dot
+    and steering line."""
     from skimage.draw import disk, line
 
     height, width = mask.shape
@@ -275,7 +293,7 @@ def overlay(frame: np.ndarray, mask: np.ndarray, centre: dict) -> np.ndarray:
     green = np.array([0.0, 255.0, 0.0], np.float32)
     img[mask] = 0.6 * img[mask] + 0.4 * green
     img = img.round().astype(np.uint8)
-    icx, icy = (width - 1) / 2.0, (height - 1) / 2.0
+    icx, icy = steering_origin(width, height, principal_point)
     arm = max(2, min(height, width) // 20)
     rr, cc = line(int(round(icy)), int(round(icx)) - arm, int(round(icy)), int(round(icx)) + arm)
     rr2, cc2 = line(int(round(icy)) - arm, int(round(icx)), int(round(icy)) + arm, int(round(icx)))
@@ -373,7 +391,8 @@ class FramePrediction:
 
     ``frame`` (H, W, 3) float32 in [0, 1] (for the overlay); ``depth`` (H, W) cm or None (lumen-only
     model); ``mask`` (H, W) bool lumen; ``row`` the :data:`COLUMNS` values (and, with reference depth,
-    :data:`REFERENCE_COLUMNS`); ``index`` the frame's 0-based position in the input.
+    :data:`REFERENCE_COLUMNS`); ``index`` the frame's 0-based position in the input; ``principal_point``
+    the steering origin it was given (None: the image centre).
     """
 
     index: int
@@ -382,14 +401,17 @@ class FramePrediction:
     depth: Optional[np.ndarray]
     mask: np.ndarray
     row: dict
+    principal_point: Optional[tuple[float, float]] = None
 
 
 def frame_prediction(index: int, name: str, source: str, frame: np.ndarray, depth: Optional[np.ndarray],
-                     lumen_prob: Optional[np.ndarray]) -> FramePrediction:
+                     lumen_prob: Optional[np.ndarray],
+                     principal_point: Optional[tuple[float, float]] = None) -> FramePrediction:
     """The per-frame step, pure: model-size outputs -> frame-size depth, lumen mask, centre and steering.
 
     ``depth`` (h, w) cm and ``lumen_prob`` (h, w) lumen probability at the model's size (either may be
-    None, not both); ``frame`` (H, W, 3). A depth-only model gets its lumen by the training data's rule
+    None, not both); ``frame`` (H, W, 3); ``principal_point``: the steering origin (frame pixels, x, y;
+    default the image centre). A depth-only model gets its lumen by the training data's rule
     on the predicted depth (no confidence).
     """
     height, width = frame.shape[:2]
@@ -401,9 +423,9 @@ def frame_prediction(index: int, name: str, source: str, frame: np.ndarray, dept
         p, mask = None, lumen_from_depth(d)
     else:
         raise ValueError("frame_prediction: needs the depth or the lumen probability")
-    centre = lumen_centre(mask, p)
+    centre = lumen_centre(mask, p, principal_point)
     row = {"frame": name, "source": source, "width": width, "height": height, **centre}
-    return FramePrediction(index, name, frame, d, mask, row)
+    return FramePrediction(index, name, frame, d, mask, row, principal_point)
 
 
 class BatchPredictor:
@@ -411,8 +433,9 @@ class BatchPredictor:
     each, with one onnxruntime call for the batch. Keeps the time inside onnxruntime per batch
     (``inference_s``) and the number of frames with a lumen (``frames_with_lumen``)."""
 
-    def __init__(self, model: OnnxModel):
+    def __init__(self, model: OnnxModel, principal_point: Optional[tuple[float, float]] = None):
         self.model = model
+        self.principal_point = principal_point
         self.inference_s: list[float] = []
         self.frames_with_lumen = 0
 
@@ -426,7 +449,7 @@ class BatchPredictor:
         for k, (index, name, source, frame) in enumerate(items):
             pred = frame_prediction(index, name, source, frame,
                                     out["depth"][k, 0] if "depth" in out else None,
-                                    out["lumen"][k, 1] if "lumen" in out else None)
+                                    out["lumen"][k, 1] if "lumen" in out else None, self.principal_point)
             self.frames_with_lumen += bool(pred.row["lumen_found"])
             preds.append(pred)
         return preds
@@ -504,7 +527,7 @@ class PredictionWriter:
             if self.exr:
                 write_exr(out / "depth" / f"{name}.exr", pred.depth.astype(np.float32)[..., None])
         write_png(out / "lumen" / f"{name}.png", (pred.mask.astype(np.uint8) * 255)[..., None])
-        write_png(out / "overlay" / f"{name}.png", overlay(pred.frame, pred.mask, pred.row))
+        write_png(out / "overlay" / f"{name}.png", overlay(pred.frame, pred.mask, pred.row, pred.principal_point))
         self._csv_line([_csv_value(pred.row.get(c)) for c in self.columns])
         self.jsonl_out.write(json.dumps({c: pred.row.get(c) for c in self.columns}) + "\n")
 
@@ -528,13 +551,15 @@ LATENCY_DEFINITION = ("per frame: decoding it plus processing its batch (resizin
 
 def predict(model_path: Path, input_path: Path, out_dir: Optional[Path] = None, *, exr: bool = False,
             batch_size: int = 1, reference_depth: Optional[Path] = None, threads: Optional[int] = None,
-            progress: bool = True, write: bool = True, queue_size: int = 8) -> dict:
+            progress: bool = True, write: bool = True, queue_size: int = 8,
+            principal_point: Optional[tuple[float, float]] = None) -> dict:
     """Run the model on every frame of ``input_path`` and write the outputs listed in the module doc.
 
     Decoding, inference and writing overlap (:func:`softennet.pipeline.run_stream`: bounded queues of
     ``queue_size`` frames, output order = input order). ``write=False`` writes no per-frame file and
     measures decoding, inference and steering alone; ``predict.json`` is still written when ``out_dir``
-    is given. ``reference_depth``: a folder of ground-truth depth images (``*Depth_NNNN*``, matched to
+    is given. ``principal_point`` (x, y) in the input frames' pixels: the steering origin (default:
+    each frame's centre). ``reference_depth``: a folder of ground-truth depth images (``*Depth_NNNN*``, matched to
     frames by the last number in the name, or the frame index for video); adds ground-truth lumen
     centres (the training data's rule) and the centre error in pixels. Returns the summary of
     ``predict.json``: frames/s, per-frame latency p50/p95 (:data:`LATENCY_DEFINITION`), time in
@@ -545,6 +570,8 @@ def predict(model_path: Path, input_path: Path, out_dir: Optional[Path] = None, 
 
     if batch_size < 1:
         raise UserError(f"--batch-size must be >= 1, got {batch_size}")
+    if principal_point is not None and not (len(principal_point) == 2 and all(map(math.isfinite, principal_point))):
+        raise UserError(f"--principal-point: expected two finite numbers CX CY (pixels), got {principal_point}")
     if write and out_dir is None:
         raise UserError("predict: an output folder (--out) is needed unless nothing is written (--no-write)")
     # onnxruntime's idle threads sleep instead of spinning: the decoder and writer threads share the cores
@@ -553,7 +580,7 @@ def predict(model_path: Path, input_path: Path, out_dir: Optional[Path] = None, 
     scorer = ReferenceScorer(reference_depth, kind) if reference_depth is not None else None
     columns = COLUMNS + (REFERENCE_COLUMNS if scorer is not None else ())
     writer = PredictionWriter(out_dir, columns, "depth" in model.outputs, exr) if write else None
-    predictor = BatchPredictor(model)
+    predictor = BatchPredictor(model, principal_point)
     try:
         with _progress(progress) as bar:
             task = bar.add_task(f"predict {Path(input_path).name}", total=total)
@@ -567,6 +594,9 @@ def predict(model_path: Path, input_path: Path, out_dir: Optional[Path] = None, 
             writer.abort()
         raise
     summary = _summary(model, Path(input_path), kind, stats, predictor, batch_size, queue_size, write)
+    summary["steering_origin"] = ({"x": float(principal_point[0]), "y": float(principal_point[1]),
+                                   "source": "principal point (--principal-point)"} if principal_point is not None
+                                  else {"source": "image centre ((W-1)/2, (H-1)/2) of each frame"})
     if scorer is not None:
         summary["reference"] = scorer.summary()
     if out_dir is not None:
@@ -612,7 +642,7 @@ def _summary(model: OnnxModel, input_path: Path, kind: str, stats, predictor: Ba
         "lumen_png": "255 = lumen, 0 = wall",
         "lumen_source": "model" if "lumen" in model.outputs else
                         f"depth-only model: predicted depth >= its {LUMEN_PERCENTILE:g}th percentile (no confidence)",
-        "steering": "unit vector (image axes, y down) from ((W-1)/2, (H-1)/2) to the lumen centre; "
+        "steering": "unit vector (image axes, y down) from the steering origin to the lumen centre; "
                     "angle = atan2(-dy, dx) in degrees: 0 right, 90 up, 180 left, -90 down",
         "confidence": "mean lumen probability over the largest lumen region",
     }

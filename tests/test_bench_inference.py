@@ -37,8 +37,8 @@ def test_deformconv_with_zero_offsets_and_kernel_mask_is_pac():
     x, g = torch.randn(1, c, h, w), torch.randn(1, 5, h, w) * 0.7
     weight, bias = torch.randn(c, c, 3, 3) * 0.2, torch.randn(c)
     mask = _kernel_maps_rows(g, 3)  # (1, 9, H, W), tap dy * 3 + dx
-    session = make_session(deformconv_pac_model(weight.numpy(), bias.numpy(), h, w).SerializeToString(), 1)
-    got = session.run(None, {"x": x.numpy(), "mask": mask.numpy()})[0]
+    session = make_session(deformconv_pac_model(weight.numpy(), bias.numpy(), mask.numpy()).SerializeToString(), 1)
+    got = session.run(None, {"x": x.numpy()})[0]
     want = pac_conv2d_unfold(x, g, weight, bias).numpy()
     assert got.shape == (1, c, h, w)
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)

@@ -374,3 +374,36 @@ def test_frame_prediction_is_pure_and_maps_back_to_the_frame():
     assert np.array_equal(frame, np.zeros((8, 12, 3), np.float32))  # inputs untouched
     with pytest.raises(ValueError, match="needs the depth or the lumen"):
         frame_prediction(0, "f", "src", frame, None, None)
+
+
+def test_steering_from_the_principal_point():
+    """With a principal point the vector starts there, not at the image centre: a lumen centred in the
+    image but left of an off-centre principal point steers left."""
+    from softennet.predict import steering_origin
+
+    assert steering_origin(9, 5) == (4.0, 2.0) and steering_origin(9, 5, (6.5, 1.0)) == (6.5, 1.0)
+    s = steering(4.0, 2.0, 9, 5, principal_point=(6.5, 2.0))
+    assert s["steer_angle_deg"] == pytest.approx(180.0) and s["offset_px"] == pytest.approx(2.5)
+    assert steering(6.5, 1.0, 9, 5, (6.5, 1.0))["steer_angle_deg"] is None
+
+
+def test_predict_steers_from_the_given_principal_point(model, frames, tmp_path, capsys):
+    from softennet.cli import main
+
+    out = tmp_path / "out"
+    pp = (20.0, 10.0)
+    summary = predict(model, frames, out, progress=False, principal_point=pp)
+    assert summary["steering_origin"] == {"x": 20.0, "y": 10.0, "source": "principal point (--principal-point)"}
+    rows, lines, _ = read_rows(out)
+    j1 = lines[0]
+    vx, vy = j1["centre_x"] - pp[0], j1["centre_y"] - pp[1]
+    assert j1["offset_px"] == pytest.approx(math.hypot(vx, vy))
+    assert j1["steer_angle_deg"] == pytest.approx(math.degrees(math.atan2(-vy, vx)))
+    # the overlay's white cross marks the principal point, not the image centre
+    ov = read_image(out / "overlay" / "f_0001.png")
+    assert tuple(ov[10, 19]) == (255, 255, 255) and tuple(ov[16, 15]) != (255, 255, 255)
+    default = predict(model, frames, tmp_path / "plain", progress=False)
+    assert default["steering_origin"]["source"].startswith("image centre")
+    assert main(["predict", str(model), str(frames), "--out", str(tmp_path / "bad"),
+                 "--principal-point", "nan", "3", "--quiet"]) == 2
+    assert "--principal-point: expected two finite numbers" in capsys.readouterr().err

@@ -14,7 +14,8 @@ def _run(args: argparse.Namespace) -> int:
 
     summary = predict(args.model, args.input, args.out, exr=args.exr, batch_size=args.batch_size,
                       reference_depth=args.reference_depth, threads=args.threads, progress=not args.quiet,
-                      write=not args.no_write, queue_size=args.queue_size)
+                      write=not args.no_write, queue_size=args.queue_size,
+                      principal_point=tuple(args.principal_point) if args.principal_point else None)
     if args.json:
         print(json.dumps(summary, indent=2, sort_keys=True))
     else:
@@ -56,6 +57,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="frames held between decoding, inference and writing (default 8)")
     p.add_argument("--reference-depth", type=Path, help="folder of ground-truth depth (Depth_NNNN.png): "
                    "adds ground-truth lumen centres and the centre error in pixels")
+    p.add_argument("--principal-point", type=float, nargs=2, metavar=("CX", "CY"),
+                   help="the camera's principal point in the input frames' pixels (x = column, y = row): "
+                   "steering starts there instead of at the image centre")
     p.add_argument("--threads", type=int, help="onnxruntime intra-op threads (default: all cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
