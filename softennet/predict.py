@@ -500,7 +500,10 @@ class ReferenceScorer:
 class PredictionWriter:
     """Writes each :class:`FramePrediction` under ``out_dir`` (see the module doc): the per-frame PNGs
     (and EXR) at once, the lines of ``lumen.csv`` and ``lumen.jsonl`` into temp files renamed into
-    place by :meth:`commit` (:meth:`abort` removes them), so a failed run leaves no half line file."""
+    place by :meth:`commit` (:meth:`abort` removes them), so a failed run leaves no half line file.
+    :meth:`commit` also removes the per-frame images an earlier call left in ``depth/``, ``lumen/`` and
+    ``overlay/`` for frames this call did not write (``removed_stale``), so the folders match the line
+    files; a failed call removes nothing."""
 
     def __init__(self, out_dir: Path, columns: tuple[str, ...], depth: bool, exr: bool = False):
         self.out_dir, self.columns, self.depth, self.exr = Path(out_dir), columns, depth, exr
@@ -511,6 +514,8 @@ class PredictionWriter:
         self._buf = io.StringIO()
         self._csv = csv.writer(self._buf, lineterminator="\n")
         self._csv_line(columns)
+        self.written: set[str] = set()
+        self.removed_stale = 0
 
     def _csv_line(self, values) -> None:
         self._buf.seek(0)
@@ -522,6 +527,7 @@ class PredictionWriter:
         from softennet.data.images import write_exr, write_png
 
         out, name = self.out_dir, pred.name
+        self.written.add(name)
         if self.depth and pred.depth is not None:
             write_png(out / "depth" / f"{name}.png", encode_depth(pred.depth)[..., None])
             if self.exr:
@@ -534,6 +540,13 @@ class PredictionWriter:
     def commit(self) -> None:
         self.csv_out.commit()
         self.jsonl_out.commit()
+        for sub in ("depth", "lumen", "overlay"):
+            folder = self.out_dir / sub
+            stale = [f for f in folder.glob("*") if f.suffix in (".png", ".exr") and f.stem not in self.written] \
+                if folder.is_dir() else []
+            for f in stale:
+                f.unlink()
+            self.removed_stale += len(stale)
 
     def abort(self) -> None:
         self.csv_out.abort()
@@ -599,6 +612,8 @@ def predict(model_path: Path, input_path: Path, out_dir: Optional[Path] = None, 
                                   else {"source": "image centre ((W-1)/2, (H-1)/2) of each frame"})
     if scorer is not None:
         summary["reference"] = scorer.summary()
+    if writer is not None:
+        summary["stale_files_removed"] = writer.removed_stale
     if out_dir is not None:
         atomic_write_json(Path(out_dir) / "predict.json", summary)
     return summary
@@ -665,8 +680,7 @@ class _NoProgress:
 def _progress(enabled: bool):
     if not enabled:
         return _NoProgress()
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+    from softennet.bars import progress_bar
 
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=Console(stderr=True))
+    return progress_bar(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())

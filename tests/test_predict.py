@@ -407,3 +407,20 @@ def test_predict_steers_from_the_given_principal_point(model, frames, tmp_path, 
     assert main(["predict", str(model), str(frames), "--out", str(tmp_path / "bad"),
                  "--principal-point", "nan", "3", "--quiet"]) == 2
     assert "--principal-point: expected two finite numbers" in capsys.readouterr().err
+
+
+def test_a_second_call_into_the_same_folder_leaves_no_frame_of_the_first(model, frames, tmp_path):
+    """The line files are replaced by each call; the per-frame images of frames the new call does not
+    have (an earlier, longer input) are removed with them, and nothing else is touched."""
+    out = tmp_path / "out"
+    predict(model, frames, out, progress=False)
+    (out / "notes.txt").write_text("mine")
+    one = tmp_path / "one"
+    one.mkdir()
+    (one / "f_0002.png").write_bytes((frames / "f_0002.png").read_bytes())
+    summary = predict(model, one, out, progress=False)
+    assert summary["stale_files_removed"] == 2 * 3  # f_0001 and f_0003 in depth/, lumen/, overlay/
+    for sub in ("depth", "lumen", "overlay"):
+        assert sorted(p.name for p in (out / sub).iterdir()) == ["f_0002.png"]
+    assert [r["frame"] for r in read_rows(out)[0]] == ["f_0002"]
+    assert (out / "notes.txt").read_text() == "mine"

@@ -52,13 +52,14 @@ class _StoreProgress:
         self.bar = self.task = None
 
     def __call__(self) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
+        from softennet.bars import progress_bar
 
         info = self.store.progress(self.run_id) or {}
         if not info.get("total_steps"):
             return
         if self.bar is None:
-            self.bar = Progress(TextColumn("[bold]train[/] ep {task.fields[epoch]}"), BarColumn(),
+            self.bar = progress_bar(TextColumn("[bold]train[/] ep {task.fields[epoch]}"), BarColumn(),
                                 MofNCompleteColumn(), TimeRemainingColumn(), TextColumn("{task.fields[rate]}"))
             self.task = self.bar.add_task("train", total=info["total_steps"], epoch=0, rate="")
             self.bar.start()

@@ -242,8 +242,7 @@ def _extra_tables(spec, root: Path) -> list[Table]:
 
 def _figures(report: Report, specs, located_by_table, fig_dir: Path, reference: dict, qualitative_frames: int,
              strict: bool, log) -> None:
-    from rich.console import Console
-    from rich.progress import Progress
+    from softennet.bars import progress_bar
 
     from softennet.report import figures as fig
 
@@ -276,7 +275,7 @@ def _figures(report: Report, specs, located_by_table, fig_dir: Path, reference: 
             report.warnings.append(msg)
             warnings.warn(msg, MissingRunWarning, stacklevel=3)
     seen_paths = set()
-    with Progress(transient=True, console=Console(stderr=True)) as progress:
+    with progress_bar(transient=True) as progress:
         task = progress.add_task("figures", total=len(jobs) + (qual is not None))
         for caption, job in jobs:
             path = job()

@@ -262,9 +262,10 @@ def _fmt_rows(rows: np.ndarray, digits: int) -> str:
 
 
 def _progress(enabled: bool):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
+    from softennet.bars import progress_bar
 
-    return Progress(TextColumn("[bold]phantom[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
+    return progress_bar(TextColumn("[bold]phantom[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
                     TimeRemainingColumn(), disable=not enabled, transient=False)
 
 
