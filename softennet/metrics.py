@@ -367,11 +367,10 @@ class _Bar:
         self.bar = None
         self.own = False
         if progress is True:
-            from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
-            from softennet.bars import progress_bar
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-            self.bar = progress_bar(TextColumn(f"[bold]eval[/] {label}"), BarColumn(), MofNCompleteColumn(),
-                                    TimeRemainingColumn())
+            self.bar = Progress(TextColumn(f"[bold]eval[/] {label}"), BarColumn(), MofNCompleteColumn(),
+                                TimeRemainingColumn())
             self.bar.start()
             self.own = True
         elif progress is not None and progress is not False and hasattr(progress, "add_task"):

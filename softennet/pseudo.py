@@ -207,10 +207,9 @@ class _bar:
 
     def __enter__(self):
         if self.progress is None or self.progress is True:
-            from rich.progress import BarColumn, MofNCompleteColumn, TextColumn
-            from softennet.bars import progress_bar
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-            self.bar = progress_bar(TextColumn("[bold]pseudo-labels[/]"), BarColumn(), MofNCompleteColumn())
+            self.bar = Progress(TextColumn("[bold]pseudo-labels[/]"), BarColumn(), MofNCompleteColumn())
             self.task = self.bar.add_task("labels", total=self.total)
             self.bar.start()
         return self.advance

@@ -330,17 +330,3 @@ def test_kernel_builds_where_a_compiler_is_present():
         pytest.skip("ninja is not installed")
     assert pac_cpu.kernel() is not None
 
-
-def test_kernel_source_is_compiled_from_a_path_fixed_by_its_content(tmp_path):
-    """torch's build file records the source path: building from a copy in the build folder means a
-    second checkout (or a test's copy of the tree) with the same code reuses the library instead of
-    rebuilding it."""
-    import os
-
-    first = pac_cpu._stable_source(tmp_path)
-    assert first == tmp_path / "pac_cpu.cpp" and first.read_bytes() == pac_cpu.SOURCE.read_bytes()
-    os.utime(first, (1, 1))
-    assert pac_cpu._stable_source(tmp_path) == first and first.stat().st_mtime == 1  # not rewritten
-    first.write_text("stale")
-    assert pac_cpu._stable_source(tmp_path).read_bytes() == pac_cpu.SOURCE.read_bytes()
-    assert not list(tmp_path.glob(".*.tmp"))

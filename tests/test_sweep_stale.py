@@ -29,8 +29,10 @@ def copy(tmp_path, monkeypatch):
     subprocess.run([*git, "add", "-A"], check=True)
     subprocess.run([*git, "commit", "-qm", "copy"], check=True)
     commit = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    # the eager PAC: the fused kernel's build records its source path, so the copy's would rebuild it
+    # (about a minute), and the suite's next process at the repository's path again
     env = {**os.environ, "PYTHONPATH": str(root), "SOFTENNET_CACHE": str(tmp_path / "cache"), "PYTHONUNBUFFERED": "1",
-           "OMP_NUM_THREADS": "1"}
+           "OMP_NUM_THREADS": "1", "SOFTENNET_PAC_KERNEL": "eager"}
     env.pop("RAY_ADDRESS", None)
     return root, env, commit
 

@@ -195,9 +195,9 @@ def verify_sequences(seqs: list[Sequence], progress: bool = True) -> None:
         for s in seqs:
             verify_sequence(s)
         return
-    from softennet.bars import progress_bar
+    from rich.progress import Progress
 
-    with progress_bar(transient=True) as bar:
+    with Progress(transient=True) as bar:
         task = bar.add_task("checking frames", total=sum(len(s) for s in seqs))
         for s in seqs:
             bar.update(task, description=f"checking {s.name}")

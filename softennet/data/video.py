@@ -265,10 +265,9 @@ def _move_into_place(tmp: Path, final: Path) -> None:
 
 
 def _progress(enabled: bool):
-    from rich.progress import MofNCompleteColumn, TextColumn, TimeElapsedColumn
-    from softennet.bars import progress_bar
+    from rich.progress import MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    return progress_bar(TextColumn("{task.description}"), MofNCompleteColumn(), TimeElapsedColumn(),
+    return Progress(TextColumn("{task.description}"), MofNCompleteColumn(), TimeElapsedColumn(),
                     disable=not enabled, transient=True)
 
 

@@ -56,28 +56,12 @@ def _build_name() -> str:
     return f"softennet_pac_cpu_{digest.hexdigest()[:12]}"
 
 
-def _build_dir(cpp_extension, name: str) -> Path:
-    """Where the library is built and cached: torch's extension cache (``$TORCH_EXTENSIONS_DIR``, a
-    private helper of torch's), else the user's cache folder."""
-    try:
+def _is_built(cpp_extension, name: str) -> bool:
+    try:  # torch's own cache location (a private helper: only used to decide whether to print)
         build_dir = Path(cpp_extension._get_build_directory(name, verbose=False))
     except Exception:
-        build_dir = Path.home() / ".cache" / "softennet" / name
-    build_dir.mkdir(parents=True, exist_ok=True)
-    return build_dir
-
-
-def _stable_source(build_dir: Path) -> Path:
-    """The source, copied into the build folder. torch's build file records the source's path, and a
-    different path (another checkout, a test's copy of the tree, an installed package) rewrites it and
-    triggers a full rebuild (about a minute) even for identical code; the copy's path is fixed by the
-    build name, which hashes the content."""
-    target = build_dir / SOURCE.name
-    if not target.is_file() or target.read_bytes() != SOURCE.read_bytes():
-        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-        tmp.write_bytes(SOURCE.read_bytes())
-        os.replace(tmp, target)
-    return target
+        return False
+    return any(build_dir.glob(f"{name}*.so"))
 
 
 @functools.lru_cache(maxsize=None)
@@ -88,13 +72,12 @@ def kernel():
     from torch.utils import cpp_extension
 
     name = _build_name()
+    if not _is_built(cpp_extension, name):
+        print("softennet: building the fused PAC CPU kernel (once per machine, about a minute)",
+              file=sys.stderr, flush=True)
     try:
-        build_dir = _build_dir(cpp_extension, name)
-        if not any(build_dir.glob(f"{name}*.so")):
-            print("softennet: building the fused PAC CPU kernel (once per machine, about a minute)",
-                  file=sys.stderr, flush=True)
-        return cpp_extension.load(name=name, sources=[str(_stable_source(build_dir))], extra_cflags=CFLAGS,
-                                  extra_ldflags=["-fopenmp"], build_directory=str(build_dir), verbose=False)
+        return cpp_extension.load(name=name, sources=[str(SOURCE)], extra_cflags=CFLAGS,
+                                  extra_ldflags=["-fopenmp"], verbose=False)
     except Exception as exc:  # no compiler / ninja, or a failed build: the eager form still works
         warnings.warn(f"softennet: the fused PAC CPU kernel could not be built ({type(exc).__name__}: "
                       f"{str(exc).strip().splitlines()[-1] if str(exc).strip() else exc}); using the eager "
