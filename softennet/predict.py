@@ -608,7 +608,7 @@ def predict(model_path: Path, input_path: Path, out_dir: Optional[Path] = None, 
         raise
     summary = _summary(model, Path(input_path), kind, stats, predictor, batch_size, queue_size, write)
     summary["steering_origin"] = ({"x": float(principal_point[0]), "y": float(principal_point[1]),
-                                   "source": "principal point (--principal-point)"} if principal_point is not None
+                                   "source": "the camera's principal point (given)"} if principal_point is not None
                                   else {"source": "image centre ((W-1)/2, (H-1)/2) of each frame"})
     if scorer is not None:
         summary["reference"] = scorer.summary()

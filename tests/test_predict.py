@@ -393,7 +393,7 @@ def test_predict_steers_from_the_given_principal_point(model, frames, tmp_path, 
     out = tmp_path / "out"
     pp = (20.0, 10.0)
     summary = predict(model, frames, out, progress=False, principal_point=pp)
-    assert summary["steering_origin"] == {"x": 20.0, "y": 10.0, "source": "principal point (--principal-point)"}
+    assert summary["steering_origin"] == {"x": 20.0, "y": 10.0, "source": "the camera's principal point (given)"}
     rows, lines, _ = read_rows(out)
     j1 = lines[0]
     vx, vy = j1["centre_x"] - pp[0], j1["centre_y"] - pp[1]
@@ -424,3 +424,23 @@ def test_a_second_call_into_the_same_folder_leaves_no_frame_of_the_first(model, 
         assert sorted(p.name for p in (out / sub).iterdir()) == ["f_0002.png"]
     assert [r["frame"] for r in read_rows(out)[0]] == ["f_0002"]
     assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_predict_takes_the_principal_point_from_a_camera_file(model, frames, tmp_path, capsys):
+    from softennet.cli import main
+
+    cam = tmp_path / "cam.txt"
+    cam.write_text("30 0 20.5\n0 30 9.25\n0 0 1\n")
+    out = tmp_path / "out"
+    assert main(["predict", str(model), str(frames), "--out", str(out), "--camera", str(cam), "--quiet"]) == 0
+    info = json.loads((out / "predict.json").read_text())
+    assert (info["steering_origin"]["x"], info["steering_origin"]["y"]) == (20.5, 9.25)
+    capsys.readouterr()
+    assert main(["predict", str(model), str(frames), "--out", str(out), "--camera", str(tmp_path / "none.txt"),
+                 "--quiet"]) == 2
+    assert "none.txt: file not found" in capsys.readouterr().err
+    cam.write_text("1 2 3\n")
+    assert main(["predict", str(model), str(frames), "--out", str(out), "--camera", str(cam), "--quiet"]) == 2
+    assert "cam.txt: expected a 3x3 intrinsic matrix" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # one origin or the other
+        main(["predict", str(model), str(frames), "--camera", str(cam), "--principal-point", "1", "2"])

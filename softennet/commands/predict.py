@@ -9,13 +9,26 @@ import json
 from pathlib import Path
 
 
+def _principal_point(args: argparse.Namespace):
+    """(cx, cy) from --principal-point or from the --camera file's intrinsic matrix; None: neither."""
+    if args.camera is None:
+        return tuple(args.principal_point) if args.principal_point else None
+    from softennet.data.readers import read_cam_txt
+    from softennet.errors import UserError
+
+    if not args.camera.is_file():
+        raise UserError(f"--camera {args.camera}: file not found (expected a cam.txt: a 3x3 intrinsic matrix)")
+    cam = read_cam_txt(args.camera)
+    return float(cam[2]), float(cam[3])
+
+
 def _run(args: argparse.Namespace) -> int:
     from softennet.predict import predict
 
     summary = predict(args.model, args.input, args.out, exr=args.exr, batch_size=args.batch_size,
                       reference_depth=args.reference_depth, threads=args.threads, progress=not args.quiet,
                       write=not args.no_write, queue_size=args.queue_size,
-                      principal_point=tuple(args.principal_point) if args.principal_point else None)
+                      principal_point=_principal_point(args))
     if args.json:
         print(json.dumps(summary, indent=2, sort_keys=True))
     else:
@@ -57,9 +70,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="frames held between decoding, inference and writing (default 8)")
     p.add_argument("--reference-depth", type=Path, help="folder of ground-truth depth (Depth_NNNN.png): "
                    "adds ground-truth lumen centres and the centre error in pixels")
-    p.add_argument("--principal-point", type=float, nargs=2, metavar=("CX", "CY"),
-                   help="the camera's principal point in the input frames' pixels (x = column, y = row): "
-                   "steering starts there instead of at the image centre")
+    origin = p.add_mutually_exclusive_group()
+    origin.add_argument("--principal-point", type=float, nargs=2, metavar=("CX", "CY"),
+                        help="the camera's principal point in the input frames' pixels (x = column, "
+                        "y = row): steering starts there instead of at the image centre")
+    origin.add_argument("--camera", type=Path, metavar="CAM_TXT",
+                        help="a cam.txt (3x3 intrinsic matrix in the input frames' pixels): steering "
+                        "starts at its principal point (cx, cy); instead of --principal-point")
     p.add_argument("--threads", type=int, help="onnxruntime intra-op threads (default: all cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
