@@ -20,9 +20,10 @@ def test_every_benchmark_has_a_quick_mode_test():
 
     assert set(discover()) == set(QUICK_TESTS)
     here = Path(__file__).parent
+    assert "quick_benchmarks(*LIGHT)" in (here / "test_benchmarks.py").read_text()
     for name, file in QUICK_TESTS.items():
-        assert f'quick_benchmarks("{name}"' in (here / file).read_text() or (
-            file == "test_benchmarks.py" and name in LIGHT), (name, file)
+        if name not in LIGHT:
+            assert f'quick_benchmarks("{name}")' in (here / file).read_text(), (name, file)
 
 
 def test_light_benchmarks_run_in_quick_mode(quick_benchmarks):

@@ -329,4 +329,3 @@ def test_kernel_builds_where_a_compiler_is_present():
     except RuntimeError:
         pytest.skip("ninja is not installed")
     assert pac_cpu.kernel() is not None
-

@@ -60,7 +60,7 @@ class _StoreProgress:
             return
         if self.bar is None:
             self.bar = progress_bar(TextColumn("[bold]train[/] ep {task.fields[epoch]}"), BarColumn(),
-                                MofNCompleteColumn(), TimeRemainingColumn(), TextColumn("{task.fields[rate]}"))
+                                    MofNCompleteColumn(), TimeRemainingColumn(), TextColumn("{task.fields[rate]}"))
             self.task = self.bar.add_task("train", total=info["total_steps"], epoch=0, rate="")
             self.bar.start()
         rate = info.get("pairs_per_s")

@@ -266,7 +266,7 @@ def _progress(enabled: bool):
     from softennet.bars import progress_bar
 
     return progress_bar(TextColumn("[bold]phantom[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeRemainingColumn(), disable=not enabled, transient=False)
+                        TimeRemainingColumn(), disable=not enabled, transient=False)
 
 
 def render_sequence(options: PhantomOptions, index: int, out_dir: Path,
