@@ -81,10 +81,12 @@ def step_flops(trainer, batch: dict) -> float:
     return float(counter.get_total_flops())
 
 
-def time_steps(trainer, batch: dict, steps: int, device: str) -> tuple[float, float]:
-    """Median (wall, CPU) seconds per training step over ``steps`` steps (after one warm-up step).
-    The CPU seconds (this process) of a one-thread CPU step estimate its wall time on an idle core."""
-    trainer.train_step(batch)
+def time_steps(trainer, batch: dict, steps: int, device: str, warm_up: bool = True) -> tuple[float, float]:
+    """Median (wall, CPU) seconds per training step over ``steps`` steps (after one warm-up step, unless
+    the caller has just run one: ``warm_up=False``). The CPU seconds (this process) of a one-thread
+    CPU step estimate its wall time on an idle core."""
+    if warm_up:
+        trainer.train_step(batch)
     times, cpu = [], []
     for _ in range(steps):
         _sync(device)
@@ -123,8 +125,8 @@ def _plan(quick: bool, device: str) -> list[tuple[int, int, str, int]]:
 def _row(trainer, batch: dict, pathway: str, size: int, precision: str, steps: int, device: str,
          peaks: dict) -> dict:
     batch_size = batch["target"].shape[0]
-    flops = step_flops(trainer, batch)
-    sec, cpu_sec = time_steps(trainer, batch, steps, device)
+    flops = step_flops(trainer, batch)  # a real training step: it is also the warm-up
+    sec, cpu_sec = time_steps(trainer, batch, steps, device, warm_up=False)
     row = {"pathway": pathway, "size": size, "batch": batch_size, "precision": trainer.precision.name,
            "pairs_per_s": round(batch_size / sec, 3), "step_s": round(sec, 4), "step_cpu_s": round(cpu_sec, 4),
            "gflop_per_pair": round(flops / batch_size / 1e9, 3), "achieved_gflops": round(flops / sec / 1e9, 3),
