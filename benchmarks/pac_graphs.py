@@ -1,7 +1,7 @@
 """Two other ways onnxruntime could run a PAC layer, built as one-node graphs for the inference
 benchmark (not what the exporter writes; see docs/inference.md, "What bounds the fp32 graph").
 
-- ``DeformConv`` (ONNX opset 19, in onnxruntime's CPU provider since 2026): with zero offsets and
+- ``DeformConv`` (ONNX opset 19; onnxruntime 1.32's CPU provider has it): with zero offsets and
   the kernel maps as its mask it computes PAC exactly, out(p) = sum_o mask_o(p) W_o x(p + s_o) + b.
   The mask is a constant here: the time excludes computing the kernel maps.
 - The ``MatMul`` of the export's scatter form alone (every W_o' x: (k^2 C, C) by (C, H*W)): the
