@@ -6,9 +6,11 @@
 - :mod:`~softennet.report.figures` (matplotlib) and :mod:`~softennet.report.qualitative` (torch,
   imported only when the qualitative grid is drawn)
 - :mod:`~softennet.report.runs`, :mod:`~softennet.report.provenance`: what is read from the store
-- :mod:`~softennet.report.frame_metrics`, :mod:`~softennet.report.bootstrap`,
+- :mod:`~softennet.report.frame_metrics`, :mod:`~softennet.report.seed_stats`,
   :mod:`~softennet.report.verdicts`, :mod:`~softennet.report.table_stats`: the statistics core
-  (per-frame table values, paired bootstrap, Holm, verdicts; docs/verdicts.md)
+  (per-frame table values, seed-level t intervals and tests, Holm over the primary comparisons,
+  TOST, seeds needed, verdicts; docs/verdicts.md); :mod:`~softennet.report.simulate`: synthetic
+  per-frame tables with a known truth, for the calibration tests
 - :mod:`~softennet.report.run_frames` (each run's ``metrics_frames.csv``),
   :mod:`~softennet.report.table_marks` (CIs and "indistinguishable from best" on a table),
   :mod:`~softennet.report.claims` (the declared claims' verdicts over the whole report)

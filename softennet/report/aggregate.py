@@ -66,8 +66,8 @@ class Cell:
     rounded sample std when n >= 2; ``mark`` is ``"best"``, ``"second"`` or ``None``.
 
     Set from the runs' per-frame metrics (:mod:`softennet.report.table_marks`), when every seed of
-    the row has them: ``ci`` (n >= 2) the 95% bootstrap interval of the mean and ``ci_text`` its
-    rounded ends; ``same_as_best`` when the bootstrap cannot tell the row from the column's best."""
+    the row has them: ``ci`` (n >= 2) the 95% t interval of the mean over seeds and ``ci_text`` its
+    rounded ends; ``same_as_best`` when the seeds cannot tell the row from the column's best."""
 
     mean: Optional[float] = None
     std: Optional[float] = None
@@ -133,7 +133,7 @@ class Table:
     warnings: list[str] = field(default_factory=list)
     decimals: int = 3
     # metric -> {"best": label, "indistinguishable": [labels], "untested": [labels]}: the columns the
-    # bootstrap ranked (softennet.report.table_marks); empty without per-frame metrics
+    # seed-level statistics ranked (softennet.report.table_marks); empty without per-frame metrics
     rankings: dict[str, dict] = field(default_factory=dict)
 
     @property

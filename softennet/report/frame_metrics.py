@@ -5,8 +5,8 @@ holds one float column per metric (NaN where a frame has no value, e.g. no depth
 the lumen confusion counts of each frame. What the report's table shows for the run (its *table
 value*) is not always a mean over frames: IoU comes from the counts summed over the frames, since
 IoU is not a mean of per-frame IoUs. Every rule here is therefore written as a **ratio of sums**
-of per-frame additive terms, which is what lets the bootstrap recompute any metric over any
-resample of the frames from the resampled totals alone:
+of per-frame additive terms: a run's value over any set of its frames comes from the totals of
+those terms alone (the calibration simulator, :mod:`softennet.report.simulate`, builds such terms):
 
 - :class:`MeanOfFrames` (depth, photometric): terms ``[x, 1]`` over the frames with a value,
   value ``sum x / count``;

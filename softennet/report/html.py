@@ -11,7 +11,7 @@ from typing import Optional
 from typing import Mapping
 
 from softennet.report.aggregate import Cell, Table
-from softennet.report.claims import HEADERS, claim_cells, claims_legend, skipped_cells, verdict_counts
+from softennet.report.claims import NUMERIC, HEADERS, claim_cells, claims_legend, skipped_cells, verdict_counts
 from softennet.report.markdown import QUOTED_MARK, SAME_MARK, legend
 from softennet.report.verdicts import VERDICTS
 
@@ -33,6 +33,7 @@ u{text-decoration-thickness:2px}
 table.results small{color:#555}table.claims td{text-align:left}
 table.claims td.num{text-align:right;white-space:nowrap}
 td.supported{color:#1a6b1a;font-weight:600}td.contradicted{color:#a01818;font-weight:600}
+td.equivalent{color:#1a4f8b;font-weight:600}td.secondary{color:#777}
 """
 
 
@@ -97,9 +98,6 @@ def table_html(table: Table) -> str:
     return "\n".join(out)
 
 
-_NUMERIC = {"Diff", "95% CI", "p (Holm)", "Seeds", "Frames"}
-
-
 def claims_html(section: Mapping) -> str:
     """The claims' verdicts (report.json's claims section) as a heading, a table and its legend."""
     records, skipped = section.get("claims") or [], section.get("claims_not_evaluated") or []
@@ -116,7 +114,8 @@ def claims_html(section: Mapping) -> str:
         previous = (cells[0], cells[1])
         tds = []
         for header, text in zip(HEADERS, shown):
-            css = "num" if header in _NUMERIC else (text if text in VERDICTS and header == "Verdict" else "")
+            css = "num" if header in NUMERIC else (text.replace(" ", "-") if text in VERDICTS and header == "Verdict"
+                                                   else "secondary" if text == "secondary" else "")
             tds.append(f'<td class="{css}">{escape(text)}</td>' if css else f"<td>{escape(text)}</td>")
         out.append("<tr>" + "".join(tds) + "</tr>")
     out.append("</table>")

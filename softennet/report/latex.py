@@ -2,7 +2,7 @@ r"""LaTeX rendering (booktabs) of an aggregated :class:`~softennet.report.aggreg
 
 Grouped headers like the paper's Table I (``Depth`` over the depth metrics, ``Semantic`` over the
 IoUs), ``\textbf`` for the best, ``\underline`` for the second best, a superscript dagger after a
-value the bootstrap cannot tell from the column's best, ``\textsuperscript`` footnotes. The 95% CIs
+value the seeds cannot tell from the column's best, ``\textsuperscript`` footnotes. The 95% CIs
 of a row go on a line of their own under it, in ``\scriptsize``. Needs ``\usepackage{booktabs}``.
 """
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Mapping
 
 from softennet.report.aggregate import Cell, Table
-from softennet.report.claims import HEADERS, claim_cells, claims_legend, skipped_cells
+from softennet.report.claims import HEADERS, NUMERIC, claim_cells, claims_legend, skipped_cells
 from softennet.report.columns import COLUMNS
 from softennet.report.markdown import same_mark_sentence
 
@@ -140,8 +140,8 @@ def render_table(table: Table, label_prefix: str = "tab:") -> str:
         f"ounded to {table.decimals} decimals; best of our runs in bold, second underlined "
         "(ranked on the rounded values); - : not applicable or not available.")
     if table.has_ci:
-        legend += (" The line under a row: the 95\\% confidence intervals of its means over several seeds, from "
-                   "a bootstrap over the seeds and the test frames.")
+        legend += (" The line under a row: the 95\\% confidence intervals of its means over several seeds "
+                   "(Student t over the seeds).")
     if table.rankings:
         legend += f" {SAME_MARK}~{escape(same_mark_sentence())}"
     notes.append(legend)
@@ -178,8 +178,9 @@ def render_claims(section: Mapping, label_prefix: str = "tab:claims-") -> str:
     out = []
     for sweep, rows in _claims_by_table(section).items():
         out += [r"\begin{table}[t]", r"\centering", r"\footnotesize",
-                f"\\caption{{Claims of {escape(sweep)}: paired bootstrap verdicts}}",
-                f"\\label{{{label_prefix}{sweep}}}", r"\begin{tabular}{llllrrrrrl}", r"\toprule",
+                f"\\caption{{Claims of {escape(sweep)}: seed-level paired t verdicts}}",
+                f"\\label{{{label_prefix}{sweep}}}",
+                "\\begin{tabular}{" + "".join("r" if HEADERS[i] in NUMERIC else "l" for i in keep) + "}", r"\toprule",
                 " & ".join(escape(HEADERS[i]) for i in keep) + r" \\", r"\midrule"]
         previous = None
         for metric, cells in rows:

@@ -2,7 +2,7 @@
 claims' verdicts (for ``report.md`` and the README).
 
 Bold is ``**x**``, second best ``<ins>x</ins>`` (GitHub renders it underlined), :data:`SAME_MARK`
-after a value the bootstrap cannot tell from the column's best; a cell's 95% CI goes on a second
+after a value the seeds cannot tell from the column's best; a cell's 95% CI goes on a second
 line (``<br><sub>[low, high]</sub>``); footnotes are superscript digits after the variant name; a
 dash is a missing or not-applicable value.
 """
@@ -11,11 +11,11 @@ from __future__ import annotations
 from typing import Mapping
 
 from softennet.report.aggregate import Cell, Table
-from softennet.report.claims import HEADERS, claim_cells, claims_legend, skipped_cells, verdict_counts
+from softennet.report.claims import HEADERS, NUMERIC, claim_cells, claims_legend, skipped_cells, verdict_counts
 
 _SUPERSCRIPT = str.maketrans("0123456789", "⁰¹²³⁴⁵⁶⁷⁸⁹")
 QUOTED_MARK = "‡"
-SAME_MARK = "†"  # the paired bootstrap cannot tell the row from the column's best
+SAME_MARK = "†"  # the seed-level t interval cannot tell the row from the column's best
 
 
 def paper_table_name(key) -> str:
@@ -52,14 +52,15 @@ def cell_text(cell: Cell) -> str:
 
 def ci_sentence() -> str:
     """What the second line of a cell is."""
-    return ("Under a mean over several seeds: its 95% confidence interval, from a bootstrap over the seeds "
-            "and the test frames.")
+    return ("Under a mean over several seeds: its 95% confidence interval, Student t over the seeds (n − 1 "
+            "degrees of freedom).")
 
 
 def same_mark_sentence() -> str:
     """What :data:`SAME_MARK` means (after the symbol)."""
-    return ("the paired bootstrap cannot tell this row from the column's best (the one with the best "
-            "unrounded mean, always a bold row): the 95% interval of their difference contains 0.")
+    return ("the seeds cannot tell this row from the column's best (the one with the best unrounded mean, "
+            "always a bold row): the 95% t interval of their per-seed paired difference contains 0, or there "
+            "is none (one shared seed).")
 
 
 def legend(table: Table) -> list[str]:
@@ -129,7 +130,7 @@ def render_claims(section: Mapping, heading: str = "###") -> str:
     if records:
         lines += [f"{len(records)} comparisons: {verdict_counts(records)}.", ""]
     lines.append("| " + " | ".join(HEADERS) + " |")
-    lines.append("|" + "|".join([":--"] * 5 + ["--:"] * 5 + [":--"]) + "|")
+    lines.append("|" + "|".join("--:" if h in NUMERIC else ":--" for h in HEADERS) + "|")
     previous = None
     for cells in [claim_cells(r) for r in records] + [skipped_cells(r) for r in skipped]:
         shown = list(cells)

@@ -3,8 +3,8 @@
 CSV columns: ``table, source, label, display, seed, id, state, data`` and one per metric of the
 table; ``source`` is ``ours`` or ``paper`` (quoted from the paper, UCL 2019), so the two are never
 mixed up by whoever reads the file. The JSON also carries the aggregated rows and their marks
-(with each cell's 95% CI and whether the bootstrap can tell it from the column's best), the
-columns the bootstrap ranked, and the claims' verdicts (:mod:`softennet.report.claims`).
+(with each cell's 95% seed-level t interval and whether the seeds can tell it from the column's best), the
+columns so ranked, and the claims' verdicts (:mod:`softennet.report.claims`).
 :func:`table_from_dict` reads a table back from ``report.json``, so whatever renders a saved
 report (the README block) renders what the report rendered.
 """

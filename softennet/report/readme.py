@@ -4,8 +4,8 @@
 The block is the text between :data:`BEGIN` and :data:`END` in the README. It is a pure function
 of ``report.json`` and of where that file lies relative to the README (:func:`results_block`): what
 data the runs are on (so phantom results are never read as UCL 2019 ones), the runs behind it, the
-command that made it, Table I (the table reproducing the paper's Table I, else the first), and the
-claims' verdicts with their confidence intervals. Everything outside the markers is left as it is.
+command that made it, Table I (the table reproducing the paper's Table I, else the first), and each
+primary comparison's verdict with its seeds and the seeds it would need, then every comparison. Everything outside the markers is left as it is.
 A test regenerates the block from the committed report and compares, so the README cannot drift
 from the report it cites.
 """
@@ -18,7 +18,7 @@ from typing import Mapping, Optional
 
 from softennet.errors import UserError
 from softennet.report.files import atomic_write_text
-from softennet.report.claims import verdict_counts
+from softennet.report.claims import HEADERS, claim_cells, is_primary, metric_header, verdict_counts
 from softennet.report.markdown import escape, render_claims, render_table
 from softennet.report.rawdata import table_from_dict
 
@@ -105,24 +105,28 @@ def _command(report: Mapping, report_dir: str, readme_name: str) -> str:
 
 
 def _claims_part(report: Mapping) -> list[str]:
-    """A summary line per claim, then every comparison (inside a <details> block)."""
+    """Each primary comparison's verdict with its seeds and seeds needed, then every comparison
+    (inside a <details> block)."""
     records = report.get("claims") or []
     skipped = report.get("claims_not_evaluated") or []
     if not records and not skipped:
         return ["### Claims", "", "No claims: the sweeps of this report declared none when it was made.", ""]
-    lines = ["### Claims", "", "| Claim | Table | Comparisons | Verdicts |", "|:--|:--|--:|:--|"]
-    names: dict[tuple[str, str], list] = {}
-    for record in records + skipped:
-        names.setdefault((record["name"], record["table"]), []).append(record)
-    for (name, table), group in names.items():
-        evaluated = [r for r in group if "verdict" in r]
-        verdicts = verdict_counts(evaluated) if evaluated else ""
-        missing = len(group) - len(evaluated)
-        if missing:
-            verdicts += (", " if verdicts else "") + f"{missing} not evaluated"
-        lines.append(f"| {escape(name)} | {escape(table)} | {len(group)} | {verdicts} |")
-    lines += ["", "<details><summary>Every comparison, with its difference and 95% CI</summary>", "",
-              render_claims(report, heading="####").rstrip(), "", "</details>", ""]
+    lines = ["### Claims", "", f"Primary comparisons: {verdict_counts(records) or 'none evaluated'}.", "",
+             "| Claim | Table | Better | Than | Metric | Diff | 95% CI | Seeds | Verdict | Seeds needed |",
+             "|:--|:--|:--|:--|:--|--:|--:|--:|:--|--:|"]
+    for record in records:
+        if is_primary(record):
+            cells = dict(zip(HEADERS, claim_cells(record)))
+            lines.append("| " + " | ".join(escape(cells[h]) for h in ("Claim", "Table", "Better", "Than", "Metric",
+                                                                    "Diff", "95% CI", "Seeds", "Verdict",
+                                                                    "Seeds needed")) + " |")
+    for record in skipped:
+        if record.get("primary", True):
+            lines.append("| " + " | ".join(escape(c) for c in (record["name"], record["table"], record["better"],
+                                                               record["than"], metric_header(record["metric"]))) +
+                         f" | - | - | - | not evaluated: {escape(record['reason'])} | - |")
+    lines += ["", "<details><summary>Every comparison (primary and secondary), with its difference and 95% CI"
+                  "</summary>", "", render_claims(report, heading="####").rstrip(), "", "</details>", ""]
     return lines
 
 

@@ -1,15 +1,15 @@
-"""Statistics behind the result tables: each row's spread over seeds and which rows the bootstrap
-cannot tell from the best. No torch.
+"""Statistics behind the result tables: each row's spread over seeds and which rows cannot be told
+from the best, both at the seed level (the training runs are the replicates). No torch.
 
 - :func:`row_spread`: a row's mean over seeds of the table value, the sample std (n - 1) and n,
-  and, where n > 1, a 95% percentile CI of that mean from the hierarchical bootstrap of
-  :mod:`softennet.report.bootstrap` (seeds, then frames within each seed). With one seed there is
-  no CI: frames alone say nothing about how another training run would land.
+  and, where n > 1, the 95% Student t interval of that mean (n - 1 df; ``scipy.stats.t``). With
+  one seed there is no interval: frames alone say nothing about how another training run would land.
 - :func:`rank_column`: the best row of a metric column (best mean over seeds, by the metric's
-  direction; the first in order on a tie) and the rows whose paired difference with it
-  (:func:`softennet.report.verdicts.paired_difference`, over the seeds they share) has a 95% CI
-  that contains 0: "indistinguishable from best". These are per-column marks, not claims: no
-  correction over the rows (one would only widen the CIs and mark more rows).
+  direction; the first in order on a tie) and the rows whose per-seed paired difference with it
+  (:func:`softennet.report.verdicts.per_seed_differences`, over the seeds they share) has a 95% t
+  interval that contains 0 (or none: one shared seed): "cannot be told from the best". These are
+  per-column marks, not claims: no correction over the rows (one would only widen the intervals
+  and mark more rows).
 """
 from __future__ import annotations
 
@@ -20,9 +20,9 @@ import numpy as np
 
 from softennet.errors import UserError
 from softennet.report.aggregate import sample_std
-from softennet.report.bootstrap import BOOTSTRAP_SEED, N_RESAMPLES, percentile_ci, resample_seed_means
 from softennet.report.frame_metrics import FrameTable, MetricStat, get_stat, stack_terms
-from softennet.report.verdicts import Runs, ci_contains_zero, defined_seed_values, paired_difference
+from softennet.report.seed_stats import paired_t
+from softennet.report.verdicts import LEVEL, Runs, ci_contains_zero, defined_seed_values, per_seed_differences
 
 
 @dataclass(frozen=True)
@@ -34,18 +34,18 @@ class RowSpread:
     mean: float
     std: Optional[float]  # sample std over seeds (n - 1); None for one seed
     n: int
-    ci: Optional[tuple[float, float]]  # 95% bootstrap CI of the mean; None for one seed
+    ci: Optional[tuple[float, float]]  # 95% t interval of the mean over seeds; None for one seed
     seeds: tuple[int, ...]
 
 
 @dataclass(frozen=True)
 class ColumnRanking:
-    """A metric column's best row and the rows the bootstrap cannot tell from it."""
+    """A metric column's best row and the rows the seed-level t interval cannot tell from it."""
 
     metric: str
     direction: str
     best: str
-    indistinguishable: tuple[str, ...]  # other rows whose paired difference's CI contains 0
+    indistinguishable: tuple[str, ...]  # other rows whose paired difference's t interval contains 0
     untested: tuple[str, ...]  # rows sharing no seed with the best: not compared
 
 
@@ -66,21 +66,17 @@ def _row_has_metric(label: str, runs: Runs, stat: MetricStat) -> bool:
     return bool(present) and all(present.values())
 
 
-def row_spread(label: str, runs: Runs, stat: MetricStat, *, n_resamples: int = N_RESAMPLES,
-               seed: int = BOOTSTRAP_SEED) -> RowSpread:
-    """Mean, std, n and (n > 1) the bootstrap CI of row ``label``'s table value of ``stat``."""
+def row_spread(label: str, runs: Runs, stat: MetricStat) -> RowSpread:
+    """Mean, std, n and (n > 1) the t interval of row ``label``'s table value of ``stat`` over seeds."""
     seeds = sorted(runs)
     names = [f"row {label}, seed {s}" for s in seeds]
     terms = stack_terms([runs[s] for s in seeds], stat.aggregation, names)[None]  # (1, S, F, k)
     values = [float(v) for v in defined_seed_values(terms, stat, names)[0]]
-    ci = None
-    if len(seeds) > 1:
-        ci = percentile_ci(resample_seed_means(terms, stat.aggregation, n_resamples, seed)[:, 0])
+    ci = paired_t(np.asarray(values), LEVEL).ci if len(seeds) > 1 else None
     return RowSpread(label, stat.name, float(np.mean(values)), sample_std(values), len(seeds), ci, tuple(seeds))
 
 
-def rank_column(runs: Mapping[str, Runs], stat: MetricStat, *, n_resamples: int = N_RESAMPLES,
-                seed: int = BOOTSTRAP_SEED, means: Optional[Mapping[str, float]] = None) -> Optional[ColumnRanking]:
+def rank_column(runs: Mapping[str, Runs], stat: MetricStat, *, means: Optional[Mapping[str, float]] = None) -> Optional[ColumnRanking]:
     """The best row of ``stat`` among ``runs`` (label -> seed -> table, rows that have the metric)
     and the rows indistinguishable from it; ``None`` with fewer than two rows. ``means``: the rows'
     means over seeds when already computed (else recomputed)."""
@@ -98,16 +94,14 @@ def rank_column(runs: Mapping[str, Runs], stat: MetricStat, *, n_resamples: int 
         if not set(runs[label]) & set(runs[best]):
             untested.append(label)
             continue
-        diff = paired_difference(runs[best], runs[label], stat, n_resamples=n_resamples, seed=seed,
-                                 where=f"column {stat.name}", labels=(best, label))
-        if ci_contains_zero(diff.ci):
+        diff = per_seed_differences(runs[best], runs[label], stat, where=f"column {stat.name}", labels=(best, label))
+        if ci_contains_zero(paired_t(diff.values, LEVEL).ci):
             same.append(label)
     return ColumnRanking(stat.name, stat.direction, best, tuple(same), tuple(untested))
 
 
 def table_statistics(runs: Mapping[str, Runs], metrics: Sequence[str],
-                     stats: Optional[Mapping[str, MetricStat]] = None, *, n_resamples: int = N_RESAMPLES,
-                     seed: int = BOOTSTRAP_SEED) -> tuple[dict[tuple[str, str], RowSpread], dict[str, ColumnRanking]]:
+                     stats: Optional[Mapping[str, MetricStat]] = None) -> tuple[dict[tuple[str, str], RowSpread], dict[str, ColumnRanking]]:
     """For a table of rows ``runs`` (label -> seed -> table) and metric columns ``metrics``:
     ``{(label, metric): RowSpread}`` for every row whose runs have the metric, and
     ``{metric: ColumnRanking}`` for every column with two rows or more."""
@@ -116,9 +110,8 @@ def table_statistics(runs: Mapping[str, Runs], metrics: Sequence[str],
         stat = get_stat(stats, metric, f"table column {metric!r}")
         with_metric = {label: tables for label, tables in runs.items() if _row_has_metric(label, tables, stat)}
         for label, tables in with_metric.items():
-            spreads[label, metric] = row_spread(label, tables, stat, n_resamples=n_resamples, seed=seed)
-        ranking = rank_column(with_metric, stat, n_resamples=n_resamples, seed=seed,
-                              means={label: spreads[label, metric].mean for label in with_metric})
+            spreads[label, metric] = row_spread(label, tables, stat)
+        ranking = rank_column(with_metric, stat, means={label: spreads[label, metric].mean for label in with_metric})
         if ranking is not None:
             rankings[metric] = ranking
     return spreads, rankings

@@ -1,94 +1,102 @@
-"""Verdicts on declared comparisons: paired difference, bootstrap CI and p, Holm, verdict. No torch.
+"""Verdicts on declared comparisons from the per-seed paired differences. No torch.
 
 A comparison says "row ``better`` beats row ``than`` on ``metric``". Over the seeds both rows share
-(paired by seed) and their common test frames, :func:`paired_difference` computes
+(paired by seed), :func:`per_seed_differences` gives ``d_s`` = better's table value minus than's,
+each over all the run's test frames (an IoU from the summed confusion counts), one per seed s: the
+training runs are the replicates. :func:`evaluate_comparisons` then, for a report's comparisons:
 
-- ``diff``: the mean over the shared seeds of (better's table value - than's), sign as given, so
-  for a ``min`` metric "better is better" means ``diff < 0``;
-- a 95% percentile CI and a two-sided p-value of ``diff`` from the hierarchical paired bootstrap
-  of :mod:`softennet.report.bootstrap` (seeds, then frames within each, the same draws for both);
-- a paired test across seeds from :mod:`scipy.stats`: ``ttest_rel`` from :data:`MIN_SEEDS_TTEST`
-  seeds, ``wilcoxon`` from :data:`MIN_SEEDS_WILCOXON` (with fewer, its exact two-sided p cannot go
-  below 0.0625); extras only, the verdict uses the bootstrap.
-
-:func:`evaluate_comparisons` does that for every comparison of a report, Holm-corrects the
-bootstrap p-values over all of them (:func:`holm`) and gives each a verdict (:func:`decide`).
+- every comparison: ``diff`` = mean of ``d_s``, its Student t interval (S - 1 df) and the paired t
+  test's two-sided ``p`` (:func:`softennet.report.seed_stats.paired_t`), ``sd`` of the ``d_s`` and,
+  with a margin, the TOST p (:func:`~softennet.report.seed_stats.tost_p`);
+- the **primary** comparisons (one metric per claim) form one family:
+  :func:`~softennet.report.seed_stats.judge_family_detail` at level ``alpha`` gives ``p_holm`` and
+  the verdict (supported, contradicted, equivalent, inconclusive; too few seeds below
+  :data:`~softennet.report.seed_stats.MIN_SEEDS`); every inconclusive one gets ``seeds_needed``;
+- the **secondary** ones (the claim's other metrics) keep their uncorrected interval and p, no verdict.
 """
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import asdict, dataclass
 from typing import Mapping, Optional, Sequence
 
 import numpy as np
-from scipy import stats as scipy_stats
-from statsmodels.stats.multitest import multipletests
 
 from softennet.errors import UserError
-from softennet.report.bootstrap import (BOOTSTRAP_SEED, N_RESAMPLES, bootstrap_p, percentile_ci,
-                                        resample_seed_means, seed_values)
 from softennet.report.frame_metrics import FrameTable, MetricStat, get_stat, stack_terms
+from softennet.report.seed_stats import MIN_SEEDS, judge_family_detail, paired_t, seeds_needed, tost_p
 
 ALPHA = 0.05
-MIN_SEEDS_TTEST = 3
-MIN_SEEDS_WILCOXON = 6
-VERDICTS = ("supported", "contradicted", "inconclusive")
+LEVEL = 0.95
+POWER = 0.8
+VERDICTS = ("supported", "contradicted", "equivalent", "inconclusive", "too few seeds")
+METHOD = "seed-level paired t"  # report.json statistics.method; the README check reads it
 
 Runs = Mapping[int, FrameTable]  # seed -> that run's per-frame metrics
 
 
 @dataclass(frozen=True)
 class Comparison:
-    """One declared comparison: ``better`` beats ``than`` on ``metric`` (row labels)."""
+    """One declared comparison: ``better`` beats ``than`` on ``metric`` (row labels); ``primary``:
+    the claim's primary metric (judged, Holm-corrected), else secondary (interval only);
+    ``margin``: the smallest difference that matters (primary only; ``None``: no equivalence test)."""
 
     name: str
     metric: str
     better: str
     than: str
+    primary: bool = True
+    margin: Optional[float] = None
 
 
 @dataclass(frozen=True)
-class PairedDiff:
-    """The statistics of one comparison (before the correction over the report)."""
+class SeedDifferences:
+    """The per-seed paired differences of one comparison."""
 
-    diff: float
-    ci: tuple[float, float]
-    p: float  # bootstrap, two-sided, uncorrected
-    n_seeds: int
-    n_frames: int
     seeds: tuple[int, ...]
-    p_ttest: Optional[float]  # scipy.stats.ttest_rel on the per-seed values; None below MIN_SEEDS_TTEST
-    p_wilcoxon: Optional[float]  # scipy.stats.wilcoxon; None below MIN_SEEDS_WILCOXON
-    n_resamples: int  # resamples where the difference is defined (all of them, but for an IoU with no pixels)
+    values: np.ndarray  # (S,) better's table value minus than's, per shared seed
+    n_frames: int
 
 
 @dataclass(frozen=True)
 class ClaimResult:
-    """The record a report lists: the issue's names first, then extras."""
+    """The record a report lists for one comparison (NaN-free: undefined numbers are ``None``)."""
 
     name: str
     metric: str
+    primary: bool
     better: str
     than: str
-    diff: float
-    ci: tuple[float, float]
-    p: float
-    p_holm: float
-    n_seeds: int
-    n_frames: int
-    verdict: str
     direction: str
-    p_ttest: Optional[float]
-    p_wilcoxon: Optional[float]
+    diff: float
+    ci: tuple[Optional[float], Optional[float]]
+    p: Optional[float]  # paired t test, two-sided, uncorrected
+    p_holm: Optional[float]  # primary: adjusted p in the family's step-down; None for secondary
+    margin: Optional[float]
+    p_tost: Optional[float]  # two one-sided t tests against the margin, uncorrected
+    verdict: Optional[str]  # primary only
+    n_seeds: int
     seeds: tuple[int, ...]
-    n_resamples: int
+    per_seed: tuple[float, ...]  # the d_s, in ``seeds`` order
+    seeds_needed: Optional[int]  # inconclusive primaries: paired seeds for 80% power (None: > 50)
+    sd: Optional[float]  # sample sd of the d_s
+    sd_pooled: Optional[float]  # the sd seeds_needed uses: pooled over the report's comparisons of the metric
+    level: Optional[float]  # primary: the nominal level its tests face in the family's step-down
+    p_tost_holm: Optional[float]
+    n_frames: int
 
     def to_dict(self) -> dict:
-        """Plain JSON-ready dict (``ci`` and ``seeds`` as lists)."""
+        """Plain JSON-ready dict (tuples as lists)."""
         out = asdict(self)
-        out["ci"], out["seeds"] = list(self.ci), list(self.seeds)
+        out["ci"], out["seeds"], out["per_seed"] = list(self.ci), list(self.seeds), list(self.per_seed)
         return out
+
+
+def _finite(value) -> Optional[float]:
+    if value is None:
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
 
 
 def shared_seeds(better: Runs, other: Runs, where: str) -> list[int]:
@@ -100,29 +108,9 @@ def shared_seeds(better: Runs, other: Runs, where: str) -> list[int]:
     return seeds
 
 
-def paired_difference(better: Runs, other: Runs, stat: MetricStat, *, n_resamples: int = N_RESAMPLES,
-                      seed: int = BOOTSTRAP_SEED, where: str = "comparison",
-                      labels: tuple[str, str] = ("better", "than")) -> PairedDiff:
-    """diff, CI, p and the seed-level tests of ``better - other`` on ``stat`` over their shared seeds."""
-    seeds = shared_seeds(better, other, where)
-    tables = [better[s] for s in seeds] + [other[s] for s in seeds]
-    names = [f"{where}: row {label}, seed {s}" for label in labels for s in seeds]
-    terms = stack_terms(tables, stat.aggregation, names).reshape(2, len(seeds), -1, stat.aggregation.n_terms)
-    per_seed = defined_seed_values(terms, stat, names)  # (2, S)
-    draws = resample_seed_means(terms, stat.aggregation, n_resamples, seed)
-    differences = draws[:, 0] - draws[:, 1]
-    p_ttest, p_wilcoxon = seed_tests(per_seed[0], per_seed[1])
-    return PairedDiff(
-        diff=float(np.mean(per_seed[0] - per_seed[1])),
-        ci=percentile_ci(differences),
-        p=bootstrap_p(differences),
-        n_seeds=len(seeds),
-        n_frames=terms.shape[2],
-        seeds=tuple(seeds),
-        p_ttest=p_ttest,
-        p_wilcoxon=p_wilcoxon,
-        n_resamples=int(np.isfinite(differences).sum()),
-    )
+def seed_values(terms: np.ndarray, aggregation) -> np.ndarray:
+    """(rows, S, F, k) per-frame terms -> (rows, S) table values (each run over all its frames)."""
+    return aggregation.value(terms.sum(axis=-2))
 
 
 def defined_seed_values(terms: np.ndarray, stat: MetricStat, names: Sequence[str]) -> np.ndarray:
@@ -135,73 +123,81 @@ def defined_seed_values(terms: np.ndarray, stat: MetricStat, names: Sequence[str
     return values
 
 
-def seed_tests(better: np.ndarray, other: np.ndarray) -> tuple[Optional[float], Optional[float]]:
-    """Two-sided p of scipy's paired t-test and Wilcoxon signed-rank test on the per-seed values,
-    each ``None`` with too few seeds or when undefined (every seed's difference the same)."""
-    differences = better - other
-    n = differences.size
-    if n < MIN_SEEDS_TTEST or np.ptp(differences) == 0:
-        return None, None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        p_ttest = _finite_or_none(scipy_stats.ttest_rel(better, other).pvalue)
-        p_wilcoxon = (_finite_or_none(scipy_stats.wilcoxon(better, other).pvalue)
-                      if n >= MIN_SEEDS_WILCOXON else None)
-    return p_ttest, p_wilcoxon
+def per_seed_differences(better: Runs, other: Runs, stat: MetricStat, *, where: str = "comparison",
+                         labels: tuple[str, str] = ("better", "than")) -> SeedDifferences:
+    """``d_s`` = better's table value of ``stat`` minus other's, for each seed both rows have."""
+    seeds = shared_seeds(better, other, where)
+    tables = [better[s] for s in seeds] + [other[s] for s in seeds]
+    names = [f"{where}: row {label}, seed {s}" for label in labels for s in seeds]
+    terms = stack_terms(tables, stat.aggregation, names).reshape(2, len(seeds), -1, stat.aggregation.n_terms)
+    values = defined_seed_values(terms, stat, names)  # (2, S)
+    return SeedDifferences(tuple(seeds), values[0] - values[1], terms.shape[2])
 
 
-def _finite_or_none(value) -> Optional[float]:
-    value = float(value)
-    return value if math.isfinite(value) else None
+def pooled_sd(differences: Sequence[np.ndarray]) -> Optional[float]:
+    """sqrt(sum (n_i - 1) s_i^2 / sum (n_i - 1)) over the arrays with two values or more; None if none."""
+    df = sum(d.size - 1 for d in differences if d.size > 1)
+    if df == 0:
+        return None
+    return math.sqrt(sum(float(np.sum((d - d.mean()) ** 2)) for d in differences if d.size > 1) / df)
 
 
-def holm(pvalues: Sequence[float]) -> list[float]:
-    """Holm-Bonferroni adjusted p-values (statsmodels ``multipletests(method="holm")``), in order."""
-    if len(pvalues) == 0:
-        return []
-    return [float(p) for p in multipletests(np.asarray(pvalues, dtype=np.float64), alpha=ALPHA, method="holm")[1]]
-
-
-def ci_contains_zero(ci: tuple[float, float]) -> bool:
-    low, high = ci
-    return not (low > 0 or high < 0)  # NaN bounds count as containing 0
-
-
-def decide(diff: float, ci: tuple[float, float], p_holm: float, direction: str, alpha: float = ALPHA) -> str:
-    """``supported`` (corrected p < alpha and the better row is better), ``contradicted`` (corrected
-    p < alpha and the other row is better), ``inconclusive`` otherwise, and always when the CI
-    contains 0 (whatever p says)."""
-    if direction not in ("min", "max"):
-        raise ValueError(f"direction: expected 'min' or 'max', got {direction!r}")
-    if ci_contains_zero(ci) or not (p_holm < alpha) or diff == 0 or not math.isfinite(diff):
-        return "inconclusive"
-    better_wins = diff < 0 if direction == "min" else diff > 0
-    return "supported" if better_wins else "contradicted"
-
-
-def evaluate_comparisons(comparisons: Sequence[Comparison], runs: Mapping[str, Runs],
-                         stats: Optional[Mapping[str, MetricStat]] = None, *, n_resamples: int = N_RESAMPLES,
-                         seed: int = BOOTSTRAP_SEED, alpha: float = ALPHA) -> list[ClaimResult]:
-    """Every comparison of a report, Holm-corrected over all of them, in the order given.
-
-    ``runs``: row label -> seed -> :class:`FrameTable`; ``stats``: metric name -> :class:`MetricStat`
-    (default: :func:`~softennet.report.frame_metrics.default_metric_stats`). Each comparison uses
-    the same bootstrap ``seed``, so adding one does not change the others' draws.
-    """
-    computed = []
+def _resolve(comparisons: Sequence[Comparison], runs: Mapping[str, Runs], stats) -> list:
+    """(comparison, stat, SeedDifferences) of each comparison, with the errors naming the claim."""
+    out = []
     for c in comparisons:
         where = f"claim {c.name!r} ({c.better} vs {c.than}, {c.metric})"
         for label in (c.better, c.than):
             if label not in runs:
                 raise UserError(f"{where}: no runs of row {label!r} (rows: {', '.join(runs)})")
         stat = get_stat(stats, c.metric, where)
-        computed.append((c, stat, paired_difference(runs[c.better], runs[c.than], stat, n_resamples=n_resamples,
-                                                    seed=seed, where=where, labels=(c.better, c.than))))
-    corrected = holm([d.p for _, _, d in computed])
-    return [
-        ClaimResult(name=c.name, metric=c.metric, better=c.better, than=c.than, diff=d.diff, ci=d.ci, p=d.p,
-                    p_holm=p_holm, n_seeds=d.n_seeds, n_frames=d.n_frames,
-                    verdict=decide(d.diff, d.ci, p_holm, stat.direction, alpha), direction=stat.direction,
-                    p_ttest=d.p_ttest, p_wilcoxon=d.p_wilcoxon, seeds=d.seeds, n_resamples=d.n_resamples)
-        for (c, stat, d), p_holm in zip(computed, corrected)
-    ]
+        out.append((c, stat, per_seed_differences(runs[c.better], runs[c.than], stat, where=where,
+                                                  labels=(c.better, c.than))))
+    return out
+
+
+def evaluate_comparisons(comparisons: Sequence[Comparison], runs: Mapping[str, Runs],
+                         stats: Optional[Mapping[str, MetricStat]] = None, *, alpha: float = ALPHA) -> list[ClaimResult]:
+    """Every comparison of a report, in the order given; the primary ones judged as one family at
+    family-wise level ``alpha`` (a sequential procedure passes the level it spends on this look).
+
+    ``runs``: row label -> seed -> :class:`FrameTable`; ``stats``: metric name -> :class:`MetricStat`
+    (default: :func:`~softennet.report.frame_metrics.default_metric_stats`).
+    """
+    resolved = _resolve(comparisons, runs, stats)
+    primary = [i for i, (c, _, _) in enumerate(resolved) if c.primary]
+    judged = dict(zip(primary, judge_family_detail(
+        [resolved[i][2].values for i in primary], [resolved[i][1].direction for i in primary],
+        [resolved[i][0].margin for i in primary], alpha=alpha, min_seeds=MIN_SEEDS)))
+    pooled = {metric: pooled_sd([d.values for c, _, d in resolved if c.metric == metric])
+              for metric in {c.metric for c, _, _ in resolved}}
+    return [_result(c, stat, d, judged.get(i), pooled[c.metric]) for i, (c, stat, d) in enumerate(resolved)]
+
+
+def _result(c: Comparison, stat: MetricStat, d: SeedDifferences, judgement, sd_pooled) -> ClaimResult:
+    t = paired_t(d.values, LEVEL)
+    margin = c.margin if c.primary else None
+    p_tost = tost_p(d.values, margin) if margin is not None and t.n >= 2 else None
+    needed = None
+    if judgement is not None and judgement.verdict == "inconclusive" and sd_pooled is not None:
+        needed = seeds_needed(sd_pooled, margin if margin is not None else t.diff, judgement.level, POWER)
+    return ClaimResult(
+        name=c.name, metric=c.metric, primary=c.primary, better=c.better, than=c.than, direction=stat.direction,
+        diff=float(t.diff), ci=(_finite(t.ci[0]), _finite(t.ci[1])), p=_finite(t.p),
+        p_holm=_finite(judgement.p_holm) if judgement else None, margin=margin, p_tost=_finite(p_tost),
+        verdict=judgement.verdict if judgement else None, n_seeds=t.n, seeds=d.seeds,
+        per_seed=tuple(float(v) for v in d.values), seeds_needed=needed, sd=_finite(t.sd),
+        sd_pooled=_finite(sd_pooled) if judgement else None,
+        level=_finite(judgement.level) if judgement else None,
+        p_tost_holm=_finite(judgement.p_tost_holm) if judgement else None, n_frames=d.n_frames)
+
+
+def ci_contains_zero(ci: tuple[Optional[float], Optional[float]]) -> bool:
+    """Whether 0 lies in the closed interval; an undefined bound (None, NaN) counts as containing 0."""
+    low, high = (math.nan if v is None else v for v in ci)
+    return not (low > 0 or high < 0)
+
+
+__all__ = ["Comparison", "ClaimResult", "SeedDifferences", "evaluate_comparisons", "per_seed_differences",
+           "shared_seeds", "seed_values", "defined_seed_values", "pooled_sd", "ci_contains_zero", "ALPHA",
+           "LEVEL", "VERDICTS", "METHOD", "Runs"]

@@ -23,6 +23,8 @@ A sweep file::
         better: softennet         # a variant label of this sweep (an expanded one, e.g. alpha=0.1), or a list
         than: simple_pathways     # a label or a list: one comparison each
         metrics: [abs_rel, lumen_iou]     # registry metrics with a direction, which both rows compute
+        primary: abs_rel          # the metric the verdict is on (default: the first); the others are secondary
+        margin: 0.01              # optional: the smallest difference of the primary metric that matters (> 0)
     resources: {num_cpus: 1, num_gpus: 0}         # per variant, for the ray executor
     retries: 1                    # extra attempts after a failure, per ``sweep run``
     store: ../runs                # run store folder, relative to this file (default: runs beside it)
@@ -45,7 +47,8 @@ Auto labels: ``<label>/<short>=<value>,...`` (or just ``<short>=<value>`` withou
 
 Claims are checked against the expanded rows: every label must be a row of this sweep, ``better``
 and ``than`` must not share one, names are unique, and each metric must have a direction (from
-the metric registry) and a task both rows have (no depth metric against the lumen baseline). Claims
+the metric registry) and a task both rows have (no depth metric against the lumen baseline);
+``primary`` must be one of the claim's metrics and ``margin`` a finite number > 0. Claims
 change no run; they change what the report says, so they enter :func:`spec_hash` (as ``report`` does).
 
 The command line adds :class:`SweepOptions`: ``--set KEY=VALUE`` overrides applied over every
@@ -58,6 +61,7 @@ import fnmatch
 import hashlib
 import itertools
 import json
+import math
 import os
 import re
 from dataclasses import dataclass, field
@@ -146,12 +150,16 @@ class VariantSpec(_Strict):
 
 
 class ClaimSpec(_Strict):
-    """One declared claim as written: each row of ``better`` beats each row of ``than`` on each metric."""
+    """One declared claim as written: each row of ``better`` beats each row of ``than`` on each metric;
+    ``primary`` (one of ``metrics``) is judged, ``margin`` its equivalence margin (checked in
+    :func:`check_claims`, so the error names the claim)."""
 
     name: str = Field(min_length=1)
     better: Union[str, list[str]]
     than: Union[str, list[str]]
     metrics: list[str]
+    primary: Optional[str] = None
+    margin: Any = None
 
 
 class SweepFile(_Strict):
@@ -197,12 +205,20 @@ class Variant:
 
 @dataclass(frozen=True)
 class Claim:
-    """A validated claim: labels of rows of its sweep and registry metrics with a direction."""
+    """A validated claim: labels of rows of its sweep and registry metrics with a direction;
+    ``primary``: the metric its verdicts are on (default: the first of ``metrics``), the others
+    secondary; ``margin``: the smallest difference of the primary metric that matters, or None."""
 
     name: str
     better: tuple[str, ...]
     than: tuple[str, ...]
     metrics: tuple[str, ...]
+    primary: str = ""
+    margin: Optional[float] = None
+
+    def __post_init__(self):
+        if not self.primary:
+            object.__setattr__(self, "primary", self.metrics[0])
 
     def comparisons(self) -> list[tuple[str, str, str]]:
         """(better label, than label, metric) for every pair and metric: pairs outer, metrics inner."""
@@ -602,8 +618,22 @@ def check_claims(claims: list[ClaimSpec], variants: list[Variant], path: Path) -
         if len(set(spec.metrics)) != len(spec.metrics):
             raise SweepError(f"{where}.metrics: metric listed twice in {spec.metrics}")
         metrics = tuple(_claim_metric(m, f"{where}.metrics", better + than, rows) for m in spec.metrics)
-        out.append(Claim(spec.name, better, than, metrics))
+        if spec.primary is not None and spec.primary not in metrics:
+            raise SweepError(f"{where}.primary: {spec.primary!r} is not one of the claim's metrics: expected one of "
+                             f"{', '.join(metrics)}")
+        out.append(Claim(spec.name, better, than, metrics, spec.primary or metrics[0],
+                         _claim_margin(spec.margin, f"{where}.margin")))
     return out
+
+
+def _claim_margin(value: Any, where: str) -> Optional[float]:
+    """A claim's ``margin``: None, or a finite number > 0 (in the primary metric's units)."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise SweepError(f"{where}: {value!r}: expected a number > 0, the smallest difference of the primary "
+                         "metric that matters")
+    return float(value)
 
 
 def spec_hash(name: str, select: SelectSpec, report: ReportSpec, variants: list[Variant],
@@ -614,7 +644,7 @@ def spec_hash(name: str, select: SelectSpec, report: ReportSpec, variants: list[
     content = {"name": name, "select": select.model_dump(), "report": report.model_dump(),
                "variants": [[v.key, v.id, v.display, v.paper_row] for v in variants]}
     if claims:
-        content["claims"] = [[c.name, c.better, c.than, c.metrics] for c in claims]
+        content["claims"] = [[c.name, c.better, c.than, c.metrics, c.primary, c.margin] for c in claims]
     blob = json.dumps(content, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
