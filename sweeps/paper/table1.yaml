@@ -29,14 +29,17 @@ claims:                       # the paper's claims 1 and 2, tested by the report
     better: [simple_pathways, softennet]
     than: baseline_depth
     metrics: [abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3]
+    primary: abs_rel          # as sweeps/phantom/table1.yaml; no margin: no seed spread measured on this data yet
   - name: the pathways beat the lumen baseline
     better: [simple_pathways, softennet]
     than: baseline_lumen
     metrics: [lumen_iou, mean_iou]
+    primary: lumen_iou        # as sweeps/phantom/table1.yaml; no margin: no seed spread measured on this data yet
   - name: PAC beats simple pathways
     better: softennet
     than: simple_pathways
     metrics: [abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3, lumen_iou, mean_iou]
+    primary: abs_rel          # as sweeps/phantom/table1.yaml; no margin: no seed spread measured on this data yet
 resources: {num_cpus: 4, num_gpus: 1}
 retries: 1
 store: ../../runs

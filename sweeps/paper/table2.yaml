@@ -32,6 +32,7 @@ claims:                       # the paper's claim 3, tested by the report (docs/
     better: softennet
     than: ["weights=0.4,0.6", "weights=0.6,0.4", "weights=0.7,0.3", "weights=1.0,1.0"]
     metrics: [rmse, a1, lumen_iou, mean_iou]
+    primary: rmse             # as sweeps/phantom/table2.yaml; no margin: no seed spread measured on this data yet
 resources: {num_cpus: 4, num_gpus: 1}
 retries: 1
 store: ../../runs

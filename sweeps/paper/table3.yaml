@@ -29,6 +29,7 @@ claims:                       # the paper's claim 4, tested by the report (docs/
     better: softennet
     than: [alpha=0.0001, alpha=0.001, alpha=0.01, alpha=0.1, alpha=1.0]
     metrics: [rmse, a1, lumen_iou, mean_iou]
+    primary: rmse             # as sweeps/phantom/table2.yaml; no margin: no seed spread measured on this data yet
 resources: {num_cpus: 4, num_gpus: 1}
 retries: 1
 store: ../../runs

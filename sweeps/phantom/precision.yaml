@@ -22,6 +22,8 @@ claims:
     better: bf16
     than: fp32
     metrics: [abs_rel, rmse, a1, lumen_iou, mean_iou, photometric]
+    primary: abs_rel          # the depth headline; equivalence is the expected answer, the others are secondary
+    margin: 0.01              # as the depth claims': a precision change smaller than this does not matter here
 select: {metric: abs_rel}
 report:
   title: "Training precision (phantom): fp32 against bf16"

@@ -39,10 +39,14 @@ claims:                          # tested by the report on the per-frame test me
     better: softennet_true
     than: softennet_pseudo
     metrics: [lumen_iou, mean_iou]
+    primary: lumen_iou        # the labels are lumen labels: what they change first is the lumen IoU
+    margin: 0.03              # ~4% of lumen IoU 0.7-0.8, about the seed sd of a paired difference (0.032)
   - name: SoftEnNet on pseudo-labels beats the depth baseline   # the paper's symbiosis, without labels
     better: softennet_pseudo
     than: baseline_depth
     metrics: [abs_rel, rmse, a1]
+    primary: abs_rel          # scale-free, the paper's first depth column; rmse and a1 are secondary
+    margin: 0.01              # ~8% of abs_rel 0.12-0.14 here, 1.5x the seed sd of a paired difference (0.0065)
 resources: {num_cpus: 1, num_gpus: 0}
 retries: 1
 store: ../../runs

@@ -30,14 +30,20 @@ claims:                       # the paper's claims 1 and 2, tested by the report
     better: [simple_pathways, softennet]
     than: baseline_depth
     metrics: [abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3]
+    primary: abs_rel          # scale-free, the paper's first depth column; the others are secondary
+    margin: 0.01              # ~8% of abs_rel 0.12-0.14 here, 1.5x the seed sd of a paired difference (0.0065)
   - name: the pathways beat the lumen baseline
     better: [simple_pathways, softennet]
     than: baseline_lumen
     metrics: [lumen_iou, mean_iou]
+    primary: lumen_iou        # the segmented class; mean IoU adds the wall, which every row gets nearly right
+    margin: 0.03              # ~4% of lumen IoU 0.79-0.83 here, about the seed sd of a paired difference (0.032)
   - name: PAC beats simple pathways
     better: softennet
     than: simple_pathways
     metrics: [abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3, lumen_iou, mean_iou]
+    primary: abs_rel          # PAC steers the depth decoder by the lumen features: depth is what it claims to improve
+    margin: 0.01              # as for the depth baseline: ~8% of abs_rel, 1.5x its seed sd (0.0065)
 resources: {num_cpus: 1, num_gpus: 0}
 retries: 1
 store: ../../runs

@@ -30,6 +30,8 @@ claims:                       # the paper's claim 4, tested by the report (docs/
     better: softennet
     than: [alpha=0.0001, alpha=0.001, alpha=0.01, alpha=0.1, alpha=1.0]
     metrics: [rmse, a1, lumen_iou, mean_iou]
+    primary: rmse             # the table's selection metric and first column (the paper's Table III has no abs_rel)
+    margin: 0.1               # ~7% of rmse 1.3-1.5 here (as 0.01 is of abs_rel), 1.4x the seed sd of a paired difference (0.073)
 resources: {num_cpus: 1, num_gpus: 0}
 retries: 1
 store: ../../runs
