@@ -1,5 +1,6 @@
-"""Verdict statistics: per-frame table values, the hierarchical paired bootstrap, Holm, verdicts,
-row spreads and "indistinguishable from best", each against an explicit reference."""
+"""Verdict statistics: per-frame table values, per-seed paired differences, the seed-level t
+interval and test, Holm over the primary comparisons, verdicts, seeds needed, row spreads and
+"indistinguishable from best", each against an explicit reference."""
 from __future__ import annotations
 
 import json
@@ -11,13 +12,15 @@ import pytest
 
 from softennet.errors import UserError
 from softennet.metrics import IoUAccumulator
-from softennet.report import bootstrap
 from softennet.report.aggregate import sample_std
 from softennet.report.frame_metrics import (LUMEN_IOU, MEAN_IOU, FrameTable, MeanOfFrames, default_metric_stats,
                                             metric_stats, read_frame_table, stack_terms)
+from scipy import stats as scipy_stats
+from statsmodels.stats.multitest import multipletests
+
+from softennet.report.seed_stats import seeds_needed
 from softennet.report.table_stats import rank_column, row_spread, table_statistics
-from softennet.report.verdicts import (Comparison, decide, evaluate_comparisons, holm, paired_difference,
-                                       seed_tests)
+from softennet.report.verdicts import Comparison, evaluate_comparisons, per_seed_differences, pooled_sd
 
 DEPTH = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 STATS = default_metric_stats()
@@ -62,11 +65,10 @@ def test_diff_matches_an_explicit_loop_over_shared_seeds(metric):
     shuffled = np.random.default_rng(0).permutation(len(FRAMES))  # other rows list frames in another order
     other = {s: FrameTable(tuple(t.frames[j] for j in shuffled), {k: v[shuffled] for k, v in t.columns.items()})
              for s, t in other.items()}
-    result = paired_difference(better, other, STATS[metric], n_resamples=200)
-    expected = sum(_loop_value(better[s], metric) - _loop_value(other[s], metric) for s in (0, 2)) / 2
-    assert result.diff == pytest.approx(expected, abs=1e-12, rel=0)
-    assert (result.seeds, result.n_seeds, result.n_frames) == ((0, 2), 2, len(FRAMES))
-    assert result.ci[0] <= result.diff <= result.ci[1]
+    result = per_seed_differences(better, other, STATS[metric])
+    expected = [_loop_value(better[s], metric) - _loop_value(other[s], metric) for s in (0, 2)]
+    np.testing.assert_allclose(result.values, expected, rtol=0, atol=1e-12)
+    assert (result.seeds, result.n_frames) == ((0, 2), len(FRAMES))
 
 
 def test_iou_from_counts_matches_the_accumulator_over_label_maps():
@@ -94,150 +96,136 @@ def test_an_iou_with_no_pixel_of_a_class_is_left_out_of_the_mean_iou():
     assert math.isnan(MEAN_IOU.value(np.zeros((1, 4)))[0])
 
 
-def test_one_seed_and_identical_rows_give_zero_and_inconclusive():
+def _primary(metric, better="a", than="b", margin=None, name="c"):
+    return Comparison(name, metric, better, than, True, margin)
+
+
+def test_one_seed_and_identical_rows_give_too_few_seeds():
     row = _row(4, seeds=(0,))
-    (result,) = evaluate_comparisons([Comparison("same", "abs_rel", "a", "b")], {"a": row, "b": dict(row)},
-                                     n_resamples=500)
-    assert (result.diff, result.ci, result.p, result.p_holm) == (0.0, (0.0, 0.0), 1.0, 1.0)
-    assert result.verdict == "inconclusive" and result.n_seeds == 1
-    assert result.p_ttest is None and result.p_wilcoxon is None
+    (result,) = evaluate_comparisons([_primary("abs_rel")], {"a": row, "b": dict(row)})
+    assert result.diff == 0.0 and result.ci == (None, None) and result.p is None and result.p_holm is None
+    assert result.verdict == "too few seeds" and result.n_seeds == 1 and result.seeds_needed is None
+    two = _row(4, seeds=(0, 1))
+    (result,) = evaluate_comparisons([_primary("abs_rel", margin=0.5)], {"a": two, "b": _row(5, seeds=(0, 1))})
+    assert result.verdict == "too few seeds" and result.ci[0] < result.diff < result.ci[1]  # 2 seeds: interval, no verdict
+
+
+def _loop_t(d):
+    """t interval and p by hand (closed form)."""
+    n, mean = len(d), sum(d) / len(d)
+    sd = math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1))
+    half = scipy_stats.t.ppf(0.975, n - 1) * sd / math.sqrt(n)
+    return mean, (mean - half, mean + half), 2 * scipy_stats.t.sf(abs(mean) / (sd / math.sqrt(n)), n - 1), sd
 
 
 def test_a_clear_difference_is_supported_and_its_reverse_contradicted():
     good, bad = _row(5, depth_shift=-0.1, lumen_gain=30), _row(6)
-    comparisons = [Comparison("good beats bad", m, "good", "bad") for m in ("abs_rel", "a1", "lumen_iou")]
-    comparisons.append(Comparison("bad beats good", "abs_rel", "bad", "good"))
-    results = evaluate_comparisons(comparisons, {"good": good, "bad": bad}, n_resamples=1000)
+    comparisons = [_primary(m, "good", "bad", name="good beats bad") for m in ("abs_rel", "a1", "lumen_iou")]
+    comparisons.append(_primary("abs_rel", "bad", "good", name="bad beats good"))
+    results = evaluate_comparisons(comparisons, {"good": good, "bad": bad})
     assert [r.verdict for r in results] == ["supported", "contradicted", "supported", "contradicted"]
     # a1 is built like abs_rel here, so "good" (shifted down) is worse on a max metric: contradicted
     assert results[0].diff < 0 and results[1].diff < 0 and results[2].diff > 0
-    assert results[0].p == pytest.approx(2 / 1001) and results[0].p_holm == pytest.approx(4 * 2 / 1001)
-    assert results[3].diff == -results[0].diff and results[3].ci == (-results[0].ci[1], -results[0].ci[0])
-    assert all(r.ci[0] <= r.diff <= r.ci[1] for r in results)
+    for r, c in zip(results, comparisons):
+        d = [_loop_value((good if c.better == "good" else bad)[s], c.metric)
+             - _loop_value((bad if c.better == "good" else good)[s], c.metric) for s in (0, 1, 2)]
+        mean, ci, p, sd = _loop_t(d)
+        assert r.per_seed == pytest.approx(d, abs=1e-12) and r.diff == pytest.approx(mean, abs=1e-12)
+        assert r.ci == pytest.approx(ci, abs=1e-12) and r.p == pytest.approx(p, rel=1e-9) and r.sd == pytest.approx(sd)
+    holm = multipletests([r.p for r in results], method="holm")[1]
+    assert [r.p_holm for r in results] == pytest.approx(list(holm))
+    assert results[3].diff == -results[0].diff and results[3].ci == pytest.approx((-results[0].ci[1], -results[0].ci[0]))
     record = results[0].to_dict()
-    assert list(record)[:11] == ["name", "metric", "better", "than", "diff", "ci", "p", "p_holm",
-                                 "n_seeds", "n_frames", "verdict"]
+    assert list(record)[:19] == ["name", "metric", "primary", "better", "than", "direction", "diff", "ci", "p",
+                                 "p_holm", "margin", "p_tost", "verdict", "n_seeds", "seeds", "per_seed",
+                                 "seeds_needed", "sd", "sd_pooled"]
     assert record["ci"] == list(results[0].ci) and record["direction"] == "min" and record["n_seeds"] == 3
-    assert 0 < record["p_ttest"] < 0.05 and record["p_wilcoxon"] is None  # 3 seeds: t-test only
+    assert record["seeds"] == [0, 1, 2] and record["seeds_needed"] is None  # decided: no seeds needed
+    json.dumps(record, allow_nan=False)
 
 
-def test_a_ci_containing_zero_is_inconclusive_whatever_the_p():
-    assert decide(-0.1, (-0.2, -0.01), 1e-9, "min") == "supported"
-    assert decide(-0.1, (-0.2, -0.01), 1e-9, "max") == "contradicted"
-    assert decide(-0.1, (-0.2, -0.01), 0.2, "min") == "inconclusive"
-    for ci in [(-0.2, 0.05), (0.0, 0.2), (-0.2, 0.0), (math.nan, math.nan)]:
-        assert decide(-0.1, ci, 1e-9, "min") == "inconclusive"
-        assert decide(0.1, ci, 1e-9, "max") == "inconclusive"
-    with pytest.raises(ValueError, match="direction"):
-        decide(0.1, (0.05, 0.2), 1e-9, "up")
+def test_secondary_comparisons_have_no_verdict_and_leave_holm_alone():
+    good, bad = _row(5, depth_shift=-0.1, lumen_gain=30), _row(6)
+    runs = {"good": good, "bad": bad}
+    primary = _primary("abs_rel", "good", "bad")
+    alone = evaluate_comparisons([primary], runs)[0]
+    with_secondary = evaluate_comparisons([primary] + [Comparison("c", m, "good", "bad", False, None)
+                                                       for m in ("rmse", "a1", "lumen_iou")], runs)
+    assert with_secondary[0].p_holm == alone.p_holm and with_secondary[0].verdict == "supported"
+    for r in with_secondary[1:]:
+        assert (r.primary, r.verdict, r.p_holm, r.seeds_needed, r.level) == (False, None, None, None, None)
+        assert r.ci[0] < r.diff < r.ci[1] and r.p is not None
 
 
-def test_holm_matches_a_hand_computation():
-    # sorted: 0.01*4 = 0.04, 0.03*3 = 0.09, 0.04*2 = 0.08 -> 0.09 (monotone), 0.5*1 = 0.5
-    assert holm([0.01, 0.04, 0.03, 0.5]) == pytest.approx([0.04, 0.09, 0.09, 0.5], abs=1e-15)
-    assert holm([0.3, 0.6]) == pytest.approx([0.6, 0.6]) and holm([0.9, 0.8]) == pytest.approx([1.0, 1.0])
-    assert holm([]) == []
+def test_equivalence_within_a_margin_and_seeds_needed_when_inconclusive():
+    rng = np.random.default_rng(30)
+    base = _row(31, seeds=range(6))
+    close = {s: FrameTable(t.frames, {k: (v + rng.normal(0, 1e-4, v.shape) if not k.startswith("lumen_") else v)
+                                      for k, v in t.columns.items()}) for s, t in base.items()}
+    runs = {"a": close, "b": base, "c": _row(32, seeds=range(6))}
+    results = evaluate_comparisons([_primary("abs_rel", "a", "b", margin=0.01),
+                                    _primary("abs_rel", "a", "c", margin=0.01),
+                                    _primary("rmse", "a", "c")], runs)
+    assert results[0].verdict == "equivalent" and results[0].p_tost < 0.01
+    inconclusive = [r for r in results if r.verdict == "inconclusive"]
+    assert inconclusive, [r.verdict for r in results]
+    for r in inconclusive:
+        same_metric = [np.array(x.per_seed) for x in results if x.metric == r.metric]
+        assert r.sd_pooled == pytest.approx(pooled_sd(same_metric))
+        effect = r.margin if r.margin is not None else r.diff
+        assert r.seeds_needed == seeds_needed(r.sd_pooled, effect, r.level)
+        # the equivalent comparison's difference hypothesis is still open: three comparisons count
+        assert r.level == pytest.approx(0.05 / 3)
 
 
-def test_the_bootstrap_is_reproducible():
-    a, b = _row(7), _row(8)
-    comparisons = [Comparison("c", m, "a", "b") for m in ("rmse", "mean_iou")]
-    first = evaluate_comparisons(comparisons, {"a": a, "b": b}, n_resamples=700, seed=3)
-    again = evaluate_comparisons(comparisons, {"a": a, "b": b}, n_resamples=700, seed=3)
-    other_seed = evaluate_comparisons(comparisons, {"a": a, "b": b}, n_resamples=700, seed=4)
-    dump = lambda results: json.dumps([r.to_dict() for r in results])  # noqa: E731
-    assert dump(first) == dump(again) and dump(first) != dump(other_seed)
-    assert first[0].diff == other_seed[0].diff  # only the resampling depends on the seed
+def test_pooled_sd_is_the_df_weighted_variance():
+    a, b = np.array([1.0, 2.0, 4.0]), np.array([0.0, 1.0])
+    expected = math.sqrt((np.var(a, ddof=1) * 2 + np.var(b, ddof=1) * 1) / 3)
+    assert pooled_sd([a, b, np.array([5.0])]) == pytest.approx(expected) and pooled_sd([np.array([1.0])]) is None
 
 
-def _loop_resample_means(terms, aggregation, n_resamples, seed):
-    """Second implementation of the resampling: the same draws, one resample at a time by indexing."""
-    rng = np.random.default_rng(seed)
-    n_rows, n_seeds, n_frames, _ = terms.shape
-    out = []
-    for start in range(0, n_resamples, bootstrap.BLOCK):
-        size = min(bootstrap.BLOCK, n_resamples - start)
-        drawn = rng.integers(0, n_seeds, size=(size, n_seeds))
-        picks = rng.integers(0, n_frames, size=(size * n_seeds, n_frames)).reshape(size, n_seeds, n_frames)
-        for r in range(size):
-            totals = np.array([[terms[i, drawn[r, j]][picks[r, j]].sum(axis=0) for j in range(n_seeds)]
-                               for i in range(n_rows)])
-            out.append(aggregation.value(totals).mean(axis=1))
-    return np.array(out)
+def test_the_family_level_alpha_is_passed_through():
+    a, b = _row(7), _row(8, depth_shift=-0.02)
+    loose = evaluate_comparisons([_primary("rmse")], {"a": a, "b": b}, alpha=0.5)[0]
+    strict = evaluate_comparisons([_primary("rmse")], {"a": a, "b": b}, alpha=1e-6)[0]
+    assert loose.p == strict.p and loose.level == 0.5 and strict.level == 1e-6
+    assert strict.verdict == "inconclusive" and (loose.verdict != "inconclusive") == (loose.p <= 0.5)
 
 
-@pytest.mark.parametrize("aggregation", [MeanOfFrames("abs_rel"), MEAN_IOU])
-def test_the_vectorised_resampling_matches_a_loop(aggregation):
-    tables = list(_row(9).values()) + list(_row(10).values())
-    terms = stack_terms(tables, aggregation, [str(i) for i in range(6)]).reshape(2, 3, len(FRAMES), -1)
-    fast = bootstrap.resample_seed_means(terms, aggregation, 300, seed=11)  # crosses a block boundary
-    assert fast.shape == (300, 2)
-    np.testing.assert_allclose(fast, _loop_resample_means(terms, aggregation, 300, 11), rtol=0, atol=1e-12)
-
-
-def test_ci_coverage_and_false_positives_on_a_synthetic_null():
-    """Rows with the same distribution (frame difficulty shared, seed and frame noise): the 95% CI
-    should hold the true difference 0 about 95% of the time (a rough check, 200 data sets)."""
-    rng = np.random.default_rng(123)
-    covered = rejected = 0
-    for i in range(200):
-        frame = rng.normal(0, 1, 40)
-        x = frame + rng.normal(0, 0.05, (2, 4, 1)) + rng.normal(0, 0.3, (2, 4, 40))
-        draws = bootstrap.resample_seed_means(np.stack([x, np.ones_like(x)], -1), MeanOfFrames("x"), 400, i)
-        low, high = bootstrap.percentile_ci(draws[:, 0] - draws[:, 1])
-        covered += low <= 0 <= high
-        rejected += bootstrap.bootstrap_p(draws[:, 0] - draws[:, 1]) < 0.05
-    assert 0.88 <= covered / 200 <= 0.99 and rejected / 200 <= 0.10
-
-
-def test_bootstrap_p_counts_both_tails_with_the_plus_one_correction():
-    assert bootstrap.bootstrap_p(np.array([-1.0, -2.0, 3.0, -0.5])) == pytest.approx(2 * 2 / 5)
-    assert bootstrap.bootstrap_p(np.array([1.0, 2.0, np.nan])) == pytest.approx(2 / 3)
-    assert bootstrap.bootstrap_p(np.zeros(9)) == 1.0
-
-
-def test_seed_tests_use_scipy_with_enough_seeds():
-    rng = np.random.default_rng(0)
-    a, b = rng.normal(0, 1, 6), rng.normal(1, 1, 6)
-    from scipy import stats
-    assert seed_tests(a, b) == (pytest.approx(stats.ttest_rel(a, b).pvalue), pytest.approx(stats.wilcoxon(a, b).pvalue))
-    assert seed_tests(a[:3], b[:3])[1] is None and seed_tests(a[:2], b[:2]) == (None, None)
-    assert seed_tests(np.arange(4.0), np.arange(4.0) + 1) == (None, None)  # every seed differs by the same amount
-
-
-def test_row_spread_is_mean_std_n_and_a_bootstrap_ci():
+def test_row_spread_is_mean_std_n_and_a_t_interval():
     row = _row(12)
-    spread = row_spread("r", row, STATS["rmse"], n_resamples=500)
+    spread = row_spread("r", row, STATS["rmse"])
     values = [_loop_value(row[s], "rmse") for s in (0, 1, 2)]
     assert spread.mean == pytest.approx(sum(values) / 3, abs=1e-12)
     assert spread.std == pytest.approx(sample_std(values), abs=1e-12) and spread.n == 3
-    assert spread.ci[0] < spread.mean < spread.ci[1]
-    single = row_spread("r", {0: row[0]}, STATS["rmse"], n_resamples=500)
+    assert spread.ci == pytest.approx(_loop_t(values)[1], abs=1e-12)
+    single = row_spread("r", {0: row[0]}, STATS["rmse"])
     assert (single.std, single.ci, single.n) == (None, None, 1)
 
 
 @pytest.mark.parametrize("metric", ["abs_rel", "a1"])
-def test_rows_the_bootstrap_cannot_tell_from_the_best(metric):
+def test_rows_the_seeds_cannot_tell_from_the_best(metric):
     rng = np.random.default_rng(13)
     best = {s: _table(rng, depth_shift=-0.1 if metric == "abs_rel" else 0.1) for s in range(3)}
     twin = {s: FrameTable(t.frames, {k: v + rng.normal(0, 1e-4, v.shape) for k, v in t.columns.items()})
             for s, t in best.items()}
-    runs = {"worse": _row(14), "best": best, "twin": twin, "lone": _row(15, seeds=(7,))}
-    ranking = rank_column(runs, STATS[metric], n_resamples=500)
+    one_shared = {0: _table(rng), 9: _table(rng)}  # one seed in common with the best: no interval, cannot tell
+    runs = {"worse": _row(14), "best": best, "twin": twin, "lone": _row(15, seeds=(7,)), "one": one_shared}
+    ranking = rank_column(runs, STATS[metric])
     assert ranking.best in ("best", "twin") and ranking.untested == ("lone",)
-    assert ranking.indistinguishable == tuple({"best", "twin"} - {ranking.best})
+    assert ranking.indistinguishable == tuple(sorted({"best", "twin"} - {ranking.best})) + ("one",)
 
 
 def test_table_statistics_skip_rows_without_the_metric():
     lumen_only = {s: FrameTable(t.frames, {k: v for k, v in t.columns.items() if k.startswith("lumen_")})
                   for s, t in _row(16).items()}
     runs = {"a": _row(17), "b": _row(18), "lumen": lumen_only}
-    spreads, rankings = table_statistics(runs, ["abs_rel", "lumen_iou"], n_resamples=300)
+    spreads, rankings = table_statistics(runs, ["abs_rel", "lumen_iou"])
     assert ("lumen", "abs_rel") not in spreads and ("lumen", "lumen_iou") in spreads
     assert rankings["abs_rel"].best in ("a", "b") and rankings["lumen_iou"].metric == "lumen_iou"
     runs["a"][1] = lumen_only[1]
     with pytest.raises(UserError, match=r"row a: seeds \[1\] have no abs_rel"):
-        table_statistics(runs, ["abs_rel"], n_resamples=300)
+        table_statistics(runs, ["abs_rel"])
 
 
 def test_bad_input_names_what_is_wrong(tmp_path):
@@ -251,7 +239,7 @@ def test_bad_input_names_what_is_wrong(tmp_path):
     short = {0: _table(np.random.default_rng(0), frames=FRAMES[:-1], where="runs/x/metrics_frames.csv")}
     expected = r"row b, seed 0 \(runs/x/metrics_frames.csv\).*1 missing, 0 extra \(e.g. S8/11\)"
     with pytest.raises(UserError, match=expected):
-        paired_difference(a, short, STATS["abs_rel"], labels=("a", "b"))
+        per_seed_differences(a, short, STATS["abs_rel"], labels=("a", "b"))
     with pytest.raises(UserError, match="frame listed twice: S1/0"):
         FrameTable((("S1", 0), ("S1", 0)), {})
     bad = _table(np.random.default_rng(0), where="t.csv")
@@ -297,7 +285,7 @@ def test_an_undefined_value_or_no_frames_is_an_error_naming_the_run():
     for name in ("lumen_tp", "lumen_fp", "lumen_fn"):
         no_lumen.columns[name][:] = 0
     with pytest.raises(UserError, match="row b, seed 0: lumen_iou is undefined"):
-        paired_difference({0: _table(rng)}, {0: no_lumen}, STATS["lumen_iou"], labels=("a", "b"))
+        per_seed_differences({0: _table(rng)}, {0: no_lumen}, STATS["lumen_iou"], labels=("a", "b"))
     with pytest.raises(UserError, match="row r, seed 0: lumen_iou is undefined"):
         row_spread("r", {0: no_lumen}, STATS["lumen_iou"])
     empty = FrameTable((), {"abs_rel": np.empty(0)}, "e.csv")
