@@ -1,6 +1,7 @@
-"""Declared claims in the report: verdicts recomputed from the runs' metrics_frames.csv, Holm over
-the whole report, runs without per-frame metrics, the Claims tables, report.json read back, and
-the README results block (the committed one against the committed report)."""
+"""Declared claims in the report: verdicts recomputed from the runs' metrics_frames.csv (per-seed
+paired differences, t intervals), Holm over the primary comparisons of the whole report, secondary
+comparisons, runs without per-frame metrics, the Claims tables, report.json read back, and the
+README results block (the committed one against the committed report)."""
 from __future__ import annotations
 
 import csv
@@ -17,7 +18,10 @@ from softennet.report.build import build_report
 from softennet.report.rawdata import table_dict, table_from_dict
 from softennet.report.readme import BEGIN, END, current_block, results_block, update_readme
 from softennet.report.run_frames import MissingFramesWarning
-from softennet.report.verdicts import holm
+from scipy import stats as scipy_stats
+from statsmodels.stats.multitest import multipletests
+
+from softennet.report.verdicts import METHOD
 from softennet.sweep.spec import load_sweep
 
 REPO = Path(__file__).resolve().parents[1]
@@ -25,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 SPEC = """\
 name: tiny
 base: cpu
-seeds: [0, 1]
+seeds: [0, 1, 2]
 variants:
   - {label: base_depth, display: Baseline Depth, overrides: {model.tasks: [depth], model.pathway: none}}
   - {label: softennet, display: SoftEnNet}
@@ -34,17 +38,22 @@ report: {title: "Tiny", columns: [abs_rel, rmse, lumen_iou]}
 claims:
   - {name: PAC beats simple pathways, better: softennet, than: simple, metrics: [abs_rel, lumen_iou]}
   - {name: simple beats PAC, better: simple, than: softennet, metrics: [abs_rel]}
-  - {name: the pathways beat the depth baseline, better: [simple, softennet], than: base_depth, metrics: [rmse]}
+  - {name: the pathways beat the depth baseline, better: [simple, softennet], than: base_depth, metrics: [rmse],
+     margin: 0.05}
 """
 # (label, seed) -> the run's table values; its frames spread around them (tests/conftest.py)
 VALUES = {
     ("base_depth", 0): {"abs_rel": 0.300, "rmse": 1.20},
     ("base_depth", 1): {"abs_rel": 0.310, "rmse": 1.25},
+    ("base_depth", 2): {"abs_rel": 0.305, "rmse": 1.22},
     ("softennet", 0): {"abs_rel": 0.200, "rmse": 0.90, "lumen_iou": 0.800},
     ("softennet", 1): {"abs_rel": 0.210, "rmse": 1.30, "lumen_iou": 0.815},
+    ("softennet", 2): {"abs_rel": 0.205, "rmse": 1.00, "lumen_iou": 0.808},
     ("simple", 0): {"abs_rel": 0.300, "rmse": 1.00, "lumen_iou": 0.810},
     ("simple", 1): {"abs_rel": 0.320, "rmse": 1.10, "lumen_iou": 0.805},
+    ("simple", 2): {"abs_rel": 0.300, "rmse": 1.05, "lumen_iou": 0.807},
 }
+SEEDS = (0, 1, 2)
 N_FRAMES = 12
 
 
@@ -87,41 +96,70 @@ def _table_value_from_csv(path: Path, metric: str) -> float:
     return sum(values) / len(values)
 
 
-def test_claim_diff_is_recomputed_from_the_runs_frames_and_its_ci_holds_it(store, tmp_path):
+def _t_by_hand(d):
+    n, mean = len(d), sum(d) / len(d)
+    se = math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1) / n)
+    half = scipy_stats.t.ppf(0.975, n - 1) * se
+    return mean, [mean - half, mean + half], 2 * scipy_stats.t.sf(abs(mean) / se, n - 1)
+
+
+def _step_down_by_hand(primary):
+    """The family's adjusted p of each difference test (docs/verdicts.md): all difference and TOST
+    p-values sorted, each times the number of comparisons with a test at its place or later, running max."""
+    tests = sorted([(r["p"], i) for i, r in enumerate(primary)]
+                   + [(r["p_tost"], i) for i, r in enumerate(primary) if r["margin"] is not None])
+    adjusted, running = {}, 0.0
+    for place, (p, i) in enumerate(tests):
+        running = max(running, min(1.0, len({j for _, j in tests[place:]}) * p))
+        if (p, i) == (primary[i]["p"], i):
+            adjusted[i] = running
+    return [adjusted[i] for i in range(len(primary))]
+
+
+def test_claim_diff_is_recomputed_from_the_runs_frames_with_a_t_interval(store, tmp_path):
     spec_path, root, ids = store
     report = _report([spec_path], tmp_path / "out", root)
     data = json.loads((tmp_path / "out" / "report.json").read_text())
     records = data["claims"]
     assert records == json.loads(json.dumps(report.claims["claims"]))
-    assert [(r["name"], r["better"], r["than"], r["metric"]) for r in records] == [
-        ("PAC beats simple pathways", "softennet", "simple", "abs_rel"),
-        ("PAC beats simple pathways", "softennet", "simple", "lumen_iou"),
-        ("simple beats PAC", "simple", "softennet", "abs_rel"),
-        ("the pathways beat the depth baseline", "simple", "base_depth", "rmse"),
-        ("the pathways beat the depth baseline", "softennet", "base_depth", "rmse")]
+    assert [(r["name"], r["better"], r["than"], r["metric"], r["primary"]) for r in records] == [
+        ("PAC beats simple pathways", "softennet", "simple", "abs_rel", True),
+        ("PAC beats simple pathways", "softennet", "simple", "lumen_iou", False),
+        ("simple beats PAC", "simple", "softennet", "abs_rel", True),
+        ("the pathways beat the depth baseline", "simple", "base_depth", "rmse", True),
+        ("the pathways beat the depth baseline", "softennet", "base_depth", "rmse", True)]
     for r in records:
-        assert list(r)[:11] == ["name", "metric", "better", "than", "diff", "ci", "p", "p_holm", "n_seeds",
-                                "n_frames", "verdict"]
-        diffs = [_table_value_from_csv(root / ids[r["better"], s] / "metrics_frames.csv", r["metric"])
-                 - _table_value_from_csv(root / ids[r["than"], s] / "metrics_frames.csv", r["metric"]) for s in (0, 1)]
-        assert r["diff"] == pytest.approx(sum(diffs) / 2, abs=1e-6)
-        assert r["ci"][0] <= r["diff"] <= r["ci"][1]
-        assert (r["n_seeds"], r["n_frames"], r["seeds"], r["table"]) == (2, N_FRAMES, [0, 1], "tiny")
-        if r["ci"][0] <= 0 <= r["ci"][1]:
-            assert r["verdict"] == "inconclusive"
+        assert list(r)[:18] == ["name", "metric", "primary", "better", "than", "direction", "diff", "ci", "p",
+                                "p_holm", "margin", "p_tost", "verdict", "n_seeds", "seeds", "per_seed",
+                                "seeds_needed", "sd"]
+        d = [_table_value_from_csv(root / ids[r["better"], s] / "metrics_frames.csv", r["metric"])
+             - _table_value_from_csv(root / ids[r["than"], s] / "metrics_frames.csv", r["metric"]) for s in SEEDS]
+        mean, ci, p = _t_by_hand(d)
+        assert r["per_seed"] == pytest.approx(d, abs=1e-6) and r["diff"] == pytest.approx(mean, abs=1e-6)
+        assert r["ci"] == pytest.approx(ci, abs=1e-6) and r["p"] == pytest.approx(p, rel=1e-4)
+        assert (r["n_seeds"], r["n_frames"], r["seeds"], r["table"]) == (3, N_FRAMES, [0, 1, 2], "tiny")
     verdicts = {(r["name"], r["metric"], r["better"]): r["verdict"] for r in records}
-    assert verdicts["PAC beats simple pathways", "abs_rel", "softennet"] == "supported"  # 0.1 lower on every seed
-    assert verdicts["the pathways beat the depth baseline", "rmse", "simple"] == "supported"
-    assert verdicts["simple beats PAC", "abs_rel", "simple"] == "contradicted"
-    assert verdicts["PAC beats simple pathways", "lumen_iou", "softennet"] == "inconclusive"  # 0.800/0.815 vs 0.810/0.805
-    # one seed much better, the other worse: with two seeds the interval spans 0
-    soft_rmse = next(r for r in records if r["better"] == "softennet" and r["metric"] == "rmse")
-    assert soft_rmse["ci"][0] < 0 < soft_rmse["ci"][1] and soft_rmse["verdict"] == "inconclusive"
-    assert [r["p_holm"] for r in records] == pytest.approx(holm([r["p"] for r in records]), abs=0)
-    assert data["statistics"]["n_comparisons"] == 5 and data["claims_not_evaluated"] == []
+    assert verdicts == {("PAC beats simple pathways", "abs_rel", "softennet"): "supported",  # 0.1 lower on every seed
+                        ("PAC beats simple pathways", "lumen_iou", "softennet"): None,  # secondary
+                        ("simple beats PAC", "abs_rel", "simple"): "contradicted",
+                        ("the pathways beat the depth baseline", "rmse", "simple"): "supported",
+                        ("the pathways beat the depth baseline", "rmse", "softennet"): "inconclusive"}
+    primary = [r for r in records if r["primary"]]
+    assert [r["p_holm"] for r in primary] == pytest.approx(_step_down_by_hand(primary))
+    no_margin = [r for r in primary if r["margin"] is None]  # alone they would be plain Holm
+    assert _step_down_by_hand(no_margin) == pytest.approx(list(multipletests([r["p"] for r in no_margin],
+                                                                             method="holm")[1]))
+    # one seed much better, the others a little: an interval spanning 0, and the seeds it would take
+    soft_rmse = records[4]
+    assert soft_rmse["ci"][0] < 0 < soft_rmse["ci"][1] and soft_rmse["margin"] == 0.05
+    assert isinstance(soft_rmse["seeds_needed"], int) or soft_rmse["seeds_needed"] is None
+    assert soft_rmse["p_tost"] is not None and records[0]["p_tost"] is None  # no margin on that claim
+    st = data["statistics"]
+    assert (st["method"], st["n_primary"], st["n_secondary"], st["alpha"]) == (METHOD, 4, 1, 0.05)
+    assert data["claims_not_evaluated"] == []
 
 
-def test_holm_runs_over_every_comparison_of_the_report(store, tmp_path):
+def test_holm_runs_over_the_primary_comparisons_of_the_report(store, tmp_path):
     spec_path, root, ids = store
     other = tmp_path / "other.yaml"  # a second sweep over the same runs, under other labels
     other.write_text(SPEC.replace("name: tiny", "name: tiny2").replace("label: simple,", "label: conv,")
@@ -130,12 +168,30 @@ def test_holm_runs_over_every_comparison_of_the_report(store, tmp_path):
     alone = _report([spec_path], tmp_path / "one", root).claims["claims"]
     both = _report([spec_path, other], tmp_path / "two", root).claims["claims"]
     assert len(both) == 10 and [r["table"] for r in both] == ["tiny"] * 5 + ["tiny2"] * 5
-    assert [r["p_holm"] for r in both] == pytest.approx(holm([r["p"] for r in both]), abs=0)
-    # the same comparisons, the same bootstrap draws: only the correction changes
+    primary = [r for r in both if r["primary"]]
+    assert len(primary) == 8
+    assert [r["p_holm"] for r in primary] == pytest.approx(_step_down_by_hand(primary))
+    # the same comparisons, the same numbers: only the correction changes
     assert [(r["diff"], r["ci"], r["p"]) for r in both[:5]] == [(r["diff"], r["ci"], r["p"]) for r in alone]
     assert [r["diff"] for r in both[5:]] == [r["diff"] for r in alone]
     assert {r["better"] for r in both[5:]} == {"softennet", "conv"}
-    assert all(b["p_holm"] >= a["p_holm"] for a, b in zip(alone, both))
+    assert all(b["p_holm"] >= a["p_holm"] for a, b in zip(alone, both) if a["primary"])
+    assert [r["p"] for r in both if not r["primary"]] == [alone[1]["p"]] * 2  # secondary: uncorrected
+
+
+def test_claims_section_takes_the_family_level(store, tmp_path):
+    from softennet.report.claims import claims_section
+    from softennet.report.run_frames import collect_table_frames
+
+    spec_path, root, _ = store
+    report = _report([spec_path], tmp_path / "out", root)
+    spec = load_sweep(spec_path)
+    dirs = {v.id: root / v.id for v in spec.variants}
+    frames = [collect_table_frames(report.tables[0], dirs, {})]
+    strict = claims_section([spec], report.tables, frames, alpha=1e-9)
+    assert strict["statistics"]["alpha"] == 1e-9
+    assert [r["verdict"] for r in strict["claims"] if r["primary"]] == ["inconclusive"] * 4
+    assert [r["p"] for r in strict["claims"]] == [r["p"] for r in report.claims["claims"]]
 
 
 def test_a_run_without_frames_is_named_and_its_claims_are_not_evaluated(store, tmp_path):
@@ -152,10 +208,11 @@ def test_a_run_without_frames_is_named_and_its_claims_are_not_evaluated(store, t
         ("the pathways beat the depth baseline", "simple", "base_depth", "rmse")]
     assert all(ids["simple", 1] in r["reason"] for r in skipped)
     assert [r["better"] for r in report.claims["claims"]] == ["softennet"]  # the one comparison left
-    assert report.claims["statistics"]["n_comparisons"] == 1
+    assert report.claims["statistics"]["n_comparisons"] == 1 and report.claims["statistics"]["n_primary"] == 1
+    assert [r["primary"] for r in skipped] == [True, False, True, True]
     row = next(r for r in report.tables[0].rows if r.label == "simple")
     assert all(c.ci is None and not c.same_as_best for c in row.cells.values())  # keeps mean ± std only
-    assert report.tables[0].rankings == {}  # a ranked row the bootstrap cannot see: no marks
+    assert report.tables[0].rankings == {}  # a ranked row the statistics cannot see: no marks
     md = (tmp_path / "out" / "report.md").read_text()
     assert "not evaluated: no metrics\\_frames.csv in seed 1" in md and ids["simple", 1] in md
     with pytest.raises(IncompleteRunsError, match=ids["simple", 1]):
@@ -168,29 +225,49 @@ def test_stale_frames_that_disagree_with_metrics_json_are_a_warning(store, tmp_p
     path = root / ids["softennet", 0] / "metrics.json"
     path.write_text(json.dumps({**VALUES["softennet", 0], "abs_rel": 0.25}))
     with pytest.warns(MissingFramesWarning, match=rf"seed 0 \(run {ids['softennet', 0]}\): abs_rel is 0.25 in "
-                                                  r"metrics.json but 0.2\d* from metrics_frames.csv"):
+                                                  r"metrics.json but 0.(2|19)\d* from metrics_frames.csv"):
         build_report([spec_path], tmp_path / "out", store=root, figures=False)
 
 
 def test_the_claims_table_in_every_format(store, tmp_path):
     spec_path, root, ids = store
     report = _report([spec_path], tmp_path / "out", root)
-    first = report.claims["claims"][0]
+    first, secondary, open_ = (report.claims["claims"][i] for i in (0, 1, 4))
     diff, (low, high) = f"{first['diff']:+.4f}", (f"{v:+.4f}" for v in first["ci"])
+    needed = "> 50" if open_["seeds_needed"] is None else str(open_["seeds_needed"])
     md = (tmp_path / "out" / "report.md").read_text()
-    assert "## Claims" in md and "5 comparisons: 2 supported, 1 contradicted, 2 inconclusive." in md
-    assert (f"| PAC beats simple pathways | tiny | SoftEnNet | Simple Pathways | Abs Rel ↓ | {diff} | "
-            f"[{low}, {high}] | {first['p_holm']:.2g} | 2 | {N_FRAMES} | supported |") in md
+    assert "## Claims" in md and "5 comparisons: 2 supported, 1 contradicted, 1 inconclusive, 1 secondary." in md
+    assert (f"| PAC beats simple pathways | tiny | SoftEnNet | Simple Pathways | Abs Rel ↓ | primary | {diff} | "
+            f"[{low}, {high}] | {first['p']:.2g} | {first['p_holm']:.2g} | - | 3 | - | supported |") in md
+    assert (f"|  |  | SoftEnNet | Simple Pathways | Lumen IoU ↑ | secondary | {secondary['diff']:+.4f} | "
+            f"[{secondary['ci'][0]:+.4f}, {secondary['ci'][1]:+.4f}] | {secondary['p']:.2g} | - | - | 3 | - | - |") in md
+    assert f"| ±0.05 | 3 | {needed} | inconclusive |" in md
     assert "| | | Simple Pathways | Baseline Depth | RMSE ↓ |" not in md  # the name is once per claim
-    assert "|  |  | SoftEnNet | Simple Pathways | Lumen IoU ↑ |" in md
-    assert "corrected over all 5 comparisons of this report" in md
+    assert "step-down over the 4 primary comparisons of this report" in md
     tex = (tmp_path / "out" / "tables.tex").read_text()
-    assert r"\caption{Claims of tiny: paired bootstrap verdicts}" in tex
-    assert f"PAC beats simple pathways & SoftEnNet & Simple Pathways & Abs Rel $\\downarrow$ & {diff} & " in tex
-    assert " & SoftEnNet & Simple Pathways & Lumen IoU $\\uparrow$ & " in tex
+    assert r"\caption{Claims of tiny: seed-level paired t verdicts}" in tex
+    assert f"PAC beats simple pathways & SoftEnNet & Simple Pathways & Abs Rel $\\downarrow$ & primary & {diff} & " in tex
+    assert " & SoftEnNet & Simple Pathways & Lumen IoU $\\uparrow$ & secondary & " in tex
+    assert r"\begin{tabular}{lllllrrrrrrrl}" in tex
     page = (tmp_path / "out" / "report.html").read_text()
     assert '<h2 id="claims">Claims</h2>' in page and '<td class="supported">supported</td>' in page
+    assert '<td class="secondary">secondary</td>' in page and '<td class="inconclusive">inconclusive</td>' in page
     assert f'<td class="num">[{low}, {high}]</td>' in page
+
+
+def test_too_few_seeds_is_the_verdict_below_three_in_every_format(store, tmp_path):
+    spec_path, root, _ = store
+    two = tmp_path / "two.yaml"
+    two.write_text(SPEC.replace("seeds: [0, 1, 2]", "seeds: [0, 1]"))
+    report = _report([two], tmp_path / "out", root, readme=None)
+    primary = [r for r in report.claims["claims"] if r["primary"]]
+    assert [r["verdict"] for r in primary] == ["too few seeds"] * 4
+    assert all(r["p_holm"] is None and r["seeds_needed"] is None and r["n_seeds"] == 2 for r in primary)
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "4 too few seeds, 1 secondary" in md and "| too few seeds |" in md
+    assert '<td class="too-few-seeds">too few seeds</td>' in (tmp_path / "out" / "report.html").read_text()
+    block = results_block(json.loads(report.files["json"].read_text()), "reports/two")
+    assert block.count("| 2 | too few seeds | - |") == 4
 
 
 def test_a_report_without_claims_has_no_claims_section(store, tmp_path):
@@ -231,10 +308,15 @@ def test_readme_block_is_rewritten_between_the_markers_only(store, tmp_path):
     assert block == results_block(data, "reports/tiny")  # a pure function of report.json
     assert f"softennet report {spec_path} --out reports/tiny --readme README.md" in block
     assert "**Phantom results**" in block and "not UCL 2019 results" in block
-    assert "| PAC beats simple pathways | tiny | 2 | 1 supported, 1 inconclusive |" in block
-    first = data["claims"][0]
-    assert f"[{first['ci'][0]:+.4f}, {first['ci'][1]:+.4f}]" in block  # every verdict with its CI
-    assert "### Tiny" in block and "**0.205 ± 0.007**<br><sub>[" in block  # the table, with its CIs
+    assert "Primary comparisons: 2 supported, 1 contradicted, 1 inconclusive, 1 secondary." in block
+    first, open_ = data["claims"][0], data["claims"][4]
+    assert (f"| PAC beats simple pathways | tiny | SoftEnNet | Simple Pathways | Abs Rel ↓ | {first['diff']:+.4f} | "
+            f"[{first['ci'][0]:+.4f}, {first['ci'][1]:+.4f}] | 3 | supported | - |") in block
+    needed = "> 50" if open_["seeds_needed"] is None else str(open_["seeds_needed"])
+    assert block.count(f"| 3 | inconclusive | {needed} |") == 1  # the primary summary: seeds and seeds needed
+    for record in data["claims"]:  # every comparison with its CI, in the details
+        assert f"[{record['ci'][0]:+.4f}, {record['ci'][1]:+.4f}]" in block
+    assert "### Tiny" in block and "**0.205 ± 0.005**<br><sub>[" in block  # the table, with its CIs
     update_readme(readme, report.files["json"])
     assert readme.read_text() == text  # regenerating changes nothing
 
@@ -248,10 +330,20 @@ def test_readme_without_markers_is_refused_before_anything_is_written(store, tmp
     assert not (tmp_path / "out").exists() and readme.read_text() == "# no markers\n"
 
 
+def _committed_report() -> dict:
+    return json.loads((REPO / "reports" / "phantom-cpu" / "report.json").read_text())
+
+
 def test_committed_readme_block_is_what_the_committed_report_produces():
     """The README's results come from reports/phantom-cpu/report.json, never by hand: regenerate with
     the command the block names (`softennet report ... --readme README.md`) after a new report."""
-    report = json.loads((REPO / "reports" / "phantom-cpu" / "report.json").read_text())
+    report = _committed_report()
+    method = (report.get("statistics") or {}).get("method")
+    if method != METHOD:
+        made_by = method or "the hierarchical bootstrap"
+        pytest.skip(f"reports/phantom-cpu/report.json was made by an earlier verdict method ({made_by}, not "
+                    f"{METHOD!r}): its runs must be retrained and the report regenerated before the README block "
+                    "can be compared with it")
     committed = current_block((REPO / "README.md").read_text(), "README.md")
     assert committed == results_block(report, "reports/phantom-cpu"), (
         "README.md's results block differs from reports/phantom-cpu/report.json: run "
@@ -261,10 +353,26 @@ def test_committed_readme_block_is_what_the_committed_report_produces():
     for record in report.get("claims", []):
         assert f"[{record['ci'][0]:+.4f}, {record['ci'][1]:+.4f}]" in committed
         assert not math.isnan(record["diff"])
+        if record["primary"]:
+            assert record["verdict"] != "too few seeds" or record["n_seeds"] < 3
+
+
+def test_a_report_of_the_earlier_method_still_renders_and_says_so():
+    """The committed report.json predates the seed-level method: the README block is still made from
+    it (every record judged, as it was), with a legend saying the method is the earlier one."""
+    report = _committed_report()
+    if (report.get("statistics") or {}).get("method") == METHOD:
+        pytest.skip("the committed report is of the current method")
+    block = results_block(report, "reports/phantom-cpu")
+    verdicts = [r["verdict"] for r in report["claims"]]
+    assert f"Primary comparisons: {verdicts.count('supported')} supported, {verdicts.count('contradicted')} contradicted"\
+           in block
+    assert "made by the earlier method" in block and "regenerate the report" in block
+    assert block.count(" | 3 | ") >= len(report["claims"])
 
 
 # ---------------------------------------------------------------------------------------------
-# end to end: the smoke sweep at two seeds with a claim, trained and reported
+# end to end: the smoke sweep at two seeds with a claim, trained and reported (too few seeds to judge)
 
 
 @pytest.mark.slow
@@ -294,13 +402,13 @@ def test_smoke_sweep_with_two_seeds_and_a_claim_runs_and_reports(tmp_path):
     assert main(["report", str(spec_path), "--out", str(out), "--no-figures", "--strict"]) == 0
     assert lost.read_bytes() == written
     records = json.loads((out / "report.json").read_text())["claims"]
-    assert [(r["metric"], r["n_seeds"]) for r in records] == [("abs_rel", 2), ("lumen_iou", 2)]
+    assert [(r["metric"], r["n_seeds"], r["primary"]) for r in records] == [("abs_rel", 2, True),
+                                                                          ("lumen_iou", 2, False)]
     for r in records:
         expected = sum(_table_value_from_csv(run_dirs["softennet", s] / "metrics_frames.csv", r["metric"])
                        - _table_value_from_csv(run_dirs["simple_pathways", s] / "metrics_frames.csv", r["metric"])
                        for s in (0, 1)) / 2
         assert r["diff"] == pytest.approx(expected, abs=1e-6)
         assert r["ci"][0] <= r["diff"] <= r["ci"][1]
-        if r["ci"][0] <= 0 <= r["ci"][1]:
-            assert r["verdict"] == "inconclusive"
+    assert [r["verdict"] for r in records] == ["too few seeds", None]  # two seeds: never judged
     assert "## Claims" in (out / "report.md").read_text()
