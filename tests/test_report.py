@@ -298,7 +298,7 @@ def test_report_from_store_writes_every_format(store, tmp_path):
     soft, simple = ci["softennet"], ci["simple"]
     assert (f"| SoftEnNet | phantom | 2 | **0.220 ± 0.014**{soft['abs_rel']} | **0.850 ± 0.071**{soft['rmse']} | "
             f"**0.620 ± 0.014**{soft['a1']} | **0.810 ± 0.014**{soft['lumen_iou']} |") in md
-    # one seed: no interval; the bootstrap marks what it cannot tell from the best (†)
+    # one seed: no interval; one seed shared with the best gives no t interval either, so it cannot be told (†)
     marks = {k: "†" if c["same_as_best"] else "" for k, c in cells["simple"].items()}
     assert set(simple.values()) == {""} and cells["softennet"]["abs_rel"]["ci"][0] < 0.220 < cells["softennet"]["abs_rel"]["ci"][1]
     assert (f"| Simple Pathways¹ | phantom | 1/2 | <ins>0.250</ins>{marks['abs_rel']} | <ins>1.000</ins>{marks['rmse']} | "

@@ -152,6 +152,23 @@ def test_the_papers_four_claims_are_declared(paths):
     for spec_, claim in ((specs[1], three), (specs[2], four)):
         assert claim.better == ("softennet",) and spec_.variant("softennet", spec_.seeds[0]).config.loss.weighting == "learned"
     assert len(one_d.comparisons()) == 14 and one_d.comparisons()[0] == ("simple_pathways", "baseline_depth", "abs_rel")
+    # one primary metric per claim: abs_rel for depth, lumen IoU for the lumen, rmse where the table ranks by it
+    assert [(c.primary, c.name) for c in (one_d, one_l, two, three, four)] == [
+        ("abs_rel", one_d.name), ("lumen_iou", one_l.name), ("abs_rel", two.name), ("rmse", three.name),
+        ("rmse", four.name)]
+    margins = [c.margin for c in (one_d, one_l, two, three, four)]
+    assert margins == ([0.01, 0.03, 0.01, 0.1, 0.1] if paths is PHANTOM else [None] * 5)
+
+
+def test_every_phantom_claim_declares_a_primary_metric_and_a_margin_with_a_rationale():
+    for path in sorted(p for p in (REPO / "sweeps" / "phantom").glob("*.yaml") if p.name != "base.yaml"):
+        text = path.read_text()
+        for spec_ in load_sweeps([path]):
+            for claim in spec_.claims:
+                assert claim.margin is not None and claim.margin > 0, (path, claim.name)
+        for line in text.splitlines():
+            if line.strip().startswith(("primary:", "margin:")):
+                assert "#" in line and len(line.split("#", 1)[1].strip()) > 20, (path, line)  # the why, on the line
 
 
 CLAIM = {"name": "PAC beats simple", "better": "soft", "than": "simple", "metrics": ["abs_rel", "lumen_iou"]}
@@ -169,7 +186,20 @@ def test_claims_accept_lists_and_expanded_labels_and_enter_the_spec_hash(tmp_pat
     assert plain.claims == []
     first, second = claimed.claims
     assert (first.better, first.than, first.metrics) == (("soft",), ("simple",), ("abs_rel", "lumen_iou"))
+    assert (first.primary, first.margin) == ("abs_rel", None)  # default: the first metric, no margin
     assert second.comparisons() == [("soft", "a/alpha=0.1", "rmse"), ("soft", "a/alpha=1", "rmse")]
+
+
+def test_a_claims_primary_metric_and_margin_are_read_and_enter_the_spec_hash(tmp_path):
+    def load(**change):
+        return load_sweep(spec(tmp_path, "p.yaml", variants=CLAIM_ROWS, claims=[{**CLAIM, **change}]))
+
+    declared = load(primary="lumen_iou", margin=0.03)
+    assert (declared.claims[0].primary, declared.claims[0].margin) == ("lumen_iou", 0.03)
+    assert load(margin=1).claims[0].margin == 1.0 and isinstance(load(margin=1).claims[0].margin, float)
+    hashes = {load().spec_hash, load(primary="lumen_iou").spec_hash, load(margin=0.01).spec_hash,
+              load(margin=0.02).spec_hash}
+    assert len(hashes) == 4  # each changes what the report says
 
 
 _WHERE = r"s\.yaml: claims\[0\] \('PAC beats simple'\)"
@@ -186,6 +216,13 @@ BAD_CLAIMS = [
     ({"metrics": ["rmse", "rmse"]}, _WHERE + r"\.metrics: metric listed twice"),
     ({"versus": "simple"}, r"s\.yaml: claims\[0\]\.versus: unknown key"),
     ({"metrics": "rmse"}, r"s\.yaml: claims\[0\]\.metrics: Input should be a valid list"),
+    ({"primary": "rmse"}, _WHERE + r"\.primary: 'rmse' is not one of the claim's metrics: expected one of "
+                                   r"abs_rel, lumen_iou$"),
+    ({"margin": 0}, _WHERE + r"\.margin: 0: expected a number > 0, the smallest difference"),
+    ({"margin": -0.01}, _WHERE + r"\.margin: -0\.01: expected a number > 0"),
+    ({"margin": "small"}, _WHERE + r"\.margin: 'small': expected a number > 0"),
+    ({"margin": True}, _WHERE + r"\.margin: True: expected a number > 0"),
+    ({"margin": float("inf")}, _WHERE + r"\.margin: inf: expected a number > 0"),
 ]
 
 
