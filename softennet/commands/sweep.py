@@ -257,12 +257,19 @@ def _print_problems(summary, specs, store, extra) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    specs, store = _load(args)
+    if args.until_decided or args.max_seeds is not None or args.budget is not None:
+        return _until_decided(args, specs, store)
+    return _train(specs, store, args)
+
+
+def _train(specs, store, args) -> int:
+    """Train what ``specs`` lack, then their ``eval_on`` evaluations; print what happened; the exit code."""
     from softennet.sweep.datacheck import preflight
     from softennet.sweep.executors import make_executor
     from softennet.sweep.progress import SweepDisplay
     from softennet.sweep.scheduler import plan_runs, run_sweeps
 
-    specs, store = _load(args)
     rerun = [r.strip() for item in (args.rerun or []) for r in item.split(",") if r.strip()]
     plan = plan_runs(specs, store, rerun=rerun)
     say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
@@ -290,6 +297,31 @@ def _run(args: argparse.Namespace) -> int:
     if summary.interrupted:
         print("interrupted: rerun the same command to resume (finished runs are kept)", file=sys.stderr)
     return max(summary.exit_code, 1 if extra and extra.failed else 0)
+
+
+def _until_decided(args, specs, store) -> int:
+    """``--until-decided --max-seeds N [--budget D]`` (softennet/sweep/until_decided.py)."""
+    from softennet.errors import UserError
+    from softennet.sweep.spec import SweepOptions, load_sweeps, with_data_root
+    from softennet.sweep.until_decided import run_until_decided
+
+    if not args.until_decided or args.max_seeds is None:
+        raise UserError("--max-seeds and --budget go with --until-decided, which needs --max-seeds N")
+    if args.rerun or args.json:
+        raise UserError("--until-decided: --rerun and --json do not go with it (run `sweep run --rerun ...` first; "
+                        "the looks are in the run store's .sequential/ folder)")
+    options = sweep_options(args)
+
+    def load(seeds):
+        loaded = load_sweeps(args.specs, SweepOptions(overrides=options.overrides, seeds=seeds, only=options.only))
+        if getattr(args, "data_root", None):
+            with_data_root(loaded, args.data_root)
+        return loaded
+
+    say = lambda msg: print(msg, file=sys.stderr)  # noqa: E731 (a few lines per look, also with --quiet)
+    return run_until_decided(specs, store, load, lambda round_specs: _train(round_specs, store, args),
+                             args.max_seeds, args.budget, workers=args.workers, log=say,
+                             overrides=options.overrides)
 
 
 def _eval_on(specs, store, args):
@@ -351,6 +383,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--lease-timeout", type=float, default=120.0,
                    help="heartbeat age after which another host's lease is stale, s")
     q.add_argument("--quiet", action="store_true", help="no progress display")
+    q.add_argument("--until-decided", action="store_true",
+                   help="after the declared seeds, add the next seed to the rows of undecided primary comparisons, "
+                   "look again, and so on (a group-sequential rule spends the error rate over the looks; "
+                   "docs/verdicts.md); needs --max-seeds")
+    q.add_argument("--max-seeds", type=int, metavar="N", help="--until-decided: stop at N paired seeds")
+    q.add_argument("--budget", metavar="DURATION",
+                   help="--until-decided: stop before a round that would pass this wall time (45s, 90m, 2h), "
+                   "estimated from the finished runs' wall times")
     q.set_defaults(func=_run)
 
     def _help(args):

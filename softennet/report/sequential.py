@@ -42,7 +42,6 @@ from typing import Mapping, Optional, Sequence
 
 import numpy as np
 from scipy import stats as scipy_stats
-from statsmodels.stats.multitest import multipletests
 
 from softennet.errors import DataError, UserError
 
@@ -315,17 +314,18 @@ class SimulatedProcedures:
 
 def simulate_procedures(rng: np.random.Generator, reps: int, m: int, delta: float, first: int, max_seeds: int,
                         margin: Optional[float] = None, rule: str = RULE, alpha: float = ALPHA,
-                        sd: float = 1.0) -> SimulatedProcedures:
+                        sd: float = 1.0, looks: Optional[Sequence[Look]] = None) -> SimulatedProcedures:
     """Run ``reps`` procedures of :func:`plan_looks` and :func:`judge_look` (the functions of the
     command) on simulated per-seed differences: ``m`` independent comparisons, ``d_s ~ N(delta, sd)``,
-    all declared "higher is better" with ``margin`` (None: none)."""
+    all declared "higher is better" with ``margin`` (None: none). ``looks``: other looks than the
+    plan's (e.g. the full ``alpha`` at every look, to show what spending prevents)."""
     d = rng.normal(delta, sd, size=(reps, m, max_seeds))
     margins = np.full(m, np.nan if margin is None else margin)
     directions = np.ones(m, dtype=int)
     verdict = np.full((reps, m), -1)
     still_open = np.ones((reps, m), dtype=bool)
     stopped = np.full((reps, m), max_seeds)
-    for look in plan_looks(first, max_seeds, alpha, rule):
+    for look in looks if looks is not None else plan_looks(first, max_seeds, alpha, rule):
         undecided = verdict < 0
         codes, open_after = judge_look(look_tests(d[..., :look.n_seeds], margins), directions, look.level,
                                        undecided, still_open)
@@ -395,4 +395,4 @@ def load_looks(store_root, specs) -> dict[str, dict]:
 
 
 __all__ = ["ALPHA", "RULE", "RULES", "MIN_SEEDS", "Look", "Sequential", "spent", "plan_looks",
-           "look_tests", "LookTests", "holm_members", "simulate_procedures", "SimulatedProcedures", "judge_look", "VERDICT_CODES", "comparison_key", "procedure_id", "looks_path", "save", "read", "load_looks"]
+           "look_tests", "LookTests", "step_down", "simulate_procedures", "SimulatedProcedures", "judge_look", "VERDICT_CODES", "comparison_key", "procedure_id", "looks_path", "save", "read", "load_looks"]
