@@ -192,16 +192,18 @@ def test_a_verdict_is_frozen_at_the_look_that_decided_it_and_the_file_round_trip
 # end to end: the real loop on tiny runs
 
 
-TWIN = {"model.tasks": ["depth"], "model.pathway": "none"}
+DEPTH = {"model.tasks": ["depth"], "model.pathway": "none"}
+OTHER = {**DEPTH, "data.hflip": False}
 
 
 def _spec(tmp_path, tiny_sweep):
-    variants = [{"label": "base", "overrides": TWIN}, {"label": "twin", "overrides": TWIN},
-                {"label": "fast", "overrides": {**TWIN, "data.hflip": False}},
-                {"label": "slow", "overrides": {**TWIN, "optim.lr": 1.0e-4}},
-                {"label": "spare", "overrides": {**TWIN, "optim.lr": 2.0e-4}}]
+    """Rows base = twin (one run per seed) and left = right (another): d = 0 exactly in both claims,
+    so the first is equivalent at the first look (inside its margin) and the second, without a
+    margin, never decided (p = 1): the outcome is known whatever the tiny runs learn."""
+    variants = [{"label": "base", "overrides": DEPTH}, {"label": "twin", "overrides": DEPTH},
+                {"label": "left", "overrides": OTHER}, {"label": "right", "overrides": OTHER}]
     claims = [{"name": "twin ties base", "better": "twin", "than": "base", "metrics": ["abs_rel"], "margin": 0.05},
-              {"name": "fast beats slow", "better": "fast", "than": "slow", "metrics": ["abs_rel", "rmse"]}]
+              {"name": "left beats right", "better": "left", "than": "right", "metrics": ["abs_rel", "rmse"]}]
     return tiny_sweep(tmp_path, variants, seeds=[0, 1, 2], claims=claims, store=str(tmp_path / "store"))
 
 
@@ -211,64 +213,65 @@ def _cli(path, *extra):
     return main(["sweep", "run", str(path), "--executor", "inline", "--quiet", "--until-decided", *extra])
 
 
+TIE, OPEN = "tiny:twin ties base:twin>base:abs_rel", "tiny:left beats right:left>right:abs_rel"
+
+
 def test_until_decided_trains_the_undecided_rows_looks_and_resumes(tmp_path, tiny_sweep, phantom_cache, monkeypatch,
                                                                    capsys):
-    from softennet.sweep.spec import load_sweep
+    from softennet.sweep.spec import SweepOptions, load_sweep
     from softennet.sweep.state import RunState
     from softennet.sweep.store import RunStore
 
     monkeypatch.setenv("SOFTENNET_CACHE", str(phantom_cache))
     path = _spec(tmp_path, tiny_sweep)
     store = RunStore(tmp_path / "store")
+
+    def trained(seed):
+        return {v.label for v in load_sweep(path, SweepOptions(seeds=(seed,))).variants
+                if store.state(v.id) == RunState.DONE}
+
     assert _cli(path, "--max-seeds", "4") == 0
     files = list((store.root / Q.LOOKS_DIR).glob("tiny-*.json"))
     assert len(files) == 1
     state = Q.read(files[0])
-    # twin and base are one run per seed: d = 0 exactly, inside the margin at the first look
-    assert state.decided["tiny:twin ties base:twin>base:abs_rel"]["verdict"] == "equivalent"
-    assert state.decided["tiny:twin ties base:twin>base:abs_rel"]["n_seeds"] == 3
-    assert list(state.comparisons) == ["tiny:twin ties base:twin>base:abs_rel", "tiny:fast beats slow:fast>slow:abs_rel"]
-    assert state.looks[0]["n_seeds"] == 3 and state.looks[0]["seeds"] == [0, 1, 2]
-    fast_key = "tiny:fast beats slow:fast>slow:abs_rel"
-    from softennet.sweep.spec import SweepOptions
-
-    seed3 = {v.label: v.id for v in load_sweep(path, SweepOptions(seeds=(3,))).variants}
-    trained3 = {label for label, rid in seed3.items() if store.state(rid) == RunState.DONE}
-    if fast_key in state.decided and state.decided[fast_key]["n_seeds"] == 3:
-        assert trained3 == set() and len(state.looks) == 1
-    else:  # fast vs slow undecided at 3 seeds: exactly its rows got seed 3, and a look at 4 followed
-        assert trained3 == {"fast", "slow"}
-        assert [lk["n_seeds"] for lk in state.looks] == [3, 4]
-        assert set(state.looks[1]["tests"]) == {fast_key}
-        assert state.stopped in ("every primary comparison is decided", "4 seeds reached")
-    out = capsys.readouterr().out
-    assert "twin ties base:twin>base:abs_rel: equivalent (decided at 3 seeds)" in out
+    assert set(state.comparisons) == {TIE, OPEN}  # the primaries only (rmse is secondary)
+    assert state.decided == {TIE: {"verdict": "equivalent", "n_seeds": 3, "seeds": [0, 1, 2], "look": 1, "diff": 0.0,
+                                   "p": 1.0, "open": True}}
+    assert [(lk["n_seeds"], lk["seeds"], sorted(lk["tests"])) for lk in state.looks] == [
+        (3, [0, 1, 2], sorted([TIE, OPEN])), (4, [0, 1, 2, 3], [OPEN])]
+    assert [lk["level"] for lk in state.looks] == [lk.level for lk in Q.plan_looks(3, 4)]
+    assert state.stopped == "4 seeds reached"
+    # seed 3 went to exactly the rows of the undecided comparison
+    assert trained(2) == {"base", "twin", "left", "right"} and trained(3) == {"left", "right"}
+    assert trained(4) == set()
+    captured = capsys.readouterr()
+    assert f"{TIE}: equivalent (decided at 3 seeds)" in captured.out
+    assert f"{OPEN}: inconclusive (not decided)" in captured.out
+    assert "until-decided: next round: 1 run (seed 3) of tiny:left, tiny:right; estimated" in captured.err
     # rerun: the looks are read back, nothing is trained or looked at again
     before = files[0].read_text()
     assert _cli(path, "--max-seeds", "4") == 0
-    assert json.loads(files[0].read_text())["looks"] == json.loads(before)["looks"]
+    assert files[0].read_text() == before
     # an interrupted procedure (its last look lost) resumes at that look, with the same result
-    if len(state.looks) == 2:
-        cut = json.loads(before)
-        cut["looks"] = cut["looks"][:1]
-        cut["decided"] = {k: v for k, v in cut["decided"].items() if v["look"] == 1}
-        files[0].write_text(json.dumps(cut))
-        assert _cli(path, "--max-seeds", "4") == 0
-        assert json.loads(files[0].read_text())["looks"] == json.loads(before)["looks"]
+    cut = json.loads(before)
+    cut["looks"] = cut["looks"][:1]
+    files[0].write_text(json.dumps(cut))
+    assert _cli(path, "--max-seeds", "4") == 0
+    assert json.loads(files[0].read_text()) == json.loads(before)
     # the report's reader: each comparison's verdict and the seed count it was decided at
     looks = Q.load_looks(store.root, [load_sweep(path)])
-    assert looks["tiny:twin ties base:twin>base:abs_rel"]["decided_at"] == 3
-    assert set(looks) == set(state.comparisons)
-    # a budget the next round would pass: stopped before training it
+    assert {k: (v["verdict"], v["decided_at"]) for k, v in looks.items()} == {
+        TIE: ("equivalent", 3), OPEN: ("inconclusive", None)}
+    # another plan (--max-seeds 6) is another procedure; a budget its next round would pass stops it
+    capsys.readouterr()
     assert _cli(path, "--max-seeds", "6", "--budget", "1s") == 0
-    err = capsys.readouterr().err
     six = [p for p in (store.root / Q.LOOKS_DIR).glob("tiny-*.json") if p != files[0]]
     assert len(six) == 1
-    seed5 = load_sweep(path, SweepOptions(seeds=(5,))).variants
-    assert all(store.state(v.id) != RunState.DONE for v in seed5)
-    if Q.read(six[0]).undecided():
-        assert "would pass the budget of 1 s" in Q.read(six[0]).stopped
-        assert "until-decided: next round: 2 runs (seed 4) of tiny:fast, tiny:slow; estimated" in err
+    state6 = Q.read(six[0])
+    assert [lk["n_seeds"] for lk in state6.looks] == [3, 4]  # seed 3 was there: no training before the look at 4
+    assert "would pass the budget of 1 s" in state6.stopped
+    assert "until-decided: next round: 1 run (seed 4) of tiny:left, tiny:right" in capsys.readouterr().err
+    assert trained(4) == set()
 
 
 @pytest.mark.parametrize("extra, message", [

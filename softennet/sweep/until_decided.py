@@ -158,7 +158,7 @@ class Procedure:
             seeds = self.state.seeds[:look.n_seeds]
             missing = [v for v in self.variants(undecided, seeds) if self.store.state(v.id) != RunState.DONE]
             if missing:
-                if not self._within_budget(missing, seeds[-1]):
+                if not self._within_budget(missing, self._row_names(undecided, seeds, missing)):
                     break
                 rc = self.train(self.round_specs(undecided, seeds))
                 if rc:
@@ -169,13 +169,20 @@ class Procedure:
         self._summary()
         return 0
 
-    def _within_budget(self, missing: list, seed: int) -> bool:
+    def _row_names(self, keys, seeds, missing) -> list[str]:
+        """``sweep:label`` of every row that one of the ``missing`` runs is (a run may be several rows)."""
+        ids = {v.id for v in missing}
+        return sorted({f"{spec.name}:{v.label}" for spec in self.round_specs(keys, seeds) for v in spec.variants
+                       if v.id in ids})
+
+    def _within_budget(self, missing: list, rows: list[str]) -> bool:
         """Print the round's estimate; False (and the reason recorded) when it would pass the budget."""
         estimate = self.estimate_s(missing)
         elapsed = time.time() - self.t0
-        rows = sorted({f"{v.sweep}:{v.label}" for v in missing})
         budget = "" if self.budget_s is None else f", budget {_duration_text(self.budget_s)}"
-        self.log(f"until-decided: next round: {len(missing)} runs (seed {seed}) of {', '.join(rows)}; "
+        seeds = ", ".join(str(s) for s in sorted({v.seed for v in missing}))
+        self.log(f"until-decided: next round: {len(missing)} run{'s' if len(missing) > 1 else ''} (seed {seeds}) "
+                 f"of {', '.join(rows)}; "
                  f"estimated {_duration_text(estimate)} from the finished runs' wall times "
                  f"({self.workers} worker{'s' if self.workers > 1 else ''}), elapsed {_duration_text(elapsed)}{budget}")
         if self.budget_s is not None and elapsed + estimate > self.budget_s:
@@ -206,7 +213,7 @@ class Procedure:
         from softennet.report.verdicts import per_seed_differences
 
         stats = default_metric_stats()
-        ids = {(v.sweep, v.label, v.seed): v.id for v in self.variants(keys, seeds)}
+        ids = {(v.sweep, v.label, v.seed): v.id for spec in self.round_specs(keys, seeds) for v in spec.variants}
         frames: dict[str, object] = {}
 
         def runs(sweep, label):
