@@ -10,10 +10,18 @@
 extends: cpu
 data:
   dataset: phantom
-  phantom: {seed: 0, sequences: 9, frames: 40, size: 64, camera: pinhole}
+  # Train on S1-S7, validate on S8, test on S9-S17: nine held-out sequences, one per material x
+  # lighting combination (the phantom cycles the 3 x 3 combinations over the sequences, so any nine
+  # consecutive ones cover them all), 360 test frames, every one evaluated (max_eval_frames: the test
+  # split's 9 x 40; validation keeps its 40). The claims and the README rest on this test split
+  # (docs/method.md, "The embedded phantom"). Rendering the 8 extra sequences costs about 2 s each,
+  # once per cache; the training data (S1-S7) is the same as with 9 sequences.
+  phantom: {seed: 0, sequences: 17, frames: 40, size: 64, camera: pinhole}
+  val_sequences: [S8]
+  test_sequences: [S9, S10, S11, S12, S13, S14, S15, S16, S17]
   height: 64
   width: 64
-  max_eval_frames: 40
+  max_eval_frames: 360
 train:
   epochs: 5
   batch_size: 8

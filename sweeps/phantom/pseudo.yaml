@@ -15,7 +15,8 @@ description: The paper's pseudo-label recipe for unlabelled video, on a CTM-like
 base:
   extends: base.yaml
   data:
-    phantom: {seed: 0, sequences: 9, frames: 40, size: 64, camera: double_sphere, fov_deg: 150,
+    # 17 sequences: the split of base.yaml (train S1-S7, val S8, test S9-S17, every combination)
+    phantom: {seed: 0, sequences: 17, frames: 40, size: 64, camera: double_sphere, fov_deg: 150,
               xi: 0.0, ds_alpha: 0.3, principal_offset: [0.08, 0.05]}
     train_labels: none           # the frames only, as a user's video: no depth, lumen or pose in train/val
   eval: {best_metric: last}      # validation has no depth or lumen to select a checkpoint on
