@@ -272,6 +272,18 @@ def test_until_decided_trains_the_undecided_rows_looks_and_resumes(tmp_path, tin
     assert "would pass the budget of 1 s" in state6.stopped
     assert "until-decided: next round: 1 run (seed 4) of tiny:left, tiny:right" in capsys.readouterr().err
     assert trained(4) == set()
+    # the report says at which seed count each primary comparison was decided
+    from softennet.report.build import build_report
+
+    report = build_report([path], tmp_path / "report", formats=("json",), figures=False, qualitative_frames=0)
+    records = {(r["name"], r["metric"]): r for r in report.claims["claims"]}
+    assert (records["twin ties base", "abs_rel"]["decided_at"], records["twin ties base", "abs_rel"]["sequential_verdict"]) \
+        == (3, "equivalent")
+    assert (records["left beats right", "abs_rel"]["decided_at"],
+            records["left beats right", "abs_rel"]["sequential_verdict"]) == (None, "inconclusive")
+    assert "decided_at" not in records["left beats right", "rmse"]  # secondary
+    written = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert [s["file"] for s in written["statistics"]["sequential"]] == [str(six[0])]  # the newest procedure
 
 
 @pytest.mark.parametrize("extra, message", [

@@ -4,6 +4,8 @@ Every action takes ``--set KEY=VALUE`` (repeatable; the value is YAML: ``2``, ``
 ``--only LABEL[,LABEL...]`` (labels or shell patterns) and ``--seeds 0,1``, applied to the sweeps
 before their runs are hashed (so ``--set`` and new seeds give other run ids). The store is the one
 the spec files name (relative to each file), or ``--store`` (relative to the working folder).
+``run --until-decided --max-seeds N [--budget D]`` adds seeds to the rows of undecided primary
+comparisons in rounds (:mod:`softennet.sweep.until_decided`).
 """
 from __future__ import annotations
 

@@ -206,6 +206,10 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
         check_strict(tables)
         check_not_stale(stale_rows)
     claims, frame_warnings = _statistics(specs, tables, located_by_table, log)
+    from softennet.report.sequential import annotate_claims, load_looks  # --until-decided: decided at
+
+    annotate_claims(claims, {k: v for root in {_store_root(s, store) for s in specs} for k, v in
+                             load_looks(root, specs).items()})
     if strict and frame_warnings:
         raise IncompleteRunsError("--strict: some finished runs have no usable per-frame test metrics:\n  "
                                   + "\n  ".join(frame_warnings))

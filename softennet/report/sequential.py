@@ -394,5 +394,24 @@ def load_looks(store_root, specs) -> dict[str, dict]:
     return out
 
 
-__all__ = ["ALPHA", "RULE", "RULES", "MIN_SEEDS", "Look", "Sequential", "spent", "plan_looks",
+def annotate_claims(section: dict, looks: Mapping[str, dict]) -> dict:
+    """Add to each primary record of a report's claims section (``claims_section``'s dict) the
+    procedure's ``decided_at`` (the seed count of the look that decided it; None when never) and
+    ``sequential_verdict`` (its frozen verdict), where ``looks`` (:func:`load_looks`) has it, and
+    ``statistics.sequential`` (rule, plan, files). Records without a procedure are left as they are."""
+    files = {}
+    for record in section.get("claims", []):
+        if not record.get("primary"):
+            continue
+        found = looks.get(comparison_key(record["table"], record["name"], record["better"], record["than"],
+                                         record["metric"]))
+        if found is not None:
+            record["decided_at"], record["sequential_verdict"] = found["decided_at"], found["verdict"]
+            files[found["file"]] = {"rule": found["rule"], "max_seeds": found["max_seeds"]}
+    if files:
+        section.setdefault("statistics", {})["sequential"] = [{"file": f, **v} for f, v in files.items()]
+    return section
+
+
+__all__ = ["annotate_claims", "ALPHA", "RULE", "RULES", "MIN_SEEDS", "Look", "Sequential", "spent", "plan_looks",
            "look_tests", "LookTests", "step_down", "simulate_procedures", "SimulatedProcedures", "judge_look", "VERDICT_CODES", "comparison_key", "procedure_id", "looks_path", "save", "read", "load_looks"]
