@@ -135,10 +135,12 @@ def test_a_decided_comparison_keeps_counting_while_it_has_an_open_hypothesis():
 
 def test_calibration_false_verdicts_at_no_difference():
     """15 null primary comparisons, 3 declared seeds, up to 10: a report with a false supported or
-    contradicted in at most 7% of 4,000 simulated procedures (with and without margins)."""
-    for margin in (None, 0.5):
-        result = Q.simulate_procedures(np.random.default_rng(2026), 4000, 15, 0.0, 3, 10, margin=margin)
-        assert result.false_verdict <= 0.07, (margin, result)
+    contradicted in at most 7% of 4,000 simulated procedures (with and without margins, comparisons
+    independent or sharing a row)."""
+    for margin, correlation in ((None, 0.0), (0.5, 0.0), (None, 0.5)):
+        result = Q.simulate_procedures(np.random.default_rng(2026), 4000, 15, 0.0, 3, 10, margin=margin,
+                                       correlation=correlation)
+        assert result.false_verdict <= 0.07, (margin, correlation, result)
     # the same looks without spending (alpha at every look: optional stopping) fail the test
     naive = [Q.Look(n, 0.05, 0.05) for n in range(3, 11)]
     result = Q.simulate_procedures(np.random.default_rng(2026), 4000, 15, 0.0, 3, 10, looks=naive)

@@ -314,12 +314,17 @@ class SimulatedProcedures:
 
 def simulate_procedures(rng: np.random.Generator, reps: int, m: int, delta: float, first: int, max_seeds: int,
                         margin: Optional[float] = None, rule: str = RULE, alpha: float = ALPHA,
-                        sd: float = 1.0, looks: Optional[Sequence[Look]] = None) -> SimulatedProcedures:
+                        sd: float = 1.0, looks: Optional[Sequence[Look]] = None,
+                        correlation: float = 0.0) -> SimulatedProcedures:
     """Run ``reps`` procedures of :func:`plan_looks` and :func:`judge_look` (the functions of the
     command) on simulated per-seed differences: ``m`` independent comparisons, ``d_s ~ N(delta, sd)``,
     all declared "higher is better" with ``margin`` (None: none). ``looks``: other looks than the
-    plan's (e.g. the full ``alpha`` at every look, to show what spending prevents)."""
-    d = rng.normal(delta, sd, size=(reps, m, max_seeds))
+    plan's (e.g. the full ``alpha`` at every look, to show what spending prevents). ``correlation``:
+    between the comparisons' differences of one seed (0.5: each compares its row with one shared row
+    of the same spread, as "learned weights beat each fixed pair" does)."""
+    own = rng.normal(0.0, 1.0, size=(reps, m, max_seeds))
+    shared = rng.normal(0.0, 1.0, size=(reps, 1, max_seeds))
+    d = delta + sd * (math.sqrt(1 - correlation) * own + math.sqrt(correlation) * shared)
     margins = np.full(m, np.nan if margin is None else margin)
     directions = np.ones(m, dtype=int)
     verdict = np.full((reps, m), -1)
