@@ -8,8 +8,8 @@ from statsmodels.stats.multitest import multipletests
 from statsmodels.stats.power import TTestPower
 from statsmodels.stats.weightstats import DescrStatsW, ttost_paired
 
-from softennet.report.seed_stats import (TOO_FEW, holm_reject, judge_family, judge_family_detail, paired_t,
-                                         seeds_needed, t_test_power, tost_p)
+from softennet.report.seed_stats import (TOO_FEW, holm_reject, judge_family, judge_family_detail, judge_from_p,
+                                         paired_t, seeds_needed, t_arrays, t_test_power, tost_arrays, tost_p)
 
 D = np.array([0.012, -0.004, 0.021, 0.008, 0.015])
 
@@ -166,3 +166,27 @@ def test_seeds_needed_cap_and_degenerate():
     assert seeds_needed(0.0, 0.1, 0.05) == 3
     # issue 22's figure: 15 primaries at 10 seeds detect about 1.7 sd
     assert seeds_needed(1.0, 1.7, 0.05 / 15) == 10
+
+
+def test_the_vectorised_kernels_match_the_one_data_set_functions():
+    rng = np.random.default_rng(8)
+    d = rng.normal(0.01, 0.02, size=(40, 5))
+    d[3] = 0.25  # zero spread
+    d[4] = 0.0
+    arrays, tost = t_arrays(d), tost_arrays(d, 0.03)
+    for i, row in enumerate(d):
+        one = paired_t(row)
+        assert (arrays["diff"][i], arrays["low"][i], arrays["high"][i], arrays["p"][i], arrays["sd"][i]) == \
+            pytest.approx((one.diff, *one.ci, one.p, one.sd), rel=1e-12, abs=1e-15)
+        assert tost[i] == pytest.approx(tost_p(row, 0.03), rel=1e-12, abs=1e-15)
+        if i > 4:
+            assert one.p == pytest.approx(scipy_stats.ttest_1samp(row, 0).pvalue, rel=1e-12)
+    assert t_arrays(d[:, :1])["p"].shape == (40,) and np.isnan(t_arrays(d[:, :1])["low"]).all()
+    assert tost_arrays(d, np.full(40, 0.03)).shape == (40,)
+
+
+def test_judge_from_p_checks_its_inputs():
+    with pytest.raises(ValueError, match="expected 2 values"):
+        judge_from_p([0.1, 0.2], [0.0], [None, None], ["min", "min"], [3, 3])
+    words = [j.verdict for j in judge_from_p([0.001, 0.5], [-1.0, 1.0], [None, 0.001], ["min", "max"], [3, 3])]
+    assert words == ["supported", "equivalent"]

@@ -41,13 +41,37 @@ class TResult:
     n: int
 
 
-def _as_differences(d) -> np.ndarray:
+def _as_differences(d, ndim: Optional[int] = 1) -> np.ndarray:
     values = np.asarray(d, dtype=np.float64)
-    if values.ndim != 1:
+    if ndim is not None and values.ndim != ndim:
         raise ValueError(f"d: expected a 1-D array of per-seed differences, got shape {values.shape}")
+    if values.ndim == 0:
+        raise ValueError("d: expected an array of per-seed differences (seeds on the last axis), got a scalar")
     if not np.isfinite(values).all():
         raise ValueError(f"d: expected finite per-seed differences, got {values.tolist()}")
     return values
+
+
+def t_arrays(d, level: float = 0.95) -> dict[str, np.ndarray]:
+    """:func:`paired_t` over many data sets at once: ``d`` (..., n), seeds on the last axis ->
+    ``{"diff", "low", "high", "p", "sd"}``, each (...). The p is ``scipy.stats.ttest_1samp``'s
+    (two-sided, mean 0); the rules for zero spread and ``n < 2`` are :func:`paired_t`'s."""
+    values = _as_differences(d, ndim=None)
+    n = values.shape[-1]
+    shape = values.shape[:-1]
+    if n < 2:
+        diff = values[..., 0] if n else np.full(shape, math.nan)
+        nan = np.full(shape, math.nan)
+        return {"diff": diff, "low": nan, "high": nan.copy(), "p": nan.copy(), "sd": nan.copy()}
+    constant = np.ptp(values, axis=-1) == 0  # exact: a mean of equal floats need not equal them
+    diff = np.where(constant, values[..., 0], values.mean(axis=-1))
+    sd = np.where(constant, 0.0, values.std(axis=-1, ddof=1))
+    half = scipy_stats.t.ppf((1 + level) / 2, n - 1) * sd / math.sqrt(n)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # near-constant d: scipy warns, the value stands
+        p = np.asarray(scipy_stats.ttest_1samp(values, 0.0, axis=-1).pvalue, dtype=np.float64)
+    p = np.where(constant, np.where(diff == 0, 1.0, 0.0), p)
+    return {"diff": diff, "low": diff - half, "high": diff + half, "p": p, "sd": sd}
 
 
 def paired_t(d, level: float = 0.95) -> TResult:
@@ -58,19 +82,26 @@ def paired_t(d, level: float = 0.95) -> TResult:
     one value, or NaN with none), never an error.
     """
     values = _as_differences(d)
-    n = values.size
+    r = {k: float(v[0]) for k, v in t_arrays(values[None], level).items()}
+    return TResult(r["diff"], (r["low"], r["high"]), r["p"], r["sd"], values.size)
+
+
+def tost_arrays(d, margin) -> np.ndarray:
+    """:func:`tost_p` over many data sets at once: ``d`` (..., n) -> (...); ``margin`` a number or
+    an array broadcasting to (...)."""
+    margin = np.asarray(margin, dtype=np.float64)
+    if not (margin > 0).all():
+        raise ValueError(f"margin: expected a positive number, got {margin.tolist()!r}")
+    values = _as_differences(d, ndim=None)
+    n = values.shape[-1]
     if n < 2:
-        diff = float(values[0]) if n else math.nan
-        return TResult(diff, (math.nan, math.nan), math.nan, math.nan, n)
-    if np.ptp(values) == 0:  # exact: a mean of equal floats need not equal them
-        diff = float(values[0])
-        return TResult(diff, (diff, diff), 1.0 if diff == 0 else 0.0, 0.0, n)
-    diff, sd = float(values.mean()), float(values.std(ddof=1))
-    half = float(scipy_stats.t.ppf((1 + level) / 2, n - 1)) * sd / math.sqrt(n)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # near-constant d: scipy warns, the value stands
-        p = float(scipy_stats.ttest_1samp(values, 0.0).pvalue)
-    return TResult(diff, (diff - half, diff + half), p, sd, n)
+        return np.full(np.broadcast(values[..., 0], margin).shape, math.nan)
+    constant = np.ptp(values, axis=-1) == 0
+    diff = np.where(constant, values[..., 0], values.mean(axis=-1))
+    se = np.where(constant, 1.0, values.std(axis=-1, ddof=1) / math.sqrt(n))
+    p_lower = scipy_stats.t.sf((diff + margin) / se, n - 1)  # H0: mean <= -margin
+    p_upper = scipy_stats.t.cdf((diff - margin) / se, n - 1)  # H0: mean >= +margin
+    return np.where(constant, np.where(np.abs(diff) < margin, 0.0, 1.0), np.maximum(p_lower, p_upper))
 
 
 def tost_p(d, margin: float) -> float:
@@ -78,19 +109,9 @@ def tost_p(d, margin: float) -> float:
     the larger of the p of "mean <= -margin" against "mean > -margin" and of "mean >= +margin"
     against "mean < +margin" (n - 1 df). Rejecting at level a is the (1 - 2a) t interval inside
     (-margin, +margin). NaN below two seeds; zero spread: 0 inside the margin, 1 outside."""
-    if not margin > 0:
+    if not (isinstance(margin, (int, float)) and margin > 0):
         raise ValueError(f"margin: expected a positive number, got {margin!r}")
-    values = _as_differences(d)
-    n = values.size
-    if n < 2:
-        return math.nan
-    if np.ptp(values) == 0:
-        return 0.0 if abs(values[0]) < margin else 1.0
-    diff, sd = float(values.mean()), float(values.std(ddof=1))
-    se = sd / math.sqrt(n)
-    p_lower = float(scipy_stats.t.sf((diff + margin) / se, n - 1))  # H0: mean <= -margin
-    p_upper = float(scipy_stats.t.cdf((diff - margin) / se, n - 1))  # H0: mean >= +margin
-    return max(p_lower, p_upper)
+    return float(tost_arrays(_as_differences(d)[None], margin)[0])
 
 
 def holm_reject(pvalues: Sequence[float], alpha: float) -> list[bool]:
@@ -153,32 +174,43 @@ def judge_family_detail(diffs: Sequence, directions: Sequence[str],
     ``"equivalent"``; else ``"inconclusive"``.
     """
     k = len(diffs)
-    if len(directions) != k:
-        raise ValueError(f"directions: expected {k} values (one per comparison), got {len(directions)}")
-    for direction in directions:
-        if direction not in ("min", "max"):
-            raise ValueError(f"directions: expected 'min' or 'max', got {direction!r}")
     margin_of = _margins(margins, k)
     tested = [paired_t(d) for d in diffs]
     tost = [tost_p(d, m) if m is not None and t.n >= 2 else None for d, m, t in zip(diffs, margin_of, tested)]
-    family = [i for i, t in enumerate(tested) if t.n >= min_seeds]
-    hypotheses = [(tested[i].p, i, "diff") for i in family]
-    hypotheses += [(tost[i], i, "tost") for i in family if tost[i] is not None]
+    return judge_from_p([t.p for t in tested], [t.diff for t in tested], tost, directions,
+                        [t.n for t in tested], alpha, min_seeds)
+
+
+def judge_from_p(p: Sequence[float], diff: Sequence[float], p_tost: Sequence[Optional[float]],
+                 directions: Sequence[str], n: Sequence[int], alpha: float = 0.05,
+                 min_seeds: int = MIN_SEEDS) -> list[Judgement]:
+    """:func:`judge_family_detail` from each comparison's t test ``p``, mean ``diff``, TOST p
+    (``None`` without a margin) and number of paired seeds ``n`` (what a vectorised caller, such
+    as the calibration tests, computes with :func:`t_arrays` and :func:`tost_arrays`)."""
+    k = len(p)
+    if not len(diff) == len(p_tost) == len(directions) == len(n) == k:
+        raise ValueError(f"judge_from_p: expected {k} values of each of diff, p_tost, directions and n")
+    for direction in directions:
+        if direction not in ("min", "max"):
+            raise ValueError(f"directions: expected 'min' or 'max', got {direction!r}")
+    family = [i for i in range(k) if n[i] >= min_seeds]
+    hypotheses = [(p[i], i, "diff") for i in family] + [(p_tost[i], i, "tost") for i in family
+                                                         if p_tost[i] is not None]
     adjusted, levels = _step_down(hypotheses, alpha)
     out = []
-    for i, t in enumerate(tested):
+    for i in range(k):
         if i not in levels:
-            out.append(Judgement(TOO_FEW, t.p, math.nan, tost[i], None, math.nan, t.n))
+            out.append(Judgement(TOO_FEW, p[i], math.nan, p_tost[i], None, math.nan, n[i]))
             continue
         p_holm, p_tost_holm = adjusted[i, "diff"], adjusted.get((i, "tost"))
         if p_holm <= alpha:
-            wins = t.diff < 0 if directions[i] == "min" else t.diff > 0
+            wins = diff[i] < 0 if directions[i] == "min" else diff[i] > 0
             verdict = "supported" if wins else "contradicted"
         elif p_tost_holm is not None and p_tost_holm <= alpha:
             verdict = "equivalent"
         else:
             verdict = "inconclusive"
-        out.append(Judgement(verdict, t.p, p_holm, tost[i], p_tost_holm, levels[i], t.n))
+        out.append(Judgement(verdict, p[i], p_holm, p_tost[i], p_tost_holm, levels[i], n[i]))
     return out
 
 
@@ -192,10 +224,11 @@ def _step_down(hypotheses: list[tuple[float, int, str]], alpha: float):
     last_position = {}
     for position, j in enumerate(order):
         last_position[hypotheses[j][1]] = position
+    closed_after = np.bincount(list(last_position.values()), minlength=len(order)).cumsum()  # last place <= l
     adjusted, levels, running, stop_level = {}, {}, 0.0, None
     for position, j in enumerate(order):
         p, i, kind = hypotheses[j]
-        open_comparisons = sum(1 for last in last_position.values() if last >= position)
+        open_comparisons = len(last_position) - (int(closed_after[position - 1]) if position else 0)
         level = alpha / open_comparisons
         running = max(running, min(1.0, open_comparisons * p))
         adjusted[i, kind] = running
@@ -249,4 +282,4 @@ def seeds_needed(sd: float, effect: float, alpha: float, power: float = 0.8, cap
 
 
 __all__ = ["TResult", "Judgement", "paired_t", "tost_p", "holm_reject", "judge_family", "judge_family_detail",
-           "seeds_needed", "t_test_power", "MIN_SEEDS", "MAX_SEEDS_NEEDED", "VERDICT_WORDS", "TOO_FEW"]
+           "judge_from_p", "t_arrays", "tost_arrays", "seeds_needed", "t_test_power", "MIN_SEEDS", "MAX_SEEDS_NEEDED", "VERDICT_WORDS", "TOO_FEW"]
