@@ -52,7 +52,8 @@ class FrameTable:
     where: str = ""
 
     def __post_init__(self):
-        twice = [key for key, n in Counter(self.frames).items() if n > 1]
+        twice = [] if len(set(self.frames)) == len(self.frames) else [
+            key for key, n in Counter(self.frames).items() if n > 1]
         if twice:
             raise UserError(f"{self.label}: frame listed twice: {_frame_text(twice[0])}")
         n = len(self.frames)
@@ -322,9 +323,13 @@ def stack_terms(tables: Sequence[FrameTable], aggregation, wheres: Sequence[str]
     first = tables[0]
     if first.n_frames == 0:
         raise UserError(f"{wheres[0]} ({first.label}): no test frames")
-    order = {key: i for i, key in enumerate(first.frames)}
+    order = None
     out = np.empty((len(tables), first.n_frames, aggregation.n_terms))
     for j, (table, where) in enumerate(zip(tables, wheres)):
+        if table.frames == first.frames:  # the usual case: the same frames in the same order
+            out[j] = aggregation.terms(table)
+            continue
+        order = order or {key: i for i, key in enumerate(first.frames)}
         if set(table.frames) != set(order):
             missing = [k for k in first.frames if k not in set(table.frames)]
             extra = [k for k in table.frames if k not in order]
