@@ -32,11 +32,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from functools import lru_cache
-from typing import Mapping
+from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
-from softennet.report.frame_metrics import FrameTable, MetricStat, stack_terms
+from softennet.report.frame_metrics import FrameTable, MetricStat, default_metric_stats, stack_terms
+from softennet.report.seed_stats import judge_from_p, t_arrays, tost_arrays
 from softennet.report.verdicts import seed_values
 
 ROWS = ("A", "B")
@@ -170,4 +171,54 @@ def with_seeds(scenario: Scenario, n_seeds: int) -> Scenario:
     return replace(scenario, n_seeds=n_seeds)
 
 
-__all__ = ["Scenario", "Simulated", "simulate", "seed_differences", "with_seeds", "ROWS"]
+# ---------------------------------------------------------------------------------------------
+# measuring the verdicts on simulated data sets (the calibration tests and docs/verdicts.md's table)
+
+
+def single_verdicts(d: np.ndarray, direction: str, margin=None, alpha: float = 0.05) -> list[str]:
+    """The verdict of each data set's comparison judged alone (a family of one): (n_sets, S)
+    per-seed differences -> words, through :func:`~softennet.report.seed_stats.judge_from_p`."""
+    t = t_arrays(d)
+    tost = tost_arrays(d, margin) if margin is not None else [None] * len(d)
+    return [judge_from_p([p], [diff], [None if q is None else float(q)], [direction], [d.shape[1]], alpha)[0].verdict
+            for p, diff, q in zip(t["p"], t["diff"], tost)]
+
+
+def coverage(d: np.ndarray, truth: float, level: float = 0.95) -> float:
+    """Share of the data sets whose t interval of the mean of ``d`` (n_sets, S) holds ``truth``."""
+    t = t_arrays(d, level)
+    return float(np.mean((t["low"] <= truth) & (truth <= t["high"])))
+
+
+def false_verdict_share(words: Sequence[str]) -> float:
+    """Share of ``supported`` / ``contradicted`` (false verdicts where the truth is no difference)."""
+    return float(np.mean([w in ("supported", "contradicted") for w in words]))
+
+
+def null_reports(scenario: Scenario, n_comparisons: int, n_reports: int, rng: np.random.Generator,
+                 margin: Optional[float] = None, alpha: float = 0.05) -> tuple[float, float]:
+    """(share of reports with a false verdict, mean number of ``equivalent`` per report) over
+    ``n_reports`` reports of ``n_comparisons`` primary depth comparisons at a true difference of 0,
+    each report one family (:func:`~softennet.report.seed_stats.judge_from_p`)."""
+    stat = default_metric_stats()["abs_rel"]
+    d = np.stack([seed_differences(simulate(scenario, n_reports, rng, lumen=False), stat)
+                  for _ in range(n_comparisons)], axis=1)  # (reports, comparisons, S)
+    t = t_arrays(d)
+    tost = tost_arrays(d, margin) if margin is not None else np.full(d.shape[:2], np.nan)
+    false = equivalent = 0
+    for r in range(n_reports):
+        words = [j.verdict for j in judge_from_p(
+            list(t["p"][r]), list(t["diff"][r]), [None if margin is None else float(q) for q in tost[r]],
+            [stat.direction] * n_comparisons, [scenario.n_seeds] * n_comparisons, alpha)]
+        false += any(w in ("supported", "contradicted") for w in words)
+        equivalent += words.count("equivalent")
+    return false / n_reports, equivalent / n_reports
+
+
+def d_sd(scenario: Scenario) -> float:
+    """The true sd of a depth per-seed paired difference: sqrt(2 (seed_sd^2 + frame_level_sd^2))."""
+    return math.sqrt(2 * (scenario.seed_sd ** 2 + scenario.frame_level_sd ** 2))
+
+
+__all__ = ["Scenario", "Simulated", "simulate", "seed_differences", "with_seeds", "ROWS", "single_verdicts",
+           "coverage", "false_verdict_share", "null_reports", "d_sd"]
