@@ -164,8 +164,10 @@ def test_seeds_needed_cap_and_degenerate():
     assert seeds_needed(1.0, 0.1, 0.05, cap=1000) == 787
     assert seeds_needed(1.0, 0.0, 0.05) is None and seeds_needed(math.nan, 0.1, 0.05) is None
     assert seeds_needed(0.0, 0.1, 0.05) == 3
-    # issue 22's figure: 15 primaries at 10 seeds detect about 1.7 sd
+    # issue 22's figures: 15 primaries at 10 seeds detect about 1.7 sd, 63 at 3 seeds about 26
     assert seeds_needed(1.0, 1.7, 0.05 / 15) == 10
+    assert seeds_needed(1.0, 26.0, 0.05 / 63) == 3 and seeds_needed(1.0, 22.0, 0.05 / 63) == 4
+    assert t_test_power(3, 30 / math.sqrt(3), 0.05 / 63) == pytest.approx(0.5107, abs=1e-3)  # scipy's NaN tail
 
 
 def test_the_vectorised_kernels_match_the_one_data_set_functions():

@@ -261,7 +261,13 @@ def t_test_power(n: int, effect_size: float, alpha: float) -> float:
     mean is ``effect_size`` standard deviations from 0 (noncentral t, n - 1 df)."""
     df, nc = n - 1, math.sqrt(n) * abs(effect_size)
     critical = float(scipy_stats.t.ppf(1 - alpha / 2, df))
-    return float(scipy_stats.nct.sf(critical, df, nc) + scipy_stats.nct.cdf(-critical, df, nc))
+    upper = float(scipy_stats.nct.sf(critical, df, nc))
+    if not math.isfinite(upper):
+        upper = 1.0 - float(scipy_stats.nct.cdf(critical, df, nc))
+    lower = float(scipy_stats.nct.cdf(-critical, df, nc))
+    # scipy's noncentral t gives NaN for some far tails; this one is below alpha / 2 (nc >= 0) and,
+    # there, below 1e-15: take it as 0
+    return upper + (lower if math.isfinite(lower) else 0.0)
 
 
 def seeds_needed(sd: float, effect: float, alpha: float, power: float = 0.8, cap: int = MAX_SEEDS_NEEDED,
