@@ -308,7 +308,7 @@ def test_readme_block_is_rewritten_between_the_markers_only(store, tmp_path):
     assert block == results_block(data, "reports/tiny")  # a pure function of report.json
     assert f"softennet report {spec_path} --out reports/tiny --readme README.md" in block
     assert "**Phantom results**" in block and "not UCL 2019 results" in block
-    assert "Primary comparisons: 2 supported, 1 contradicted, 1 inconclusive, 1 secondary." in block
+    assert "5 comparisons: 2 supported, 1 contradicted, 1 inconclusive, 1 secondary. The primary ones:" in block
     first, open_ = data["claims"][0], data["claims"][4]
     assert (f"| PAC beats simple pathways | tiny | SoftEnNet | Simple Pathways | Abs Rel ↓ | {first['diff']:+.4f} | "
             f"[{first['ci'][0]:+.4f}, {first['ci'][1]:+.4f}] | 3 | supported | - |") in block
@@ -365,8 +365,8 @@ def test_a_report_of_the_earlier_method_still_renders_and_says_so():
         pytest.skip("the committed report is of the current method")
     block = results_block(report, "reports/phantom-cpu")
     verdicts = [r["verdict"] for r in report["claims"]]
-    assert f"Primary comparisons: {verdicts.count('supported')} supported, {verdicts.count('contradicted')} contradicted"\
-           in block
+    assert (f"{len(verdicts)} comparisons: {verdicts.count('supported')} supported, "
+            f"{verdicts.count('contradicted')} contradicted") in block
     assert "made by the earlier method" in block and "regenerate the report" in block
     assert block.count(" | 3 | ") >= len(report["claims"])
 

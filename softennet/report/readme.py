@@ -111,7 +111,8 @@ def _claims_part(report: Mapping) -> list[str]:
     skipped = report.get("claims_not_evaluated") or []
     if not records and not skipped:
         return ["### Claims", "", "No claims: the sweeps of this report declared none when it was made.", ""]
-    lines = ["### Claims", "", f"Primary comparisons: {verdict_counts(records) or 'none evaluated'}.", "",
+    summary = f"{len(records)} comparisons: {verdict_counts(records)}." if records else "No comparison evaluated."
+    lines = ["### Claims", "", summary + " The primary ones:", "",
              "| Claim | Table | Better | Than | Metric | Diff | 95% CI | Seeds | Verdict | Seeds needed |",
              "|:--|:--|:--|:--|:--|--:|--:|--:|:--|--:|"]
     for record in records:
