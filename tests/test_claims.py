@@ -249,6 +249,7 @@ def test_the_claims_table_in_every_format(store, tmp_path):
     assert f"PAC beats simple pathways & SoftEnNet & Simple Pathways & Abs Rel $\\downarrow$ & primary & {diff} & " in tex
     assert " & SoftEnNet & Simple Pathways & Lumen IoU $\\uparrow$ & secondary & " in tex
     assert r"\begin{tabular}{lllllrrrrrrrl}" in tex
+    assert r"p (Holm) $\leq$ 0.05" in tex and r"$\pm$0.05 & 3 & " in tex and "≤" not in tex
     page = (tmp_path / "out" / "report.html").read_text()
     assert '<h2 id="claims">Claims</h2>' in page and '<td class="supported">supported</td>' in page
     assert '<td class="secondary">secondary</td>' in page and '<td class="inconclusive">inconclusive</td>' in page

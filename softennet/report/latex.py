@@ -39,6 +39,8 @@ _SPECIALS = {
     "↓": r"$\downarrow$",
     "↑": r"$\uparrow$",
     "×": r"$\times$",
+    "≤": r"$\leq$",
+    "≥": r"$\geq$",
     "²": r"$^2$",
     "³": r"$^3$",
 }
