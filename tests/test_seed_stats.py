@@ -62,7 +62,7 @@ def test_tost_is_interval_inclusion():
 
 def test_holm_reject_explicit_loop():
     rng = np.random.default_rng(1)
-    for _ in range(20):  # statsmodels' multipletests runs gc.collect() each call (~0.1 s)
+    for _ in range(8):  # statsmodels' multipletests runs gc.collect() on each call (0.1-0.3 s in a test session)
         p = rng.uniform(0, 0.05, size=rng.integers(1, 12))
         order, expected, going = np.argsort(p, kind="stable"), [False] * p.size, True
         for rank, i in enumerate(order):

@@ -14,7 +14,7 @@ from softennet.errors import UserError
 from softennet.metrics import IoUAccumulator
 from softennet.report.aggregate import sample_std
 from softennet.report.frame_metrics import (LUMEN_IOU, MEAN_IOU, FrameTable, MeanOfFrames, default_metric_stats,
-                                            metric_stats, read_frame_table, stack_terms)
+                                            metric_stats, read_frame_table)
 from scipy import stats as scipy_stats
 from statsmodels.stats.multitest import multipletests
 

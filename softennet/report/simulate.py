@@ -30,7 +30,7 @@ own functions (:func:`~softennet.report.frame_metrics.stack_terms`,
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Mapping, Optional, Sequence
 
@@ -167,10 +167,6 @@ def _side_by_side(frames: tuple, n_sets: int) -> tuple:
     return tuple((f"set{j}/{name}", i) for j in range(n_sets) for name, i in frames)
 
 
-def with_seeds(scenario: Scenario, n_seeds: int) -> Scenario:
-    return replace(scenario, n_seeds=n_seeds)
-
-
 # ---------------------------------------------------------------------------------------------
 # measuring the verdicts on simulated data sets (the calibration tests and docs/verdicts.md's table)
 
@@ -220,5 +216,5 @@ def d_sd(scenario: Scenario) -> float:
     return math.sqrt(2 * (scenario.seed_sd ** 2 + scenario.frame_level_sd ** 2))
 
 
-__all__ = ["Scenario", "Simulated", "simulate", "seed_differences", "with_seeds", "ROWS", "single_verdicts",
+__all__ = ["Scenario", "Simulated", "simulate", "seed_differences", "ROWS", "single_verdicts",
            "coverage", "false_verdict_share", "null_reports", "d_sd"]
