@@ -249,6 +249,7 @@ def test_the_claims_table_in_every_format(store, tmp_path):
     assert f"PAC beats simple pathways & SoftEnNet & Simple Pathways & Abs Rel $\\downarrow$ & primary & {diff} & " in tex
     assert " & SoftEnNet & Simple Pathways & Lumen IoU $\\uparrow$ & secondary & " in tex
     assert r"\begin{tabular}{lllllrrrrrrrl}" in tex
+    assert r"p (Holm) $\leq$ 0.05" in tex and r"$\pm$0.05 & 3 & " in tex and "≤" not in tex
     page = (tmp_path / "out" / "report.html").read_text()
     assert '<h2 id="claims">Claims</h2>' in page and '<td class="supported">supported</td>' in page
     assert '<td class="secondary">secondary</td>' in page and '<td class="inconclusive">inconclusive</td>' in page
@@ -308,7 +309,7 @@ def test_readme_block_is_rewritten_between_the_markers_only(store, tmp_path):
     assert block == results_block(data, "reports/tiny")  # a pure function of report.json
     assert f"softennet report {spec_path} --out reports/tiny --readme README.md" in block
     assert "**Phantom results**" in block and "not UCL 2019 results" in block
-    assert "Primary comparisons: 2 supported, 1 contradicted, 1 inconclusive, 1 secondary." in block
+    assert "5 comparisons: 2 supported, 1 contradicted, 1 inconclusive, 1 secondary. The primary ones:" in block
     first, open_ = data["claims"][0], data["claims"][4]
     assert (f"| PAC beats simple pathways | tiny | SoftEnNet | Simple Pathways | Abs Rel ↓ | {first['diff']:+.4f} | "
             f"[{first['ci'][0]:+.4f}, {first['ci'][1]:+.4f}] | 3 | supported | - |") in block
@@ -365,8 +366,8 @@ def test_a_report_of_the_earlier_method_still_renders_and_says_so():
         pytest.skip("the committed report is of the current method")
     block = results_block(report, "reports/phantom-cpu")
     verdicts = [r["verdict"] for r in report["claims"]]
-    assert f"Primary comparisons: {verdicts.count('supported')} supported, {verdicts.count('contradicted')} contradicted"\
-           in block
+    assert (f"{len(verdicts)} comparisons: {verdicts.count('supported')} supported, "
+            f"{verdicts.count('contradicted')} contradicted") in block
     assert "made by the earlier method" in block and "regenerate the report" in block
     assert block.count(" | 3 | ") >= len(report["claims"])
 

@@ -8,8 +8,8 @@ from statsmodels.stats.multitest import multipletests
 from statsmodels.stats.power import TTestPower
 from statsmodels.stats.weightstats import DescrStatsW, ttost_paired
 
-from softennet.report.seed_stats import (TOO_FEW, holm_reject, judge_family, judge_family_detail, paired_t,
-                                         seeds_needed, t_test_power, tost_p)
+from softennet.report.seed_stats import (TOO_FEW, holm_reject, judge_family, judge_family_detail, judge_from_p,
+                                         paired_t, seeds_needed, t_arrays, t_test_power, tost_arrays, tost_p)
 
 D = np.array([0.012, -0.004, 0.021, 0.008, 0.015])
 
@@ -62,7 +62,7 @@ def test_tost_is_interval_inclusion():
 
 def test_holm_reject_explicit_loop():
     rng = np.random.default_rng(1)
-    for _ in range(20):  # statsmodels' multipletests runs gc.collect() each call (~0.1 s)
+    for _ in range(8):  # statsmodels' multipletests runs gc.collect() on each call (0.1-0.3 s in a test session)
         p = rng.uniform(0, 0.05, size=rng.integers(1, 12))
         order, expected, going = np.argsort(p, kind="stable"), [False] * p.size, True
         for rank, i in enumerate(order):
@@ -164,5 +164,31 @@ def test_seeds_needed_cap_and_degenerate():
     assert seeds_needed(1.0, 0.1, 0.05, cap=1000) == 787
     assert seeds_needed(1.0, 0.0, 0.05) is None and seeds_needed(math.nan, 0.1, 0.05) is None
     assert seeds_needed(0.0, 0.1, 0.05) == 3
-    # issue 22's figure: 15 primaries at 10 seeds detect about 1.7 sd
+    # issue 22's figures: 15 primaries at 10 seeds detect about 1.7 sd, 63 at 3 seeds about 26
     assert seeds_needed(1.0, 1.7, 0.05 / 15) == 10
+    assert seeds_needed(1.0, 26.0, 0.05 / 63) == 3 and seeds_needed(1.0, 22.0, 0.05 / 63) == 4
+    assert t_test_power(3, 30 / math.sqrt(3), 0.05 / 63) == pytest.approx(0.5107, abs=1e-3)  # scipy's NaN tail
+
+
+def test_the_vectorised_kernels_match_the_one_data_set_functions():
+    rng = np.random.default_rng(8)
+    d = rng.normal(0.01, 0.02, size=(40, 5))
+    d[3] = 0.25  # zero spread
+    d[4] = 0.0
+    arrays, tost = t_arrays(d), tost_arrays(d, 0.03)
+    for i, row in enumerate(d):
+        one = paired_t(row)
+        assert (arrays["diff"][i], arrays["low"][i], arrays["high"][i], arrays["p"][i], arrays["sd"][i]) == \
+            pytest.approx((one.diff, *one.ci, one.p, one.sd), rel=1e-12, abs=1e-15)
+        assert tost[i] == pytest.approx(tost_p(row, 0.03), rel=1e-12, abs=1e-15)
+        if i > 4:
+            assert one.p == pytest.approx(scipy_stats.ttest_1samp(row, 0).pvalue, rel=1e-12)
+    assert t_arrays(d[:, :1])["p"].shape == (40,) and np.isnan(t_arrays(d[:, :1])["low"]).all()
+    assert tost_arrays(d, np.full(40, 0.03)).shape == (40,)
+
+
+def test_judge_from_p_checks_its_inputs():
+    with pytest.raises(ValueError, match="expected 2 values"):
+        judge_from_p([0.1, 0.2], [0.0], [None, None], ["min", "min"], [3, 3])
+    words = [j.verdict for j in judge_from_p([0.001, 0.5], [-1.0, 1.0], [None, 0.001], ["min", "max"], [3, 3])]
+    assert words == ["supported", "equivalent"]
