@@ -6,7 +6,7 @@
 # the depth baseline, self-supervised on the frames; its predicted depth gives lumen pseudo-labels (at or
 # beyond each frame's 95th percentile); SoftEnNet trains on the frames with those labels. Beside them,
 # the same SoftEnNet on the phantom's true lumen labels. Every test metric is measured on the hidden
-# ground truth of the test sequence; the report adds the pseudo-labels' IoU against the true lumen.
+# ground truth of the nine test sequences; the report adds the pseudo-labels' IoU against the true lumen.
 # Budget: the phantom tables' (sweeps/phantom/base.yaml: 5 epochs of 30 steps of 8 pairs). Measured
 # with --workers 1 on a 2-core AMD EPYC (AVX2, so fp32): depth 270 s, each SoftEnNet 517-559 s, 23 min
 # for the whole reproduce; --workers 2 trains the depth and true-label runs side by side. One command: softennet reproduce --sweeps sweeps/phantom/pseudo.yaml --out reports/phantom-pseudo
