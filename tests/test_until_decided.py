@@ -279,8 +279,8 @@ def test_until_decided_trains_the_undecided_rows_looks_and_resumes(tmp_path, tin
 
     report = build_report([path], tmp_path / "report", formats=("json",), figures=False, qualitative_frames=0)
     records = {(r["name"], r["metric"]): r for r in report.claims["claims"]}
-    assert (records["twin ties base", "abs_rel"]["decided_at"], records["twin ties base", "abs_rel"]["sequential_verdict"]) \
-        == (3, "equivalent")
+    tie = records["twin ties base", "abs_rel"]
+    assert (tie["decided_at"], tie["sequential_verdict"]) == (3, "equivalent")
     assert (records["left beats right", "abs_rel"]["decided_at"],
             records["left beats right", "abs_rel"]["sequential_verdict"]) == (None, "inconclusive")
     assert "decided_at" not in records["left beats right", "rmse"]  # secondary

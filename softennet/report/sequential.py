@@ -35,7 +35,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Mapping, Optional, Sequence
@@ -153,7 +152,8 @@ def step_down(p: np.ndarray, q: np.ndarray, level: float) -> tuple[np.ndarray, n
     present = ~np.isnan(both)
     order = np.argsort(np.where(present, both, np.inf), axis=-1, kind="stable")
     position = np.argsort(order, axis=-1, kind="stable")
-    last = np.maximum(np.where(present[..., :m], position[..., :m], -1), np.where(present[..., m:], position[..., m:], -1))
+    at = np.where(present, position, -1)
+    last = np.maximum(at[..., :m], at[..., m:])  # each comparison's last sorted position (-1: none)
     counts = _bincount_last(np.where(last >= 0, last, 2 * m), 2 * m + 1)
     open_at = np.flip(np.cumsum(np.flip(counts[..., :2 * m], -1), -1), -1)  # comparisons with a hypothesis at >= pos
     ranked = np.take_along_axis(np.where(present, both, np.inf), order, axis=-1)
@@ -419,4 +419,5 @@ def annotate_claims(section: dict, looks: Mapping[str, dict]) -> dict:
 
 
 __all__ = ["annotate_claims", "ALPHA", "RULE", "RULES", "MIN_SEEDS", "Look", "Sequential", "spent", "plan_looks",
-           "look_tests", "LookTests", "step_down", "simulate_procedures", "SimulatedProcedures", "judge_look", "VERDICT_CODES", "comparison_key", "procedure_id", "looks_path", "save", "read", "load_looks"]
+           "look_tests", "LookTests", "step_down", "simulate_procedures", "SimulatedProcedures", "judge_look",
+           "VERDICT_CODES", "comparison_key", "procedure_id", "looks_path", "save", "read", "load_looks"]

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import re
 import time
-from pathlib import Path
 from typing import Callable, Optional
 
 import numpy as np
