@@ -119,25 +119,18 @@ class LookTests:
 
 def look_tests(d: np.ndarray, margins: np.ndarray) -> LookTests:
     """The paired t-test and TOST of per-seed differences ``d`` (..., m, S), S >= 2, against
-    ``margins`` (m,) (NaN: none): per comparison what :func:`softennet.report.seed_stats.paired_t`
-    and :func:`~softennet.report.seed_stats.tost_p` give (also at zero spread), vectorised."""
+    ``margins`` (m,) (NaN: none): the report's own :func:`~softennet.report.seed_stats.t_arrays` and
+    :func:`~softennet.report.seed_stats.tost_arrays`."""
+    from softennet.report.seed_stats import t_arrays, tost_arrays
+
     d = np.asarray(d, dtype=np.float64)
-    n = d.shape[-1]
-    if n < 2 or not np.isfinite(d).all():
+    if d.shape[-1] < 2 or not np.isfinite(d).all():
         raise ValueError(f"per-seed differences: expected at least 2 finite values per comparison, shape {d.shape}")
     margins = np.broadcast_to(np.asarray(margins, dtype=np.float64), d.shape[:-1])
-    mean = d.mean(axis=-1)
-    flat = np.ptp(d, axis=-1) == 0
-    if flat.any():  # the exact value, as seed_stats takes it (a mean of equal floats need not equal them)
-        mean = np.where(flat, d[..., 0], mean)
-    se = np.where(flat, 1.0, d.std(axis=-1, ddof=1) / math.sqrt(n))
-    t_dist = scipy_stats.t(n - 1)
-    p = np.where(flat, np.where(mean == 0, 1.0, 0.0), 2 * t_dist.sf(np.abs(mean) / se))
-    with np.errstate(invalid="ignore"):
-        low = t_dist.sf((mean + margins) / se)  # H0: mean <= -margin
-        high = t_dist.cdf((mean - margins) / se)  # H0: mean >= +margin
-        p_eq = np.where(flat, np.where(np.abs(mean) < margins, 0.0, 1.0), np.maximum(low, high))
-    return LookTests(mean, p, np.where(np.isnan(margins), np.nan, p_eq), int(n))
+    none = np.isnan(margins)
+    tested = t_arrays(d)
+    p_eq = np.where(none, np.nan, tost_arrays(d, np.where(none, 1.0, margins)))
+    return LookTests(tested["diff"], tested["p"], p_eq, int(d.shape[-1]))
 
 
 def step_down(p: np.ndarray, q: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
