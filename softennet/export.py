@@ -617,3 +617,23 @@ def select_run(spec_paths: Sequence[Path], metric: Optional[str] = None, mode: O
               "label": variant.label, "display": variant.display, "seed": variant.seed,
               "selection": {"metric": sel_metric, "mode": sel_mode, "value": (metrics or {}).get(sel_metric)}}
     return run_dir, source
+
+
+def export_selected(spec_paths: Sequence[Path], out_dir: Path, *, run: Optional[Path] = None,
+                    metric: Optional[str] = None, mode: Optional[str] = None, store_root: Optional[Path] = None,
+                    options=None, announce=None, **export_options) -> dict:
+    """``softennet export``: the winner of the sweeps in ``spec_paths`` (:func:`select_run`), or the
+    run directory ``run``, exported by :func:`export_run` (``export_options``: its keywords) into
+    ``out_dir``. ``announce`` gets the line naming the winner. Returns the model card."""
+    if bool(spec_paths) == bool(run):
+        raise UserError("export: give sweep spec file(s) or --run RUN_DIR (exactly one of the two)")
+    if run and (metric or mode or (options is not None and not options.empty)):
+        raise UserError("export: --metric/--mode/--set/--seeds select among a sweep's runs; they do not apply with --run")
+    if run:
+        run_dir, source = Path(run), {"selection": "given explicitly (--run)"}
+    else:
+        run_dir, source = select_run(spec_paths, metric, mode, store_root, options=options)
+        sel = source["selection"]
+        if announce is not None:
+            announce(f"winner: {source['label']} (run {run_dir.name}), {sel['metric']} = {sel['value']} ({sel['mode']})")
+    return export_run(run_dir, Path(out_dir), source=source, **export_options)

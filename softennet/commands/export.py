@@ -12,32 +12,20 @@ from pathlib import Path
 
 
 def _run(args: argparse.Namespace) -> int:
-    from softennet.errors import UserError
-    from softennet.export import (CARD_JSON, CARD_MD, DEPTH_REL_TOL, LUMEN_AGREEMENT_MIN, MODEL_FILE,
-                                  export_run, select_run)
-
-    if bool(args.spec) == bool(args.run):
-        raise UserError("export: give sweep spec file(s) or --run RUN_DIR (exactly one of the two)")
-    if args.run and (args.metric or args.mode or args.set or args.seeds):
-        raise UserError("export: --metric/--mode/--set/--seeds select among a sweep's runs; they do not apply with --run")
-    if args.run:
-        run_dir, source = Path(args.run), {"selection": "given explicitly (--run)"}
-    else:
-        from softennet.commands.sweep import sweep_options
-
-        run_dir, source = select_run(args.spec, args.metric, args.mode, args.store, options=sweep_options(args))
-        sel = source["selection"]
-        print(f"winner: {source['label']} (run {run_dir.name}), {sel['metric']} = {sel['value']} "
-              f"({sel['mode']})", file=sys.stderr)
+    from softennet.commands.sweep import sweep_options
+    from softennet.export import CARD_JSON, CARD_MD, DEPTH_REL_TOL, LUMEN_AGREEMENT_MIN, MODEL_FILE, export_selected
 
     def say(msg: str) -> None:
         if not args.quiet:
             print(msg, file=sys.stderr)
 
-    card = export_run(run_dir, Path(args.out), source=source, frames_dir=args.frames, n_frames=args.n_frames,
-                      latency_repeats=args.latency_repeats, onnx_path=args.onnx, exporter=args.exporter,
-                      precision=args.precision, calibration_frames=args.calibration_frames,
-                      int8_tolerance=_tolerance(args.int8_tolerance), progress=say)
+    card = export_selected(args.spec, Path(args.out), run=args.run, metric=args.metric, mode=args.mode,
+                           store_root=args.store, options=sweep_options(args),
+                           announce=lambda msg: print(msg, file=sys.stderr), frames_dir=args.frames,
+                           n_frames=args.n_frames, latency_repeats=args.latency_repeats, onnx_path=args.onnx,
+                           exporter=args.exporter, precision=args.precision,
+                           calibration_frames=args.calibration_frames,
+                           int8_tolerance=_tolerance(args.int8_tolerance), progress=say)
     out = Path(args.out)
     if args.json:
         print(json.dumps(card, indent=2, sort_keys=True, default=str))

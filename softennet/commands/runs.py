@@ -242,6 +242,18 @@ def _gc(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_mlflow(args: argparse.Namespace) -> int:
+    from softennet.api import export_mlflow
+
+    result = export_mlflow(*args.specs, to=args.to, store=args.store, experiment=args.experiment, quiet=args.json)
+    if args.json:
+        return _print_json(result)
+    print(f"{result['created']} MLflow runs created, {result['updated']} updated, {result['replaced']} replaced "
+          f"(retrained), {result['skipped']} not finished and left out; experiment {args.experiment} "
+          f"({result['experiment_id']}) in {result['tracking_uri']}")
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------
 # the parser
 
@@ -285,6 +297,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("specs", nargs="*", metavar="SPEC", help="sweep spec files whose runs are kept")
     q.add_argument("--stale", action="store_true", help="also delete stale runs (state stale)")
     q.add_argument("--yes", action="store_true", help="delete (default: a dry run listing what would go)")
+
+    q = add("export-mlflow", _export_mlflow, "every finished run as an MLflow run (params, metrics, curves, artifacts)",
+            "Each finished (or failed) run of the store, or of the given sweeps, becomes one MLflow run: params "
+            "the flattened configuration, metrics the test metrics and the training curves with their steps, "
+            "tags sweep, label, seed, code_digest, stale, artifacts config.yaml, metrics.json and the "
+            "per-frame CSV. A second export updates the same MLflow runs (tag softennet.run_id), never "
+            "duplicates them. Needs mlflow (pip install 'softennet[mlflow]').")
+    q.add_argument("specs", nargs="*", metavar="SPEC", help="sweep spec files (default: every run in the store)")
+    q.add_argument("--to", required=True, metavar="DIR_OR_URI",
+                   help="an MLflow tracking folder (file store) or tracking URI (sqlite:///mlflow.db, http://host:5000)")
+    q.add_argument("--experiment", default="softennet", help="MLflow experiment name (default softennet)")
 
     def _help(args):
         p.print_help()

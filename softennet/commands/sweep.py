@@ -95,7 +95,7 @@ def _row(v, store, checker, with_metrics: bool, names: dict) -> dict:
     return row
 
 
-def _rows(specs, store, with_metrics: bool = False) -> list[dict]:
+def plan_rows(specs, store, with_metrics: bool = False) -> list[dict]:
     """One row per distinct run id, with every sweep:label that points to it, its dependency and
     its staleness."""
     from softennet.sweep.stale import StaleChecker
@@ -169,7 +169,7 @@ def _plan(args: argparse.Namespace) -> int:
     specs, store = _load(args)
     if not store.exists():
         print(f"note: run store {store.root} does not exist yet (`sweep run` creates it)", file=sys.stderr)
-    rows = _rows(specs, store)
+    rows = plan_rows(specs, store)
     if args.json:
         print(json.dumps(rows, indent=2, default=str))
         return 0
@@ -208,7 +208,7 @@ def _status_note(r: dict) -> str:
 def _status(args: argparse.Namespace) -> int:
     specs, store = _load(args)
     store.require(_store_hint(args, specs))
-    rows = _rows(specs, store, with_metrics=True)
+    rows = plan_rows(specs, store, with_metrics=True)
     if args.json:
         print(json.dumps(rows, indent=2, default=str))
         return 0
@@ -257,48 +257,26 @@ def _print_problems(summary, specs, store, extra) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from softennet.sweep.datacheck import preflight
-    from softennet.sweep.executors import make_executor
-    from softennet.sweep.progress import SweepDisplay
-    from softennet.sweep.scheduler import plan_runs, run_sweeps
+    from softennet.sweep.session import run_session, split_rerun
 
     specs, store = _load(args)
-    rerun = [r.strip() for item in (args.rerun or []) for r in item.split(",") if r.strip()]
-    plan = plan_runs(specs, store, rerun=rerun)
-    say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    import contextlib
-
-    with contextlib.redirect_stdout(sys.stderr):  # a phantom rendered now must not mix into --json
-        preflight(specs, plan.queue, log=say)  # nothing is launched when a data source is unusable
-    resources = specs[0].resources
-    executor = make_executor(args.executor, workers=args.workers, address=args.address, ray_local=args.ray_local,
-                             ray_cpus=args.ray_cpus, resources=resources)
-    display = SweepDisplay(quiet=args.quiet)
 
     def _term(signum, frame):  # a batch scheduler's SIGTERM stops as cleanly as Ctrl-C
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _term)
-    summary = run_sweeps(specs, store, executor, retries=args.retries, display=display,
-                         heartbeat_s=args.heartbeat, plan=plan)
-    extra = None if summary.interrupted else _eval_on(specs, store, args)
+    result = run_session(specs, store, rerun=split_rerun(args.rerun), executor=args.executor, workers=args.workers,
+                         address=args.address, ray_local=args.ray_local, ray_cpus=args.ray_cpus,
+                         retries=args.retries, heartbeat_s=args.heartbeat, quiet=args.quiet)
+    summary, extra = result.summary, result.extra
     if args.json:
         print(json.dumps({**summary.to_dict(), **({"eval_on": extra.to_dict()} if extra else {})}, indent=2))
     else:
-        _print_summary(summary, store, executor.name, extra)
+        _print_summary(summary, store, result.executor, extra)
     _print_problems(summary, specs, store, extra)
     if summary.interrupted:
         print("interrupted: rerun the same command to resume (finished runs are kept)", file=sys.stderr)
-    return max(summary.exit_code, 1 if extra and extra.failed else 0)
-
-
-def _eval_on(specs, store, args):
-    """The sweeps' ``eval_on:`` datasets for every finished run (softennet/sweep/eval_on.py), or None."""
-    if not any(spec.eval_on for spec in specs):
-        return None
-    from softennet.sweep.eval_on import run_eval_on
-
-    return run_eval_on(specs, store, log=None if args.quiet else lambda m: print(m, file=sys.stderr))
+    return result.exit_code
 
 
 def register(sub: argparse._SubParsersAction) -> None:
