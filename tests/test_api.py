@@ -73,9 +73,11 @@ class Table3(NamedTuple):
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory, tiny_sweep, phantom_cache):
-    """One SoftEnNet run of the toy configuration, trained by ``sn.run_sweeps`` (inline)."""
+    """One two-task run of the toy configuration, trained by ``sn.run_sweeps`` (inline). Its pathways
+    are plain convolutions: no PAC kernel to build for a test of the API."""
     folder = tmp_path_factory.mktemp("api-trained")
-    spec = tiny_sweep(folder, [{"label": "softennet", "display": "SoftEnNet"}], name="trained", store="runs",
+    spec = tiny_sweep(folder, [{"label": "simple", "display": "Simple Pathways", "overrides": {"model.pathway": "conv"}}],
+                      name="trained", store="runs",
                       base_overrides={"data.cache_dir": str(phantom_cache)})
     return Trained(spec, sn.run_sweeps(spec, executor="inline", quiet=True))
 
@@ -324,14 +326,14 @@ def test_load_model_gives_the_trained_network_in_eval_mode(trained):
 
     row = trained.df.iloc[0]
     loaded = sn.load_model(row)
-    assert not loaded.model.training and loaded.config.model.pathway == "pac"
+    assert not loaded.model.training and loaded.config.model.pathway == "conv"
     saved = read_checkpoint(checkpoint_path(row["run_dir"], "best")).model
     state = loaded.model.state_dict()
     assert set(saved) == set(state) and all(torch.equal(saved[k], state[k]) for k in saved)
     with torch.no_grad():
         out = loaded.model(torch.rand(1, 3, 32, 32))
     assert out["lumen_logits"].shape[-2:] == (32, 32) and out["disp"][0].shape[-2:] == (32, 32)
-    by_name = sn.load_model("trained:softennet", store=Path(row["run_dir"]).parent, checkpoint="last")
+    by_name = sn.load_model("trained:simple", store=Path(row["run_dir"]).parent, checkpoint="last")
     assert by_name.path.name == "last.pt" and by_name.config == loaded.config
 
 
