@@ -162,6 +162,10 @@ def _run_ref(ref, store: Optional[PathLike]) -> dict:
     from softennet.sweep.runs_view import read_config, resolve
     from softennet.sweep.store import DEFAULT_ROOT, RunStore
 
+    if hasattr(ref, "iterrows"):  # a DataFrame: of one run
+        if len(ref) != 1:
+            raise ApiError(f"run: a DataFrame of {len(ref)} rows: expected one run (a row, such as df.iloc[0])")
+        ref = ref.iloc[0]
     if hasattr(ref, "keys") and not isinstance(ref, (str, os.PathLike)):
         missing = [k for k in ("id", "run_dir") if k not in ref.keys()]
         if missing:

@@ -296,11 +296,13 @@ def test_reading_the_store_never_imports_torch(table3):
             "assert 'torch' not in sys.modules and 'pandas' not in sys.modules\n"
             f"df = sn.runs({str(table3.spec)!r}); fr = sn.frames(df); cl = sn.claims({str(table3.spec)!r})\n"
             f"st = sn.runs({str(table3.root)!r}); pl = sn.plan({str(table3.spec)!r})\n"
-            "print(len(df), len(fr), len(cl), len(st), len(pl), 'torch' in sys.modules)")
+            f"smoke = sn.runs('sweeps/smoke.yaml', store={str(table3.root)!r})\n"  # the repository's smoke sweep
+            "assert {'alpha.value', 'model.pathway', 'abs_rel'} <= set(smoke.columns), list(smoke.columns)\n"
+            "print(len(df), len(fr), len(cl), len(st), len(pl), len(smoke), 'torch' in sys.modules)")
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["12", str(12 * N_FRAMES), "6", "12", "12", "False"]
+    assert out.stdout.split() == ["12", str(12 * N_FRAMES), "6", "12", "12", "4", "False"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -333,6 +335,9 @@ def test_load_model_gives_the_trained_network_in_eval_mode(trained):
     with torch.no_grad():
         out = loaded.model(torch.rand(1, 3, 32, 32))
     assert out["lumen_logits"].shape[-2:] == (32, 32) and out["disp"][0].shape[-2:] == (32, 32)
+    with pytest.raises(UserError, match="a DataFrame of 2 rows: expected one run"):
+        sn.load_model(trained.df.loc[[0, 0]])
+    assert sn.load_model(trained.df).path == loaded.path
     by_name = sn.load_model("trained:simple", store=Path(row["run_dir"]).parent, checkpoint="last")
     assert by_name.path.name == "last.pt" and by_name.config == loaded.config
 
@@ -439,7 +444,7 @@ def test_the_worked_analysis_of_docs_api_runs(table3, tmp_path, monkeypatch):
             assert by_alpha.loc[alpha, (metric, "count")] == len(SEEDS)
     assert schedule.loc["mean", "rmse"] == pytest.approx(statistics.mean(values("softennet", s)["rmse"] for s in SEEDS))
     assert (tmp_path / "table3_alpha.png").read_bytes()[:8] == PNG_MAGIC
-    assert len(namespace["claims"]) == 6 and set(namespace["claims"]["verdict"]) <= {"supported", "contradicted",
-                                                                                      "inconclusive", None}
+    verdicts = set(namespace["claims"]["verdict"].dropna())  # None: a secondary comparison, no verdict
+    assert len(namespace["claims"]) == 6 and verdicts and verdicts <= {"supported", "contradicted", "inconclusive"}
     assert namespace["iou"].index.nunique() == 12
     assert (namespace["iou"] - namespace["done"].set_index("id")["lumen_iou"]).abs().max() < 1e-3

@@ -143,19 +143,14 @@ def changes_hash(overrides: dict, seeds: Optional[tuple]) -> str:
 def run_sweeps_stage(opts: JobOptions, entry: dict) -> None:
     """Train what is missing of ``opts.sweeps``; StageError when a run failed, KeyboardInterrupt when
     interrupted (the runs stay resumable)."""
-    from softennet.sweep.datacheck import preflight
-    from softennet.sweep.executors import make_executor
-    from softennet.sweep.progress import SweepDisplay
-    from softennet.sweep.scheduler import plan_runs, run_sweeps
+    from softennet.sweep.session import run_session
     from softennet.sweep.spec import load_sweeps, store_root
     from softennet.sweep.store import RunStore
 
     specs = load_sweeps([Path(p) for p in opts.sweeps], opts.sweep_options)
     store = RunStore(store_root(specs, opts.store))
-    plan = plan_runs(specs, store)
-    preflight(specs, plan.queue)  # nothing is launched when a data source is unusable
-    executor = make_executor(opts.executor, workers=opts.workers, resources=specs[0].resources)
-    summary = run_sweeps(specs, store, executor, display=SweepDisplay(), plan=plan)
+    # what `softennet sweep run` does: nothing is launched when a data source is unusable
+    summary = run_session(specs, store, executor=opts.executor, workers=opts.workers).summary
     entry.update(runs=summary.total, already_done=len(summary.already_done), trained=len(summary.trained),
                  failed=len(summary.failed), stale=len(summary.stale))
     if summary.interrupted:
