@@ -17,7 +17,8 @@ deleted and a new one made; ``softennet.content`` (a digest of params and metric
 
 ``to``: a folder is MLflow's file store (``mlflow ui --backend-store-uri DIR``); MLflow 3 refuses that
 store unless ``MLFLOW_ALLOW_FILE_STORE`` is set, which this module then sets for its own process.
-Anything with a scheme (``sqlite:///mlflow.db``, ``http://host:5000``) is passed to MLflow as it is.
+Anything with a scheme (``sqlite:///mlflow.db``, ``http://host:5000``) is passed to MLflow as it is; a
+new experiment in a SQLite store keeps its artifacts in ``mlartifacts/`` beside the database.
 """
 from __future__ import annotations
 
@@ -159,10 +160,19 @@ def _log(client, mlflow_id: str, payload: dict, with_numbers: bool) -> None:
     client.set_terminated(mlflow_id, status=payload["status"], end_time=payload["end"])
 
 
-def _experiment_id(client, name: str) -> str:
+def artifact_root(uri: str) -> Optional[str]:
+    """Where a new experiment keeps its artifacts: beside the database for ``sqlite:///PATH``
+    (``mlartifacts/`` next to it, instead of MLflow's ``./mlruns`` of the working folder); else
+    MLflow's default (None: inside a file store, the server's choice for a server)."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    return (Path(uri[len("sqlite:///"):]).expanduser().resolve().parent / "mlartifacts").as_uri()
+
+
+def _experiment_id(client, name: str, uri: str) -> str:
     found = client.get_experiment_by_name(name)
     if found is None:
-        return client.create_experiment(name)
+        return client.create_experiment(name, artifact_location=artifact_root(uri))
     if found.lifecycle_stage != "active":
         client.restore_experiment(found.experiment_id)
     return found.experiment_id
@@ -191,7 +201,7 @@ def export_runs(records: Iterable[dict], to: Union[str, os.PathLike], experiment
     uri = tracking_uri(to)
     client = client_type(tracking_uri=uri)
     say = log or (lambda msg: None)
-    experiment_id = _experiment_id(client, experiment)
+    experiment_id = _experiment_id(client, experiment, uri)
     existing = _existing(client, experiment_id)
     counts = {"created": 0, "updated": 0, "replaced": 0, "skipped": 0}
     groups = group_runs(records)

@@ -448,3 +448,15 @@ def test_the_worked_analysis_of_docs_api_runs(table3, tmp_path, monkeypatch):
     assert len(namespace["claims"]) == 6 and verdicts and verdicts <= {"supported", "contradicted", "inconclusive"}
     assert namespace["iou"].index.nunique() == 12
     assert (namespace["iou"] - namespace["done"].set_index("id")["lumen_iou"]).abs().max() < 1e-3
+
+
+def test_mlflow_export_to_a_sqlite_store_keeps_the_artifacts_beside_it(table3, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'db' / 'mlflow.db'}"
+    (tmp_path / "db").mkdir()
+    result = sn.export_mlflow(table3.spec, to=uri, quiet=True)
+    assert result["created"] == 12 and result["tracking_uri"] == uri
+    got = _search(uri)
+    assert len(got) == 12 and sorted(got["tags.softennet.run_id"]) == sorted(table3.ids.values())
+    assert len(list((tmp_path / "db" / "mlartifacts").rglob("metrics_frames.csv"))) == 12
+    assert not (tmp_path / "mlruns").exists()  # not MLflow's default folder of the working directory
