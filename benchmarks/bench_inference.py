@@ -43,12 +43,12 @@ def _engines(size: int, tmp: Path, threads: int, calibration: int) -> tuple[dict
     from softennet.config import load_config
     from softennet.export import export_onnx, parity_check
     from softennet.int8 import quantize_int8
-    from softennet.nets.build import InferenceModel, build_model
+    from softennet.nets.softennet import InferenceModel, SoftEnNet
     from softennet.onnxrt import make_session
 
     cfg = load_config(SIZES[size])
     torch.manual_seed(0)
-    net = build_model(cfg.model)
+    net = SoftEnNet.from_config(cfg.model)
     net.set_alpha(0.5)  # guidance well away from 0, so PAC is not a plain convolution
     model = InferenceModel(net).eval()
     resnet = torchvision.models.resnet18(weights=None).eval()

@@ -27,7 +27,7 @@ from softennet.config import load_config
 from softennet.data.pairs import build_datasets
 from softennet.geometry.warp import view_synthesis
 from softennet.losses import photometric_map
-from softennet.nets.build import build_model
+from softennet.nets.softennet import SoftEnNet
 
 
 def masked_error(target, synth, mask):
@@ -60,7 +60,7 @@ def load_model(args, ap):
     if not args.untrained:
         return cfg, None
     torch.manual_seed(cfg.seed)
-    return cfg, build_model(cfg.model).eval()
+    return cfg, SoftEnNet.from_config(cfg.model).eval()
 
 
 def main():

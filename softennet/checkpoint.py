@@ -39,7 +39,7 @@ from torch import nn
 from softennet.config import Config, load_config
 from softennet.errors import DataError, UserError
 from softennet.losses import TaskWeighting, build_weighting
-from softennet.nets.build import SoftEnNet, build_model
+from softennet.nets.softennet import SoftEnNet
 from softennet.runfiles import atomic_torch_save
 
 FORMAT = "softennet-checkpoint/3"
@@ -225,7 +225,7 @@ def load_run(run_dir: Union[str, Path], which: str = "best", device: Device = "c
     cfg = load_config(str(cfg_file))
     device = torch.device(device)
     ckpt = read_checkpoint(checkpoint_path(run_dir, which), map_location=device)
-    model = build_model(cfg.model)
+    model = SoftEnNet.from_config(cfg.model)
     weighting = build_weighting(cfg.loss, cfg.model.tasks)
     load_weights(ckpt, model, weighting)
     model.to(device).eval()

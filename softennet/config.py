@@ -13,16 +13,28 @@ import copy
 import hashlib
 import json
 from pathlib import Path
-from typing import Any, Literal, Optional, Union
+from typing import Annotated, Any, Literal, Optional, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
-
-PRESET_DIR = Path(__file__).with_name("presets")
-
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from softennet.errors import UserError
 from softennet.metric_registry import DEFAULT_METRIC, METRICS, default_metric, get_metric, resolve_mode
+from softennet.registry import CAMERAS, DATASETS, NO_PATHWAY, pathway_kinds
+
+PRESET_DIR = Path(__file__).with_name("presets")
+# names of softennet.registry's extension points, checked against the registry when validated
+DatasetName = Annotated[str, AfterValidator(DATASETS.validator("data.dataset"))]
+CameraModel = Annotated[str, AfterValidator(CAMERAS.validator("camera"))]
+
+
+def _pathway_kind(name: str) -> str:
+    if name not in pathway_kinds():
+        raise ValueError(f"unknown pathway kind {name!r}: expected one of {', '.join(pathway_kinds())}")
+    return name
+
+
+PathwayKind = Annotated[str, AfterValidator(_pathway_kind)]
 
 
 class ConfigError(UserError, ValueError):
@@ -40,7 +52,7 @@ class PhantomConfig(_Strict):
     sequences: int = 9  # one per material x lighting by default (3 x 3)
     frames: int = 60
     size: int = 64
-    camera: Literal["pinhole", "double_sphere"] = "pinhole"
+    camera: CameraModel = "pinhole"
     fov_deg: float = 90.0
     xi: float = 0.4  # double-sphere parameters, used only with camera == double_sphere
     ds_alpha: float = 0.55
@@ -55,7 +67,7 @@ class CameraConfig(_Strict):
     the frames as well, both must give the same fx, fy, cx, cy (the model and xi, alpha come from here).
     """
 
-    model: Literal["pinhole", "double_sphere"] = "pinhole"
+    model: CameraModel = "pinhole"
     fx: float
     fy: float
     cx: float
@@ -67,13 +79,15 @@ class CameraConfig(_Strict):
     def _check(self) -> "CameraConfig":
         if not (self.fx > 0 and self.fy > 0):
             raise ValueError(f"fx, fy: focal lengths must be positive, got {self.fx}, {self.fy}")
-        if self.model == "double_sphere":
+        params = CAMERAS.get(self.model).fact("params")
+        if params:
             if self.xi is None or self.alpha is None:
-                raise ValueError("xi, alpha: required for model double_sphere")
+                raise ValueError(f"xi, alpha: required for model {self.model}")
             if not -1.0 < self.xi < 1.0 or not 0.0 <= self.alpha < 1.0:
                 raise ValueError(f"xi, alpha: need -1 < xi < 1 and 0 <= alpha < 1, got {self.xi}, {self.alpha}")
         elif self.xi or self.alpha:
-            raise ValueError("xi, alpha: only for model double_sphere (a pinhole camera has none)")
+            users = ", ".join(e.name for e in CAMERAS if e.fact("params"))
+            raise ValueError(f"xi, alpha: only for model {users} (a {self.model} camera has none)")
         return self
 
     def vector(self) -> list[float]:
@@ -114,7 +128,7 @@ class LumenLabelsConfig(_Strict):
 
 
 class DataConfig(_Strict):
-    dataset: Literal["phantom", "ucl2019", "simcol3d", "frames"] = "phantom"
+    dataset: DatasetName = "phantom"  # a name of softennet.registry.DATASETS
     root: Optional[str] = None  # data folder; for the phantom: None renders into the cache
     # cache root of rendered phantoms and, under video/, decoded video frames
     # (default: $SOFTENNET_CACHE or ~/.cache/softennet/phantom)
@@ -152,9 +166,11 @@ class DataConfig(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> "DataConfig":
-        for key in ("frame_range", "camera"):
-            if getattr(self, key) is not None and self.dataset != "frames":
-                raise ValueError(f"{key}: only for dataset frames ({self.dataset} brings its own frames and camera)")
+        if not DATASETS.get(self.dataset).fact("user_camera"):
+            for key in ("frame_range", "camera"):
+                if getattr(self, key) is not None:
+                    users = ", ".join(DATASETS.with_fact("user_camera"))
+                    raise ValueError(f"{key}: only for dataset {users} ({self.dataset} brings its own frames and camera)")
         if self.frame_range is not None:
             start, stop = self.frame_range
             if start < 0 or (stop is not None and stop <= start):
@@ -164,7 +180,7 @@ class DataConfig(_Strict):
 
 class ModelConfig(_Strict):
     tasks: list[Literal["depth", "lumen"]] = Field(default_factory=lambda: ["depth", "lumen"])
-    pathway: Literal["none", "conv", "pac"] = "pac"
+    pathway: PathwayKind = "pac"  # NO_PATHWAY or a name of softennet.registry.PATHWAYS
     pathway_levels: list[int] = Field(default_factory=lambda: [0, 1, 2, 3, 4])  # decoder levels, 4 = coarsest
     pathway_directions: list[Literal["lumen_to_depth", "depth_to_lumen"]] = Field(
         default_factory=lambda: ["lumen_to_depth", "depth_to_lumen"])
@@ -186,8 +202,8 @@ class ModelConfig(_Strict):
             raise ValueError("tasks: at least one of depth, lumen")
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks: duplicates in {self.tasks}")
-        if self.pathway != "none" and set(self.tasks) != {"depth", "lumen"}:
-            raise ValueError("pathway: pathways need both tasks (set pathway: none for a baseline)")
+        if self.pathway != NO_PATHWAY and set(self.tasks) != {"depth", "lumen"}:
+            raise ValueError(f"pathway: pathways need both tasks (set pathway: {NO_PATHWAY} for a baseline)")
         bad = [lvl for lvl in self.pathway_levels if lvl not in range(5)]
         if bad:
             raise ValueError(f"pathway_levels: levels must be in 0..4, got {bad}")

@@ -66,7 +66,7 @@ def _best_checkpoint(run_dir: Path):
     :class:`~softennet.checkpoint.CheckpointMeta` fields (``epochs_completed``, ``global_step``,
     ``best_epoch``, ...) and the file's sha256."""
     from softennet.checkpoint import load_run
-    from softennet.nets.build import InferenceModel
+    from softennet.nets.softennet import InferenceModel
     from softennet.paths import portable_path
 
     run = load_run(run_dir, "best")

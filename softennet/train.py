@@ -66,7 +66,7 @@ from softennet.fingerprint import run_fingerprint, write_run_fingerprint
 from softennet.losses import build_weighting, compute_losses
 from softennet.frames_csv import FRAMES_FILE, write_frame_table
 from softennet.metrics import evaluate, evaluate_frames, frame_table_rows
-from softennet.nets.build import build_model
+from softennet.nets.softennet import SoftEnNet
 from softennet.precision import Precision, PrecisionError, network_autocast, resolve_precision, to_float32
 from softennet.pseudo import ensure_pseudo_labels, resolve_source
 from softennet.runfiles import append_jsonl, atomic_write_text, env_info, truncate_jsonl
@@ -173,7 +173,7 @@ class Trainer:
         self.camera_model = self.datasets["train"].camera_model
         if cfg.data.num_workers > 0:  # decoded once here, shared by the forked DataLoader workers
             self.datasets["train"].preload()
-        self.model = build_model(cfg.model).to(self.device)
+        self.model = SoftEnNet.from_config(cfg.model).to(self.device)
         self.has_depth = "depth" in cfg.model.tasks
         self.weighting = build_weighting(cfg.loss, cfg.model.tasks)
         if self.weighting is not None:

@@ -10,7 +10,7 @@ from softennet.checkpoint import (FORMAT, Checkpoint, CheckpointError, Checkpoin
 from softennet.config import config_hash, dump_yaml
 from softennet.errors import DataError, UserError
 from softennet.losses import TaskWeighting
-from softennet.nets.build import build_model
+from softennet.nets.softennet import SoftEnNet
 
 META = CheckpointMeta(epochs_completed=3, global_step=42, best_value=0.25, best_epoch=2, config_hash="abc123def456",
                       camera_model="double_sphere", complete=False, wall_s=12.5)
@@ -110,7 +110,7 @@ def toy_run(tmp_path_factory, tiny_config, write_checkpoint):
     run = tmp_path_factory.mktemp("ckpt") / "run"
     cfg = tiny_config(**{"model.tasks": ["lumen"], "model.pathway": "none"})
     torch.manual_seed(1)
-    model = build_model(cfg.model)
+    model = SoftEnNet.from_config(cfg.model)
     meta = write_checkpoint(run, cfg, model, "best", epochs_completed=2, global_step=6)
     write_checkpoint(run, cfg, model, "last", epochs_completed=2, global_step=6)
     return run, cfg, model, meta

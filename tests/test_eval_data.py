@@ -22,14 +22,14 @@ OWN_METRICS = {"abs_rel": 0.5, "lumen_iou": 0.25}
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory, write_checkpoint, tiny_config):
-    from softennet.nets.build import build_model
+    from softennet.nets.softennet import SoftEnNet
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("evaldata")
     cfg = tiny_config()  # 32 x 32 inputs
     torch.manual_seed(0)
     run_dir = root / "runs" / "abc"
-    write_checkpoint(run_dir, cfg, build_model(cfg.model))
+    write_checkpoint(run_dir, cfg, SoftEnNet.from_config(cfg.model))
     (run_dir / "metrics.json").write_text(json.dumps(OWN_METRICS))
     return run_dir
 
@@ -110,7 +110,7 @@ def test_unknown_sequence_is_named(run_dir, simcol3d_root):
 
 def test_sweep_eval_on_evaluates_finished_runs_once_and_the_report_shows_them(tmp_path, simcol3d_root, tiny_sweep,
                                                                                write_checkpoint, monkeypatch):
-    from softennet.nets.build import build_model
+    from softennet.nets.softennet import SoftEnNet
     from softennet.report.build import build_report
     from softennet.sweep.eval_on import run_eval_on
     from softennet.sweep.spec import load_sweep
@@ -126,7 +126,7 @@ def test_sweep_eval_on_evaluates_finished_runs_once_and_the_report_shows_them(tm
     store = RunStore(tmp_path / "runs")
     soft = spec.variant("soft")
     torch.manual_seed(0)
-    write_checkpoint(store.run_dir(soft.id), soft.config, build_model(soft.config.model))
+    write_checkpoint(store.run_dir(soft.id), soft.config, SoftEnNet.from_config(soft.config.model))
     (store.run_dir(soft.id) / "metrics.json").write_text(json.dumps(OWN_METRICS))  # done; "conv" never ran
     first = run_eval_on([spec], store)
     assert first.evaluated == [f"soft ({soft.id}) on simcol3d (all split)"] and first.failed == {}

@@ -32,10 +32,10 @@ def tiny_config(cache: Path):
 
 def make_run(run_dir: Path, cfg, write_checkpoint, seed: int = 0) -> None:
     """A run directory as train() leaves it: config.yaml, metrics.json, checkpoints/best.pt."""
-    from softennet.nets.build import build_model
+    from softennet.nets.softennet import SoftEnNet
 
     torch.manual_seed(seed)
-    net = build_model(cfg.model)
+    net = SoftEnNet.from_config(cfg.model)
     net.set_alpha(0.5)  # guidance well away from 0, so PAC differs from a plain convolution
     write_checkpoint(run_dir, cfg, net, "best", epochs_completed=3, global_step=42)
     (run_dir / "metrics.json").write_text(json.dumps(METRICS))
@@ -57,7 +57,7 @@ def exported(tmp_path_factory, write_checkpoint):
 
 def load_inference(run_dir: Path):
     from softennet.checkpoint import load_run
-    from softennet.nets.build import InferenceModel
+    from softennet.nets.softennet import InferenceModel
 
     return InferenceModel(load_run(run_dir, "best").model).eval()
 

@@ -524,10 +524,10 @@ def test_mask_clip_and_occlusion_switches_change_the_photometric_term():
 def test_compute_losses_with_a_real_model_backpropagates_finite_gradients():
     from softennet.config import ModelConfig
     from softennet.losses import compute_losses
-    from softennet.nets.build import build_model
+    from softennet.nets.softennet import SoftEnNet
 
     torch.manual_seed(0)
-    model = build_model(ModelConfig(tasks=["depth", "lumen"], pathway="pac"))
+    model = SoftEnNet.from_config(ModelConfig(tasks=["depth", "lumen"], pathway="pac"))
     batch, _ = _shift_scene(B=2, H=32, W=32, seed=4)  # B = 2: batch norm needs > 1 value at 1x1
     both = model(torch.cat([batch["target"], batch["source"]]))
     out_t = {k: ([d[:2] for d in v] if isinstance(v, list) else v[:2]) for k, v in both.items()}

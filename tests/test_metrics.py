@@ -271,7 +271,7 @@ def _simcol_fixture(root, names=("S1", "S2", "S3"), n=5, size=32):
 @pytest.fixture
 def run_dir(tmp_path, write_checkpoint):
     from softennet.config import load_config
-    from softennet.nets.build import build_model
+    from softennet.nets.softennet import SoftEnNet
 
     data = tmp_path / "data"
     _simcol_fixture(data)
@@ -280,7 +280,7 @@ def run_dir(tmp_path, write_checkpoint):
                        "eval": {"batch_size": 4}, "device": "cpu"})
     run = tmp_path / "run"
     torch.manual_seed(0)
-    model = build_model(cfg.model)
+    model = SoftEnNet.from_config(cfg.model)
     write_checkpoint(run, cfg, model, "best", epochs_completed=3, global_step=12)
     return run, cfg, model
 

@@ -11,7 +11,7 @@ import torchvision
 
 from softennet.config import ModelConfig
 from softennet.geometry.depth import disp_to_depth
-from softennet.nets.build import InferenceModel, build_model, count_parameters
+from softennet.nets.softennet import InferenceModel, SoftEnNet, count_parameters
 from softennet.nets.decoders import DECODER_CHANNELS, DepthDecoder, LumenDecoder
 from softennet.nets.encoder import PretrainedWeightsError, ResNetEncoder
 from softennet.nets.pathways import SimplePathwayLayer, TFGLayer
@@ -32,7 +32,7 @@ def make(seed=0, **kw):
     key = (seed, repr(sorted(kw.items())))
     if key not in _CACHE:
         torch.manual_seed(seed)
-        _CACHE[key] = build_model(ModelConfig(**kw)).eval()
+        _CACHE[key] = SoftEnNet.from_config(ModelConfig(**kw)).eval()
     return copy.deepcopy(_CACHE[key])
 
 
@@ -67,6 +67,66 @@ def test_output_shapes(name):
             assert out["lumen_logits"].shape == (1, 2, H, W)
         else:
             assert "lumen_logits" not in out
+
+
+# The construction before SoftEnNet.from_config (nets/build.py's field-by-field copy into keyword
+# arguments, commit 855853d), at torch.manual_seed(123): sha256 (first 16 hex digits) of the state_dict
+# (sorted names, shapes, dtypes, bytes), then the means of disp[0], lumen_logits and pose_features of
+# the output for torch.manual_seed(7); torch.rand(1, 3, 64, 64).
+OLD_CONSTRUCTION = {
+    "preset": ({}, "fa4d50b13b61fe72", 0.4902324963986757, -0.03859482763334654, 1.970524718358547),
+    "conv": ({"pathway": "conv"}, "7297d2338f291f06", 0.4866866638622014, -0.056814374988789496, 1.970524718358547),
+    "depth": ({"tasks": ["depth"], "pathway": "none"}, "f60407f516116da9", 0.4876211198425153, None,
+              1.970524718358547),
+    "lumen": ({"tasks": ["lumen"], "pathway": "none"}, "3a9c6523a251aace", None, 0.029009896763975737, None),
+    "levels": ({"pathway_levels": [1, 3], "pathway_directions": ["depth_to_lumen"], "pose_order": "pair"},
+               "c51131450f790aa9", 0.4876211198425153, -0.08534404801503115, 1.970524718358547),
+}
+
+
+def _state_digest(model) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        tensor = tensor.contiguous()
+        h.update(f"{name}:{tuple(tensor.shape)}:{tensor.dtype};".encode())
+        h.update(tensor.numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+@pytest.mark.parametrize("name", list(OLD_CONSTRUCTION))
+def test_from_config_builds_the_network_the_old_construction_built(name):
+    from softennet.config import load_config
+
+    overrides, digest, disp_mean, lumen_mean, features_mean = OLD_CONSTRUCTION[name]
+    if name == "preset":  # the presets share one model section (which the digest then covers)
+        configs = [load_config(p).model for p in ("cpu", "paper", "paper_alpha_to_one")]
+        assert all(c == configs[0] for c in configs)
+    else:
+        configs = [overrides]  # a dict is validated as the model section
+    torch.manual_seed(123)
+    model = SoftEnNet.from_config(configs[0]).eval()
+    assert _state_digest(model) == digest
+    torch.manual_seed(7)
+    with torch.no_grad():
+        out = model(torch.rand(1, 3, 64, 64), return_features=True)
+    got = [None if key not in out else float((out[key][0] if key == "disp" else out[key]).double().mean())
+           for key in ("disp", "lumen_logits", "pose_features")]
+    for value, expected in zip(got, (disp_mean, lumen_mean, features_mean)):
+        assert (value is None) == (expected is None) and (value is None or value == pytest.approx(expected, rel=1e-5))
+
+
+def test_the_model_checks_live_in_the_config():
+    from softennet.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"<model config>: model\.pathway: .*unknown pathway kind 'pacc': "
+                                          "expected one of none, conv, pac"):
+        SoftEnNet.from_config({"pathway": "pacc"})
+    with pytest.raises(ConfigError, match="model: .*pathways need both tasks"):
+        SoftEnNet.from_config({"tasks": ["depth"]})
+    with pytest.raises(TypeError, match="SoftEnNet: expected a ModelConfig, got dict"):
+        SoftEnNet({"pathway": "pac"})
 
 
 def test_bad_image_size_raises():
@@ -257,8 +317,8 @@ def test_pose_shapes_rigidity_and_feature_reuse(pac_model):
 
 def test_pose_scale_multiplies_the_pose_output():
     torch.manual_seed(0)
-    small = build_model(ModelConfig(pathway="none", pose_scale=0.01)).eval()
-    large = build_model(ModelConfig(pathway="none", pose_scale=0.1)).eval()
+    small = SoftEnNet.from_config(ModelConfig(pathway="none", pose_scale=0.01)).eval()
+    large = SoftEnNet.from_config(ModelConfig(pathway="none", pose_scale=0.1)).eval()
     large.load_state_dict(small.state_dict())
     t, s = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
     with torch.no_grad():
@@ -277,7 +337,7 @@ def test_pose_reads_pairs_in_time_order_and_inverts_backward_pairs():
     from softennet.geometry.pose import invert_pose
 
     torch.manual_seed(0)
-    model = build_model(ModelConfig(pathway="none", pose_scale=0.1)).eval()
+    model = SoftEnNet.from_config(ModelConfig(pathway="none", pose_scale=0.1)).eval()
     t, s = torch.rand(3, 3, 64, 64), torch.rand(3, 3, 64, 64)
     after = torch.tensor([True, False, True])
     with torch.no_grad():

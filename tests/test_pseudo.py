@@ -154,10 +154,10 @@ def test_a_dependent_trains_on_the_masks_and_tests_on_the_truth(depth_run, depen
 
 
 def test_errors_name_the_run(depth_run, tmp_path, write_checkpoint, tiny, tiny_config):
-    from softennet.nets.build import build_model
+    from softennet.nets.softennet import SoftEnNet
 
     lumen_only = tiny_config(**{"model.tasks": ["lumen"], "model.pathway": "none"})
-    write_checkpoint(tmp_path / "lumen", lumen_only, build_model(lumen_only.model))
+    write_checkpoint(tmp_path / "lumen", lumen_only, SoftEnNet.from_config(lumen_only.model))
     cfg = tiny(**{"data.lumen_labels": {"from": str(tmp_path / "lumen")}})
     with pytest.raises(DataError, match="is not finished"):
         ensure_pseudo_labels(resolve_source(cfg).data.lumen_labels, progress=False)

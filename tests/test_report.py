@@ -452,13 +452,13 @@ def test_qualitative_grid_from_a_saved_checkpoint(tmp_path, write_checkpoint, ti
     torch = pytest.importorskip("torch")
     import numpy as np
 
-    from softennet.nets.build import build_model
+    from softennet.nets.softennet import SoftEnNet
     from softennet.report.figures import qualitative_grid
     from softennet.report.qualitative import frame_indices, load_model, predict_samples
 
     cfg = tiny_config(**{"model.pathway": "none"})  # both tasks, no PAC: cheap on a shared CPU
     torch.manual_seed(0)
-    model = build_model(cfg.model)
+    model = SoftEnNet.from_config(cfg.model)
     write_checkpoint(tmp_path, cfg, model, "best")
     loaded = load_model(tmp_path)
     g = torch.Generator().manual_seed(1)

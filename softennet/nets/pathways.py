@@ -11,6 +11,7 @@ Layers (x, g: (B, C, h, w), C = DECODER_CHANNELS[level]; output (B, C, h, w)):
 - ``pac``  (TFG, SoftEnNet):  ReLU(PAC(x, alpha * g)), a 3x3 PAC with C -> C channels;
 - ``conv`` (simple pathways): ReLU(conv3x3([x, alpha * g])), 2C -> C channels, zero padding;
 - ``none``: no pathway modules at all (the baselines).
+The kinds and their layer classes are registered in :data:`softennet.registry.PATHWAYS`.
 PAC-alpha is one scalar buffer shared by every layer (saved in the state_dict, so a checkpoint keeps
 the alpha it was trained with); change it with :meth:`CrossPathways.set_alpha`.
 """
@@ -22,6 +23,7 @@ from torch import nn
 
 from softennet.nets.decoders import DECODER_CHANNELS
 from softennet.nets.pac import PacConv2d, pac_conv2d
+from softennet.registry import PATHWAYS
 
 DIRECTIONS = ("lumen_to_depth", "depth_to_lumen")
 
@@ -61,9 +63,6 @@ class SimplePathwayLayer(nn.Module):
         return simple_pathway(x, guidance, alpha, self.conv.weight, self.conv.bias)
 
 
-_LAYERS = {"pac": TFGLayer, "conv": SimplePathwayLayer}
-
-
 class CrossPathways(nn.Module):
     """All pathway layers of one model. ``layers[f"{level}_{direction}"]`` exists for every configured
     level and direction. ``forward(level, depth, lumen) -> (depth', lumen')``; a level without
@@ -72,8 +71,7 @@ class CrossPathways(nn.Module):
     def __init__(self, kind: str, levels, directions=DIRECTIONS, channels=DECODER_CHANNELS,
                  alpha: float = 1.0):
         super().__init__()
-        if kind not in _LAYERS:
-            raise ValueError(f"pathway: expected one of {sorted(_LAYERS)} (or 'none' for no module), got {kind!r}")
+        layer = PATHWAYS.load(kind, where="pathway")  # a RegistryError (a ValueError) lists the kinds
         bad = [d for d in directions if d not in DIRECTIONS]
         if bad:
             raise ValueError(f"pathway_directions: expected items of {DIRECTIONS}, got {bad}")
@@ -81,7 +79,7 @@ class CrossPathways(nn.Module):
         self.levels = tuple(sorted(set(int(lvl) for lvl in levels), reverse=True))
         self.directions = tuple(d for d in DIRECTIONS if d in directions)
         self.layers = nn.ModuleDict({
-            f"{lvl}_{d}": _LAYERS[kind](channels[lvl]) for lvl in self.levels for d in self.directions})
+            f"{lvl}_{d}": layer(channels[lvl]) for lvl in self.levels for d in self.directions})
         self.register_buffer("alpha", torch.tensor(float(alpha)))
 
     def set_alpha(self, alpha: float) -> None:

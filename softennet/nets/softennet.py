@@ -1,6 +1,6 @@
 """The assembled multi-task network: depth and lumen sub-networks, pathways, shared-encoder pose.
 
-Variants by configuration alone (``softennet.config.ModelConfig``):
+Built by :meth:`SoftEnNet.from_config`; variants by configuration alone (``softennet.config.ModelConfig``):
 - baseline depth: ``tasks: [depth], pathway: none``;  baseline lumen: ``tasks: [lumen], pathway: none``;
 - simple pathways: ``pathway: conv``;  SoftEnNet: ``pathway: pac`` (both tasks).
 
@@ -10,15 +10,19 @@ then the depth head of that level (levels 0..3) reads the refined depth features
 """
 from __future__ import annotations
 
+from typing import Union
+
 import torch
 from torch import nn
 
+from softennet.config import ModelConfig, validate
 from softennet.geometry.depth import disp_to_depth
 from softennet.geometry.pose import invert_pose
 from softennet.nets.decoders import LEVELS, DepthDecoder, LumenDecoder
 from softennet.nets.encoder import ResNetEncoder
 from softennet.nets.pathways import CrossPathways
 from softennet.nets.pose import PoseDecoder
+from softennet.registry import NO_PATHWAY
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
@@ -34,34 +38,41 @@ class SoftEnNet(nn.Module):
       ``return_features=True`` (pass it to :meth:`pose` to avoid re-encoding a frame).
     """
 
-    def __init__(self, tasks=("depth", "lumen"), pathway: str = "pac", pathway_levels=(0, 1, 2, 3, 4),
-                 pathway_directions=("lumen_to_depth", "depth_to_lumen"), pretrained: str | None = None,
-                 min_depth: float = 0.1, max_depth: float = 20.0, pose_scale: float = 0.01,
-                 pose_order: str = "temporal"):
+    def __init__(self, config: ModelConfig):
+        """The network ``config`` describes (build it with :meth:`from_config`). The configuration's
+        own validation (:class:`softennet.config.ModelConfig`) holds every default and check; random
+        initialisation follows torch's current RNG state (the module order below fixes its draws)."""
         super().__init__()
-        if pose_order not in ("temporal", "pair"):
-            raise ValueError(f"pose_order: expected 'temporal' or 'pair', got {pose_order!r}")
-        self.pose_order = pose_order
-        self.tasks = tuple(tasks)
+        if not isinstance(config, ModelConfig):
+            raise TypeError(f"SoftEnNet: expected a ModelConfig, got {type(config).__name__} "
+                            "(use SoftEnNet.from_config for a dict)")
+        self.config = config
+        self.pose_order = config.pose_order
+        self.tasks = tuple(config.tasks)
         self.has_depth = "depth" in self.tasks
         self.has_lumen = "lumen" in self.tasks
-        if not (self.has_depth or self.has_lumen):
-            raise ValueError(f"tasks: need at least one of depth, lumen, got {list(tasks)}")
-        self.min_depth = float(min_depth)
-        self.max_depth = float(max_depth)
+        self.min_depth = float(config.min_depth)
+        self.max_depth = float(config.max_depth)
         if self.has_depth:
-            self.depth_encoder = ResNetEncoder(pretrained)
+            self.depth_encoder = ResNetEncoder(config.pretrained)
             self.depth_decoder = DepthDecoder(self.depth_encoder.num_ch_enc)
-            self.pose_decoder = PoseDecoder(self.depth_encoder.num_ch_enc[-1], scale=pose_scale)
+            self.pose_decoder = PoseDecoder(self.depth_encoder.num_ch_enc[-1], scale=config.pose_scale)
         if self.has_lumen:
-            self.lumen_encoder = ResNetEncoder(pretrained)
+            self.lumen_encoder = ResNetEncoder(config.pretrained)
             self.lumen_decoder = LumenDecoder(self.lumen_encoder.num_ch_enc)
-        self.pathway_kind = pathway
+        self.pathway_kind = config.pathway
         self.pathways: CrossPathways | None = None
-        if pathway != "none" and pathway_levels and pathway_directions:
-            if not (self.has_depth and self.has_lumen):
-                raise ValueError("pathway: pathways need both tasks (use pathway 'none' for a baseline)")
-            self.pathways = CrossPathways(pathway, pathway_levels, pathway_directions)
+        if config.pathway != NO_PATHWAY and config.pathway_levels and config.pathway_directions:
+            self.pathways = CrossPathways(config.pathway, config.pathway_levels, config.pathway_directions)
+
+    @classmethod
+    def from_config(cls, model_config: Union[ModelConfig, dict]) -> "SoftEnNet":
+        """The network a ``model`` configuration describes: tasks, pathway kind/levels/directions,
+        pretrained encoders (local file), depth range, pose scale and order. A dict is validated as
+        the ``model`` section of a configuration (its errors name ``model.<key>``)."""
+        if isinstance(model_config, dict):
+            model_config = validate({"model": model_config}, "<model config>").model
+        return cls(model_config)
 
     # -- configuration ---------------------------------------------------------------------------
     def set_alpha(self, alpha: float) -> None:
