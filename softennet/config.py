@@ -19,7 +19,7 @@ import yaml
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from softennet.errors import UserError
-from softennet.metric_registry import DEFAULT_METRIC, METRICS, default_metric, get_metric, resolve_mode
+from softennet.metric_registry import DEFAULT_METRIC, DIRECTIONS, METRICS, default_metric, get_metric, resolve_mode
 from softennet.registry import CAMERAS, DATASETS, NO_PATHWAY, pathway_kinds
 
 PRESET_DIR = Path(__file__).with_name("presets")
@@ -35,6 +35,7 @@ def _pathway_kind(name: str) -> str:
 
 
 PathwayKind = Annotated[str, AfterValidator(_pathway_kind)]
+RankingMode = Literal[DIRECTIONS]  # "min" | "max", softennet.metric_registry.DIRECTIONS
 
 
 class ConfigError(UserError, ValueError):
@@ -323,7 +324,7 @@ class EvalConfig(_Strict):
     # otherwise picks an early epoch, before a two-task run's second head has learned)
     best_metric: str = DEFAULT_METRIC
     # min or max; unset: the metric's direction ("min" with best_metric "last", where it is unused)
-    best_mode: Optional[Literal["min", "max"]] = None
+    best_mode: Optional[RankingMode] = None
     batch_size: int = 8
 
     @field_validator("best_metric")

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Optional, Union
 
 from softennet.errors import UserError
+from softennet.registry import DATASETS
 
 SPLITS = ("test", "val", "all")
 EVAL_DIR = "eval"
@@ -41,10 +42,8 @@ class EvalTarget:
     sequences: Optional[tuple[str, ...]] = None
 
     def __post_init__(self):
-        from softennet.data.readers import LAYOUTS
-
-        if self.dataset not in LAYOUTS:
-            raise UserError(f"--data: unknown dataset {self.dataset!r}: expected one of {', '.join(LAYOUTS)} "
+        if self.dataset not in DATASETS:
+            raise UserError(f"--data: unknown dataset {self.dataset!r}: expected one of {', '.join(DATASETS.names())} "
                             "(as DATASET:ROOT, e.g. simcol3d:/data/SyntheticColon_I)")
         if self.split not in SPLITS:
             raise UserError(f"--split: expected one of {', '.join(SPLITS)}, got {self.split!r}")

@@ -2,8 +2,10 @@
 
 What an fp32 graph's parity check cannot vouch for (an int8 graph, say) is measured here the way
 evaluation measures the PyTorch model (``softennet/metrics.py``): per frame, the depth metrics after
-median scaling on the pixels :func:`softennet.metrics.valid_depth` scores, averaged over frames with ground truth; lumen
-IoU from one confusion matrix over the split's labelled pixels; and, per frame where both the
+median scaling on the pixels :func:`softennet.metrics.valid_depth` scores, and each frame's lumen
+pixel counts, reduced to the split's values by the registry's rule
+(:func:`softennet.reductions.split_value`: depth averaged over frames with ground truth, lumen IoU
+from the counts summed over the split's labelled pixels); and, per frame where both the
 prediction and the ground truth have a lumen, the distance in pixels between the centres of their
 largest regions (:func:`softennet.predict.lumen_centre`, the centre the robot steers to). Frames and
 labels are the split's own (:class:`softennet.data.pairs.PairDataset`, at the model's input size).
@@ -16,9 +18,10 @@ from typing import Optional
 
 import numpy as np
 
-from softennet.metric_registry import CENTRE_ERROR, GRAPH_ACCURACY, GRAPH_FIGURES, METRICS
-from softennet.metrics import IoUAccumulator, depth_metrics, valid_depth
+from softennet.metric_registry import CENTRE_ERROR, GRAPH_ACCURACY, GRAPH_FIGURES, LUMEN_COUNTS, METRICS
+from softennet.metrics import depth_metrics, lumen_count_values, valid_depth
 from softennet.onnxrt import make_session
+from softennet.reductions import split_value
 
 ACCURACY_KEYS = GRAPH_FIGURES
 DEPTH_FIGURES = tuple(n for n in GRAPH_ACCURACY if METRICS[n].group == "depth")
@@ -26,11 +29,11 @@ LUMEN_FIGURES = tuple(n for n in GRAPH_ACCURACY if METRICS[n].group == "lumen")
 
 
 class _Tally:
-    """Running sums of the per-frame figures."""
+    """The per-frame figures of one graph: depth metrics and lumen pixel counts per frame, reduced to
+    the split's values by :func:`softennet.reductions.split_value` (as evaluation reduces them)."""
 
     def __init__(self):
-        self.depth: dict[str, list[float]] = {name: [] for name in DEPTH_FIGURES}
-        self.iou = IoUAccumulator(num_classes=2, ignore_index=-1)
+        self.columns: dict[str, list] = {name: [] for name in (*DEPTH_FIGURES, *LUMEN_COUNTS)}
         self.centre_errors: list[float] = []
         self.centre_missed = 0  # ground truth has a lumen, the prediction none
         self.frames = 0
@@ -39,15 +42,16 @@ class _Tally:
     def add_depth(self, pred: np.ndarray, gt: np.ndarray, has_depth: bool) -> None:
         if has_depth and valid_depth(gt).any():
             m = depth_metrics(pred, gt)
-            for k in self.depth:
-                self.depth[k].append(m[k])
+            for k in DEPTH_FIGURES:
+                self.columns[k].append(m[k])
 
     def add_lumen(self, prob: np.ndarray, labels: np.ndarray) -> None:
-        from softennet.predict import lumen_centre
+        from softennet.predict import lumen_centre  # predict is the CLI's torch-free module; loaded on use
 
         self.saw_lumen = True
         pred = prob.argmax(0)
-        self.iou.update(pred, labels)
+        for name, count in lumen_count_values(pred[None], labels[None]).items():
+            self.columns[name].extend(count)
         if not (labels == 1).any():
             return
         mine, truth = lumen_centre(pred == 1), lumen_centre(labels == 1)
@@ -58,12 +62,11 @@ class _Tally:
             self.centre_missed += 1
 
     def result(self) -> dict:
-        out: dict = {"n_frames": self.frames, "n_depth_frames": len(self.depth[DEPTH_FIGURES[0]])}
-        for k, v in self.depth.items():
-            out[k] = float(np.mean(v)) if v else None
+        out: dict = {"n_frames": self.frames, "n_depth_frames": len(self.columns[DEPTH_FIGURES[0]])}
+        for k in DEPTH_FIGURES:
+            out[k] = split_value(METRICS[k], self.columns)
         if self.saw_lumen:
-            ious = self.iou.compute()
-            out.update({name: ious[name] for name in LUMEN_FIGURES})
+            out.update({name: split_value(METRICS[name], self.columns) for name in LUMEN_FIGURES})
             e = self.centre_errors
             out[CENTRE_ERROR] = float(np.mean(e)) if e else None
             out["n_centre_frames"] = len(e)

@@ -10,8 +10,8 @@
   three steps: :func:`batch_frame_values` gives one batch's per-frame values (the columns of
   :data:`softennet.metric_registry.FRAME_COLUMNS`), :class:`FrameValues` collects them (one row per
   frame) and reduces them to the split's metrics as :data:`softennet.metric_registry.METRICS` says
-  (depth metrics averaged over frames, IoU over all labelled pixels, ``scale_median`` /
-  ``scale_std`` of the median-scaling ratios), :func:`evaluate_frames` drives the loop and progress,
+  (:func:`softennet.reductions.split_value`: depth metrics averaged over frames, IoU over all
+  labelled pixels, ``scale_median`` / ``scale_std`` of the median-scaling ratios), :func:`evaluate_frames` drives the loop and progress,
   :func:`frame_table_rows` names each frame by its sequence and frame index (the rows of a run's
   ``metrics_frames.csv``, :mod:`softennet.frames_csv`).
 """
@@ -29,6 +29,7 @@ from softennet.geometry.depth import disp_to_depth
 from softennet.geometry.warp import view_synthesis
 from softennet.losses import photometric_map
 from softennet.metric_registry import FRAME_KEYS, LUMEN_COUNTS, METRICS, Metric, frame_columns, group_metrics
+from softennet.reductions import split_value
 
 MIN_EVAL_DEPTH = 1e-3  # cm
 MAX_EVAL_DEPTH = 20.0  # cm
@@ -248,7 +249,12 @@ def _lumen_values(logits: torch.Tensor, labels: torch.Tensor) -> dict[str, list]
     """Each frame's lumen pixel counts (:data:`~softennet.metric_registry.LUMEN_COUNTS`: tp, fp, fn, tn;
     class 1 is lumen, label -1 not counted) of the argmax of ``logits`` (B, 2, h, w) resized to
     ``labels`` (B, H, W)."""
-    pred = _resize(logits, labels.shape[-2:]).argmax(1).cpu()
+    return lumen_count_values(_resize(logits, labels.shape[-2:]).argmax(1).cpu(), labels)
+
+
+def lumen_count_values(pred: Any, labels: Any) -> dict[str, list]:
+    """Each frame's :data:`~softennet.metric_registry.LUMEN_COUNTS` (tp, fp, fn, tn; class 1 is lumen,
+    label -1 not counted): ``pred``, ``labels`` (B, H, W) integer label maps -> name -> B ints."""
     c = confusion_counts(pred, labels, num_classes=2, ignore_index=-1, where="lumen")  # (B, gt, pred)
     counts = (c[:, 1, 1], c[:, 0, 1], c[:, 1, 0], c[:, 0, 0])
     return {name: values.tolist() for name, values in zip(LUMEN_COUNTS, counts)}
@@ -292,12 +298,6 @@ def batch_frame_values(model, batch: dict, camera_model: str, device) -> dict[st
     return values
 
 
-def _std_over_median(values: Sequence[float]) -> float:
-    """std(x / median(x)): the spread of the median-scaling ratios as Monodepth2's evaluation prints it."""
-    x = np.asarray(values, dtype=np.float64)
-    return float(np.std(x / np.median(x)))
-
-
 class FrameValues:
     """The per-frame values of one evaluation: ``dataset_index`` (each frame's position in the
     evaluated dataset) and one list per column of
@@ -329,19 +329,9 @@ class FrameValues:
                 for r, i in enumerate(self.dataset_index)]
 
     def reduce(self, metric: Metric) -> Optional[float]:
-        """The split value of ``metric`` (see its ``reduce``), or None when no frame has its columns."""
-        if any(name not in self.columns for name in metric.of):
-            return None
-        present = [[v for v in self.columns[name] if v is not None] for name in metric.of]
-        if not present[0]:
-            return None
-        if metric.reduce in ("pooled_iou", "pooled_mean_iou"):
-            tp, fp, fn, tn = (sum(values) for values in present)  # metric.of is LUMEN_COUNTS
-            iou = IoUAccumulator(num_classes=2)
-            iou.add_confusion([[tn, fp], [fn, tp]])
-            return float(iou.iou()[1]) if metric.reduce == "pooled_iou" else iou.mean_iou()
-        reducer = {"mean": np.mean, "median": np.median, "std_over_median": _std_over_median}[metric.reduce]
-        return float(reducer(present[0]))
+        """The split value of ``metric`` (:func:`softennet.reductions.split_value`, by its ``reduce``),
+        or None when no frame has its columns."""
+        return split_value(metric, self.columns)
 
     def summary(self) -> dict:
         """The split's metrics: every registered metric the frames give, ``n_depth_frames`` (frames

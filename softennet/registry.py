@@ -26,6 +26,12 @@ class RegistryError(UserError, ValueError):
     """A name that no registry holds; the message lists the names it knows."""
 
 
+def load_target(target: str) -> Any:
+    """The object a ``"module:attribute"`` path names (importing the module)."""
+    module, _, attribute = target.partition(":")
+    return getattr(importlib.import_module(module), attribute)
+
+
 @dataclass(frozen=True)
 class Entry:
     """One registered name: ``target`` is the implementation (``"module:attribute"``), ``facts`` the
@@ -37,8 +43,7 @@ class Entry:
 
     def load(self) -> Any:
         """The implementation (imports its module on first use)."""
-        module, _, attribute = self.target.partition(":")
-        return getattr(importlib.import_module(module), attribute)
+        return load_target(self.target)
 
     def fact(self, key: str) -> Any:
         """The fact ``key`` (a ``KeyError`` naming the entry when it has none: a registry bug)."""
@@ -121,24 +126,27 @@ class Registry:
 # datasets: the data layouts a run trains or evaluates on (data.dataset, eval_on[].dataset, --layout).
 # target: the reader, ``reader(root, check="header") -> list[softennet.data.readers.Sequence]``.
 # detect: ``"module:attribute"`` of ``looks_like(root: Path) -> bool`` (is root a folder (or file) in
-#   this layout?); detection tries every dataset in order, the ``fallback`` ones last.
+#   this layout?); detection tries the datasets by ``detect_rank``, lowest first (plain frames, which
+#   accept any folder of images, last).
 # readable: the detected layouts this dataset reads besides its own (SimCol3D reads the phantom,
 #   which is SimCol3D plus a manifest).
 # renders: without data.root the dataset is rendered into the cache (the phantom), no folder needed.
-# user_camera: data.camera and data.frame_range apply (plain frames bring no camera of their own).
+# user_camera: data.camera and data.frame_range apply (plain frames bring no camera of their own); the
+#   reader then also takes ``camera=, frame_range=, cache_root=`` (softennet.data.readers.read_frames).
+# takes_video: data.root may be a video file.
 # title / description: the report's short and long names (provenance).
 
-DATASETS = Registry("dataset", facts={"detect": None, "fallback": False, "readable": (), "renders": False,
-                                      "user_camera": False, "title": None, "description": None})
+DATASETS = Registry("dataset", facts={"detect": None, "detect_rank": 5, "readable": (), "renders": False,
+                                      "user_camera": False, "takes_video": False, "title": None, "description": None})
 DATASETS.register("phantom", "softennet.data.readers:read_phantom", detect="softennet.data.readers:is_phantom",
-                  renders=True, title="phantom",
+                  detect_rank=0, renders=True, title="phantom",
                   description="embedded phantom (procedural colon rendered by softennet, not UCL 2019)")
 DATASETS.register("ucl2019", "softennet.data.readers:read_ucl2019", detect="softennet.data.readers:is_ucl2019",
-                  title="UCL 2019", description="UCL 2019 synthetic colon (Rau et al. 2019), SoftEnNet split")
+                  detect_rank=2, title="UCL 2019", description="UCL 2019 synthetic colon (Rau et al. 2019), SoftEnNet split")
 DATASETS.register("simcol3d", "softennet.data.readers:read_simcol3d", detect="softennet.data.readers:is_simcol3d",
-                  readable=("phantom",), title="SimCol3D", description="SimCol3D (UCL, EndoVis 2022)")
+                  detect_rank=1, readable=("phantom",), title="SimCol3D", description="SimCol3D (UCL, EndoVis 2022)")
 DATASETS.register("frames", "softennet.data.readers:read_frames", detect="softennet.data.readers:is_frames",
-                  fallback=True, user_camera=True, title="frames", description="plain frames (images or video)")
+                  detect_rank=9, user_camera=True, takes_video=True, title="frames", description="frames data")
 
 # ---------------------------------------------------------------------------------------------
 # pathway kinds between the two decoders (model.pathway); NO_PATHWAY is the baselines' word for none.

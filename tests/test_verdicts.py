@@ -276,19 +276,25 @@ def test_read_frame_table_from_csv(tmp_path):
 
 
 def test_the_metric_table_comes_from_registry_entries():
-    entries = [SimpleNamespace(name="abs_rel", group="depth", direction="min"),
-               SimpleNamespace(name="mean_iou", group="lumen", direction="max"),
-               SimpleNamespace(name="photometric", group="photometric", direction="min"),
-               SimpleNamespace(name="scale_std", group="depth", direction=None)]
+    from dataclasses import replace
+
+    from softennet.metric_registry import METRICS
+
+    entries = [METRICS[name] for name in ("abs_rel", "mean_iou", "photometric", "scale_std")]
     stats = metric_stats(entries)
     assert sorted(stats) == ["abs_rel", "mean_iou", "photometric"] and stats["mean_iou"].aggregation is MEAN_IOU
     assert stats["photometric"].aggregation == MeanOfFrames("photometric")
     assert {k: v.direction for k, v in STATS.items() if k in ("rmse", "a3", "lumen_iou")} == \
         {"rmse": "min", "a3": "max", "lumen_iou": "max"}
-    with pytest.raises(UserError, match="metric 'dice' .group lumen.: no rule"):
-        metric_stats([("dice", "lumen", "max")])
-    with pytest.raises(UserError, match="unknown group 'pose'"):
-        metric_stats([("ate", "pose", "min")])
+    # the rule follows the registry's reduce, not the group: a median is no ratio of sums
+    median = replace(METRICS["abs_rel"], name="abs_rel_median", reduce="median")
+    stat = metric_stats([median])["abs_rel_median"]
+    table = FrameTable((("S", 0), ("S", 1), ("S", 2)), {"abs_rel": np.array([0.1, 0.2, 0.6])})
+    assert stat.table_value(table) == pytest.approx(0.2)
+    with pytest.raises(UserError, match="'abs_rel_median' is reduced by median over frames, which is not a ratio"):
+        stat.aggregation.value(stat.aggregation.terms(table).sum(0))
+    with pytest.raises(UserError, match="direction 'up'; expected min or max"):
+        metric_stats([replace(median, direction="up")])
 
 
 def test_an_undefined_value_or_no_frames_is_an_error_naming_the_run():

@@ -4,6 +4,9 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
+
+from softennet.registry import CAMERAS, DATASETS
 
 
 def _phantom(args: argparse.Namespace) -> int:
@@ -43,8 +46,6 @@ def _phantom(args: argparse.Namespace) -> int:
 def _write_videos(out, man: dict, fps: float) -> dict:
     """Each rendered sequence also as ``<out>/video/<name>.mp4`` (lossless), with ``camera.yaml``
     beside them: the ``data.camera`` mapping of the phantom's camera, which a video cannot carry."""
-    from pathlib import Path
-
     import yaml
 
     from softennet.data import readers
@@ -58,7 +59,7 @@ def _write_videos(out, man: dict, fps: float) -> dict:
         files.append(str(write_video(folder / f"{seq.name}.mp4", (read_rgb(f) for f in seq.frames), fps=fps)))
     fx, fy, cx, cy, xi, alpha = man["cam"]
     camera = {"model": man["camera"], "fx": fx, "fy": fy, "cx": cx, "cy": cy}
-    if man["camera"] == "double_sphere":
+    if CAMERAS.get(man["camera"]).fact("params"):
         camera.update(xi=xi, alpha=alpha)
     atomic_write_text(folder / "camera.yaml", yaml.safe_dump({"camera": camera}, sort_keys=False))
     return {"files": files, "camera": camera, "camera_file": str(folder / "camera.yaml")}
@@ -68,16 +69,15 @@ def _info(args: argparse.Namespace) -> int:
     from softennet.data import readers
 
     layout = args.layout or readers.detect_layout(args.root)
-    if layout == "frames":
-        return _frames_info(args)
+    if DATASETS.get(layout, "--layout").fact("takes_video"):  # frames and videos: described without decoding
+        return _frames_info(args, layout)
     seqs = readers.read_dataset(args.root, layout=layout, check="header")
     rows = [{"name": s.name, "frames": len(s), "size": list(s.image_size), "model": s.model,
              "depth": s.has_depth, "poses": s.poses is not None, "runs": len(s.runs)} for s in seqs]
     info = {"root": str(args.root), "layout": layout, "sequences": len(seqs),
             "frames": sum(r["frames"] for r in rows), "per_sequence": rows}
-    if layout == "phantom":
-        man = readers.read_manifest(args.root)
-        info["splits"] = man.get("splits")
+    if readers.is_phantom(Path(args.root)):  # a manifest names the splits
+        info["splits"] = readers.read_manifest(args.root).get("splits")
     if args.json:
         print(json.dumps(info, indent=2, sort_keys=True))
         return 0
@@ -90,17 +90,17 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
-def _frames_info(args: argparse.Namespace) -> int:
+def _frames_info(args: argparse.Namespace, layout: str) -> int:
     """Video files and image folders: frames, size (H x W), fps, camera file; no video is decoded to disk."""
     from softennet.data import readers
 
     rows = readers.describe_frames(args.root)
-    info = {"root": str(args.root), "layout": "frames", "sequences": len(rows),
+    info = {"root": str(args.root), "layout": layout, "sequences": len(rows),
             "frames": sum(r["frames"] for r in rows), "per_sequence": rows}
     if args.json:
         print(json.dumps(info, indent=2, sort_keys=True))
         return 0
-    print(f"{args.root}: layout frames, {info['sequences']} sequences, {info['frames']} frames")
+    print(f"{args.root}: layout {layout}, {info['sequences']} sequences, {info['frames']} frames")
     for r in rows:
         fps = f"  {r['fps']:g} fps" if r["fps"] is not None else ""
         camera = f"cam.txt {r['cam_txt']}" if r["cam_txt"] else "no cam.txt (set data.camera)"
@@ -124,7 +124,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ph.add_argument("--frames", type=int, default=60, help="frames per sequence (default 60)")
     ph.add_argument("--size", type=int, default=256, help="image height = width in pixels (default 256)")
     ph.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    ph.add_argument("--camera", choices=("pinhole", "double_sphere"), default="pinhole", help="camera model")
+    ph.add_argument("--camera", choices=CAMERAS.names(), default="pinhole", help="camera model")
     ph.add_argument("--fov", type=float, default=None,
                     help="horizontal field of view in degrees (default 90 pinhole, 120 double sphere)")
     ph.add_argument("--xi", type=float, default=0.4, help="double-sphere xi (default 0.4)")
@@ -151,7 +151,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                            "video file and print its sequences, frame counts, sizes (H x W) and splits; for "
                            "videos also the frame rate (nothing is decoded to disk).")
     info.add_argument("root", help="data folder or video file")
-    info.add_argument("--layout", choices=("phantom", "ucl2019", "simcol3d", "frames"), default=None,
+    info.add_argument("--layout", choices=DATASETS.names(), default=None,
                       help="layout (default: detected)")
     info.add_argument("--json", action="store_true", help="print JSON")
     info.set_defaults(func=_info)

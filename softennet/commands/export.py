@@ -10,6 +10,8 @@ import json
 import sys
 from pathlib import Path
 
+from softennet.metric_registry import DIRECTIONS
+
 
 def _run(args: argparse.Namespace) -> int:
     from softennet.errors import UserError
@@ -114,7 +116,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("spec", nargs="*", help="sweep spec file(s) whose runs compete")
     p.add_argument("--run", type=Path, help="export this run directory instead of a sweep's winner")
     p.add_argument("--metric", help="rank on this test metric instead of the spec's select.metric")
-    p.add_argument("--mode", choices=["min", "max"], help="lower or higher is better (default: the metric's direction)")
+    p.add_argument("--mode", choices=DIRECTIONS, help="lower or higher is better (default: the metric's direction)")
     p.add_argument("--store", type=Path, help="run store folder (default: the spec's store, relative to the spec file)")
     from softennet.commands.sweep import add_sweep_options
 

@@ -32,8 +32,9 @@ from pathlib import Path
 from typing import Optional
 
 from softennet.errors import UserError
-from softennet.metric_registry import EXPORT_METRIC
+from softennet.metric_registry import DIRECTIONS, EXPORT_METRIC
 from softennet.paths import portable_path
+from softennet.registry import EXECUTORS
 
 DEFAULT_SWEEPS = ("sweeps/phantom/table1.yaml", "sweeps/phantom/table2.yaml", "sweeps/phantom/table3.yaml")
 DEFAULT_OUT = "reports/phantom-cpu"
@@ -237,7 +238,7 @@ def reproduce(opts: JobOptions = JobOptions()) -> dict:
     log = StageLog(out / STAGES_FILE)
     if opts.overrides or opts.seeds is not None:
         log.record["overrides"] = {"set": opts.overrides, "seeds": list(opts.seeds) if opts.seeds else None}
-    workers = [] if opts.executor == "inline" else ["--workers", opts.workers]
+    workers = ["--workers", opts.workers] if EXECUTORS.get(opts.executor, "--executor").fact("parallel") else []
     with log.stage("sweeps", _cmd("sweep", "run", *sweeps, *store, *changes, "--executor", opts.executor,
                                   *workers)) as entry:
         run_sweeps_stage(opts, entry)
@@ -303,10 +304,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--export-metric", default=EXPORT_METRIC,
                    help=f"test metric that picks the exported winner (default {EXPORT_METRIC}: steering needs "
                    "the lumen; empty string: the sweep's own select rule)")
-    p.add_argument("--export-mode", choices=["min", "max"], help="default: the metric's direction")
+    p.add_argument("--export-mode", choices=DIRECTIONS, help="default: the metric's direction")
     p.add_argument("--exporter", default="dynamo", choices=["dynamo", "torchscript"],
                    help="torch.onnx exporter (default dynamo; torchscript is faster to export)")
-    p.add_argument("--executor", default="local", choices=["inline", "local", "ray"])
+    p.add_argument("--executor", default="local", choices=EXECUTORS.names())
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--skip-predict", action="store_true")
     from softennet.commands.sweep import add_sweep_options

@@ -12,6 +12,8 @@ import json
 import signal
 import sys
 
+from softennet.registry import EXECUTORS
+
 
 def parse_set(items) -> dict:
     """``["train.epochs=2", "model.tasks=[depth]"]`` -> ``{"train.epochs": 2, "model.tasks": ["depth"]}``
@@ -340,7 +342,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--rerun", action="append", metavar="stale|failed|all",
                    help="also retrain, from scratch, the stale done runs, the failed runs (instead of resuming "
                    "them) or every run; the old run directory is replaced only when the new run finishes")
-    q.add_argument("--executor", choices=["inline", "local", "ray"], default="local",
+    q.add_argument("--executor", choices=EXECUTORS.names(), default="local",
                    help="inline (this process), local (worker processes, default) or ray")
     q.add_argument("--workers", type=int, default=1, help="parallel runs (local; ray: cap on parallel tasks)")
     q.add_argument("--retries", type=int, default=None, help="retries per failing run (default: the spec's retries:)")

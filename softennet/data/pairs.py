@@ -63,6 +63,7 @@ from softennet.data import readers as R
 from softennet.errors import DataError, UserError
 from softennet.geometry.cameras import scale_cam
 from softennet.geometry.pose import invert_pose
+from softennet.registry import DATASETS
 
 SPLITS = ("train", "val", "test")
 LUMEN_PERCENTILE = 95.0
@@ -92,7 +93,8 @@ def resolve_root(data_cfg) -> Path:
         from softennet.data.phantom import ensure_phantom, options_from_config
 
         return Path(ensure_phantom(options_from_config(data_cfg.phantom), default_cache_root(data_cfg)))
-    what = "the folder holding its files" + (", or a video file" if data_cfg.dataset == "frames" else "")
+    what = "the folder holding its files" + (", or a video file" if DATASETS.get(data_cfg.dataset).fact("takes_video")
+                                             else "")
     raise UserError(f"data.root: required for dataset {data_cfg.dataset!r} ({what})")
 
 
@@ -430,14 +432,13 @@ def load_sequences(data_cfg):
     """(sequences, layout, manifest or None, root) for ``data_cfg``: one read serves all splits."""
     root = resolve_root(data_cfg)
     layout = data_cfg.dataset
-    if layout not in R.READERS:
-        raise UserError(f"data.dataset: expected one of {', '.join(R.LAYOUTS)}, got {layout!r}")
-    if layout == "frames":
+    entry = DATASETS.get(layout, "data.dataset")
+    if entry.fact("user_camera"):  # the reader takes the configuration's camera and frame range
         camera = (data_cfg.camera.model, data_cfg.camera.vector()) if data_cfg.camera is not None else None
-        seqs = R.read_frames(root, camera=camera, frame_range=data_cfg.frame_range,
-                             cache_root=video_cache_root(data_cfg))
+        seqs = entry.load()(root, camera=camera, frame_range=data_cfg.frame_range,
+                            cache_root=video_cache_root(data_cfg))
     else:
-        seqs = R.READERS[layout](root)
+        seqs = entry.load()(root)
     manifest = R.read_manifest(root) if (Path(root) / "manifest.json").is_file() else None
     return seqs, layout, manifest, root
 

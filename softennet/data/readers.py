@@ -8,7 +8,8 @@ Conventions (docs/INTERFACES.md): ``cam = [fx, fy, cx, cy, xi, alpha]`` in pixel
 image with pixel centres at integer coordinates, so a centred principal point is ``(W-1)/2``;
 poses are right-handed camera-to-world 4x4 matrices in cm; depth is z-depth in cm.
 
-Layouts:
+Layouts (registered in :data:`softennet.registry.DATASETS`, each with its reader and its layout test
+``is_<layout>(root)`` below):
 
 - ``ucl2019`` (docs/method.md#ucl-2019): ``C_T{t}_L{l}_{k}_resized/FrameBuffer_NNNN.png`` + ``Depth_NNNN.png``,
   also without the ``C_`` prefix or flattened into the file name
@@ -37,9 +38,9 @@ import numpy as np
 
 from softennet.data import images, video
 from softennet.errors import DataError
+from softennet.registry import CAMERAS, DATASETS, load_target
 from softennet.runfiles import natural_key, read_json
 
-LAYOUTS = ("phantom", "ucl2019", "simcol3d", "frames")
 FRAME_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr")
 
 _UCL_SEQ = re.compile(r"^(?:C_)?T(\d+)_L(\d+)_(\d+)(?:_resized)?$")
@@ -348,12 +349,11 @@ def read_manifest(root: Union[str, Path]) -> dict:
     path = Path(root) / "manifest.json"
     man = read_json(path, "phantom manifest", required=True)
     camera = man.get("camera")
-    if camera not in ("pinhole", "double_sphere"):
-        raise DataError(f"{path}: key 'camera' must be 'pinhole' or 'double_sphere', got {camera!r}")
-    if camera == "double_sphere":
-        for key in ("xi", "alpha"):
-            if not isinstance(man.get(key), (int, float)):
-                raise DataError(f"{path}: key {key!r} must be a number for a double-sphere camera, got {man.get(key)!r}")
+    if camera not in CAMERAS:
+        raise DataError(f"{path}: key 'camera' must be one of {', '.join(CAMERAS.names())}, got {camera!r}")
+    for key in CAMERAS.get(camera).fact("params"):
+        if not isinstance(man.get(key), (int, float)):
+            raise DataError(f"{path}: key {key!r} must be a number for a {camera} camera, got {man.get(key)!r}")
     splits = man.get("splits")
     if splits is not None:
         if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
@@ -378,7 +378,7 @@ def read_phantom(root: Union[str, Path], check: str = "header") -> list[Sequence
             raise DataError(f"{root / 'manifest.json'}: sequences {missing} are listed but have no Frames_<name> folder")
     for s in seqs:
         s.model = man["camera"]
-        if s.model == "double_sphere":
+        if CAMERAS.get(s.model).fact("params"):  # xi, alpha: cam[4], cam[5]
             s.cam = s.cam.copy()
             s.cam[4], s.cam[5] = float(man["xi"]), float(man["alpha"])
         size = man.get("size")
@@ -391,7 +391,6 @@ def read_phantom(root: Union[str, Path], check: str = "header") -> list[Sequence
 # plain frames: image folders and video files
 
 
-CAMERA_MODELS = ("pinhole", "double_sphere")
 CameraSpec = tuple  # (model, [fx, fy, cx, cy, xi, alpha]) in pixels of the stored frames, e.g. from data.camera
 CAM_AGREE_PX = 1e-3  # cam.txt and data.camera agree when fx, fy, cx, cy differ by at most this (pixels)
 
@@ -478,14 +477,14 @@ def frames_camera(source: FrameSource, size: tuple[int, int],
     if camera is None and from_file is None:
         where = " or ".join(str(d) for d in source.cam_dirs)
         raise DataError(f"{source.where}: no camera intrinsics for these frames: put a cam.txt (3x3 K in pixels "
-                        f"of the stored frames) in {where}, or set data.camera (model: pinhole | double_sphere, "
+                        f"of the stored frames) in {where}, or set data.camera (model: {' | '.join(CAMERAS.names())}, "
                         "fx, fy, cx, cy, and xi, alpha for double_sphere)")
     if camera is None:
         model, cam = "pinhole", from_file
     else:
         model, cam = camera[0], np.asarray(camera[1], dtype=np.float64).reshape(6)
-        if model not in CAMERA_MODELS:
-            raise DataError(f"data.camera: model must be one of {CAMERA_MODELS}, got {model!r}")
+        if model not in CAMERAS:
+            raise DataError(f"data.camera: model must be one of {', '.join(CAMERAS.names())}, got {model!r}")
         if from_file is not None and np.abs(from_file[:4] - cam[:4]).max() > CAM_AGREE_PX:
             raise DataError(f"{cam_file} and data.camera disagree: cam.txt has fx, fy, cx, cy = "
                             f"{from_file[:4].tolist()}, data.camera has {cam[:4].tolist()}; neither wins: "
@@ -575,40 +574,64 @@ def describe_frames(root: Union[str, Path]) -> list[dict]:
 # layout detection and dispatch
 
 
-def detect_layout(root: Union[str, Path]) -> str:
-    """Name of the layout in ``root``: ``phantom``, ``simcol3d``, ``ucl2019`` or ``frames`` (also for a
-    video file, or a folder holding video files)."""
-    if Path(root).is_file() and Path(root).suffix.lower() in video.VIDEO_EXTS:
-        return "frames"
-    root = _check_root(root)
+def is_phantom(root: Path) -> bool:
+    """The phantom's layout: a folder with ``manifest.json``."""
+    return root.is_dir() and (root / "manifest.json").is_file()
+
+
+def is_simcol3d(root: Path) -> bool:
+    """SimCol3D: a ``Frames_<name>`` folder (here or below) holding ``FrameBuffer_NNNN.png``."""
+    return root.is_dir() and any(d.is_dir() and d.name.startswith("Frames_") and any(_FRAME.match(p.name) for p in d.iterdir())
+                                 for d in [root, *root.rglob("Frames_*")])
+
+
+def is_ucl2019(root: Path) -> bool:
+    """UCL 2019: ``C_T<t>_L<l>_<k>_resized/FrameBuffer_NNNN.png`` or its flattened file names."""
+    return root.is_dir() and any(_UCL_FLAT.match(p.name) or (_FRAME.match(p.name) and _UCL_SEQ.match(p.parent.name))
+                                 for p in root.rglob("*.png"))
+
+
+def is_frames(root: Path) -> bool:
+    """Plain frames: a video file, or a folder holding image or video files or folders of images."""
+    if root.is_file():
+        return root.suffix.lower() in video.VIDEO_EXTS
     entries = [p for p in root.iterdir() if not p.name.startswith(".")]
-    if not entries:
-        raise DataError(f"{root}: data folder is empty")
-    if (root / "manifest.json").is_file():
-        return "phantom"
-    for d in [root, *root.rglob("Frames_*")]:
-        if d.is_dir() and d.name.startswith("Frames_") and any(_FRAME.match(p.name) for p in d.iterdir()):
-            return "simcol3d"
-    for p in root.rglob("*.png"):
-        if _UCL_FLAT.match(p.name) or (_FRAME.match(p.name) and _UCL_SEQ.match(p.parent.name)):
-            return "ucl2019"
-    if (_image_files(root) or any(p.is_file() and p.suffix.lower() in video.VIDEO_EXTS for p in entries)
-            or any(_image_files(d) for d in entries if d.is_dir())):
-        return "frames"
+    return bool(_image_files(root) or any(p.is_file() and p.suffix.lower() in video.VIDEO_EXTS for p in entries)
+                or any(_image_files(d) for d in entries if d.is_dir()))
+
+
+def detect_layout(root: Union[str, Path]) -> str:
+    """Name of the layout in ``root``: the first dataset of :data:`softennet.registry.DATASETS` (by
+    ``detect_rank``) whose layout test accepts it: ``phantom``, ``simcol3d``, ``ucl2019``, then
+    ``frames`` (also a video file, or a folder holding video files)."""
+    root = Path(root)
+    if not root.is_file():
+        root = _check_root(root)
+        if not any(not p.name.startswith(".") for p in root.iterdir()):
+            raise DataError(f"{root}: data folder is empty")
+    for entry in sorted(DATASETS, key=lambda entry: entry.fact("detect_rank")):
+        if load_detector(entry.name)(root):
+            return entry.name
+    if root.is_file():
+        raise DataError(f"{root}: not a folder")
     raise DataError(f"{root}: unknown data layout: expected manifest.json (phantom), Frames_<name>/FrameBuffer_NNNN.png "
                     "(SimCol3D), C_T<t>_L<l>_<k>_resized/FrameBuffer_NNNN.png (UCL 2019), or image or video files "
-                    "(frames)")
+                    f"(frames); known layouts: {', '.join(DATASETS.names())}")
 
 
-READERS = {"phantom": read_phantom, "ucl2019": read_ucl2019, "simcol3d": read_simcol3d, "frames": read_frames}
+def load_detector(layout: str) -> Callable[[Path], bool]:
+    """The layout test ``looks_like(root) -> bool`` registered for ``layout`` (never true without one)."""
+    target = DATASETS.get(layout, "layout").fact("detect")
+    return (lambda root: False) if target is None else load_target(target)
 
 
 def read_dataset(root: Union[str, Path], layout: Optional[str] = None, check: str = "header") -> list[Sequence]:
-    """Read ``root`` with the reader of ``layout`` (detected when None)."""
+    """Read ``root`` with the reader :data:`softennet.registry.DATASETS` registers for ``layout``
+    (detected when None)."""
     layout = layout or detect_layout(root)
-    if layout not in READERS:
-        raise DataError(f"{root}: unknown layout {layout!r}, expected one of {', '.join(LAYOUTS)}")
-    return READERS[layout](root, check=check)
+    if layout not in DATASETS:
+        raise DataError(f"{root}: unknown layout {layout!r}, expected one of {', '.join(DATASETS.names())}")
+    return DATASETS.load(layout)(root, check=check)
 
 
 # ---------------------------------------------------------------------------------------------

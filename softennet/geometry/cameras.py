@@ -16,18 +16,15 @@ stay clean; always combine results with the returned ``valid`` mask.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Callable
 
 import torch
 
-MODELS = ("pinhole", "double_sphere")
+from softennet.registry import CAMERAS
 
 # Smallest z (cm) treated as in front of the camera; guards the divisions.
 _EPS_Z = 1e-6
-
-
-def _check_model(model: str) -> None:
-    if model not in MODELS:
-        raise ValueError(f"camera model must be one of {MODELS}, got {model!r}")
 
 
 def _check_cam(cam: torch.Tensor, batch: int) -> None:
@@ -48,62 +45,28 @@ def _ds_w2(xi: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
     return (w1 + xi) / torch.sqrt(2 * w1 * xi + xi * xi + 1)
 
 
-def project(points: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
-    """Project camera-frame points to pixels.
-
-    Args:
-        points: (B, N, 3) camera-frame points (cm, any consistent unit).
-        cam: (B, 6) ``[fx, fy, cx, cy, xi, alpha]`` (pixels; xi, alpha unitless).
-        model: ``"pinhole"`` or ``"double_sphere"``.
-
-    Returns:
-        uv: (B, N, 2) pixel coordinates (u = column, v = row).
-        valid: (B, N) bool, True where the projection exists and ``z > 0``.
-    """
-    _check_model(model)
-    if points.ndim != 3 or points.shape[-1] != 3:
-        raise ValueError(f"points must have shape (B, N, 3), got {tuple(points.shape)}")
-    _check_cam(cam, points.shape[0])
-    fx, fy, cx, cy, xi, alpha = _split(cam.to(points))
-    x, y, z = points.unbind(-1)
-    in_front = z > _EPS_Z
-    if model == "pinhole":
-        den = z
-        valid = in_front
-    else:
-        d1 = torch.sqrt(x * x + y * y + z * z)
-        k = xi * d1 + z
-        d2 = torch.sqrt(x * x + y * y + k * k)
-        den = alpha * d2 + (1 - alpha) * k
-        valid = in_front & (z > -_ds_w2(xi, alpha) * d1) & (den > 0)
-    den = torch.where(valid, den, torch.ones_like(den))
-    u = fx * x / den + cx
-    v = fy * y / den + cy
-    return torch.stack([u, v], dim=-1), valid
+def _pinhole_project(x, y, z, xi, alpha):
+    """Denominator of ``u = fx x / den + cx`` and validity (B, N): the pinhole divides by z."""
+    return z, z > _EPS_Z
 
 
-def unproject(uv: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
-    """Back-project pixels to rays with ``z == 1`` (multiply by z-depth to get points).
+def _double_sphere_project(x, y, z, xi, alpha):
+    """The double sphere's denominator ``alpha d2 + (1 - alpha)(xi d1 + z)`` and its valid domain."""
+    d1 = torch.sqrt(x * x + y * y + z * z)
+    k = xi * d1 + z
+    d2 = torch.sqrt(x * x + y * y + k * k)
+    den = alpha * d2 + (1 - alpha) * k
+    return den, (z > _EPS_Z) & (z > -_ds_w2(xi, alpha) * d1) & (den > 0)
 
-    Args:
-        uv: (B, N, 2) pixel coordinates.
-        cam: (B, 6) ``[fx, fy, cx, cy, xi, alpha]``.
-        model: ``"pinhole"`` or ``"double_sphere"``.
 
-    Returns:
-        rays: (B, N, 3) with ``rays[..., 2] == 1`` (placeholder ``(0, 0, 1)`` where invalid).
-        valid: (B, N) bool: inside the model's unprojection domain and looking forward (ray z > 0).
-    """
-    _check_model(model)
-    if uv.ndim != 3 or uv.shape[-1] != 2:
-        raise ValueError(f"uv must have shape (B, N, 2), got {tuple(uv.shape)}")
-    _check_cam(cam, uv.shape[0])
-    fx, fy, cx, cy, xi, alpha = _split(cam.to(uv))
-    mx = (uv[..., 0] - cx) / fx
-    my = (uv[..., 1] - cy) / fy
-    if model == "pinhole":
-        ones = torch.ones_like(mx)
-        return torch.stack([mx, my, ones], dim=-1), torch.ones_like(mx, dtype=torch.bool)
+def _pinhole_unproject(mx, my, xi, alpha):
+    """Rays (B, N, 3) with z == 1 from normalised coordinates (B, N); every pixel is valid."""
+    ones = torch.ones_like(mx)
+    return torch.stack([mx, my, ones], dim=-1), torch.ones_like(mx, dtype=torch.bool)
+
+
+def _double_sphere_unproject(mx, my, xi, alpha):
+    """Rays (B, N, 3) scaled to z == 1 and validity (B, N) of the double sphere (Usenko et al. 2018)."""
     r2 = mx * mx + my * my
     lim = 1 - (2 * alpha - 1) * r2  # > 0 is the unprojection domain when alpha > 0.5
     valid = (alpha <= 0.5) | (lim > 0)
@@ -117,6 +80,74 @@ def unproject(uv: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
     scale = torch.where(valid, s / rz_safe, torch.zeros_like(s))
     rays = torch.stack([scale * mx, scale * my, torch.ones_like(mx)], dim=-1)
     return rays, valid
+
+
+@dataclass(frozen=True)
+class CameraKernels:
+    """One camera model's formulas, registered in :data:`softennet.registry.CAMERAS`.
+
+    ``project(x, y, z, xi, alpha) -> (den, valid)``: camera-frame coordinates (B, N) and the model's
+    parameters (B, 1) to the denominator of ``u = fx x / den + cx``, ``v = fy y / den + cy`` and the
+    (B, N) bool validity (``z > 0`` included). ``unproject(mx, my, xi, alpha) -> (rays (B, N, 3), valid
+    (B, N))``: normalised coordinates ``(u - cx) / fx``, ``(v - cy) / fy`` to rays with z == 1."""
+
+    project: Callable
+    unproject: Callable
+
+
+PINHOLE = CameraKernels(_pinhole_project, _pinhole_unproject)
+DOUBLE_SPHERE = CameraKernels(_double_sphere_project, _double_sphere_unproject)
+
+
+def _kernels(model: str) -> CameraKernels:
+    return CAMERAS.load(model, where="camera model")  # a RegistryError (a ValueError) lists the models
+
+
+def project(points: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
+    """Project camera-frame points to pixels.
+
+    Args:
+        points: (B, N, 3) camera-frame points (cm, any consistent unit).
+        cam: (B, 6) ``[fx, fy, cx, cy, xi, alpha]`` (pixels; xi, alpha unitless).
+        model: a camera model of :data:`softennet.registry.CAMERAS` (``"pinhole"``, ``"double_sphere"``).
+
+    Returns:
+        uv: (B, N, 2) pixel coordinates (u = column, v = row).
+        valid: (B, N) bool, True where the projection exists and ``z > 0``.
+    """
+    kernels = _kernels(model)
+    if points.ndim != 3 or points.shape[-1] != 3:
+        raise ValueError(f"points must have shape (B, N, 3), got {tuple(points.shape)}")
+    _check_cam(cam, points.shape[0])
+    fx, fy, cx, cy, xi, alpha = _split(cam.to(points))
+    x, y, z = points.unbind(-1)
+    den, valid = kernels.project(x, y, z, xi, alpha)
+    den = torch.where(valid, den, torch.ones_like(den))
+    u = fx * x / den + cx
+    v = fy * y / den + cy
+    return torch.stack([u, v], dim=-1), valid
+
+
+def unproject(uv: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
+    """Back-project pixels to rays with ``z == 1`` (multiply by z-depth to get points).
+
+    Args:
+        uv: (B, N, 2) pixel coordinates.
+        cam: (B, 6) ``[fx, fy, cx, cy, xi, alpha]``.
+        model: a camera model of :data:`softennet.registry.CAMERAS` (``"pinhole"``, ``"double_sphere"``).
+
+    Returns:
+        rays: (B, N, 3) with ``rays[..., 2] == 1`` (placeholder ``(0, 0, 1)`` where invalid).
+        valid: (B, N) bool: inside the model's unprojection domain and looking forward (ray z > 0).
+    """
+    kernels = _kernels(model)
+    if uv.ndim != 3 or uv.shape[-1] != 2:
+        raise ValueError(f"uv must have shape (B, N, 2), got {tuple(uv.shape)}")
+    _check_cam(cam, uv.shape[0])
+    fx, fy, cx, cy, xi, alpha = _split(cam.to(uv))
+    mx = (uv[..., 0] - cx) / fx
+    my = (uv[..., 1] - cy) / fy
+    return kernels.unproject(mx, my, xi, alpha)
 
 
 def pixel_grid(H: int, W: int, device=None, dtype=None) -> torch.Tensor:

@@ -16,8 +16,12 @@ resample of the frames from the resampled totals alone:
 - :class:`MeanOfParts` (mean IoU): the parts' terms side by side, value the mean of the parts'
   values over those that are defined (as :class:`softennet.metrics.IoUAccumulator` does).
 
-Which rule and which direction a metric has comes from a small table of :class:`MetricStat`
-(:func:`metric_stats`), built from ``(name, group, direction)`` entries.
+Which rule a metric has follows from its registry entry's ``reduce`` (``mean``: :class:`MeanOfFrames`,
+``pooled_iou`` / ``pooled_mean_iou``: the IoU rules; a ``median`` has no additive form:
+:class:`NotAdditive`), and its direction is the registry's; :func:`metric_stats` builds the table of
+:class:`MetricStat` from registry metrics. A run's table value (:meth:`MetricStat.table_value`) is
+the registry's own reduction (:func:`softennet.reductions.split_value`, the one evaluation uses), so
+the table shows what ``metrics.json`` holds; the additive terms serve the resampling.
 """
 from __future__ import annotations
 
@@ -31,11 +35,11 @@ from typing import Iterable, Mapping, Optional, Protocol, Sequence
 import numpy as np
 
 from softennet.errors import UserError
-from softennet.metric_registry import FRAME_KEYS, LUMEN_COUNTS, METRICS, group_metrics
+from softennet.metric_registry import DIRECTIONS, FRAME_KEYS, LUMEN_COUNTS, METRICS, Metric
+from softennet.reductions import split_value
 
 FrameKey = tuple[str, int]  # (sequence name, frame index)
 KEY_COLUMNS = FRAME_KEYS  # (sequence name, frame index), as softennet.frames_csv writes them
-DIRECTIONS = ("min", "max")
 
 
 @dataclass(frozen=True, eq=False)
@@ -249,9 +253,34 @@ LUMEN_IOU = RatioOfSums((_TP,), (_TP, _FP, _FN))
 # false negatives / positives are its false positives / negatives
 WALL_IOU = RatioOfSums((_TN,), (_TN, _FP, _FN))
 MEAN_IOU = MeanOfParts((LUMEN_IOU, WALL_IOU))
-# the registry's lumen metrics by how evaluation reduces them (Metric.reduce), plus the wall IoU
-_POOLED_RULES = {"pooled_iou": LUMEN_IOU, "pooled_mean_iou": MEAN_IOU}
-COUNT_RULES = {**{m.name: _POOLED_RULES[m.reduce] for m in group_metrics("lumen")}, "wall_iou": WALL_IOU}
+# the additive rules of the registry's pooled reductions (Metric.reduce)
+POOLED_RULES = {"pooled_iou": LUMEN_IOU, "pooled_mean_iou": MEAN_IOU}
+
+
+@dataclass(frozen=True)
+class NotAdditive:
+    """The rule of a metric whose split value is no ratio of sums (``reduce: median``, ...): its
+    terms are ``[x, 1]`` like :class:`MeanOfFrames`, but no value comes from their totals, so a
+    resampling statistic refuses it (naming the metric) instead of treating it as a mean."""
+
+    column: str
+    metric: str
+    reduce: str
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return (self.column,)
+
+    @property
+    def n_terms(self) -> int:
+        return 2
+
+    def terms(self, table: FrameTable) -> np.ndarray:
+        return MeanOfFrames(self.column).terms(table)
+
+    def value(self, totals: np.ndarray) -> np.ndarray:
+        raise UserError(f"metric {self.metric!r} is reduced by {self.reduce} over frames, which is not a ratio "
+                        "of sums: its intervals and verdicts cannot be resampled from per-frame totals")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -261,43 +290,44 @@ COUNT_RULES = {**{m.name: _POOLED_RULES[m.reduce] for m in group_metrics("lumen"
 @dataclass(frozen=True)
 class MetricStat:
     """What the statistics need to know of a metric: its rule and whether lower (``"min"``) or
-    higher (``"max"``) is better."""
+    higher (``"max"``) is better; ``metric`` is its registry entry."""
 
     name: str
     direction: str
-    aggregation: Aggregation  # MeanOfFrames | RatioOfSums | MeanOfParts
+    aggregation: Aggregation  # MeanOfFrames | RatioOfSums | MeanOfParts | NotAdditive
+    metric: Optional[Metric] = None  # None: METRICS[name]
 
     def table_value(self, table: FrameTable) -> float:
-        """The run's value as its table shows it (depth: mean over frames; IoU: from summed counts)."""
-        return float(self.aggregation.value(self.aggregation.terms(table).sum(axis=0)))
+        """The run's value as its table shows it: the registry's reduction of its frames
+        (:func:`softennet.reductions.split_value`, as evaluation computes it); NaN where undefined.
+        A missing column, a column with no value or a count that is not a pixel count is a
+        :class:`UserError` naming the table (the checks of the rule's terms)."""
+        self.aggregation.terms(table)
+        value = split_value(self.metric or METRICS[self.name], table.columns)
+        return math.nan if value is None else float(value)
 
 
-def aggregation_for(name: str, group: str):
-    """The rule of metric ``name`` of ``group`` (``depth``, ``photometric``: mean over frames;
-    ``lumen``: IoU from the summed confusion counts)."""
-    if group == "lumen":
-        if name not in COUNT_RULES:
-            raise UserError(f"metric {name!r} (group lumen): no rule to compute it from the confusion counts; "
-                            f"known: {', '.join(COUNT_RULES)}")
-        return COUNT_RULES[name]
-    if group in ("depth", "photometric"):
-        return MeanOfFrames(name)
-    raise UserError(f"metric {name!r}: unknown group {group!r}; expected depth, lumen or photometric")
+def aggregation_for(metric: Metric) -> Aggregation:
+    """The additive rule of a registry metric, by its ``reduce``: ``mean`` a :class:`MeanOfFrames` of
+    its column, the pooled IoUs their :data:`POOLED_RULES`, any other :class:`NotAdditive`."""
+    if metric.reduce == "mean":
+        return MeanOfFrames(metric.of[0])
+    if metric.reduce in POOLED_RULES:
+        return POOLED_RULES[metric.reduce]
+    return NotAdditive(metric.of[0], metric.name, metric.reduce)
 
 
-def metric_stats(entries: Iterable) -> dict[str, MetricStat]:
-    """name -> :class:`MetricStat` from entries with ``name``, ``group`` and ``direction`` (objects
-    with those attributes, or ``(name, group, direction)`` tuples). Entries with no direction
-    (diagnostics such as the scaling ratio) are left out: they are never compared."""
+def metric_stats(metrics: Iterable[Metric]) -> dict[str, MetricStat]:
+    """name -> :class:`MetricStat` of registry metrics (:class:`~softennet.metric_registry.Metric`).
+    Metrics with no direction (diagnostics such as the scaling ratio) are left out: they are never
+    compared."""
     out = {}
-    for entry in entries:
-        name, group, direction = (entry if isinstance(entry, tuple)
-                                  else (entry.name, entry.group, entry.direction))
-        if direction is None:
+    for metric in metrics:
+        if metric.direction is None:
             continue
-        if direction not in DIRECTIONS:
-            raise UserError(f"metric {name!r}: direction {direction!r}; expected min or max")
-        out[name] = MetricStat(name, direction, aggregation_for(name, group))
+        if metric.direction not in DIRECTIONS:
+            raise UserError(f"metric {metric.name!r}: direction {metric.direction!r}; expected min or max")
+        out[metric.name] = MetricStat(metric.name, metric.direction, aggregation_for(metric), metric)
     return out
 
 

@@ -12,8 +12,8 @@ from typing import Any, Optional
 import yaml
 
 from softennet import __version__
-
-SHORT_NAMES = {"phantom": "phantom", "ucl2019": "UCL 2019", "simcol3d": "SimCol3D", "frames": "frames"}
+from softennet.paths import portable_path
+from softennet.registry import CAMERAS, DATASETS
 
 
 def describe_data(data: Any) -> tuple[str, str]:
@@ -21,23 +21,21 @@ def describe_data(data: Any) -> tuple[str, str]:
     labelled phantom, never UCL 2019."""
     d = data.model_dump(mode="json") if hasattr(data, "model_dump") else dict(data)
     kind = d.get("dataset", "?")
-    short = SHORT_NAMES.get(kind, str(kind))
+    entry = DATASETS.get(kind) if kind in DATASETS else None
+    short = entry.fact("title") if entry is not None else str(kind)
     size = f"{d.get('height')}x{d.get('width')} px input"
-    if kind == "phantom":
+    if entry is None:
+        return short, f"{kind} data; {size}"
+    long = entry.fact("description")
+    if entry.fact("renders"):  # the rendered phantom: its seed and parameters are the data
         p = d.get("phantom") or {}
         camera = p.get("camera", "pinhole")
         cam = f"{camera} camera, {p.get('fov_deg', 90):g} deg FOV"
-        if camera == "double_sphere":
+        if camera in CAMERAS and CAMERAS.get(camera).fact("params"):
             cam += f", xi {p.get('xi')}, alpha {p.get('ds_alpha')}"
-        long = (f"embedded phantom (procedural colon rendered by softennet, not UCL 2019): seed {p.get('seed')}, "
-                f"{p.get('sequences')} sequences x {p.get('frames')} frames, {p.get('size')} px, {cam}; {size}")
-    elif kind == "ucl2019":
-        long = f"UCL 2019 synthetic colon (Rau et al. 2019), SoftEnNet split; {size}"
-    elif kind == "simcol3d":
-        long = f"SimCol3D (UCL, EndoVis 2022); {size}"
-    else:
-        long = f"{kind} data; {size}"
-    return short, long
+        long += (f": seed {p.get('seed')}, {p.get('sequences')} sequences x {p.get('frames')} frames, "
+                 f"{p.get('size')} px, {cam}")
+    return short, f"{long}; {size}"
 
 
 def spec_base(path: Path) -> Optional[str]:
@@ -61,8 +59,6 @@ def collect(sweeps: list[dict], runs: list[dict], git: dict, now: Optional[_dt.d
     The sweeps' ``path`` and ``store`` are recorded by :func:`softennet.paths.portable_path`
     (relative to the working folder where they lie inside it), since reports are committed.
     """
-    from softennet.paths import portable_path
-
     now = now or _dt.datetime.now(_dt.timezone.utc)
     sweeps = [{**s, "path": portable_path(s["path"]), "store": portable_path(s["store"])} for s in sweeps]
     devices = sorted({r["device"] for r in runs if r.get("device")})

@@ -17,10 +17,8 @@ from pathlib import Path
 from typing import Callable, Optional
 
 from softennet.errors import UserError
+from softennet.registry import DATASETS
 
-# which detected layouts a configured dataset can read (the phantom is SimCol3D plus a manifest)
-READABLE = {"phantom": ("phantom",), "simcol3d": ("simcol3d", "phantom"), "ucl2019": ("ucl2019",),
-            "frames": ("frames",)}
 SOURCE_KEYS = ("dataset", "root", "cache_dir", "frame_range", "camera")
 SPLIT_KEYS = ("val_sequences", "test_sequences", "frame_step", "max_train_pairs", "max_eval_frames",
               "train_labels")
@@ -50,6 +48,12 @@ def _pick(data_cfg, keys) -> str:
     return json.dumps(blob, sort_keys=True, default=str)
 
 
+def readable_layouts(dataset: str) -> tuple[str, ...]:
+    """The detected layouts a configured ``dataset`` reads: its own and its registered ``readable``
+    ones (SimCol3D reads the phantom, which is SimCol3D plus a manifest)."""
+    return (dataset, *DATASETS.get(dataset, "data.dataset").fact("readable"))
+
+
 def describe_source(data_cfg) -> str:
     """``data.root /x (ucl2019)`` or ``phantom (seed 0, 3 x 12 frames, 32 px, pinhole)``."""
     if data_cfg.root is None:
@@ -66,14 +70,15 @@ def _check_layout(data_cfg) -> None:
     if data_cfg.root is None:
         return
     root = Path(data_cfg.root).expanduser()
-    if data_cfg.dataset == "frames" and video.is_video(root):
+    takes_video = DATASETS.get(data_cfg.dataset).fact("takes_video")
+    if takes_video and video.is_video(root):
         return
     if not root.exists():
         raise DataError("data folder does not exist")
     if not root.is_dir():
-        raise DataError(f"not a folder{' or a video file' if data_cfg.dataset == 'frames' else ''}")
+        raise DataError(f"not a folder{' or a video file' if takes_video else ''}")
     layout = readers.detect_layout(root)
-    if layout not in READABLE[data_cfg.dataset]:
+    if layout not in readable_layouts(data_cfg.dataset):
         raise DataError(f"holds the {layout} layout, but data.dataset is {data_cfg.dataset}")
 
 
@@ -141,7 +146,7 @@ def _unset_roots(specs) -> list[str]:
     for spec in specs:
         for v in spec.variants:
             data = v.config.data
-            if data.root is None and data.dataset != "phantom":
+            if data.root is None and not DATASETS.get(data.dataset).fact("renders"):
                 env = [var for key, var in spec.unset_env if key.endswith("data.root")]
                 hint = f"set {env[0]} or pass --data-root" if env else "set data.root or pass --data-root"
                 problems.append(f"{spec.path}: {v.label}: data.root: not set for dataset {data.dataset} ({hint})")

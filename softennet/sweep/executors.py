@@ -1,4 +1,5 @@
-"""Executors: where :func:`softennet.sweep.worker.run_task` runs. One interface, three kinds.
+"""Executors: where :func:`softennet.sweep.worker.run_task` runs. One interface, three kinds (their
+names and factories are registered in :data:`softennet.registry.EXECUTORS`).
 
 Every executor is an :class:`Executor` (a ``typing.Protocol``): ``name``, ``slots`` (tasks it runs at
 once), ``submit(task: Task)``, ``wait(timeout, on_progress=None) -> list[TaskResult]`` (results of the
@@ -31,11 +32,11 @@ from dataclasses import replace
 from typing import Optional, Protocol, runtime_checkable
 
 from softennet.errors import UserError
+from softennet.registry import EXECUTORS
 from softennet.sweep.lease import pid_start_time
 from softennet.sweep.state import Outcome
 from softennet.sweep.worker import ProgressHook, Task, TaskResult, run_task
 
-EXECUTORS = ("inline", "local", "ray")
 FORWARDED_ENV = ("SOFTENNET_CACHE", "SOFTENNET_UCL2019")
 
 
@@ -340,16 +341,29 @@ class RayExecutor:
         return results
 
 
+def inline_executor(workers: int = 1, address: Optional[str] = None, ray_local: bool = False,
+                    ray_cpus: Optional[int] = None, resources=None) -> Executor:
+    """The ``inline`` executor (its registry factory; the options are the other kinds')."""
+    return InlineExecutor()
+
+
+def local_executor(workers: int = 1, address: Optional[str] = None, ray_local: bool = False,
+                   ray_cpus: Optional[int] = None, resources=None) -> Executor:
+    """The ``local`` executor: ``workers`` worker processes."""
+    return LocalExecutor(workers=workers)
+
+
+def ray_executor(workers: int = 1, address: Optional[str] = None, ray_local: bool = False,
+                 ray_cpus: Optional[int] = None, resources=None) -> Executor:
+    """The ``ray`` executor: tasks of ``resources`` (a ResourcesSpec) on the cluster at ``address``."""
+    cpus = getattr(resources, "num_cpus", 1.0)
+    gpus = getattr(resources, "num_gpus", 0.0)
+    return RayExecutor(address=address, start_local=ray_local, num_cpus=ray_cpus, task_cpus=cpus,
+                       task_gpus=gpus, max_parallel=workers if workers and workers > 1 else None)
+
+
 def make_executor(kind: str, workers: int = 1, address: Optional[str] = None, ray_local: bool = False,
                   ray_cpus: Optional[int] = None, resources=None) -> Executor:
-    """Build the executor named ``kind`` (``inline``, ``local`` or ``ray``)."""
-    if kind == "inline":
-        return InlineExecutor()
-    if kind == "local":
-        return LocalExecutor(workers=workers)
-    if kind == "ray":
-        cpus = getattr(resources, "num_cpus", 1.0)
-        gpus = getattr(resources, "num_gpus", 0.0)
-        return RayExecutor(address=address, start_local=ray_local, num_cpus=ray_cpus, task_cpus=cpus,
-                           task_gpus=gpus, max_parallel=workers if workers and workers > 1 else None)
-    raise UserError(f"--executor: unknown executor {kind!r}: expected one of {', '.join(EXECUTORS)}")
+    """Build the executor named ``kind`` (a name of :data:`softennet.registry.EXECUTORS`)."""
+    factory = EXECUTORS.load(kind, where="--executor")
+    return factory(workers=workers, address=address, ray_local=ray_local, ray_cpus=ray_cpus, resources=resources)

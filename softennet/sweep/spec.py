@@ -67,8 +67,8 @@ from typing import Annotated, Any, Literal, Optional, Union
 import yaml
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from softennet.config import (Config, ConfigError, apply_overrides, check_key, config_hash, flatten, load_raw, to_dict,
-                              validate)
+from softennet.config import (Config, ConfigError, DatasetName, RankingMode, apply_overrides, check_key, config_hash,
+                              flatten, load_raw, to_dict, validate)
 from softennet.errors import UserError
 from softennet.metric_registry import DEFAULT_METRIC, MetricError, check_name, get_metric, resolve_mode
 from softennet.sweep.deps import resolve_dependencies
@@ -94,7 +94,7 @@ class SelectSpec(_Strict):
     (unset: the metric's direction)."""
 
     metric: MetricName = DEFAULT_METRIC
-    mode: Optional[Literal["min", "max"]] = None
+    mode: Optional[RankingMode] = None
 
     @model_validator(mode="after")
     def _resolve_mode(self) -> "SelectSpec":
@@ -122,7 +122,7 @@ class EvalOnSpec(_Strict):
     """One extra dataset every finished run of the sweep is evaluated on (``softennet eval --data``);
     ``root`` None (an unset ``${VAR}``) skips it."""
 
-    dataset: Literal["phantom", "ucl2019", "simcol3d", "frames"]
+    dataset: DatasetName  # a name of softennet.registry.DATASETS
     root: Optional[str] = None
     split: Literal["test", "val", "all"] = "test"
     sequences: Optional[list[str]] = None
