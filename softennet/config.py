@@ -408,7 +408,7 @@ def _expected(err: dict) -> str:
     kind = err.get("type", "")
     if kind == "extra_forbidden":
         return "unknown key"
-    return err.get("msg", kind)
+    return err.get("msg", kind).removeprefix("Value error, ")  # pydantic's prefix of a validator's own message
 
 
 def validate(data: dict, source: str = "<config>") -> Config:

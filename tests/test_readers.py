@@ -291,7 +291,7 @@ def test_phantom_double_sphere(tmp_path):
 
 
 @pytest.mark.parametrize("kw,match", [
-    ({"camera": "fisheye"}, "key 'camera' must be 'pinhole' or 'double_sphere'"),
+    ({"camera": "fisheye"}, "key 'camera' must be one of pinhole, double_sphere, got 'fisheye'"),
     ({"xi": "big"}, "key 'xi' must be a number"),
     ({"sequences": ["S1", "S9"]}, r"sequences \['S9'\] are listed"),
     ({"size": 64}, "manifest.json says size 64"),

@@ -279,7 +279,8 @@ BAD = [
     ({"variants": [{"label": "a", "overrides": {"train.epochs": "many"}}]},
      r"s\.yaml: variants\[0\] \(a\): train\.epochs: .*valid integer.*'many'"),
     ({"variants": [{"label": "a", "overrides": {"model.pathway": "pak"}}]},
-     r"s\.yaml: variants\[0\] \(a\): model\.pathway: Input should be 'none', 'conv' or 'pac'"),
+     r"s\.yaml: variants\[0\] \(a\): model\.pathway: unknown pathway kind 'pak': "
+     r"expected one of none, conv, pac \(got 'pak'\)"),
     ({"seeds": "zero", "variants": [{"label": "a"}]}, r"s\.yaml: seeds: Input should be a valid list"),
     ({"retries": -1, "variants": [{"label": "a"}]}, r"s\.yaml: retries: Input should be greater than or equal to 0"),
     ({"variants": [{"label": "a", "lable": "b"}]}, r"s\.yaml: variants\[0\]\.lable: unknown key"),
