@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal, Optional, Union
 
@@ -515,10 +516,15 @@ def flatten(data: dict, prefix: str = "") -> dict[str, Any]:
         else:
             out[dotted] = value
     return out
+def config_diff(base: "Config", cfg: "Config") -> dict[str, Any]:
+    """Dotted keys whose resolved value in ``cfg`` differs from ``base`` (``cfg``'s values; a
+    section unset in ``base`` and set in ``cfg`` gives its keys, not the section's ``None``)."""
+    a, b = flatten(to_dict(base)), flatten(to_dict(cfg))
+    return {k: b[k] for k in sorted(b) if a.get(k, object()) != b[k]}
+
+
 def _submodel(annotation) -> Optional[type]:
     """The pydantic model a field holds (also through ``Optional[...]``), or None for a value."""
-    import typing
-
     for candidate in (annotation, *typing.get_args(annotation)):
         if isinstance(candidate, type) and issubclass(candidate, BaseModel):
             return candidate

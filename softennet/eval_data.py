@@ -25,8 +25,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Union
 
-from softennet.errors import UserError
+from softennet.config import DataConfig
+from softennet.errors import DataError, UserError
+from softennet.frames_csv import FRAMES_FILE, write_frame_table
 from softennet.registry import DATASETS
+from softennet.runfiles import atomic_write_json, read_json
 
 SPLITS = ("test", "val", "all")
 EVAL_DIR = "eval"
@@ -80,8 +83,6 @@ def eval_folder(run_dir: Union[str, Path], target: EvalTarget, checkpoint: str =
 
 def read_eval_metrics(run_dir: Union[str, Path], target: EvalTarget, checkpoint: str = "best") -> Optional[dict]:
     """The metrics of an evaluation already made, or None."""
-    from softennet.runfiles import read_json
-
     return read_json(eval_folder(run_dir, target, checkpoint) / "metrics.json", "evaluation metrics")
 
 
@@ -91,7 +92,6 @@ def read_eval_metrics(run_dir: Union[str, Path], target: EvalTarget, checkpoint:
 
 def target_dataset(run_cfg, target: EvalTarget):
     """The :class:`~softennet.data.pairs.PairDataset` of ``target`` at the run's input size."""
-    from softennet.config import DataConfig
     from softennet.data.pairs import PairDataset, load_sequences
 
     root = target.resolved_root()
@@ -125,12 +125,10 @@ def evaluate_on(run_dir: Union[str, Path], target: EvalTarget, checkpoint: str =
     ``split``, ``sequences``, ``checkpoint``, ``epochs_completed``, ``global_step``, ``camera_model``,
     ``size`` (the run's input H, W), ``run`` (its id) and ``folder``.
     """
+    # torch: loaded when a run is evaluated, so that importing this module (the CLI does) stays light
     from softennet.checkpoint import load_run
-    from softennet.errors import DataError
-    from softennet.frames_csv import FRAMES_FILE, write_frame_table
+    from softennet.device import resolve_device
     from softennet.metrics import evaluate_frames, frame_table_rows
-    from softennet.runfiles import atomic_write_json
-    from softennet.train import resolve_device
 
     run = load_run(run_dir, checkpoint)
     dev = resolve_device(device or run.config.device)

@@ -32,10 +32,17 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
+from softennet import __version__
 from softennet.errors import UserError
+from softennet.int8 import CALIBRATION_FRAMES, INT8_FILE, accept, calibration_frames, quantize_int8
 from softennet.metric_registry import GRAPH_FIGURES
 from softennet.onnxrt import make_session
+from softennet.paths import portable_path
+from softennet.predict import list_frames, read_frame, resize_image
 from softennet.runfiles import atomic_write_json, atomic_write_text, read_json
+from softennet.sweep.select import select_winner, selection_rule
+from softennet.sweep.spec import load_sweeps, store_root as common_store
+from softennet.sweep.store import RunStore
 
 OPSET = 18  # pinned: the torch.export-based exporter's native opset, run by onnxruntime >= 1.16
 EXPORTERS = ("dynamo", "torchscript")
@@ -67,8 +74,6 @@ def _best_checkpoint(run_dir: Path):
     ``best_epoch``, ...) and the file's sha256."""
     from softennet.checkpoint import load_run
     from softennet.nets.softennet import InferenceModel
-    from softennet.paths import portable_path
-
     run = load_run(run_dir, "best")
     info = {"path": portable_path(run.path), **run.meta.to_dict(), "sha256": _sha256(run.path)}
     return run.config, InferenceModel(run.model).eval(), info
@@ -233,8 +238,6 @@ def real_frames_from_config(cfg, n: int) -> tuple[np.ndarray, str]:
 
 def real_frames_from_folder(folder: Path, height: int, width: int, n: int) -> tuple[np.ndarray, str]:
     """Up to ``n`` evenly spaced frames of an image folder, resized to (height, width): (n, 3, H, W)."""
-    from softennet.predict import list_frames, read_frame, resize_image
-
     files = list_frames(Path(folder))
     idx = np.unique(np.linspace(0, len(files) - 1, num=min(n, len(files))).round().astype(int))
     frames = [resize_image(read_frame(files[int(i)]), height, width).transpose(2, 0, 1) for i in idx]
@@ -316,7 +319,6 @@ def _versions() -> dict:
     import onnxruntime
     import torch
 
-    from softennet import __version__
 
     return {"softennet": __version__, "torch": torch.__version__, "onnx": onnx.__version__,
             "onnxruntime": onnxruntime.__version__, "python": platform.python_version()}
@@ -499,9 +501,6 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
     :data:`softennet.int8.TOLERANCE`). Returns the card: ``card["verified"]`` is true when the fp32 graph passed
     parity and, with int8, the int8 graph is within its tolerance.
     """
-    from softennet.int8 import INT8_FILE
-
-    from softennet.paths import portable_path
 
     if precision not in PRECISIONS:
         raise UserError(f"precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
@@ -578,8 +577,6 @@ def _int8_section(cfg, fp32_path: Path, out_dir: Path, n_calibration: Optional[i
                   tolerance: Optional[dict], say) -> dict:
     """Quantize ``fp32_path`` beside it, measure both graphs on the test split, apply the tolerance."""
     from softennet.graph_eval import graph_accuracy
-    from softennet.int8 import CALIBRATION_FRAMES, INT8_FILE, accept, calibration_frames, quantize_int8
-
     n = CALIBRATION_FRAMES if n_calibration is None else int(n_calibration)
     say(f"quantizing to int8, calibrated on {n} training frames")
     frames, desc = calibration_frames(cfg.data, n)
@@ -601,10 +598,6 @@ def select_run(spec_paths: Sequence[Path], metric: Optional[str] = None, mode: O
     ``store_root`` overrides the specs' run store (which must exist); ``options`` is the command
     line's ``SweepOptions`` (``--set``, ``--seeds``).
     """
-    from softennet.sweep.select import select_winner, selection_rule
-    from softennet.sweep.spec import load_sweeps, store_root as common_store
-    from softennet.sweep.store import RunStore
-
     specs = load_sweeps([Path(p) for p in spec_paths], options)
     if not specs:
         raise ExportError("no sweep spec given")

@@ -41,7 +41,10 @@ import os
 from pathlib import Path
 from typing import Any, Optional, Union
 
+from softennet.data import video
+from softennet.data.phantom.options import RENDER_VERSION, options_from_config, options_hash
 from softennet.errors import DataError
+from softennet.paths import phantom_cache_root
 from softennet.runfiles import atomic_write_json, git_info, read_json
 
 PACKAGE_ROOT = Path(__file__).resolve().parent
@@ -52,6 +55,7 @@ DIGEST_LENGTH = 16
 CODE_DEPENDENCIES = (
     "nets", "geometry", "data", "losses.py", "metrics.py", "metric_registry.py", "train.py",
     "checkpoint.py", "config.py", "run_eval.py", "frames_csv.py", "pseudo.py",
+    "registry.py", "reductions.py", "device.py",
 )
 # Python is digested by its syntax; any other source (a C++ kernel) by its bytes
 CODE_SUFFIXES = (".py", ".cpp")
@@ -151,8 +155,6 @@ def code_fingerprint(root: Union[str, Path, None] = None) -> dict:
 
 
 def _cache_root(data_cfg) -> Path:
-    from softennet.paths import phantom_cache_root
-
     return Path(data_cfg.cache_dir).expanduser() if data_cfg.cache_dir else phantom_cache_root()
 
 
@@ -215,12 +217,10 @@ def data_fingerprint(data_cfg) -> dict:
     if data_cfg.root is None:
         if data_cfg.dataset != "phantom":
             raise DataError(f"data.root: not set for dataset {data_cfg.dataset}")
-        from softennet.data.phantom.options import RENDER_VERSION, options_from_config, options_hash
 
         options = options_from_config(data_cfg.phantom)
         return {"kind": "phantom", "digest": options_hash(options), "render_version": RENDER_VERSION}
     root = Path(data_cfg.root).expanduser()
-    from softennet.data import video
 
     if video.is_video(root):
         start, stop = data_cfg.frame_range or (0, None)

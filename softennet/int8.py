@@ -26,6 +26,7 @@ import numpy as np
 
 from softennet.errors import UserError
 from softennet.metric_registry import GRAPH_FIGURES, INT8_TOLERANCE, figure_direction
+from softennet.onnx_profile import _scopes, node_parts
 
 INT8_FILE = "model_int8.onnx"
 QUANTIZED_OPS = ("Conv", "Add", "MaxPool")
@@ -53,8 +54,6 @@ def calibration_frames(data_cfg, n: int = CALIBRATION_FRAMES) -> tuple[np.ndarra
 def float_nodes(model) -> list[str]:
     """Names of the nodes of an exported ``onnx.ModelProto`` that stay in float (see the module doc):
     the pathways, the heads (``dispconv``, ``segconv``) and the output conversion."""
-    from softennet.onnx_profile import _scopes, node_parts
-
     parts = node_parts(model)
     keep = []
     for n in model.graph.node:

@@ -51,12 +51,14 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from softennet.data.images import SIMCOL_CM_PER_CODE, encode_depth
+from softennet.bars import progress_bar
+from softennet.data.images import ImageReadError, SIMCOL_CM_PER_CODE, encode_depth, read_image, write_exr, write_png
 from softennet.data.video import VIDEO_EXTS, frame_count, iter_video
 from softennet.errors import DataError, UserError
 from softennet.onnxrt import OnnxModelError, make_session
 from softennet.paths import portable_path
-from softennet.runfiles import natural_key
+from softennet.pipeline import percentiles_ms, run_stream
+from softennet.runfiles import atomic_write_json, natural_key
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr", ".webp", ".tga", ".ppm", ".pgm")
 COLUMNS = ("frame", "source", "width", "height", "lumen_found", "centre_x", "centre_y", "area_px",
@@ -114,8 +116,6 @@ def to_float_rgb(array: np.ndarray, name: str) -> np.ndarray:
 
 def read_frame(path: Path) -> np.ndarray:
     """Read one frame through OpenImageIO: float32 (H, W, 3) in [0, 1]; errors name the file."""
-    from softennet.data.images import ImageReadError, read_image
-
     try:
         array = read_image(path)
     except ImageReadError as exc:
@@ -368,8 +368,6 @@ def reference_depths(folder: Path) -> dict[int, Path]:
 def reference_centre(depth_path: Path, centre: dict, height: int, width: int) -> dict:
     """Ground-truth lumen centre of a depth image (docs/method.md#samples-and-lumen-labels rule, nearest-resized to the frame's
     (height, width)) and its distance in pixels to the predicted ``centre`` (None unless both exist)."""
-    from softennet.data.images import read_image
-
     gt = np.asarray(read_image(depth_path))[..., 0].astype(np.float64)
     if gt.shape != (height, width):
         gt = resize_image(gt, height, width, order=0)
@@ -524,8 +522,6 @@ class PredictionWriter:
         self.csv_out.write(self._buf.getvalue())
 
     def write(self, pred: FramePrediction) -> None:
-        from softennet.data.images import write_exr, write_png
-
         out, name = self.out_dir, pred.name
         self.written.add(name)
         if self.depth and pred.depth is not None:
@@ -578,9 +574,6 @@ def predict(model_path: Path, input_path: Path, out_dir: Optional[Path] = None, 
     ``predict.json``: frames/s, per-frame latency p50/p95 (:data:`LATENCY_DEFINITION`), time in
     onnxruntime per batch.
     """
-    from softennet.pipeline import run_stream
-    from softennet.runfiles import atomic_write_json
-
     if batch_size < 1:
         raise UserError(f"--batch-size must be >= 1, got {batch_size}")
     if principal_point is not None and not (len(principal_point) == 2 and all(map(math.isfinite, principal_point))):
@@ -635,8 +628,6 @@ def _consumer(scorer: Optional[ReferenceScorer], writer: Optional[PredictionWrit
 
 def _summary(model: OnnxModel, input_path: Path, kind: str, stats, predictor: BatchPredictor,
              batch_size: int, queue_size: int, write: bool) -> dict:
-    from softennet.pipeline import percentiles_ms
-
     timing = stats.summary()
     infer_s = sum(predictor.inference_s)
     return {
@@ -681,6 +672,4 @@ def _progress(enabled: bool):
     if not enabled:
         return _NoProgress()
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
-    from softennet.bars import progress_bar
-
     return progress_bar(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())

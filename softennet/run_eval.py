@@ -64,10 +64,11 @@ def evaluate_checkpoint(run_dir: Union[str, Path], split: str = "test", checkpoi
     """Evaluate ``run_dir/checkpoints/<checkpoint>.pt`` (best | last) on ``split`` (test | val) of the
     run's own data; ``device`` overrides the configured one, ``max_frames`` takes evenly spaced frames.
     Errors (a missing run, checkpoint or split, an empty split) name the file or the option."""
+    # torch: loaded when a run is evaluated (the report imports this module and may never evaluate)
     from softennet.checkpoint import load_run
     from softennet.data.pairs import build_datasets
+    from softennet.device import resolve_device
     from softennet.metrics import evaluate_frames
-    from softennet.train import resolve_device
 
     run = load_run(run_dir, checkpoint)
     dev = resolve_device(device or run.config.device)

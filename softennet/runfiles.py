@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Callable, Optional, Union
 
 from softennet.errors import DataError
+from softennet.precision import cpu_features
 
 _JSON_TYPES = {dict: "a JSON object", list: "a JSON array", str: "a JSON string", bool: "true or false",
                int: "a number", float: "a number", type(None): "null"}
@@ -227,7 +228,6 @@ def env_info(device: Any = None, precision: Optional[dict] = None) -> dict:
             "device": str(device) if device is not None else None}
     if precision is not None:
         info["precision"] = dict(precision)
-    from softennet.precision import cpu_features
 
     info["cpu_features"] = cpu_features()
     try:

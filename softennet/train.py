@@ -59,12 +59,13 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch.utils.data import DataLoader, Subset
 
 from softennet.checkpoint import CheckpointError, CheckpointMeta, load_weights, read_checkpoint, save_checkpoint
-from softennet.config import LAST_CHECKPOINT, Config, config_hash, dump_yaml, load_config
+from softennet.config import Config, LAST_CHECKPOINT, config_hash, dump_yaml, load_config
 from softennet.data.pairs import build_datasets
+from softennet.device import resolve_device
 from softennet.errors import UserError
 from softennet.fingerprint import run_fingerprint, write_run_fingerprint
-from softennet.losses import build_weighting, compute_losses
 from softennet.frames_csv import FRAMES_FILE, write_frame_table
+from softennet.losses import build_weighting, compute_losses
 from softennet.metrics import evaluate, evaluate_frames, frame_table_rows
 from softennet.nets.softennet import SoftEnNet
 from softennet.precision import Precision, PrecisionError, network_autocast, resolve_precision, to_float32
@@ -82,14 +83,6 @@ ProgressFn = Callable[[dict], None]
 
 # ---------------------------------------------------------------------------------------------
 # small pieces
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "cuda" and not torch.cuda.is_available():
-        raise UserError("device: 'cuda' requested but CUDA is not available on this machine")
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    return torch.device(name)
 
 
 def seed_everything(seed: int) -> None:

@@ -16,7 +16,8 @@ from softennet.sweep.store import DEFAULT_ROOT
 def _specs_and_store(args, spec_args: list[str]):
     """The sweeps named by ``spec_args`` and the store (``--store``, else theirs, else ``runs/``)."""
     from softennet.sweep.spec import load_sweeps
-    from softennet.sweep.store import RunStore, store_for
+    from softennet.sweep.spec import store_for
+    from softennet.sweep.store import RunStore
 
     specs = load_sweeps(spec_args) if spec_args else []
     store = store_for(specs, args.store) if specs else RunStore(args.store or DEFAULT_ROOT)

@@ -65,8 +65,7 @@ def add_sweep_options(q, only: bool = True) -> None:
 
 
 def _load(args):
-    from softennet.sweep.spec import load_sweeps, with_data_root
-    from softennet.sweep.store import store_for
+    from softennet.sweep.spec import load_sweeps, store_for, with_data_root
 
     specs = load_sweeps(args.specs, sweep_options(args))
     if getattr(args, "data_root", None):

@@ -22,6 +22,7 @@ from typing import Union
 
 import numpy as np
 
+from softennet.data.images import ImageReadError, read_grey
 from softennet.errors import DataError
 from softennet.runfiles import read_json
 
@@ -94,8 +95,6 @@ def read_labels_manifest(folder: Path) -> dict:
 
 def load_mask(folder: Path, sequence: str, frame: Union[str, Path]) -> np.ndarray:
     """The labels (H, W) int64 {0, 1} of one frame; a :class:`DataError` naming the mask when missing."""
-    from softennet.data.images import ImageReadError, read_grey
-
     path = mask_path(folder, sequence, frame)
     if not path.is_file():
         raise DataError(f"{path}: no pseudo-label for frame {Path(frame).name} of sequence {sequence}: "

@@ -58,8 +58,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
-from softennet.data import labels as L
-from softennet.data import readers as R
+from softennet.data import labels as L, readers as R
 from softennet.errors import DataError, UserError
 from softennet.geometry.cameras import scale_cam
 from softennet.geometry.pose import invert_pose
@@ -80,6 +79,7 @@ def default_cache_root(data_cfg) -> Path:
     (``$SOFTENNET_CACHE`` or ``~/.cache/softennet/phantom``), so every caller finds the same folder."""
     if data_cfg.cache_dir:
         return Path(data_cfg.cache_dir).expanduser()
+    # the package loads its renderer (torch) for this name on first access
     from softennet.data.phantom import default_cache_root as phantom_default
 
     return Path(phantom_default())
@@ -90,6 +90,7 @@ def resolve_root(data_cfg) -> Path:
     if data_cfg.root:
         return Path(data_cfg.root).expanduser()
     if data_cfg.dataset == "phantom":
+        # the package loads its renderer (torch) for this name on first access
         from softennet.data.phantom import ensure_phantom, options_from_config
 
         return Path(ensure_phantom(options_from_config(data_cfg.phantom), default_cache_root(data_cfg)))

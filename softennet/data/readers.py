@@ -527,6 +527,7 @@ def _video_sequence(src: FrameSource, camera, frame_range, cache_root: Path, pro
 
 def default_video_cache() -> Path:
     """``<phantom cache root>/video``: where videos are decoded when no cache root is given."""
+    # the package loads its renderer (torch) for this name on first access
     from softennet.data.phantom import default_cache_root
 
     return Path(default_cache_root()) / "video"

@@ -29,6 +29,7 @@ from typing import Callable, Iterator, Optional, Union
 
 import numpy as np
 
+from softennet.data.images import write_png
 from softennet.errors import DataError
 
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".mpg", ".mpeg", ".m4v", ".wmv")
@@ -198,8 +199,6 @@ def _read_cache(folder: Path, video: Path) -> Optional[FrameCache]:
 
 def _decode_into(tmp: Path, video: Path, start: int, stop: Optional[int],
                  advance: Optional[Callable[[], None]]) -> None:
-    from softennet.data.images import write_png
-
     meta, frames = _open_frames(video, start, stop)
     n, size = 0, None
     for i, frame in frames:

@@ -20,13 +20,22 @@ from typing import Callable, Optional, Union
 
 import yaml
 
+from softennet.bars import progress_bar
 from softennet.errors import UserError
-from softennet.report.aggregate import (IncompleteRunsError, MissingRunWarning, Table, aggregate_table,
-                                        check_strict)
+from softennet.report import extra, figures as fig, html, latex, markdown, provenance as prov_mod, rawdata
+from softennet.report.aggregate import IncompleteRunsError, MissingRunWarning, Table, aggregate_table, check_strict
+from softennet.report.claims import claims_section
 from softennet.report.columns import DEFAULT_COLUMNS
 from softennet.report.files import atomic_write_text
+from softennet.report.provenance import describe_data, summary_lines
+from softennet.report.readme import check_readme, update_readme
+from softennet.report.run_frames import MissingFramesWarning, collect_table_frames
 from softennet.report.runs import read_env, read_history, read_run
 from softennet.report.stale import check_not_stale, mark_stale, stale_warnings
+from softennet.report.table_marks import annotate_table
+from softennet.runfiles import git_info
+from softennet.sweep.spec import load_sweeps
+from softennet.sweep.store import RunStore
 
 FORMATS = ("md", "tex", "html", "csv", "json")
 REFERENCE_FILE = Path(__file__).resolve().parent.parent / "reference" / "paper_tables.yaml"
@@ -63,23 +72,12 @@ def _store_root(spec, store: Optional[Union[str, Path]]) -> Path:
     return Path(store) if store is not None else Path(spec.store)
 
 
-def _open_store(root: Path):
-    """The sweep layer's ``RunStore`` (it decides where a run lives and what state it is in)."""
-    try:
-        from softennet.sweep.store import RunStore
-    except ImportError:  # pragma: no cover - the sweep layer ships with the package
-        return None
-    return RunStore(root)
-
-
 def spec_table(spec, store_root: Path, reference: dict) -> tuple[Table, list]:
     """One sweep -> one :class:`Table` (plus its variants paired with their run directories)."""
-    from softennet.report.provenance import describe_data
-
     runs, located = [], []
-    store = _open_store(store_root)
+    store = RunStore(store_root)  # the sweep layer decides where a run lives and what state it is in
     for v in spec.variants:
-        run_dir = Path(store.run_dir(v.id)) if store is not None else store_root / v.id
+        run_dir = Path(store.run_dir(v.id))
         runs.append(read_run(run_dir, label=v.label, display=v.display, seed=v.seed, run_id=v.id,
                              paper_row=v.paper_row, store=store))
         located.append((v, run_dir))
@@ -121,10 +119,6 @@ def _pick_qualitative(located: list, table: Table):
 def _statistics(specs, tables: list[Table], located_by_table: list, log) -> tuple[dict, list[str]]:
     """CIs and marks on every table, and the claims' verdicts, from the runs' per-frame metrics;
     also the warnings about runs lacking them."""
-    from softennet.report.claims import claims_section
-    from softennet.report.run_frames import collect_table_frames
-    from softennet.report.table_marks import annotate_table
-
     frames, warned, cache = [], [], {}
     for table, located in zip(tables, located_by_table):
         table_frames = collect_table_frames(table, {v.id: d for v, d in located}, cache)
@@ -144,8 +138,6 @@ def _check_options(formats, readme: Optional[Union[str, Path]]) -> None:
     if bad:
         raise UserError(f"--format: unknown format {bad[0]!r}; expected some of {', '.join(FORMATS)}")
     if readme is not None:
-        from softennet.report.readme import check_readme
-
         if "json" not in formats:
             raise UserError("--readme: the README block is made from report.json: keep json in --format")
         check_readme(Path(readme))
@@ -163,12 +155,6 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
     :class:`IncompleteRunsError` before anything is written. ``readme``: a README whose results
     block is rewritten from the new ``report.json`` (needs the ``json`` format). ``options``: the
     command line's ``SweepOptions`` (``--set``, ``--seeds``). The store must exist."""
-    from softennet.report import provenance as prov_mod
-    from softennet.report.run_frames import MissingFramesWarning
-    from softennet.runfiles import git_info
-    from softennet.sweep.spec import load_sweeps
-    from softennet.sweep.store import RunStore
-
     _check_options(formats, readme)
     log = log or (lambda msg: None)
     out_dir = Path(out_dir)
@@ -221,8 +207,6 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
         _figures(report, specs, located_by_table, out_dir / "figures", reference, qualitative_frames, strict, log)
     _write(report, out_dir, formats)
     if readme is not None:
-        from softennet.report.readme import update_readme
-
         report.files["readme"] = update_readme(Path(readme), report.files["json"])
         log(f"results block of {readme} rewritten from {report.files['json']}")
     return report
@@ -230,11 +214,7 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
 
 def _extra_tables(spec, root: Path) -> list[Table]:
     """The sweep's pseudo-label table and ``eval_on`` tables (:mod:`softennet.report.extra`)."""
-    from softennet.report import extra
-
-    store = _open_store(root)
-    if store is None:  # pragma: no cover - the sweep layer ships with the package
-        return []
+    store = RunStore(root)
     labels = extra.pseudo_label_table(spec, store)
     return ([labels] if labels is not None else []) + extra.eval_on_tables(
         spec, store, spec.report.columns or list(DEFAULT_COLUMNS))
@@ -242,10 +222,6 @@ def _extra_tables(spec, root: Path) -> list[Table]:
 
 def _figures(report: Report, specs, located_by_table, fig_dir: Path, reference: dict, qualitative_frames: int,
              strict: bool, log) -> None:
-    from softennet.bars import progress_bar
-
-    from softennet.report import figures as fig
-
     jobs, plotted = [], set()
     for spec, table, located in zip(specs, report.tables, located_by_table):
         ref = {r["name"]: r for r in (reference.get(table.reference_key) or {}).get("rows", [])} \
@@ -305,7 +281,7 @@ def _qualitative(report: Report, qual, fig_dir: Path, n_frames: int, strict: boo
     with ``strict``, never a silently missing figure."""
     table, (sv, sdir), base = qual
     try:
-        from softennet.report.qualitative import grid_from_runs
+        from softennet.report.qualitative import grid_from_runs  # torch (checkpoints): loaded for this figure only
 
         path = grid_from_runs(fig_dir / "qualitative.png", sdir, sv.config, base[1] if base else None,
                               n_frames=n_frames, title=f"{sv.display} on {table.data_label} (test frames)")
@@ -328,8 +304,6 @@ def _qualitative(report: Report, qual, fig_dir: Path, n_frames: int, strict: boo
 
 
 def _markdown_page(report: Report, out_dir: Path) -> str:
-    from softennet.report import markdown
-    from softennet.report.provenance import summary_lines
 
     lines = [f"# {markdown.escape(report.title)}", ""]
     lines += [f"- **{k}**: {markdown.escape(v)}" for k, v in summary_lines(report.provenance)]
@@ -356,8 +330,6 @@ def _has_claims(report: Report) -> bool:
 
 
 def _latex_file(report: Report) -> str:
-    from softennet.report import latex
-    from softennet.report.provenance import summary_lines
 
     head = ["% Generated by `softennet report`; needs \\usepackage{booktabs}."]
     head += [f"% {k}: {v}" for k, v in summary_lines(report.provenance)]
@@ -368,8 +340,6 @@ def _latex_file(report: Report) -> str:
 
 
 def _write(report: Report, out_dir: Path, formats) -> None:
-    from softennet.report import html, rawdata
-    from softennet.report.provenance import summary_lines
 
     out_dir.mkdir(parents=True, exist_ok=True)
     if "md" in formats:

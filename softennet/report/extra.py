@@ -17,8 +17,10 @@ from pathlib import Path
 from typing import Optional
 
 from softennet.data import labels as L
+from softennet.eval_data import read_eval_metrics
 from softennet.metric_registry import group_metrics
 from softennet.report.aggregate import MISSING, RunResult, Table, aggregate_table
+from softennet.report.provenance import describe_data
 from softennet.runfiles import read_json
 from softennet.sweep.state import RunState
 
@@ -27,8 +29,6 @@ SPLIT_ORDER = ("train", "val", "test")
 
 
 def _eval_run(v, run_dir: Path, state: str, entry) -> RunResult:
-    from softennet.eval_data import read_eval_metrics
-
     metrics, detail = None, ""
     if state == RunState.DONE:
         metrics = read_eval_metrics(run_dir, entry.target())
@@ -76,7 +76,6 @@ def pseudo_label_table(spec, store) -> Optional[Table]:
     dependents = [v for v in spec.variants if v.config.data.lumen_labels is not None]
     if not dependents:
         return None
-    from softennet.report.provenance import describe_data
 
     names = {v.id: v.display for v in spec.variants}
     runs = [r for v in dependents for r in _label_runs(v, store, names)]

@@ -18,6 +18,7 @@ from softennet.report.aggregate import MissingRunWarning, RunResult, Table
 from softennet.report.frame_metrics import FrameTable, MetricStat, default_metric_stats, read_frame_table
 from softennet.report.table_stats import has_metric
 from softennet.report.verdicts import Runs
+from softennet.run_eval import ensure_frame_metrics
 
 
 
@@ -36,8 +37,6 @@ def read_run_frames(run_dir: Path) -> Optional[FrameTable]:
     run_dir = Path(run_dir)
     path = run_dir / FRAMES_FILE
     if not path.is_file() and (run_dir / "checkpoints").is_dir():
-        from softennet.run_eval import ensure_frame_metrics
-
         print(f"{run_dir.name}: no {FRAMES_FILE}: re-evaluating its final checkpoint on the test split",
               file=sys.stderr)
         ensure_frame_metrics(run_dir)

@@ -16,8 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
 
-from softennet.errors import UserError
+from softennet.data import readers, video
+from softennet.errors import DataError, UserError
 from softennet.registry import DATASETS
+from softennet.sweep.spec import unique_variants
 
 SOURCE_KEYS = ("dataset", "root", "cache_dir", "frame_range", "camera")
 SPLIT_KEYS = ("val_sequences", "test_sequences", "frame_step", "max_train_pairs", "max_eval_frames",
@@ -64,9 +66,6 @@ def describe_source(data_cfg) -> str:
 
 def _check_layout(data_cfg) -> None:
     """The root exists and holds a layout its dataset reads (a ``frames`` root may be a video)."""
-    from softennet.data import readers, video
-    from softennet.errors import DataError
-
     if data_cfg.root is None:
         return
     root = Path(data_cfg.root).expanduser()
@@ -85,8 +84,6 @@ def _check_layout(data_cfg) -> None:
 def _split_counts(data_cfg, loaded) -> dict:
     """Pairs / frames per split for one data configuration, from already-read sequences."""
     from softennet.data.pairs import SPLITS, PairDataset
-    from softennet.errors import DataError
-
     seqs, layout, manifest, _ = loaded
     counts = {}
     for split in SPLITS:  # the train split raises when it has no pairs
@@ -161,7 +158,5 @@ def preflight(specs, variants: Optional[list] = None, log: Optional[Callable[[st
     if unset:
         raise UserError("\n".join(unset[:10]) + (f"\n... and {len(unset) - 10} more" if len(unset) > 10 else ""))
     if variants is None:
-        from softennet.sweep.spec import unique_variants
-
         variants = unique_variants(specs)
     return check_data(variants, log)

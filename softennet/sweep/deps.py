@@ -20,7 +20,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Optional, Union
 
-from softennet.config import config_hash
+from softennet.config import config_diff, config_hash
+from softennet.sweep.errors import SweepError
+from softennet.sweep.state import RunState
 
 WAIT = "wait"  # gate(): the dependency is still queued or training
 
@@ -35,12 +37,6 @@ def dependency_id(v) -> Optional[str]:
 # expansion
 
 
-def _error(message: str):
-    from softennet.sweep.spec import SweepError
-
-    return SweepError(message)
-
-
 def _edges(variants: list, path: Path) -> dict[str, str]:
     """label -> the label it takes its labels from; unknown labels raise."""
     labels = list(dict.fromkeys(v.label for v in variants))
@@ -50,7 +46,7 @@ def _edges(variants: list, path: Path) -> dict[str, str]:
         if lumen is None:
             continue
         if lumen.from_ not in labels:
-            raise _error(f"{path}: {v.label}: data.lumen_labels.from: {lumen.from_!r} is not a label of this sweep "
+            raise SweepError(f"{path}: {v.label}: data.lumen_labels.from: {lumen.from_!r} is not a label of this sweep "
                          f"(labels: {', '.join(labels)})")
         edges[v.label] = lumen.from_
     return edges
@@ -65,7 +61,7 @@ def _order(edges: dict[str, str], path: Path) -> list[str]:
             nxt = edges[chain[-1]]
             if nxt in chain:
                 cycle = chain[chain.index(nxt):] + [nxt]
-                raise _error(f"{path}: data.lumen_labels.from: a cycle of dependencies: {' -> '.join(cycle)} "
+                raise SweepError(f"{path}: data.lumen_labels.from: a cycle of dependencies: {' -> '.join(cycle)} "
                              "(each variant must take its labels from one that does not depend on it)")
             chain.append(nxt)
         order.extend(label for label in reversed(chain) if label in edges and label not in order)
@@ -76,11 +72,11 @@ def _dependency_of(v, candidates: list, path: Path):
     same_seed = [d for d in candidates if d.seed == v.seed]
     found = same_seed or (candidates if len(candidates) == 1 else [])
     if len(found) != 1:
-        raise _error(f"{path}: {v.label}: data.lumen_labels.from: no single run of {candidates[0].label!r} "
+        raise SweepError(f"{path}: {v.label}: data.lumen_labels.from: no single run of {candidates[0].label!r} "
                      f"with seed {v.seed} (seeds: {sorted(d.seed for d in candidates)})")
     dep = found[0]
     if "depth" not in dep.config.model.tasks:
-        raise _error(f"{path}: {v.label}: data.lumen_labels.from: {dep.label!r} has no depth task "
+        raise SweepError(f"{path}: {v.label}: data.lumen_labels.from: {dep.label!r} has no depth task "
                      f"(model.tasks {dep.config.model.tasks}): pseudo-labels come from predicted depth")
     return dep
 
@@ -88,8 +84,6 @@ def _dependency_of(v, candidates: list, path: Path):
 def resolve_dependencies(variants: list, base_cfg, path: Union[str, Path]) -> None:
     """Resolve every ``data.lumen_labels.from`` of ``variants`` (one sweep's) in place: set
     ``data.lumen_labels.run`` to the dependency's id, then the dependent's ``id`` and ``overrides``."""
-    from softennet.sweep.spec import config_diff
-
     path = Path(path)
     order = _order(_edges(variants, path), path)
     by_label: dict[str, list] = {}
@@ -121,8 +115,6 @@ def describe(v, names: dict[str, str]) -> str:
 def gate(v, store, active: set, names: dict[str, str]) -> Optional[str]:
     """Whether ``v`` may start: None (no dependency, or it is done), :data:`WAIT` (it is queued or in
     flight in this scheduler, ``active``, or trained by another process), else why ``v`` is blocked."""
-    from softennet.sweep.state import RunState
-
     dep = dependency_id(v)
     if dep is None:
         return None
@@ -141,13 +133,10 @@ def gate(v, store, active: set, names: dict[str, str]) -> Optional[str]:
 def record_blocked(store, rid: str, reason: str) -> bool:
     """Record in ``status.json`` that run ``rid`` is blocked (state ``blocked``, ``error`` the
     reason). False when another live process holds the run (nothing recorded)."""
-    from softennet.sweep.state import RunState
-    from softennet.sweep.worker import update_unfinished_status
-
     def blocked(status) -> None:
         status.state, status.lease, status.error, status.traceback = RunState.BLOCKED, None, reason, None
 
-    return update_unfinished_status(store, rid, blocked)
+    return store.update_unfinished_status(rid, blocked)
 
 
 def task_config(config: dict, store) -> dict:

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
 
+from softennet.eval_data import evaluate_on, read_eval_metrics
 from softennet.sweep.spec import SweepSpec
 from softennet.sweep.state import RunState
 
@@ -41,8 +42,6 @@ def _usable(spec: SweepSpec, i: int, entry) -> Optional[str]:
 def run_eval_on(specs: list[SweepSpec], store, log: Optional[Callable[[str], None]] = None,
                 device: Optional[str] = None) -> EvalOnSummary:
     """Evaluate every done run of ``specs`` on their ``eval_on`` datasets it lacks (module docstring)."""
-    from softennet.eval_data import evaluate_on, read_eval_metrics
-
     log = log or (lambda msg: None)
     summary = EvalOnSummary()
     done: set = set()  # (run id, EvalTarget) pairs seen

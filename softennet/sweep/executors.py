@@ -33,7 +33,7 @@ from typing import Optional, Protocol, runtime_checkable
 
 from softennet.errors import UserError
 from softennet.registry import EXECUTORS
-from softennet.sweep.lease import pid_start_time
+from softennet.sweep.lease import pid_alive, pid_start_time
 from softennet.sweep.state import Outcome
 from softennet.sweep.worker import ProgressHook, Task, TaskResult, run_task
 
@@ -122,7 +122,6 @@ def _die_with_sweep(sweep_pid: int, sweep_start: Optional[str], interval: float 
     sweep's pid (and start time, against pid reuse)."""
     import threading
 
-    from softennet.sweep.lease import pid_alive
 
     try:
         import ctypes

@@ -67,18 +67,17 @@ from typing import Annotated, Any, Literal, Optional, Union
 import yaml
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from softennet.config import (Config, ConfigError, DatasetName, RankingMode, apply_overrides, check_key, config_hash,
-                              flatten, load_raw, to_dict, validate)
-from softennet.errors import UserError
+from softennet.config import (Config, ConfigError, DatasetName, RankingMode, apply_overrides, check_key, config_diff,
+                              config_hash, load_raw, validate)
+from softennet.eval_data import EvalTarget
 from softennet.metric_registry import DEFAULT_METRIC, MetricError, check_name, get_metric, resolve_mode
 from softennet.sweep.deps import resolve_dependencies
+from softennet.sweep.errors import SweepError
+from softennet.sweep.lease import DEFAULT_TIMEOUT_S
+from softennet.sweep.store import RunStore
 
 REFERENCE_TABLES = Path(__file__).resolve().parent.parent / "reference" / "paper_tables.yaml"
 MetricName = Annotated[str, AfterValidator(check_name)]  # a name of softennet.metric_registry
-
-
-class SweepError(UserError, ValueError):
-    """A sweep spec that cannot be used; the message names the file, the key path and the expectation."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -130,8 +129,6 @@ class EvalOnSpec(_Strict):
 
     def target(self):
         """The :class:`softennet.eval_data.EvalTarget` (needs ``root``)."""
-        from softennet.eval_data import EvalTarget
-
         return EvalTarget(self.dataset, str(self.root), self.split,
                           tuple(self.sequences) if self.sequences is not None else None)
 
@@ -372,13 +369,6 @@ def _axis_rows(grid: Optional[dict], zip_: Optional[dict], source: str, where: s
     zip_rows = [dict(zip(zip_, values)) for values in zip(*zip_.values())] if zip_ else [{}]
     grid_rows = [dict(zip(grid, combo)) for combo in itertools.product(*grid.values())] if grid else [{}]
     return [{**z, **g} for z in zip_rows for g in grid_rows]
-
-
-def config_diff(base: Config, cfg: Config) -> dict[str, Any]:
-    """Dotted keys whose resolved value in ``cfg`` differs from ``base`` (``cfg``'s values; a
-    section unset in ``base`` and set in ``cfg`` gives its keys, not the section's ``None``)."""
-    a, b = flatten(to_dict(base)), flatten(to_dict(cfg))
-    return {k: b[k] for k in sorted(b) if a.get(k, object()) != b[k]}
 
 
 def _pydantic_error(exc: ValidationError, source: str) -> SweepError:
@@ -682,6 +672,14 @@ def store_root(specs: list[SweepSpec], explicit: Union[str, Path, None] = None) 
     return roots.pop()
 
 
+
+def store_for(specs: list[SweepSpec], root: Union[str, Path, None] = None,
+              lease_timeout: float = DEFAULT_TIMEOUT_S) -> RunStore:
+    """The run store of these sweeps: ``root`` when given (``--store``, relative to the working
+    folder), else the one folder their ``store:`` keys name (each relative to its spec file); a
+    :class:`SweepError` when they name different ones (:func:`store_root`)."""
+    return RunStore(store_root(specs, root), lease_timeout=lease_timeout)
+
 def _label_matches(pattern: str, labels: list[str]) -> list[str]:
     return [lb for lb in labels if lb == pattern or fnmatch.fnmatchcase(lb, pattern)]
 
@@ -745,5 +743,5 @@ def with_data_root(specs: list[SweepSpec], root: Union[str, Path]) -> None:
 
 __all__ = ["SweepSpec", "SweepOptions", "Variant", "SweepError", "SelectSpec", "ReportSpec", "ResourcesSpec", "Claim",
            "ClaimSpec", "EvalOnSpec", "check_claims", "load_sweep", "load_sweeps", "parse_sweep_file", "expand_rows",
-           "SweepRow", "spec_hash", "unique_variants", "with_data_root", "config_diff", "store_path", "store_root",
+           "SweepRow", "spec_hash", "unique_variants", "with_data_root", "config_diff", "store_path", "store_root", "store_for",
            "only_labels"]

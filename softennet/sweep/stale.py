@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional, Union
 
+from softennet.config import ConfigError, DataConfig
 from softennet.errors import DataError
 from softennet.fingerprint import code_digest, data_fingerprint, read_run_fingerprint
 from softennet.runfiles import read_json
@@ -59,7 +60,6 @@ def _data_config(data):
     ``config.yaml`` written by older code: its data is then not compared)."""
     if data is None or not isinstance(data, dict):
         return data
-    from softennet.config import ConfigError, DataConfig
 
     try:
         return DataConfig.model_validate(data)

@@ -31,7 +31,7 @@ import shutil
 import time
 import uuid
 from pathlib import Path
-from typing import Iterable, Iterator, Optional, Union
+from typing import Callable, Iterable, Iterator, Optional, Union
 
 from softennet.errors import UserError
 from softennet.runfiles import atomic_write_json, read_json
@@ -48,6 +48,24 @@ class RunStore:
     def __init__(self, root: Union[str, Path], lease_timeout: float = DEFAULT_TIMEOUT_S):
         self.root = Path(root)
         self.lease_timeout = lease_timeout
+
+    # -- status updates ----------------------------------------------------------------------
+    def update_unfinished_status(self, id: str, change: Callable[[RunStatus], None]) -> bool:
+        """Under the run's lease (taken when free or stale), apply ``change`` to the ``status.json``
+        of run ``id`` and write it, unless the run is done meanwhile. False when another live
+        process holds the run (nothing recorded)."""
+        lease = self.claim(id)
+        if lease is None:
+            return False
+        try:
+            if self.metrics(id) is None:
+                status = self.read_status(id)
+                change(status)
+                status.id = id
+                self.write_status(id, status)
+            return True
+        finally:
+            lease.release()
 
     # -- reading -----------------------------------------------------------------------------
     def run_dir(self, id: str) -> Path:
@@ -192,15 +210,6 @@ class RunStore:
         if trash.is_dir():
             for entry in trash.iterdir():
                 shutil.rmtree(entry, ignore_errors=True)
-
-
-def store_for(specs, root: Union[str, Path, None] = None, lease_timeout: float = DEFAULT_TIMEOUT_S) -> RunStore:
-    """The run store of these sweeps: ``root`` when given (``--store``, relative to the working
-    folder), else the one folder their ``store:`` keys name (each relative to its spec file); a
-    :class:`UserError` when they name different ones (:func:`softennet.sweep.spec.store_root`)."""
-    from softennet.sweep.spec import store_root
-
-    return RunStore(store_root(specs, root), lease_timeout=lease_timeout)
 
 
 def now_iso() -> str:

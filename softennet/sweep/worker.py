@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
+from softennet.config import validate
 from softennet.runfiles import atomic_write_json, exchange_dirs
 from softennet.sweep.lease import LEASE_NAME, Lease, hostname
 from softennet.sweep.marker import check_marker
@@ -119,7 +120,6 @@ def _open_attempt(store: RunStore, rid: str, lease: Lease) -> tuple[RunStatus, A
 
 
 def _train(task: Task, run_dir: Path, lease: Lease, on_progress: Optional[ProgressHook], progress_dir: Path) -> dict:
-    from softennet.config import validate
     from softennet.train import train
 
     cfg = validate(task.config, f"run {task.id}")
@@ -221,24 +221,6 @@ def run_task(task: Task, on_progress: Optional[ProgressHook] = None) -> TaskResu
         lease.release()
 
 
-def update_unfinished_status(store: RunStore, rid: str, change: Callable[[RunStatus], None]) -> bool:
-    """Under the run's lease (taken when free or stale), apply ``change`` to the ``status.json`` of
-    run ``rid`` and write it, unless the run is done meanwhile. False when another live process
-    holds the run (nothing recorded)."""
-    lease = store.claim(rid)
-    if lease is None:
-        return False
-    try:
-        if store.metrics(rid) is None:
-            status = store.read_status(rid)
-            change(status)
-            status.id = rid
-            store.write_status(rid, status)
-        return True
-    finally:
-        lease.release()
-
-
 def record_crash(store: RunStore, rid: str, error: str, what: str = "worker crashed") -> bool:
     """Record a worker that died without reporting (killed, segfault), or a task that could not
     reach the store (``what`` says which, in log.txt): take its stale lease, mark the attempt
@@ -248,7 +230,7 @@ def record_crash(store: RunStore, rid: str, error: str, what: str = "worker cras
         status.error, status.traceback = error, None
         _log(store.run_dir(rid), f"{what}: {error}")
 
-    return update_unfinished_status(store, rid, crashed)
+    return store.update_unfinished_status(rid, crashed)
 
 
 def repair_done(store: RunStore, rid: str) -> bool:

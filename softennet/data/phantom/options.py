@@ -14,8 +14,8 @@ from softennet.errors import UserError
 
 # Bumped whenever the renderer's output for the same options changes (invalidates caches).
 RENDER_VERSION = 2
-CAMERAS = ("pinhole", "double_sphere")
-DEFAULT_FOV = {"pinhole": 90.0, "double_sphere": 120.0}
+DEFAULT_FOV = {"pinhole": 90.0, "double_sphere": 120.0}  # per camera model the phantom renders
+CAMERAS = tuple(DEFAULT_FOV)  # of softennet.registry.CAMERAS (tests/test_registry.py)
 
 
 class PhantomOptionsError(UserError, ValueError):

@@ -34,10 +34,10 @@ import numpy as np
 import torch
 
 from softennet import __version__
-from softennet.data.phantom import colon as _colon
-from softennet.data.phantom import march, raycast, shading, texture
+from softennet.bars import progress_bar
 from softennet.data import images
-from softennet.data.phantom.options import (RENDER_VERSION, PhantomOptions, camera_vector, options_hash,
+from softennet.data.phantom import colon as _colon, march, raycast, shading, texture
+from softennet.data.phantom.options import (PhantomOptions, RENDER_VERSION, camera_vector, options_hash,
                                             sequence_name, splits)
 from softennet.data.phantom.trajectory import make_trajectory
 from softennet.errors import DataError, UserError
@@ -263,8 +263,6 @@ def _fmt_rows(rows: np.ndarray, digits: int) -> str:
 
 def _progress(enabled: bool):
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
-    from softennet.bars import progress_bar
-
     return progress_bar(TextColumn("[bold]phantom[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
                         TimeRemainingColumn(), disable=not enabled, transient=False)
 
