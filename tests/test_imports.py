@@ -143,3 +143,27 @@ def test_function_level_imports_only_keep_heavy_libraries_lazy_or_say_why():
                    and not imp.commented and not imp.source.startswith(LAZY_BY_DESIGN)]
     assert not unexplained, ("function-level imports of light modules (make them module-level, or say in a "
                              "comment why they are lazy):\n  " + "\n  ".join(unexplained))
+
+
+def documented_layers() -> list[list[str]]:
+    """The layers of docs/INTERFACES.md's "Dependency order" line, first to last."""
+    text = (PACKAGE.parent / "docs" / "INTERFACES.md").read_text()
+    start = text.index("checks this line):\n", text.index("Dependency order")) + len("checks this line):\n")
+    line = text[start:text.index(".\n", start)].replace("\n", " ")
+    return [[part.strip() for part in layer.split(",")] for layer in line.split("<-")]
+
+
+def test_the_documented_dependency_order_is_the_import_graph():
+    layers = documented_layers()
+    layer_of = {part: i for i, layer in enumerate(layers) for part in layer}
+    parts = {imp.source.split(".")[1] for imp in package_imports() if "." in imp.source}
+    assert layers[0][0] == "errors" and layers[-1] == ["commands", "cli"]
+    assert parts - {"errors"} <= set(layer_of), f"parts missing from the line: {sorted(parts - set(layer_of))}"
+    backwards = []
+    for imp in package_imports():
+        if not imp.target.startswith("softennet.") or "." not in imp.source:
+            continue
+        a, b = imp.source.split(".")[1], imp.target.split(".")[1]
+        if a != b and a != "cli" and layer_of[b] >= layer_of[a]:
+            backwards.append(f"{imp.source} line {imp.line} imports {imp.target} ({b} is not in a layer before {a}'s)")
+    assert not backwards, "docs/INTERFACES.md's dependency order is wrong:\n  " + "\n  ".join(backwards)
