@@ -21,6 +21,7 @@ import numpy as np
 from softennet.metric_registry import CENTRE_ERROR, GRAPH_ACCURACY, GRAPH_FIGURES, LUMEN_COUNTS, METRICS
 from softennet.metrics import depth_metrics, lumen_count_values, valid_depth
 from softennet.onnxrt import make_session
+from softennet.predict import lumen_centre
 from softennet.reductions import split_value
 
 ACCURACY_KEYS = GRAPH_FIGURES
@@ -46,8 +47,6 @@ class _Tally:
                 self.columns[k].append(m[k])
 
     def add_lumen(self, prob: np.ndarray, labels: np.ndarray) -> None:
-        from softennet.predict import lumen_centre  # predict is the CLI's torch-free module; loaded on use
-
         self.saw_lumen = True
         pred = prob.argmax(0)
         for name, count in lumen_count_values(pred[None], labels[None]).items():
