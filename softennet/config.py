@@ -172,7 +172,8 @@ class DataConfig(_Strict):
             for key in ("frame_range", "camera"):
                 if getattr(self, key) is not None:
                     users = ", ".join(DATASETS.with_fact("user_camera"))
-                    raise ValueError(f"{key}: only for dataset {users} ({self.dataset} brings its own frames and camera)")
+                    raise ValueError(f"{key}: only for dataset {users} "
+                                     f"({self.dataset} brings its own frames and camera)")
         if self.frame_range is not None:
             start, stop = self.frame_range
             if start < 0 or (stop is not None and stop <= start):

@@ -11,7 +11,8 @@
   :data:`softennet.metric_registry.FRAME_COLUMNS`), :class:`FrameValues` collects them (one row per
   frame) and reduces them to the split's metrics as :data:`softennet.metric_registry.METRICS` says
   (:func:`softennet.reductions.split_value`: depth metrics averaged over frames, IoU over all
-  labelled pixels, ``scale_median`` / ``scale_std`` of the median-scaling ratios), :func:`evaluate_frames` drives the loop and progress,
+  labelled pixels, ``scale_median`` / ``scale_std`` of the median-scaling ratios),
+  :func:`evaluate_frames` drives the loop and progress,
   :func:`frame_table_rows` names each frame by its sequence and frame index (the rows of a run's
   ``metrics_frames.csv``, :mod:`softennet.frames_csv`).
 """

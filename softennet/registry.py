@@ -142,7 +142,8 @@ DATASETS.register("phantom", "softennet.data.readers:read_phantom", detect="soft
                   detect_rank=0, renders=True, title="phantom",
                   description="embedded phantom (procedural colon rendered by softennet, not UCL 2019)")
 DATASETS.register("ucl2019", "softennet.data.readers:read_ucl2019", detect="softennet.data.readers:is_ucl2019",
-                  detect_rank=2, title="UCL 2019", description="UCL 2019 synthetic colon (Rau et al. 2019), SoftEnNet split")
+                  detect_rank=2, title="UCL 2019",
+                  description="UCL 2019 synthetic colon (Rau et al. 2019), SoftEnNet split")
 DATASETS.register("simcol3d", "softennet.data.readers:read_simcol3d", detect="softennet.data.readers:is_simcol3d",
                   detect_rank=1, readable=("phantom",), title="SimCol3D", description="SimCol3D (UCL, EndoVis 2022)")
 DATASETS.register("frames", "softennet.data.readers:read_frames", detect="softennet.data.readers:is_frames",

@@ -582,7 +582,8 @@ def is_phantom(root: Path) -> bool:
 
 def is_simcol3d(root: Path) -> bool:
     """SimCol3D: a ``Frames_<name>`` folder (here or below) holding ``FrameBuffer_NNNN.png``."""
-    return root.is_dir() and any(d.is_dir() and d.name.startswith("Frames_") and any(_FRAME.match(p.name) for p in d.iterdir())
+    return root.is_dir() and any(d.is_dir() and d.name.startswith("Frames_")
+                                 and any(_FRAME.match(p.name) for p in d.iterdir())
                                  for d in [root, *root.rglob("Frames_*")])
 
 

@@ -743,5 +743,5 @@ def with_data_root(specs: list[SweepSpec], root: Union[str, Path]) -> None:
 
 __all__ = ["SweepSpec", "SweepOptions", "Variant", "SweepError", "SelectSpec", "ReportSpec", "ResourcesSpec", "Claim",
            "ClaimSpec", "EvalOnSpec", "check_claims", "load_sweep", "load_sweeps", "parse_sweep_file", "expand_rows",
-           "SweepRow", "spec_hash", "unique_variants", "with_data_root", "config_diff", "store_path", "store_root", "store_for",
-           "only_labels"]
+           "SweepRow", "spec_hash", "unique_variants", "with_data_root", "config_diff", "store_path", "store_root",
+           "store_for", "only_labels"]
