@@ -12,17 +12,31 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import typing
 from pathlib import Path
-from typing import Any, Literal, Optional, Union
+from typing import Annotated, Any, Literal, Optional, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
-
-PRESET_DIR = Path(__file__).with_name("presets")
-
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from softennet.errors import UserError
-from softennet.metric_registry import DEFAULT_METRIC, METRICS, default_metric, get_metric, resolve_mode
+from softennet.metric_registry import DEFAULT_METRIC, DIRECTIONS, METRICS, default_metric, get_metric, resolve_mode
+from softennet.registry import CAMERAS, DATASETS, NO_PATHWAY, pathway_kinds
+
+PRESET_DIR = Path(__file__).with_name("presets")
+# names of softennet.registry's extension points, checked against the registry when validated
+DatasetName = Annotated[str, AfterValidator(DATASETS.validator("data.dataset"))]
+CameraModel = Annotated[str, AfterValidator(CAMERAS.validator("camera"))]
+
+
+def _pathway_kind(name: str) -> str:
+    if name not in pathway_kinds():
+        raise ValueError(f"unknown pathway kind {name!r}: expected one of {', '.join(pathway_kinds())}")
+    return name
+
+
+PathwayKind = Annotated[str, AfterValidator(_pathway_kind)]
+RankingMode = Literal[DIRECTIONS]  # "min" | "max", softennet.metric_registry.DIRECTIONS
 
 
 class ConfigError(UserError, ValueError):
@@ -40,7 +54,7 @@ class PhantomConfig(_Strict):
     sequences: int = 9  # one per material x lighting by default (3 x 3)
     frames: int = 60
     size: int = 64
-    camera: Literal["pinhole", "double_sphere"] = "pinhole"
+    camera: CameraModel = "pinhole"
     fov_deg: float = 90.0
     xi: float = 0.4  # double-sphere parameters, used only with camera == double_sphere
     ds_alpha: float = 0.55
@@ -55,7 +69,7 @@ class CameraConfig(_Strict):
     the frames as well, both must give the same fx, fy, cx, cy (the model and xi, alpha come from here).
     """
 
-    model: Literal["pinhole", "double_sphere"] = "pinhole"
+    model: CameraModel = "pinhole"
     fx: float
     fy: float
     cx: float
@@ -67,13 +81,15 @@ class CameraConfig(_Strict):
     def _check(self) -> "CameraConfig":
         if not (self.fx > 0 and self.fy > 0):
             raise ValueError(f"fx, fy: focal lengths must be positive, got {self.fx}, {self.fy}")
-        if self.model == "double_sphere":
+        params = CAMERAS.get(self.model).fact("params")
+        if params:
             if self.xi is None or self.alpha is None:
-                raise ValueError("xi, alpha: required for model double_sphere")
+                raise ValueError(f"xi, alpha: required for model {self.model}")
             if not -1.0 < self.xi < 1.0 or not 0.0 <= self.alpha < 1.0:
                 raise ValueError(f"xi, alpha: need -1 < xi < 1 and 0 <= alpha < 1, got {self.xi}, {self.alpha}")
         elif self.xi or self.alpha:
-            raise ValueError("xi, alpha: only for model double_sphere (a pinhole camera has none)")
+            users = ", ".join(e.name for e in CAMERAS if e.fact("params"))
+            raise ValueError(f"xi, alpha: only for model {users} (a {self.model} camera has none)")
         return self
 
     def vector(self) -> list[float]:
@@ -114,7 +130,7 @@ class LumenLabelsConfig(_Strict):
 
 
 class DataConfig(_Strict):
-    dataset: Literal["phantom", "ucl2019", "simcol3d", "frames"] = "phantom"
+    dataset: DatasetName = "phantom"  # a name of softennet.registry.DATASETS
     root: Optional[str] = None  # data folder; for the phantom: None renders into the cache
     # cache root of rendered phantoms and, under video/, decoded video frames
     # (default: $SOFTENNET_CACHE or ~/.cache/softennet/phantom)
@@ -152,9 +168,12 @@ class DataConfig(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> "DataConfig":
-        for key in ("frame_range", "camera"):
-            if getattr(self, key) is not None and self.dataset != "frames":
-                raise ValueError(f"{key}: only for dataset frames ({self.dataset} brings its own frames and camera)")
+        if not DATASETS.get(self.dataset).fact("user_camera"):
+            for key in ("frame_range", "camera"):
+                if getattr(self, key) is not None:
+                    users = ", ".join(DATASETS.with_fact("user_camera"))
+                    raise ValueError(f"{key}: only for dataset {users} "
+                                     f"({self.dataset} brings its own frames and camera)")
         if self.frame_range is not None:
             start, stop = self.frame_range
             if start < 0 or (stop is not None and stop <= start):
@@ -164,7 +183,7 @@ class DataConfig(_Strict):
 
 class ModelConfig(_Strict):
     tasks: list[Literal["depth", "lumen"]] = Field(default_factory=lambda: ["depth", "lumen"])
-    pathway: Literal["none", "conv", "pac"] = "pac"
+    pathway: PathwayKind = "pac"  # NO_PATHWAY or a name of softennet.registry.PATHWAYS
     pathway_levels: list[int] = Field(default_factory=lambda: [0, 1, 2, 3, 4])  # decoder levels, 4 = coarsest
     pathway_directions: list[Literal["lumen_to_depth", "depth_to_lumen"]] = Field(
         default_factory=lambda: ["lumen_to_depth", "depth_to_lumen"])
@@ -186,8 +205,8 @@ class ModelConfig(_Strict):
             raise ValueError("tasks: at least one of depth, lumen")
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks: duplicates in {self.tasks}")
-        if self.pathway != "none" and set(self.tasks) != {"depth", "lumen"}:
-            raise ValueError("pathway: pathways need both tasks (set pathway: none for a baseline)")
+        if self.pathway != NO_PATHWAY and set(self.tasks) != {"depth", "lumen"}:
+            raise ValueError(f"pathway: pathways need both tasks (set pathway: {NO_PATHWAY} for a baseline)")
         bad = [lvl for lvl in self.pathway_levels if lvl not in range(5)]
         if bad:
             raise ValueError(f"pathway_levels: levels must be in 0..4, got {bad}")
@@ -307,7 +326,7 @@ class EvalConfig(_Strict):
     # otherwise picks an early epoch, before a two-task run's second head has learned)
     best_metric: str = DEFAULT_METRIC
     # min or max; unset: the metric's direction ("min" with best_metric "last", where it is unused)
-    best_mode: Optional[Literal["min", "max"]] = None
+    best_mode: Optional[RankingMode] = None
     batch_size: int = 8
 
     @field_validator("best_metric")
@@ -391,7 +410,7 @@ def _expected(err: dict) -> str:
     kind = err.get("type", "")
     if kind == "extra_forbidden":
         return "unknown key"
-    return err.get("msg", kind)
+    return err.get("msg", kind).removeprefix("Value error, ")  # pydantic's prefix of a validator's own message
 
 
 def validate(data: dict, source: str = "<config>") -> Config:
@@ -498,10 +517,15 @@ def flatten(data: dict, prefix: str = "") -> dict[str, Any]:
         else:
             out[dotted] = value
     return out
+def config_diff(base: "Config", cfg: "Config") -> dict[str, Any]:
+    """Dotted keys whose resolved value in ``cfg`` differs from ``base`` (``cfg``'s values; a
+    section unset in ``base`` and set in ``cfg`` gives its keys, not the section's ``None``)."""
+    a, b = flatten(to_dict(base)), flatten(to_dict(cfg))
+    return {k: b[k] for k in sorted(b) if a.get(k, object()) != b[k]}
+
+
 def _submodel(annotation) -> Optional[type]:
     """The pydantic model a field holds (also through ``Optional[...]``), or None for a value."""
-    import typing
-
     for candidate in (annotation, *typing.get_args(annotation)):
         if isinstance(candidate, type) and issubclass(candidate, BaseModel):
             return candidate
