@@ -14,7 +14,7 @@ but not reached as attributes (``softennet.report.build``, or ``mock.patch("soft
 import sys
 import types
 
-__version__ = "0.1.0"
+from softennet.version import __version__  # noqa: F401 (the package's version)
 
 API = ("runs", "frames", "claims", "plan", "run_sweeps", "report", "export", "load_model", "export_mlflow")
 _SHADOWED = ("report", "export")  # API functions named like submodules of the package

@@ -21,12 +21,21 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable, Optional, Sequence, Union
 
 from softennet.errors import UserError
+from softennet.export import export_selected
+from softennet.frames_csv import TABLE_COLUMNS, frames_file_name, read_frame_rows
+from softennet.mlflow_export import export_runs
+from softennet.sweep.options import parse_seeds, parse_set
+from softennet.sweep.plan_rows import plan_rows
+from softennet.sweep.run_table import label_of, run_records
+from softennet.sweep.runs_view import read_config, resolve
+from softennet.sweep.scheduler import plan_runs
+from softennet.sweep.session import run_session, split_rerun
+from softennet.sweep.spec import SweepOptions, SweepSpec, load_sweeps, store_for, with_data_root
+from softennet.sweep.store import DEFAULT_ROOT, RunStore
 
 if TYPE_CHECKING:  # pragma: no cover
     import pandas
 
-    from softennet.sweep.spec import SweepOptions, SweepSpec
-    from softennet.sweep.store import RunStore
 
 PathLike = Union[str, os.PathLike]
 RUN_KEYS = ("id", "sweep", "label", "seed")  # the columns frames() puts before each run's rows
@@ -35,16 +44,12 @@ RUN_KEYS = ("id", "sweep", "label", "seed")  # the columns frames() puts before 
 class ApiError(UserError, ValueError):
     """A selection or an argument of the API that names nothing (the message lists what exists)."""
 
-
 # ---------------------------------------------------------------------------------------------
 # selection: the command line's rules
 
 
 def _options(overrides=None, only=None, seeds=None) -> "SweepOptions":
     """The :class:`~softennet.sweep.spec.SweepOptions` of ``set``/``only``/``seeds`` (see the module doc)."""
-    from softennet.commands.sweep import parse_seeds, parse_set
-    from softennet.sweep.spec import SweepOptions
-
     if overrides is None or isinstance(overrides, dict):
         parsed = dict(overrides or {})
     else:
@@ -97,9 +102,6 @@ def _select(items: Sequence, store: Optional[PathLike], options: "SweepOptions",
             need_specs: bool = False, what: str = "runs") -> tuple[list["SweepSpec"], "RunStore"]:
     """The sweeps (with ``options`` applied) and the run store a selection names. Without sweep
     files: every run of the store (``store``, a folder among ``items``, else ``runs/``), which must exist."""
-    from softennet.sweep.spec import load_sweeps
-    from softennet.sweep.store import DEFAULT_ROOT, RunStore, store_for
-
     spec_paths, root = _sources(items, store)
     if spec_paths:
         specs = load_sweeps(spec_paths, options)
@@ -142,8 +144,6 @@ def runs(*specs_or_store: PathLike, store: Optional[PathLike] = None, set=None, 
     label, display, seed, state, stale, wall time, precision, code digest, ..., every test metric,
     the resolved configuration as dotted columns such as ``alpha.value``). ``stale``: True keeps the
     stale runs only, False the others; ``columns``: keep only these. No torch."""
-    from softennet.sweep.run_table import run_records
-
     specs, run_store = _select(specs_or_store, store, _options(set, only, seeds))
     records, names = run_records(run_store, specs)
     df = _frame(records, names)
@@ -158,10 +158,6 @@ def _run_ref(ref, store: Optional[PathLike]) -> dict:
     """``{"id", "sweep", "label", "seed", "run_dir", "state"}`` of one run named by a row of
     :func:`runs` (a Series or mapping with ``id`` and ``run_dir``), a run folder, or an id, id prefix
     or ``SWEEP:LABEL[@SEED]`` of ``store`` (default ``runs/``)."""
-    from softennet.sweep.run_table import label_of
-    from softennet.sweep.runs_view import read_config, resolve
-    from softennet.sweep.store import DEFAULT_ROOT, RunStore
-
     if hasattr(ref, "iterrows"):  # a DataFrame: of one run
         if len(ref) != 1:
             raise ApiError(f"run: a DataFrame of {len(ref)} rows: expected one run (a row, such as df.iloc[0])")
@@ -211,7 +207,7 @@ def frames(run_or_runs, *, store: Optional[PathLike] = None, split: str = "test"
     :class:`~softennet.report.run_frames.MissingFramesWarning`. No torch."""
     import pandas as pd
 
-    from softennet.frames_csv import TABLE_COLUMNS, frames_file_name, read_frame_rows
+    # the report layer's statistics import scipy and statsmodels: loaded only when frames() runs
     from softennet.report.run_frames import MissingFramesWarning
 
     name = frames_file_name(split, checkpoint)
@@ -268,10 +264,6 @@ def plan(*specs: PathLike, store: Optional[PathLike] = None, set=None, only=None
     """``softennet sweep plan``'s rows (one per distinct run: id, label, display, seed, state,
     stale, overrides, the ``sweep:label`` names, dependency), plus ``will_train``: whether
     :func:`run_sweeps` with this ``rerun`` (stale | failed | all) would train it. Trains nothing."""
-    from softennet.commands.sweep import plan_rows
-    from softennet.sweep.scheduler import plan_runs
-    from softennet.sweep.session import split_rerun
-
     chosen, run_store = _select(specs, store, _options(set, only, seeds), need_specs=True, what="plan")
     rows = plan_rows(chosen, run_store)
     queued = {v.id for v in plan_runs(chosen, run_store, rerun=split_rerun(rerun)).queue}
@@ -291,10 +283,6 @@ def run_sweeps(*specs: PathLike, store: Optional[PathLike] = None, set=None, onl
     (their final states and metrics) with ``outcome``: what this call did with each run;
     ``attrs["summary"]``: the scheduler's summary. A failed run is a row with state ``failed`` and
     its ``error``, not an exception; Ctrl-C raises KeyboardInterrupt (rerun to resume)."""
-    from softennet.sweep.run_table import run_records
-    from softennet.sweep.session import run_session, split_rerun
-    from softennet.sweep.spec import with_data_root
-
     chosen, run_store = _select(specs, store, _options(set, only, seeds), need_specs=True, what="run_sweeps")
     if data_root is not None:
         with_data_root(chosen, data_root)
@@ -338,8 +326,6 @@ def export(*specs: PathLike, out: PathLike, run=None, metric: Optional[str] = No
     ``out``/model.onnx with its parity check and model card (``options``: the keywords of
     :func:`softennet.export.export_run`, e.g. ``precision="int8"``, ``latency_repeats=0``).
     Returns the model card (``card["verified"]``)."""
-    from softennet.export import export_selected
-
     spec_paths, root = _sources(specs, store)
     run_dir = Path(_run_ref(run, store)["run_dir"]) if run is not None else None
     opts = _options(set, None, seeds)
@@ -366,9 +352,6 @@ def export_mlflow(*specs_or_store: PathLike, to: PathLike, store: Optional[PathL
     (:mod:`softennet.mlflow_export`). Returns the counts ``{"created", "updated", "replaced",
     "unchanged", "skipped"}`` and the ``tracking_uri``/``experiment_id``. Needs ``mlflow``
     (``pip install 'softennet[mlflow]'``)."""
-    from softennet.mlflow_export import export_runs
-    from softennet.sweep.run_table import run_records
-
     chosen, run_store = _select(specs_or_store, store, _options(set, only, seeds), what="export_mlflow")
     records, _ = run_records(run_store, chosen)
     return export_runs(records, to, experiment=experiment, log=_say(quiet))

@@ -9,7 +9,7 @@ import argparse
 import importlib
 import sys
 
-from softennet import __version__
+from softennet.version import __version__
 
 # every name here must be a module of softennet/commands/: a missing one is an error, never skipped,
 # so a typo cannot silently hide a command (tests/test_cli.py imports each one)

@@ -32,7 +32,7 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
-from softennet import __version__
+from softennet.version import __version__
 from softennet.errors import UserError
 from softennet.int8 import CALIBRATION_FRAMES, INT8_FILE, accept, calibration_frames, quantize_int8
 from softennet.metric_registry import GRAPH_FIGURES

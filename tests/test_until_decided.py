@@ -10,7 +10,7 @@ from scipy import stats as scipy_stats
 from softennet.errors import UserError
 from softennet.report import sequential as Q
 from softennet.report.seed_stats import judge_family, paired_t, tost_p
-from softennet.sweep.until_decided import parse_duration, seed_order
+from softennet.report.until_decided import parse_duration, seed_order
 
 
 # ---------------------------------------------------------------------------------------------

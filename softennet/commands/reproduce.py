@@ -272,7 +272,7 @@ def _run(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _term)
-    from softennet.commands.sweep import parse_seeds, parse_set
+    from softennet.sweep.options import parse_seeds, parse_set
 
     overrides, seeds = parse_set(args.set), parse_seeds(args.seeds)
     out = args.out or default_out(overrides, seeds)

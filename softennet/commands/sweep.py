@@ -5,7 +5,7 @@ Every action takes ``--set KEY=VALUE`` (repeatable; the value is YAML: ``2``, ``
 before their runs are hashed (so ``--set`` and new seeds give other run ids). The store is the one
 the spec files name (relative to each file), or ``--store`` (relative to the working folder).
 ``run --until-decided --max-seeds N [--budget D]`` adds seeds to the rows of undecided primary
-comparisons in rounds (:mod:`softennet.sweep.until_decided`).
+comparisons in rounds (:mod:`softennet.report.until_decided`).
 """
 from __future__ import annotations
 
@@ -15,36 +15,8 @@ import signal
 import sys
 
 from softennet.registry import EXECUTORS
-
-
-def parse_set(items) -> dict:
-    """``["train.epochs=2", "model.tasks=[depth]"]`` -> ``{"train.epochs": 2, "model.tasks": ["depth"]}``
-    (values parsed as YAML); a :class:`~softennet.errors.UserError` naming a malformed item."""
-    import yaml
-
-    from softennet.errors import UserError
-
-    out = {}
-    for item in items or []:
-        key, sep, text = item.partition("=")
-        if not sep or not key.strip():
-            raise UserError(f"--set {item}: expected KEY=VALUE (a dotted configuration key, e.g. train.epochs=2)")
-        try:
-            out[key.strip()] = yaml.safe_load(text) if text.strip() else None
-        except yaml.YAMLError as exc:
-            raise UserError(f"--set {item}: the value is not valid YAML ({exc})") from None
-    return out
-
-
-def parse_seeds(text):
-    from softennet.errors import UserError
-
-    if text is None:
-        return None
-    try:
-        return tuple(int(s) for s in text.split(",") if s.strip())
-    except ValueError:
-        raise UserError(f"--seeds {text}: expected comma-separated integers, e.g. 0,1") from None
+from softennet.sweep.options import parse_seeds, parse_set
+from softennet.sweep.plan_rows import plan_rows
 
 
 def sweep_options(args):
@@ -77,42 +49,6 @@ def _load(args):
 
 def _store_hint(args, specs) -> str:
     return "--store" if args.store else f"named by {', '.join(str(s.path) for s in specs)}"
-
-
-def _row(v, store, checker, with_metrics: bool, names: dict) -> dict:
-    from softennet.sweep.deps import dependency_id, describe
-
-    st = store.status(v.id)
-    stale = checker.check(store.run_dir(v.id), v.config.data) if st["state"] == "done" else None
-    row = {"id": v.id, "label": v.label, "display": v.display, "paper_row": v.paper_row, "seed": v.seed,
-           "sweeps": [], "labels": [], "overrides": v.overrides, "state": st["state"],
-           "stale": stale is not None, "staleness": stale.to_json() if stale else None,
-           "attempts": st.get("attempts", 0), "run_dir": st["run_dir"],
-           "depends_on": dependency_id(v), "dependency": describe(v, names)}
-    if with_metrics:
-        row["metrics"] = store.metrics(v.id)
-        row["error"] = st.get("error")
-        lease = st.get("lease")
-        row["lease"] = {k: lease.get(k) for k in ("pid", "host", "heartbeat")} if lease else None
-        row["progress"] = store.progress(v.id) if st["state"] == "running" else None
-    return row
-
-
-def plan_rows(specs, store, with_metrics: bool = False) -> list[dict]:
-    """One row per distinct run id, with every sweep:label that points to it, its dependency and
-    its staleness."""
-    from softennet.sweep.stale import StaleChecker
-
-    checker = StaleChecker()
-    names = {v.id: v.label for spec in specs for v in spec.variants}
-    rows: dict[str, dict] = {}
-    for spec in specs:
-        for v in spec.variants:
-            if v.id not in rows:
-                rows[v.id] = _row(v, store, checker, with_metrics, names)
-            rows[v.id]["sweeps"].append(spec.name)
-            rows[v.id]["labels"].append(f"{spec.name}:{v.key}")
-    return list(rows.values())
 
 
 def _fmt_value(v) -> str:
@@ -291,10 +227,10 @@ def _train(specs, store, args) -> int:
 
 
 def _until_decided(args, specs, store) -> int:
-    """``--until-decided --max-seeds N [--budget D]`` (softennet/sweep/until_decided.py)."""
+    """``--until-decided --max-seeds N [--budget D]`` (softennet/report/until_decided.py)."""
     from softennet.errors import UserError
     from softennet.sweep.spec import SweepOptions, load_sweeps, with_data_root
-    from softennet.sweep.until_decided import run_until_decided
+    from softennet.report.until_decided import run_until_decided
 
     if not args.until_decided or args.max_seeds is None:
         raise UserError("--max-seeds and --budget go with --until-decided, which needs --max-seeds N")

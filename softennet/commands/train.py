@@ -24,7 +24,7 @@ def _print_metrics(metrics: dict, as_json: bool) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from softennet.commands.sweep import parse_set
+    from softennet.sweep.options import parse_set
     from softennet.config import config_hash, load_config
     from softennet.errors import UserError
     from softennet.pseudo import resolve_source

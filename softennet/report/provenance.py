@@ -11,7 +11,7 @@ from typing import Any, Optional
 
 import yaml
 
-from softennet import __version__
+from softennet.version import __version__
 from softennet.paths import portable_path
 from softennet.registry import CAMERAS, DATASETS
 

@@ -1,6 +1,6 @@
 """Seeds added until decided: the group-sequential rule and its looks file. No torch.
 
-``softennet sweep run --until-decided`` (:mod:`softennet.sweep.until_decided`) looks at the primary
+``softennet sweep run --until-decided`` (:mod:`softennet.report.until_decided`) looks at the primary
 comparisons of its sweeps after each added seed. Testing after every seed and stopping when a test
 passes would inflate the error rate (optional stopping), so the error rate ``alpha`` is spent over
 the planned looks (docs/verdicts.md, "Seeds added until decided"):
@@ -43,6 +43,7 @@ import numpy as np
 from scipy import stats as scipy_stats
 
 from softennet.errors import DataError, UserError
+from softennet.runfiles import atomic_write_json, read_json
 
 ALPHA = 0.05
 MIN_SEEDS = 3  # below it: "too few seeds", no look
@@ -361,14 +362,12 @@ def looks_path(store_root, sweeps: Sequence[str], pid: str) -> Path:
 
 
 def save(state: Sequential, path: Path) -> None:
-    from softennet.runfiles import atomic_write_json
 
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(path, state.to_json())
 
 
 def read(path: Path) -> Optional[Sequential]:
-    from softennet.runfiles import read_json
 
     data = read_json(path, "looks file of --until-decided")
     return None if data is None else Sequential.from_json(data, str(path))

@@ -12,7 +12,11 @@ import sys
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
-from softennet.sweep.scheduler import RunSummary
+from softennet.sweep.datacheck import preflight
+from softennet.sweep.eval_on import run_eval_on
+from softennet.sweep.executors import make_executor
+from softennet.sweep.progress import SweepDisplay
+from softennet.sweep.scheduler import RunSummary, plan_runs, run_sweeps
 from softennet.sweep.spec import SweepSpec
 from softennet.sweep.store import RunStore
 
@@ -40,10 +44,6 @@ def run_session(specs: list[SweepSpec], store: RunStore, *, rerun: Sequence[str]
     one is unusable), train on ``executor`` (inline | local | ray) with ``workers`` slots, then run
     the sweeps' ``eval_on`` evaluations. Progress goes to stderr unless ``quiet``; ``log`` gets the
     data check's and evaluations' lines (default: stderr unless ``quiet``)."""
-    from softennet.sweep.datacheck import preflight
-    from softennet.sweep.executors import make_executor
-    from softennet.sweep.progress import SweepDisplay
-    from softennet.sweep.scheduler import plan_runs, run_sweeps
 
     if log is None:
         log = (lambda msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr))
@@ -62,7 +62,6 @@ def _eval_on(specs, store, log):
     """The sweeps' ``eval_on:`` datasets for every finished run (softennet/sweep/eval_on.py), or None."""
     if not any(spec.eval_on for spec in specs):
         return None
-    from softennet.sweep.eval_on import run_eval_on
 
     return run_eval_on(specs, store, log=log)
 

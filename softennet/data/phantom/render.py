@@ -33,7 +33,7 @@ from typing import Callable, Optional, Union
 import numpy as np
 import torch
 
-from softennet import __version__
+from softennet.version import __version__
 from softennet.bars import progress_bar
 from softennet.data import images
 from softennet.data.phantom import colon as _colon, march, raycast, shading, texture

@@ -27,7 +27,11 @@ from typing import Callable, Optional
 import numpy as np
 
 from softennet.errors import UserError
+from softennet.metric_registry import get_metric
 from softennet.report import sequential as Q
+from softennet.report.frame_metrics import default_metric_stats
+from softennet.report.run_frames import read_run_frames
+from softennet.report.verdicts import per_seed_differences
 from softennet.sweep.state import RunState
 
 _DURATION = re.compile(r"(\d+(?:\.\d+)?)([smhd])")
@@ -54,8 +58,6 @@ def _duration_text(seconds: float) -> str:
 def primary_comparisons(specs) -> dict[str, dict]:
     """Key (:func:`~softennet.report.sequential.comparison_key`) -> the primary comparison's
     ``sweep, name, better, than, metric, direction, margin``, in report order."""
-    from softennet.metric_registry import get_metric
-
     out = {}
     for spec in specs:
         for claim in spec.claims:
@@ -207,10 +209,6 @@ class Procedure:
 
     def differences(self, keys, seeds) -> dict[str, np.ndarray]:
         """Key -> the per-seed differences (better - than, the report's table values) over ``seeds``."""
-        from softennet.report.frame_metrics import default_metric_stats
-        from softennet.report.run_frames import read_run_frames
-        from softennet.report.verdicts import per_seed_differences
-
         stats = default_metric_stats()
         ids = {(v.sweep, v.label, v.seed): v.id for spec in self.round_specs(keys, seeds) for v in spec.variants}
         frames: dict[str, object] = {}
