@@ -9,6 +9,11 @@ A checkpoint file holds one dict::
 position in the epoch, length of ``metrics.jsonl``); only an unfinished ``last.pt`` has it.
 ``best.pt`` and a finished ``last.pt`` (``meta.complete``) hold weights only.
 
+Files are read with ``torch.load(weights_only=True)``: a checkpoint holds tensors and plain values
+(dicts, lists, tuples, numbers, strings, None) only, RNG states included (the trainer stores them
+as byte tensors and plain ints), so opening a run folder someone else made cannot run code. A file
+that carries any other pickled object is refused (:class:`CheckpointError` naming it).
+
 A file may hold no weights of its own but name a sibling that holds the same weights
 (``"weights_of": "best"``, ``"model": None``): a finished ``last.pt`` whose final weights are
 ``best.pt``'s (every run with ``eval.best_metric: last``, or whose last evaluation was its best) so
@@ -29,6 +34,8 @@ no ``precision``) are read as well.
 """
 from __future__ import annotations
 
+import pickle
+import re
 from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Optional, Union
@@ -150,11 +157,9 @@ def read_checkpoint(path: Union[str, Path], map_location: Device = "cpu") -> Che
         have = sorted(p.stem for p in folder.glob("*.pt")) if folder.is_dir() else []
         raise CheckpointError(f"{path}: no such checkpoint (available: {', '.join(have) or 'none'})")
     try:
-        # a full unpickle: an unfinished last.pt holds RNG states (numpy objects) beside the
-        # tensors; acceptable for a run directory this tool wrote itself
-        state = torch.load(path, map_location=map_location, weights_only=False)
+        state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises several types for a truncated or foreign file
-        raise CheckpointError(f"{path}: cannot load checkpoint ({exc})") from None
+        raise _load_error(path, exc) from None
     if not isinstance(state, dict) or "model" not in state:
         got = sorted(state) if isinstance(state, dict) else type(state).__name__
         raise CheckpointError(f"{path}: expected a dict with key 'model' (a state_dict), got {got}")
@@ -166,6 +171,18 @@ def read_checkpoint(path: Union[str, Path], map_location: Device = "cpu") -> Che
     if "format" not in state and "epoch" in state:
         return _from_flat_layout(path, state)
     raise CheckpointError(f"{path}: unknown checkpoint format {state.get('format')!r} (expected {FORMAT!r})")
+
+
+def _load_error(path: Path, exc: Exception) -> CheckpointError:
+    """The error for a file ``torch.load(weights_only=True)`` would not read: one carrying a pickled
+    object beyond tensors and plain values (which a full unpickle could run as code) is refused as
+    such; anything else (truncated, not a torch file) cannot be loaded."""
+    found = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
+    if isinstance(exc, pickle.UnpicklingError) and found:
+        return CheckpointError(f"{path}: refused: the file holds a pickled object ({found.group(1)}) that "
+                               "loading could run as code; a checkpoint of this tool holds only tensors and plain "
+                               "values (dicts, lists, tuples, numbers, strings)")
+    return CheckpointError(f"{path}: cannot load checkpoint ({exc})")
 
 
 def _with_sibling_weights(path: Path, meta: CheckpointMeta, state: dict, map_location: Device) -> Checkpoint:

@@ -90,8 +90,9 @@ def read_eval_metrics(run_dir: Union[str, Path], target: EvalTarget, checkpoint:
 # the dataset of a target
 
 
-def target_dataset(run_cfg, target: EvalTarget):
-    """The :class:`~softennet.data.pairs.PairDataset` of ``target`` at the run's input size."""
+def target_dataset(run_cfg, target: EvalTarget, progress=None):
+    """The :class:`~softennet.data.pairs.PairDataset` of ``target`` at the run's input size
+    (``progress``: the ``decode`` events of a video decoded now, :mod:`softennet.events`)."""
     from softennet.config import DataConfig
     from softennet.data.pairs import PairDataset, load_sequences
 
@@ -101,7 +102,7 @@ def target_dataset(run_cfg, target: EvalTarget):
     data_cfg = DataConfig(dataset=target.dataset, root=str(root), cache_dir=run_cfg.data.cache_dir,
                           height=run_cfg.data.height, width=run_cfg.data.width, hflip=False,
                           frame_step=run_cfg.data.frame_step)
-    seqs, layout, manifest, _ = load_sequences(data_cfg)
+    seqs, layout, manifest, _ = load_sequences(data_cfg, progress)
     names = [s.name for s in seqs]
     chosen = list(target.sequences) if target.sequences else (names if target.split == "all" else None)
     split = "val" if target.split == "val" else "test"
@@ -124,7 +125,8 @@ def evaluate_on(run_dir: Union[str, Path], target: EvalTarget, checkpoint: str =
 
     Returns the metrics (:func:`softennet.metrics.evaluate`'s keys) plus ``dataset``, ``root``,
     ``split``, ``sequences``, ``checkpoint``, ``epochs_completed``, ``global_step``, ``camera_model``,
-    ``size`` (the run's input H, W), ``run`` (its id) and ``folder``.
+    ``size`` (the run's input H, W), ``run`` (its id) and ``folder``. ``progress``: None, or a
+    callback receiving the ``decode`` and ``eval`` events (:mod:`softennet.events`).
     """
     from softennet.checkpoint import load_run
     from softennet.errors import DataError
@@ -136,7 +138,7 @@ def evaluate_on(run_dir: Union[str, Path], target: EvalTarget, checkpoint: str =
     run = load_run(run_dir, checkpoint)
     dev = resolve_device(device or run.config.device)
     run.model.to(dev)
-    dataset = target_dataset(run.config, target)
+    dataset = target_dataset(run.config, target, progress)
     if len(dataset) == 0:
         raise DataError(f"{target.resolved_root()}: the {target.describe()} has no frames to evaluate")
     frames = evaluate_frames(run.model, dataset, run.config.eval, dev, max_frames=max_frames, progress=progress)

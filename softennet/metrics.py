@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Subset
 
+from softennet.events import ProgressFn, emit
 from softennet.geometry.depth import disp_to_depth
 from softennet.geometry.warp import view_synthesis
 from softennet.losses import photometric_map
@@ -358,43 +359,8 @@ class FrameValues:
         return result
 
 
-class _Bar:
-    """Progress of :func:`evaluate`: None/False nothing, True an own rich bar, a rich ``Progress`` gets a
-    task, a callable receives ``{"event": "eval", "done": i, "total": n}``."""
-
-    def __init__(self, progress: Union[None, bool, Callable, Any], total: int, label: str):
-        self.callback = None
-        self.bar = None
-        self.own = False
-        if progress is True:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            self.bar = Progress(TextColumn(f"[bold]eval[/] {label}"), BarColumn(), MofNCompleteColumn(),
-                                TimeRemainingColumn())
-            self.bar.start()
-            self.own = True
-        elif progress is not None and progress is not False and hasattr(progress, "add_task"):
-            self.bar = progress
-        elif callable(progress):
-            self.callback = progress
-        self.total = total
-        self.task = self.bar.add_task(f"eval {label}", total=total) if self.bar is not None else None
-
-    def advance(self, done: int) -> None:
-        if self.bar is not None:
-            self.bar.update(self.task, completed=done)
-        if self.callback is not None:
-            self.callback({"event": "eval", "done": done, "total": self.total})
-
-    def close(self) -> None:
-        if self.bar is not None and self.own:
-            self.bar.stop()
-        elif self.bar is not None:
-            self.bar.remove_task(self.task)
-
-
 def evaluate_frames(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
-                    progress=None) -> FrameValues:
+                    progress: Optional[ProgressFn] = None) -> FrameValues:
     """Run ``model`` over ``dataset``'s target frames (or ``max_frames`` evenly spaced ones) and return
     their per-frame values (:class:`FrameValues`); arguments as :func:`evaluate`. The model runs in
     eval mode under no_grad and is put back in its previous mode."""
@@ -405,7 +371,7 @@ def evaluate_frames(model, dataset, eval_cfg, device, max_frames: Optional[int] 
         return frames
     loader = DataLoader(Subset(dataset, indices), batch_size=int(eval_cfg.batch_size), shuffle=False, num_workers=0)
     camera_model = getattr(dataset, "camera_model", "pinhole")
-    bar = _Bar(progress, len(indices), getattr(dataset, "split", ""))
+    split = getattr(dataset, "split", "")
     was_training = model.training
     model.eval()
     try:
@@ -413,14 +379,14 @@ def evaluate_frames(model, dataset, eval_cfg, device, max_frames: Optional[int] 
             for batch in loader:
                 n = batch["target"].shape[0]
                 frames.add(batch_frame_values(model, batch, camera_model, device), indices[len(frames):len(frames) + n])
-                bar.advance(len(frames))
+                emit(progress, "eval", len(frames), len(indices), split)
     finally:
         model.train(was_training)
-        bar.close()
     return frames
 
 
-def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None, progress=None) -> dict:
+def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
+             progress: Optional[ProgressFn] = None) -> dict:
     """Evaluate ``model`` on every target frame of ``dataset`` (or ``max_frames`` evenly spaced ones).
 
     Args:
@@ -432,7 +398,8 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
         eval_cfg: :class:`softennet.config.EvalConfig` (``batch_size``).
         device: torch device (or string).
         max_frames: cap on the number of frames.
-        progress: see :class:`_Bar`.
+        progress: None, or a callback receiving an ``eval`` :class:`~softennet.events.ProgressEvent`
+            (``label`` the dataset's ``split``) after each batch.
 
     Returns:
         dict: the depth metrics averaged over frames with valid ground truth (when the model has the

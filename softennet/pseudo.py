@@ -36,6 +36,7 @@ from softennet.data.images import write_png
 from softennet.data.pairs import (LUMEN_PERCENTILE, load_sequences, lumen_from_depth, resize_image, resize_nearest,
                                   split_sequences)
 from softennet.errors import DataError, UserError
+from softennet.events import ProgressFn, emit
 from softennet.metrics import IoUAccumulator, confusion_counts
 from softennet.runfiles import atomic_write_json
 
@@ -138,9 +139,12 @@ def _label_sequence(run, seq: R.Sequence, out: Path, size: tuple[int, int], perc
     return {"frames": len(seq.frames), "lumen_fraction": lumen_px / max(total_px, 1)}
 
 
-def compute_pseudo_labels(run_dir: Path, lumen_cfg, out: Path, progress=None, device="cpu") -> dict:
+def compute_pseudo_labels(run_dir: Path, lumen_cfg, out: Path, progress: Optional[ProgressFn] = None,
+                          device="cpu") -> dict:
     """Predict every frame of ``run_dir``'s data with its ``lumen_cfg.checkpoint``, write the masks
-    into ``out`` (created) and return the manifest (not written: the caller writes it last)."""
+    into ``out`` (created) and return the manifest (not written: the caller writes it last).
+    ``progress``: None, or a callback receiving ``pseudo_labels`` events (frames labelled) and the
+    ``decode`` events of reading the data (:mod:`softennet.events`)."""
     run = load_run(run_dir, lumen_cfg.checkpoint, device=device)
     if "depth" not in run.config.model.tasks:
         raise DataError(f"{run_dir}: the run that gives the pseudo-labels has no depth task "
@@ -149,14 +153,20 @@ def compute_pseudo_labels(run_dir: Path, lumen_cfg, out: Path, progress=None, de
         raise DataError(f"{run.path}: holds run {run.meta.config_hash}, expected run {lumen_cfg.run} "
                         "(data.lumen_labels.run)")
     data_cfg = run.config.data
-    seqs, layout, manifest, _ = load_sequences(data_cfg)
+    seqs, layout, manifest, _ = load_sequences(data_cfg, progress=progress)
     size = (int(data_cfg.height), int(data_cfg.width))
     agreement = _Agreement()
     per_sequence = {}
-    with _bar(progress, sum(len(s.frames) for s in seqs)) as advance:
-        for seq in seqs:
-            per_sequence[seq.name] = _label_sequence(run, seq, out, size, lumen_cfg.percentile, device, agreement,
-                                                     advance)
+    total, done = sum(len(s.frames) for s in seqs), 0
+
+    def advance(n: int) -> None:
+        nonlocal done
+        done += n
+        emit(progress, "pseudo_labels", done, total)
+
+    for seq in seqs:
+        per_sequence[seq.name] = _label_sequence(run, seq, out, size, lumen_cfg.percentile, device, agreement,
+                                                 advance)
     splits = split_sequences(seqs, data_cfg, layout, manifest)
     return {"format": L.FORMAT, **L.rule_key(lumen_cfg), "run": run.meta.config_hash,
             "epochs_completed": run.meta.epochs_completed, "global_step": run.meta.global_step,
@@ -166,9 +176,11 @@ def compute_pseudo_labels(run_dir: Path, lumen_cfg, out: Path, progress=None, de
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
-def ensure_pseudo_labels(lumen_cfg, progress=None, log: Optional[Log] = None, device="cpu") -> Path:
+def ensure_pseudo_labels(lumen_cfg, progress: Optional[ProgressFn] = None, log: Optional[Log] = None,
+                         device="cpu") -> Path:
     """The label folder of ``lumen_cfg`` (``data.lumen_labels`` with ``run_dir`` set), computed on
-    first use and reused after (see the module docstring). Returns the folder."""
+    first use and reused after (see the module docstring); ``progress`` as
+    :func:`compute_pseudo_labels`. Returns the folder."""
     log = log or (lambda msg: None)
     run_dir = L.source_run_dir(lumen_cfg)
     folder = L.labels_folder(run_dir, lumen_cfg)
@@ -196,32 +208,3 @@ def ensure_pseudo_labels(lumen_cfg, progress=None, log: Optional[Log] = None, de
     log(f"pseudo-labels: wrote {manifest['frames']} masks of run {manifest['run']} to {folder} "
         f"in {manifest['seconds']:.1f} s")
     return folder
-
-
-class _bar:
-    """``with _bar(progress, total) as advance``: a rich bar (``progress`` None/True), a callable
-    receiving ``{"event": "pseudo_labels", "done", "total"}``, or nothing (False)."""
-
-    def __init__(self, progress, total: int):
-        self.progress, self.total, self.done, self.bar = progress, total, 0, None
-
-    def __enter__(self):
-        if self.progress is None or self.progress is True:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-
-            self.bar = Progress(TextColumn("[bold]pseudo-labels[/]"), BarColumn(), MofNCompleteColumn())
-            self.task = self.bar.add_task("labels", total=self.total)
-            self.bar.start()
-        return self.advance
-
-    def advance(self, n: int) -> None:
-        self.done += n
-        if self.bar is not None:
-            self.bar.update(self.task, completed=self.done)
-        elif callable(self.progress):
-            self.progress({"event": "pseudo_labels", "done": self.done, "total": self.total})
-
-    def __exit__(self, *exc):
-        if self.bar is not None:
-            self.bar.stop()
-        return False

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Optional, Union
 
 from softennet.errors import DataError, UserError
+from softennet.events import ProgressFn
 from softennet.frames_csv import (AGREEMENT_ATOL, AGREEMENT_RTOL, FRAMES_FILE, frames_file_name, read_frame_rows,
                                   write_frame_table)
 from softennet.metric_registry import METRICS, frame_columns
@@ -60,9 +61,11 @@ class RunEvaluation:
 
 
 def evaluate_checkpoint(run_dir: Union[str, Path], split: str = "test", checkpoint: str = "best",
-                 device: Optional[str] = None, max_frames: Optional[int] = None, progress=None) -> RunEvaluation:
+                 device: Optional[str] = None, max_frames: Optional[int] = None,
+                 progress: Optional[ProgressFn] = None) -> RunEvaluation:
     """Evaluate ``run_dir/checkpoints/<checkpoint>.pt`` (best | last) on ``split`` (test | val) of the
-    run's own data; ``device`` overrides the configured one, ``max_frames`` takes evenly spaced frames.
+    run's own data; ``device`` overrides the configured one, ``max_frames`` takes evenly spaced frames,
+    ``progress`` receives the ``decode`` and ``eval`` events (:mod:`softennet.events`; None: nothing).
     Errors (a missing run, checkpoint or split, an empty split) name the file or the option."""
     from softennet.checkpoint import load_run
     from softennet.data.pairs import build_datasets
@@ -72,7 +75,7 @@ def evaluate_checkpoint(run_dir: Union[str, Path], split: str = "test", checkpoi
     run = load_run(run_dir, checkpoint)
     dev = resolve_device(device or run.config.device)
     run.model.to(dev)
-    datasets = build_datasets(run.config.data, seed=run.config.seed)
+    datasets = build_datasets(run.config.data, seed=run.config.seed, progress=progress)
     if split not in datasets:
         raise UserError(f"--split: expected one of {', '.join(datasets)}, got {split!r}")
     dataset = datasets[split]
@@ -171,12 +174,12 @@ def _final_checkpoint(run_dir: Path) -> str:
 
 
 def ensure_frame_metrics(run_dir: Union[str, Path], *, device: Optional[str] = None, strict: bool = False,
-                         progress=None) -> Path:
+                         progress: Optional[ProgressFn] = None) -> Path:
     """``run_dir/metrics_frames.csv`` of a finished run, evaluated now if missing (no training).
 
     A missing table is made by evaluating the checkpoint that ``metrics.json`` describes (``best.pt``,
     else ``last.pt``) on the run's test split, as the trainer's final evaluation does; ``device``
-    overrides the run's, ``progress`` as :func:`softennet.metrics.evaluate`. Then the table, new or
+    overrides the run's, ``progress`` as :func:`evaluate_checkpoint`. Then the table, new or
     old, is checked against ``metrics.json`` (:func:`frame_metrics_mismatches`): a disagreement is a
     :class:`FrameMetricsMismatchWarning` (the table is kept: it is what the checkpoint scores now),
     or with ``strict`` a :class:`FrameMetricsMismatchError` (a new table is then not written).

@@ -51,17 +51,17 @@ import os
 import random
 import time
 from pathlib import Path
-from typing import Any, Callable, Optional, Union
+from typing import Any, Optional, Union
 
 import numpy as np
 import torch
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from torch.utils.data import DataLoader, Subset
 
 from softennet.checkpoint import CheckpointError, CheckpointMeta, load_weights, read_checkpoint, save_checkpoint
 from softennet.config import LAST_CHECKPOINT, Config, config_hash, dump_yaml, load_config
 from softennet.data.pairs import build_datasets
 from softennet.errors import UserError
+from softennet.events import ProgressFn, check_progress, emit
 from softennet.fingerprint import run_fingerprint, write_run_fingerprint
 from softennet.losses import build_weighting, compute_losses
 from softennet.frames_csv import FRAMES_FILE, write_frame_table
@@ -77,7 +77,6 @@ class NonFiniteLossError(RuntimeError):
     """A loss term became NaN or infinite; the message names the step and the term."""
 
 
-ProgressFn = Callable[[dict], None]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -105,7 +104,16 @@ def epoch_order(n_items: int, seed: int, epoch: int) -> list[int]:
 
 
 def _rng_state() -> dict:
-    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    """The RNG states as tensors and plain values, as a weights-only checkpoint holds them: torch's
+    (and CUDA's) as uint8 tensors, numpy's MT19937 as ints and a list of 624 ints, Python's as a
+    tuple of ints."""
+    np_state = np.random.get_state(legacy=False)
+    version, internal, gauss = random.getstate()
+    state = {"torch": torch.get_rng_state(),
+             "numpy": {"bit_generator": np_state["bit_generator"], "key": np_state["state"]["key"].tolist(),
+                       "pos": int(np_state["state"]["pos"]), "has_gauss": int(np_state["has_gauss"]),
+                       "gauss": float(np_state["gauss"])},
+             "python": (version, tuple(internal), gauss)}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
@@ -114,8 +122,12 @@ def _rng_state() -> dict:
 def _set_rng_state(state: dict) -> None:
     # the generators take CPU byte tensors, wherever the checkpoint was mapped to
     torch.set_rng_state(state["torch"].cpu())
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+    saved = state["numpy"]
+    np.random.set_state({"bit_generator": saved["bit_generator"],
+                         "state": {"key": np.asarray(saved["key"], dtype=np.uint32), "pos": saved["pos"]},
+                         "has_gauss": saved["has_gauss"], "gauss": saved["gauss"]})
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
 
@@ -154,7 +166,7 @@ def check_lumen_supervision(cfg: Config) -> None:
 class Trainer:
     """Holds the state of one training run; :func:`train` is the public entry point."""
 
-    def __init__(self, cfg: Config, run_dir: Path, progress: Union[None, bool, ProgressFn] = None):
+    def __init__(self, cfg: Config, run_dir: Path, progress: Optional[ProgressFn] = None):
         self.cfg = cfg
         self.run_dir = run_dir
         self.ckpt_dir = run_dir / "checkpoints"
@@ -162,17 +174,19 @@ class Trainer:
         self.jsonl = run_dir / "metrics.jsonl"
         self.log = _Log(run_dir / "log.txt")
         self.tb = TrainLog(run_dir / "tb", enabled=cfg.logging.tensorboard)
-        self.progress = progress
+        self.progress = check_progress(progress)
         self.device = resolve_device(cfg.device)
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
 
-        seed_everything(cfg.seed)
         check_lumen_supervision(cfg)
-        self.datasets = build_datasets(cfg.data, seed=cfg.seed)
+        self.datasets = build_datasets(cfg.data, seed=cfg.seed, progress=self.progress)
         self.camera_model = self.datasets["train"].camera_model
         if cfg.data.num_workers > 0:  # decoded once here, shared by the forked DataLoader workers
             self.datasets["train"].preload()
+        # after the data: rendering or decoding it on first use (not when cached) may draw from the
+        # global generators (Python's does), which must not make a run depend on the cache
+        seed_everything(cfg.seed)
         self.model = build_model(cfg.model).to(self.device)
         self.has_depth = "depth" in cfg.model.tasks
         self.weighting = build_weighting(cfg.loss, cfg.model.tasks)
@@ -336,7 +350,7 @@ class Trainer:
     # -- evaluation --------------------------------------------------------------------------
     def evaluate(self, split: str) -> dict:
         return evaluate(self.model, self.datasets[split], self.cfg.eval, self.device,
-                        max_frames=self.cfg.data.max_eval_frames)
+                        max_frames=self.cfg.data.max_eval_frames, progress=self.progress)
 
     def _is_better(self, metrics: dict) -> bool:
         if self.cfg.eval.best_metric == "last":
@@ -349,28 +363,31 @@ class Trainer:
         return value < self.best_value if self.cfg.eval.best_mode == "min" else value > self.best_value
 
     # -- the loop --------------------------------------------------------------------------
-    def _loader(self, order: list[int]) -> DataLoader:
+    def _loader(self, order: list[int], epoch: int) -> DataLoader:
         bs = self.cfg.train.batch_size
         start = self.step_in_epoch * bs
         indices = order[start:self.steps_per_epoch * bs]
         ds = self.datasets["train"]
+        # the loader's own generator: a new iterator draws its workers' base seed from it, not from the
+        # global one, so a run resumed mid-epoch (one iterator more) leaves the global generator as
+        # the uninterrupted run does
+        generator = torch.Generator().manual_seed(self.cfg.seed * 100_003 + epoch)
         return DataLoader(Subset(ds, indices), batch_size=bs, shuffle=False, drop_last=True,
-                          num_workers=self.cfg.data.num_workers, pin_memory=self.device.type == "cuda")
+                          num_workers=self.cfg.data.num_workers, pin_memory=self.device.type == "cuda",
+                          generator=generator)
 
     def run(self) -> dict:
-        reporter = _Reporter(self.progress, self.cfg.train.epochs * self.steps_per_epoch, self.global_step)
         self.tb.begin(self.global_step)
         try:
             while self.epochs_completed < self.cfg.train.epochs:
                 epoch = self.epochs_completed  # the 0-based index of the epoch trained now
-                self._train_epoch(epoch, reporter)
+                self._train_epoch(epoch)
                 self._end_epoch(epoch)
         finally:
-            reporter.close()
             self.tb.close()
         return self.finish()
 
-    def _train_epoch(self, epoch: int, reporter: "_Reporter") -> None:
+    def _train_epoch(self, epoch: int) -> None:
         """The remaining steps of epoch ``epoch`` (all of them unless resumed mid-epoch)."""
         cfg = self.cfg
         alpha = cfg.alpha.at(epoch)
@@ -382,7 +399,7 @@ class Trainer:
         order = epoch_order(len(ds), cfg.seed, epoch)
         t_last = time.perf_counter()
         pairs_since = 0
-        for batch in self._loader(order):
+        for batch in self._loader(order, epoch):
             t0 = time.perf_counter()
             losses = self.train_step(batch)
             self.step_in_epoch += 1
@@ -399,7 +416,8 @@ class Trainer:
                 append_jsonl(self.jsonl, record)
                 self.tb.train(record)
                 t_last, pairs_since = now, 0
-            reporter.step(epoch, self.global_step, scalars, pairs_per_s)
+            emit(self.progress, "train", self.global_step, cfg.train.epochs * self.steps_per_epoch, epoch=epoch,
+                 losses=scalars, pairs_per_s=pairs_per_s)
             # the epoch's last step is saved by _end_epoch
             if self.global_step % cfg.train.checkpoint_every_steps == 0 and self.step_in_epoch < self.steps_per_epoch:
                 self.save("last")
@@ -438,7 +456,7 @@ class Trainer:
         if best.exists():
             load_weights(read_checkpoint(best, map_location=self.device), self.model, self.weighting)
         test_frames = evaluate_frames(self.model, self.datasets["test"], self.cfg.eval, self.device,
-                                      max_frames=self.cfg.data.max_eval_frames)
+                                      max_frames=self.cfg.data.max_eval_frames, progress=self.progress)
         test = test_frames.summary()
         # the per-frame table first: metrics.json, written last, marks the run done, and its depth
         # values are the means of these rows
@@ -459,39 +477,15 @@ def _count_lines(path: Path) -> int:
         return sum(1 for _ in fh)
 
 
-class _Reporter:
-    """Per-step progress: a rich bar (``progress`` None/True), a callback, or nothing (False)."""
-
-    def __init__(self, progress: Union[None, bool, ProgressFn], total: int, done: int):
-        self.callback = progress if callable(progress) else None
-        self.bar = None
-        self.total = total
-        if progress is None or progress is True:
-            self.bar = Progress(TextColumn("[bold]train[/] ep {task.fields[epoch]}"), BarColumn(),
-                                MofNCompleteColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
-                                transient=False)
-            self.task = self.bar.add_task("train", total=total, completed=done, epoch=0, info="")
-            self.bar.start()
-
-    def step(self, epoch: int, step: int, scalars: dict, pairs_per_s: float) -> None:
-        if self.callback is not None:
-            self.callback({"event": "step", "epoch": epoch, "step": step, "total_steps": self.total,
-                           "losses": scalars, "pairs_per_s": pairs_per_s})
-        if self.bar is not None:
-            info = " ".join(f"{k}={scalars[k]:.3f}" for k in ("total", "depth", "lumen") if k in scalars)
-            self.bar.update(self.task, completed=step, epoch=epoch, info=f"{info} {pairs_per_s:.1f} pairs/s")
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.stop()
-
-
 def train(config: Union[Config, dict, str, Path], run_dir: Union[str, Path],
-          progress: Union[None, bool, ProgressFn] = None) -> dict:
+          progress: Optional[ProgressFn] = None) -> dict:
     """Train one configuration into ``run_dir`` (resuming if a checkpoint is there); return test metrics.
 
-    ``progress``: None or True shows a rich progress bar, False shows nothing, a callable receives
-    one dict per step (epoch, step, total_steps, losses, pairs_per_s).
+    ``progress``: None (or False) reports nothing; a callable receives the run's
+    :class:`~softennet.events.ProgressEvent` s: ``train`` after each step (``done`` the global step
+    of ``total`` over all epochs; ``info``: ``epoch``, ``losses``, ``pairs_per_s``) and those of the
+    data it reads, the pseudo-labels it computes and its evaluations (``decode``, ``pseudo_labels``,
+    ``eval``). Bars on stderr: :func:`softennet.bars.event_bars`.
     """
     cfg = config if isinstance(config, Config) else load_config(config)
     cfg = resolve_source(cfg)  # data.lumen_labels.from as a run directory: its id and place
@@ -505,7 +499,7 @@ def train(config: Union[Config, dict, str, Path], run_dir: Union[str, Path],
                             f"(id {config_hash(existing)}, asked {config_hash(cfg)}); use a new --run-dir")
     atomic_write_text(cfg_file, dump_yaml(cfg))
     if cfg.data.lumen_labels is not None:  # computed once, cached in the labels' run directory
-        ensure_pseudo_labels(cfg.data.lumen_labels, progress=False if callable(progress) else progress,
+        ensure_pseudo_labels(cfg.data.lumen_labels, progress=progress,
                              log=_Log(run_dir / "log.txt"), device=resolve_device(cfg.device))
     trainer = Trainer(cfg, run_dir, progress)
     resuming = (trainer.ckpt_dir / "last.pt").exists()

@@ -35,7 +35,7 @@ def test_meta_round_trips_through_a_dict_and_a_file(tmp_path):
     for key, value in net.state_dict().items():
         assert torch.equal(other.state_dict()[key], value), key
     assert other_w.rho.tolist() == pytest.approx([0.3, -0.2])
-    assert torch.load(path, weights_only=False)["format"] == FORMAT
+    assert torch.load(path, weights_only=True)["format"] == FORMAT
     assert not list(path.parent.glob(".*"))  # the atomic write left no temp file
 
 
@@ -195,3 +195,51 @@ def test_format_2_checkpoints_are_still_read(tmp_path):
                 "training": None}, tmp_path / "best.pt")
     ckpt = read_checkpoint(tmp_path / "best.pt")
     assert ckpt.meta.precision is None and ckpt.meta.global_step == 42 and ckpt.weights_path is None
+
+
+class _WritesMarker:
+    """A pickled object that, unpickled in full, opens (creates) ``path``: code run by loading."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def _with_payload(path, marker):
+    """Rewrite the checkpoint ``path`` with one extra entry that would create ``marker`` when loaded."""
+    state = torch.load(path, weights_only=True)
+    state["extra"] = _WritesMarker(marker)
+    torch.save(state, path)
+
+
+def test_the_payload_runs_code_when_unpickled_in_full(tmp_path):
+    import pickle
+
+    pickle.loads(pickle.dumps(_WritesMarker(tmp_path / "ran")))  # what a full unpickle would do
+    assert (tmp_path / "ran").exists()
+
+
+def test_a_checkpoint_carrying_a_pickled_object_is_refused_unrun(tmp_path):
+    path = tmp_path / "best.pt"
+    save_checkpoint(path, META, nn.Linear(2, 2).state_dict())
+    marker = tmp_path / "ran"
+    _with_payload(path, marker)
+    with pytest.raises(CheckpointError, match=rf"{path}: refused: the file holds a pickled object \(\S*open\) "
+                                              "that loading could run as code"):
+        read_checkpoint(path)
+    assert not marker.exists()
+
+
+def test_softennet_eval_refuses_a_run_whose_checkpoint_would_run_code(toy_run, tmp_path, capsys):
+    from softennet import cli
+
+    run = tmp_path / "run"
+    shutil.copytree(toy_run[0], run)
+    marker = tmp_path / "ran"
+    _with_payload(run / "checkpoints" / "best.pt", marker)
+    assert cli.main(["eval", str(run), "--quiet"]) == 2
+    out, err = capsys.readouterr()
+    assert f"error: {run / 'checkpoints' / 'best.pt'}: refused" in err and out == ""
+    assert not marker.exists()

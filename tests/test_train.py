@@ -45,12 +45,28 @@ def scalar_steps(acc, tag):
 
 
 class _StopAt:
+    """A progress callback that interrupts training after global step ``step``."""
+
     def __init__(self, step):
         self.step = step
 
     def __call__(self, event):
-        if event["step"] == self.step:
+        if event.stage == "train" and event.done == self.step:
             raise KeyboardInterrupt
+
+
+class _DrawAt:
+    """A progress callback that, after global step ``step``, draws from Python's, numpy's and
+    torch's global generators (what training would draw next) and keeps the draws."""
+
+    def __init__(self, step):
+        self.step, self.draws = step, None
+
+    def __call__(self, event):
+        if event.stage == "train" and event.done == self.step:
+            import random
+
+            self.draws = (random.random(), np.random.standard_normal(3).tolist(), torch.rand(3).tolist())
 
 
 def test_run_files_and_metrics(tmp_path, tiny_run):
@@ -155,6 +171,22 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path, train_confi
     for tag in ("loss/total", "weights/g2", "train/lr"):
         assert scalar_steps(tb, tag) == list(range(1, 7)), tag
     assert scalar_steps(tb, "val/abs_rel") == [3, 6] and [e.step for e in tb.Images("val/frames")] == [3, 6]
+
+
+def test_a_resumed_run_draws_what_the_uninterrupted_one_draws(tmp_path, train_config):
+    """The RNG states of last.pt (plain values and byte tensors, read weights-only) restore every
+    generator: after resuming at step 4, step 5 leaves them as the uninterrupted run's step 5 does."""
+    cfg = train_config(**{"logging.tensorboard": False})
+    straight = _DrawAt(5)
+    train(cfg, tmp_path / "straight", progress=straight)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, tmp_path / "resumed", progress=_StopAt(5))  # last checkpoint at step 4
+    rng = read_checkpoint(tmp_path / "resumed/checkpoints/last.pt").training["rng"]
+    assert rng["torch"].dtype == torch.uint8 and isinstance(rng["python"][1], tuple)
+    assert len(rng["numpy"]["key"]) == 624 and all(isinstance(k, int) for k in rng["numpy"]["key"])
+    resumed = _DrawAt(5)
+    train(cfg, tmp_path / "resumed", progress=resumed)
+    assert straight.draws is not None and resumed.draws == straight.draws
 
 
 def test_train_without_run_dir_trains_into_the_store_once(tmp_path, capsys, train_config):

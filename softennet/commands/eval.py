@@ -59,18 +59,21 @@ def _write_frames(evaluation, path: str | None) -> None:
 def _on_data(args: argparse.Namespace) -> tuple[dict, str]:
     """``--data DATASET:ROOT``: the run on another dataset, written to RUN_DIR/eval/<dataset>-<digest>/;
     its metrics and what was evaluated."""
+    from softennet.bars import event_bars
     from softennet.errors import UserError
     from softennet.eval_data import EvalTarget, evaluate_on
 
     if args.frames_csv is not None:
         raise UserError("--frames-csv: not with --data (its per-frame table goes to RUN_DIR/eval/<dataset>-<digest>/)")
     target = EvalTarget.parse(args.data, split=args.split, sequences=args.sequences)
-    metrics = evaluate_on(Path(args.run_dir), target, checkpoint=args.checkpoint, device=args.device,
-                          max_frames=args.max_frames, progress=not (args.json or args.quiet))
+    with event_bars(enabled=not (args.json or args.quiet)) as progress:
+        metrics = evaluate_on(Path(args.run_dir), target, checkpoint=args.checkpoint, device=args.device,
+                              max_frames=args.max_frames, progress=progress)
     return metrics, f"{target.describe()}, written to {metrics['folder']}"
 
 
 def _run(args: argparse.Namespace) -> int:
+    from softennet.bars import event_bars
     from softennet.errors import UserError
     from softennet.run_eval import evaluate_checkpoint
 
@@ -83,9 +86,9 @@ def _run(args: argparse.Namespace) -> int:
         raise UserError("--split all and --sequences: only with --data DATASET:ROOT (a run's own data is "
                         "evaluated on its test or val split)")
     else:
-        evaluation = evaluate_checkpoint(Path(args.run_dir), split=args.split, checkpoint=args.checkpoint,
-                                         device=args.device, max_frames=args.max_frames,
-                                         progress=not (args.json or args.quiet))
+        with event_bars(enabled=not (args.json or args.quiet)) as progress:
+            evaluation = evaluate_checkpoint(Path(args.run_dir), split=args.split, checkpoint=args.checkpoint,
+                                             device=args.device, max_frames=args.max_frames, progress=progress)
         metrics = evaluation.metrics
         _write_frames(evaluation, args.frames_csv)
     if args.json:

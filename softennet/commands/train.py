@@ -24,6 +24,7 @@ def _print_metrics(metrics: dict, as_json: bool) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from softennet.bars import event_bars
     from softennet.commands.sweep import parse_set
     from softennet.config import config_hash, load_config
     from softennet.errors import UserError
@@ -40,7 +41,9 @@ def _run(args: argparse.Namespace) -> int:
         raise UserError("--store and --run-dir: give one (--run-dir trains into that folder, --store into "
                         "<store>/<id>)")
     print(f"config {args.config} -> id {config_hash(cfg)}; run dir {args.run_dir}")
-    _print_metrics(train(cfg, args.run_dir, progress=False if args.quiet else None), args.json)
+    with event_bars(enabled=not args.quiet) as progress:
+        metrics = train(cfg, args.run_dir, progress=progress)
+    _print_metrics(metrics, args.json)
     return 0
 
 

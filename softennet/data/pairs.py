@@ -61,6 +61,7 @@ from torch.utils.data import Dataset
 from softennet.data import labels as L
 from softennet.data import readers as R
 from softennet.errors import DataError, UserError
+from softennet.events import ProgressFn
 from softennet.geometry.cameras import scale_cam
 from softennet.geometry.pose import invert_pose
 
@@ -426,8 +427,9 @@ def video_cache_root(data_cfg) -> Path:
     return default_cache_root(data_cfg) / "video"
 
 
-def load_sequences(data_cfg):
-    """(sequences, layout, manifest or None, root) for ``data_cfg``: one read serves all splits."""
+def load_sequences(data_cfg, progress: Optional[ProgressFn] = None):
+    """(sequences, layout, manifest or None, root) for ``data_cfg``: one read serves all splits;
+    ``progress`` receives the ``decode`` events of ``frames`` videos decoded on first use."""
     root = resolve_root(data_cfg)
     layout = data_cfg.dataset
     if layout not in R.READERS:
@@ -435,15 +437,16 @@ def load_sequences(data_cfg):
     if layout == "frames":
         camera = (data_cfg.camera.model, data_cfg.camera.vector()) if data_cfg.camera is not None else None
         seqs = R.read_frames(root, camera=camera, frame_range=data_cfg.frame_range,
-                             cache_root=video_cache_root(data_cfg))
+                             cache_root=video_cache_root(data_cfg), progress=progress)
     else:
         seqs = R.READERS[layout](root)
     manifest = R.read_manifest(root) if (Path(root) / "manifest.json").is_file() else None
     return seqs, layout, manifest, root
 
 
-def build_datasets(data_cfg, seed: int = 0) -> dict[str, PairDataset]:
-    """``{"train", "val", "test"}`` datasets from one read of the data folder (val/test may be empty)."""
-    seqs, layout, manifest, _ = load_sequences(data_cfg)
+def build_datasets(data_cfg, seed: int = 0, progress: Optional[ProgressFn] = None) -> dict[str, PairDataset]:
+    """``{"train", "val", "test"}`` datasets from one read of the data folder (val/test may be empty);
+    ``progress`` as :func:`load_sequences`."""
+    seqs, layout, manifest, _ = load_sequences(data_cfg, progress)
     return {split: PairDataset(data_cfg, split, seed=seed, sequences=seqs, layout=layout, manifest=manifest)
             for split in SPLITS}

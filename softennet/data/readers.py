@@ -37,6 +37,7 @@ import numpy as np
 
 from softennet.data import images, video
 from softennet.errors import DataError
+from softennet.events import ProgressFn, emit
 from softennet.runfiles import natural_key, read_json
 
 LAYOUTS = ("phantom", "ucl2019", "simcol3d", "frames")
@@ -189,19 +190,17 @@ def verify_sequence(seq: Sequence, advance: Optional[Callable[[], None]] = None)
             advance()
 
 
-def verify_sequences(seqs: list[Sequence], progress: bool = True) -> None:
-    """:func:`verify_sequence` over all sequences, with a rich progress bar (frames read)."""
-    if not progress:
-        for s in seqs:
-            verify_sequence(s)
-        return
-    from rich.progress import Progress
+def verify_sequences(seqs: list[Sequence], progress: Optional[ProgressFn] = None) -> None:
+    """:func:`verify_sequence` over all sequences; ``progress`` (None: nothing) receives a ``verify``
+    event (:mod:`softennet.events`) after each frame, labelled with its sequence."""
+    total, done = sum(len(s) for s in seqs), 0
+    for s in seqs:
+        def advance(name=s.name):
+            nonlocal done
+            done += 1
+            emit(progress, "verify", done, total, name)
 
-    with Progress(transient=True) as bar:
-        task = bar.add_task("checking frames", total=sum(len(s) for s in seqs))
-        for s in seqs:
-            bar.update(task, description=f"checking {s.name}")
-            verify_sequence(s, lambda: bar.advance(task))
+        verify_sequence(s, advance)
 
 
 def _finish(seqs: list[Sequence], root: Path, check: str) -> list[Sequence]:
@@ -517,7 +516,8 @@ def _image_sequence(src: FrameSource, check: str, camera, frame_range) -> Sequen
                     model=model, runs=runs_from_ids(ids), depth_scale=0.0, frame_ids=ids)
 
 
-def _video_sequence(src: FrameSource, camera, frame_range, cache_root: Path, progress: bool) -> Sequence:
+def _video_sequence(src: FrameSource, camera, frame_range, cache_root: Path,
+                    progress: Optional[ProgressFn]) -> Sequence:
     start, stop = (0, None) if frame_range is None else frame_range
     cache = video.ensure_frame_cache(src.video, cache_root, int(start), stop, progress=progress)
     model, cam = frames_camera(src, cache.size, camera)
@@ -536,7 +536,8 @@ def default_video_cache() -> Path:
 def read_frames(root: Union[str, Path], check: str = "header", *,
                 camera: Optional[CameraSpec] = None,
                 frame_range: Optional[tuple[int, Optional[int]]] = None,
-                cache_root: Union[str, Path, None] = None, progress: bool = True) -> list[Sequence]:
+                cache_root: Union[str, Path, None] = None,
+                progress: Optional[ProgressFn] = None) -> list[Sequence]:
     """Frames without depth or poses: image folders and video files (see :func:`frame_sources`).
 
     Intrinsics: :func:`frames_camera` (``cam.txt`` and/or ``camera``). ``frame_range`` ``[start, stop)``
@@ -544,7 +545,8 @@ def read_frames(root: Union[str, Path], check: str = "header", *,
     the decoded frame index for a video; ``stop`` None or past the end: to the end). A video is
     decoded once into PNG files under ``cache_root`` (None: :func:`default_video_cache`) by
     :func:`softennet.data.video.ensure_frame_cache`, whatever ``check`` says. Each sequence is one
-    run of consecutive frame indices.
+    run of consecutive frame indices. ``progress`` (None: nothing) receives the ``decode`` events of
+    the videos decoded now (:mod:`softennet.events`).
     """
     sources = frame_sources(root)
     if any(s.video is not None for s in sources):

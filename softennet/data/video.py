@@ -30,6 +30,7 @@ from typing import Callable, Iterator, Optional, Union
 import numpy as np
 
 from softennet.errors import DataError
+from softennet.events import ProgressFn, emit
 
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".mpg", ".mpeg", ".m4v", ".wmv")
 DECODER_VERSION = 1  # bumped when the cached pixels for the same video and range would change
@@ -197,7 +198,7 @@ def _read_cache(folder: Path, video: Path) -> Optional[FrameCache]:
 
 
 def _decode_into(tmp: Path, video: Path, start: int, stop: Optional[int],
-                 advance: Optional[Callable[[], None]]) -> None:
+                 advance: Callable[[int], None]) -> None:
     from softennet.data.images import write_png
 
     meta, frames = _open_frames(video, start, stop)
@@ -206,8 +207,7 @@ def _decode_into(tmp: Path, video: Path, start: int, stop: Optional[int],
         write_png(tmp / f"{frame_name(i)}.png", frame)
         size = frame.shape[:2]
         n += 1
-        if advance is not None:
-            advance()
+        advance(n)
     if n == 0:
         raise DataError(f"{video}: no frames in data.frame_range [{start}, {stop}) "
                         f"(the video has {frame_count(video)} frames)")
@@ -217,12 +217,13 @@ def _decode_into(tmp: Path, video: Path, start: int, stop: Optional[int],
 
 
 def ensure_frame_cache(path: PathLike, cache_root: PathLike, start: int = 0, stop: Optional[int] = None,
-                       progress: bool = True) -> FrameCache:
+                       progress: Optional[ProgressFn] = None) -> FrameCache:
     """The frames ``[start, stop)`` of the video ``path`` as PNG files, decoded on first use.
 
     ``stop`` beyond the end means to the end; a range with no frame raises DataError naming the video
-    and its length. Shows a rich progress bar while decoding (``progress``). See the module docstring
-    for the folder, its key and its crash and race safety.
+    and its length. While decoding, ``progress`` (None: nothing) receives a ``decode`` event
+    (:mod:`softennet.events`; label the video's file name, total None) after each frame. See the
+    module docstring for the folder, its key and its crash and race safety.
     """
     video = Path(path)
     if not video.is_file():
@@ -235,9 +236,7 @@ def ensure_frame_cache(path: PathLike, cache_root: PathLike, start: int = 0, sto
     tmp = final.parent / f".tmp-{final.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        with _progress(progress) as bar:
-            task = bar.add_task(f"decoding {video.name}", total=None)
-            _decode_into(tmp, video, start, stop, lambda: bar.advance(task))
+        _decode_into(tmp, video, start, stop, lambda done: emit(progress, "decode", done, None, video.name))
         _move_into_place(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -262,13 +261,6 @@ def _move_into_place(tmp: Path, final: Path) -> None:
     os.replace(final, old)
     os.replace(tmp, final)
     shutil.rmtree(old, ignore_errors=True)
-
-
-def _progress(enabled: bool):
-    from rich.progress import MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    return Progress(TextColumn("{task.description}"), MofNCompleteColumn(), TimeElapsedColumn(),
-                    disable=not enabled, transient=True)
 
 
 def write_video(path: PathLike, frames, fps: float = 10.0) -> Path:

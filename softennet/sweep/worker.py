@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
+from softennet.events import ProgressEvent
 from softennet.runfiles import atomic_write_json, exchange_dirs
 from softennet.sweep.lease import LEASE_NAME, Lease, hostname
 from softennet.sweep.marker import check_marker
@@ -78,7 +79,8 @@ def _log(run_dir: Path, msg: str) -> None:
 
 
 class _Progress:
-    """train()'s progress callback: writes ``progress.json`` now and then, checks the lease."""
+    """train()'s progress callback: checks the lease at every event, writes its ``train`` steps to
+    ``progress.json`` now and then."""
 
     def __init__(self, run_dir: Path, lease, every_s: float, hook=None):
         self.path = run_dir / "progress.json"
@@ -88,15 +90,17 @@ class _Progress:
         self.last = 0.0
         self.t0 = time.time()
 
-    def __call__(self, event: dict) -> None:
+    def __call__(self, event: ProgressEvent) -> None:
         if self.lease.lost:
             raise LeaseLost(f"{self.lease.path}: lease taken over by another process")
+        if event.stage != "train":
+            return
         now = time.time()
-        if now - self.last < self.every_s and event.get("step") != event.get("total_steps"):
+        if now - self.last < self.every_s and event.done != event.total:
             return
         self.last = now
-        atomic_write_json(self.path, {"step": event.get("step"), "total_steps": event.get("total_steps"),
-                                    "epoch": event.get("epoch"), "pairs_per_s": event.get("pairs_per_s"),
+        atomic_write_json(self.path, {"step": event.done, "total_steps": event.total,
+                                    "epoch": event.info.get("epoch"), "pairs_per_s": event.info.get("pairs_per_s"),
                                     "time": now, "since": self.t0, "pid": os.getpid()})
         if self.hook is not None:
             self.hook()
