@@ -100,7 +100,18 @@ def _check_same(name_a: str, a: torch.Tensor, name_b: str, b: torch.Tensor, dims
 
 
 def l1_map(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Channel-averaged absolute difference: (B, C, H, W) x2 -> (B, 1, H, W)."""
+    """Channel-averaged absolute difference ``mean_c |a - b|``.
+
+    Args:
+        a, b: (B, C, H, W) float maps of one shape.
+
+    Returns:
+        (B, 1, H, W), the dtype of ``a``.
+
+    Example:
+        >>> l1_map(torch.ones(1, 3, 2, 2), torch.zeros(1, 3, 2, 2)).shape
+        torch.Size([1, 1, 2, 2])
+    """
     _check_4d("a", a)
     _check_same("a", a, "b", b)
     return (a - b).abs().mean(1, keepdim=True)
@@ -120,7 +131,12 @@ def box_ssim(x: torch.Tensor, y: torch.Tensor, window: int = 3) -> torch.Tensor:
         window: odd box size (3: the field's window).
 
     Returns:
-        (B, C, H, W) SSIM per pixel and channel, in [-1, 1].
+        (B, C, H, W) float SSIM per pixel and channel, in [-1, 1].
+
+    Example:
+        >>> x = torch.rand(1, 3, 8, 8)
+        >>> torch.allclose(box_ssim(x, x), torch.ones(1, 3, 8, 8))
+        True
     """
     mean = lambda t: kornia.filters.box_blur(t, (window, window), border_type="reflect")
     mu_x, mu_y = mean(x), mean(y)
@@ -133,11 +149,23 @@ def box_ssim(x: torch.Tensor, y: torch.Tensor, window: int = 3) -> torch.Tensor:
 
 
 def dssim_map(target: torch.Tensor, synth: torch.Tensor, ssim: str = "box", ssim_window: int = 3) -> torch.Tensor:
-    """Per-pixel, channel-averaged ``clamp((1 - SSIM) / 2, 0, 1)``: (B, C, H, W) x2 -> (B, 1, H, W).
+    """Per-pixel, channel-averaged ``clamp((1 - SSIM) / 2, 0, 1)``.
 
-    ``ssim``: ``"box"`` (:func:`box_ssim`, the default: the window of the works the paper follows) or
-    ``"gaussian"`` (kornia's ``ssim_loss``: a Gaussian window of sigma 1.5, reflection padding, the
-    same C1 and C2; about 2% off the box's loss on natural images). ``ssim_window``: odd window size.
+    Args:
+        target, synth: (B, C, H, W) float images in [0, 1].
+        ssim: ``"box"`` (:func:`box_ssim`, the default: the window of the works the paper follows) or
+            ``"gaussian"`` (kornia's ``ssim_loss``: a Gaussian window of sigma 1.5, reflection
+            padding, the same C1 and C2; about 2% off the box's loss on natural images).
+        ssim_window: odd window size.
+
+    Returns:
+        (B, 1, H, W) float DSSIM in [0, 1].
+
+    Example:
+        >>> x = torch.rand(2, 3, 8, 8)
+        >>> d = dssim_map(x, x)
+        >>> d.shape, float(d.abs().max()) < 1e-6
+        (torch.Size([2, 1, 8, 8]), True)
     """
     if ssim not in SSIM_WINDOWS:
         raise ValueError(f"ssim: expected one of {', '.join(SSIM_WINDOWS)}, got {ssim!r}")
@@ -162,7 +190,12 @@ def photometric_map(target: torch.Tensor, synth: torch.Tensor, eta: float = 0.85
             (kornia's, sigma 1.5); see :func:`dssim_map`.
 
     Returns:
-        (B, 1, H, W) loss map (unitless, in [0, 1] for images in [0, 1]).
+        (B, 1, H, W) float loss map (unitless, in [0, 1] for images in [0, 1]).
+
+    Example:
+        >>> lv = photometric_map(torch.ones(1, 3, 4, 4), torch.zeros(1, 3, 4, 4))
+        >>> lv.shape, round(float(lv.mean()), 4)  # DSSIM 0.5, L1 1: 0.85 * 0.5 + 0.15 * 1
+        (torch.Size([1, 1, 4, 4]), 0.575)
     """
     _check_4d("target", target)
     _check_same("target", target, "synth", synth)
@@ -183,7 +216,12 @@ def validity_mask(target: torch.Tensor, synth: torch.Tensor, source: torch.Tenso
         compare: False skips the compare (V = M_ego, or all ones).
 
     Returns:
-        (B, 1, H, W) float mask in {0, 1}, carrying no gradient.
+        (B, 1, H, W) float mask in {0, 1} (the dtype of ``target``), carrying no gradient.
+
+    Example:
+        >>> t, s = torch.zeros(1, 3, 2, 2), torch.ones(1, 3, 2, 2)
+        >>> validity_mask(t, t, s).flatten().tolist()  # the warp explains every pixel better
+        [1.0, 1.0, 1.0, 1.0]
     """
     _check_4d("target", target)
     _check_same("target", target, "synth", synth)
@@ -208,10 +246,17 @@ def percentile_threshold(loss: torch.Tensor, mask: torch.Tensor, percentile: flo
     An image without valid pixels gets +inf (nothing to clip). Detached.
 
     Args:
-        loss: (B, 1, H, W); mask: (B, 1, H, W) in {0, 1}; percentile in (0, 100].
+        loss: (B, 1, H, W) float loss map.
+        mask: (B, 1, H, W) float in {0, 1}, the pixels that count.
+        percentile: in (0, 100].
 
     Returns:
-        (B,) thresholds.
+        (B,) thresholds, the dtype of ``loss``.
+
+    Example:
+        >>> loss = torch.arange(1.0, 5.0).reshape(1, 1, 2, 2)
+        >>> percentile_threshold(loss, torch.ones(1, 1, 2, 2), 50.0).tolist()
+        [2.0]
     """
     _check_4d("loss", loss, 1)
     _check_same("loss", loss, "mask", mask)
@@ -229,7 +274,19 @@ def percentile_threshold(loss: torch.Tensor, mask: torch.Tensor, percentile: flo
 
 
 def clip_loss(loss: torch.Tensor, mask: torch.Tensor, percentile: float) -> torch.Tensor:
-    """min(L_v, theta) per image, theta = :func:`percentile_threshold` (detached): (B, 1, H, W)."""
+    """min(L_v, theta) per image, theta = :func:`percentile_threshold` (detached).
+
+    Args:
+        loss: (B, 1, H, W) float loss map; mask: (B, 1, H, W) in {0, 1}; percentile: in (0, 100].
+
+    Returns:
+        (B, 1, H, W) clipped loss, the dtype of ``loss``.
+
+    Example:
+        >>> loss = torch.arange(1.0, 5.0).reshape(1, 1, 2, 2)
+        >>> clip_loss(loss, torch.ones(1, 1, 2, 2), 50.0).flatten().tolist()
+        [1.0, 2.0, 2.0, 2.0]
+    """
     theta = percentile_threshold(loss, mask, percentile).view(-1, 1, 1, 1)
     # where(), not minimum(): a value equal to theta keeps its full gradient (minimum splits a tie)
     return torch.where(loss > theta, theta, loss)
@@ -249,7 +306,11 @@ def depth_consistency(depth_t_in_s: torch.Tensor, depth_s_sampled: torch.Tensor,
             coordinates, cm (D̂_s).
 
     Returns:
-        (B, 1, H, W) unitless map.
+        (B, 1, H, W) float unitless map.
+
+    Example:
+        >>> depth_consistency(torch.full((1, 1, 1, 2), 3.0), torch.tensor([[[[1.0, 3.0]]]])).tolist()
+        [[[[0.5, 0.0]]]]
     """
     _check_4d("depth_t_in_s", depth_t_in_s, 1)
     _check_same("depth_t_in_s", depth_t_in_s, "depth_s_sampled", depth_s_sampled)
@@ -259,6 +320,16 @@ def depth_consistency(depth_t_in_s: torch.Tensor, depth_s_sampled: torch.Tensor,
 def occlusion_weight(dc: torch.Tensor) -> torch.Tensor:
     """M_o = 1 - DC, detached, clamped to [0, 1].
 
+    Args:
+        dc: (B, 1, H, W) float depth consistency (:func:`depth_consistency`).
+
+    Returns:
+        (B, 1, H, W) weights in [0, 1], the dtype of ``dc``, carrying no gradient.
+
+    Example:
+        >>> occlusion_weight(torch.tensor([[[[0.25, 1.5]]]])).tolist()
+        [[[[0.75, 0.0]]]]
+
     Detached on purpose: with gradient through M_o (as in Bian et al.'s code) the network lowers the
     photometric term by making depths *inconsistent* (raising DC), which L_c must then fight; as a
     fixed per-step weight M_o only down-weights the pixels that look occluded, which is its stated role.
@@ -267,9 +338,19 @@ def occlusion_weight(dc: torch.Tensor) -> torch.Tensor:
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Per-image mean of ``x`` over mask > 0 (sum(x*V)/|V|), averaged over the batch: scalar.
+    """Per-image mean of ``x`` over the mask (sum(x*V)/|V|), averaged over the batch.
 
-    x, mask: (B, 1, H, W). An image with an empty mask contributes 0.
+    Args:
+        x: (B, 1, H, W) float map.
+        mask: (B, 1, H, W) float in {0, 1}; an image with an empty mask contributes 0.
+
+    Returns:
+        () scalar, the dtype of ``x``.
+
+    Example:
+        >>> x = torch.tensor([[[[1.0, 3.0]]], [[[5.0, 7.0]]]])
+        >>> float(masked_mean(x, torch.tensor([[[[1.0, 1.0]]], [[[0.0, 0.0]]]])))
+        1.0
     """
     _check_4d("x", x)
     _check_same("x", x, "mask", mask)
@@ -283,7 +364,18 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def normalised_inverse_depth(depth: torch.Tensor) -> torch.Tensor:
-    """D' = (1/D) / mean(1/D), mean per image: (B, 1, H, W) cm -> (B, 1, H, W) unitless."""
+    """D' = (1/D) / mean(1/D), the mean per image.
+
+    Args:
+        depth: (B, 1, H, W) float depth (cm), > 0.
+
+    Returns:
+        (B, 1, H, W) unitless, each image's mean 1, the dtype of ``depth``.
+
+    Example:
+        >>> normalised_inverse_depth(torch.tensor([[[[1.0, 2.0, 4.0, 4.0]]]])).flatten().tolist()
+        [2.0, 1.0, 0.5, 0.5]
+    """
     _check_4d("depth", depth, 1)
     inv = 1.0 / depth
     return inv / inv.mean((1, 2, 3), keepdim=True).clamp(min=1e-12)
@@ -296,10 +388,15 @@ def smoothness_loss(depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     direction averaged over its own differences, the two directions summed) on the D' we pass.
 
     Args:
-        depth: (B, 1, h, w) cm; image: (B, C, h, w) in [0, 1], same (h, w).
+        depth: (B, 1, h, w) float depth (cm).
+        image: (B, C, h, w) float in [0, 1], the same (h, w).
 
     Returns:
-        scalar.
+        () scalar, float.
+
+    Example:
+        >>> float(smoothness_loss(torch.ones(1, 1, 4, 4), torch.rand(1, 3, 4, 4)))
+        0.0
     """
     _check_4d("depth", depth, 1)
     _check_4d("image", image)
@@ -333,11 +430,17 @@ def lumen_loss(logits_t: torch.Tensor, labels_t: torch.Tensor,
     The paper sums the two frames' cross-entropies; a frame without any labelled pixel adds 0.
 
     Args:
-        logits_t, logits_s: (B, K, H, W) raw class scores; labels_t, labels_s: (B, H, W) int in
-            {-1, 0..K-1}. The source pair may be omitted (target only).
+        logits_t, logits_s: (B, K, H, W) float raw class scores.
+        labels_t, labels_s: (B, H, W) int64 in {-1, 0..K-1}. The source pair may be omitted
+            (target only).
 
     Returns:
-        scalar (nats).
+        () scalar (nats), float.
+
+    Example:
+        >>> logits = torch.zeros(1, 2, 2, 2)  # both classes equally likely: log 2 per pixel
+        >>> round(float(lumen_loss(logits, torch.tensor([[[0, 1], [-1, 1]]]))), 4)
+        0.6931
     """
     loss = _frame_ce(logits_t, labels_t, "target")
     if logits_s is not None:
@@ -390,8 +493,16 @@ class TaskWeighting(nn.Module):
 
 
 def build_weighting(loss_cfg, tasks) -> Optional[TaskWeighting]:
-    """The learned task weighting a run trains: a :class:`TaskWeighting` when ``loss_cfg.weighting``
-    is ``"learned"`` and ``tasks`` holds both depth and lumen, else None."""
+    """The learned task weighting a run trains.
+
+    Args:
+        loss_cfg: :class:`~softennet.config.LossConfig` (``weighting``, ``rho_clamp``).
+        tasks: the model's tasks (``"depth"``, ``"lumen"``).
+
+    Returns:
+        a :class:`TaskWeighting` (its ``rho``: a (2,) float32 parameter) when
+        ``loss_cfg.weighting`` is ``"learned"`` and ``tasks`` holds both depth and lumen, else None.
+    """
     if loss_cfg.weighting == "learned" and {"depth", "lumen"} <= set(tasks):
         return TaskWeighting(rho_clamp=loss_cfg.rho_clamp)
     return None
@@ -399,7 +510,17 @@ def build_weighting(loss_cfg, tasks) -> Optional[TaskWeighting]:
 
 def combine_tasks(loss_depth: Optional[torch.Tensor], loss_lumen: Optional[torch.Tensor], loss_cfg,
                   weighting: Optional[TaskWeighting] = None) -> torch.Tensor:
-    """The total: a single task's loss unweighted; both: fixed w_d L_d + w_l L_l, or ``weighting``."""
+    """The total loss of the tasks that are on.
+
+    Args:
+        loss_depth, loss_lumen: () float scalars, or None for a task that is off (not both).
+        loss_cfg: :class:`~softennet.config.LossConfig` (``weighting``, ``w_depth``, ``w_lumen``).
+        weighting: the :class:`TaskWeighting` when ``loss_cfg.weighting`` is ``"learned"``.
+
+    Returns:
+        () scalar: a single task's loss unweighted; both: ``w_depth L_d + w_lumen L_l``, or the
+        learned weighting's total.
+    """
     if loss_depth is None and loss_lumen is None:
         raise ValueError("combine_tasks: no task loss (both depth and lumen are off)")
     if loss_lumen is None:
@@ -424,14 +545,14 @@ def depth_scale_terms(target: torch.Tensor, source: torch.Tensor, disp_t: torch.
     """The depth-loss terms of one decoder scale.
 
     Args:
-        target, source: (B, 3, H, W) I_t, I_s in [0, 1].
-        disp_t, disp_s: (B, 1, H/2^s, W/2^s) sigmoid disparities of the two frames at this scale.
+        target, source: (B, 3, H, W) float32 I_t, I_s in [0, 1].
+        disp_t, disp_s: (B, 1, H/2^s, W/2^s) float32 sigmoid disparities of the two frames at this scale.
         T_t2s: (B, 4, 4) target -> source; cam: (B, 6) for (H, W); camera_model: model string.
         scale: s, the pyramid level (smoothness is divided by 2^s).
         min_depth, max_depth: the disparity-to-depth range (cm), ``model.min_depth/max_depth``.
 
     Returns:
-        dict of scalars: ``photometric`` (L_v'), and ``consistency`` (L_c) / ``smoothness`` (L_e)
+        dict of () float32 scalars: ``photometric`` (L_v'), and ``consistency`` (L_c) / ``smoothness`` (L_e)
         when switched on, plus ``valid_fraction`` (mean of V, for diagnostics).
     """
     _check_4d("target", target, 3)
@@ -472,7 +593,23 @@ def depth_scale_terms(target: torch.Tensor, source: torch.Tensor, disp_t: torch.
 def compute_losses(batch: dict, outputs_t: dict, outputs_s: dict, T_t2s: Optional[torch.Tensor], loss_cfg,
                    camera_model: str, weighting: Optional[TaskWeighting] = None,
                    model_cfg: Optional[ModelConfig] = None) -> dict:
-    """All losses of one batch; see the module docstring for the exact contract."""
+    """All losses of one batch (the exact contract is in the module docstring).
+
+    Args:
+        batch: collated pairs: ``target``, ``source`` (B, 3, H, W) float in [0, 1]; ``cam`` (B, 6);
+            ``lumen_target``, ``lumen_source`` (B, H, W) int64 in {-1, 0, 1}.
+        outputs_t, outputs_s: the model's outputs for each frame: ``disp`` (list, ``disp[s]``
+            (B, 1, H/2^s, W/2^s)) and/or ``lumen_logits`` (B, 2, H, W).
+        T_t2s: (B, 4, 4) predicted target-to-source pose; None without the depth task.
+        loss_cfg: :class:`~softennet.config.LossConfig`; camera_model: ``"pinhole"`` or
+            ``"double_sphere"``; weighting: a :class:`TaskWeighting` for learned weighting;
+            model_cfg: gives ``min_depth`` / ``max_depth`` (None: the defaults).
+
+    Returns:
+        dict of () float32 scalars: ``total`` (with the graph) and the detached terms that are on
+        (``depth``, ``photometric``, ``consistency``, ``smoothness``, ``valid_fraction``, ``lumen``,
+        ``g1``, ``g2``).
+    """
     model_cfg = model_cfg if model_cfg is not None else ModelConfig()
     min_depth, max_depth = float(model_cfg.min_depth), float(model_cfg.max_depth)
     has_depth = "disp" in outputs_t

@@ -51,6 +51,17 @@ def valid_depth(gt: np.ndarray, min_depth: float = MIN_EVAL_DEPTH, max_depth: fl
 
     Strict at both ends, as Monodepth2's ``evaluate_depth``: a depth code at its maximum means
     "``max_depth`` or farther", so scoring it as ``max_depth`` would inflate the far-field errors.
+
+    Args:
+        gt: (...) float ground-truth depth (cm), numpy array (or tensor), any shape.
+        min_depth, max_depth: the scored range (cm), both ends excluded.
+
+    Returns:
+        (...) bool mask of ``gt``'s shape.
+
+    Example:
+        >>> valid_depth(np.array([0.0, 5.0, 20.0]), 0.1, 20.0).tolist()
+        [False, True, False]
     """
     return (gt > min_depth) & (gt < max_depth)
 
@@ -59,9 +70,9 @@ def depth_metrics(pred: Any, gt: Any, min_depth: float = MIN_EVAL_DEPTH, max_dep
     """Eigen depth metrics of one image after per-image median scaling.
 
     Args:
-        pred: predicted depth (cm), numpy array or tensor of any shape.
-        gt: ground-truth depth (cm), the same shape; pixels outside (min_depth, max_depth) are ignored
-            (see :func:`valid_depth`).
+        pred: (...) predicted depth (cm), numpy array or tensor of any shape (a frame: (H, W)).
+        gt: (...) ground-truth depth (cm), the same shape; pixels outside (min_depth, max_depth) are
+            ignored (see :func:`valid_depth`).
 
     Returns:
         dict of floats: abs_rel, sq_rel, rmse (cm), rmse_log, a1, a2, a3, scale (median ratio applied
@@ -70,6 +81,12 @@ def depth_metrics(pred: Any, gt: Any, min_depth: float = MIN_EVAL_DEPTH, max_dep
     Raises:
         ValueError: shapes differ, no valid ground-truth pixel, or a non-finite / non-positive
             prediction on a valid pixel.
+
+    Example:
+        >>> gt = np.array([[2.0, 4.0], [6.0, 8.0]])
+        >>> m = depth_metrics(gt / 2, gt)  # right up to scale: median scaling removes the factor
+        >>> m["abs_rel"], m["a1"], m["scale"], m["n_valid"]
+        (0.0, 1.0, 2.0, 4)
     """
     p = _as_numpy(pred, "pred").astype(np.float64)
     g = _as_numpy(gt, "gt").astype(np.float64)
@@ -101,11 +118,20 @@ def depth_metrics(pred: Any, gt: Any, min_depth: float = MIN_EVAL_DEPTH, max_dep
 
 def confusion_counts(pred: Any, gt: Any, num_classes: int = 2, ignore_index: int = -1,
                      where: str = "confusion_counts") -> np.ndarray:
-    """Confusion matrix of each frame: ``pred``, ``gt`` (B, ...) integer label maps of the same shape.
+    """Confusion matrix of each frame.
 
-    Returns (B, num_classes, num_classes) int64, ``[b, i, j]`` = pixels of frame b with ground truth i
-    predicted as j; pixels whose ground truth is ``ignore_index`` are not counted. ``where`` names
-    the caller in errors.
+    Args:
+        pred, gt: (B, ...) integer label maps of one shape (numpy arrays or tensors; a frame is
+            (H, W)), labels in 0..num_classes-1; ``gt`` may also be ``ignore_index``.
+        num_classes: K; ignore_index: the ground-truth label that is not counted.
+        where: names the caller in errors.
+
+    Returns:
+        (B, K, K) int64, ``[b, i, j]`` = pixels of frame b with ground truth i predicted as j.
+
+    Example:
+        >>> confusion_counts(np.array([[1, 1, 0]]), np.array([[1, 0, -1]])).tolist()
+        [[[0, 1], [0, 1]]]
     """
     p = _as_numpy(pred, "pred")
     g = _as_numpy(gt, "gt")
@@ -268,10 +294,11 @@ def batch_frame_values(model, batch: dict, camera_model: str, device) -> dict[st
 
     Args:
         model, camera_model, device: as :func:`evaluate` (the model already in eval mode, no_grad).
-        batch: a collated batch of the dataset's items (``target`` (B, 3, H, W), ...).
+        batch: a collated batch of the dataset's items (``target`` (B, 3, H, W) float in [0, 1], ...).
 
     Returns:
-        {column of :data:`softennet.metric_registry.FRAME_COLUMNS`: list of B values}, with the columns
+        {column of :data:`softennet.metric_registry.FRAME_COLUMNS`: list of B values (Python floats,
+        ints for the pixel counts)}, with the columns
         of what the model and the batch give: depth (``disp``): the Eigen metrics and ``scale`` (None
         for a frame without valid ground truth); a model with ``pose`` on pairs with ``source`` and
         ``cam``: ``photometric``, ``photometric_identity`` (None where the warp lands nowhere);
@@ -362,8 +389,18 @@ class FrameValues:
 def evaluate_frames(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
                     progress: Optional[ProgressFn] = None) -> FrameValues:
     """Run ``model`` over ``dataset``'s target frames (or ``max_frames`` evenly spaced ones) and return
-    their per-frame values (:class:`FrameValues`); arguments as :func:`evaluate`. The model runs in
-    eval mode under no_grad and is put back in its previous mode."""
+    their per-frame values. The model runs in eval mode under no_grad and is put back in its
+    previous mode.
+
+    Args:
+        model, dataset, eval_cfg, device, max_frames, progress: as :func:`evaluate` (images
+            ``target`` (B, 3, H, W) float in [0, 1]).
+
+    Returns:
+        :class:`FrameValues`: one row per frame evaluated (floats and int pixel counts per column of
+        :data:`softennet.metric_registry.FRAME_COLUMNS`), its :meth:`~FrameValues.summary` the split's
+        metrics.
+    """
     device = torch.device(device)
     indices = _eval_indices(len(dataset), max_frames)
     frames = FrameValues()
@@ -421,10 +458,17 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
 
 
 def frame_table_rows(frames: FrameValues, dataset) -> list[dict]:
-    """The rows of the per-frame table (:func:`softennet.frames_csv.write_frame_table`): for each
-    frame of ``frames``, ``sequence`` and ``index`` (``dataset.target_frame(i)``, the frame index of
-    its file name, as :meth:`softennet.data.pairs.PairDataset.target_frame` gives) and its values
-    (None where it has none)."""
+    """The rows of the per-frame table (:func:`softennet.frames_csv.write_frame_table`).
+
+    Args:
+        frames: the :class:`FrameValues` of :func:`evaluate_frames` (no tensors: Python numbers).
+        dataset: what was evaluated, with ``target_frame(i) -> (sequence, frame index)``, as
+            :meth:`softennet.data.pairs.PairDataset.target_frame`.
+
+    Returns:
+        list of dicts, one per frame: ``sequence``, ``index`` (the frame index of its file name)
+        and its values (None where it has none).
+    """
     if not hasattr(dataset, "target_frame"):
         raise TypeError(f"frame_table_rows: {type(dataset).__name__} cannot name its frames "
                         "(no target_frame(index) -> (sequence, frame index))")
@@ -436,6 +480,18 @@ def frame_table_rows(frames: FrameValues, dataset) -> list[dict]:
 
 
 def format_metrics(metrics: dict) -> list[tuple[str, str]]:
-    """(name, value) rows in the registry's order (the paper's columns first), then the frame counts."""
+    """The metrics as text rows for a table.
+
+    Args:
+        metrics: the dict of :func:`evaluate` (Python floats and ints, no tensors).
+
+    Returns:
+        list of (name, formatted value) in the registry's order (the paper's columns first), then
+        the frame counts.
+
+    Example:
+        >>> format_metrics({"n_frames": 4, "abs_rel": 0.123456})
+        [('abs_rel', '0.1235'), ('n_frames', '4')]
+    """
     rows = [(m.name, m.format(metrics[m.name])) for m in METRICS.values() if m.name in metrics]
     return rows + [(k, str(metrics[k])) for k in ("n_depth_frames", "n_frames") if k in metrics]

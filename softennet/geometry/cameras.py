@@ -57,8 +57,14 @@ def project(points: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
         model: ``"pinhole"`` or ``"double_sphere"``.
 
     Returns:
-        uv: (B, N, 2) pixel coordinates (u = column, v = row).
+        uv: (B, N, 2) pixel coordinates (u = column, v = row), the dtype of ``points``.
         valid: (B, N) bool, True where the projection exists and ``z > 0``.
+
+    Example:
+        >>> cam = torch.tensor([[100.0, 100.0, 32.0, 24.0, 0.0, 0.0]])
+        >>> uv, valid = project(torch.tensor([[[1.0, 0.5, 2.0], [0.0, 0.0, -1.0]]]), cam)
+        >>> uv[0, 0].tolist(), valid.tolist()
+        ([82.0, 49.0], [[True, False]])
     """
     _check_model(model)
     if points.ndim != 3 or points.shape[-1] != 3:
@@ -91,8 +97,15 @@ def unproject(uv: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
         model: ``"pinhole"`` or ``"double_sphere"``.
 
     Returns:
-        rays: (B, N, 3) with ``rays[..., 2] == 1`` (placeholder ``(0, 0, 1)`` where invalid).
+        rays: (B, N, 3) with ``rays[..., 2] == 1`` (placeholder ``(0, 0, 1)`` where invalid), the
+        dtype of ``uv``.
         valid: (B, N) bool: inside the model's unprojection domain and looking forward (ray z > 0).
+
+    Example:
+        >>> cam = torch.tensor([[100.0, 100.0, 32.0, 24.0, 0.0, 0.0]])
+        >>> rays, valid = unproject(torch.tensor([[[82.0, 49.0]]]), cam)
+        >>> rays.tolist(), valid.tolist()
+        ([[[0.5, 0.25, 1.0]]], [[True]])
     """
     _check_model(model)
     if uv.ndim != 3 or uv.shape[-1] != 2:
@@ -120,7 +133,19 @@ def unproject(uv: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
 
 
 def pixel_grid(H: int, W: int, device=None, dtype=None) -> torch.Tensor:
-    """All pixel centres of an (H, W) image, row-major: (H*W, 2) with ``[i*W + j] = (u=j, v=i)``."""
+    """All pixel centres of an (H, W) image, row-major.
+
+    Args:
+        H, W: image height and width (pixels).
+        device, dtype: of the result (default: the CPU and the default float dtype).
+
+    Returns:
+        (H*W, 2) ``[u, v]`` with ``[i*W + j] = (u=j, v=i)``.
+
+    Example:
+        >>> pixel_grid(2, 3).tolist()
+        [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [0.0, 1.0], [1.0, 1.0], [2.0, 1.0]]
+    """
     dtype = dtype or torch.get_default_dtype()
     v, u = torch.meshgrid(torch.arange(H, device=device, dtype=dtype),
                           torch.arange(W, device=device, dtype=dtype), indexing="ij")
@@ -131,7 +156,18 @@ def scale_cam(cam: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
     """Camera for an image resized by ``sx = W1/W0`` and ``sy = H1/H0``.
 
     Pixel centres map as ``u1 = (u0 + 0.5) * sx - 0.5``: fx, fy scale; cx, cy take the half-pixel
-    shift; xi and alpha are unchanged. Works on (6,) or (B, 6).
+    shift; xi and alpha are unchanged.
+
+    Args:
+        cam: (6,) or (B, 6) float ``[fx, fy, cx, cy, xi, alpha]`` of the original image.
+        sx, sy: width and height ratios of the resized image to the original.
+
+    Returns:
+        a new tensor of ``cam``'s shape and dtype for the resized image.
+
+    Example:
+        >>> scale_cam(torch.tensor([100.0, 100.0, 31.5, 23.5, 0.0, 0.0]), 0.5, 0.5).tolist()
+        [50.0, 50.0, 15.5, 11.5, 0.0, 0.0]
     """
     if cam.shape[-1] != 6:
         raise ValueError(f"cam must end in 6 values [fx, fy, cx, cy, xi, alpha], got {tuple(cam.shape)}")
@@ -145,12 +181,37 @@ def scale_cam(cam: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
 
 def make_cam(fx: float, fy: float, cx: float, cy: float, xi: float = 0.0, alpha: float = 0.0,
              dtype=None) -> torch.Tensor:
-    """(6,) camera tensor ``[fx, fy, cx, cy, xi, alpha]``."""
+    """A camera tensor from its parameters.
+
+    Args:
+        fx, fy, cx, cy: focal lengths and principal point (pixels).
+        xi, alpha: double-sphere parameters (0, 0: pinhole).
+        dtype: of the result (default: the default float dtype).
+
+    Returns:
+        (6,) ``[fx, fy, cx, cy, xi, alpha]``.
+
+    Example:
+        >>> make_cam(100, 100, 32, 24).tolist()
+        [100.0, 100.0, 32.0, 24.0, 0.0, 0.0]
+    """
     return torch.tensor([fx, fy, cx, cy, xi, alpha], dtype=dtype or torch.get_default_dtype())
 
 
 def cam_from_K(K, xi: float = 0.0, alpha: float = 0.0) -> torch.Tensor:
-    """(6,) camera from a 3x3 intrinsic matrix (torch or array-like); (B, 6) from (B, 3, 3)."""
+    """A camera tensor from an intrinsic matrix.
+
+    Args:
+        K: (3, 3) or (B, 3, 3) intrinsic matrix, torch or array-like (integers become float32).
+        xi, alpha: double-sphere parameters to add (0, 0: pinhole).
+
+    Returns:
+        (6,) or (B, 6) ``[fx, fy, cx, cy, xi, alpha]``, the dtype of ``K``.
+
+    Example:
+        >>> cam_from_K([[100.0, 0.0, 32.0], [0.0, 90.0, 24.0], [0.0, 0.0, 1.0]]).tolist()
+        [100.0, 90.0, 32.0, 24.0, 0.0, 0.0]
+    """
     K = torch.as_tensor(K)
     if K.shape[-2:] != (3, 3):
         raise ValueError(f"K must have shape (3, 3) or (B, 3, 3), got {tuple(K.shape)}")
@@ -162,7 +223,18 @@ def cam_from_K(K, xi: float = 0.0, alpha: float = 0.0) -> torch.Tensor:
 
 
 def cam_to_K(cam: torch.Tensor) -> torch.Tensor:
-    """(..., 6) -> (..., 3, 3) pinhole intrinsic matrix (xi, alpha dropped)."""
+    """The pinhole intrinsic matrix of a camera tensor (xi, alpha dropped).
+
+    Args:
+        cam: (..., 6) ``[fx, fy, cx, cy, xi, alpha]``.
+
+    Returns:
+        (..., 3, 3) ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``, the dtype of ``cam``.
+
+    Example:
+        >>> cam_to_K(torch.tensor([100.0, 90.0, 32.0, 24.0, 0.0, 0.0])).tolist()
+        [[100.0, 0.0, 32.0], [0.0, 90.0, 24.0], [0.0, 0.0, 1.0]]
+    """
     fx, fy, cx, cy = cam[..., 0], cam[..., 1], cam[..., 2], cam[..., 3]
     z, o = torch.zeros_like(fx), torch.ones_like(fx)
     rows = [torch.stack([fx, z, cx], -1), torch.stack([z, fy, cy], -1), torch.stack([z, z, o], -1)]
@@ -170,5 +242,17 @@ def cam_to_K(cam: torch.Tensor) -> torch.Tensor:
 
 
 def fov_focal(size: int, fov_deg: float) -> float:
-    """Pinhole focal length (pixels) giving ``fov_deg`` across ``size`` pixels (edge to edge)."""
+    """Pinhole focal length giving a field of view across an image (edge to edge).
+
+    Args:
+        size: image width (or height) in pixels.
+        fov_deg: field of view across it, degrees.
+
+    Returns:
+        float: the focal length in pixels (no tensor).
+
+    Example:
+        >>> round(fov_focal(64, 90.0), 6)
+        32.0
+    """
     return size / 2 / math.tan(math.radians(fov_deg) / 2)

@@ -13,14 +13,37 @@ _F_DIAG = (1.0, -1.0, 1.0, 1.0)
 
 
 def axis_angle_to_matrix(aa: torch.Tensor) -> torch.Tensor:
-    """(B, 3) axis-angle (radians, axis * angle) -> (B, 3, 3) rotation."""
+    """Rotation matrices of axis-angle vectors.
+
+    Args:
+        aa: (B, 3) float axis-angle (axis * angle, radians).
+
+    Returns:
+        (B, 3, 3) rotations, the dtype of ``aa``.
+
+    Example:
+        >>> R = axis_angle_to_matrix(torch.tensor([[0.0, 0.0, torch.pi / 2]]))
+        >>> (R[0].round(decimals=6) + 0.0).tolist()  # + 0.0: no -0.0
+        [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    """
     if aa.shape[-1] != 3:
         raise ValueError(f"axis-angle must end in 3 values, got {tuple(aa.shape)}")
     return _kc.axis_angle_to_rotation_matrix(aa)
 
 
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """(B, 4) quaternion in **xyzw** order (SimCol3D's files) -> (B, 3, 3) rotation (normalised first)."""
+    """Rotation matrices of quaternions in **xyzw** order (SimCol3D's files), normalised first.
+
+    Args:
+        q: (B, 4) float ``[x, y, z, w]``.
+
+    Returns:
+        (B, 3, 3) rotations, the dtype of ``q``.
+
+    Example:
+        >>> quaternion_to_matrix(torch.tensor([[0.0, 0.0, 0.0, 2.0]]))[0].tolist()
+        [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    """
     if q.shape[-1] != 4:
         raise ValueError(f"quaternion must end in 4 values (x, y, z, w), got {tuple(q.shape)}")
     wxyz = torch.cat([q[..., 3:4], q[..., 0:3]], dim=-1)
@@ -28,7 +51,19 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
 
 
 def rt_to_matrix(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotation and (..., 3) translation -> (..., 4, 4) homogeneous pose."""
+    """The homogeneous pose ``[R | t]`` of a rotation and a translation.
+
+    Args:
+        R: (..., 3, 3) float rotation.
+        t: (..., 3) translation (cm).
+
+    Returns:
+        (..., 4, 4) pose, the dtype and device of ``R``.
+
+    Example:
+        >>> rt_to_matrix(torch.eye(3), torch.tensor([1.0, 2.0, 3.0]))[:, 3].tolist()
+        [1.0, 2.0, 3.0, 1.0]
+    """
     T = torch.zeros(*R.shape[:-2], 4, 4, dtype=R.dtype, device=R.device)
     T[..., :3, :3] = R
     T[..., :3, 3] = t
@@ -37,14 +72,35 @@ def rt_to_matrix(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
 
 
 def pose_vec_to_matrix(axis_angle: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
-    """(B, 3) axis-angle + (B, 3) translation -> (B, 4, 4) ``[R | t]`` (rotation applied first)."""
+    """The pose ``[R | t]`` of the pose network's 6-vector (rotation applied first).
+
+    Args:
+        axis_angle: (B, 3) float axis-angle (radians).
+        translation: (B, 3) translation (cm).
+
+    Returns:
+        (B, 4, 4) poses, the dtype of ``axis_angle``.
+
+    Example:
+        >>> pose_vec_to_matrix(torch.zeros(1, 3), torch.tensor([[0.0, 0.0, 1.0]]))[0, :3, 3].tolist()
+        [0.0, 0.0, 1.0]
+    """
     return rt_to_matrix(axis_angle_to_matrix(axis_angle), translation)
 
 
 def unity_to_right_handed(P: torch.Tensor) -> torch.Tensor:
-    """``F P F`` with ``F = diag(1, -1, 1, 1)`` for (..., 4, 4) poses (its own inverse).
+    """``F P F`` with ``F = diag(1, -1, 1, 1)``: Unity's left-handed poses as right-handed ones
+    (its own inverse). Elementwise form: entry (i, j) is multiplied by ``F_i * F_j``.
 
-    Elementwise form: entry (i, j) is multiplied by ``F_i * F_j``.
+    Args:
+        P: (..., 4, 4) float poses (tensor or array-like).
+
+    Returns:
+        (..., 4, 4) poses, the dtype of ``P``.
+
+    Example:
+        >>> unity_to_right_handed(torch.eye(4) + torch.ones(4, 4))[1].tolist()
+        [-1.0, 2.0, -1.0, -1.0]
     """
     P = torch.as_tensor(P)
     f = torch.tensor(_F_DIAG, dtype=P.dtype, device=P.device)
@@ -52,7 +108,19 @@ def unity_to_right_handed(P: torch.Tensor) -> torch.Tensor:
 
 
 def invert_pose(T: torch.Tensor) -> torch.Tensor:
-    """Closed-form inverse of rigid (..., 4, 4) poses: ``[R^T | -R^T t]``."""
+    """Closed-form inverse of rigid poses: ``[R^T | -R^T t]``.
+
+    Args:
+        T: (..., 4, 4) float rigid poses.
+
+    Returns:
+        (..., 4, 4) inverses, the dtype of ``T``.
+
+    Example:
+        >>> T = rt_to_matrix(torch.eye(3), torch.tensor([1.0, 2.0, 3.0]))
+        >>> invert_pose(T)[:3, 3].tolist()
+        [-1.0, -2.0, -3.0]
+    """
     R = T[..., :3, :3]
     t = T[..., :3, 3]
     Rt = R.transpose(-1, -2)
@@ -60,5 +128,18 @@ def invert_pose(T: torch.Tensor) -> torch.Tensor:
 
 
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """Apply (B, 4, 4) poses to (B, N, 3) points -> (B, N, 3)."""
+    """Apply poses to points: ``R p + t`` for each point.
+
+    Args:
+        T: (B, 4, 4) float poses.
+        points: (B, N, 3) points (cm).
+
+    Returns:
+        (B, N, 3) transformed points, the dtype of ``points``.
+
+    Example:
+        >>> T = rt_to_matrix(torch.eye(3), torch.tensor([0.0, 0.0, 1.0]))[None]
+        >>> transform_points(T, torch.ones(1, 2, 3)).tolist()
+        [[[1.0, 1.0, 2.0], [1.0, 1.0, 2.0]]]
+    """
     return points @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]

@@ -31,7 +31,13 @@ def sample_at(tensor: torch.Tensor, coords: torch.Tensor, mode: str = "bilinear"
         mode / padding_mode: passed to ``grid_sample`` (always ``align_corners=True``).
 
     Returns:
-        (B, C, H', W') sampled values; outside the image the border value is repeated (mask it).
+        (B, C, H', W') sampled values, the dtype of ``tensor``; outside the image the border value
+        is repeated (mask it).
+
+    Example:
+        >>> image = torch.arange(6.0).reshape(1, 1, 2, 3)
+        >>> sample_at(image, torch.tensor([[[[0.5, 0.0], [2.0, 1.0]]]])).tolist()
+        [[[[0.5, 5.0]]]]
     """
     if tensor.ndim != 4:
         raise ValueError(f"tensor must have shape (B, C, H, W), got {tuple(tensor.shape)}")
@@ -47,7 +53,7 @@ def view_synthesis(source: torch.Tensor, depth_t: torch.Tensor, T_t2s: torch.Ten
     """Reconstruct the target frame from the source frame.
 
     Args:
-        source: (B, C, H, W) source image (or any source-frame map).
+        source: (B, C, H, W) float source image (or any source-frame map).
         depth_t: (B, 1, H, W) target z-depth (cm), > 0 where meaningful.
         T_t2s: (B, 4, 4) target-camera to source-camera pose (``P_s = T_t2s @ P_t``).
         cam: (B, 6) or (6,) ``[fx, fy, cx, cy, xi, alpha]`` for (H, W); the same camera for both frames.
@@ -62,6 +68,14 @@ def view_synthesis(source: torch.Tensor, depth_t: torch.Tensor, T_t2s: torch.Ten
         ``coords`` (B, H, W, 2): projected source pixel coordinates (u, v);
         ``depth_in_source`` (B, 1, H, W): z of ``T_t2s P_t`` (the paper's D̂_s^t);
         ``sample``: ``f(tensor (B, C', H, W)) -> (B, C', H, W)``, :func:`sample_at` at these coordinates.
+        Tensors have the dtype of ``source`` (``coords``, ``depth_in_source``: of ``depth_t``).
+
+    Example:
+        >>> source = torch.rand(1, 3, 4, 5)
+        >>> out = view_synthesis(source, torch.ones(1, 1, 4, 5), torch.eye(4)[None],
+        ...                      torch.tensor([5.0, 5.0, 2.0, 1.5, 0.0, 0.0]))
+        >>> torch.allclose(out["image"], source, atol=1e-5), out["mask"].shape, int(out["mask"].sum())
+        (True, torch.Size([1, 1, 4, 5]), 20)
     """
     if source.ndim != 4:
         raise ValueError(f"source must have shape (B, C, H, W), got {tuple(source.shape)}")

@@ -11,7 +11,15 @@ __all__ = ["build_model", "SoftEnNet", "InferenceModel", "count_parameters"]
 
 def build_model(model_cfg: Union[ModelConfig, dict]) -> SoftEnNet:
     """The network a configuration describes: tasks, pathway kind/levels/directions, pretrained
-    encoders (local file), depth range. Random initialisation follows torch's current RNG state."""
+    encoders (local file), depth range. Random initialisation follows torch's current RNG state.
+
+    Args:
+        model_cfg: a :class:`~softennet.config.ModelConfig` or its dict form.
+
+    Returns:
+        a :class:`SoftEnNet` (float32 parameters, train mode): ``model(image (B, 3, H, W))`` gives
+        ``disp`` (list of (B, 1, H/2^s, W/2^s)) and/or ``lumen_logits`` (B, 2, H, W).
+    """
     if isinstance(model_cfg, dict):
         model_cfg = validate({"model": model_cfg}, "<model config>").model
     if not isinstance(model_cfg, ModelConfig):

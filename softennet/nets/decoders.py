@@ -28,6 +28,18 @@ LEVELS = (4, 3, 2, 1, 0)  # decoding order, coarse to fine
 
 
 def conv3x3(in_channels: int, out_channels: int) -> nn.Conv2d:
+    """The decoders' 3x3 convolution, replicate-padded (Monodepth2's ``Conv3x3``).
+
+    Args:
+        in_channels, out_channels: C_in, C_out.
+
+    Returns:
+        an ``nn.Conv2d`` mapping (B, C_in, H, W) to (B, C_out, H, W) (float32 weight (C_out, C_in, 3, 3)).
+
+    Example:
+        >>> conv3x3(2, 4)(torch.rand(1, 2, 5, 5)).shape
+        torch.Size([1, 4, 5, 5])
+    """
     return nn.Conv2d(in_channels, out_channels, 3, padding=1, padding_mode="replicate")
 
 

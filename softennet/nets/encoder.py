@@ -28,7 +28,18 @@ class PretrainedWeightsError(UserError):
 
 def load_resnet18_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     """Read a torchvision ``resnet18`` state_dict file (``fc.*`` keys optional) and check its keys and
-    shapes against torchvision's ResNet18. Errors name the file and what is wrong."""
+    shapes against torchvision's ResNet18 (weights-only: the file cannot run code).
+
+    Args:
+        path: the ``.pth`` file of the state_dict (or of ``{"state_dict": ...}``).
+
+    Returns:
+        {parameter name: tensor of torchvision's shape}, e.g. ``conv1.weight`` (64, 3, 7, 7) float.
+
+    Raises:
+        PretrainedWeightsError: naming the file and what is wrong (missing, unreadable, keys or
+            shapes that do not fit).
+    """
     path = Path(path).expanduser()
     if not path.is_file():
         raise PretrainedWeightsError(f"{path}: pretrained weights file does not exist "

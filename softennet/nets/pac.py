@@ -97,11 +97,24 @@ def _resolve_k(x, guidance, weight, bias, kernel_size) -> int:
 
 def pac_conv2d_slices(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
                       bias: torch.Tensor | None = None, kernel_size: int | None = None) -> torch.Tensor:
-    """PAC in the export-friendly shifted-slice form (what ONNX export traces).
+    """PAC in the shifted-slice form, what TorchScript tracing records (the module docstring).
 
-    x (B, C_in, H, W), guidance (B, C_f, H, W), weight (C_out, C_in, k, k), bias (C_out,) or None
-    -> (B, C_out, H, W). ``kernel_size`` (optional, = k) keeps k a Python constant under ONNX tracing.
     Autograd through it holds the k^2 weighted slices (k^2 times the activation).
+
+    Args:
+        x: (B, C_in, H, W) float input.
+        guidance: (B, C_f, H, W) guidance of the same H, W.
+        weight: (C_out, C_in, k, k), k odd; bias: (C_out,) or None.
+        kernel_size: k again (optional): keeps it a Python constant under ONNX tracing.
+
+    Returns:
+        (B, C_out, H, W), the dtype of ``x``.
+
+    Example:
+        >>> x, w = torch.rand(1, 2, 5, 5), torch.rand(3, 2, 3, 3)
+        >>> out = pac_conv2d_slices(x, torch.zeros(1, 4, 5, 5), w)  # zero guidance: a convolution
+        >>> out.shape, torch.allclose(out, F.conv2d(x, w, padding=1), atol=1e-6)
+        (torch.Size([1, 3, 5, 5]), True)
     """
     k = _resolve_k(x, guidance, weight, bias, kernel_size)
     pad = k // 2
@@ -159,8 +172,19 @@ def pac_conv2d_fold(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tenso
                     bias: torch.Tensor | None = None, kernel_size: int | None = None) -> torch.Tensor:
     """PAC in the scatter form torch.export records for ONNX (see the module doc; ``Col2Im``, opset 18).
 
-    x (B, C_in, H, W), guidance (B, C_f, H, W), weight (C_out, C_in, k, k), bias (C_out,) or None
-    -> (B, C_out, H, W). H and W must be fixed numbers (not symbolic) when exporting.
+    Args:
+        x: (B, C_in, H, W) float input; H and W must be fixed numbers (not symbolic) when exporting.
+        guidance: (B, C_f, H, W) guidance of the same H, W.
+        weight: (C_out, C_in, k, k), k odd; bias: (C_out,) or None.
+        kernel_size: k again (optional).
+
+    Returns:
+        (B, C_out, H, W), the dtype of ``x``.
+
+    Example:
+        >>> x, f, w = torch.rand(1, 2, 5, 5), torch.rand(1, 4, 5, 5), torch.rand(3, 2, 3, 3)
+        >>> torch.allclose(pac_conv2d_fold(x, f, w), pac_conv2d_slices(x, f, w), atol=1e-5)
+        True
     """
     k = _resolve_k(x, guidance, weight, bias, kernel_size)
     p, kk = k // 2, k * k
@@ -360,8 +384,20 @@ def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
                bias: torch.Tensor | None = None, kernel_size: int | None = None) -> torch.Tensor:
     """Pixel-adaptive convolution (stride 1, "same" zero padding).
 
-    x (B, C_in, H, W), guidance (B, C_f, H, W), weight (C_out, C_in, k, k), bias (C_out,) or None
-    -> (B, C_out, H, W).
+    Args:
+        x: (B, C_in, H, W) float input (float32, float64, bfloat16 or float16).
+        guidance: (B, C_f, H, W) guidance of the same H, W.
+        weight: (C_out, C_in, k, k), k odd; bias: (C_out,) or None.
+        kernel_size: k again (optional): keeps it a Python constant under tracing.
+
+    Returns:
+        (B, C_out, H, W), the promoted dtype of ``x`` and ``weight`` (under autocast: its dtype).
+
+    Example:
+        >>> x, f, w = torch.rand(2, 2, 6, 6), torch.rand(2, 3, 6, 6), torch.rand(4, 2, 3, 3)
+        >>> out = pac_conv2d(x, f, w, torch.zeros(4))
+        >>> out.shape, torch.allclose(out, pac_conv2d_unfold(x, f, w), atol=1e-5)
+        (torch.Size([2, 4, 6, 6]), True)
 
     Under TorchScript (tracing or scripting) this is :func:`pac_conv2d_slices`, under torch.export /
     torch.compile :func:`pac_conv2d_fold` (the export forms); otherwise the same maths through a
@@ -393,8 +429,20 @@ def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
 
 def pac_conv2d_unfold(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
                       bias: torch.Tensor | None = None) -> torch.Tensor:
-    """Naive PAC through ``F.unfold`` (holds k^2 copies of x and of the guidance). Same maths and
-    shapes as :func:`pac_conv2d`; a reference for tests and benchmarks."""
+    """Naive PAC through ``F.unfold`` (holds k^2 copies of x and of the guidance); a reference for
+    tests and benchmarks.
+
+    Args:
+        x: (B, C_in, H, W) float input; guidance: (B, C_f, H, W).
+        weight: (C_out, C_in, k, k), k odd; bias: (C_out,) or None.
+
+    Returns:
+        (B, C_out, H, W), the dtype of ``x``: :func:`pac_conv2d`'s maths and shapes.
+
+    Example:
+        >>> pac_conv2d_unfold(torch.ones(1, 1, 3, 3), torch.zeros(1, 1, 3, 3), torch.ones(1, 1, 3, 3))[0, 0].tolist()
+        [[4.0, 6.0, 4.0], [6.0, 9.0, 6.0], [4.0, 6.0, 4.0]]
+    """
     k = _check_inputs(x, guidance, weight, bias)
     pad = k // 2
     B, C, H, W = x.shape

@@ -28,14 +28,40 @@ DIRECTIONS = ("lumen_to_depth", "depth_to_lumen")
 
 def tfg(x: torch.Tensor, guidance: torch.Tensor, alpha: torch.Tensor | float, weight: torch.Tensor,
         bias: torch.Tensor | None, kernel_size: int | None = None) -> torch.Tensor:
-    """Task-specific feature guidance: ReLU(PAC(x, alpha * guidance)). x (B, C, H, W), guidance
-    (B, C_g, H, W), weight (C_out, C, k, k) -> (B, C_out, H, W)."""
+    """Task-specific feature guidance: ReLU(PAC(x, alpha * guidance)).
+
+    Args:
+        x: (B, C, H, W) float features of one task.
+        guidance: (B, C_g, H, W) features of the other task.
+        alpha: the guidance scale, a float or a () tensor.
+        weight: (C_out, C, k, k); bias: (C_out,) or None; kernel_size: k (optional).
+
+    Returns:
+        (B, C_out, H, W) non-negative, the dtype of ``x``.
+
+    Example:
+        >>> tfg(torch.rand(1, 2, 4, 4), torch.rand(1, 3, 4, 4), 0.0, torch.rand(2, 2, 3, 3), None).shape
+        torch.Size([1, 2, 4, 4])
+    """
     return F.relu(pac_conv2d(x, alpha * guidance, weight, bias, kernel_size))
 
 
 def simple_pathway(x: torch.Tensor, guidance: torch.Tensor, alpha: torch.Tensor | float,
                    weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """ReLU(conv3x3([x, alpha * guidance])) with zero padding. weight (C_out, C + C_g, 3, 3)."""
+    """The plain-convolution pathway: ReLU(conv3x3([x, alpha * guidance])) with zero padding.
+
+    Args:
+        x: (B, C, H, W) float features; guidance: (B, C_g, H, W).
+        alpha: the guidance scale, a float or a () tensor.
+        weight: (C_out, C + C_g, 3, 3); bias: (C_out,) or None.
+
+    Returns:
+        (B, C_out, H, W) non-negative, the dtype of ``x``.
+
+    Example:
+        >>> simple_pathway(torch.rand(1, 2, 4, 4), torch.rand(1, 3, 4, 4), 1.0, torch.rand(2, 5, 3, 3), None).shape
+        torch.Size([1, 2, 4, 4])
+    """
     return F.relu(F.conv2d(torch.cat([x, alpha * guidance], dim=1), weight, bias, padding=weight.shape[-1] // 2))
 
 

@@ -22,7 +22,19 @@ from softennet.nets.pose import PoseDecoder
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
-    """Number of (trainable) parameters of ``module``."""
+    """Number of (trainable) parameters of ``module``.
+
+    Args:
+        module: any ``nn.Module``; trainable_only: count only parameters with ``requires_grad``.
+
+    Returns:
+        int: the sum of the parameters' ``numel()`` (a weight (C_out, C_in, k, k) counts
+        C_out * C_in * k * k).
+
+    Example:
+        >>> count_parameters(nn.Conv2d(2, 3, 3))  # (3, 2, 3, 3) weight + (3,) bias
+        57
+    """
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
 
 
