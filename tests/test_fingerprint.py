@@ -178,3 +178,34 @@ def test_git_dirty_ignores_the_harness_outputs(tmp_path):
     (tmp_path / "softennet" / "f.txt").write_text("b\n")
     info = git_info(tmp_path / "softennet")
     assert info["dirty"] is True and len(info["commit"]) == 40
+
+
+def _digest_table(text):
+    """{module: "yes" | "no"} of the table in docs/runs.md headed ``| module | in the code digest |``."""
+    import re
+
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if re.match(r"\s*\| module \| in the code digest \|", line))
+    rows = {}
+    for line in lines[start + 2:]:
+        if not line.strip().startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        rows[cells[0].strip("`").rstrip("/")] = cells[1]
+    return rows
+
+
+def test_docs_runs_md_lists_the_digest_modules_of_the_code():
+    rows = _digest_table((Path(__file__).resolve().parents[1] / "docs" / "runs.md").read_text(encoding="utf-8"))
+    assert {m for m, covered in rows.items() if covered == "yes"} == {d.rstrip("/") for d in F.CODE_DEPENDENCIES}
+    assert {m for m, covered in rows.items() if covered == "no"} == set(F.CODE_EXCLUDED)
+    # the sources digested by their bytes (the C++ kernel) are named too
+    text = (Path(__file__).resolve().parents[1] / "docs" / "runs.md").read_text(encoding="utf-8")
+    for rel in F.code_files():
+        if rel.suffix != ".py":
+            assert f"`{rel.as_posix()}`" in text, rel
+
+
+def test_the_digest_table_parser_reads_rows_until_the_table_ends():
+    text = "x\n  | module | in the code digest | what |\n  |:--|:--|:--|\n  | `a/` | yes | . |\n  | `b.py` | no | . |\n\n| `c` | yes |"
+    assert _digest_table(text) == {"a": "yes", "b.py": "no"}

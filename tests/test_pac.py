@@ -248,7 +248,9 @@ def test_kernel_threads_and_tiles_agree(monkeypatch):
             torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
 
 
-def test_onnx_export_matches_onnxruntime(tmp_path):
+def test_torchscript_onnx_export_records_the_slice_form_and_matches_onnxruntime(tmp_path):
+    """The TorchScript exporter (dynamo=False) traces the slice form (its graph has no Col2Im) with a
+    dynamic batch and size; the torch.export exporter's fold form is tests/test_pac_export.py's."""
     ort = pytest.importorskip("onnxruntime")
 
     class Wrap(torch.nn.Module):
@@ -267,6 +269,9 @@ def test_onnx_export_matches_onnxruntime(tmp_path):
     torch.onnx.export(model, (x, f), str(path), dynamo=False, opset_version=17,
                       input_names=["x", "f"], output_names=["y"],
                       dynamic_axes={"x": {0: "b", 2: "h", 3: "w"}, "f": {0: "b", 2: "h", 3: "w"}})
+    onnx = pytest.importorskip("onnx")
+    ops = [n.op_type for n in onnx.load(str(path)).graph.node]
+    assert "Col2Im" not in ops and ops.count("Exp") == 8  # one kernel map per off-centre offset
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     for shape in [(2, 16, 16), (3, 8, 12)]:
         xb = torch.randn(shape[0], 4, shape[1], shape[2])
@@ -275,37 +280,6 @@ def test_onnx_export_matches_onnxruntime(tmp_path):
         with torch.no_grad():
             ref = model(xb, fb).numpy()
         np.testing.assert_allclose(y, ref, atol=1e-5, rtol=0)
-
-
-@pytest.mark.slow
-def test_dynamo_onnx_export_uses_slice_form(tmp_path):
-    """torch.export (ONNX dynamo=True) also records the export form and matches onnxruntime."""
-    ort = pytest.importorskip("onnxruntime")
-    import contextlib
-    import io
-
-    torch.manual_seed(8)
-    m = PacConv2d(4, 5, 3).eval()
-
-    class Wrap(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.pac = m
-
-        def forward(self, x, f):
-            return self.pac(x, f)
-
-    x, f = torch.randn(2, 4, 16, 16), torch.randn(2, 3, 16, 16)
-    batch = torch.export.Dim("N")
-    with contextlib.redirect_stdout(io.StringIO()):
-        program = torch.onnx.export(Wrap().eval(), (x, f), dynamo=True, opset_version=18,
-                                    dynamic_shapes=({0: batch}, {0: batch}), external_data=False)
-    sess = ort.InferenceSession(program.model_proto.SerializeToString(), providers=["CPUExecutionProvider"])
-    x, f = torch.randn(3, 4, 16, 16), torch.randn(3, 3, 16, 16)
-    names = [i.name for i in sess.get_inputs()]
-    (y,) = sess.run(None, {names[0]: x.numpy(), names[1]: f.numpy()})
-    with torch.no_grad():
-        np.testing.assert_allclose(y, m(x, f).numpy(), atol=1e-5, rtol=0)
 
 
 def test_kernel_can_be_switched_off(monkeypatch):
