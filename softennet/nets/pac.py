@@ -35,9 +35,12 @@ Training form (``pac_conv2d`` outside tracing): the same sum with a hand-written
 recomputes the slices, so autograd keeps x, f, the weight and the k^2 kernel maps instead of k^2
 copies of the activation. On CPU it is the fused kernel of ``softennet.nets.pac_cpu`` (C++, built on
 first use: tiles of pixels whose k^2 weighted slices stay in cache, one GEMM per tile; float32,
-float64, bfloat16 and float16). Elsewhere (CUDA, or where that kernel cannot be built) it is the eager
-form below: maps larger than 32 pixels go offset by offset through one slice-sized buffer; tiny maps
-put all slices in one buffer for one GEMM; kernels are computed once per symmetric pair of offsets.
+float64, bfloat16 and float16), registered as the custom ops ``softennet::pac_forward`` /
+``softennet::pac_backward`` so that torch.compile (``train.compile``) keeps it in its graph.
+Elsewhere (CUDA, or where that kernel cannot be built) it is the eager form below (under
+torch.compile there, the scatter form ``pac_conv2d_fold``, whose passes inductor fuses): maps
+larger than 32 pixels go offset by offset through one slice-sized buffer; tiny maps put all slices
+in one buffer for one GEMM; kernels are computed once per symmetric pair of offsets.
 Costs are in benchmarks/bench_pac.py.
 ``pac_conv2d_unfold`` is the naive ``F.unfold`` formulation, a reference for tests and benchmarks.
 """
@@ -344,14 +347,15 @@ class _PacFunction(torch.autograd.Function):
 
 
 def _exporting() -> bool:
-    """True under TorchScript tracing/scripting and under torch.export / dynamo (ONNX dynamo=True)."""
-    return torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling()
+    """True under TorchScript tracing/scripting and under torch.export (ONNX dynamo=True), not under
+    torch.compile, which trains through the fused kernel's custom op."""
+    return torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_exporting()
 
 
 def _export_form():
-    """The export form for the tracer at work: the scatter form under torch.export / dynamo, the
-    slice form under TorchScript (whose tracer records sizes as tensors, which ``Col2Im`` cannot take)."""
-    if torch.compiler.is_compiling() and not (torch.jit.is_tracing() or torch.jit.is_scripting()):
+    """The export form for the tracer at work: the scatter form under torch.export, the slice form
+    under TorchScript (whose tracer records sizes as tensors, which ``Col2Im`` cannot take)."""
+    if torch.compiler.is_exporting() and not (torch.jit.is_tracing() or torch.jit.is_scripting()):
         return pac_conv2d_fold
     return pac_conv2d_slices
 
@@ -363,10 +367,11 @@ def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
     x (B, C_in, H, W), guidance (B, C_f, H, W), weight (C_out, C_in, k, k), bias (C_out,) or None
     -> (B, C_out, H, W).
 
-    Under TorchScript (tracing or scripting) this is :func:`pac_conv2d_slices`, under torch.export /
-    torch.compile :func:`pac_conv2d_fold` (the export forms); otherwise the same maths through a
-    memory-lean autograd function (the k^2 slices are recomputed in backward rather than stored):
-    the fused kernel on CPU, the eager form elsewhere. The forms agree to float rounding. Under
+    Under TorchScript (tracing or scripting) this is :func:`pac_conv2d_slices`, under torch.export
+    :func:`pac_conv2d_fold` (the export forms); otherwise the same maths through a memory-lean
+    autograd function (the k^2 slices are recomputed in backward rather than stored): the fused
+    kernel on CPU (a ``torch.library`` custom op, which torch.compile keeps as one node of its graph),
+    the eager form elsewhere (under torch.compile there, :func:`pac_conv2d_fold`, which inductor fuses). The forms agree to float rounding. Under
     autocast the layer runs in the autocast dtype, like a convolution (its output has that dtype; on
     CPU float32 inputs are converted inside the kernel and their gradients come back in float32).
     """
@@ -386,6 +391,8 @@ def pac_conv2d(x: torch.Tensor, guidance: torch.Tensor, weight: torch.Tensor,
     x, guidance, weight = x.to(dtype).contiguous(), guidance.to(dtype).contiguous(), weight.to(dtype)
     bias = bias.to(dtype) if bias is not None else None
     with torch.autocast(device_type, enabled=False):
+        if torch.compiler.is_compiling():  # no fused kernel here: inductor fuses the scatter form's passes
+            return pac_conv2d_fold(x, guidance, weight, bias, k)
         if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (x, guidance, weight, bias)):
             return _PacFunction.apply(x, guidance, weight, bias, k)
         return _fused_forward(x, guidance, weight, bias, k)[0]
