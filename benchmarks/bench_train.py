@@ -21,6 +21,7 @@ wall time; on an idle machine the two agree.
 """
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -43,66 +44,115 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def matmul_peak_flops(device: str, n: int = 1024, repeats: int = 10, dtype: torch.dtype = torch.float32,
-                      clock=time.perf_counter) -> float:
-    """Matmul FLOP/s in ``dtype`` measured here (the best of ``repeats`` runs of an n x n product),
-    timed by ``clock`` (``time.process_time``: this process's CPU seconds, the figure a busy shared
-    machine distorts least for a one-thread run)."""
-    a = torch.randn(n, n, device=device).to(dtype)
-    b = torch.randn(n, n, device=device).to(dtype)
+def _best_seconds(fn, device: str, repeats: int, clock) -> float:
     for _ in range(2):
-        a @ b
+        fn()
     best = float("inf")
     for _ in range(repeats):
         _sync(device)
         t0 = clock()
-        a @ b
+        fn()
         _sync(device)
         best = min(best, clock() - t0)
-    return 2 * n**3 / max(best, 1e-9)
+    return max(best, 1e-9)
 
 
-def _trainer(pathway: str, size: int, batch: int, precision: str, device: str, root: Path):
+def matmul_flops(device: str, n: int, dtype: torch.dtype, repeats: int = 10, clock=time.perf_counter) -> float:
+    """FLOP/s of torch's n x n matmul in ``dtype`` (the best of ``repeats`` runs), timed by ``clock``
+    (``time.process_time``: this process's CPU seconds, the figure a busy shared machine distorts
+    least for a one-thread run)."""
+    a = torch.randn(n, n, device=device).to(dtype)
+    b = torch.randn(n, n, device=device).to(dtype)
+    return 2 * n**3 / _best_seconds(lambda: a @ b, device, repeats, clock)
+
+
+def conv_flops(device: str, channels: int, size: int, kernel: int, dtype: torch.dtype, batch: int = 1,
+               repeats: int = 10, clock=time.perf_counter) -> float:
+    """FLOP/s of a ``channels -> channels`` convolution (``kernel`` x ``kernel``, "same" padding) on a
+    (batch, channels, size, size) input in ``dtype``: oneDNN's on a CPU, cuDNN's on CUDA."""
+    x = torch.randn(batch, channels, size, size, device=device).to(dtype)
+    w = torch.randn(channels, channels, kernel, kernel, device=device).to(dtype)
+    run = lambda: torch.nn.functional.conv2d(x, w, padding=kernel // 2)  # noqa: E731
+    return 2 * batch * channels**2 * kernel**2 * size**2 / _best_seconds(run, device, repeats, clock)
+
+
+def peak_kernels(quick: bool, device: str) -> dict:
+    """The kernels whose best rate is the peak: {name: ("matmul", n) | ("conv", channels, size, kernel,
+    batch)}. Matmuls at several sizes and oneDNN convolutions (1x1, the densest; 3x3 at the encoder's
+    widths), since on a CPU the two libraries may use different vector paths (torch's fp32 matmul on
+    an AMD CPU ran AVX2 where oneDNN's convolutions ran AVX-512)."""
+    if quick:
+        shapes = [("matmul", 128), ("matmul", 256), ("conv", 64, 16, 1, 1), ("conv", 64, 16, 3, 1)]
+    elif device == "cuda":
+        shapes = [("matmul", 4096), ("matmul", 8192), ("conv", 512, 64, 1, 8), ("conv", 256, 64, 3, 8)]
+    else:
+        shapes = [("matmul", 512), ("matmul", 1024), ("matmul", 2048), ("conv", 256, 64, 1, 1),
+                  ("conv", 512, 32, 1, 1), ("conv", 1024, 16, 1, 1), ("conv", 64, 64, 3, 4),
+                  ("conv", 256, 16, 3, 4)]
+    names = {}
+    for shape in shapes:
+        if shape[0] == "matmul":
+            names[f"matmul {shape[1]}x{shape[1]}"] = shape
+        else:
+            _, c, size, k, b = shape
+            names[f"conv{k}x{k} {c}->{c} {size}x{size} batch {b}"] = shape
+    return names
+
+
+def measure_peak(quick: bool, device: str, dtype: torch.dtype, clock=time.perf_counter) -> dict:
+    """``{"flops": best FLOP/s, "set_by": the kernel's name, "kernels_gflops": {name: GFLOP/s}}`` over
+    :func:`peak_kernels`: the measured ceiling of dense maths in ``dtype`` on this device."""
+    repeats = 3 if quick else 10
+    rates = {}
+    for name, shape in peak_kernels(quick, device).items():
+        if shape[0] == "matmul":
+            rates[name] = matmul_flops(device, shape[1], dtype, repeats, clock)
+        else:
+            rates[name] = conv_flops(device, shape[1], shape[2], shape[3], dtype, shape[4], repeats, clock)
+    best = max(rates, key=rates.get)
+    return {"flops": rates[best], "set_by": best, "kernels_gflops": {k: round(v / 1e9, 3) for k, v in rates.items()}}
+
+
+def _trainer(pathway: str, size: int, batch: int, precision: str, device: str, root: Path, compile_mode: str):
     from softennet.config import load_config
     from softennet.train import Trainer
 
     cfg = load_config("cpu", {
         "data.phantom": {"seed": 0, "sequences": 3, "frames": max(8, batch + 4), "size": size},
         "data.height": size, "data.width": size, "data.cache_dir": str(root / "cache"),
-        "train.batch_size": batch, "train.precision": precision, "device": device, **PATHWAYS[pathway]})
-    return Trainer(cfg, root / f"run_{pathway}_{size}_{precision}", progress=False)
+        "train.batch_size": batch, "train.precision": precision, "train.compile": compile_mode,
+        "device": device, **PATHWAYS[pathway]})
+    return Trainer(cfg, root / f"run_{pathway}_{size}_{precision}_{compile_mode}", progress=False)
 
 
-def step_flops(trainer, batch: dict) -> float:
+def step_flops(trainer, batch: dict) -> tuple[float, dict]:
+    """FLOPs of one (eager) training step, and the step's losses."""
     from torch.utils.flop_counter import FlopCounterMode
 
     with FlopCounterMode(display=False) as counter:
-        trainer.train_step(batch)
-    return float(counter.get_total_flops())
+        losses = trainer.train_step(batch)
+    return float(counter.get_total_flops()), losses
 
 
-def time_steps(trainer, batch: dict, steps: int, device: str, warm_up: bool = True) -> tuple[float, float]:
-    """Median (wall, CPU) seconds per training step over ``steps`` steps (after one warm-up step, unless
-    the caller has just run one: ``warm_up=False``). The CPU seconds (this process) of a one-thread
-    CPU step estimate its wall time on an idle core."""
-    if warm_up:
-        trainer.train_step(batch)
-    times, cpu = [], []
-    for _ in range(steps):
-        _sync(device)
-        t0, c0 = time.perf_counter(), time.process_time()
-        trainer.train_step(batch)
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    return sorted(times)[len(times) // 2], sorted(cpu)[len(cpu) // 2]
+def timed_step(trainer, batch: dict, device: str) -> tuple[float, float]:
+    """(wall, CPU) seconds of one training step. The CPU seconds (this process) of a one-thread CPU
+    step estimate its wall time on an idle core."""
+    _sync(device)
+    t0, c0 = time.perf_counter(), time.process_time()
+    losses = trainer.train_step(batch)
+    _sync(device)
+    return time.perf_counter() - t0, time.process_time() - c0, losses
+
+
+def _median(values: list[float]) -> float:
+    return sorted(values)[len(values) // 2]
 
 
 EMULATED_BF16_PLAN = ((64, 2), 1)  # (size, batch), steps: bf16 rows where the CPU has no native bf16
 
 
 def _plan(quick: bool, device: str) -> list[tuple[int, int, str, int]]:
-    """(size, batch, precision, timed steps) rows to measure.
+    """(size, batch, precision, timed steps) rows to measure, each compiled and eager.
 
     On a CPU without native bfloat16 (no ``avx512_bf16``/``amx_bf16``; ``auto`` trains fp32 there)
     bf16 is emulated, about 20x slower than fp32 (measured on an AVX2-only AMD EPYC): the full run
@@ -122,55 +172,119 @@ def _plan(quick: bool, device: str) -> list[tuple[int, int, str, int]]:
     return [r for r in rows if r[2] == "fp32"] + [(size, batch, "bf16", emulated_steps)]
 
 
-def _row(trainer, batch: dict, pathway: str, size: int, precision: str, steps: int, device: str,
-         peaks: dict) -> dict:
-    batch_size = batch["target"].shape[0]
-    flops = step_flops(trainer, batch)  # a real training step: it is also the warm-up
-    sec, cpu_sec = time_steps(trainer, batch, steps, device, warm_up=False)
-    row = {"pathway": pathway, "size": size, "batch": batch_size, "precision": trainer.precision.name,
+def _row(trainer, batch_size: int, pathway: str, size: int, flops: float, wall: list, cpu: list,
+         device: str, peaks: dict) -> dict:
+    sec, cpu_sec = _median(wall), _median(cpu)
+    precision = trainer.precision.name
+    row = {"pathway": pathway, "size": size, "batch": batch_size, "precision": precision,
+           "compiled": trainer.step_fn.choice.enabled,
            "pairs_per_s": round(batch_size / sec, 3), "step_s": round(sec, 4), "step_cpu_s": round(cpu_sec, 4),
            "gflop_per_pair": round(flops / batch_size / 1e9, 3), "achieved_gflops": round(flops / sec / 1e9, 3),
-           "fraction_of_peak": round(flops / sec / peaks[trainer.precision.name], 3)}
+           "fraction_of_peak": round(flops / sec / peaks[precision]["flops"], 3)}
     if device == "cuda":
         row["paper_epoch_s"] = round(PAPER_EPOCH_PAIRS / row["pairs_per_s"], 1)
     else:  # CPU seconds of the one-thread step: what it takes on an idle core, load mostly aside
         row["pairs_per_cpu_s"] = round(batch_size / cpu_sec, 3)
-        row["fraction_of_peak_cpu"] = round(flops / cpu_sec / peaks[f"{trainer.precision.name}_cpu"], 3)
+        row["fraction_of_peak_cpu"] = round(flops / cpu_sec / peaks[f"{precision}_cpu"]["flops"], 3)
     return row
 
 
-def run(quick: bool = False, device: str = "cpu", threads: int | None = 1) -> dict:
-    """``threads``: torch CPU threads while measuring (restored after); None keeps torch's setting."""
+def _rel_diff(a: dict, b: dict) -> float:
+    """Largest relative difference between two steps' scalar losses."""
+    return max(abs(float(a[k]) - float(b[k])) / max(abs(float(a[k])), 1e-12)
+               for k in a if torch.is_tensor(a[k]) and a[k].dim() == 0)
+
+
+def _pair_rows(pathway: str, size: int, batch_size: int, precision: str, steps: int, device: str,
+               peaks: dict, root: Path, later_compile: bool) -> list[dict]:
+    """The eager and the compiled row of one configuration, their timed steps interleaved (eager,
+    compiled, eager, ...) so that load on a shared machine hits both alike. The compiled row also
+    has ``compile_first_s`` (its first step less a steady one: tracing and code generation with an
+    empty inductor cache) and, with ``later_compile``, ``compile_later_s`` (the same after
+    ``torch._dynamo.reset()``, a fresh trainer and the cache the first one filled: what a later run
+    of the same shapes pays), and ``loss_rel_diff``, the largest relative difference of the first
+    compiled step's losses from the eager step's at the same weights and batch."""
+    eager = _trainer(pathway, size, batch_size, precision, device, root, "off")
+    compiled = _trainer(pathway, size, batch_size, precision, device, root, "on")
+    batch = next(iter(torch.utils.data.DataLoader(eager.datasets["train"], batch_size=batch_size)))
+    flops, eager_losses = step_flops(eager, batch)  # a real training step: also the eager warm-up
+    first_s, _, compiled_losses = timed_step(compiled, batch, device)
+    wall = {False: [], True: []}
+    cpu = {False: [], True: []}
+    for _ in range(steps):
+        for trainer in (eager, compiled):
+            w, c, _ = timed_step(trainer, batch, device)
+            wall[trainer is compiled].append(w)
+            cpu[trainer is compiled].append(c)
+    rows = [_row(t, batch_size, pathway, size, flops, wall[t is compiled], cpu[t is compiled], device, peaks)
+            for t in (eager, compiled)]
+    rows[1]["compile_first_s"] = round(first_s - _median(wall[True]), 2)
+    rows[1]["loss_rel_diff"] = float(f"{_rel_diff(eager_losses, compiled_losses):.3g}")
+    if later_compile:
+        torch._dynamo.reset()
+        again = _trainer(pathway, size, batch_size, precision, device, root, "on")
+        later_s, _, _ = timed_step(again, batch, device)
+        rows[1]["compile_later_s"] = round(later_s - _median(wall[True]), 2)
+    return rows
+
+
+def run(quick: bool = False, device: str = "cpu", threads: int | None = 1,
+        pathways: tuple[str, ...] = tuple(PATHWAYS), precisions: tuple[str, ...] = tuple(DTYPES)) -> dict:
+    """``threads``: torch CPU threads while measuring (restored after); None keeps torch's setting.
+    ``pathways``, ``precisions``: only these rows of the plan (the runner measures them all)."""
     with torch_threads(threads if device == "cpu" else None):
-        return _run(quick, device)
+        return _run(quick, device, pathways, precisions)
 
 
-def _run(quick: bool, device: str) -> dict:
-    plan = _plan(quick, device)
-    precisions = sorted({p for _, _, p, _ in plan}, key=list(DTYPES).index)
-    n = 256 if quick else (4096 if device == "cuda" else 1024)
-    peaks = {p: matmul_peak_flops(device, n=n, dtype=DTYPES[p]) for p in precisions}
+def _peaks(quick: bool, device: str, precisions: list[str]) -> dict:
+    peaks = {p: measure_peak(quick, device, DTYPES[p]) for p in precisions}
     if device == "cpu":
-        peaks.update({f"{p}_cpu": matmul_peak_flops(device, n=n, dtype=DTYPES[p], clock=time.process_time)
+        peaks.update({f"{p}_cpu": measure_peak(quick, device, DTYPES[p], clock=time.process_time)
                       for p in precisions})
+    return peaks
+
+
+def _ratios(rows: list[dict], key: str, better, than) -> dict:
+    """``{"pathway size": row(better)[key] / row(than)[key]}`` where both rows exist; ``better`` and
+    ``than`` pick rows by (precision, compiled)."""
+    by = {(r["pathway"], r["size"], r["precision"], r["compiled"]): r[key] for r in rows if key in r}
+    return {f"{p} {s}": round(by[(p, s, *better)] / by[(p, s, *than)], 3)
+            for (p, s, *_rest) in by if (p, s, *better) in by and (p, s, *than) in by}
+
+
+def _run(quick: bool, device: str, pathways: tuple[str, ...], only_precisions: tuple[str, ...]) -> dict:
+    from softennet.compile import CACHE_ENV
+
+    plan = [row for row in _plan(quick, device) if row[2] in only_precisions]
+    precisions = sorted({p for _, _, p, _ in plan}, key=list(DTYPES).index)
+    peaks = _peaks(quick, device, precisions)
     rows = []
+    saved_cache = os.environ.get(CACHE_ENV)
     with tempfile.TemporaryDirectory() as tmp:
-        for size, batch_size, precision, steps in plan:
-            for pathway in PATHWAYS:
-                trainer = _trainer(pathway, size, batch_size, precision, device, Path(tmp))
-                loader = torch.utils.data.DataLoader(trainer.datasets["train"], batch_size=batch_size)
-                rows.append(_row(trainer, next(iter(loader)), pathway, size, precision, steps, device, peaks))
+        os.environ[CACHE_ENV] = str(Path(tmp) / "inductor")  # empty: the first compile is a first run's
+        try:
+            for size, batch_size, precision, steps in plan:
+                for pathway in pathways:
+                    rows += _pair_rows(pathway, size, batch_size, precision, steps, device, peaks, Path(tmp),
+                                       later_compile=pathway == "pac")
+        finally:
+            os.environ.pop(CACHE_ENV) if saved_cache is None else os.environ.__setitem__(CACHE_ENV, saved_cache)
     out = {"rows": rows, "device": device, "torch_threads": torch.get_num_threads(),
-           **{f"matmul_peak_gflops_{p}": round(v / 1e9, 3) for p, v in peaks.items()},
+           **{f"peak_gflops_{p}": round(v["flops"] / 1e9, 3) for p, v in peaks.items()},
+           **{f"peak_set_by_{p}": v["set_by"] for p, v in peaks.items()},
+           "peak_kernels_gflops": {p: v["kernels_gflops"] for p, v in peaks.items()},
            "best_fraction_of_peak": {p: max(r["fraction_of_peak"] for r in rows if r["precision"] == p)
                                      for p in precisions},
            "goal_fraction_of_peak": 0.4}
+    for p in precisions:
+        out[f"compile_speedup_{p}"] = _ratios(rows, "pairs_per_s", (p, True), (p, False))
+        if device == "cpu":
+            out[f"compile_speedup_{p}_cpu"] = _ratios(rows, "pairs_per_cpu_s", (p, True), (p, False))
     if "bf16" in precisions and "fp32" in precisions:
         for key, name in (("pairs_per_s", "bf16_speedup"), ("pairs_per_cpu_s", "bf16_speedup_cpu")):
-            by = {(r["pathway"], r["size"], r["precision"]): r[key] for r in rows if key in r}
-            if by:
-                out[name] = {f"{p} {s}": round(by[(p, s, "bf16")] / by[(p, s, "fp32")], 3)
-                             for (p, s, prec) in by if prec == "fp32" and (p, s, "bf16") in by}
+            ratios = _ratios(rows, key, ("bf16", False), ("fp32", False))
+            if ratios:
+                out[name] = ratios
     if device == "cuda":
         out["gpu"] = torch.cuda.get_device_name(0)
     return out
@@ -184,5 +298,8 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--pathways", nargs="+", choices=list(PATHWAYS), default=list(PATHWAYS))
+    ap.add_argument("--precisions", nargs="+", choices=list(DTYPES), default=list(DTYPES))
     args = ap.parse_args()
-    print(json.dumps(run(args.quick, args.device, args.threads), indent=1))
+    print(json.dumps(run(args.quick, args.device, args.threads, tuple(args.pathways), tuple(args.precisions)),
+                     indent=1))

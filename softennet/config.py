@@ -287,6 +287,16 @@ class TrainConfig(_Strict):
     # gradient scaler) | auto (bf16 where the CPU or GPU has it natively, else fp16 on CUDA, else fp32).
     # Part of the run id; the resolved choice is recorded in env.json
     precision: Literal["fp32", "bf16", "fp16", "auto"] = "auto"
+    # torch.compile of the networks and the losses (softennet/compile.py): on | off | auto (where
+    # measured faster: CUDA, and fp32 on a CPU). Not part of the run id (float rounding only); the
+    # resolved choice is recorded in env.json
+    compile: Literal["auto", "on", "off"] = "auto"
+
+    @field_validator("compile", mode="before")
+    @classmethod
+    def _yaml_switch(cls, value: Any) -> Any:
+        # YAML 1.1 (PyYAML) reads a bare on / off as true / false
+        return {True: "on", False: "off"}.get(value, value) if isinstance(value, bool) else value
 
     @model_validator(mode="before")
     @classmethod
@@ -370,6 +380,7 @@ NON_RESULT_KEYS = (
     "threads",
     "train.log_every_steps",
     "train.checkpoint_every_steps",
+    "train.compile",
     "eval.batch_size",
     "logging",
     "data.lumen_labels.from",

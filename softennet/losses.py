@@ -318,7 +318,9 @@ def _frame_ce(logits: torch.Tensor, labels: torch.Tensor, name: str) -> torch.Te
                          f"(B, H, W) to match logits {tuple(logits.shape)}, got {tuple(labels.shape)}")
     labels = labels.long()
     bad = (labels != -1) & ((labels < 0) | (labels >= logits.shape[1]))
-    if bool(bad.any()):
+    # not under torch.compile, where reading a tensor's value breaks the graph (cross_entropy still
+    # rejects a label out of range there, in its own words)
+    if not torch.compiler.is_compiling() and bool(bad.any()):
         raise ValueError(f"{name} labels: values must be -1 (unknown) or 0..{logits.shape[1] - 1}, "
                          f"got {sorted(set(labels[bad].tolist()))[:5]}")
     n = (labels != -1).sum()

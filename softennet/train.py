@@ -38,6 +38,11 @@ Precision (:mod:`softennet.precision`, ``train.precision``): the networks run un
 resolved precision; their outputs are cast to float32 before view synthesis and the losses, and the
 weights, task weights, optimiser state and evaluation stay float32. Evaluation runs in float32.
 
+Compilation (:mod:`softennet.compile`, ``train.compile``): the forward pass of a training step (the
+networks and the losses) runs through ``torch.compile`` where the choice resolves so (its backward is
+compiled with it); evaluation stays eager. Not part of the run id; ``env.json`` records the choice
+(``compile``), also when ``auto`` fell back to eager after a failed compile.
+
 An interrupted run resumes from ``checkpoints/last.pt``: model, optimiser, schedulers, task weights,
 gradient scaler, RNG states, epochs completed, position in the epoch's data order, the precision and
 the length of ``metrics.jsonl`` at that moment are restored, so a resumed CPU run ends with the same
@@ -59,6 +64,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch.utils.data import DataLoader, Subset
 
 from softennet.checkpoint import CheckpointError, CheckpointMeta, load_weights, read_checkpoint, save_checkpoint
+from softennet.compile import CompileChoice, CompiledStep, resolve_compile
 from softennet.config import LAST_CHECKPOINT, Config, config_hash, dump_yaml, load_config
 from softennet.data.pairs import build_datasets
 from softennet.errors import UserError
@@ -163,6 +169,7 @@ class Trainer:
         self.log = _Log(run_dir / "log.txt")
         self.tb = TrainLog(run_dir / "tb", enabled=cfg.logging.tensorboard)
         self.progress = progress
+        self.env_written = False
         self.device = resolve_device(cfg.device)
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
@@ -202,9 +209,24 @@ class Trainer:
         self.wall_s = 0.0
 
     def _set_precision(self, precision: Precision) -> None:
-        """Use ``precision`` for the networks (a gradient scaler only for fp16)."""
+        """Use ``precision`` for the networks (a gradient scaler only for fp16), and the compile
+        choice for it (``train.compile``, :mod:`softennet.compile`)."""
         self.precision = precision
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=precision.uses_scaler)
+        choice = resolve_compile(self.cfg.train.compile, self.device.type, precision.name)
+        self.step_fn = CompiledStep(self._forward_losses, choice, on_fallback=self._compile_fell_back)
+
+    def _compile_fell_back(self, choice: CompileChoice) -> None:
+        self.log(f"train.compile: {choice.reason}")
+        if self.env_written:  # env.json says what the run trains with
+            self.write_env()
+
+    def write_env(self) -> None:
+        """``env.json``: versions, host, device, the resolved precision and compile choice."""
+        env = env_info(self.device, precision=self.precision.to_dict())
+        env["compile"] = self.step_fn.choice.to_dict()
+        atomic_write_text(self.run_dir / "env.json", json.dumps(env, indent=2, sort_keys=True))
+        self.env_written = True
 
     # -- checkpoints -----------------------------------------------------------------------
     def _meta(self, complete: bool = False) -> CheckpointMeta:
@@ -322,13 +344,18 @@ class Trainer:
                 raise NonFiniteLossError(
                     f"step {self.global_step}: loss term '{name}' is not finite ({_scalar(value)})")
 
-    def train_step(self, batch: dict) -> dict:
-        self.model.train()
-        batch = _to_device(batch, self.device)
-        losses = self._forward_losses(batch)
+    def _forward_backward(self, batch: dict, forward_losses: Callable[[dict], dict]) -> dict:
+        losses = forward_losses(batch)
         self._check_finite(losses)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(losses["total"]).backward()
+        return losses
+
+    def train_step(self, batch: dict) -> dict:
+        self.model.train()
+        batch = _to_device(batch, self.device)
+        # the forward pass compiled or eager (train.compile); a failed compile falls back before the update
+        losses = self.step_fn(lambda forward_losses: self._forward_backward(batch, forward_losses))
         self.scaler.step(self.optimizer)
         self.scaler.update()
         return losses
@@ -515,7 +542,5 @@ def train(config: Union[Config, dict, str, Path], run_dir: Union[str, Path],
     if not trainer.try_resume():
         trainer.log(f"train_started id={config_hash(cfg)} device={trainer.device} pid={os.getpid()} "
                     f"precision={trainer.precision.name}")
-    # after resuming: a resumed run records the precision it goes on in
-    env = env_info(trainer.device, precision=trainer.precision.to_dict())
-    atomic_write_text(run_dir / "env.json", json.dumps(env, indent=2, sort_keys=True))
+    trainer.write_env()  # after resuming: a resumed run records the precision it goes on in
     return trainer.run()

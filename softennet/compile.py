@@ -1,0 +1,153 @@
+"""Whether the training step runs compiled (``train.compile``), and the on-disk cache compiling reuses.
+
+``train.compile`` is one of :data:`COMPILE_MODES`:
+
+- ``on``: the networks and the loss computation (the trainer's forward pass, up to the total loss)
+  are compiled with ``torch.compile`` (inductor; CPU and CUDA). A compile that fails at run time is a
+  :class:`CompileError` naming the cause.
+- ``off``: eager, as before the option existed.
+- ``auto``: compiled where it was measured faster (:func:`resolve_compile` has the rule and the
+  measurements behind it); a compile that fails at run time falls back to eager with one warning on
+  stderr.
+
+Compilation changes float rounding (fused passes, another summation order), not the method, so it is
+not part of the run id (like the thread count): the resolved choice is recorded in ``env.json``
+(``compile``) and in the report's provenance.
+
+Inductor's caches (compiled graphs, generated kernels, autotuning) are kept in
+:func:`compile_cache_dir`, beside the phantom cache, so the runs of a sweep with the same shapes
+compile once per machine and later ones load the cached code (``$TORCHINDUCTOR_CACHE_DIR``, when set,
+wins).
+"""
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Optional
+
+from softennet.errors import UserError
+from softennet.paths import phantom_cache_root
+
+COMPILE_MODES = ("auto", "on", "off")
+CACHE_ENV = "TORCHINDUCTOR_CACHE_DIR"
+# Inductor's layout optimisation turns convolution inputs channels-last; the replicate padding of the
+# decoders' convolutions then fails its check in the backward pass (torch 2.16: the real
+# replication_pad2d_backward keeps channels-last where its shape function says contiguous).
+INDUCTOR_OPTIONS = {"layout_optimization": False}
+
+
+class CompileError(UserError, RuntimeError):
+    """``train.compile: on`` and torch.compile failed; the message names the cause."""
+
+
+@dataclass(frozen=True)
+class CompileChoice:
+    """A resolved ``train.compile``: ``enabled``, the ``requested`` value, ``reason`` in words."""
+
+    enabled: bool
+    requested: str
+    reason: str
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def resolve_compile(requested: str, device_type: str, precision: str) -> CompileChoice:
+    """What ``requested`` (one of :data:`COMPILE_MODES`) means for a step on ``device_type`` ("cpu" |
+    "cuda") at the resolved ``precision`` (fp32 | bf16 | fp16).
+
+    The ``auto`` rule (benchmarks/bench_train.py, compiled and eager rows in one run; the figures in
+    docs/method.md): compiled on CUDA, where inductor's fused kernels replace the many elementwise
+    launches of the losses; on a CPU compiled in fp32, where it was measured faster at 64 and 256 px on
+    a 2-core AMD EPYC; eager for bf16 on a CPU, whose compiled step was not measured on a CPU with
+    native bfloat16 (and emulated bfloat16 is never the training precision ``auto`` picks).
+    """
+    if requested not in COMPILE_MODES:
+        raise UserError(f"train.compile: expected one of {', '.join(COMPILE_MODES)}, got {requested!r}")
+    if requested == "on":
+        return CompileChoice(True, requested, "asked for")
+    if requested == "off":
+        return CompileChoice(False, requested, "asked for")
+    if device_type == "cuda":
+        return CompileChoice(True, requested, "auto: CUDA")
+    if precision == "fp32":
+        return CompileChoice(True, requested, "auto: fp32 on a CPU (measured faster)")
+    return CompileChoice(False, requested, f"auto: {precision} on a CPU (compiled step not measured faster)")
+
+
+def compile_cache_dir() -> Path:
+    """Inductor's on-disk cache: ``inductor`` beside the phantom cache (``$SOFTENNET_CACHE``'s parent,
+    by default ``~/.cache/softennet/inductor``)."""
+    return phantom_cache_root().parent / "inductor"
+
+
+def use_compile_cache() -> str:
+    """Point inductor at :func:`compile_cache_dir` unless ``$TORCHINDUCTOR_CACHE_DIR`` is set already;
+    returns the folder in use. Call before the first compile (inductor reads the variable then)."""
+    if not os.environ.get(CACHE_ENV):
+        folder = compile_cache_dir()
+        folder.mkdir(parents=True, exist_ok=True)
+        os.environ[CACHE_ENV] = str(folder)
+    return os.environ[CACHE_ENV]
+
+
+def compile_failures() -> tuple[type, ...]:
+    """The exception types that mean torch.compile failed (tracing, the backend, the C++ or Triton
+    build), as opposed to an error of the step itself."""
+    import torch
+
+    kinds: list[type] = [torch._dynamo.exc.TorchDynamoException]
+    inductor_exc = getattr(torch._inductor, "exc", None)
+    for name in ("InductorError", "CppCompileError"):
+        kind = getattr(inductor_exc, name, None)
+        if isinstance(kind, type):
+            kinds.append(kind)
+    return tuple(kinds)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[0] if text else ''}"
+
+
+class CompiledStep:
+    """Runs a step function compiled or eager as ``choice`` says, falling back to eager where a
+    compile fails under ``auto``.
+
+    ``fn``: the function to compile (the trainer's forward pass to the losses). ``run(fn)`` gets the
+    function to use and does the whole step up to, not including, the optimiser update (the forward
+    and the backward pass, whose graph inductor compiles on its first call), so a failure of either
+    compile is caught before the weights change; after a fallback ``run`` is called again, eager.
+    ``on_fallback(choice)`` is told the new, eager choice.
+    """
+
+    def __init__(self, fn: Callable, choice: CompileChoice,
+                 on_fallback: Optional[Callable[[CompileChoice], None]] = None):
+        self.eager = fn
+        self.choice = choice
+        self.on_fallback = on_fallback
+        self.fn = fn
+        if choice.enabled:
+            import torch
+
+            use_compile_cache()
+            self.fn = torch.compile(fn, options=INDUCTOR_OPTIONS)
+
+    def __call__(self, run: Callable[[Callable], object]):
+        if not self.choice.enabled:
+            return run(self.eager)
+        try:
+            return run(self.fn)
+        except compile_failures() as exc:
+            if self.choice.requested == "on":
+                raise CompileError(f"train.compile: on, but torch.compile failed ({_first_line(exc)}); "
+                                   "use train.compile: off or auto") from exc
+            self.choice = CompileChoice(False, self.choice.requested,
+                                        f"auto: torch.compile failed ({_first_line(exc)}); eager")
+            print(f"softennet: warning: train.compile auto: torch.compile failed ({_first_line(exc)}); "
+                  "training eager", file=sys.stderr, flush=True)
+            if self.on_fallback is not None:
+                self.on_fallback(self.choice)
+            return run(self.eager)
