@@ -1,5 +1,5 @@
-"""Training-step throughput (pairs/s) per pathway, size and precision, FLOPs per pair, and the
-fraction of this machine's measured matmul peak (of the same precision) that a training step reaches.
+"""Training-step throughput (pairs/s) per pathway, size, precision and compilation, FLOPs per pair,
+and the fraction of this machine's measured peak (of the same precision) that a training step reaches.
 
 The step timed is ``softennet.train.Trainer.train_step`` (the real one: both frames through the
 networks under the precision's autocast, pose, every loss in float32, backward, Adam) on a batch of
@@ -7,12 +7,20 @@ the phantom, for the two-task model with each pathway (``none``: two disconnecte
 simple pathways, ``pac``: SoftEnNet). Rows: 64x64 (batch 8) and 256x256 (batch 4) on a CPU, in fp32
 and bf16; on CUDA 256x256 batch 20 (the paper's) in fp32 and the precision ``auto`` picks there
 (bf16, or fp16 with a gradient scaler), with the seconds one paper-scale epoch (12,530 pairs) takes.
+Each configuration has an eager row (``compiled`` false, ``train.compile: off``) and a compiled one
+(``train.compile: on``), their steps interleaved in one run; the compiled row records the first
+compile's seconds with an empty inductor cache and, for ``pac``, a later run's with the cache the
+first filled (``compile_speedup_<precision>``: compiled / eager pairs/s). Quick mode times eager rows
+only: an inductor compile takes minutes on a small CPU.
 
-The peak of a precision is the best time of an n x n matmul in that dtype (:func:`matmul_peak_flops`),
-measured the same way for each. FLOPs come from ``torch.utils.flop_counter`` over one training step
+The peak of a precision is the best rate of several dense kernels in that dtype
+(:func:`measure_peak`): torch's matmul at several sizes and oneDNN (cuDNN) convolutions, 1x1 and 3x3;
+``peak_set_by_<precision>`` names the kernel that set it. (A matmul alone is no ceiling: on an AMD
+CPU with AVX-512 torch's fp32 matmul ran an AVX2 path while oneDNN's convolutions ran AVX-512, and
+training "reached" 102% of it.) FLOPs come from ``torch.utils.flop_counter`` over one training step
 (matmuls and convolutions, forward and backward), so the fraction says how much of the step is
-dense-math-bound work running at the matmul rate; elementwise passes (PAC's kernels, the losses,
-the optimiser) count no FLOPs and only take time.
+dense-math-bound work running at the peak rate; elementwise passes (PAC's kernels, the losses, the
+optimiser) count no FLOPs and only take time.
 
 CPU runs use one torch thread by default (what each of the sweep's two workers gets on 2 cores).
 On a CPU each row also has ``pairs_per_cpu_s`` and ``fraction_of_peak_cpu``: the same figures timed
@@ -196,35 +204,36 @@ def _rel_diff(a: dict, b: dict) -> float:
 
 
 def _pair_rows(pathway: str, size: int, batch_size: int, precision: str, steps: int, device: str,
-               peaks: dict, root: Path, later_compile: bool) -> list[dict]:
-    """The eager and the compiled row of one configuration, their timed steps interleaved (eager,
-    compiled, eager, ...) so that load on a shared machine hits both alike. The compiled row also
-    has ``compile_first_s`` (its first step less a steady one: tracing and code generation with an
-    empty inductor cache) and, with ``later_compile``, ``compile_later_s`` (the same after
-    ``torch._dynamo.reset()``, a fresh trainer and the cache the first one filled: what a later run
-    of the same shapes pays), and ``loss_rel_diff``, the largest relative difference of the first
+               peaks: dict, root: Path, compiled_too: bool, later_compile: bool) -> list[dict]:
+    """The eager and (``compiled_too``) the compiled row of one configuration, their timed steps
+    interleaved (eager, compiled, eager, ...) so that load on a shared machine hits both alike. The
+    compiled row also has ``compile_first_s`` (its first step less a steady one: tracing and code
+    generation with an empty inductor cache), with ``later_compile`` ``compile_later_s`` (the same
+    after ``torch._dynamo.reset()``, a fresh trainer and the cache the first one filled: what a later
+    run of the same shapes pays), and ``loss_rel_diff``, the largest relative difference of the first
     compiled step's losses from the eager step's at the same weights and batch."""
-    eager = _trainer(pathway, size, batch_size, precision, device, root, "off")
-    compiled = _trainer(pathway, size, batch_size, precision, device, root, "on")
-    batch = next(iter(torch.utils.data.DataLoader(eager.datasets["train"], batch_size=batch_size)))
-    flops, eager_losses = step_flops(eager, batch)  # a real training step: also the eager warm-up
-    first_s, _, compiled_losses = timed_step(compiled, batch, device)
-    wall = {False: [], True: []}
-    cpu = {False: [], True: []}
+    trainers = [_trainer(pathway, size, batch_size, precision, device, root, "off")]
+    if compiled_too:
+        trainers.append(_trainer(pathway, size, batch_size, precision, device, root, "on"))
+    batch = next(iter(torch.utils.data.DataLoader(trainers[0].datasets["train"], batch_size=batch_size)))
+    flops, eager_losses = step_flops(trainers[0], batch)  # a real training step: also the eager warm-up
+    if compiled_too:
+        first_s, _, compiled_losses = timed_step(trainers[1], batch, device)
+    wall, cpu = [[] for _ in trainers], [[] for _ in trainers]
     for _ in range(steps):
-        for trainer in (eager, compiled):
+        for i, trainer in enumerate(trainers):
             w, c, _ = timed_step(trainer, batch, device)
-            wall[trainer is compiled].append(w)
-            cpu[trainer is compiled].append(c)
-    rows = [_row(t, batch_size, pathway, size, flops, wall[t is compiled], cpu[t is compiled], device, peaks)
-            for t in (eager, compiled)]
-    rows[1]["compile_first_s"] = round(first_s - _median(wall[True]), 2)
-    rows[1]["loss_rel_diff"] = float(f"{_rel_diff(eager_losses, compiled_losses):.3g}")
-    if later_compile:
-        torch._dynamo.reset()
-        again = _trainer(pathway, size, batch_size, precision, device, root, "on")
-        later_s, _, _ = timed_step(again, batch, device)
-        rows[1]["compile_later_s"] = round(later_s - _median(wall[True]), 2)
+            wall[i].append(w)
+            cpu[i].append(c)
+    rows = [_row(t, batch_size, pathway, size, flops, wall[i], cpu[i], device, peaks) for i, t in enumerate(trainers)]
+    if compiled_too:
+        steady = _median(wall[1])
+        rows[1]["compile_first_s"] = round(first_s - steady, 2)
+        rows[1]["loss_rel_diff"] = float(f"{_rel_diff(eager_losses, compiled_losses):.3g}")
+        if later_compile:
+            torch._dynamo.reset()
+            again = _trainer(pathway, size, batch_size, precision, device, root, "on")
+            rows[1]["compile_later_s"] = round(timed_step(again, batch, device)[0] - steady, 2)
     return rows
 
 
@@ -265,8 +274,9 @@ def _run(quick: bool, device: str, pathways: tuple[str, ...], only_precisions: t
         try:
             for size, batch_size, precision, steps in plan:
                 for pathway in pathways:
+                    # quick mode: eager only (an inductor compile takes minutes on a small CPU)
                     rows += _pair_rows(pathway, size, batch_size, precision, steps, device, peaks, Path(tmp),
-                                       later_compile=pathway == "pac")
+                                       compiled_too=not quick, later_compile=pathway == "pac")
         finally:
             os.environ.pop(CACHE_ENV) if saved_cache is None else os.environ.__setitem__(CACHE_ENV, saved_cache)
     out = {"rows": rows, "device": device, "torch_threads": torch.get_num_threads(),

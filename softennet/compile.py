@@ -25,7 +25,7 @@ import os
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 from softennet.errors import UserError
 from softennet.paths import phantom_cache_root
@@ -108,6 +108,11 @@ def compile_failures() -> tuple[type, ...]:
 
 
 def _first_line(exc: BaseException) -> str:
+    """The root cause's type and first line (dynamo wraps the backend's error in its own)."""
+    inner = getattr(exc, "inner_exception", None)
+    exc = inner if isinstance(inner, BaseException) else exc
+    while exc.__cause__ is not None:
+        exc = exc.__cause__
     text = str(exc).strip()
     return f"{type(exc).__name__}: {text.splitlines()[0] if text else ''}"
 
@@ -120,11 +125,12 @@ class CompiledStep:
     function to use and does the whole step up to, not including, the optimiser update (the forward
     and the backward pass, whose graph inductor compiles on its first call), so a failure of either
     compile is caught before the weights change; after a fallback ``run`` is called again, eager.
-    ``on_fallback(choice)`` is told the new, eager choice.
+    ``on_fallback(choice)`` is told the new, eager choice. ``backend``: torch.compile's (inductor
+    with :data:`INDUCTOR_OPTIONS` unless given).
     """
 
     def __init__(self, fn: Callable, choice: CompileChoice,
-                 on_fallback: Optional[Callable[[CompileChoice], None]] = None):
+                 on_fallback: Optional[Callable[[CompileChoice], None]] = None, backend: Any = None):
         self.eager = fn
         self.choice = choice
         self.on_fallback = on_fallback
@@ -133,7 +139,8 @@ class CompiledStep:
             import torch
 
             use_compile_cache()
-            self.fn = torch.compile(fn, options=INDUCTOR_OPTIONS)
+            self.fn = (torch.compile(fn, options=INDUCTOR_OPTIONS) if backend is None
+                       else torch.compile(fn, backend=backend))
 
     def __call__(self, run: Callable[[Callable], object]):
         if not self.choice.enabled:

@@ -3,14 +3,28 @@ import pytest
 
 
 def test_train_benchmark_runs_in_quick_mode(quick_benchmarks):
-    train = quick_benchmarks("train")["benchmarks"]["train"]
+    results = quick_benchmarks("train")
+    train = results["benchmarks"]["train"]
     assert {(r["pathway"], r["precision"]) for r in train["rows"]} == {
         (p, q) for p in ("none", "conv", "pac") for q in ("fp32", "bf16")}
+    # quick mode times eager rows only (an inductor compile takes minutes on a small CPU)
+    assert not any(r["compiled"] for r in train["rows"])
     for row in train["rows"]:
         assert row["pairs_per_s"] > 0 and row["gflop_per_pair"] > 0 and 0 < row["fraction_of_peak"]
-    # each precision's fraction is against that precision's own measured matmul peak
-    assert train["matmul_peak_gflops_fp32"] > 0 and train["matmul_peak_gflops_bf16"] > 0
+        # the peak is the best of matmuls and oneDNN convolutions: no training step exceeds it
+        assert row["fraction_of_peak"] <= 1 and row["fraction_of_peak_cpu"] <= 1, row
+    for precision in ("fp32", "bf16"):
+        kernels = train["peak_kernels_gflops"][precision]
+        assert any(k.startswith("matmul") for k in kernels) and any(k.startswith("conv1x1") for k in kernels)
+        assert train[f"peak_set_by_{precision}"] in kernels
+        assert train[f"peak_gflops_{precision}"] == max(kernels.values())
     row = train["rows"][-1]
-    peak = train[f"matmul_peak_gflops_{row['precision']}"]
+    peak = train[f"peak_gflops_{row['precision']}"]
     # the three figures are each rounded to 3 decimals: that bounds how far the ratio can drift
     assert row["fraction_of_peak"] == pytest.approx(row["achieved_gflops"] / peak, abs=1e-3 + 1e-3 / peak)
+    # the machine's vector width as torch names it, and when the section was measured
+    import platform
+
+    if platform.machine() in ("x86_64", "AMD64"):
+        assert results["machine"]["cpu_vector_isa"] in ("DEFAULT", "AVX2", "AVX512")
+    assert train["measured"]["date"] == results["date"]

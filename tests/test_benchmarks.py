@@ -58,3 +58,23 @@ def test_train_plan_times_emulated_bf16_once(monkeypatch, native):
     (size, batch), steps = EMULATED_BF16_PLAN
     assert bf16 == ([(64, 8, 5), (256, 4, 5)] if native else [(size, batch, steps)])
     assert {p for _, _, p, _ in _plan(quick=True, device="cpu")} == {"fp32", "bf16"}  # quick: always both
+
+
+def test_merge_keeps_the_other_benchmarks_with_their_own_date_and_machine():
+    """--merge: a rerun of some benchmarks replaces only theirs; the others keep what they were
+    measured on (one from before ``measured`` existed gets the old file's date and machine)."""
+    from benchmarks.__main__ import merged, to_markdown
+
+    old = {"date": "2026-12-13 05:53", "command": "python -m benchmarks", "machine": {"cpu_model": "Intel"},
+           "benchmarks": {"pac": {"rows": [{"a": 1}]}, "train": {"rows": [{"b": 2}]}}}
+    new = {"date": "2026-12-24 02:00", "command": "python -m benchmarks --only train", "quick": False,
+           "machine": {"cpu_model": "AMD EPYC", "cpu_vector_isa": "AVX2"},
+           "benchmarks": {"train": {"rows": [{"b": 3}, {"b": 4, "c": 5}],
+                                    "measured": {"date": "2026-12-24 02:00", "machine": {"cpu_model": "AMD EPYC"}}}}}
+    out = merged(old, new)
+    assert list(out["benchmarks"]) == ["pac", "train"] and out["benchmarks"]["train"]["rows"][0] == {"b": 3}
+    assert out["benchmarks"]["pac"]["measured"] == {"date": "2026-12-13 05:53", "command": "python -m benchmarks",
+                                                    "machine": {"cpu_model": "Intel"}}
+    md = to_markdown(out)
+    assert "Measured 2026-12-13 05:53 by `python -m benchmarks` on Intel" in md
+    assert "| b | c |" in md  # columns: every row's keys

@@ -329,3 +329,47 @@ def test_kernel_builds_where_a_compiler_is_present():
     except RuntimeError:
         pytest.skip("ninja is not installed")
     assert pac_cpu.kernel() is not None
+
+
+def test_kernel_source_is_copied_into_the_build_folder(tmp_path):
+    """The build reads a copy of pac_cpu.cpp in its own folder (named by the content's hash), so
+    another checkout of the same code reuses the library instead of rebuilding it."""
+    copy = pac_cpu._stable_source(tmp_path)
+    assert copy == tmp_path / "pac_cpu.cpp" and copy.read_bytes() == pac_cpu.SOURCE.read_bytes()
+    stamp = copy.stat().st_mtime_ns
+    assert pac_cpu._stable_source(tmp_path) == copy and copy.stat().st_mtime_ns == stamp  # not rewritten
+    copy.write_text("// stale")
+    assert pac_cpu._stable_source(tmp_path).read_bytes() == pac_cpu.SOURCE.read_bytes()
+
+
+@needs_kernel
+@pytest.mark.parametrize("dtype, compute, bias", [(torch.float32, torch.float32, True),
+                                                  (torch.float64, torch.float64, False),
+                                                  (torch.float32, torch.bfloat16, True)])
+def test_custom_op_passes_opcheck(dtype, compute, bias):
+    """softennet::pac_forward's schema, fake (shape) function, autograd registration and
+    AOT-autograd tracing agree with the kernel (torch.library.opcheck)."""
+    torch.manual_seed(0)
+    x = torch.randn(2, 3, 5, 6, dtype=dtype, requires_grad=True)
+    f = (0.5 * torch.randn(2, 2, 5, 6, dtype=dtype)).requires_grad_()
+    w = torch.randn(4, 3, 3, 3, dtype=dtype, requires_grad=True)
+    b = torch.randn(4, dtype=dtype, requires_grad=True) if bias else None
+    torch.library.opcheck(pac_cpu.pac_forward_op, (x, f, w, b, 3, KERNEL_FLOOR, compute))
+
+
+@needs_kernel
+def test_pac_layer_compiles_without_graph_breaks_and_equals_eager():
+    """torch.compile(fullgraph=True) of a PAC layer keeps the fused kernel in its graph (a graph
+    break would raise) and gives eager's output and gradients."""
+    torch.manual_seed(0)
+    layer = PacConv2d(3, 4)
+    x = torch.randn(2, 3, 6, 7, requires_grad=True)
+    f = (0.5 * torch.randn(2, 2, 6, 7)).requires_grad_()
+    compiled = torch.compile(layer, fullgraph=True)
+    out_c = compiled(x, f)
+    grads_c = torch.autograd.grad(out_c.square().sum(), (x, f, layer.weight, layer.bias))
+    out_e = layer(x, f)
+    grads_e = torch.autograd.grad(out_e.square().sum(), (x, f, layer.weight, layer.bias))
+    torch.testing.assert_close(out_c, out_e, rtol=1e-6, atol=1e-6)
+    for gc, ge in zip(grads_c, grads_e):
+        torch.testing.assert_close(gc, ge, rtol=1e-5, atol=1e-6)
