@@ -6,9 +6,9 @@
   are compiled with ``torch.compile`` (inductor; CPU and CUDA). A compile that fails at run time is a
   :class:`CompileError` naming the cause.
 - ``off``: eager, as before the option existed.
-- ``auto``: compiled where it was measured faster (:func:`resolve_compile` has the rule and the
-  measurements behind it); a compile that fails at run time falls back to eager with one warning on
-  stderr.
+- ``auto``: compiled where it was measured faster (:func:`resolve_compile` has the rule: fp32 on a
+  CPU, runs of at least :data:`AUTO_MIN_STEPS` steps); a compile that fails at run time falls back to
+  eager with one warning on stderr.
 
 Compilation changes float rounding (fused passes, another summation order), not the method, so it is
 not part of the run id (like the thread count): the resolved choice is recorded in ``env.json``
@@ -54,27 +54,33 @@ class CompileChoice:
         return asdict(self)
 
 
-def resolve_compile(requested: str, device_type: str, precision: str) -> CompileChoice:
-    """What ``requested`` (one of :data:`COMPILE_MODES`) means for a step on ``device_type`` ("cpu" |
-    "cuda") at the resolved ``precision`` (fp32 | bf16 | fp16).
+# ``auto`` compiles a CPU fp32 run of at least this many training steps: below it, compiling (even
+# from a warm cache) costs more than the faster steps save (docs/method.md has the measurements).
+AUTO_MIN_STEPS = 200
 
-    The ``auto`` rule (benchmarks/bench_train.py, compiled and eager rows in one run; the figures in
-    docs/method.md): compiled on CUDA, where inductor's fused kernels replace the many elementwise
-    launches of the losses; on a CPU compiled in fp32, where it was measured faster at 64 and 256 px on
-    a 2-core AMD EPYC; eager for bf16 on a CPU, whose compiled step was not measured on a CPU with
-    native bfloat16 (and emulated bfloat16 is never the training precision ``auto`` picks).
+
+def resolve_compile(requested: str, device_type: str, precision: str, steps: Optional[int] = None) -> CompileChoice:
+    """What ``requested`` (one of :data:`COMPILE_MODES`) means for a run of ``steps`` training steps
+    (None: unknown, taken as long) on ``device_type`` ("cpu" | "cuda") at the resolved ``precision``
+    (fp32 | bf16 | fp16).
+
+    The ``auto`` rule, only where it was measured faster (benchmarks/bench_train.py: compiled and
+    eager rows interleaved in one run; the figures in docs/method.md): compiled for fp32 on a CPU
+    when the run has at least :data:`AUTO_MIN_STEPS` steps; eager otherwise: bf16 on a CPU and CUDA,
+    where no compiled step has been measured yet (no CPU with native bfloat16, no GPU), and short
+    runs (tests, smoke sweeps), where the compile costs more than it saves.
     """
     if requested not in COMPILE_MODES:
         raise UserError(f"train.compile: expected one of {', '.join(COMPILE_MODES)}, got {requested!r}")
-    if requested == "on":
-        return CompileChoice(True, requested, "asked for")
-    if requested == "off":
-        return CompileChoice(False, requested, "asked for")
-    if device_type == "cuda":
-        return CompileChoice(True, requested, "auto: CUDA")
-    if precision == "fp32":
-        return CompileChoice(True, requested, "auto: fp32 on a CPU (measured faster)")
-    return CompileChoice(False, requested, f"auto: {precision} on a CPU (compiled step not measured faster)")
+    if requested in ("on", "off"):
+        return CompileChoice(requested == "on", requested, "asked for")
+    if device_type != "cpu" or precision != "fp32":
+        return CompileChoice(False, requested, f"auto: no compiled {precision} step measured faster on "
+                                               f"{device_type.upper()}")
+    if steps is not None and steps < AUTO_MIN_STEPS:
+        return CompileChoice(False, requested, f"auto: {steps} steps, fewer than the {AUTO_MIN_STEPS} that "
+                                               "repay a compile")
+    return CompileChoice(True, requested, "auto: fp32 on a CPU (measured faster)")
 
 
 def compile_cache_dir() -> Path:

@@ -288,8 +288,8 @@ class TrainConfig(_Strict):
     # Part of the run id; the resolved choice is recorded in env.json
     precision: Literal["fp32", "bf16", "fp16", "auto"] = "auto"
     # torch.compile of the networks and the losses (softennet/compile.py): on | off | auto (where
-    # measured faster: CUDA, and fp32 on a CPU). Not part of the run id (float rounding only); the
-    # resolved choice is recorded in env.json
+    # measured faster: fp32 on a CPU, runs of 200 steps or more). Not part of the run id (float
+    # rounding only); the resolved choice is recorded in env.json
     compile: Literal["auto", "on", "off"] = "auto"
 
     @field_validator("compile", mode="before")

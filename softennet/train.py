@@ -194,13 +194,12 @@ class Trainer:
         self.optimizer = torch.optim.Adam(groups, lr=cfg.optim.lr, fused=self.device.type in ("cpu", "cuda"))
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
             self.optimizer, milestones=cfg.optim.lr_milestones, gamma=cfg.optim.lr_gamma)
-        self._set_precision(resolve_precision(cfg.train.precision, self.device.type))
-
         n_train = len(self.datasets["train"])
         if n_train == 0:
             raise UserError(f"data: the training split is empty ({cfg.data.dataset} at {cfg.data.root or 'phantom cache'})")
         batches = n_train // cfg.train.batch_size or 1
         self.steps_per_epoch = min(batches, cfg.train.max_steps_per_epoch or batches)
+        self._set_precision(resolve_precision(cfg.train.precision, self.device.type))
         self.epochs_completed = 0  # also the 0-based index of the epoch in progress
         self.step_in_epoch = 0
         self.global_step = 0
@@ -213,7 +212,8 @@ class Trainer:
         choice for it (``train.compile``, :mod:`softennet.compile`)."""
         self.precision = precision
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=precision.uses_scaler)
-        choice = resolve_compile(self.cfg.train.compile, self.device.type, precision.name)
+        choice = resolve_compile(self.cfg.train.compile, self.device.type, precision.name,
+                                 steps=self.cfg.train.epochs * self.steps_per_epoch)
         self.step_fn = CompiledStep(self._forward_losses, choice, on_fallback=self._compile_fell_back)
 
     def _compile_fell_back(self, choice: CompileChoice) -> None:

@@ -3,16 +3,18 @@ when a compile fails (through dynamo with a backend that fails: tracing only, no
 import pytest
 import torch
 
-from softennet.compile import (CACHE_ENV, CompileChoice, CompiledStep, CompileError, compile_cache_dir,
+from softennet.compile import (AUTO_MIN_STEPS, CACHE_ENV, CompileChoice, CompiledStep, CompileError, compile_cache_dir,
                                resolve_compile, use_compile_cache)
 
 
-@pytest.mark.parametrize("requested, device, precision, enabled", [
-    ("on", "cpu", "bf16", True), ("off", "cuda", "fp32", False),
-    ("auto", "cuda", "bf16", True), ("auto", "cuda", "fp16", True),
-    ("auto", "cpu", "fp32", True), ("auto", "cpu", "bf16", False)])
-def test_resolve_compile_rule(requested, device, precision, enabled):
-    choice = resolve_compile(requested, device, precision)
+@pytest.mark.parametrize("requested, device, precision, steps, enabled", [
+    ("on", "cpu", "bf16", 2, True), ("off", "cpu", "fp32", None, False),
+    ("auto", "cpu", "fp32", None, True), ("auto", "cpu", "fp32", AUTO_MIN_STEPS, True),
+    ("auto", "cpu", "fp32", AUTO_MIN_STEPS - 1, False), ("auto", "cpu", "bf16", None, False),
+    ("auto", "cuda", "fp32", None, False), ("auto", "cuda", "bf16", None, False)])
+def test_resolve_compile_rule(requested, device, precision, steps, enabled):
+    """auto compiles only where measured faster: fp32 on a CPU, runs long enough to repay the compile."""
+    choice = resolve_compile(requested, device, precision, steps)
     assert choice.enabled is enabled and choice.requested == requested and choice.reason
 
 

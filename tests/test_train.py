@@ -305,6 +305,8 @@ def test_a_run_killed_during_its_test_evaluation_only_evaluates_again(tmp_path, 
     env = json.loads((tmp_path / "killed/env.json").read_text())
     assert env["precision"]["name"] == again_precision(cfg) and env["precision"]["requested"] == "auto"
     assert "avx2" in env["cpu_features"] and env["torch_threads"] >= 1
+    # a 6-step run: auto trains eager (too short to repay a compile), and env.json says so
+    assert env["compile"]["enabled"] is False and env["compile"]["requested"] == "auto"
 
 
 def again_precision(cfg):
@@ -331,3 +333,29 @@ def test_a_resumed_auto_run_keeps_the_precision_it_started_in(tmp_path, monkeypa
     assert trainer.precision.name == other
     assert trainer.try_resume() and trainer.precision.name == started_in
     assert f"keeping {started_in}" in (tmp_path / "run/log.txt").read_text()
+
+
+def test_a_compiled_training_step_equals_the_eager_one(tmp_path, tiny_config):
+    """train.compile: on (inductor) gives eager's losses and gradients to float rounding, with no
+    graph break in the networks and losses. The one inductor compile of the suite: the toy
+    configuration's depth task (networks, pose, view synthesis, photometric and smoothness losses)
+    at 32 px, batch 1; train.compile: off is the trainer as before the option existed."""
+    from torch._dynamo.utils import counters
+
+    cfg = {"model.tasks": ["depth"], "model.pathway": "none", "train.batch_size": 1}
+    eager = Trainer(tiny_config(**cfg, **{"train.compile": "off"}), tmp_path / "eager", progress=False)
+    compiled = Trainer(tiny_config(**cfg, **{"train.compile": "on"}), tmp_path / "compiled", progress=False)
+    assert not eager.step_fn.choice.enabled and compiled.step_fn.choice.enabled
+    assert eager.step_fn.fn == eager._forward_losses  # off: the eager method itself
+    batch = next(iter(torch.utils.data.DataLoader(eager.datasets["train"], batch_size=1)))
+    counters.clear()
+    losses = {}
+    for name, trainer in (("eager", eager), ("compiled", compiled)):
+        trainer.model.train()
+        losses[name] = trainer.step_fn(lambda fn: trainer._forward_backward(batch, fn))
+    assert not counters["graph_break"], dict(counters["graph_break"])
+    for key in ("photometric", "smoothness", "total"):
+        torch.testing.assert_close(losses["compiled"][key], losses["eager"][key], rtol=1e-4, atol=1e-6)
+    for (name, p_eager), p_compiled in zip(eager.model.named_parameters(), compiled.model.parameters()):
+        if p_eager.grad is not None:
+            torch.testing.assert_close(p_compiled.grad, p_eager.grad, rtol=1e-3, atol=1e-5, msg=name)
