@@ -239,7 +239,9 @@ def _write_run(run_dir: Path, state: str, metrics: dict | None, tasks) -> None:
     (run_dir / "env.json").write_text(json.dumps({"git": {"commit": "abc123def456", "dirty": False},
                                                   "device": "cpu", "host": "testhost",
                                                   "precision": {"name": "bf16", "requested": "auto",
-                                                                "reason": "auto: the CPU has native bfloat16"}}))
+                                                                "reason": "auto: the CPU has native bfloat16"},
+                                                  "compile": {"enabled": True, "requested": "on",
+                                                              "reason": "asked for"}}))
     lines = []
     for step in range(1, 6):
         line = {"kind": "train", "epoch": step // 3, "step": step, "alpha": 1e-4 * 10 ** (step // 3),
@@ -311,7 +313,8 @@ def test_report_from_store_writes_every_format(store, tmp_path):
 
     spec = load_sweep(spec_path)
     for needle in (spec.spec_hash, "embedded phantom", "seed 0, 9 sequences x 60 frames", "**Preset**: cpu",
-                   "**Device**: cpu", "**Training precision**: bf16", "abc123def456", "**Generated**: 20"):
+                   "**Device**: cpu", "**Training precision**: bf16", "**Training step**: compiled", "abc123def456",
+                   "**Generated**: 20"):
         assert needle in md, needle
     tex = (out / "tables.tex").read_text()
     assert r"\multicolumn{3}{c}{Depth} & \multicolumn{1}{c}{Semantic}" in tex

@@ -194,7 +194,8 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
             runs_prov.append({"id": v.id, "sweep": spec.name, "label": v.label, "seed": v.seed,
                               "state": states[v.id].state, "commit": git.get("commit"), "dirty": git.get("dirty"),
                               "device": env.get("device_name") or env.get("device"), "host": env.get("host"),
-                              "precision": (env.get("precision") or {}).get("name")})
+                              "precision": (env.get("precision") or {}).get("name"),
+                              "compiled": (env.get("compile") or {}).get("enabled")})
         log(f"{spec.name}: {len(spec.variants)} runs read from {root}")
         extra_tables.extend(_extra_tables(spec, root))
     stale = mark_stale(tables, located_by_table)

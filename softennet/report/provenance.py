@@ -57,7 +57,8 @@ def collect(sweeps: list[dict], runs: list[dict], git: dict, now: Optional[_dt.d
 
     ``sweeps``: dicts with name, path, spec_hash, preset, store, data (long description);
     ``runs``: dicts with id, sweep, label, seed, state and, from ``env.json``, commit, dirty, device, host,
-    precision (the resolved training precision, fp32 | bf16 | fp16; None for runs that predate it).
+    precision (the resolved training precision, fp32 | bf16 | fp16; None for runs that predate it),
+    compiled (whether the training step ran through torch.compile; None for runs that predate it).
     The sweeps' ``path`` and ``store`` are recorded by :func:`softennet.paths.portable_path`
     (relative to the working folder where they lie inside it), since reports are committed.
     """
@@ -67,6 +68,7 @@ def collect(sweeps: list[dict], runs: list[dict], git: dict, now: Optional[_dt.d
     sweeps = [{**s, "path": portable_path(s["path"]), "store": portable_path(s["store"])} for s in sweeps]
     devices = sorted({r["device"] for r in runs if r.get("device")})
     precisions = sorted({r["precision"] for r in runs if r.get("precision")})
+    steps = sorted({"compiled" if r["compiled"] else "eager" for r in runs if r.get("compiled") is not None})
     commits = sorted({r["commit"] for r in runs if r.get("commit")})
     return {
         "generated": now.isoformat(timespec="seconds"),
@@ -77,6 +79,7 @@ def collect(sweeps: list[dict], runs: list[dict], git: dict, now: Optional[_dt.d
         "presets": sorted({s["preset"] for s in sweeps if s.get("preset")}),
         "devices": devices,
         "precisions": precisions,
+        "training_steps": steps,
         "run_commits": commits,
         "runs": runs,
         "reference": "SoftEnNet paper (Mathew et al. 2023), Tables I-III, UCL 2019 synthetic test split; "
@@ -99,6 +102,7 @@ def summary_lines(prov: dict) -> list[tuple[str, str]]:
         ("Preset", ", ".join(prov["presets"]) or "-"),
         ("Device", ", ".join(prov["devices"]) or "-"),
         ("Training precision", ", ".join(prov.get("precisions") or []) or "-"),
+        ("Training step", ", ".join(prov.get("training_steps") or []) or "eager (not recorded)"),
         ("Runs", f"{len(prov['runs'])} ({n_done} done); trained at commit "
                  + (", ".join(c[:12] for c in prov["run_commits"]) or "-")),
         ("Paper numbers", prov["reference"]),
