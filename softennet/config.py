@@ -288,8 +288,8 @@ class TrainConfig(_Strict):
     # Part of the run id; the resolved choice is recorded in env.json
     precision: Literal["fp32", "bf16", "fp16", "auto"] = "auto"
     # torch.compile of the networks and the losses (softennet/compile.py): on | off | auto (where
-    # measured faster: fp32 on a CPU, runs of 200 steps or more). Not part of the run id (float
-    # rounding only); the resolved choice is recorded in env.json
+    # measured faster: fp32 on a CPU, runs of 200 steps or more). auto is not part of the run id
+    # (float rounding only; env.json records the choice); an explicit on / off is (LEFT_OUT_AT)
     compile: Literal["auto", "on", "off"] = "auto"
 
     @field_validator("compile", mode="before")
@@ -380,7 +380,6 @@ NON_RESULT_KEYS = (
     "threads",
     "train.log_every_steps",
     "train.checkpoint_every_steps",
-    "train.compile",
     "eval.batch_size",
     "logging",
     "data.lumen_labels.from",
@@ -388,6 +387,10 @@ NON_RESULT_KEYS = (
 )
 # Keys left out of the id while unset, so configurations from before they existed keep their ids.
 OPTIONAL_RESULT_KEYS = ("data.lumen_labels",)
+# Keys left out of the id at this value: train.compile auto (the machine decides, as for the thread
+# count; env.json records the choice). An explicit on / off pins it and is in the id, so that compiled
+# and eager runs of one configuration are two runs that a sweep can compare (sweeps/phantom/compile.yaml).
+LEFT_OUT_AT = {"train.compile": "auto"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -550,24 +553,30 @@ def to_dict(cfg: Config) -> dict:
     return cfg.model_dump(mode="json", by_alias=True)
 
 
-def _pop_key(data: dict, dotted: str, only_none: bool = False) -> None:
-    """Remove ``dotted`` from nested ``data`` (nothing when a level is missing or unset)."""
+def _pop_key(data: dict, dotted: str, only_none: bool = False, only: Any = None) -> None:
+    """Remove ``dotted`` from nested ``data`` (nothing when a level is missing or unset; with
+    ``only_none`` only when it is None, with ``only`` only when it equals that)."""
     node: Any = data
     parts = dotted.split(".")
     for part in parts[:-1]:
         node = node.get(part) if isinstance(node, dict) else None
-    if isinstance(node, dict) and parts[-1] in node and (not only_none or node[parts[-1]] is None):
+    if not (isinstance(node, dict) and parts[-1] in node):
+        return
+    value = node[parts[-1]]
+    if (not only_none or value is None) and (only is None or value == only):
         del node[parts[-1]]
 
 
 def result_dict(cfg: Union[Config, dict]) -> dict:
-    """The resolved configuration minus :data:`NON_RESULT_KEYS` and the unset
-    :data:`OPTIONAL_RESULT_KEYS` (what a run id hashes)."""
+    """The resolved configuration minus :data:`NON_RESULT_KEYS`, the unset
+    :data:`OPTIONAL_RESULT_KEYS` and :data:`LEFT_OUT_AT`'s keys at their value (what a run id hashes)."""
     data = to_dict(cfg) if isinstance(cfg, Config) else to_dict(validate(cfg))
     for dotted in NON_RESULT_KEYS:
         _pop_key(data, dotted)
     for dotted in OPTIONAL_RESULT_KEYS:
         _pop_key(data, dotted, only_none=True)
+    for dotted, value in LEFT_OUT_AT.items():
+        _pop_key(data, dotted, only=value)
     return data
 
 

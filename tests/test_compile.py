@@ -25,7 +25,7 @@ def test_resolve_compile_rejects_unknown_values():
         resolve_compile("yes", "cpu", "fp32")
 
 
-def test_config_key_is_validated_and_not_part_of_the_run_id(tiny_config):
+def test_config_key_is_validated_and_auto_is_not_part_of_the_run_id(tiny_config):
     from softennet.config import ConfigError, config_hash
 
     assert tiny_config().train.compile == "auto"
@@ -34,8 +34,9 @@ def test_config_key_is_validated_and_not_part_of_the_run_id(tiny_config):
     assert tiny_config(**{"train.compile": False}).train.compile == "off"
     with pytest.raises(ConfigError, match="train.compile: Input should be 'auto', 'on' or 'off'"):
         tiny_config(**{"train.compile": "fast"})
-    ids = {config_hash(tiny_config(**{"train.compile": mode})) for mode in ("auto", "on", "off")}
-    assert len(ids) == 1
+    # auto (the machine decides) keeps every id; an explicit on / off pins it, so a sweep can compare them
+    ids = {mode: config_hash(tiny_config(**{"train.compile": mode})) for mode in ("auto", "on", "off")}
+    assert ids["auto"] == config_hash(tiny_config()) and len(set(ids.values())) == 3
 
 
 def test_compile_cache_sits_beside_the_phantom_cache(monkeypatch, tmp_path):

@@ -1,0 +1,39 @@
+# Does a compiled training step change the result? The cpu preset (SoftEnNet with PAC pathways and
+# learned task weights, 64x64 phantom, 300 steps of 8 pairs, fp32) trained eager (train.compile: off)
+# and compiled with torch.compile / inductor (train.compile: on), three seeds each. Compilation only
+# changes float rounding (fused passes, another summation order), so the two should agree within seed
+# noise. An explicit on / off is part of the run id (train.compile auto is not), so the two rows are
+# two runs. The claim is written as "compiled beats eager" so that the report's paired bootstrap
+# gives the difference compiled - eager with its 95% CI for each metric; `inconclusive` there is what
+# a rounding change should give. Equivalence margin (what "within seed noise" means here): the
+# compiled mean within 0.01 abs_rel and 0.05 lumen IoU of the eager mean (the size of the fp32/bf16
+# differences, abs_rel sd 0.006, lumen IoU sd 0.08, measured over 39 paired runs); the
+# calibrated-verdicts issue's equivalence verdict will test it once it lands. Six runs of the main
+# job's size: about an hour on 2 cores (the first compiled run also fills the inductor cache).
+name: phantom-compile
+description: eager against compiled (torch.compile) training of the cpu preset, three seeds each
+base:
+  extends: cpu
+  device: cpu
+  train: {precision: fp32}
+seeds: [0, 1, 2]
+variants:
+  - label: eager
+    display: eager
+    overrides: {train.compile: "off"}
+  - label: compiled
+    display: compiled (torch.compile)
+    overrides: {train.compile: "on"}
+claims:
+  - name: compiled training differs from eager
+    better: compiled
+    than: eager
+    metrics: [abs_rel, rmse, a1, lumen_iou, mean_iou, photometric]
+select: {metric: abs_rel}
+report:
+  title: "Compiled training (phantom): eager against torch.compile"
+  caption: The cpu preset trained eager and compiled, three seeds each, fp32, evaluated eager
+  columns: [abs_rel, sq_rel, rmse, rmse_log, a1, lumen_iou, mean_iou, photometric]
+resources: {num_cpus: 1, num_gpus: 0}
+retries: 1
+store: ../../runs
