@@ -1,6 +1,6 @@
-# Does a compiled training step change the result? The cpu preset (SoftEnNet with PAC pathways and
-# learned task weights, 64x64 phantom, 300 steps of 8 pairs, fp32) trained eager (train.compile: off)
-# and compiled with torch.compile / inductor (train.compile: on), three seeds each. Compilation only
+# Does a compiled training step change the result? The main job's SoftEnNet run (base.yaml: PAC
+# pathways, learned task weights, 64x64 phantom, 150 steps of 8 pairs), in fp32, trained eager
+# (train.compile: off) and compiled with torch.compile / inductor (train.compile: on), three seeds each. Compilation only
 # changes float rounding (fused passes, another summation order), so the two should agree within seed
 # noise. An explicit on / off is part of the run id (train.compile auto is not), so the two rows are
 # two runs. The claim is written as "compiled beats eager" so that the report's paired bootstrap
@@ -9,21 +9,20 @@
 # compiled mean within 0.01 abs_rel and 0.05 lumen IoU of the eager mean (the size of the fp32/bf16
 # differences, abs_rel sd 0.006, lumen IoU sd 0.08, measured over 39 paired runs); the
 # calibrated-verdicts issue's equivalence verdict will test it once it lands. Six runs of the main
-# job's size: about an hour on 2 cores (the first compiled run also fills the inductor cache).
+# job's size, 8-10 minutes each on a 2-core AMD EPYC (AVX2, fp32): about 30 minutes with
+# `softennet sweep run sweeps/phantom/compile.yaml --workers 2` (the first compiled run also fills the
+# inductor cache), then `softennet report sweeps/phantom/compile.yaml --out reports/phantom-compile`.
 name: phantom-compile
-description: eager against compiled (torch.compile) training of the cpu preset, three seeds each
-base:
-  extends: cpu
-  device: cpu
-  train: {precision: fp32}
+description: eager against compiled (torch.compile) training of the main job's SoftEnNet run, three seeds each
+base: base.yaml
 seeds: [0, 1, 2]
 variants:
   - label: eager
     display: eager
-    overrides: {train.compile: "off"}
+    overrides: {train.precision: fp32, train.compile: "off"}
   - label: compiled
     display: compiled (torch.compile)
-    overrides: {train.compile: "on"}
+    overrides: {train.precision: fp32, train.compile: "on"}
 claims:
   - name: compiled training differs from eager
     better: compiled
@@ -32,7 +31,7 @@ claims:
 select: {metric: abs_rel}
 report:
   title: "Compiled training (phantom): eager against torch.compile"
-  caption: The cpu preset trained eager and compiled, three seeds each, fp32, evaluated eager
+  caption: The main job's SoftEnNet run trained eager and compiled, three seeds each, fp32, evaluated eager
   columns: [abs_rel, sq_rel, rmse, rmse_log, a1, lumen_iou, mean_iou, photometric]
 resources: {num_cpus: 1, num_gpus: 0}
 retries: 1
