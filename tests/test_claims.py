@@ -180,15 +180,15 @@ def test_holm_runs_over_the_primary_comparisons_of_the_report(store, tmp_path):
 
 
 def test_claims_section_takes_the_family_level(store, tmp_path):
-    from softennet.report.claims import claims_section
+    from softennet.report.claims import claims_section, metrics_of
     from softennet.report.run_frames import collect_table_frames
 
     spec_path, root, _ = store
     report = _report([spec_path], tmp_path / "out", root)
     spec = load_sweep(spec_path)
     dirs = {v.id: root / v.id for v in spec.variants}
-    frames = [collect_table_frames(report.tables[0], dirs, {})]
-    strict = claims_section([spec], report.tables, frames, alpha=1e-9)
+    values = [collect_table_frames(report.tables[0], dirs, {}).values(metrics_of(spec, report.tables[0]))]
+    strict = claims_section([spec], report.tables, values, alpha=1e-9)
     assert strict["statistics"]["alpha"] == 1e-9
     assert [r["verdict"] for r in strict["claims"] if r["primary"]] == ["inconclusive"] * 4
     assert [r["p"] for r in strict["claims"]] == [r["p"] for r in report.claims["claims"]]

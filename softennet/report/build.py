@@ -118,24 +118,34 @@ def _pick_qualitative(located: list, table: Table):
     return soft, base
 
 
-def _statistics(specs, tables: list[Table], located_by_table: list, log) -> tuple[dict, list[str]]:
-    """CIs and marks on every table, and the claims' verdicts, from the runs' per-frame metrics;
-    also the warnings about runs lacking them."""
+def judge_tables(specs, tables: list[Table], values: list, log) -> dict:
+    """CIs and marks on every table and the claims' verdicts (the claims section), from each table's
+    per-seed values (:class:`~softennet.report.verdicts.TableValues`, one per spec and table): the
+    one step both ``softennet report`` and ``--rejudge`` (:mod:`softennet.report.rejudge`) take."""
     from softennet.report.claims import claims_section
-    from softennet.report.run_frames import collect_table_frames
     from softennet.report.table_marks import annotate_table
 
-    frames, warned, cache = [], [], {}
-    for table, located in zip(tables, located_by_table):
-        table_frames = collect_table_frames(table, {v.id: d for v, d in located}, cache)
-        annotate_table(table, table_frames.runs)
-        frames.append(table_frames)
-        warned += table_frames.warnings
-    section = claims_section(specs, tables, frames)
+    for table, table_values in zip(tables, values):
+        annotate_table(table, table_values.rows)
+    section = claims_section(specs, tables, values)
     if section["claims"] or section["claims_not_evaluated"]:
         log(f"claims: {len(section['claims'])} comparisons evaluated, "
             f"{len(section['claims_not_evaluated'])} not evaluated")
-    return section, warned
+    return section
+
+
+def _statistics(specs, tables: list[Table], located_by_table: list, log) -> tuple[dict, list[str]]:
+    """CIs and marks on every table, and the claims' verdicts, from the runs' per-frame metrics
+    (each run's table values computed from them first); also the warnings about runs lacking them."""
+    from softennet.report.claims import metrics_of
+    from softennet.report.run_frames import collect_table_frames
+
+    values, warned, cache = [], [], {}
+    for spec, table, located in zip(specs, tables, located_by_table):
+        table_frames = collect_table_frames(table, {v.id: d for v, d in located}, cache)
+        values.append(table_frames.values(metrics_of(spec, table), where=table.name))
+        warned += table_frames.warnings
+    return judge_tables(specs, tables, values, log), warned
 
 
 def _check_options(formats, readme: Optional[Union[str, Path]]) -> None:
@@ -214,7 +224,7 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
     for w in frame_warnings:
         warnings.warn(w, MissingFramesWarning, stacklevel=2)
     provenance = prov_mod.collect(sweeps_prov, runs_prov, git_info(), now=now)
-    report = Report(title=title or "SoftEnNet results: " + ", ".join(s.name for s in specs), tables=tables,
+    report = Report(title=title or default_title(specs), tables=tables,
                     provenance=provenance, claims=claims, warnings=list(all_warnings) + frame_warnings,
                     extra_tables=extra_tables)
     if figures:
@@ -226,6 +236,10 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
         report.files["readme"] = update_readme(Path(readme), report.files["json"])
         log(f"results block of {readme} rewritten from {report.files['json']}")
     return report
+
+
+def default_title(specs) -> str:
+    return "SoftEnNet results: " + ", ".join(s.name for s in specs)
 
 
 def _extra_tables(spec, root: Path) -> list[Table]:
@@ -367,27 +381,38 @@ def _latex_file(report: Report) -> str:
     return "\n".join(head) + "\n\n" + body
 
 
-def _write(report: Report, out_dir: Path, formats) -> None:
+FILE_NAMES = {"md": "report.md", "tex": "tables.tex", "html": "report.html", "csv": "runs.csv", "json": "report.json"}
+
+
+def render_files(report: Report, out_dir: Path, formats) -> dict[str, tuple[Path, str]]:
+    """format -> (path, text) of each output file, all rendered before any is written (the HTML
+    embeds the figure files of ``report.figures``)."""
     from softennet.report import html, rawdata
     from softennet.report.provenance import summary_lines
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if "md" in formats:
-        report.files["md"] = atomic_write_text(out_dir / "report.md", _markdown_page(report, out_dir))
-    if "tex" in formats:
-        report.files["tex"] = atomic_write_text(out_dir / "tables.tex", _latex_file(report))
-    if "html" in formats:
-        figs = [(c, p.read_bytes()) for c, p in report.figures]
-        page = html.render_page(report.title, report.tables + report.extra_tables, summary_lines(report.provenance),
-                                figs, report.warnings, claims=report.claims if _has_claims(report) else None)
-        report.files["html"] = atomic_write_text(out_dir / "report.html", page)
-    if "csv" in formats:
-        report.files["csv"] = atomic_write_text(out_dir / "runs.csv", rawdata.to_csv(report.tables + report.extra_tables))
-    if "json" in formats:
-        prov = dict(report.provenance, warnings=report.warnings,
-                    figures=[{"caption": c, "file": str(p)} for c, p in report.figures])
-        report.files["json"] = atomic_write_text(out_dir / "report.json", rawdata.to_json(
-            report.tables + report.extra_tables, prov, report.claims))
+    tables = report.tables + report.extra_tables
+    render = {
+        "md": lambda: _markdown_page(report, out_dir),
+        "tex": lambda: _latex_file(report),
+        "html": lambda: html.render_page(report.title, tables, summary_lines(report.provenance),
+                                         [(c, p.read_bytes()) for c, p in report.figures], report.warnings,
+                                         claims=report.claims if _has_claims(report) else None),
+        "csv": lambda: rawdata.to_csv(tables),
+        "json": lambda: rawdata.to_json(tables, dict(report.provenance, warnings=report.warnings, figures=[
+            {"caption": c, "file": str(p)} for c, p in report.figures]), report.claims),
+    }
+    return {kind: (out_dir / FILE_NAMES[kind], render[kind]()) for kind in FORMATS if kind in formats}
 
 
-__all__ = ["build_report", "Report", "FORMATS", "IncompleteRunsError", "load_reference", "spec_table"]
+def write_files(report: Report, files: dict[str, tuple[Path, str]]) -> None:
+    """Write what :func:`render_files` rendered (each file atomically), recording the paths."""
+    for kind, (path, text) in files.items():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        report.files[kind] = atomic_write_text(path, text)
+
+
+def _write(report: Report, out_dir: Path, formats) -> None:
+    write_files(report, render_files(report, out_dir, formats))
+
+
+__all__ = ["build_report", "judge_tables", "render_files", "write_files", "default_title", "Report", "FORMATS", "IncompleteRunsError", "load_reference", "spec_table"]

@@ -2,9 +2,11 @@
 
 Every claim of every sweep of a report expands into comparisons (better row x than row x metric,
 :meth:`softennet.sweep.spec.Claim.comparisons`); the claim's ``primary`` metric gives its primary
-comparisons, the other metrics secondary ones. Those whose two rows have per-frame metrics are
-evaluated together by :func:`softennet.report.verdicts.evaluate_comparisons`, so the Holm step-down
-runs over the primary comparisons of the whole report. Rows are named ``<sweep>:<label>`` inside
+comparisons, the other metrics secondary ones. Those whose two rows have per-seed table values
+(:class:`~softennet.report.verdicts.TableValues`: from the runs' per-frame metrics, or from what a
+report recorded when it is re-judged) are evaluated together by
+:func:`softennet.report.verdicts.judge_comparisons`, so the Holm step-down runs over the primary
+comparisons of the whole report. Rows are named ``<sweep>:<label>`` inside
 that call (two sweeps may use one label for different runs); the records give the label and the
 sweep apart.
 
@@ -31,9 +33,8 @@ from typing import Mapping, Optional, Sequence
 
 from softennet.report.aggregate import Table
 from softennet.report.columns import COLUMNS
-from softennet.report.run_frames import TableFrames
 from softennet.report.seed_stats import MAX_SEEDS_NEEDED, MIN_SEEDS
-from softennet.report.verdicts import ALPHA, LEVEL, METHOD, POWER, VERDICTS, Comparison, evaluate_comparisons
+from softennet.report.verdicts import ALPHA, LEVEL, METHOD, POWER, VERDICTS, Comparison, TableValues, judge_comparisons
 
 HEADERS = ("Claim", "Table", "Better", "Than", "Metric", "Role", "Diff", "95% CI", "p", "p (Holm)", "Margin",
            "Seeds", "Seeds needed", "Verdict")
@@ -44,38 +45,53 @@ def _key(sweep: str, label: str) -> str:
     return f"{sweep}:{label}"
 
 
-def _plan(specs, tables: Sequence[Table], frames: Sequence[TableFrames]):
-    """(comparisons to evaluate, their record stubs, not-evaluated records, namespaced runs)."""
-    comparisons, stubs, skipped, runs = [], [], [], {}
-    for spec, table, table_frames in zip(specs, tables, frames):
+def metrics_of(spec, table: Table) -> list[str]:
+    """The metrics the statistics of ``spec``'s table need: its columns, then its claims' metrics."""
+    return list(dict.fromkeys([c.key for c in table.columns] + [m for claim in spec.claims for m in claim.metrics]))
+
+
+def _no_shared_seed(values: TableValues, better: str, than: str, metric: str) -> Optional[str]:
+    """Why the two rows cannot be paired on ``metric`` (no seed in common), or ``None``."""
+    rows = values.rows
+    if metric not in rows[better].metrics or metric not in rows[than].metrics:
+        return None  # judge_comparisons says which row lacks it
+    seeds = sorted(rows[better].metrics[metric]), sorted(rows[than].metrics[metric])
+    if set(seeds[0]) & set(seeds[1]):
+        return None
+    return f"rows {better!r} and {than!r} share no finished seed (seeds {seeds[0]} and {seeds[1]})"
+
+
+def _plan(specs, tables: Sequence[Table], values: Sequence[TableValues]):
+    """(comparisons to evaluate, their record stubs, not-evaluated records, namespaced rows)."""
+    comparisons, stubs, skipped, rows = [], [], [], {}
+    for spec, table, table_values in zip(specs, tables, values):
         displays = {row.label: row.display for row in table.rows}
-        runs.update({_key(spec.name, label): tables_ for label, tables_ in table_frames.runs.items()})
+        rows.update({_key(spec.name, label): row for label, row in table_values.rows.items()})
         for claim in spec.claims:
             for better, than, metric in claim.comparisons():
                 primary = metric == claim.primary
                 stub = {"name": claim.name, "table": spec.name, "metric": metric, "primary": primary,
                         "better": better, "than": than}
-                reason = next((table_frames.unavailable[label] for label in (better, than)
-                               if label in table_frames.unavailable), None)
-                if reason is None and not set(table_frames.runs[better]) & set(table_frames.runs[than]):
-                    reason = (f"rows {better!r} and {than!r} share no finished seed (seeds "
-                              f"{sorted(table_frames.runs[better])} and {sorted(table_frames.runs[than])})")
+                reason = next((table_values.unavailable[label] for label in (better, than)
+                               if label in table_values.unavailable), None)
+                if reason is None:
+                    reason = _no_shared_seed(table_values, better, than, metric)
                 if reason is not None:
                     skipped.append({**stub, "reason": reason})
                     continue
                 comparisons.append(Comparison(claim.name, metric, _key(spec.name, better), _key(spec.name, than),
                                               primary, claim.margin if primary else None))
                 stubs.append({**stub, "better_display": displays[better], "than_display": displays[than]})
-    return comparisons, stubs, skipped, runs
+    return comparisons, stubs, skipped, rows
 
 
-def claims_section(specs, tables: Sequence[Table], frames: Sequence[TableFrames], *, alpha: float = ALPHA) -> dict:
-    """The verdicts of every claim of ``specs`` (one :class:`Table` and :class:`TableFrames` each,
-    in the same order): ``{"claims", "claims_not_evaluated", "statistics"}`` (see the module doc).
-    ``alpha``: the family-wise level of the primary comparisons (a sequential procedure passes
-    the level it spends on one look)."""
-    comparisons, stubs, skipped, runs = _plan(specs, tables, frames)
-    results = evaluate_comparisons(comparisons, runs, alpha=alpha)
+def claims_section(specs, tables: Sequence[Table], values: Sequence[TableValues], *, alpha: float = ALPHA) -> dict:
+    """The verdicts of every claim of ``specs`` (one :class:`Table` and
+    :class:`~softennet.report.verdicts.TableValues` each, in the same order): ``{"claims",
+    "claims_not_evaluated", "statistics"}`` (see the module doc). ``alpha``: the family-wise level of
+    the primary comparisons (a sequential procedure passes the level it spends on one look)."""
+    comparisons, stubs, skipped, rows = _plan(specs, tables, values)
+    results = judge_comparisons(comparisons, rows, alpha=alpha)
     records = []
     for stub, result in zip(stubs, results):
         record = result.to_dict()
@@ -190,5 +206,5 @@ def claims_legend(section: Mapping) -> list[str]:
     ]
 
 
-__all__ = ["claims_section", "claim_cells", "skipped_cells", "claims_legend", "verdict_counts", "is_primary",
+__all__ = ["claims_section", "metrics_of", "claim_cells", "skipped_cells", "claims_legend", "verdict_counts", "is_primary",
            "seeds_needed_text", "HEADERS", "NUMERIC"]

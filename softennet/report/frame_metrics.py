@@ -273,6 +273,13 @@ class MetricStat:
         return float(self.aggregation.value(self.aggregation.terms(table).sum(axis=0)))
 
 
+def has_metric(table: FrameTable, stat: MetricStat) -> bool:
+    """Whether the run has the columns ``stat`` is computed from, with some value (a task that is
+    off, e.g. depth in the lumen baseline, gives no column)."""
+    return all(name in table.columns and np.isfinite(table.column(name)).any()
+               for name in stat.aggregation.columns)
+
+
 def aggregation_for(name: str, group: str):
     """The rule of metric ``name`` of ``group`` (``depth``, ``photometric``: mean over frames;
     ``lumen``: IoU from the summed confusion counts)."""

@@ -11,14 +11,12 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Optional
+from typing import Iterable, Mapping, Optional
 
 from softennet.frames_csv import AGREEMENT_ATOL, AGREEMENT_RTOL, FRAMES_FILE
 from softennet.report.aggregate import MissingRunWarning, RunResult, Table
-from softennet.report.frame_metrics import FrameTable, MetricStat, default_metric_stats, read_frame_table
-from softennet.report.table_stats import has_metric
-from softennet.report.verdicts import Runs
-
+from softennet.report.frame_metrics import FrameTable, MetricStat, default_metric_stats, has_metric, read_frame_table
+from softennet.report.verdicts import Runs, TableValues, frame_row_values
 
 
 class MissingFramesWarning(MissingRunWarning):
@@ -56,6 +54,11 @@ class TableFrames:
     runs: dict[str, Runs] = field(default_factory=dict)
     unavailable: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+
+    def values(self, metrics: Iterable[str], where: str = "") -> TableValues:
+        """The rows' per-seed table values of ``metrics`` (:func:`~softennet.report.verdicts.frame_row_values`:
+        every run of the table must hold the same test frames), what the statistics are computed from."""
+        return TableValues(frame_row_values(self.runs, metrics, where=where), dict(self.unavailable))
 
 
 def _disagreement(run: RunResult, frames: FrameTable, stats: Mapping[str, MetricStat]) -> Optional[str]:

@@ -1,5 +1,5 @@
 """Confidence intervals and "indistinguishable from best" marks on an aggregated table, from the
-runs' per-frame metrics (the statistics of :mod:`softennet.report.table_stats`). No torch.
+rows' per-seed table values (the statistics of :mod:`softennet.report.table_stats`). No torch.
 
 The rule that joins them to the bold / underline ranks of :mod:`softennet.report.aggregate`
 (docs/verdicts.md, "The tables"):
@@ -12,9 +12,12 @@ The rule that joins them to the bold / underline ranks of :mod:`softennet.report
   shared seed); a bold row tied with the reference on the shown value but not marked differs from
   it by more than the seeds' noise.
 
-A column is marked only when every row with a shown value in it has per-frame metrics for all its
-finished seeds; otherwise the reference might be a row the statistics cannot see, and no mark is
-given in that column. Each row with per-frame metrics gets its CI (two seeds or more) either way.
+A column is marked only when every row with a shown value in it has per-seed values (for the run
+store: per-frame metrics for all its finished seeds); otherwise the reference might be a row the
+statistics cannot see, and no mark is given in that column. Each row with values gets its CI (two
+seeds or more) either way. The values come from the runs' per-frame metrics
+(:meth:`softennet.report.run_frames.TableFrames.values`) or from what a report recorded
+(:mod:`softennet.report.rejudge`); annotating replaces whatever intervals and marks the table held.
 """
 from __future__ import annotations
 
@@ -22,48 +25,52 @@ from typing import Mapping, Optional
 
 from softennet.report.aggregate import Cell, Table, format_value
 from softennet.report.frame_metrics import MetricStat, default_metric_stats
-from softennet.report.table_stats import has_metric, rank_column, row_spread
-from softennet.report.verdicts import Runs
+from softennet.report.table_stats import rank_rows, spread_of
+from softennet.report.verdicts import RowValues, SeedValues
 
 
 def _shown(cell: Cell) -> bool:
     return cell.text is not None and cell.text not in ("nan", "inf", "-inf")
 
 
-def _rows_with_frames(table: Table, runs: Mapping[str, Runs], stat: MetricStat) -> dict[str, Runs]:
-    """The rows with a shown value of ``stat`` whose every finished seed has it in its frames."""
-    out = {}
+def _rows_with_values(table: Table, rows: Mapping[str, RowValues], metric: str) -> dict[str, SeedValues]:
+    """The rows with a shown value of ``metric`` that have per-seed values of it (every finished seed)."""
+    return {row.label: rows[row.label].metrics[metric] for row in table.rows
+            if row.label in rows and _shown(row.cells[metric]) and metric in rows[row.label].metrics}
+
+
+def _clear_column(table: Table, metric: str) -> None:
     for row in table.rows:
-        tables = runs.get(row.label)
-        if tables and _shown(row.cells[stat.name]) and all(has_metric(t, stat) for t in tables.values()):
-            out[row.label] = tables
-    return out
+        cell = row.cells[metric]
+        cell.ci, cell.ci_text, cell.same_as_best = None, None, False
+    table.rankings.pop(metric, None)
 
 
-def annotate_column(table: Table, runs: Mapping[str, Runs], stat: MetricStat) -> None:
-    """Set the CIs of column ``stat.name`` and, where every ranked row has frames, its marks."""
+def annotate_column(table: Table, rows: Mapping[str, RowValues], stat: MetricStat) -> None:
+    """Set the CIs of column ``stat.name`` and, where every ranked row has values, its marks."""
+    _clear_column(table, stat.name)
     cells = {row.label: row.cells[stat.name] for row in table.rows}
-    with_frames = _rows_with_frames(table, runs, stat)
-    for label, tables in with_frames.items():
-        spread = row_spread(label, tables, stat)
+    with_values = _rows_with_values(table, rows, stat.name)
+    for label, values in with_values.items():
+        spread = spread_of(label, stat.name, values)
         if spread.ci is not None:
             cells[label].ci = spread.ci
             cells[label].ci_text = tuple(format_value(v, table.decimals) for v in spread.ci)
     ranked = [label for label, cell in cells.items() if _shown(cell)]
-    if stat.direction is None or len(ranked) < 2 or set(ranked) != set(with_frames):
+    if stat.direction is None or len(ranked) < 2 or set(ranked) != set(with_values):
         return
-    ranking = rank_column(with_frames, stat, means={label: cells[label].mean for label in with_frames})
+    ranking = rank_rows(with_values, stat.name, stat.direction, means={label: cells[label].mean for label in with_values})
     for label in ranking.indistinguishable:
         cells[label].same_as_best = True
     table.rankings[stat.name] = {"best": ranking.best, "indistinguishable": list(ranking.indistinguishable),
                                  "untested": list(ranking.untested)}
 
 
-def annotate_table(table: Table, runs: Mapping[str, Runs], stats: Optional[Mapping[str, MetricStat]] = None) -> None:
-    """CIs and marks for every column of ``table`` that has a direction (``runs``: label -> seed ->
-    FrameTable, the rows with per-frame metrics, from
-    :func:`softennet.report.run_frames.collect_table_frames`). Changes the cells in place."""
+def annotate_table(table: Table, rows: Mapping[str, RowValues], stats: Optional[Mapping[str, MetricStat]] = None) -> None:
+    """CIs and marks for every column of ``table`` that has a direction (``rows``: label ->
+    :class:`~softennet.report.verdicts.RowValues`, the rows with per-seed values, e.g.
+    :attr:`softennet.report.verdicts.TableValues.rows`). Changes the cells in place."""
     stats = default_metric_stats() if stats is None else stats
     for col in table.columns:
         if col.key in stats:
-            annotate_column(table, runs, stats[col.key])
+            annotate_column(table, rows, stats[col.key])

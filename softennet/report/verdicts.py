@@ -1,9 +1,13 @@
 """Verdicts on declared comparisons from the per-seed paired differences. No torch.
 
-A comparison says "row ``better`` beats row ``than`` on ``metric``". Over the seeds both rows share
-(paired by seed), :func:`per_seed_differences` gives ``d_s`` = better's table value minus than's,
-each over all the run's test frames (an IoU from the summed confusion counts), one per seed s: the
-training runs are the replicates. :func:`evaluate_comparisons` then, for a report's comparisons:
+A comparison says "row ``better`` beats row ``than`` on ``metric``". Everything here works on the
+rows' per-seed **table values** (:class:`RowValues`: one number per run, each over all the run's test
+frames, an IoU from the summed confusion counts): the training runs are the replicates. They come
+from the runs' per-frame metrics (:func:`frame_row_values`, the run store's path) or from the values a
+report recorded (:mod:`softennet.report.rejudge`); either way the same functions judge them. Over
+the seeds both rows share (paired by seed), :func:`seed_differences` gives ``d_s`` = better's table
+value minus than's, one per seed s. :func:`judge_comparisons` then, for a report's comparisons
+(:func:`evaluate_comparisons`: the same from per-frame metrics):
 
 - every comparison: ``diff`` = mean of ``d_s``, its Student t interval (S - 1 df) and the paired t
   test's two-sided ``p`` (:func:`softennet.report.seed_stats.paired_t`), ``sd`` of the ``d_s`` and,
@@ -17,13 +21,14 @@ training runs are the replicates. :func:`evaluate_comparisons` then, for a repor
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Mapping, Optional, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 
 from softennet.errors import UserError
-from softennet.report.frame_metrics import FrameTable, MetricStat, get_stat, stack_terms
+from softennet.report.frame_metrics import (FrameTable, MetricStat, default_metric_stats, get_stat, has_metric,
+                                            stack_terms)
 from softennet.report.seed_stats import MIN_SEEDS, judge_family_detail, paired_t, seeds_needed, tost_p
 
 ALPHA = 0.05
@@ -33,6 +38,27 @@ VERDICTS = ("supported", "contradicted", "equivalent", "inconclusive", "too few 
 METHOD = "seed-level paired t"  # report.json statistics.method; the README check reads it
 
 Runs = Mapping[int, FrameTable]  # seed -> that run's per-frame metrics
+SeedValues = Mapping[int, float]  # seed -> that run's table value of one metric
+
+
+@dataclass(frozen=True)
+class RowValues:
+    """One row's per-seed table values, what its intervals, marks and verdicts are computed from.
+
+    ``metrics``: metric -> seed -> the run's table value, for the metrics every finished seed of
+    the row has; ``n_frames``: the test frames each value is over (``None``: not recorded)."""
+
+    metrics: Mapping[str, SeedValues]
+    n_frames: Optional[int] = None
+
+
+@dataclass
+class TableValues:
+    """The per-seed table values of one table: ``rows`` label -> :class:`RowValues`, for the rows
+    whose every finished seed has values; ``unavailable`` label -> why a row has none."""
+
+    rows: dict[str, RowValues] = field(default_factory=dict)
+    unavailable: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -55,7 +81,7 @@ class SeedDifferences:
 
     seeds: tuple[int, ...]
     values: np.ndarray  # (S,) better's table value minus than's, per shared seed
-    n_frames: int
+    n_frames: Optional[int]  # the test frames of each value (None: not recorded)
 
 
 @dataclass(frozen=True)
@@ -83,7 +109,7 @@ class ClaimResult:
     sd_pooled: Optional[float]  # the sd seeds_needed uses: pooled over the report's comparisons of the metric
     level: Optional[float]  # primary: the nominal level its tests face in the family's step-down
     p_tost_holm: Optional[float]
-    n_frames: int
+    n_frames: Optional[int]
 
     def to_dict(self) -> dict:
         """Plain JSON-ready dict (tuples as lists)."""
@@ -123,15 +149,72 @@ def defined_seed_values(terms: np.ndarray, stat: MetricStat, names: Sequence[str
     return values
 
 
+def row_has_metric(label: str, present: Mapping[int, bool], metric: str, source: str = "per-frame metrics") -> bool:
+    """Whether every seed of row ``label`` has ``metric`` (``present``: seed -> whether its run has
+    it in its ``source``); a :class:`UserError` when only some do."""
+    if any(present.values()) and not all(present.values()):
+        lacking = [s for s, ok in present.items() if not ok]
+        raise UserError(f"row {label}: seeds {lacking} have no {metric} in their {source}, "
+                        f"seeds {[s for s, ok in present.items() if ok]} do")
+    return bool(present) and all(present.values())
+
+
+def frame_row_values(runs: Mapping[str, Runs], metrics: Iterable[str], stats: Optional[Mapping[str, MetricStat]] = None,
+                     *, where: str = "") -> dict[str, RowValues]:
+    """Each row's per-seed table values of ``metrics`` from its runs' per-frame metrics (``runs``:
+    label -> seed -> :class:`FrameTable`, the rows of one table). A metric without a direction
+    (never compared) is left out, and so is one a row's runs lack (an error when only some seeds
+    have it). Every run must hold the same test frames: the error names the first that does not,
+    as ``<where>: row <label>, seed <s>``."""
+    stats = default_metric_stats() if stats is None else stats
+    prefix = f"{where}: " if where else ""
+    keys = [(label, seed) for label, tables in runs.items() for seed in sorted(tables)]
+    names = {key: f"{prefix}row {key[0]}, seed {key[1]}" for key in keys}
+    for label, seed in keys:
+        if runs[label][seed].n_frames == 0:
+            raise UserError(f"{names[label, seed]} ({runs[label][seed].label}): no test frames")
+    values: dict[str, dict[str, dict[int, float]]] = {label: {} for label in runs}
+    for metric in dict.fromkeys(m for m in metrics if m in stats):
+        stat = stats[metric]
+        rows = {label for label, tables in runs.items()
+                if row_has_metric(label, {s: has_metric(t, stat) for s, t in tables.items()}, metric)}
+        having = [key for key in keys if key[0] in rows]
+        if not having:
+            continue
+        wheres = [names[key] for key in having]
+        terms = stack_terms([runs[label][seed] for label, seed in having], stat.aggregation, wheres)[None]
+        for (label, seed), value in zip(having, defined_seed_values(terms, stat, wheres)[0]):
+            values[label].setdefault(metric, {})[seed] = float(value)
+    return {label: RowValues(values[label], next(iter(tables.values())).n_frames if tables else None)
+            for label, tables in runs.items()}
+
+
+def seed_differences(better: SeedValues, other: SeedValues, *, where: str = "comparison",
+                     n_frames: Optional[int] = None) -> SeedDifferences:
+    """``d_s`` = better's table value minus other's, for each seed both rows have (sorted)."""
+    seeds = shared_seeds(better, other, where)
+    return SeedDifferences(tuple(seeds), np.array([better[s] - other[s] for s in seeds], dtype=np.float64), n_frames)
+
+
+def row_differences(rows: Mapping[str, RowValues], better: str, than: str, metric: str,
+                    where: str = "comparison") -> SeedDifferences:
+    """:func:`seed_differences` of rows ``better`` and ``than`` of ``rows`` on ``metric``; a
+    :class:`UserError` naming ``where`` when a row has no values of it."""
+    for label in (better, than):
+        if metric not in rows[label].metrics:
+            raise UserError(f"{where}: row {label!r} has no {metric} values "
+                            f"(it has: {', '.join(rows[label].metrics) or 'none'})")
+    frames = {rows[better].n_frames, rows[than].n_frames}
+    return seed_differences(rows[better].metrics[metric], rows[than].metrics[metric], where=where,
+                            n_frames=frames.pop() if len(frames) == 1 else None)
+
+
 def per_seed_differences(better: Runs, other: Runs, stat: MetricStat, *, where: str = "comparison",
                          labels: tuple[str, str] = ("better", "than")) -> SeedDifferences:
-    """``d_s`` = better's table value of ``stat`` minus other's, for each seed both rows have."""
-    seeds = shared_seeds(better, other, where)
-    tables = [better[s] for s in seeds] + [other[s] for s in seeds]
-    names = [f"{where}: row {label}, seed {s}" for label in labels for s in seeds]
-    terms = stack_terms(tables, stat.aggregation, names).reshape(2, len(seeds), -1, stat.aggregation.n_terms)
-    values = defined_seed_values(terms, stat, names)  # (2, S)
-    return SeedDifferences(tuple(seeds), values[0] - values[1], terms.shape[2])
+    """``d_s`` = better's table value of ``stat`` minus other's, for each seed both rows have, from
+    their per-frame metrics (:func:`frame_row_values`, then :func:`row_differences`)."""
+    rows = frame_row_values({labels[0]: better, labels[1]: other}, [stat.name], {stat.name: stat}, where=where)
+    return row_differences(rows, labels[0], labels[1], stat.name, where)
 
 
 def pooled_sd(differences: Sequence[np.ndarray]) -> Optional[float]:
@@ -142,29 +225,36 @@ def pooled_sd(differences: Sequence[np.ndarray]) -> Optional[float]:
     return math.sqrt(sum(float(np.sum((d - d.mean()) ** 2)) for d in differences if d.size > 1) / df)
 
 
-def _resolve(comparisons: Sequence[Comparison], runs: Mapping[str, Runs], stats) -> list:
+def _resolve(comparisons: Sequence[Comparison], rows: Mapping[str, RowValues], stats) -> list:
     """(comparison, stat, SeedDifferences) of each comparison, with the errors naming the claim."""
     out = []
     for c in comparisons:
         where = f"claim {c.name!r} ({c.better} vs {c.than}, {c.metric})"
         for label in (c.better, c.than):
-            if label not in runs:
-                raise UserError(f"{where}: no runs of row {label!r} (rows: {', '.join(runs)})")
+            if label not in rows:
+                raise UserError(f"{where}: no runs of row {label!r} (rows: {', '.join(rows)})")
         stat = get_stat(stats, c.metric, where)
-        out.append((c, stat, per_seed_differences(runs[c.better], runs[c.than], stat, where=where,
-                                                  labels=(c.better, c.than))))
+        out.append((c, stat, row_differences(rows, c.better, c.than, c.metric, where)))
     return out
 
 
 def evaluate_comparisons(comparisons: Sequence[Comparison], runs: Mapping[str, Runs],
                          stats: Optional[Mapping[str, MetricStat]] = None, *, alpha: float = ALPHA) -> list[ClaimResult]:
+    """:func:`judge_comparisons` on the per-seed table values of ``runs`` (row label -> seed ->
+    :class:`FrameTable`, the rows of one table: every run holds the same test frames)."""
+    return judge_comparisons(comparisons, frame_row_values(runs, [c.metric for c in comparisons], stats), stats,
+                             alpha=alpha)
+
+
+def judge_comparisons(comparisons: Sequence[Comparison], rows: Mapping[str, RowValues],
+                      stats: Optional[Mapping[str, MetricStat]] = None, *, alpha: float = ALPHA) -> list[ClaimResult]:
     """Every comparison of a report, in the order given; the primary ones judged as one family at
     family-wise level ``alpha`` (a sequential procedure passes the level it spends on this look).
 
-    ``runs``: row label -> seed -> :class:`FrameTable`; ``stats``: metric name -> :class:`MetricStat`
-    (default: :func:`~softennet.report.frame_metrics.default_metric_stats`).
+    ``rows``: row label -> :class:`RowValues`; ``stats``: metric name -> :class:`MetricStat`, for
+    the directions (default: :func:`~softennet.report.frame_metrics.default_metric_stats`).
     """
-    resolved = _resolve(comparisons, runs, stats)
+    resolved = _resolve(comparisons, rows, stats)
     primary = [i for i, (c, _, _) in enumerate(resolved) if c.primary]
     judged = dict(zip(primary, judge_family_detail(
         [resolved[i][2].values for i in primary], [resolved[i][1].direction for i in primary],
@@ -198,6 +288,7 @@ def ci_contains_zero(ci: tuple[Optional[float], Optional[float]]) -> bool:
     return not (low > 0 or high < 0)
 
 
-__all__ = ["Comparison", "ClaimResult", "SeedDifferences", "evaluate_comparisons", "per_seed_differences",
-           "shared_seeds", "seed_values", "defined_seed_values", "pooled_sd", "ci_contains_zero", "ALPHA",
-           "LEVEL", "VERDICTS", "METHOD", "Runs"]
+__all__ = ["Comparison", "ClaimResult", "SeedDifferences", "RowValues", "TableValues", "evaluate_comparisons",
+           "judge_comparisons", "frame_row_values", "row_has_metric", "seed_differences", "row_differences",
+           "per_seed_differences", "shared_seeds", "seed_values", "defined_seed_values", "pooled_sd",
+           "ci_contains_zero", "ALPHA", "LEVEL", "VERDICTS", "METHOD", "Runs", "SeedValues"]
