@@ -337,19 +337,23 @@ def _committed_report() -> dict:
 
 def test_committed_readme_block_is_what_the_committed_report_produces():
     """The README's results come from reports/phantom-cpu/report.json, never by hand: regenerate with
-    the command the block names (`softennet report ... --readme README.md`) after a new report."""
+    the command the block names (`softennet report ... --readme README.md`, or `softennet report
+    --rejudge reports/phantom-cpu ... --readme README.md` for a re-judged report) after a new report."""
     report = _committed_report()
     method = (report.get("statistics") or {}).get("method")
     if method != METHOD:
         made_by = method or "the hierarchical bootstrap"
         pytest.skip(f"reports/phantom-cpu/report.json was made by an earlier verdict method ({made_by}, not "
-                    f"{METHOD!r}): its runs must be retrained and the report regenerated before the README block "
-                    "can be compared with it")
+                    f"{METHOD!r}): re-judge it (`softennet report --rejudge reports/phantom-cpu "
+                    "sweeps/phantom/table{1,2,3}.yaml --readme README.md`) or regenerate it from its runs")
     committed = current_block((REPO / "README.md").read_text(), "README.md")
+    how = ("softennet report --rejudge reports/phantom-cpu SPECS --readme README.md"
+           if report["provenance"].get("rejudged") else "softennet report SPECS --out reports/phantom-cpu --readme README.md")
     assert committed == results_block(report, "reports/phantom-cpu"), (
-        "README.md's results block differs from reports/phantom-cpu/report.json: run "
-        "`softennet report sweeps/phantom/table1.yaml sweeps/phantom/table2.yaml sweeps/phantom/table3.yaml "
-        "--out reports/phantom-cpu --readme README.md`")
+        f"README.md's results block differs from reports/phantom-cpu/report.json: run `{how}` with "
+        "SPECS sweeps/phantom/table1.yaml sweeps/phantom/table2.yaml sweeps/phantom/table3.yaml")
+    if report["provenance"].get("rejudged"):
+        assert "the runs were not re-read" in committed and "softennet report --rejudge reports/phantom-cpu" in committed
     assert "Table I" in committed and "not UCL 2019" in committed
     for record in report.get("claims", []):
         assert f"[{record['ci'][0]:+.4f}, {record['ci'][1]:+.4f}]" in committed
@@ -359,17 +363,16 @@ def test_committed_readme_block_is_what_the_committed_report_produces():
 
 
 def test_a_report_of_the_earlier_method_still_renders_and_says_so():
-    """The committed report.json predates the seed-level method: the README block is still made from
-    it (every record judged, as it was), with a legend saying the method is the earlier one."""
-    report = _committed_report()
-    if (report.get("statistics") or {}).get("method") == METHOD:
-        pytest.skip("the committed report is of the current method")
-    block = results_block(report, "reports/phantom-cpu")
+    """A report.json of the earlier bootstrap method (reports/phantom-pseudo's, as it was committed
+    then): the README block is still made from it (every record judged, as it was), with a legend
+    saying the method is the earlier one."""
+    report = json.loads((REPO / "tests" / "data" / "phantom_pseudo_old_method_report.json").read_text())
+    assert "method" not in report["statistics"]
+    block = results_block(report, "reports/phantom-pseudo")
     verdicts = [r["verdict"] for r in report["claims"]]
-    assert (f"{len(verdicts)} comparisons: {verdicts.count('supported')} supported, "
-            f"{verdicts.count('contradicted')} contradicted") in block
+    assert f"{len(verdicts)} comparisons: {verdicts.count('supported')} supported, 1 inconclusive" in block
     assert "made by the earlier method" in block and "regenerate the report" in block
-    assert block.count(" | 3 | ") >= len(report["claims"])
+    assert block.count(" | 1 | ") >= len(report["claims"])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -223,8 +223,9 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
         warnings.warn(w, MissingRunWarning, stacklevel=2)
     for w in frame_warnings:
         warnings.warn(w, MissingFramesWarning, stacklevel=2)
-    provenance = prov_mod.collect(sweeps_prov, runs_prov, git_info(), now=now)
-    report = Report(title=title or default_title(specs), tables=tables,
+    title = title or default_title(specs)
+    provenance = dict(prov_mod.collect(sweeps_prov, runs_prov, git_info(), now=now), title=title)
+    report = Report(title=title, tables=tables,
                     provenance=provenance, claims=claims, warnings=list(all_warnings) + frame_warnings,
                     extra_tables=extra_tables)
     if figures:

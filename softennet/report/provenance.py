@@ -84,6 +84,32 @@ def collect(sweeps: list[dict], runs: list[dict], git: dict, now: Optional[_dt.d
     }
 
 
+def rejudged_entry(prov: dict, method: str, from_method: str, sweeps: list[dict], git: dict,
+                   now: Optional[_dt.datetime] = None) -> dict:
+    """The ``rejudged`` record of a report whose statistics were recomputed by ``method`` from the
+    values its ``report.json`` recorded (:mod:`softennet.report.rejudge`): when, at which commit,
+    from the report generated when (``prov``, the report's provenance) and by which method, with
+    the sweeps (name, path, spec hash) whose claims were judged."""
+    from softennet.paths import portable_path
+
+    now = now or _dt.datetime.now(_dt.timezone.utc)
+    return {"date": now.isoformat(timespec="seconds"), "git": git, "method": method,
+            "from_generated": prov.get("generated"), "from_method": from_method,
+            "sweeps": [{**s, "path": portable_path(s["path"])} for s in sweeps]}
+
+
+def rejudged_sentence(prov: dict) -> Optional[str]:
+    """How a re-judged report says so (``None`` for a report built from its runs)."""
+    entry = prov.get("rejudged")
+    if not entry:
+        return None
+    git = entry.get("git") or {}
+    commit = (git.get("commit") or "unknown")[:12] + (" (dirty)" if git.get("dirty") else "")
+    return (f"re-judged on {entry['date']} at commit {commit} under the {entry['method']} method from the values recorded in "
+            f"the report generated at {entry.get('from_generated') or 'an unknown time'} (judged then by "
+            f"{entry.get('from_method') or 'an unknown method'}); the runs were not re-read")
+
+
 def summary_lines(prov: dict) -> list[tuple[str, str]]:
     """(field, value) pairs for the provenance block of the Markdown and HTML pages."""
     git = prov.get("git") or {}
@@ -102,4 +128,4 @@ def summary_lines(prov: dict) -> list[tuple[str, str]]:
         ("Runs", f"{len(prov['runs'])} ({n_done} done); trained at commit "
                  + (", ".join(c[:12] for c in prov["run_commits"]) or "-")),
         ("Paper numbers", prov["reference"]),
-    ]
+    ] + ([("Re-judged", rejudged_sentence(prov))] if prov.get("rejudged") else [])

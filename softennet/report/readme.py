@@ -20,6 +20,7 @@ from softennet.errors import UserError
 from softennet.report.files import atomic_write_text
 from softennet.report.claims import HEADERS, claim_cells, is_primary, metric_header, verdict_counts
 from softennet.report.markdown import escape, render_claims, render_table
+from softennet.report.provenance import rejudged_sentence
 from softennet.report.rawdata import table_from_dict
 
 BEGIN = "<!-- softennet:results:begin -->"
@@ -96,11 +97,17 @@ def _provenance_line(report: Mapping) -> str:
     git = prov.get("git") or {}
     commit = (git.get("commit") or "unknown")[:12] + (" (dirty)" if git.get("dirty") else "")
     devices = ", ".join(prov.get("devices") or []) or "unknown"
-    return f"Report generated {prov.get('generated', 'at an unknown time')} at commit {commit}; runs on: {devices}."
+    line = f"Report generated {prov.get('generated', 'at an unknown time')} at commit {commit}; runs on: {devices}."
+    rejudged = rejudged_sentence(prov)
+    return line + (f" It was {rejudged}." if rejudged else "")
 
 
 def _command(report: Mapping, report_dir: str, readme_name: str) -> str:
-    specs = " ".join(s["path"] for s in (report.get("provenance") or {}).get("sweeps", []))
+    prov = report.get("provenance") or {}
+    if prov.get("rejudged"):
+        specs = " ".join(s["path"] for s in prov["rejudged"].get("sweeps", []))
+        return f"softennet report --rejudge {report_dir} {specs} --readme {readme_name}"
+    specs = " ".join(s["path"] for s in prov.get("sweeps", []))
     return f"softennet report {specs} --out {report_dir} --readme {readme_name}"
 
 
@@ -145,20 +152,27 @@ def results_block(report: Mapping, report_dir: str, readme_name: str = "README.m
     return "\n".join(lines)
 
 
+def readme_with_block(readme: Path, report: Mapping, report_json: Path) -> tuple[str, str]:
+    """(the README's text now, its text with the results block of ``report``, a parsed
+    ``report.json`` that is or will be saved at ``report_json``)."""
+    readme = Path(readme)
+    text = readme.read_text(encoding="utf-8")
+    before, _, after = _split(text, str(readme))
+    report_dir = Path(os.path.relpath(Path(report_json).parent.resolve(), readme.parent.resolve())).as_posix()
+    return text, before + results_block(report, report_dir, readme.name) + after
+
+
 def update_readme(readme: Path, report_json: Path) -> Path:
     """Rewrite the results block of ``readme`` from ``report_json`` (atomically; only the block changes)."""
     readme, report_json = Path(readme), Path(report_json)
-    text = readme.read_text(encoding="utf-8")
-    before, _, after = _split(text, str(readme))
     try:
         report = json.loads(report_json.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
         raise UserError(f"{report_json}: cannot read the report ({exc})") from None
-    report_dir = Path(os.path.relpath(report_json.parent.resolve(), readme.parent.resolve())).as_posix()
-    new = before + results_block(report, report_dir, readme.name) + after
+    text, new = readme_with_block(readme, report, report_json)
     if new != text:
         atomic_write_text(readme, new)
     return readme
 
 
-__all__ = ["BEGIN", "END", "results_block", "update_readme", "check_readme", "current_block"]
+__all__ = ["BEGIN", "END", "results_block", "update_readme", "readme_with_block", "check_readme", "current_block"]

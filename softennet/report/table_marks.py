@@ -74,3 +74,5 @@ def annotate_table(table: Table, rows: Mapping[str, RowValues], stats: Optional[
     for col in table.columns:
         if col.key in stats:
             annotate_column(table, rows, stats[col.key])
+        else:  # never compared: no interval or mark, whatever the table held
+            _clear_column(table, col.key)
