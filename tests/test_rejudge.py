@@ -232,3 +232,9 @@ def test_a_report_of_the_earlier_method_rejudges(tmp_path, monkeypatch):
         assert base64.b64encode(path.read_bytes()).decode()[:200] in page
     assert "too few seeds" in (report_dir / "report.md").read_text()
     assert "made by the earlier method" not in (report_dir / "report.md").read_text()
+    # re-judging again changes only the date, and still names the method the report was generated with
+    first_entry = data["provenance"]["rejudged"]
+    rejudge_report("reports/phantom-pseudo", [REPO / "sweeps" / "phantom" / "pseudo.yaml"])
+    again = _json(report_dir)
+    assert again["provenance"]["rejudged"] == dict(first_entry, date=again["provenance"]["rejudged"]["date"])
+    assert again["claims"] == data["claims"] and again["tables"] == data["tables"]

@@ -182,7 +182,9 @@ def rejudge_report(report_dir: Union[str, Path], spec_paths: list, *, readme: Op
     provenance = dict(data["provenance"])
     report_warnings = list(provenance.pop("warnings", None) or [])
     figures = _figures(provenance.pop("figures", None) or [], report_dir, where)
-    from_method = (data.get("statistics") or {}).get("method") or EARLIER_METHOD
+    # the method the report was generated with (a report re-judged before says so in its record)
+    from_method = ((provenance.get("rejudged") or {}).get("from_method")
+                   or (data.get("statistics") or {}).get("method") or EARLIER_METHOD)
     provenance["rejudged"] = rejudged_entry(
         data["provenance"], METHOD, from_method,
         [{"name": s.name, "path": str(s.path), "spec_hash": s.spec_hash} for s in specs], git_info(), now=now)
