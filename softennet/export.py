@@ -32,7 +32,6 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
-from softennet.version import __version__
 from softennet.errors import UserError
 from softennet.int8 import CALIBRATION_FRAMES, INT8_FILE, accept, calibration_frames, quantize_int8
 from softennet.metric_registry import GRAPH_FIGURES
@@ -43,6 +42,7 @@ from softennet.runfiles import atomic_write_json, atomic_write_text, read_json
 from softennet.sweep.select import select_winner, selection_rule
 from softennet.sweep.spec import load_sweeps, store_root as common_store
 from softennet.sweep.store import RunStore
+from softennet.version import __version__
 
 OPSET = 18  # pinned: the torch.export-based exporter's native opset, run by onnxruntime >= 1.16
 EXPORTERS = ("dynamo", "torchscript")

@@ -308,6 +308,13 @@ class MetricStat:
         return math.nan if value is None else float(value)
 
 
+def has_metric(table: FrameTable, stat: MetricStat) -> bool:
+    """Whether the run has the columns ``stat`` is computed from, with some value (a task that is
+    off, e.g. depth in the lumen baseline, gives no column)."""
+    return all(name in table.columns and np.isfinite(table.column(name)).any()
+               for name in stat.aggregation.columns)
+
+
 def aggregation_for(metric: Metric) -> Aggregation:
     """The additive rule of a registry metric, by its ``reduce``: ``mean`` a :class:`MeanOfFrames` of
     its column, the pooled IoUs their :data:`POOLED_RULES`, any other :class:`NotAdditive`."""

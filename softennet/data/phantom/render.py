@@ -33,7 +33,6 @@ from typing import Callable, Optional, Union
 import numpy as np
 import torch
 
-from softennet.version import __version__
 from softennet.bars import progress_bar
 from softennet.data import images
 from softennet.data.phantom import colon as _colon, march, raycast, shading, texture
@@ -42,6 +41,7 @@ from softennet.data.phantom.options import (PhantomOptions, RENDER_VERSION, came
 from softennet.data.phantom.trajectory import make_trajectory
 from softennet.errors import DataError, UserError
 from softennet.paths import phantom_cache_root
+from softennet.version import __version__
 
 Z_FAR_CM = 30.0       # rays give up here; beyond the depth cap only the image needs the wall
 TEXEL_CM = 0.025
