@@ -55,3 +55,13 @@ def test_every_cited_anchor_is_a_heading():
     assert "photometric-loss" in citations  # the code does cite the page
     missing = {a: sorted(files) for a, files in citations.items() if a not in names}
     assert not missing, f"anchors cited but not headings of docs/method.md: {missing}"
+
+
+def test_readme_is_short():
+    """The README says what the project is and how to use it; everything longer lives in docs/."""
+    lines = (REPO / "README.md").read_text().splitlines()
+    begin = next(i for i, line in enumerate(lines) if "softennet:results:begin" in line)
+    end = next(i for i, line in enumerate(lines) if "softennet:results:end" in line)
+    by_hand = len(lines) - (end - begin + 1)
+    assert by_hand <= 130, f"README.md has {by_hand} lines outside its generated block (at most 130)"
+    assert len(lines) <= 220, f"README.md has {len(lines)} lines in all (at most about 200)"
