@@ -315,8 +315,10 @@ def test_readme_block_is_rewritten_between_the_markers_only(store, tmp_path):
             f"[{first['ci'][0]:+.4f}, {first['ci'][1]:+.4f}] | 3 | supported | - |") in block
     needed = "> 50" if open_["seeds_needed"] is None else str(open_["seeds_needed"])
     assert block.count(f"| 3 | inconclusive | {needed} |") == 1  # the primary summary: seeds and seeds needed
-    for record in data["claims"]:  # every comparison with its CI, in the details
-        assert f"[{record['ci'][0]:+.4f}, {record['ci'][1]:+.4f}]" in block
+    for record in data["claims"]:  # the primary comparisons with their CI; the secondary ones in report.md only
+        shown = f"[{record['ci'][0]:+.4f}, {record['ci'][1]:+.4f}]" in block
+        assert shown == record["primary"] or not record["primary"]
+    assert "`reports/tiny/report.md`, section Claims" in block
     assert "### Tiny" in block and "**0.205 ± 0.005**<br><sub>[" in block  # the table, with its CIs
     update_readme(readme, report.files["json"])
     assert readme.read_text() == text  # regenerating changes nothing
@@ -345,7 +347,8 @@ def test_committed_readme_block_is_what_the_committed_report_produces():
         made_by = method or "the hierarchical bootstrap"
         pytest.skip(f"reports/phantom-cpu/report.json was made by an earlier verdict method ({made_by}, not "
                     f"{METHOD!r}): re-judge it (`softennet report --rejudge reports/phantom-cpu "
-                    "sweeps/phantom/table{1,2,3}.yaml --readme README.md`) or regenerate it from its runs")
+                    "sweeps/phantom/table{1,2,3}.yaml --set ... --readme README.md`, the --set of reports/phantom-cpu/TRAINING.md) "
+                    "or regenerate it from its runs")
     committed = current_block((REPO / "README.md").read_text(), "README.md")
     how = ("softennet report --rejudge reports/phantom-cpu SPECS --readme README.md"
            if report["provenance"].get("rejudged") else "softennet report SPECS --out reports/phantom-cpu --readme README.md")
@@ -356,7 +359,8 @@ def test_committed_readme_block_is_what_the_committed_report_produces():
         assert "the runs were not re-read" in committed and "softennet report --rejudge reports/phantom-cpu" in committed
     assert "Table I" in committed and "not UCL 2019" in committed
     for record in report.get("claims", []):
-        assert f"[{record['ci'][0]:+.4f}, {record['ci'][1]:+.4f}]" in committed
+        if record["primary"]:
+            assert f"[{record['ci'][0]:+.4f}, {record['ci'][1]:+.4f}]" in committed
         assert not math.isnan(record["diff"])
         if record["primary"]:
             assert record["verdict"] != "too few seeds" or record["n_seeds"] < 3

@@ -20,8 +20,9 @@ import yaml
 
 from softennet.errors import UserError
 from softennet.report.files import atomic_write_text
-from softennet.report.claims import HEADERS, claim_cells, is_primary, metric_header, verdict_counts
-from softennet.report.markdown import escape, render_claims, render_table
+from softennet.report.claims import HEADERS, claim_cells, claims_legend, is_primary, metric_header, verdict_counts
+from softennet.report.markdown import escape, render_table
+from softennet.report.verdicts import METHOD
 from softennet.report.provenance import rejudged_sentence
 from softennet.report.rawdata import table_from_dict
 
@@ -114,9 +115,9 @@ def _command(report: Mapping, report_dir: str, readme_name: str) -> str:
     return f"softennet report {specs} --out {report_dir} --readme {readme_name}"
 
 
-def _claims_part(report: Mapping) -> list[str]:
-    """Each primary comparison's verdict with its seeds and seeds needed, then every comparison
-    (inside a <details> block)."""
+def _claims_part(report: Mapping, report_dir: str) -> list[str]:
+    """Each primary comparison's verdict with its seeds and seeds needed, and where the report lists
+    every comparison."""
     records = report.get("claims") or []
     skipped = report.get("claims_not_evaluated") or []
     if not records and not skipped:
@@ -136,8 +137,10 @@ def _claims_part(report: Mapping) -> list[str]:
             lines.append("| " + " | ".join(escape(c) for c in (record["name"], record["table"], record["better"],
                                                                record["than"], metric_header(record["metric"]))) +
                          f" | - | - | - | not evaluated: {escape(record['reason'])} | - |")
-    lines += ["", "<details><summary>Every comparison (primary and secondary), with its difference and 95% CI"
-                  "</summary>", "", render_claims(report, heading="####").rstrip(), "", "</details>", ""]
+    if (report.get("statistics") or {}).get("method") != METHOD:  # an earlier method's verdicts: say so here too
+        lines += [""] + claims_legend(report)
+    lines += ["", f"Every comparison (primary and secondary, with p, p (Holm), margins and how to read them): "
+                  f"`{report_dir}/report.md`, section Claims; the method: docs/verdicts.md.", ""]
     return lines
 
 
@@ -151,7 +154,7 @@ def results_block(report: Mapping, report_dir: str, readme_name: str = "README.m
     main = _main_table(report)
     if main is not None:
         lines += [render_table(table_from_dict(main)).rstrip(), ""]
-    lines += _claims_part(report)
+    lines += _claims_part(report, report_dir)
     return "\n".join(lines)
 
 
