@@ -284,8 +284,14 @@ def test_until_decided_trains_the_undecided_rows_looks_and_resumes(tmp_path, tin
     assert (records["left beats right", "abs_rel"]["decided_at"],
             records["left beats right", "abs_rel"]["sequential_verdict"]) == (None, "inconclusive")
     assert "decided_at" not in records["left beats right", "rmse"]  # secondary
+    # the procedure's verdict is the report's verdict; the rows it added a seed to are read at that seed
+    assert tie["verdict"] == "equivalent" and tie["seeds_needed"] is None
+    assert records["left beats right", "abs_rel"]["seeds"] == [0, 1, 2, 3]
+    assert tie["seeds"] == [0, 1, 2]
+    rows = {row.label: row for row in report.tables[0].rows}
+    assert [r.seed for r in rows["left"].runs] == [0, 1, 2, 3] and [r.seed for r in rows["base"].runs] == [0, 1, 2]
     written = json.loads((tmp_path / "report" / "report.json").read_text())
-    assert [s["file"] for s in written["statistics"]["sequential"]] == [str(six[0])]  # the newest procedure
+    assert [s["file"] for s in written["statistics"]["sequential"]] == [f"{Q.LOOKS_DIR}/{six[0].name}"]  # the newest
 
 
 @pytest.mark.parametrize("extra, message", [

@@ -31,11 +31,11 @@ from softennet.report.provenance import describe_data, summary_lines
 from softennet.report.readme import check_readme, update_readme
 from softennet.report.run_frames import MissingFramesWarning, collect_table_frames
 from softennet.report.runs import read_env, read_history, read_run
-from softennet.report.sequential import annotate_claims, load_looks
+from softennet.report.sequential import annotate_claims, load_looks, load_states, row_seeds
 from softennet.report.stale import check_not_stale, mark_stale, stale_warnings
 from softennet.report.table_marks import annotate_table
 from softennet.runfiles import git_info
-from softennet.sweep.spec import load_sweeps
+from softennet.sweep.spec import SweepOptions, load_sweeps
 from softennet.sweep.store import RunStore
 
 FORMATS = ("md", "tex", "html", "csv", "json")
@@ -141,6 +141,31 @@ def _statistics(specs, tables: list[Table], located_by_table: list, log) -> tupl
     return judge_tables(specs, tables, values, log), warned
 
 
+def with_added_seeds(spec_paths: list, options, specs: list, store: Optional[Union[str, Path]]) -> list:
+    """``specs`` with the seeds that ``sweep run --until-decided`` added to some of their rows
+    (:func:`~softennet.report.sequential.row_seeds` of the store's looks files): every row keeps its
+    declared seeds and gains those its comparisons were looked at with. ``--seeds`` given: as given."""
+    if options is not None and options.seeds is not None:
+        return specs
+    added: dict[tuple[str, str], set] = {}
+    for root in {_store_root(s, store) for s in specs}:
+        for _, state in load_states(root, specs):
+            for row, seeds in row_seeds(state).items():
+                added.setdefault(row, set()).update(seeds)
+    declared = {s.name: set(s.seeds) for s in specs}
+    extra = {row: seeds - declared[row[0]] for row, seeds in added.items() if seeds - declared[row[0]]}
+    if not extra:
+        return specs
+    every = sorted(set().union(*declared.values(), *extra.values()))
+    wide = load_sweeps([Path(p) for p in spec_paths], SweepOptions(
+        overrides=dict(options.overrides) if options is not None else {}, seeds=tuple(every),
+        only=options.only if options is not None else None))
+    for spec in wide:
+        spec.variants = [v for v in spec.variants
+                         if v.seed in declared[spec.name] or v.seed in extra.get((spec.name, v.label), ())]
+    return wide
+
+
 def _check_options(formats, readme: Optional[Union[str, Path]]) -> None:
     """Refuse unknown formats, and a README that cannot take the results block, before any work."""
     bad = [f for f in formats if f not in FORMATS]
@@ -167,7 +192,7 @@ def build_report(spec_paths: list, out_dir: Union[str, Path], *, store: Optional
     _check_options(formats, readme)
     log = log or (lambda msg: None)
     out_dir = Path(out_dir)
-    specs = load_sweeps([Path(p) for p in spec_paths], options)
+    specs = with_added_seeds(spec_paths, options, load_sweeps([Path(p) for p in spec_paths], options), store)
     reference = load_reference()
     tables, located_by_table, sweeps_prov, runs_prov, seen, extra_tables = [], [], [], [], set(), []
     for spec in specs:

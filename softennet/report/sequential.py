@@ -373,29 +373,51 @@ def read(path: Path) -> Optional[Sequential]:
     return None if data is None else Sequential.from_json(data, str(path))
 
 
-def load_looks(store_root, specs) -> dict[str, dict]:
-    """What ``softennet report`` adds to its claims: ``comparison key`` (:func:`comparison_key`) ->
-    ``{"verdict", "decided_at", "max_seeds", "rule", "file"}`` from every looks file of the store
-    whose comparisons all belong to ``specs``' sweeps (the newest file wins for a comparison in
-    several); empty without any."""
+def load_states(store_root, specs) -> list[tuple[Path, Sequential]]:
+    """(file, state) of every looks file of the store that has made a look and whose comparisons all
+    belong to ``specs``' sweeps, oldest first."""
     folder = Path(store_root) / LOOKS_DIR
     names = {s.name for s in specs}
-    out: dict[str, dict] = {}
     files = sorted(folder.glob("*.json"), key=lambda p: p.stat().st_mtime) if folder.is_dir() else []
+    found = []
     for path in files:
         state = read(path)
-        if state is None or not state.looks or {c["sweep"] for c in state.comparisons.values()} - names:
-            continue
+        if state is not None and state.looks and not {c["sweep"] for c in state.comparisons.values()} - names:
+            found.append((path, state))
+    return found
+
+
+def row_seeds(state: Sequential) -> dict[tuple[str, str], list[int]]:
+    """(sweep, row label) -> the seeds at which the procedure's looks compared that row (the declared
+    seeds, then the ones it added), in the procedure's seed order."""
+    out: dict[tuple[str, str], list[int]] = {}
+    for look in state.looks:
+        for key in look["tests"]:
+            comparison = state.comparisons[key]
+            for label in (comparison["better"], comparison["than"]):
+                seeds = out.setdefault((comparison["sweep"], label), [])
+                seeds.extend(s for s in look["seeds"] if s not in seeds)
+    return out
+
+
+def load_looks(store_root, specs) -> dict[str, dict]:
+    """What ``softennet report`` adds to its claims: ``comparison key`` (:func:`comparison_key`) ->
+    ``{"verdict", "decided_at", "max_seeds", "rule", "file"}`` from every looks file of
+    :func:`load_states` (the newest file wins for a comparison in several); empty without any."""
+    out: dict[str, dict] = {}
+    for path, state in load_states(store_root, specs):
         for key, v in state.verdicts().items():
-            out[key] = {**v, "max_seeds": state.max_seeds, "rule": state.rule, "file": str(path)}
+            out[key] = {**v, "max_seeds": state.max_seeds, "rule": state.rule, "file": f"{LOOKS_DIR}/{path.name}"}
     return out
 
 
 def annotate_claims(section: dict, looks: Mapping[str, dict]) -> dict:
     """Add to each primary record of a report's claims section (``claims_section``'s dict) the
     procedure's ``decided_at`` (the seed count of the look that decided it; None when never) and
-    ``sequential_verdict`` (its frozen verdict), where ``looks`` (:func:`load_looks`) has it, and
-    ``statistics.sequential`` (rule, plan, files). Records without a procedure are left as they are."""
+    ``sequential_verdict`` (its frozen verdict), which also becomes the record's ``verdict`` (the
+    report's one-look verdict on all its seeds is kept as ``fixed_sample_verdict``), where ``looks``
+    (:func:`load_looks`) has it, and ``statistics.sequential`` (rule, plan, looks files by name).
+    Records without a procedure are left as they are."""
     files = {}
     for record in section.get("claims", []):
         if not record.get("primary"):
@@ -403,7 +425,12 @@ def annotate_claims(section: dict, looks: Mapping[str, dict]) -> dict:
         found = looks.get(comparison_key(record["table"], record["name"], record["better"], record["than"],
                                          record["metric"]))
         if found is not None:
+            # seeds were added while looking at the data: only the procedure's verdict keeps its error
+            # rate (the one-look verdict on all seeds would be a test after optional stopping)
             record["decided_at"], record["sequential_verdict"] = found["decided_at"], found["verdict"]
+            record["fixed_sample_verdict"], record["verdict"] = record.get("verdict"), found["verdict"]
+            if found["verdict"] in DECIDED:
+                record["seeds_needed"] = None
             files[found["file"]] = {"rule": found["rule"], "max_seeds": found["max_seeds"]}
     if files:
         section.setdefault("statistics", {})["sequential"] = [{"file": f, **v} for f, v in files.items()]
@@ -412,4 +439,5 @@ def annotate_claims(section: dict, looks: Mapping[str, dict]) -> dict:
 
 __all__ = ["annotate_claims", "ALPHA", "RULE", "RULES", "MIN_SEEDS", "Look", "Sequential", "spent", "plan_looks",
            "look_tests", "LookTests", "step_down", "simulate_procedures", "SimulatedProcedures", "judge_look",
-           "VERDICT_CODES", "comparison_key", "procedure_id", "looks_path", "save", "read", "load_looks"]
+           "VERDICT_CODES", "comparison_key", "procedure_id", "looks_path", "save", "read", "load_looks",
+           "load_states", "row_seeds"]
