@@ -12,7 +12,7 @@ convolutions and matrix products); the exported graphs compute the same network.
 
 Also reported: the fp32 graph with onnxruntime's idle threads sleeping instead of spinning, the
 parity of the fp32 graph on the timed input, onnxruntime's profile of the fp32 graph per network
-part (``softennet.onnx_profile``), and per pathway level two other PAC forms in onnxruntime beside
+part (``softennet.deployment.onnx_profile``), and per pathway level two other PAC forms in onnxruntime beside
 the exported one (``pac_forms``: DeformConv, and the GEMM alone; ``benchmarks/pac_graphs.py``).
 """
 from __future__ import annotations
@@ -41,10 +41,10 @@ def _engines(size: int, tmp: Path, threads: int, calibration: int) -> tuple[dict
     import torchvision
 
     from softennet.config import load_config
-    from softennet.export import export_onnx, parity_check
-    from softennet.int8 import quantize_int8
+    from softennet.deployment.export import export_onnx, parity_check
+    from softennet.deployment.int8 import quantize_int8
     from softennet.nets.softennet import InferenceModel, SoftEnNet
-    from softennet.onnxrt import make_session
+    from softennet.deployment.onnxrt import make_session
 
     cfg = load_config(SIZES[size])
     torch.manual_seed(0)
@@ -84,7 +84,7 @@ def _engines(size: int, tmp: Path, threads: int, calibration: int) -> tuple[dict
 
 def _time_rounds(engines: dict, rounds: int, calls: int) -> dict[str, list[float]]:
     """Per engine, the median milliseconds of each round (engines take turns within a round)."""
-    from softennet.export import SETTLE_S, median_latency_ms
+    from softennet.deployment.export import SETTLE_S, median_latency_ms
 
     per_round: dict[str, list[float]] = {k: [] for k in engines}
     for _ in range(rounds):
@@ -122,8 +122,8 @@ def _pac_forms(size: int, threads: int, calls: int, by_part: dict) -> list[dict]
 
 
 def run(quick: bool = False, device: str = "cpu") -> dict:
-    from softennet.onnx_profile import profile_graph
-    from softennet.onnxrt import default_threads
+    from softennet.deployment.onnx_profile import profile_graph
+    from softennet.deployment.onnxrt import default_threads
 
     threads = default_threads()
     torch.set_num_threads(threads)

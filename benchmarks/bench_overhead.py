@@ -1,10 +1,10 @@
 """Where one phantom run's wall time goes: the training steps against everything around them.
 
 Trains the phantom sweeps' base configuration (``sweeps/phantom/base.yaml``, the two-task PAC model
-every table shares) through the real :class:`softennet.train.Trainer`, with timers wrapped around its
+every table shares) through the real :class:`softennet.training.train.Trainer`, with timers wrapped around its
 phases, and reports seconds and shares of the run's wall time for:
 
-- ``startup``: a fresh interpreter importing the trainer (``python -c "import softennet.train"``,
+- ``startup``: a fresh interpreter importing the trainer (``python -c "import softennet.training.train"``,
   measured in a subprocess; the sweep's local executor pays it once per sweep, in its forkserver);
 - ``setup``: building the trainer: the data index (phantom cache lookup, or its rendering on first
   use), the networks, the optimiser;
@@ -49,7 +49,7 @@ def startup_seconds(repeats: int = 2) -> tuple[float, float]:
     for _ in range(repeats):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "import softennet.train"], check=True, cwd=ROOT)
+        subprocess.run([sys.executable, "-c", "import softennet.training.train"], check=True, cwd=ROOT)
         best_wall = min(best_wall, time.perf_counter() - t0)
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         best_cpu = min(best_cpu, after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
@@ -112,7 +112,7 @@ def _instrument(trainer, timers: _Timers) -> None:
 def profile_run(config, overrides: dict, root: Path) -> dict:
     """Train ``config`` with ``overrides`` into ``root/run`` with every phase timed; the breakdown."""
     from softennet.config import load_config
-    from softennet.train import Trainer
+    from softennet.training.train import Trainer
 
     cfg = load_config(config, overrides)
     timers = _Timers()

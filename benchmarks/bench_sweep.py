@@ -104,7 +104,7 @@ def run(quick: bool = True) -> dict:
                                     "--quiet"], env))
             inner = json.loads((tmp / f"store{r}" / spec_id / "status.json").read_text())["wall_s"]
             around.append(sweep_runs[-1] - inner)  # everything the sweep path spends outside train()
-            startup.append(_python(["import softennet.cli, softennet.config, softennet.train"], env))
+            startup.append(_python(["import softennet.cli, softennet.config, softennet.training.train"], env))
         w1 = _cli(["sweep", "run", str(several), "--store", str(tmp / "w1"), "--workers", "1", "--quiet"], env)
         w2 = _cli(["sweep", "run", str(several), "--store", str(tmp / "w2"), "--workers", "2", "--quiet"], env)
     t_train, t_sweep = min(train_runs), min(sweep_runs)

@@ -1,7 +1,7 @@
 """Training-step throughput (pairs/s) per pathway, size, precision and compilation, FLOPs per pair,
 and the fraction of this machine's measured peak (of the same precision) that a training step reaches.
 
-The step timed is ``softennet.train.Trainer.train_step`` (the real one: both frames through the
+The step timed is ``softennet.training.train.Trainer.train_step`` (the real one: both frames through the
 networks under the precision's autocast, pose, every loss in float32, backward, Adam) on a batch of
 the phantom, for the two-task model with each pathway (``none``: two disconnected networks, ``conv``:
 simple pathways, ``pac``: SoftEnNet). Rows: 64x64 (batch 8) and 256x256 (batch 4) on a CPU, in fp32
@@ -123,7 +123,7 @@ def measure_peak(quick: bool, device: str, dtype: torch.dtype, clock=time.perf_c
 
 def _trainer(pathway: str, size: int, batch: int, precision: str, device: str, root: Path, compile_mode: str):
     from softennet.config import load_config
-    from softennet.train import Trainer
+    from softennet.training.train import Trainer
 
     cfg = load_config("cpu", {
         "data.phantom": {"seed": 0, "sequences": 3, "frames": max(8, batch + 4), "size": size},
@@ -262,7 +262,7 @@ def _ratios(rows: list[dict], key: str, better, than) -> dict:
 
 
 def _run(quick: bool, device: str, pathways: tuple[str, ...], only_precisions: tuple[str, ...]) -> dict:
-    from softennet.compile import CACHE_ENV
+    from softennet.training.compile import CACHE_ENV
 
     plan = [row for row in _plan(quick, device) if row[2] in only_precisions]
     precisions = sorted({p for _, _, p, _ in plan}, key=list(DTYPES).index)

@@ -7,7 +7,7 @@ benchmark (not what the exporter writes; see docs/inference.md, "What bounds the
 - The ``MatMul`` of the export's scatter form alone (every W_o' x: (k^2 C, C) by (C, H*W)): the
   GEMM every PAC form has to do, so its time bounds any rewrite of the element-wise work around it.
 
-Times are onnxruntime's kernel times (``softennet.onnx_profile``), comparable with the exported
+Times are onnxruntime's kernel times (``softennet.deployment.onnx_profile``), comparable with the exported
 graph's profile.
 """
 from __future__ import annotations
@@ -58,7 +58,7 @@ def _kernel_ms(model, path: Path, threads: int, runs: int) -> float:
     """The graph's time inside onnxruntime's kernels (its profiler: no input or output copies)."""
     import onnx
 
-    from softennet.onnx_profile import profile_graph
+    from softennet.deployment.onnx_profile import profile_graph
 
     onnx.save_model(model, str(path))
     return profile_graph(path, runs=runs, threads=threads)["total_ms"]

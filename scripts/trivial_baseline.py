@@ -9,7 +9,7 @@ import sys
 import numpy as np, torch, json
 from softennet.sweep.spec import load_sweep
 from softennet.data.pairs import build_datasets
-from softennet.metrics import depth_metrics, IoUAccumulator
+from softennet.evaluation.metrics import depth_metrics, IoUAccumulator
 from softennet.config import load_config
 
 source = sys.argv[1] if len(sys.argv) > 1 else "sweeps/phantom/table1.yaml"
@@ -21,7 +21,7 @@ ds = build_datasets(cfg.data, seed=cfg.seed)["test"]
 acc = {}
 iou = IoUAccumulator()
 n = 0
-from softennet.metrics import _eval_indices
+from softennet.evaluation.metrics import _eval_indices
 idx = _eval_indices(len(ds), cfg.data.max_eval_frames)
 for i in idx:
     item = ds[i]

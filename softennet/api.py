@@ -21,9 +21,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable, Optional, Sequence, Union
 
 from softennet.errors import UserError
-from softennet.export import export_selected
-from softennet.frames_csv import TABLE_COLUMNS, frames_file_name, read_frame_rows
-from softennet.mlflow_export import export_runs
+from softennet.deployment.export import export_selected
+from softennet.evaluation.frames_csv import TABLE_COLUMNS, frames_file_name, read_frame_rows
+from softennet.report.mlflow_export import export_runs
 from softennet.sweep.options import parse_seeds, parse_set
 from softennet.sweep.plan_rows import plan_rows
 from softennet.sweep.run_table import label_of, run_records
@@ -198,7 +198,7 @@ def _run_refs(run_or_runs, store: Optional[PathLike]) -> list[dict]:
 
 def frames(run_or_runs, *, store: Optional[PathLike] = None, split: str = "test", checkpoint: str = "best",
            columns: Optional[Sequence[str]] = None) -> "pandas.DataFrame":
-    """The per-frame test metrics of runs (``metrics_frames.csv``, :mod:`softennet.frames_csv`): one
+    """The per-frame test metrics of runs (``metrics_frames.csv``, :mod:`softennet.evaluation.frames_csv`): one
     row per frame, after the run's ``id``, ``sweep``, ``label`` and ``seed``. ``run_or_runs``: a
     DataFrame of :func:`runs` (one block per row), one of its rows, a run folder, an id, id prefix
     or ``SWEEP:LABEL[@SEED]`` (looked up in ``store``, default ``runs/``), or a list of these.
@@ -324,7 +324,7 @@ def export(*specs: PathLike, out: PathLike, run=None, metric: Optional[str] = No
     """``softennet export``: the sweeps' winner (their ``select:`` rule, or ``metric``/``mode``), or
     ``run`` (a row of :func:`runs`, a run folder, an id or ``SWEEP:LABEL[@SEED]``), exported to
     ``out``/model.onnx with its parity check and model card (``options``: the keywords of
-    :func:`softennet.export.export_run`, e.g. ``precision="int8"``, ``latency_repeats=0``).
+    :func:`softennet.deployment.export.export_run`, e.g. ``precision="int8"``, ``latency_repeats=0``).
     Returns the model card (``card["verified"]``)."""
     spec_paths, root = _sources(specs, store)
     run_dir = Path(_run_ref(run, store)["run_dir"]) if run is not None else None
@@ -349,7 +349,7 @@ def export_mlflow(*specs_or_store: PathLike, to: PathLike, store: Optional[PathL
     """``softennet runs export-mlflow``: every finished (or failed) run of the selection (as for
     :func:`runs`) as an MLflow run in ``experiment`` of the tracking store ``to`` (a folder: MLflow's
     file store; or a tracking URI), updated in place on a second export
-    (:mod:`softennet.mlflow_export`). Returns the counts ``{"created", "updated", "replaced",
+    (:mod:`softennet.report.mlflow_export`). Returns the counts ``{"created", "updated", "replaced",
     "unchanged", "skipped"}`` and the ``tracking_uri``/``experiment_id``. Needs ``mlflow``
     (``pip install 'softennet[mlflow]'``)."""
     chosen, run_store = _select(specs_or_store, store, _options(set, only, seeds), what="export_mlflow")

@@ -53,9 +53,9 @@ DIGEST_LENGTH = 16
 
 # paths relative to the package root; a folder means every source file below it (CODE_SUFFIXES)
 CODE_DEPENDENCIES = (
-    "nets", "geometry", "data", "losses.py", "metrics.py", "metric_registry.py", "train.py",
-    "checkpoint.py", "config.py", "run_eval.py", "frames_csv.py", "pseudo.py",
-    "registry.py", "reductions.py", "device.py",
+    "nets", "geometry", "data", "losses.py", "evaluation/metrics.py", "metric_registry.py", "training/train.py",
+    "checkpoint.py", "config.py", "evaluation/run_eval.py", "evaluation/frames_csv.py", "training/pseudo.py",
+    "registry.py", "evaluation/reductions.py", "device.py",
 )
 # Python is digested by its syntax; any other source (a C++ kernel) by its bytes
 CODE_SUFFIXES = (".py", ".cpp")

@@ -6,7 +6,7 @@ higher is better, ``None``: a diagnostic that nothing ranks on unless told a mod
 headers, the format of one value in a listing, and how evaluation gets the split's value from the
 per-frame values of :data:`FRAME_COLUMNS` (``reduce`` over the columns ``of``).
 
-Evaluation (:mod:`softennet.metrics`), config validation (``eval.best_metric``), sweep specs
+Evaluation (:mod:`softennet.evaluation.metrics`), config validation (``eval.best_metric``), sweep specs
 (``select``, ``report.columns``), the report's columns and ranking, winner selection and export all
 read names and directions from here. Where a user names a metric without a mode, the mode is the
 metric's direction (:func:`resolve_mode`); an unknown name is a :class:`MetricError` listing the
@@ -27,7 +27,7 @@ GROUPS = ("depth", "lumen", "photometric")
 DIRECTIONS = ("min", "max")
 # grouped header of each group in the LaTeX and HTML tables (the paper calls the lumen group Semantic)
 GROUP_HEADERS = {"depth": "Depth", "lumen": "Semantic", "photometric": "Photometric"}
-# how a split value is made from the frames' values (see Metric and softennet.metrics.FrameValues)
+# how a split value is made from the frames' values (see Metric and softennet.evaluation.metrics.FrameValues)
 REDUCTIONS = ("mean", "median", "std_over_median", "pooled_iou", "pooled_mean_iou")
 # the columns that name a frame in the per-frame table (metrics_frames.csv): its sequence and the
 # frame index of its file name
@@ -155,7 +155,7 @@ DEFAULT_LUMEN_METRIC = "lumen_iou"
 EXPORT_METRIC = "mean_iou"
 # an exported graph's accuracy on the test split, run by onnxruntime (the model card, the int8
 # acceptance): these registry metrics plus the lumen-centre error in pixels the robot steers by (lower
-# is better; not an evaluation metric: softennet.graph_eval measures it)
+# is better; not an evaluation metric: softennet.deployment.graph_eval measures it)
 CENTRE_ERROR = "centre_error_px"
 GRAPH_ACCURACY = ("abs_rel", "rmse", "lumen_iou")
 GRAPH_FIGURES = (*GRAPH_ACCURACY, CENTRE_ERROR)

@@ -104,7 +104,7 @@ def tiny_run(tiny_config, tmp_path_factory):
     on first use and shared by every later call with the same configuration in the session. Read
     its folder only (a test that changes it copies it first)."""
     from softennet.config import config_hash, dump_yaml
-    from softennet.train import train
+    from softennet.training.train import train
 
     root = tmp_path_factory.mktemp("tiny-runs")
     runs = {}

@@ -343,11 +343,12 @@ def test_load_model_gives_the_trained_network_in_eval_mode(trained):
 
 
 def test_the_package_exposes_the_api_lazily():
-    import softennet.export  # noqa: F401  (the submodules stay importable by import statements)
-    from softennet.export import select_run  # noqa: F401
+    import softennet.deployment.export  # noqa: F401  (the submodules stay importable by import statements)
+    from softennet.deployment.export import select_run  # noqa: F401
     from softennet.report.build import build_report  # noqa: F401
 
     assert sn.report is api.report and sn.export is api.export and sn.runs is api.runs
+    assert sn.deployment.export.select_run is select_run  # the exporter module is no longer shadowed
     assert set(sn.API) <= set(dir(sn)) and set(sn.API) <= set(api.__all__)
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         sn.nope

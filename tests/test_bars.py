@@ -59,7 +59,7 @@ def test_digest_covered_modules_draw_and_print_nothing():
     from softennet.fingerprint import PACKAGE_ROOT, code_files
 
     modules = [rel for rel in code_files() if rel.suffix == ".py"]
-    assert len(modules) > 20 and any(rel.as_posix() == "metrics.py" for rel in modules)
+    assert len(modules) > 20 and any(rel.as_posix() == "evaluation/metrics.py" for rel in modules)
     found = {rel.as_posix(): _presentation_in(PACKAGE_ROOT / rel) for rel in modules}
     offenders = {name: what for name, what in found.items() if what and name not in STILL_PRINTING}
     assert not offenders, offenders
@@ -94,7 +94,7 @@ def test_editing_a_bar_text_changes_no_code_digest(tmp_path):
     _edit(copy / "commands" / "eval.py", 'help="no progress bar"', 'help="no progress bars"')
     _edit(copy / "events.py", '"frames evaluated (label: the split)"', '"frames evaluated so far"')
     assert code_digest(copy) == original
-    _edit(copy / "metrics.py", "MIN_EVAL_DEPTH = 1e-3", "MIN_EVAL_DEPTH = 2e-3")
+    _edit(copy / "evaluation" / "metrics.py", "MIN_EVAL_DEPTH = 1e-3", "MIN_EVAL_DEPTH = 2e-3")
     assert code_digest(copy) != original
 
 

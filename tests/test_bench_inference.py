@@ -30,7 +30,7 @@ def test_deformconv_with_zero_offsets_and_kernel_mask_is_pac():
 
     from benchmarks.pac_graphs import deformconv_pac_model
     from softennet.nets.pac import _kernel_maps_rows, pac_conv2d_unfold
-    from softennet.onnxrt import make_session
+    from softennet.deployment.onnxrt import make_session
 
     torch.manual_seed(0)
     c, h, w = 8, 11, 13

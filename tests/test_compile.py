@@ -3,8 +3,8 @@ when a compile fails (through dynamo with a backend that fails: tracing only, no
 import pytest
 import torch
 
-from softennet.compile import (AUTO_MIN_STEPS, CACHE_ENV, CompileChoice, CompiledStep, CompileError, compile_cache_dir,
-                               resolve_compile, use_compile_cache)
+from softennet.training.compile import (AUTO_MIN_STEPS, CACHE_ENV, CompileChoice, CompiledStep, CompileError,
+                                        compile_cache_dir, resolve_compile, use_compile_cache)
 
 
 @pytest.mark.parametrize("requested, device, precision, steps, enabled", [

@@ -13,9 +13,10 @@ from softennet.fingerprint import PACKAGE_ROOT
 TORCH_MODULES = sorted(
     [p for p in (PACKAGE_ROOT / "geometry").glob("*.py")]
     + [p for p in (PACKAGE_ROOT / "nets").glob("*.py") if p.name != "pac_cpu.py"]
-    + [PACKAGE_ROOT / "losses.py", PACKAGE_ROOT / "metrics.py"])
+    + [PACKAGE_ROOT / "losses.py", PACKAGE_ROOT / "evaluation" / "metrics.py"])
 # public functions that take and give no tensor (Python numbers and dicts): Args / Returns, no shape
-NO_TENSOR = {"geometry/cameras.py:fov_focal", "metrics.py:frame_table_rows", "metrics.py:format_metrics"}
+NO_TENSOR = {"geometry/cameras.py:fov_focal", "evaluation/metrics.py:frame_table_rows",
+             "evaluation/metrics.py:format_metrics"}
 # a shape in parentheses: () for a scalar, or one naming B, N, C, H, W, ..., or a number and a comma
 SHAPE = re.compile(r"\((?:\)|[^()]*(?:\b[BNCHW]\b|\.\.\.|\d+,)[^()]*\))")
 DTYPE = re.compile(r"\b(float\w*|int\w*|bool|uint8|dtype|bfloat16)\b")
@@ -33,7 +34,7 @@ def _public_functions(path):
 
 def test_the_modules_are_found():
     names = {p.relative_to(PACKAGE_ROOT).as_posix() for p in TORCH_MODULES}
-    assert {"geometry/cameras.py", "geometry/warp.py", "losses.py", "metrics.py", "nets/pac.py"} <= names
+    assert {"geometry/cameras.py", "geometry/warp.py", "losses.py", "evaluation/metrics.py", "nets/pac.py"} <= names
     assert sum(len(_public_functions(p)) for p in TORCH_MODULES) > 40
 
 

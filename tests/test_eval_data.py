@@ -13,9 +13,9 @@ import pytest
 import torch
 
 from softennet.cli import main
-from softennet.eval_data import EvalTarget, eval_folder, evaluate_on, target_dataset
+from softennet.evaluation.eval_data import EvalTarget, eval_folder, evaluate_on, target_dataset
 from softennet.errors import UserError
-from softennet.metrics import IoUAccumulator
+from softennet.evaluation.metrics import IoUAccumulator
 
 OWN_METRICS = {"abs_rel": 0.5, "lumen_iou": 0.25}
 

@@ -17,8 +17,8 @@ import yaml
 from softennet.cli import main
 from softennet.errors import UserError
 from softennet.config import dump_yaml, load_config
-from softennet.export import (CARD_JSON, CARD_MD, DEPTH_REL_TOL, MODEL_FILE, compare_outputs, median_latency_ms,
-                              select_run)
+from softennet.deployment.export import (CARD_JSON, CARD_MD, DEPTH_REL_TOL, MODEL_FILE, compare_outputs,
+                                         median_latency_ms, select_run)
 
 METRICS = {"abs_rel": 0.31, "sq_rel": 1.2, "rmse": 2.5, "rmse_log": 0.4, "a1": 0.5, "a2": 0.7, "a3": 0.8,
            "lumen_iou": 0.42, "mean_iou": 0.66}
@@ -92,7 +92,7 @@ def test_export_passes_parity_and_writes_card(exported):
 
 @pytest.mark.slow
 def test_default_dynamo_export_passes_parity(exported, tmp_path):
-    from softennet.export import export_run
+    from softennet.deployment.export import export_run
 
     card = export_run(exported["run_dir"], tmp_path / "dyn", n_frames=2, latency_repeats=0)
     assert card["verified"] and card["exporter"] == "dynamo" and card["latency"] is None
@@ -101,7 +101,7 @@ def test_default_dynamo_export_passes_parity(exported, tmp_path):
     assert model.graph.input[0].type.tensor_type.shape.dim[0].dim_param
     assert {o.domain: o.version for o in model.opset_import}[""] == 18
     assert sum(n.op_type == "Col2Im" for n in model.graph.node) == 10  # PAC's scatter form, 5 levels x 2
-    from softennet.onnx_profile import profile_graph
+    from softennet.deployment.onnx_profile import profile_graph
 
     parts = set(profile_graph(tmp_path / "dyn" / MODEL_FILE, runs=1, warmup=1, threads=1)["by_part"])
     assert {f"{t} decoder L{i}" for t in ("depth", "lumen") for i in range(5)} <= parts
@@ -175,7 +175,7 @@ def test_graph_of_another_input_size_fails_parity_without_crashing(exported, tmp
 def test_predict_on_export_matches_torch_centres(exported, tmp_path):
     from softennet.data.pairs import lumen_from_depth as lumen_from_depth_torch
     from softennet.data.pairs import load_sequences
-    from softennet.predict import lumen_centre, lumen_from_depth, predict, read_frame, resize_image
+    from softennet.deployment.predict import lumen_centre, lumen_from_depth, predict, read_frame, resize_image
 
     seqs, _, _, _ = load_sequences(exported["cfg"].data)
     seq = seqs[-1]
@@ -269,8 +269,8 @@ def test_median_latency_counts_calls():
 
 
 def test_int8_export_records_accuracy_and_tolerance(exported, tmp_path, capsys):
-    from softennet.int8 import INT8_FILE, TOLERANCE
-    from softennet.predict import OnnxModel
+    from softennet.deployment.int8 import INT8_FILE, TOLERANCE
+    from softennet.deployment.predict import OnnxModel
 
     out = tmp_path / "int8"
     args = ["export", "--run", str(exported["run_dir"]), "--out", str(out), "--onnx",
@@ -306,7 +306,7 @@ def test_int8_export_records_accuracy_and_tolerance(exported, tmp_path, capsys):
 
 
 def test_int8_acceptance_against_hand_values():
-    from softennet.int8 import accept
+    from softennet.deployment.int8 import accept
 
     fp32 = {"abs_rel": 0.20, "rmse": 2.0, "lumen_iou": 0.50, "centre_error_px": 3.0}
     ok = accept(fp32, {"abs_rel": 0.204, "rmse": 9.0, "lumen_iou": 0.495, "centre_error_px": 3.0})
@@ -324,8 +324,8 @@ def test_int8_acceptance_against_hand_values():
 def test_graph_accuracy_equals_pytorch_evaluation(exported):
     """The fp32 graph run by onnxruntime scores like PyTorch's evaluate on the same test split."""
     from softennet.data.pairs import PairDataset
-    from softennet.graph_eval import graph_accuracy
-    from softennet.metrics import evaluate
+    from softennet.deployment.graph_eval import graph_accuracy
+    from softennet.evaluation.metrics import evaluate
 
     cfg = exported["cfg"]
     ours = graph_accuracy(exported["out"] / MODEL_FILE, cfg.data, batch_size=3)
@@ -337,7 +337,7 @@ def test_graph_accuracy_equals_pytorch_evaluation(exported):
 
 
 def test_profile_sums_nodes_by_operator_and_part(exported):
-    from softennet.onnx_profile import profile_graph, profile_table
+    from softennet.deployment.onnx_profile import profile_graph, profile_table
 
     prof = profile_graph(exported["out"] / MODEL_FILE, runs=2, warmup=1, threads=1)
     assert prof["input_shape"] == [1, 3, 64, 64] and prof["threads"] == 1 and prof["total_ms"] > 0

@@ -30,11 +30,13 @@ def test_the_syntax_digest_ignores_comments_docstrings_and_layout_but_not_code()
 
 def test_code_files_cover_the_torch_core_but_not_the_cli_reports_or_the_renderer():
     names = {p.as_posix() for p in F.code_files()}
-    for needed in ("losses.py", "train.py", "config.py", "metrics.py", "nets/softennet.py", "geometry/warp.py",
-                   "data/pairs.py", "data/readers.py"):
+    for needed in ("losses.py", "training/train.py", "config.py", "evaluation/metrics.py", "nets/softennet.py",
+                   "geometry/warp.py", "data/pairs.py", "data/readers.py"):
         assert needed in names
     assert not any(n.startswith(("cli", "commands/", "report/", "sweep/", "data/phantom/")) for n in names)
-    assert "export.py" not in names and "predict.py" not in names
+    assert "deployment/export.py" not in names and "deployment/predict.py" not in names
+    assert not any(n.startswith("deployment/") for n in names)
+    assert "training/tblog.py" not in names and "evaluation/metrics.py" in names
 
 
 def test_the_code_digest_follows_a_statement_in_a_copy_of_the_package(tmp_path):

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from softennet.errors import DataError
-from softennet.frames_csv import (FRAMES_FILE, TABLE_COLUMNS, format_frame_table, frames_file_name, read_frame_rows,
-                                  write_frame_table)
+from softennet.evaluation.frames_csv import (FRAMES_FILE, TABLE_COLUMNS, format_frame_table, frames_file_name,
+                                             read_frame_rows, write_frame_table)
 from softennet.metric_registry import FRAME_COLUMNS, FRAME_KEYS, LUMEN_COUNTS
 from softennet.report.frame_metrics import KEY_COLUMNS, default_metric_stats, read_frame_table
 

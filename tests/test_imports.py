@@ -136,8 +136,8 @@ def heavy_modules(imports: list[Import]) -> set[str]:
 def test_function_level_imports_only_keep_heavy_libraries_lazy_or_say_why():
     imports = package_imports()
     heavy = heavy_modules(imports)
-    assert {"softennet.train", "softennet.metrics", "softennet.report.figures"} <= heavy
-    assert not {"softennet.config", "softennet.registry", "softennet.predict"} & heavy
+    assert {"softennet.training.train", "softennet.evaluation.metrics", "softennet.report.figures"} <= heavy
+    assert not {"softennet.config", "softennet.registry", "softennet.deployment.predict"} & heavy
     unexplained = [f"{imp.source} line {imp.line}: {imp.target}" for imp in imports
                    if imp.in_function and imp.target.startswith("softennet") and imp.target not in heavy
                    and not imp.commented and not imp.source.startswith(LAZY_BY_DESIGN)]
@@ -156,9 +156,10 @@ def documented_layers() -> list[list[str]]:
 def test_the_documented_dependency_order_is_the_import_graph():
     layers = documented_layers()
     layer_of = {part: i for i, layer in enumerate(layers) for part in layer}
-    parts = {imp.source.split(".")[1] for imp in package_imports() if "." in imp.source}
+    parts = {module.split(".")[1] for module in module_files() if "." in module}
     assert layers[0][0] == "errors" and layers[-1] == ["commands", "cli"]
-    assert parts - {"errors"} <= set(layer_of), f"parts missing from the line: {sorted(parts - set(layer_of))}"
+    assert parts <= set(layer_of), f"parts missing from the line: {sorted(parts - set(layer_of))}"
+    assert set(layer_of) <= parts, f"the line names parts the package lacks: {sorted(set(layer_of) - parts)}"
     backwards = []
     for imp in package_imports():
         if not imp.target.startswith("softennet.") or "." not in imp.source:

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from softennet.config import EvalConfig
-from softennet.metrics import IoUAccumulator, _eval_indices, depth_metrics, evaluate
+from softennet.evaluation.metrics import IoUAccumulator, _eval_indices, depth_metrics, evaluate
 
 
 def test_depth_metrics_hand_computed():
@@ -362,8 +362,8 @@ def test_ensure_frame_metrics_re_evaluates_a_finished_run_and_checks_metrics_jso
     import warnings
 
     from softennet.errors import DataError
-    from softennet.run_eval import (FrameMetricsMismatchError, FrameMetricsMismatchWarning, ensure_frame_metrics,
-                                    evaluate_checkpoint)
+    from softennet.evaluation.run_eval import (FrameMetricsMismatchError, FrameMetricsMismatchWarning,
+                                               ensure_frame_metrics, evaluate_checkpoint)
 
     run, _, _ = run_dir
     with pytest.raises(DataError, match="metrics.json: missing; .* is not a finished run"):
@@ -504,7 +504,7 @@ def test_evaluate_gives_every_registered_metric_and_only_those():
     assert set(res) - {"n_frames", "n_depth_frames"} == set(METRICS)
     assert res["n_frames"] == 5 and res["n_depth_frames"] == 4
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=3)))
-    from softennet.metrics import batch_frame_values
+    from softennet.evaluation.metrics import batch_frame_values
 
     values = batch_frame_values(_AllTasksModel(torch.eye(4)), batch, "pinhole", torch.device("cpu"))
     assert list(values) == list(FRAME_COLUMNS) and all(len(v) == 3 for v in values.values())
@@ -512,7 +512,7 @@ def test_evaluate_gives_every_registered_metric_and_only_those():
 
 
 def test_frame_values_reduce_to_evaluate_and_pool_lumen_counts():
-    from softennet.metrics import FrameValues, confusion_counts, evaluate_frames
+    from softennet.evaluation.metrics import FrameValues, confusion_counts, evaluate_frames
 
     ds = _LabelledPairs(n=5)
     model = _AllTasksModel(_rotation_y(0.03))
@@ -553,7 +553,7 @@ def test_frame_values_reduce_to_evaluate_and_pool_lumen_counts():
 
 def test_scale_std_is_the_spread_of_ratio_over_median_as_monodepth2():
     from softennet.metric_registry import METRICS
-    from softennet.metrics import FrameValues
+    from softennet.evaluation.metrics import FrameValues
 
     def spread(scales):
         frames = FrameValues()

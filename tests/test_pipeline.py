@@ -1,4 +1,4 @@
-"""softennet.pipeline.run_stream: order, batching, bounded look-ahead, timings, errors from every stage."""
+"""softennet.deployment.pipeline.run_stream: order, batching, bounded look-ahead, timings, errors from every stage."""
 from __future__ import annotations
 
 import threading
@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from softennet.pipeline import percentiles_ms, run_stream
+from softennet.deployment.pipeline import percentiles_ms, run_stream
 
 
 def test_results_reach_the_consumer_in_order_with_batches_and_timings():

@@ -73,7 +73,7 @@ def test_to_float32_casts_nested_outputs_and_leaves_integers():
 @pytest.fixture
 def make_trainer(tiny_config, tmp_path):
     """``make_trainer(precision)``: a Trainer of the toy configuration at that ``train.precision``."""
-    from softennet.train import Trainer
+    from softennet.training.train import Trainer
 
     return lambda precision: Trainer(tiny_config(**{"train.precision": precision}), tmp_path / f"run_{precision}",
                                      progress=False)
@@ -82,7 +82,7 @@ def make_trainer(tiny_config, tmp_path):
 def test_networks_run_in_bf16_and_everything_after_them_in_float32(make_trainer, monkeypatch):
     """Under bf16 the networks' convolutions compute in bfloat16, while the losses receive float32
     tensors, the pose is float32 and computed outside autocast, and weights and Adam state stay float32."""
-    import softennet.train as train_mod
+    import softennet.training.train as train_mod
 
     trainer = make_trainer("bf16")
     assert trainer.precision.name == "bf16" and not trainer.scaler.is_enabled()

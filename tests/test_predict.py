@@ -22,7 +22,7 @@ from onnx import TensorProto, helper
 
 from softennet.cli import main
 from softennet.data.images import read_image, write_png
-from softennet.predict import COLUMNS, lumen_centre, lumen_from_depth, predict, steering
+from softennet.deployment.predict import COLUMNS, lumen_centre, lumen_from_depth, predict, steering
 
 H = W = 32
 
@@ -360,7 +360,7 @@ def test_no_write_measures_without_per_frame_files(model, frames, tmp_path, caps
 
 
 def test_frame_prediction_is_pure_and_maps_back_to_the_frame():
-    from softennet.predict import frame_prediction
+    from softennet.deployment.predict import frame_prediction
 
     frame = np.zeros((8, 12, 3), np.float32)
     prob = np.zeros((4, 6), np.float32)
@@ -379,7 +379,7 @@ def test_frame_prediction_is_pure_and_maps_back_to_the_frame():
 def test_steering_from_the_principal_point():
     """With a principal point the vector starts there, not at the image centre: a lumen centred in the
     image but left of an off-centre principal point steers left."""
-    from softennet.predict import steering_origin
+    from softennet.deployment.predict import steering_origin
 
     assert steering_origin(9, 5) == (4.0, 2.0) and steering_origin(9, 5, (6.5, 1.0)) == (6.5, 1.0)
     s = steering(4.0, 2.0, 9, 5, principal_point=(6.5, 2.0))

@@ -1,4 +1,4 @@
-"""Pseudo-labels (softennet/pseudo.py, softennet/data/labels.py): a tiny depth-only run (trained here,
+"""Pseudo-labels (softennet/training/pseudo.py, softennet/data/labels.py): a tiny depth-only run (trained here,
 2 steps on a 32 px double-sphere phantom with hidden labels) gives one 8-bit mask per frame, equal
 to the 95th-percentile rule applied by hand to its predicted depth; the set is written once and
 reused; its agreement with the true lumen is what the masks and the truth give; a dependent
@@ -17,7 +17,7 @@ from softennet.data import labels as L
 from softennet.data import readers as R
 from softennet.data.images import read_image
 from softennet.errors import DataError, UserError
-from softennet.pseudo import ensure_pseudo_labels, resolve_source
+from softennet.training.pseudo import ensure_pseudo_labels, resolve_source
 
 @pytest.fixture(scope="module")
 def tiny(tiny_config):
@@ -29,7 +29,7 @@ def tiny(tiny_config):
 @pytest.fixture(scope="module")
 def depth_run(tmp_path_factory, tiny):
     """The depth-only run the pseudo-labels come from (its folder gets the labels: not shared)."""
-    from softennet.train import train
+    from softennet.training.train import train
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("pseudo")
@@ -101,7 +101,7 @@ def test_labels_are_the_percentile_rule_on_the_predicted_depth(depth_run, depend
 
 def test_agreement_with_the_true_lumen_is_recomputed_from_the_masks(depth_run, dependent):
     from softennet.data.pairs import lumen_from_depth, resize_nearest
-    from softennet.metrics import IoUAccumulator
+    from softennet.evaluation.metrics import IoUAccumulator
 
     folder = ensure_pseudo_labels(dependent().data.lumen_labels, progress=False)
     manifest = json.loads((folder / "manifest.json").read_text())
@@ -125,7 +125,7 @@ def test_the_set_is_written_once_and_reused(depth_run, dependent, monkeypatch):
     def recompute(*args, **kwargs):
         raise AssertionError("the pseudo-labels were computed again")
 
-    monkeypatch.setattr("softennet.pseudo.compute_pseudo_labels", recompute)
+    monkeypatch.setattr("softennet.training.pseudo.compute_pseudo_labels", recompute)
     assert ensure_pseudo_labels(lumen, progress=False) == folder
     assert {p: p.stat().st_mtime_ns for p in folder.rglob("*")} == stamps
     other = dependent(percentile=90).data.lumen_labels  # another rule: another set
@@ -174,7 +174,7 @@ def test_errors_name_the_run(depth_run, tmp_path, write_checkpoint, tiny, tiny_c
 
 def test_a_lumen_task_on_hidden_labels_needs_pseudo_labels(tmp_path, tiny):
     from softennet.errors import UserError
-    from softennet.train import train
+    from softennet.training.train import train
 
     # both tasks, the truth hidden, no lumen_labels: the lumen head would learn nothing
     with pytest.raises(UserError, match=r"data\.train_labels: 'none' hides the lumen labels.*data\.lumen_labels"):

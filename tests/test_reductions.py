@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from softennet.metric_registry import LUMEN_COUNTS, METRICS
-from softennet.metrics import FrameValues, IoUAccumulator
-from softennet.reductions import class_ious, split_value
+from softennet.evaluation.metrics import FrameValues, IoUAccumulator
+from softennet.evaluation.reductions import class_ious, split_value
 from softennet.report.frame_metrics import FrameTable, NotAdditive, default_metric_stats
 
 ABS_REL = [0.30, 0.10, None, 0.20, 0.90]  # frame 2 has no depth ground truth
@@ -51,7 +51,7 @@ def test_split_value_follows_reduce_against_references():
 
 
 def test_a_median_metric_is_a_median_in_evaluation_in_the_report_and_in_the_graph_check(monkeypatch):
-    from softennet.graph_eval import _Tally
+    from softennet.deployment.graph_eval import _Tally
 
     median = float(np.median([v for v in ABS_REL if v is not None]))
     mean = float(np.mean([v for v in ABS_REL if v is not None]))
@@ -83,7 +83,7 @@ def test_the_report_value_is_the_evaluation_value_for_every_metric():
 
 
 def test_graph_check_counts_lumen_pixels_as_evaluation_does():
-    from softennet.graph_eval import _Tally
+    from softennet.deployment.graph_eval import _Tally
 
     rng = np.random.default_rng(3)
     tally, reference = _Tally(), IoUAccumulator(ignore_index=-1)

@@ -547,7 +547,7 @@ def test_read_json_tells_a_missing_file_from_a_corrupt_one(tmp_path):
 
 
 def test_report_and_export_raise_on_a_corrupt_metrics_file(tmp_path):
-    from softennet.export import read_metrics
+    from softennet.deployment.export import read_metrics
     from softennet.report.runs import read_env, run_state
     from softennet.runfiles import CorruptFileError
 

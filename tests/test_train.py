@@ -11,8 +11,8 @@ import torch
 from softennet import cli
 from softennet.checkpoint import read_checkpoint
 from softennet.config import config_hash, dump_yaml, load_config
-from softennet.tblog import GRID_FRAMES
-from softennet.train import NonFiniteLossError, Trainer, train
+from softennet.training.tblog import GRID_FRAMES
+from softennet.training.train import NonFiniteLossError, Trainer, train
 
 # the toy configuration (tests/conftest.py) at 2 epochs of 3 steps, a checkpoint every 2 steps
 TRAIN = {
@@ -127,7 +127,7 @@ def _check_frame_table(run, on_disk, cfg):
     (and pooled counts) are metrics.json's values; a finished run that lost it gets it back."""
     from softennet.data.pairs import build_datasets
     from softennet.report.frame_metrics import default_metric_stats, read_frame_table
-    from softennet.run_eval import ensure_frame_metrics
+    from softennet.evaluation.run_eval import ensure_frame_metrics
 
     table = read_frame_table(run / "metrics_frames.csv")
     test = build_datasets(cfg.data, seed=cfg.seed)["test"]
@@ -290,7 +290,7 @@ def test_paper_preset_scores_every_row_with_its_last_epoch():
 
 def test_checkpoint_policy_writes_each_state_once_and_a_finished_run_stores_its_weights_once(tmp_path, monkeypatch,
                                                                                              train_config):
-    import softennet.train as train_mod
+    import softennet.training.train as train_mod
 
     writes = []
     real_save = train_mod.save_checkpoint
@@ -315,7 +315,7 @@ def test_checkpoint_policy_writes_each_state_once_and_a_finished_run_stores_its_
 
 def test_a_run_killed_during_its_test_evaluation_only_evaluates_again(tmp_path, monkeypatch, tiny_run):
     cfg, _, straight = tiny_run(**TRAIN)  # trained before evaluate_frames is replaced below
-    import softennet.train as train_mod
+    import softennet.training.train as train_mod
 
     real_evaluate_frames = train_mod.evaluate_frames
 
@@ -348,7 +348,7 @@ def again_precision(cfg):
 
 
 def test_a_resumed_auto_run_keeps_the_precision_it_started_in(tmp_path, monkeypatch, train_config):
-    import softennet.train as train_mod
+    import softennet.training.train as train_mod
     from softennet.precision import resolve_precision
 
     cfg = train_config()  # train.precision auto: bf16 on this CPU, fp32 on one without bf16

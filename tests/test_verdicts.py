@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from softennet.errors import UserError
-from softennet.metrics import IoUAccumulator
+from softennet.evaluation.metrics import IoUAccumulator
 from softennet.report.aggregate import sample_std
 from softennet.report.frame_metrics import (LUMEN_IOU, MEAN_IOU, FrameTable, MeanOfFrames, default_metric_stats,
                                             metric_stats, read_frame_table)

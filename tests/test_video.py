@@ -154,7 +154,7 @@ def test_read_frames_from_a_video_and_a_folder_of_videos(clip, tmp_path):
 
 
 def test_frames_dataset_from_a_video_trains_one_step(clip, tmp_path, tiny_config):
-    from softennet.train import train
+    from softennet.training.train import train
 
     cfg = tiny_config(**{
         "data.dataset": "frames", "data.root": str(clip), "data.cache_dir": str(tmp_path / "cache"),

@@ -1,6 +1,6 @@
 """``softennet eval RUN_DIR``: re-evaluate a trained run's checkpoint on its test (or val) split and
-write the per-frame table of what it evaluated (:mod:`softennet.run_eval`), or with ``--data
-DATASET:ROOT`` evaluate it on another dataset (:mod:`softennet.eval_data`)."""
+write the per-frame table of what it evaluated (:mod:`softennet.evaluation.run_eval`), or with ``--data
+DATASET:ROOT`` evaluate it on another dataset (:mod:`softennet.evaluation.eval_data`)."""
 from __future__ import annotations
 
 import argparse
@@ -10,10 +10,11 @@ from pathlib import Path
 
 def evaluate_run(run_dir: Path, split: str = "test", checkpoint: str = "best", device: str | None = None,
                  max_frames: int | None = None, progress=None) -> dict:
-    """The metrics of :func:`softennet.run_eval.evaluate_checkpoint`: :func:`softennet.metrics.evaluate`'s
-    metrics of ``run_dir/checkpoints/<checkpoint>.pt`` (best | last) on ``split``, plus provenance keys
-    ``split``, ``checkpoint``, ``epochs_completed``, ``global_step`` (the checkpoint's) and ``camera_model``."""
-    from softennet.run_eval import evaluate_checkpoint
+    """The metrics of :func:`softennet.evaluation.run_eval.evaluate_checkpoint`:
+    :func:`softennet.evaluation.metrics.evaluate`'s metrics of ``run_dir/checkpoints/<checkpoint>.pt``
+    (best | last) on ``split``, plus provenance keys ``split``, ``checkpoint``, ``epochs_completed``,
+    ``global_step`` (the checkpoint's) and ``camera_model``."""
+    from softennet.evaluation.run_eval import evaluate_checkpoint
 
     return evaluate_checkpoint(run_dir, split, checkpoint, device, max_frames, progress).metrics
 
@@ -22,7 +23,7 @@ def _print_table(metrics: dict, title: str) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from softennet.metrics import format_metrics
+    from softennet.evaluation.metrics import format_metrics
 
     table = Table(title=title)
     table.add_column("metric")
@@ -39,8 +40,8 @@ def _write_frames(evaluation, path: str | None) -> None:
     import sys
     import warnings
 
-    from softennet.frames_csv import FRAMES_FILE
-    from softennet.run_eval import check_run_frames, write_run_frames
+    from softennet.evaluation.frames_csv import FRAMES_FILE
+    from softennet.evaluation.run_eval import check_run_frames, write_run_frames
 
     if evaluation.subset and path is None:
         print("per-frame table not written: --max-frames evaluates a subset (give --frames-csv FILE)",
@@ -61,7 +62,7 @@ def _on_data(args: argparse.Namespace) -> tuple[dict, str]:
     its metrics and what was evaluated."""
     from softennet.bars import event_bars
     from softennet.errors import UserError
-    from softennet.eval_data import EvalTarget, evaluate_on
+    from softennet.evaluation.eval_data import EvalTarget, evaluate_on
 
     if args.frames_csv is not None:
         raise UserError("--frames-csv: not with --data (its per-frame table goes to RUN_DIR/eval/<dataset>-<digest>/)")
@@ -75,7 +76,7 @@ def _on_data(args: argparse.Namespace) -> tuple[dict, str]:
 def _run(args: argparse.Namespace) -> int:
     from softennet.bars import event_bars
     from softennet.errors import UserError
-    from softennet.run_eval import evaluate_checkpoint
+    from softennet.evaluation.run_eval import evaluate_checkpoint
 
     if args.max_frames is not None and args.max_frames < 1:
         raise UserError(f"--max-frames: expected a positive number, got {args.max_frames}")

@@ -15,7 +15,8 @@ from softennet.metric_registry import DIRECTIONS
 
 def _run(args: argparse.Namespace) -> int:
     from softennet.commands.sweep import sweep_options
-    from softennet.export import CARD_JSON, CARD_MD, DEPTH_REL_TOL, LUMEN_AGREEMENT_MIN, MODEL_FILE, export_selected
+    from softennet.deployment.export import (CARD_JSON, CARD_MD, DEPTH_REL_TOL, LUMEN_AGREEMENT_MIN, MODEL_FILE,
+                                             export_selected)
 
     def say(msg: str) -> None:
         if not args.quiet:

@@ -1,6 +1,6 @@
 """``softennet predict MODEL.onnx INPUT --out DIR``: depth, lumen and steering with onnxruntime only.
 
-Nothing here (nor in ``softennet.predict``) imports torch.
+Nothing here (nor in ``softennet.deployment.predict``) imports torch.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ def _principal_point(args: argparse.Namespace):
 
 
 def _run(args: argparse.Namespace) -> int:
-    from softennet.predict import predict
+    from softennet.deployment.predict import predict
 
     summary = predict(args.model, args.input, args.out, exr=args.exr, batch_size=args.batch_size,
                       reference_depth=args.reference_depth, threads=args.threads, progress=not args.quiet,
@@ -54,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Run MODEL.onnx (from `softennet export`) on a folder of frames, one image or a video. "
         "Writes per frame depth/<name>.png (16-bit), lumen/<name>.png, overlay/<name>.png, and one line "
         "per frame in lumen.csv and lumen.jsonl with the lumen centre, its area, a confidence and the "
-        "steering direction (see softennet/predict.py for the conventions); predict.json sums up, with "
+        "steering direction (see softennet/deployment/predict.py for the conventions); predict.json sums up, with "
         "frames/s and the per-frame latency p50/p95. Decoding, inference and writing run overlapped "
         "(bounded queues, frame order kept).")
     p.add_argument("model", type=Path, help="the exported .onnx file")

@@ -178,7 +178,7 @@ def export_stage(opts: JobOptions, model_dir: Path, entry: dict) -> None:
     """The export sweep's winner to ``model_dir``; StageError when it fails the parity check."""
     from rich.console import Console
 
-    from softennet.export import CARD_JSON, export_run, select_run
+    from softennet.deployment.export import CARD_JSON, export_run, select_run
 
     console = Console(stderr=True)
     # the robot needs both outputs, so the winner is taken from the sweep whose variants all predict
@@ -213,7 +213,7 @@ def heldout_sequence(sweep_path: str, seed_offset: int = 1000, options=None) -> 
 
 def predict_stage(model_path: Path, frames: Path, out_dir: Path, entry: dict) -> None:
     """The exported model on ``frames``, lumen centres compared with the frames' own depth."""
-    from softennet.predict import predict
+    from softennet.deployment.predict import predict
 
     summary = predict(model_path, frames, out_dir, reference_depth=frames, progress=True)
     ref = summary.get("reference") or {}

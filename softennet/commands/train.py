@@ -28,8 +28,8 @@ def _run(args: argparse.Namespace) -> int:
     from softennet.sweep.options import parse_set
     from softennet.config import config_hash, load_config
     from softennet.errors import UserError
-    from softennet.pseudo import resolve_source
-    from softennet.train import train
+    from softennet.training.pseudo import resolve_source
+    from softennet.training.train import train
 
     # data.lumen_labels.from as a run directory: its id enters this run's id
     cfg = resolve_source(load_config(args.config, parse_set(args.set)))

@@ -10,7 +10,7 @@ directory, one folder per rule::
 ``<frame>`` is the stem of the frame file the mask belongs to (``FrameBuffer_0007``, or
 ``frame_000007`` for a decoded video); ``<rule hash>`` (:func:`rule_hash`) covers the rule, its
 percentile and the checkpoint that predicted. Masks have the predicting run's input size and are
-resized (nearest) to the training size where it differs. :mod:`softennet.pseudo` writes them; this
+resized (nearest) to the training size where it differs. :mod:`softennet.training.pseudo` writes them; this
 module only knows where they are and how to read them.
 """
 from __future__ import annotations

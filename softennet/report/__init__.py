@@ -16,4 +16,6 @@
   :mod:`~softennet.report.claims` (the declared claims' verdicts over the whole report)
 - :mod:`~softennet.report.readme`: the README's results block, generated from ``report.json``
 - :mod:`~softennet.report.build`: the glue from sweep specs to ``reports/<name>/``
+- :mod:`~softennet.report.mlflow_export`: the store's runs as MLflow runs in a
+  tracking store (``softennet runs export-mlflow``)
 """

@@ -5,11 +5,11 @@ Both are ordinary :class:`~softennet.report.aggregate.Table` objects (same rende
 aggregated the same way), kept apart from the sweep's main table:
 
 - :func:`eval_on_tables`: one table per ``eval_on`` entry, a row per variant, from
-  ``<run>/eval/<dataset>-<digest>/metrics.json`` (:mod:`softennet.eval_data`); a finished run
+  ``<run>/eval/<dataset>-<digest>/metrics.json`` (:mod:`softennet.evaluation.eval_data`); a finished run
   not evaluated yet shows a dash and a footnote (``sweep run`` or ``softennet eval --data`` fills it);
 - :func:`pseudo_label_table`: a row per variant with ``data.lumen_labels`` and split of the data,
   the IoU of its pseudo-labels against the true lumen (``truth_agreement`` of the label set's
-  manifest, :mod:`softennet.pseudo`); none when no variant has pseudo-labels.
+  manifest, :mod:`softennet.training.pseudo`); none when no variant has pseudo-labels.
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Optional
 
 from softennet.data import labels as L
-from softennet.eval_data import read_eval_metrics
+from softennet.evaluation.eval_data import read_eval_metrics
 from softennet.metric_registry import group_metrics
 from softennet.report.aggregate import MISSING, RunResult, Table, aggregate_table
 from softennet.report.provenance import describe_data

@@ -14,13 +14,13 @@ those terms alone (the calibration simulator, :mod:`softennet.report.simulate`, 
   value ``total numerator / total denominator`` (NaN when the denominator is 0: a class absent
   from both prediction and ground truth has no IoU);
 - :class:`MeanOfParts` (mean IoU): the parts' terms side by side, value the mean of the parts'
-  values over those that are defined (as :class:`softennet.metrics.IoUAccumulator` does).
+  values over those that are defined (as :class:`softennet.evaluation.metrics.IoUAccumulator` does).
 
 Which rule a metric has follows from its registry entry's ``reduce`` (``mean``: :class:`MeanOfFrames`,
 ``pooled_iou`` / ``pooled_mean_iou``: the IoU rules; a ``median`` has no additive form:
 :class:`NotAdditive`), and its direction is the registry's; :func:`metric_stats` builds the table of
 :class:`MetricStat` from registry metrics. A run's table value (:meth:`MetricStat.table_value`) is
-the registry's own reduction (:func:`softennet.reductions.split_value`, the one evaluation uses), so
+the registry's own reduction (:func:`softennet.evaluation.reductions.split_value`, the one evaluation uses), so
 the table shows what ``metrics.json`` holds; the additive terms serve the resampling.
 """
 from __future__ import annotations
@@ -36,10 +36,10 @@ import numpy as np
 
 from softennet.errors import UserError
 from softennet.metric_registry import DIRECTIONS, FRAME_KEYS, LUMEN_COUNTS, METRICS, Metric
-from softennet.reductions import split_value
+from softennet.evaluation.reductions import split_value
 
 FrameKey = tuple[str, int]  # (sequence name, frame index)
-KEY_COLUMNS = FRAME_KEYS  # (sequence name, frame index), as softennet.frames_csv writes them
+KEY_COLUMNS = FRAME_KEYS  # (sequence name, frame index), as softennet.evaluation.frames_csv writes them
 
 
 @dataclass(frozen=True, eq=False)
@@ -300,7 +300,7 @@ class MetricStat:
 
     def table_value(self, table: FrameTable) -> float:
         """The run's value as its table shows it: the registry's reduction of its frames
-        (:func:`softennet.reductions.split_value`, as evaluation computes it); NaN where undefined.
+        (:func:`softennet.evaluation.reductions.split_value`, as evaluation computes it); NaN where undefined.
         A missing column, a column with no value or a count that is not a pixel count is a
         :class:`UserError` naming the table (the checks of the rule's terms)."""
         self.aggregation.terms(table)

@@ -17,7 +17,7 @@ from softennet.checkpoint import load_run
 from softennet.data.pairs import build_datasets
 from softennet.errors import DataError
 from softennet.geometry.depth import disp_to_depth
-from softennet.metrics import valid_depth
+from softennet.evaluation.metrics import valid_depth
 from softennet.report.figures import qualitative_grid
 
 

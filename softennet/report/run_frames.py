@@ -13,11 +13,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Mapping, Optional
 
-from softennet.frames_csv import AGREEMENT_ATOL, AGREEMENT_RTOL, FRAMES_FILE
+from softennet.evaluation.frames_csv import AGREEMENT_ATOL, AGREEMENT_RTOL, FRAMES_FILE
 from softennet.report.aggregate import MissingRunWarning, RunResult, Table
 from softennet.report.frame_metrics import FrameTable, MetricStat, default_metric_stats, has_metric, read_frame_table
 from softennet.report.verdicts import Runs, TableValues, frame_row_values
-from softennet.run_eval import ensure_frame_metrics
+from softennet.evaluation.run_eval import ensure_frame_metrics
 
 
 

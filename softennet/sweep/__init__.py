@@ -9,6 +9,6 @@
 - :mod:`softennet.sweep.scheduler`: ``Scheduler``: train what is missing, retry failures, show progress
 - :mod:`softennet.sweep.select`: ``select_winner(specs, store)``
 
-The sweep layer knows the training core only through ``softennet.train.train(config, run_dir)`` and
+The sweep layer knows the training core only through ``softennet.training.train.train(config, run_dir)`` and
 the files it writes. Importing this package (and ``spec``/``state``/``store``) does not import torch.
 """

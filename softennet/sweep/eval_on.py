@@ -2,7 +2,7 @@
 
 After ``sweep run`` trains what is missing, :func:`run_eval_on` evaluates each finished run of the
 given sweeps on each ``eval_on`` entry it has not been evaluated on yet
-(:func:`softennet.eval_data.evaluate_on`, in this process: an evaluation costs little beside a
+(:func:`softennet.evaluation.eval_data.evaluate_on`, in this process: an evaluation costs little beside a
 training run). An entry whose ``root`` is unset or missing is skipped with a message; a failing
 evaluation is reported and the others go on. ``report`` shows the results as extra tables.
 """
@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
 
-from softennet.eval_data import evaluate_on, read_eval_metrics
+from softennet.evaluation.eval_data import evaluate_on, read_eval_metrics
 from softennet.sweep.spec import SweepSpec
 from softennet.sweep.state import RunState
 

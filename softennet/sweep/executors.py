@@ -179,7 +179,7 @@ class LocalExecutor:
         self.devices = cuda_devices()
         self._ctx = mp.get_context("forkserver")
         if preload:
-            self._ctx.set_forkserver_preload(["torch", "softennet.train"])
+            self._ctx.set_forkserver_preload(["torch", "softennet.training.train"])
         self._pid = os.getpid()
         self._pid_start = pid_start_time(self._pid)
         self._free = list(range(workers))

@@ -73,7 +73,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 
 from softennet.config import (Config, ConfigError, DatasetName, RankingMode, apply_overrides, check_key, config_diff,
                               config_hash, load_raw, validate)
-from softennet.eval_data import EvalTarget
+from softennet.evaluation.eval_data import EvalTarget
 from softennet.metric_registry import DEFAULT_METRIC, MetricError, check_name, get_metric, resolve_mode
 from softennet.sweep.deps import resolve_dependencies
 from softennet.sweep.errors import SweepError
@@ -132,7 +132,7 @@ class EvalOnSpec(_Strict):
     title: Optional[str] = None
 
     def target(self):
-        """The :class:`softennet.eval_data.EvalTarget` (needs ``root``)."""
+        """The :class:`softennet.evaluation.eval_data.EvalTarget` (needs ``root``)."""
         return EvalTarget(self.dataset, str(self.root), self.split,
                           tuple(self.sequences) if self.sequences is not None else None)
 

@@ -124,7 +124,7 @@ def _open_attempt(store: RunStore, rid: str, lease: Lease) -> tuple[RunStatus, A
 
 
 def _train(task: Task, run_dir: Path, lease: Lease, on_progress: Optional[ProgressHook], progress_dir: Path) -> dict:
-    from softennet.train import train
+    from softennet.training.train import train
 
     cfg = validate(task.config, f"run {task.id}")
     if task.threads:

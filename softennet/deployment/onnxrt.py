@@ -13,7 +13,7 @@ decided once.
   stored. docs/inference.md has the measured effect of each.
 - ``optimized_path``: also write the optimised graph there (onnxruntime's ``optimized_model_filepath``).
 - ``profile_prefix``: turn on onnxruntime's profiler (``enable_profiling``); the JSON trace is
-  written on ``session.end_profiling()`` (see :mod:`softennet.onnx_profile`).
+  written on ``session.end_profiling()`` (see :mod:`softennet.deployment.onnx_profile`).
 - ``spinning``: whether idle intra-op threads spin between nodes (onnxruntime's default, best
   latency on an otherwise idle CPU) or sleep (better when other threads share the cores, as the
   pipelined predict's decoder and writer do).

@@ -55,9 +55,9 @@ from softennet.bars import progress_bar
 from softennet.data.images import ImageReadError, SIMCOL_CM_PER_CODE, encode_depth, read_image, write_exr, write_png
 from softennet.data.video import VIDEO_EXTS, frame_count, iter_video
 from softennet.errors import DataError, UserError
-from softennet.onnxrt import OnnxModelError, make_session
+from softennet.deployment.onnxrt import OnnxModelError, make_session
 from softennet.paths import portable_path
-from softennet.pipeline import percentiles_ms, run_stream
+from softennet.deployment.pipeline import percentiles_ms, run_stream
 from softennet.runfiles import atomic_write_json, natural_key
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr", ".webp", ".tga", ".ppm", ".pgm")
@@ -169,7 +169,8 @@ class OnnxModel:
 
     @classmethod
     def load(cls, path: Path, threads: Optional[int] = None, spinning: bool = True) -> "OnnxModel":
-        """Open ``path`` (through :func:`softennet.onnxrt.make_session`) and check it is a SoftEnNet export."""
+        """Open ``path`` (through :func:`softennet.deployment.onnxrt.make_session`) and check it is a
+        SoftEnNet export."""
         path = Path(path)
         sess = make_session(path, threads, spinning=spinning)
         inputs = {i.name: i for i in sess.get_inputs()}
@@ -564,7 +565,7 @@ def predict(model_path: Path, input_path: Path, out_dir: Optional[Path] = None, 
             principal_point: Optional[tuple[float, float]] = None) -> dict:
     """Run the model on every frame of ``input_path`` and write the outputs listed in the module doc.
 
-    Decoding, inference and writing overlap (:func:`softennet.pipeline.run_stream`: bounded queues of
+    Decoding, inference and writing overlap (:func:`softennet.deployment.pipeline.run_stream`: bounded queues of
     ``queue_size`` frames, output order = input order). ``write=False`` writes no per-frame file and
     measures decoding, inference and steering alone; ``predict.json`` is still written when ``out_dir``
     is given. ``principal_point`` (x, y) in the input frames' pixels: the steering origin (default:

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional, Union
 
 from softennet.errors import UserError
-from softennet.frames_csv import FRAMES_FILE
+from softennet.evaluation.frames_csv import FRAMES_FILE
 from softennet.report.runs import read_history
 from softennet.runfiles import read_json
 from softennet.sweep.run_table import RUN_COLUMNS

@@ -27,7 +27,7 @@ from typing import Optional, Union
 
 from softennet.config import DataConfig
 from softennet.errors import DataError, UserError
-from softennet.frames_csv import FRAMES_FILE, write_frame_table
+from softennet.evaluation.frames_csv import FRAMES_FILE, write_frame_table
 from softennet.registry import DATASETS
 from softennet.runfiles import atomic_write_json, read_json
 
@@ -122,7 +122,7 @@ def evaluate_on(run_dir: Union[str, Path], target: EvalTarget, checkpoint: str =
                 device: Optional[str] = None, max_frames: Optional[int] = None, progress=None) -> dict:
     """Evaluate ``run_dir``'s ``checkpoint`` on ``target`` and write the results (module docstring).
 
-    Returns the metrics (:func:`softennet.metrics.evaluate`'s keys) plus ``dataset``, ``root``,
+    Returns the metrics (:func:`softennet.evaluation.metrics.evaluate`'s keys) plus ``dataset``, ``root``,
     ``split``, ``sequences``, ``checkpoint``, ``epochs_completed``, ``global_step``, ``camera_model``,
     ``size`` (the run's input H, W), ``run`` (its id) and ``folder``. ``progress``: None, or a
     callback receiving the ``decode`` and ``eval`` events (:mod:`softennet.events`).
@@ -130,7 +130,7 @@ def evaluate_on(run_dir: Union[str, Path], target: EvalTarget, checkpoint: str =
     # torch: loaded when a run is evaluated, so that importing this module (the CLI does) stays light
     from softennet.checkpoint import load_run
     from softennet.device import resolve_device
-    from softennet.metrics import evaluate_frames, frame_table_rows
+    from softennet.evaluation.metrics import evaluate_frames, frame_table_rows
 
     run = load_run(run_dir, checkpoint)
     dev = resolve_device(device or run.config.device)

@@ -37,7 +37,7 @@ from softennet.data.pairs import (LUMEN_PERCENTILE, load_sequences, lumen_from_d
                                   split_sequences)
 from softennet.errors import DataError, UserError
 from softennet.events import ProgressFn, emit
-from softennet.metrics import IoUAccumulator, confusion_counts
+from softennet.evaluation.metrics import IoUAccumulator, confusion_counts
 from softennet.runfiles import atomic_write_json
 
 BATCH = 8  # frames per forward pass

@@ -10,11 +10,11 @@
   three steps: :func:`batch_frame_values` gives one batch's per-frame values (the columns of
   :data:`softennet.metric_registry.FRAME_COLUMNS`), :class:`FrameValues` collects them (one row per
   frame) and reduces them to the split's metrics as :data:`softennet.metric_registry.METRICS` says
-  (:func:`softennet.reductions.split_value`: depth metrics averaged over frames, IoU over all
+  (:func:`softennet.evaluation.reductions.split_value`: depth metrics averaged over frames, IoU over all
   labelled pixels, ``scale_median`` / ``scale_std`` of the median-scaling ratios),
   :func:`evaluate_frames` drives the loop and progress,
   :func:`frame_table_rows` names each frame by its sequence and frame index (the rows of a run's
-  ``metrics_frames.csv``, :mod:`softennet.frames_csv`).
+  ``metrics_frames.csv``, :mod:`softennet.evaluation.frames_csv`).
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ from softennet.geometry.depth import disp_to_depth
 from softennet.geometry.warp import view_synthesis
 from softennet.losses import photometric_map
 from softennet.metric_registry import FRAME_KEYS, LUMEN_COUNTS, METRICS, Metric, frame_columns, group_metrics
-from softennet.reductions import split_value
+from softennet.evaluation.reductions import split_value
 
 MIN_EVAL_DEPTH = 1e-3  # cm
 MAX_EVAL_DEPTH = 20.0  # cm
@@ -282,7 +282,15 @@ def _lumen_values(logits: torch.Tensor, labels: torch.Tensor) -> dict[str, list]
 
 def lumen_count_values(pred: Any, labels: Any) -> dict[str, list]:
     """Each frame's :data:`~softennet.metric_registry.LUMEN_COUNTS` (tp, fp, fn, tn; class 1 is lumen,
-    label -1 not counted): ``pred``, ``labels`` (B, H, W) integer label maps -> name -> B ints."""
+    label -1 not counted).
+
+    Args:
+        pred: (B, H, W) int64 predicted labels (0 background, 1 lumen).
+        labels: (B, H, W) int64 ground-truth labels (-1 not counted).
+
+    Returns:
+        ``{name: [B ints]}``, one list of pixel counts per name of ``LUMEN_COUNTS``.
+    """
     c = confusion_counts(pred, labels, num_classes=2, ignore_index=-1, where="lumen")  # (B, gt, pred)
     counts = (c[:, 1, 1], c[:, 0, 1], c[:, 1, 0], c[:, 0, 0])
     return {name: values.tolist() for name, values in zip(LUMEN_COUNTS, counts)}
@@ -358,7 +366,7 @@ class FrameValues:
                 for r, i in enumerate(self.dataset_index)]
 
     def reduce(self, metric: Metric) -> Optional[float]:
-        """The split value of ``metric`` (:func:`softennet.reductions.split_value`, by its ``reduce``),
+        """The split value of ``metric`` (:func:`softennet.evaluation.reductions.split_value`, by its ``reduce``),
         or None when no frame has its columns."""
         return split_value(metric, self.columns)
 
@@ -449,7 +457,7 @@ def evaluate(model, dataset, eval_cfg, device, max_frames: Optional[int] = None,
 
 
 def frame_table_rows(frames: FrameValues, dataset) -> list[dict]:
-    """The rows of the per-frame table (:func:`softennet.frames_csv.write_frame_table`).
+    """The rows of the per-frame table (:func:`softennet.evaluation.frames_csv.write_frame_table`).
 
     Args:
         frames: the :class:`FrameValues` of :func:`evaluate_frames` (no tensors: Python numbers).

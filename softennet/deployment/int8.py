@@ -26,7 +26,7 @@ import numpy as np
 
 from softennet.errors import UserError
 from softennet.metric_registry import GRAPH_FIGURES, INT8_TOLERANCE, figure_direction
-from softennet.onnx_profile import _scopes, node_parts
+from softennet.deployment.onnx_profile import _scopes, node_parts
 
 INT8_FILE = "model_int8.onnx"
 QUANTIZED_OPS = ("Conv", "Add", "MaxPool")
@@ -120,7 +120,7 @@ def quantize_int8(fp32_path: Path, out_path: Path, frames: np.ndarray) -> dict:
 
 
 def accept(fp32: dict, int8: dict, tolerance: Optional[dict] = None) -> dict:
-    """Compare test-split accuracies (:func:`softennet.graph_eval.graph_accuracy` results) against
+    """Compare test-split accuracies (:func:`softennet.deployment.graph_eval.graph_accuracy` results) against
     ``tolerance`` ``{metric: how much worse int8 may be}`` (worse = higher for abs_rel, rmse and the
     centre error, lower for lumen IoU; a negative tolerance demands an improvement).
 

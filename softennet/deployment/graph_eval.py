@@ -1,13 +1,13 @@
 """Accuracy of an exported graph on a split of its run's data, run by onnxruntime.
 
 What an fp32 graph's parity check cannot vouch for (an int8 graph, say) is measured here the way
-evaluation measures the PyTorch model (``softennet/metrics.py``): per frame, the depth metrics after
-median scaling on the pixels :func:`softennet.metrics.valid_depth` scores, and each frame's lumen
+evaluation measures the PyTorch model (``softennet/evaluation/metrics.py``): per frame, the depth metrics after
+median scaling on the pixels :func:`softennet.evaluation.metrics.valid_depth` scores, and each frame's lumen
 pixel counts, reduced to the split's values by the registry's rule
-(:func:`softennet.reductions.split_value`: depth averaged over frames with ground truth, lumen IoU
+(:func:`softennet.evaluation.reductions.split_value`: depth averaged over frames with ground truth, lumen IoU
 from the counts summed over the split's labelled pixels); and, per frame where both the
 prediction and the ground truth have a lumen, the distance in pixels between the centres of their
-largest regions (:func:`softennet.predict.lumen_centre`, the centre the robot steers to). Frames and
+largest regions (:func:`softennet.deployment.predict.lumen_centre`, the centre the robot steers to). Frames and
 labels are the split's own (:class:`softennet.data.pairs.PairDataset`, at the model's input size).
 """
 from __future__ import annotations
@@ -19,10 +19,10 @@ from typing import Optional
 import numpy as np
 
 from softennet.metric_registry import CENTRE_ERROR, GRAPH_ACCURACY, GRAPH_FIGURES, LUMEN_COUNTS, METRICS
-from softennet.metrics import depth_metrics, lumen_count_values, valid_depth
-from softennet.onnxrt import make_session
-from softennet.predict import lumen_centre
-from softennet.reductions import split_value
+from softennet.evaluation.metrics import depth_metrics, lumen_count_values, valid_depth
+from softennet.deployment.onnxrt import make_session
+from softennet.deployment.predict import lumen_centre
+from softennet.evaluation.reductions import split_value
 
 ACCURACY_KEYS = GRAPH_FIGURES
 DEPTH_FIGURES = tuple(n for n in GRAPH_ACCURACY if METRICS[n].group == "depth")
@@ -31,7 +31,7 @@ LUMEN_FIGURES = tuple(n for n in GRAPH_ACCURACY if METRICS[n].group == "lumen")
 
 class _Tally:
     """The per-frame figures of one graph: depth metrics and lumen pixel counts per frame, reduced to
-    the split's values by :func:`softennet.reductions.split_value` (as evaluation reduces them)."""
+    the split's values by :func:`softennet.evaluation.reductions.split_value` (as evaluation reduces them)."""
 
     def __init__(self):
         self.columns: dict[str, list] = {name: [] for name in (*DEPTH_FIGURES, *LUMEN_COUNTS)}

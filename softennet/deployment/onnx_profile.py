@@ -28,7 +28,7 @@ from typing import Optional
 
 import numpy as np
 
-from softennet.onnxrt import make_session
+from softennet.deployment.onnxrt import make_session
 
 _LEVEL = re.compile(r"(?:upconv[01]|dispconv)\.(\d)")
 _PATHWAY = re.compile(r"(\d)_(?:lumen|depth)_to_")

@@ -7,17 +7,17 @@
   steps (losses, alpha, lr, g1/g2, pairs/s) and ``{"kind": "val", ...}`` per evaluation; ``epoch``
   is the 0-based index of the epoch in progress (train) or just evaluated (val), ``step`` the
   global step
-- ``metrics_frames.csv`` the same test evaluation per frame (:mod:`softennet.frames_csv`): one row
+- ``metrics_frames.csv`` the same test evaluation per frame (:mod:`softennet.evaluation.frames_csv`): one row
   per test frame, whose means are ``metrics.json``'s depth values
 - ``metrics.json``  final test metrics of the best checkpoint (written last: its presence means done),
   with ``best_epoch`` (0-based index), ``best_metric``, ``best_value``, ``epochs_completed``,
   ``global_step``, ``train_wall_s``, ``camera_model``
 - ``checkpoints/last.pt`` and ``checkpoints/best.pt`` (atomic), ``log.txt``, ``env.json``
-- ``tb/``           TensorBoard event files (``logging.tensorboard``; :mod:`softennet.tblog`)
+- ``tb/``           TensorBoard event files (``logging.tensorboard``; :mod:`softennet.training.tblog`)
 - ``fingerprint.json``  the digests of the code and data the run came from (:mod:`softennet.fingerprint`)
 
 With ``data.lumen_labels`` the run's lumen labels are another run's pseudo-labels: ``train`` computes
-them first, or reuses them (:mod:`softennet.pseudo`; a run directory named by ``from`` is resolved to
+them first, or reuses them (:mod:`softennet.training.pseudo`; a run directory named by ``from`` is resolved to
 its id before this run's id is taken).
 
 Checkpoints are written and read through :mod:`softennet.checkpoint` (their layout and the
@@ -38,7 +38,7 @@ Precision (:mod:`softennet.precision`, ``train.precision``): the networks run un
 resolved precision; their outputs are cast to float32 before view synthesis and the losses, and the
 weights, task weights, optimiser state and evaluation stay float32. Evaluation runs in float32.
 
-Compilation (:mod:`softennet.compile`, ``train.compile``): the forward pass of a training step (the
+Compilation (:mod:`softennet.training.compile`, ``train.compile``): the forward pass of a training step (the
 networks and the losses) runs through ``torch.compile`` where the choice resolves so (its backward is
 compiled with it); evaluation stays eager. Not part of the run id; ``env.json`` records the choice
 (``compile``), also when ``auto`` fell back to eager after a failed compile.
@@ -63,21 +63,21 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from softennet.checkpoint import CheckpointError, CheckpointMeta, load_weights, read_checkpoint, save_checkpoint
-from softennet.compile import CompileChoice, CompiledStep, resolve_compile
+from softennet.training.compile import CompileChoice, CompiledStep, resolve_compile
 from softennet.config import LAST_CHECKPOINT, Config, config_hash, dump_yaml, load_config
 from softennet.data.pairs import build_datasets
 from softennet.device import resolve_device
 from softennet.errors import UserError
 from softennet.events import ProgressFn, check_progress, emit
 from softennet.fingerprint import run_fingerprint, write_run_fingerprint
-from softennet.frames_csv import FRAMES_FILE, write_frame_table
+from softennet.evaluation.frames_csv import FRAMES_FILE, write_frame_table
 from softennet.losses import build_weighting, compute_losses
-from softennet.metrics import evaluate, evaluate_frames, frame_table_rows
+from softennet.evaluation.metrics import evaluate, evaluate_frames, frame_table_rows
 from softennet.nets.softennet import SoftEnNet
 from softennet.precision import Precision, PrecisionError, network_autocast, resolve_precision, to_float32
-from softennet.pseudo import ensure_pseudo_labels, resolve_source
+from softennet.training.pseudo import ensure_pseudo_labels, resolve_source
 from softennet.runfiles import append_jsonl, atomic_write_text, env_info, truncate_jsonl
-from softennet.tblog import TrainLog
+from softennet.training.tblog import TrainLog
 
 
 class NonFiniteLossError(RuntimeError):
@@ -216,7 +216,7 @@ class Trainer:
 
     def _set_precision(self, precision: Precision) -> None:
         """Use ``precision`` for the networks (a gradient scaler only for fp16), and the compile
-        choice for it (``train.compile``, :mod:`softennet.compile`)."""
+        choice for it (``train.compile``, :mod:`softennet.training.compile`)."""
         self.precision = precision
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=precision.uses_scaler)
         choice = resolve_compile(self.cfg.train.compile, self.device.type, precision.name,

@@ -2,8 +2,8 @@
 
 - :func:`evaluate_checkpoint` loads ``RUN_DIR/config.yaml`` and a checkpoint (:func:`softennet.checkpoint.load_run`),
   builds the split's dataset from the run's own data configuration and evaluates every frame
-  (:func:`softennet.metrics.evaluate_frames`): a :class:`RunEvaluation`.
-- :func:`write_run_frames` writes its per-frame table (:mod:`softennet.frames_csv`) into the run
+  (:func:`softennet.evaluation.metrics.evaluate_frames`): a :class:`RunEvaluation`.
+- :func:`write_run_frames` writes its per-frame table (:mod:`softennet.evaluation.frames_csv`) into the run
   directory, under a name that says the split and checkpoint (``metrics_frames.csv`` only for the
   test split with ``best.pt``).
 - :func:`ensure_frame_metrics` gives a finished run its ``metrics_frames.csv`` without retraining:
@@ -25,8 +25,8 @@ from typing import Any, Optional, Union
 
 from softennet.errors import DataError, UserError
 from softennet.events import ProgressFn
-from softennet.frames_csv import (AGREEMENT_ATOL, AGREEMENT_RTOL, FRAMES_FILE, frames_file_name, read_frame_rows,
-                                  write_frame_table)
+from softennet.evaluation.frames_csv import (AGREEMENT_ATOL, AGREEMENT_RTOL, FRAMES_FILE, frames_file_name,
+                                             read_frame_rows, write_frame_table)
 from softennet.metric_registry import METRICS, frame_columns
 from softennet.runfiles import read_json
 
@@ -49,13 +49,13 @@ class RunEvaluation:
     split: str
     checkpoint: str       # best | last
     dataset: Any          # the evaluated PairDataset
-    frames: Any           # softennet.metrics.FrameValues, one row per evaluated frame
+    frames: Any           # softennet.evaluation.metrics.FrameValues, one row per evaluated frame
     metrics: dict         # frames.summary() plus split, checkpoint, epochs_completed, global_step, camera_model
     subset: bool = False  # max_frames left frames of the split out
 
     def rows(self) -> list[dict]:
         """The per-frame table's rows (``sequence``, ``index``, the values)."""
-        from softennet.metrics import frame_table_rows
+        from softennet.evaluation.metrics import frame_table_rows
 
         return frame_table_rows(self.frames, self.dataset)
 
@@ -71,7 +71,7 @@ def evaluate_checkpoint(run_dir: Union[str, Path], split: str = "test", checkpoi
     from softennet.checkpoint import load_run
     from softennet.data.pairs import build_datasets
     from softennet.device import resolve_device
-    from softennet.metrics import evaluate_frames
+    from softennet.evaluation.metrics import evaluate_frames
 
     run = load_run(run_dir, checkpoint)
     dev = resolve_device(device or run.config.device)
@@ -92,7 +92,7 @@ def evaluate_checkpoint(run_dir: Union[str, Path], split: str = "test", checkpoi
 
 def write_run_frames(evaluation: RunEvaluation, path: Union[str, Path, None] = None) -> Path:
     """Write ``evaluation``'s per-frame table atomically to ``path`` (default: the run directory's
-    :func:`~softennet.frames_csv.frames_file_name` of its split and checkpoint) and return the path.
+    :func:`~softennet.evaluation.frames_csv.frames_file_name` of its split and checkpoint) and return the path.
     A subset (``max_frames``) is never written to the default name: give ``path``."""
     if path is None:
         if evaluation.subset:
@@ -107,7 +107,7 @@ def write_run_frames(evaluation: RunEvaluation, path: Union[str, Path, None] = N
 
 def _summary_of_rows(rows: list[dict]) -> dict:
     """What evaluation reduces these per-frame rows to (the metrics.json keys of the values)."""
-    from softennet.metrics import FrameValues
+    from softennet.evaluation.metrics import FrameValues
 
     frames = FrameValues()
     columns = {name: [row.get(name) for row in rows] for name in frame_columns() if rows and name in rows[0]}

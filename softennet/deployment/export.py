@@ -10,10 +10,10 @@ The exported graph is the inference path only (depth and lumen sub-networks, no 
 
 A model is marked verified only when onnxruntime reproduces PyTorch on real test frames and on random
 inputs within :data:`DEPTH_REL_TOL` (max relative depth error) and :data:`LUMEN_AGREEMENT_MIN` (share
-of pixels whose lumen argmax agrees). With ``precision="int8"`` an int8 graph (``softennet/int8.py``)
+of pixels whose lumen argmax agrees). With ``precision="int8"`` an int8 graph (``softennet/deployment/int8.py``)
 is written beside it; parity cannot vouch for that one, so both graphs are measured on the test split
 and the int8 graph counts as verified only within its declared tolerance. Everything is written
-atomically. Sessions come from :func:`softennet.onnxrt.make_session`.
+atomically. Sessions come from :func:`softennet.deployment.onnxrt.make_session`.
 """
 from __future__ import annotations
 
@@ -33,11 +33,11 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from softennet.errors import UserError
-from softennet.int8 import CALIBRATION_FRAMES, INT8_FILE, accept, calibration_frames, quantize_int8
+from softennet.deployment.int8 import CALIBRATION_FRAMES, INT8_FILE, accept, calibration_frames, quantize_int8
 from softennet.metric_registry import GRAPH_FIGURES
-from softennet.onnxrt import make_session
+from softennet.deployment.onnxrt import make_session
 from softennet.paths import portable_path
-from softennet.predict import list_frames, read_frame, resize_image
+from softennet.deployment.predict import list_frames, read_frame, resize_image
 from softennet.runfiles import atomic_write_json, atomic_write_text, read_json
 from softennet.sweep.select import select_winner, selection_rule
 from softennet.sweep.spec import load_sweeps, store_root as common_store
@@ -496,10 +496,10 @@ def export_run(run_dir: Path, out_dir: Path, *, source: Optional[dict] = None,
     ``onnx_path`` given: verify that existing file against the checkpoint instead of exporting
     (it is copied to ``out_dir`` when it lives elsewhere). Real frames come from ``frames_dir`` or, by
     default, from the run's test split. ``precision="int8"``: also write ``model_int8.onnx``
-    (:mod:`softennet.int8`, calibrated on ``calibration_frames`` training frames), measure both
+    (:mod:`softennet.deployment.int8`, calibrated on ``calibration_frames`` training frames), measure both
     graphs on the test split and accept the int8 one within ``int8_tolerance`` (default
-    :data:`softennet.int8.TOLERANCE`). Returns the card: ``card["verified"]`` is true when the fp32 graph passed
-    parity and, with int8, the int8 graph is within its tolerance.
+    :data:`softennet.deployment.int8.TOLERANCE`). Returns the card: ``card["verified"]`` is true when the
+    fp32 graph passed parity and, with int8, the int8 graph is within its tolerance.
     """
 
     if precision not in PRECISIONS:
@@ -576,7 +576,7 @@ def _place_graph(model, target: Path, onnx_path: Optional[Path], exporter: str, 
 def _int8_section(cfg, fp32_path: Path, out_dir: Path, n_calibration: Optional[int],
                   tolerance: Optional[dict], say) -> dict:
     """Quantize ``fp32_path`` beside it, measure both graphs on the test split, apply the tolerance."""
-    from softennet.graph_eval import graph_accuracy
+    from softennet.deployment.graph_eval import graph_accuracy
     n = CALIBRATION_FRAMES if n_calibration is None else int(n_calibration)
     say(f"quantizing to int8, calibrated on {n} training frames")
     frames, desc = calibration_frames(cfg.data, n)
