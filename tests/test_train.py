@@ -339,7 +339,12 @@ def test_a_compiled_training_step_equals_the_eager_one(tmp_path, tiny_config):
     """train.compile: on (inductor) gives eager's losses and gradients to float rounding, with no
     graph break in the networks and losses. The one inductor compile of the suite: the toy
     configuration's depth task (networks, pose, view synthesis, photometric and smoothness losses)
-    at 32 px, batch 1; train.compile: off is the trainer as before the option existed."""
+    at 32 px, batch 1; train.compile: off is the trainer as before the option existed.
+
+    BatchNorm is held at its running statistics (eval mode): in training mode, over the two images
+    of this batch and the 1x1 maps of the deepest level at 32 px, the step's gradients are chaotic
+    (measured: a 1e-7 relative change of the target image moved the encoder's by 200%), while with
+    running statistics the same change moves them by at most 4e-5, so the comparison can fail."""
     from torch._dynamo.utils import counters
 
     cfg = {"model.tasks": ["depth"], "model.pathway": "none", "train.batch_size": 1}
@@ -351,11 +356,15 @@ def test_a_compiled_training_step_equals_the_eager_one(tmp_path, tiny_config):
     counters.clear()
     losses = {}
     for name, trainer in (("eager", eager), ("compiled", compiled)):
-        trainer.model.train()
+        trainer.model.eval()
         losses[name] = trainer.step_fn(lambda fn: trainer._forward_backward(batch, fn))
     assert not counters["graph_break"], dict(counters["graph_break"])
     for key in ("photometric", "smoothness", "total"):
-        torch.testing.assert_close(losses["compiled"][key], losses["eager"][key], rtol=1e-4, atol=1e-6)
-    for (name, p_eager), p_compiled in zip(eager.model.named_parameters(), compiled.model.parameters()):
-        if p_eager.grad is not None:
-            torch.testing.assert_close(p_compiled.grad, p_eager.grad, rtol=1e-3, atol=1e-5, msg=name)
+        torch.testing.assert_close(losses["compiled"][key], losses["eager"][key], rtol=1e-5, atol=1e-7)
+    # gradients to float32 rounding through the whole network: each parameter's gradient within
+    # 1e-3 of its norm (element-wise ratios blow up where a gradient entry is near 0; a wrong
+    # gradient is off by its own size)
+    errors = {name: float((p_compiled.grad - p_eager.grad).norm() / p_eager.grad.norm().clamp(min=1e-12))
+              for (name, p_eager), p_compiled in zip(eager.model.named_parameters(), compiled.model.parameters())
+              if p_eager.grad is not None}
+    assert len(errors) > 10 and max(errors.values()) < 1e-3, sorted(errors.items(), key=lambda kv: -kv[1])[:5]
