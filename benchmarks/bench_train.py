@@ -30,6 +30,7 @@ wall time; on an idle machine the two agree.
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -238,11 +239,12 @@ def _pair_rows(pathway: str, size: int, batch_size: int, precision: str, steps: 
 
 
 def run(quick: bool = False, device: str = "cpu", threads: int | None = 1,
-        pathways: tuple[str, ...] = tuple(PATHWAYS), precisions: tuple[str, ...] = tuple(DTYPES)) -> dict:
+        pathways: tuple[str, ...] = tuple(PATHWAYS), precisions: tuple[str, ...] = tuple(DTYPES),
+        sizes: tuple[int, ...] | None = None) -> dict:
     """``threads``: torch CPU threads while measuring (restored after); None keeps torch's setting.
-    ``pathways``, ``precisions``: only these rows of the plan (the runner measures them all)."""
+    ``pathways``, ``precisions``, ``sizes``: only these rows of the plan (the runner measures them all)."""
     with torch_threads(threads if device == "cpu" else None):
-        return _run(quick, device, pathways, precisions)
+        return _run(quick, device, pathways, precisions, sizes)
 
 
 def _peaks(quick: bool, device: str, precisions: list[str]) -> dict:
@@ -261,10 +263,11 @@ def _ratios(rows: list[dict], key: str, better, than) -> dict:
             for (p, s, *_rest) in by if (p, s, *better) in by and (p, s, *than) in by}
 
 
-def _run(quick: bool, device: str, pathways: tuple[str, ...], only_precisions: tuple[str, ...]) -> dict:
+def _run(quick: bool, device: str, pathways: tuple[str, ...], only_precisions: tuple[str, ...],
+         sizes: tuple[int, ...] | None = None) -> dict:
     from softennet.compile import CACHE_ENV
 
-    plan = [row for row in _plan(quick, device) if row[2] in only_precisions]
+    plan = [row for row in _plan(quick, device) if row[2] in only_precisions and (sizes is None or row[0] in sizes)]
     precisions = sorted({p for _, _, p, _ in plan}, key=list(DTYPES).index)
     peaks = _peaks(quick, device, precisions)
     rows = []
@@ -275,8 +278,11 @@ def _run(quick: bool, device: str, pathways: tuple[str, ...], only_precisions: t
             for size, batch_size, precision, steps in plan:
                 for pathway in pathways:
                     # quick mode: eager only (an inductor compile takes minutes on a small CPU)
-                    rows += _pair_rows(pathway, size, batch_size, precision, steps, device, peaks, Path(tmp),
-                                       compiled_too=not quick, later_compile=pathway == "pac")
+                    new = _pair_rows(pathway, size, batch_size, precision, steps, device, peaks, Path(tmp),
+                                     compiled_too=not quick, later_compile=pathway == "pac")
+                    for row in new:  # progress: each row as it is measured (a full run takes long)
+                        print(f"bench_train: {row}", file=sys.stderr, flush=True)
+                    rows += new
         finally:
             os.environ.pop(CACHE_ENV) if saved_cache is None else os.environ.__setitem__(CACHE_ENV, saved_cache)
     out = {"rows": rows, "device": device, "torch_threads": torch.get_num_threads(),
@@ -310,6 +316,7 @@ if __name__ == "__main__":
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--pathways", nargs="+", choices=list(PATHWAYS), default=list(PATHWAYS))
     ap.add_argument("--precisions", nargs="+", choices=list(DTYPES), default=list(DTYPES))
+    ap.add_argument("--sizes", nargs="+", type=int, help="only these image sizes of the plan")
     args = ap.parse_args()
-    print(json.dumps(run(args.quick, args.device, args.threads, tuple(args.pathways), tuple(args.precisions)),
-                     indent=1))
+    print(json.dumps(run(args.quick, args.device, args.threads, tuple(args.pathways), tuple(args.precisions),
+                         tuple(args.sizes) if args.sizes else None), indent=1))

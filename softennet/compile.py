@@ -145,8 +145,11 @@ class CompiledStep:
             import torch
 
             use_compile_cache()
-            self.fn = (torch.compile(fn, options=INDUCTOR_OPTIONS) if backend is None
-                       else torch.compile(fn, backend=backend))
+            # static shapes: with automatic dynamic shapes, a run whose shapes differ from an earlier
+            # one's (recorded in the cache) recompiled for symbolic sizes, which failed in inductor
+            # (torch 2.16: "Cannot convert expression to float" in the backward pass)
+            self.fn = (torch.compile(fn, dynamic=False, options=INDUCTOR_OPTIONS) if backend is None
+                       else torch.compile(fn, dynamic=False, backend=backend))
 
     def __call__(self, run: Callable[[Callable], object]):
         if not self.choice.enabled:
