@@ -215,6 +215,9 @@ def _pair_rows(pathway: str, size: int, batch_size: int, precision: str, steps: 
     compiled step's losses from the eager step's at the same weights and batch."""
     trainers = [_trainer(pathway, size, batch_size, precision, device, root, "off")]
     if compiled_too:
+        # every row's compile starts afresh, as a run's process does (one process compiles the trainer's
+        # step once per shape: past dynamo's recompile limit it would quietly run eager)
+        torch._dynamo.reset()
         trainers.append(_trainer(pathway, size, batch_size, precision, device, root, "on"))
     batch = next(iter(torch.utils.data.DataLoader(trainers[0].datasets["train"], batch_size=batch_size)))
     flops, eager_losses = step_flops(trainers[0], batch)  # a real training step: also the eager warm-up
