@@ -106,7 +106,7 @@ def _instrument(trainer, timers: _Timers) -> None:
     if hasattr(trainer, "save_final"):  # (absent before the checkpoint policy of issue 13)
         trainer.save_final = timers.wrap(trainer.save_final, "checkpoints")
     make_loader = trainer._loader
-    trainer._loader = lambda order: timers.timed_iter(make_loader(order), "data")
+    trainer._loader = lambda *args: timers.timed_iter(make_loader(*args), "data")
 
 
 def profile_run(config, overrides: dict, root: Path) -> dict:

@@ -147,7 +147,9 @@ def test_softennet_eval_prints_only_its_result_on_stdout(tmp_path, tiny_config, 
                      str(tmp_path / "frames.csv")]) == 0
     out, err = capsys.readouterr()
     assert "eval test" in err and "4/4" in err  # the bar
-    assert "eval test" not in out and "lumen_iou" in out and "best.pt on test" in out
+    # the bar (its label and count) only on stderr; the table title names the run folder, which holds
+    # this test's name, so the bar is told by its count
+    assert "4/4" not in out and "lumen_iou" in out and "best.pt on" in out
     assert cli.main(["eval", str(tmp_path / "run"), "--max-frames", "4", "--json", "--frames-csv",
                      str(tmp_path / "frames.csv")]) == 0
     out, _ = capsys.readouterr()

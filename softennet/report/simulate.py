@@ -36,9 +36,12 @@ from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
+from softennet.metric_registry import DEFAULT_METRIC
 from softennet.report.frame_metrics import FrameTable, MetricStat, default_metric_stats, stack_terms
 from softennet.report.seed_stats import judge_from_p, t_arrays, tost_arrays
 from softennet.report.verdicts import seed_values
+
+DEPTH = DEFAULT_METRIC  # the simulated depth metric: the registry's default (abs_rel), a mean over frames
 
 ROWS = ("A", "B")
 
@@ -131,14 +134,14 @@ def simulate(scenario: Scenario, n_sets: int, rng: np.random.Generator, lumen: b
     depth = sc.base + difficulty + row_effect * sc.true_diff + _run_noise(rng, sc, n_sets)
     frames = tuple((f"seq{q}", i) for q in range(sc.n_sequences) for i in range(sc.frames_per_sequence))
     if not lumen:
-        return Simulated(sc, {"abs_rel": depth}, frames)
+        return Simulated(sc, {DEPTH: depth}, frames)
     logit = (sc.lumen_logit + sc.logit_scale * difficulty + row_effect * sc.true_diff_logit
              + _run_noise(rng, sc, n_sets, sc.logit_scale))
     full = (n_sets, 2, sc.n_seeds, sc.n_frames)
     pixels = np.broadcast_to(np.round(sc.pixels * rng.uniform(0.15, 0.45, shape)), full)
     tp = rng.binomial(pixels.astype(np.int64), 1.0 / (1.0 + np.exp(-logit))).astype(np.float64)
     fp = rng.binomial((sc.pixels - pixels).astype(np.int64), sc.false_positive).astype(np.float64)
-    columns = {"abs_rel": depth, "lumen_tp": tp, "lumen_fn": pixels - tp, "lumen_fp": fp,
+    columns = {DEPTH: depth, "lumen_tp": tp, "lumen_fn": pixels - tp, "lumen_fp": fp,
                "lumen_tn": sc.pixels - pixels - fp}
     return Simulated(sc, columns, frames)
 
@@ -196,7 +199,7 @@ def null_reports(scenario: Scenario, n_comparisons: int, n_reports: int, rng: np
     """(share of reports with a false verdict, mean number of ``equivalent`` per report) over
     ``n_reports`` reports of ``n_comparisons`` primary depth comparisons at a true difference of 0,
     each report one family (:func:`~softennet.report.seed_stats.judge_from_p`)."""
-    stat = default_metric_stats()["abs_rel"]
+    stat = default_metric_stats()[DEPTH]
     d = np.stack([seed_differences(simulate(scenario, n_reports, rng, lumen=False), stat)
                   for _ in range(n_comparisons)], axis=1)  # (reports, comparisons, S)
     t = t_arrays(d)

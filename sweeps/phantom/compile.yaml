@@ -3,12 +3,9 @@
 # (train.compile: off) and compiled with torch.compile / inductor (train.compile: on), three seeds each. Compilation only
 # changes float rounding (fused passes, another summation order), so the two should agree within seed
 # noise. An explicit on / off is part of the run id (train.compile auto is not), so the two rows are
-# two runs. The claim is written as "compiled beats eager" so that the report's paired bootstrap
-# gives the difference compiled - eager with its 95% CI for each metric; `inconclusive` there is what
-# a rounding change should give. Equivalence margin (what "within seed noise" means here): the
-# compiled mean within 0.01 abs_rel and 0.05 lumen IoU of the eager mean (the size of the fp32/bf16
-# differences, abs_rel sd 0.006, lumen IoU sd 0.08, measured over 39 paired runs); the
-# calibrated-verdicts issue's equivalence verdict will test it once it lands. Six runs of the main
+# two runs. The claim's primary comparison is compiled - eager on abs_rel, with the seed-level t
+# interval; the hoped-for verdict is `equivalent`: the two one-sided t tests put the difference
+# inside +-0.01 abs_rel (docs/verdicts.md). The other metrics are secondary. Six runs of the main
 # job's size, 8-10 minutes each on a 2-core AMD EPYC (AVX2, fp32): about 30 minutes with
 # `softennet sweep run sweeps/phantom/compile.yaml --workers 2` (the first compiled run also fills the
 # inductor cache), then `softennet report sweeps/phantom/compile.yaml --out reports/phantom-compile`.
@@ -28,6 +25,8 @@ claims:
     better: compiled
     than: eager
     metrics: [abs_rel, rmse, a1, lumen_iou, mean_iou, photometric]
+    primary: abs_rel          # scale-free, the paper's first depth column; the others are secondary
+    margin: 0.01              # ~8% of abs_rel 0.12-0.14, 1.5x the seed sd of a paired difference (0.0065)
 select: {metric: abs_rel}
 report:
   title: "Compiled training (phantom): eager against torch.compile"
