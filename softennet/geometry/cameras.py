@@ -99,8 +99,18 @@ PINHOLE = CameraKernels(_pinhole_project, _pinhole_unproject)
 DOUBLE_SPHERE = CameraKernels(_double_sphere_project, _double_sphere_unproject)
 
 
+# A registry lookup imports the model's module (importlib), which torch.compile cannot trace: the
+# formulas are looked up once per model and kept here, and those of the models this module
+# registers are here from the start, so a compiled step never imports.
+_LOADED: dict[str, CameraKernels] = {
+    name: globals()[CAMERAS.get(name).target.partition(":")[2]] for name in CAMERAS.names()
+    if CAMERAS.get(name).target.partition(":")[0] == __name__}
+
+
 def _kernels(model: str) -> CameraKernels:
-    return CAMERAS.load(model, where="camera model")  # a RegistryError (a ValueError) lists the models
+    if model not in _LOADED:  # a RegistryError (a ValueError) lists the models
+        _LOADED[model] = CAMERAS.load(model, where="camera model")
+    return _LOADED[model]
 
 
 def project(points: torch.Tensor, cam: torch.Tensor, model: str = "pinhole"):
