@@ -259,25 +259,13 @@ POOLED_RULES = {"pooled_iou": LUMEN_IOU, "pooled_mean_iou": MEAN_IOU}
 
 
 @dataclass(frozen=True)
-class NotAdditive:
+class NotAdditive(MeanOfFrames):
     """The rule of a metric whose split value is no ratio of sums (``reduce: median``, ...): its
-    terms are ``[x, 1]`` like :class:`MeanOfFrames`, but no value comes from their totals, so a
-    resampling statistic refuses it (naming the metric) instead of treating it as a mean."""
+    terms are :class:`MeanOfFrames`' ``[x, 1]``, but no value comes from their totals, so a
+    statistic of totals refuses it (naming the metric) instead of treating it as a mean."""
 
-    column: str
-    metric: str
-    reduce: str
-
-    @property
-    def columns(self) -> tuple[str, ...]:
-        return (self.column,)
-
-    @property
-    def n_terms(self) -> int:
-        return 2
-
-    def terms(self, table: FrameTable) -> np.ndarray:
-        return MeanOfFrames(self.column).terms(table)
+    metric: str = ""
+    reduce: str = ""
 
     def value(self, totals: np.ndarray) -> np.ndarray:
         raise UserError(f"metric {self.metric!r} is reduced by {self.reduce} over frames, which is not a ratio "
