@@ -17,7 +17,7 @@ from softennet.sweep import lease as lease_mod
 from softennet.sweep.lease import Lease, is_stale, pid_start_time, read_lease
 from softennet.sweep.state import Attempt, Outcome, RunState, RunStatus
 from softennet.sweep.store import RunStore
-from softennet.sweep.worker import record_crash
+from softennet.sweep.worker import record_crash, repair_done
 
 CTX = mp.get_context("fork")
 
@@ -186,6 +186,23 @@ def test_record_crash_marks_the_attempt_failed(tmp_path):
     assert st["history"][-1]["outcome"] == "crashed"
     assert "worker crashed" in (d / "log.txt").read_text()
     assert read_lease(d) is None
+
+
+def test_a_done_run_keeps_no_lease_of_a_process_killed_after_its_last_status_write(tmp_path):
+    """Killed between writing status done and releasing its lease: the next sweep run's repair
+    removes the dead holder's lease (a live holder's is left alone)."""
+    store = RunStore(tmp_path)
+    d = store.run_dir("x2")
+    d.mkdir()
+    store.write_status("x2", RunStatus(state=RunState.DONE, attempts=1, history=[Attempt(attempt=1, pid=_dead_pid())]))
+    (d / "metrics.json").write_text(json.dumps({"abs_rel": 0.5}))
+    (d / "lease.json").write_text(json.dumps({"pid": _dead_pid(), "host": lease_mod.hostname(), "token": "z",
+                                              "heartbeat": 0}))
+    assert repair_done(store, "x2") and not (d / "lease.json").exists()
+    held = store.claim("x2")
+    assert repair_done(store, "x2") and (d / "lease.json").exists()  # ours, alive: kept
+    held.release()
+    assert store.status("x2")["state"] == "done" and store.metrics("x2") == {"abs_rel": 0.5}
 
 
 def _register(root, name):

@@ -239,8 +239,14 @@ def record_crash(store: RunStore, rid: str, error: str, what: str = "worker cras
 
 def repair_done(store: RunStore, rid: str) -> bool:
     """A run whose ``metrics.json`` exists but whose status was never marked done (its process
-    died between the two writes): record the open attempt as done. False when it is held."""
+    died between the two writes): record the open attempt as done. False when it is held. A done run
+    whose process died before it released its lease (killed after its last status write) has the
+    stale lease removed."""
     if store.read_status(rid).state == RunState.DONE:
+        if (store.run_dir(rid) / LEASE_NAME).exists():
+            stale = store.claim(rid)  # None: a live process holds it (it will release it)
+            if stale is not None:
+                stale.release()
         return True
     lease = store.claim(rid)
     if lease is None:
