@@ -6,9 +6,8 @@
   are compiled with ``torch.compile`` (inductor; CPU and CUDA). A compile that fails at run time is a
   :class:`CompileError` naming the cause.
 - ``off``: eager, as before the option existed.
-- ``auto``: compiled where it was measured faster (:func:`resolve_compile` has the rule: fp32 on a
-  CPU, runs of at least :data:`AUTO_MIN_STEPS` steps); a compile that fails at run time falls back to
-  eager with one warning on stderr.
+- ``auto``: compiled where it was measured faster (:data:`COMPILED_FASTER`: nowhere yet, so eager);
+  a compile that fails at run time falls back to eager with one warning on stderr.
 
 Compilation changes float rounding (fused passes, another summation order), not the method, so it is
 not part of the run id (like the thread count): the resolved choice is recorded in ``env.json``
@@ -54,33 +53,26 @@ class CompileChoice:
         return asdict(self)
 
 
-# ``auto`` compiles a CPU fp32 run of at least this many training steps: below it, compiling (even
-# from a warm cache) costs more than the faster steps save (docs/method.md has the measurements).
-AUTO_MIN_STEPS = 200
+# (device type, precision) where a compiled training step was measured faster than eager: ``auto``
+# compiles there only. None yet: on a 2-core AMD EPYC (AVX2 only, fp32, one thread) the compiled
+# SoftEnNet step at 64 px batch 8 ran at 0.96x eager's pairs/s (docs/method.md#compilation); bf16 on
+# a CPU with native bfloat16 and CUDA have not been measured.
+COMPILED_FASTER: frozenset = frozenset()
 
 
-def resolve_compile(requested: str, device_type: str, precision: str, steps: Optional[int] = None) -> CompileChoice:
-    """What ``requested`` (one of :data:`COMPILE_MODES`) means for a run of ``steps`` training steps
-    (None: unknown, taken as long) on ``device_type`` ("cpu" | "cuda") at the resolved ``precision``
-    (fp32 | bf16 | fp16).
-
-    The ``auto`` rule, only where it was measured faster (benchmarks/bench_train.py: compiled and
-    eager rows interleaved in one run; the figures in docs/method.md): compiled for fp32 on a CPU
-    when the run has at least :data:`AUTO_MIN_STEPS` steps; eager otherwise: bf16 on a CPU and CUDA,
-    where no compiled step has been measured yet (no CPU with native bfloat16, no GPU), and short
-    runs (tests, smoke sweeps), where the compile costs more than it saves.
-    """
+def resolve_compile(requested: str, device_type: str, precision: str) -> CompileChoice:
+    """What ``requested`` (one of :data:`COMPILE_MODES`) means for a training step on ``device_type``
+    ("cpu" | "cuda") at the resolved ``precision`` (fp32 | bf16 | fp16): ``auto`` compiles only where
+    :data:`COMPILED_FASTER` lists the pair (measured with benchmarks/bench_train.py: compiled and
+    eager steps interleaved in one run)."""
     if requested not in COMPILE_MODES:
         raise UserError(f"train.compile: expected one of {', '.join(COMPILE_MODES)}, got {requested!r}")
     if requested in ("on", "off"):
         return CompileChoice(requested == "on", requested, "asked for")
-    if device_type != "cpu" or precision != "fp32":
-        return CompileChoice(False, requested, f"auto: no compiled {precision} step measured faster on "
-                                               f"{device_type.upper()}")
-    if steps is not None and steps < AUTO_MIN_STEPS:
-        return CompileChoice(False, requested, f"auto: {steps} steps, fewer than the {AUTO_MIN_STEPS} that "
-                                               "repay a compile")
-    return CompileChoice(True, requested, "auto: fp32 on a CPU (measured faster)")
+    if (device_type, precision) in COMPILED_FASTER:
+        return CompileChoice(True, requested, f"auto: {precision} on {device_type.upper()} measured faster compiled")
+    return CompileChoice(False, requested, f"auto: no compiled {precision} step measured faster on "
+                                           f"{device_type.upper()}")
 
 
 def compile_cache_dir() -> Path:

@@ -288,7 +288,7 @@ class TrainConfig(_Strict):
     # Part of the run id; the resolved choice is recorded in env.json
     precision: Literal["fp32", "bf16", "fp16", "auto"] = "auto"
     # torch.compile of the networks and the losses (softennet/compile.py): on | off | auto (where
-    # measured faster: fp32 on a CPU, runs of 200 steps or more). auto is not part of the run id
+    # measured faster: nowhere yet, so eager). auto is not part of the run id
     # (float rounding only; env.json records the choice); an explicit on / off is (LEFT_OUT_AT)
     compile: Literal["auto", "on", "off"] = "auto"
 

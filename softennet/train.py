@@ -212,8 +212,7 @@ class Trainer:
         choice for it (``train.compile``, :mod:`softennet.compile`)."""
         self.precision = precision
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=precision.uses_scaler)
-        choice = resolve_compile(self.cfg.train.compile, self.device.type, precision.name,
-                                 steps=self.cfg.train.epochs * self.steps_per_epoch)
+        choice = resolve_compile(self.cfg.train.compile, self.device.type, precision.name)
         self.step_fn = CompiledStep(self._forward_losses, choice, on_fallback=self._compile_fell_back)
 
     def _compile_fell_back(self, choice: CompileChoice) -> None:

@@ -3,19 +3,25 @@ when a compile fails (through dynamo with a backend that fails: tracing only, no
 import pytest
 import torch
 
-from softennet.compile import (AUTO_MIN_STEPS, CACHE_ENV, CompileChoice, CompiledStep, CompileError, compile_cache_dir,
+from softennet.compile import (CACHE_ENV, CompileChoice, CompiledStep, CompileError, compile_cache_dir,
                                resolve_compile, use_compile_cache)
 
 
-@pytest.mark.parametrize("requested, device, precision, steps, enabled", [
-    ("on", "cpu", "bf16", 2, True), ("off", "cpu", "fp32", None, False),
-    ("auto", "cpu", "fp32", None, True), ("auto", "cpu", "fp32", AUTO_MIN_STEPS, True),
-    ("auto", "cpu", "fp32", AUTO_MIN_STEPS - 1, False), ("auto", "cpu", "bf16", None, False),
-    ("auto", "cuda", "fp32", None, False), ("auto", "cuda", "bf16", None, False)])
-def test_resolve_compile_rule(requested, device, precision, steps, enabled):
-    """auto compiles only where measured faster: fp32 on a CPU, runs long enough to repay the compile."""
-    choice = resolve_compile(requested, device, precision, steps)
+@pytest.mark.parametrize("requested, device, precision, enabled", [
+    ("on", "cpu", "bf16", True), ("off", "cpu", "fp32", False), ("auto", "cpu", "fp32", False),
+    ("auto", "cpu", "bf16", False), ("auto", "cuda", "fp16", False)])
+def test_resolve_compile_rule(requested, device, precision, enabled):
+    """auto compiles only where a compiled step was measured faster: nowhere yet (on the AMD EPYC
+    the compiled fp32 step ran at 0.96x eager)."""
+    choice = resolve_compile(requested, device, precision)
     assert choice.enabled is enabled and choice.requested == requested and choice.reason
+
+
+def test_auto_compiles_where_measured_faster(monkeypatch):
+    import softennet.compile
+
+    monkeypatch.setattr(softennet.compile, "COMPILED_FASTER", frozenset({("cuda", "bf16")}))
+    assert resolve_compile("auto", "cuda", "bf16").enabled and not resolve_compile("auto", "cuda", "fp32").enabled
 
 
 def test_resolve_compile_rejects_unknown_values():

@@ -305,7 +305,7 @@ def test_a_run_killed_during_its_test_evaluation_only_evaluates_again(tmp_path, 
     env = json.loads((tmp_path / "killed/env.json").read_text())
     assert env["precision"]["name"] == again_precision(cfg) and env["precision"]["requested"] == "auto"
     assert "avx2" in env["cpu_features"] and env["torch_threads"] >= 1
-    # a 6-step run: auto trains eager (too short to repay a compile), and env.json says so
+    # auto trains eager (no compiled step measured faster here), and env.json says so
     assert env["compile"]["enabled"] is False and env["compile"]["requested"] == "auto"
 
 

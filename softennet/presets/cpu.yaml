@@ -39,7 +39,7 @@ train:
   checkpoint_every_steps: 50
   # bf16 autocast of the networks where the CPU has native bfloat16 (AVX512-BF16 / AMX), else fp32
   precision: auto
-  # torch.compile of the networks and losses where measured faster: fp32 on a CPU, runs of 200 steps
-  # or more (docs/method.md#compilation); auto is not part of the run id, on / off are
+  # torch.compile of the networks and losses where measured faster (docs/method.md#compilation):
+  # nowhere yet, so eager (0.96x on an AVX2 CPU in fp32); auto is not part of the run id, on / off are
   compile: auto
 device: auto

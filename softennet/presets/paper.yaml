@@ -30,7 +30,7 @@ train:
   batch_size: 20
   eval_every_epochs: 1
   precision: auto  # bf16 on GPUs (and CPUs) that have it, fp16 with a gradient scaler on older GPUs
-  compile: auto  # torch.compile where measured faster (docs/method.md#compilation): not yet on CUDA
+  compile: auto  # torch.compile where measured faster (docs/method.md#compilation): not measured on CUDA yet
 # every row is scored with its last epoch's weights, as Monodepth2 evaluates: selecting on a
 # validation metric would pick two-task runs by abs_rel and the lumen baseline by IoU, which biases
 # the lumen columns (docs/method.md#departures-from-the-paper)
