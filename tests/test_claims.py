@@ -316,8 +316,8 @@ def test_readme_block_is_rewritten_between_the_markers_only(store, tmp_path):
     needed = "> 50" if open_["seeds_needed"] is None else str(open_["seeds_needed"])
     assert block.count(f"| 3 | inconclusive | {needed} |") == 1  # the primary summary: seeds and seeds needed
     for record in data["claims"]:  # the primary comparisons with their CI; the secondary ones in report.md only
-        shown = f"[{record['ci'][0]:+.4f}, {record['ci'][1]:+.4f}]" in block
-        assert shown == record["primary"] or not record["primary"]
+        if record["primary"]:
+            assert f"[{record['ci'][0]:+.4f}, {record['ci'][1]:+.4f}]" in block
     assert "`reports/tiny/report.md`, section Claims" in block
     assert "### Tiny" in block and "**0.205 ± 0.005**<br><sub>[" in block  # the table, with its CIs
     update_readme(readme, report.files["json"])

@@ -115,6 +115,11 @@ def _command(report: Mapping, report_dir: str, readme_name: str) -> str:
     return f"softennet report {specs} --out {report_dir} --readme {readme_name}"
 
 
+def _yaml_value(value) -> str:
+    """A ``--set`` value as the command line takes it (YAML flow style: ``null``, ``9``, ``[S1, S2]``)."""
+    return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("\n...").strip()
+
+
 def _claims_part(report: Mapping, report_dir: str) -> list[str]:
     """Each primary comparison's verdict with its seeds and seeds needed, and where the report lists
     every comparison."""
@@ -183,7 +188,3 @@ def update_readme(readme: Path, report_json: Path) -> Path:
 
 __all__ = ["BEGIN", "END", "results_block", "update_readme", "readme_with_block", "check_readme", "current_block"]
 
-
-def _yaml_value(value) -> str:
-    """A ``--set`` value as the command line takes it (YAML flow style: ``null``, ``9``, ``[S1, S2]``)."""
-    return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("\n...").strip()
