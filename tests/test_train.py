@@ -208,6 +208,9 @@ def test_train_without_run_dir_trains_into_the_store_once(tmp_path, capsys, trai
     assert f"run {config_hash(cfg)} is already done: {run}" in out and f"abs_rel={abs_rel:.4f}" in out
     assert (run / "metrics.json").read_text() == first  # not trained, not even re-evaluated
     assert json.loads((run / "status.json").read_text())["attempts"] == 1
+    assert cli.main(["train", str(config_file), "--store", str(store), "--quiet", "--json"]) == 0
+    captured = capsys.readouterr()  # --json: stdout is the metrics' JSON alone, the other lines on stderr
+    assert json.loads(captured.out) == json.loads(first) and "is already done" in captured.err
     assert cli.main(["train", str(config_file), "--store", str(store), "--run-dir", str(tmp_path / "x")]) == 2
     assert "--store and --run-dir: give one" in capsys.readouterr().err
 

@@ -284,6 +284,24 @@ def test_the_metric_table_comes_from_registry_entries():
         metric_stats([replace(median, direction="up")])
 
 
+def test_a_median_metric_is_compared_on_each_runs_median():
+    """A reduction with no additive form still gets its verdict: d_s is the difference of the two
+    runs' medians over their frames (the table value), checked against numpy and a paired t-test."""
+    from dataclasses import replace
+
+    from softennet.metric_registry import METRICS
+
+    stat = metric_stats([replace(METRICS["abs_rel"], name="abs_rel_median", reduce="median")])["abs_rel_median"]
+    better, than = _row(3, seeds=(0, 1, 2, 3)), _row(4, seeds=(0, 1, 2, 3), depth_shift=0.05)
+    d = per_seed_differences(better, than, stat).values
+    expected = [np.median(better[s].columns["abs_rel"]) - np.median(than[s].columns["abs_rel"]) for s in range(4)]
+    np.testing.assert_allclose(d, expected, rtol=0, atol=1e-12)
+    comparison = Comparison("median", "abs_rel_median", "better", "than")
+    (result,) = evaluate_comparisons([comparison], {"better": better, "than": than}, {"abs_rel_median": stat})
+    assert result.p == pytest.approx(scipy_stats.ttest_1samp(expected, 0.0).pvalue, rel=1e-9)
+    assert result.verdict == "supported" and result.n_seeds == 4  # lower is better: 0.05 lower by construction
+
+
 def test_an_undefined_value_or_no_frames_is_an_error_naming_the_run():
     rng = np.random.default_rng(21)
     no_lumen = _table(rng, where="runs/n/metrics_frames.csv")

@@ -248,7 +248,7 @@ def _until_decided(args, specs, store) -> int:
     say = lambda msg: print(msg, file=sys.stderr)  # noqa: E731 (a few lines per look, also with --quiet)
     return run_until_decided(specs, store, load, lambda round_specs: _train(round_specs, store, args),
                              args.max_seeds, args.budget, workers=args.workers, log=say,
-                             overrides=options.overrides)
+                             overrides=options.overrides, result=print)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

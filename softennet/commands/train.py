@@ -23,6 +23,13 @@ def _print_metrics(metrics: dict, as_json: bool) -> None:
         print("test: " + "  ".join(f"{m.name}={m.format(metrics[m.name])}" for m in shown))
 
 
+def _say(args: argparse.Namespace, text: str) -> None:
+    """An informational line: on stdout, or on stderr under ``--json`` (whose stdout is the JSON only)."""
+    import sys
+
+    print(text, file=sys.stderr if args.json else sys.stdout)
+
+
 def _run(args: argparse.Namespace) -> int:
     from softennet.bars import event_bars
     from softennet.sweep.options import parse_set
@@ -40,7 +47,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.store:
         raise UserError("--store and --run-dir: give one (--run-dir trains into that folder, --store into "
                         "<store>/<id>)")
-    print(f"config {args.config} -> id {config_hash(cfg)}; run dir {args.run_dir}")
+    _say(args, f"config {args.config} -> id {config_hash(cfg)}; run dir {args.run_dir}")
     with event_bars(enabled=not args.quiet) as progress:
         metrics = train(cfg, args.run_dir, progress=progress)
     _print_metrics(metrics, args.json)
@@ -91,10 +98,10 @@ def _train_in_store(cfg, args: argparse.Namespace) -> int:
     run_dir = store.run_dir(task.id)
     done = store.metrics(task.id)
     if done is not None:
-        print(f"run {task.id} is already done: {run_dir}")
+        _say(args, f"run {task.id} is already done: {run_dir}")
         _print_metrics(done, args.json)
         return 0
-    print(f"config {args.config} -> id {task.id}; run dir {run_dir}")
+    _say(args, f"config {args.config} -> id {task.id}; run dir {run_dir}")
 
     def _term(signum, frame):  # a batch scheduler's SIGTERM stops as cleanly as Ctrl-C
         raise KeyboardInterrupt
@@ -108,9 +115,9 @@ def _train_in_store(cfg, args: argparse.Namespace) -> int:
             display.close()
     if result.outcome in (Outcome.DONE, Outcome.SKIPPED):
         if result.outcome == Outcome.SKIPPED:
-            print(f"run {task.id} was finished by another process: {run_dir}")
+            _say(args, f"run {task.id} was finished by another process: {run_dir}")
         _print_metrics(result.metrics or store.metrics(task.id), args.json)
-        print(f"run dir: {run_dir}")
+        _say(args, f"run dir: {run_dir}")
         return 0
     if result.outcome == Outcome.BUSY:
         lease = store.lease(task.id) or {}

@@ -21,7 +21,8 @@ Which rule a metric has follows from its registry entry's ``reduce`` (``mean``: 
 :class:`NotAdditive`), and its direction is the registry's; :func:`metric_stats` builds the table of
 :class:`MetricStat` from registry metrics. A run's table value (:meth:`MetricStat.table_value`) is
 the registry's own reduction (:func:`softennet.evaluation.reductions.split_value`, the one evaluation uses), so
-the table shows what ``metrics.json`` holds; the additive terms serve the resampling.
+the table shows what ``metrics.json`` holds; the additive terms let the simulator reduce many data sets
+at once (:mod:`softennet.report.simulate`).
 """
 from __future__ import annotations
 
@@ -262,14 +263,17 @@ POOLED_RULES = {"pooled_iou": LUMEN_IOU, "pooled_mean_iou": MEAN_IOU}
 class NotAdditive(MeanOfFrames):
     """The rule of a metric whose split value is no ratio of sums (``reduce: median``, ...): its
     terms are :class:`MeanOfFrames`' ``[x, 1]``, but no value comes from their totals, so a
-    statistic of totals refuses it (naming the metric) instead of treating it as a mean."""
+    statistic of totals refuses it (naming the metric) instead of treating it as a mean. The
+    verdicts, which need one value per run, take the run's table value instead
+    (:func:`softennet.report.verdicts.run_values`)."""
 
     metric: str = ""
     reduce: str = ""
 
     def value(self, totals: np.ndarray) -> np.ndarray:
         raise UserError(f"metric {self.metric!r} is reduced by {self.reduce} over frames, which is not a ratio "
-                        "of sums: its intervals and verdicts cannot be resampled from per-frame totals")
+                        "of sums: its value cannot come from per-frame totals (a run's value is its table "
+                        "value, MetricStat.table_value)")
 
 
 # ---------------------------------------------------------------------------------------------

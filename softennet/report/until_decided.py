@@ -167,7 +167,6 @@ class Procedure:
                     return rc
             self._look(look, seeds, undecided)
         Q.save(self.state, self.path)
-        self._summary()
         return 0
 
     def _row_names(self, keys, seeds, missing) -> list[str]:
@@ -243,18 +242,29 @@ class Procedure:
         for k in new:
             self.log(f"  decided: {k}: {record['tests'][k]['verdict']}")
 
-    def _summary(self) -> None:
-        print(f"until-decided: {self.state.stopped}; looks in {self.path}")
+    def summary(self) -> list[str]:
+        """The outcome in lines: why the procedure stopped, then each primary comparison's verdict and
+        the seed count it was decided at."""
+        lines = [f"until-decided: {self.state.stopped}; looks in {self.path}"]
         for k, v in self.state.verdicts().items():
             at = f"decided at {v['decided_at']} seeds" if v["decided_at"] else "not decided"
-            print(f"  {k}: {v['verdict']} ({at})")
+            lines.append(f"  {k}: {v['verdict']} ({at})")
+        return lines
 
 
 def run_until_decided(specs, store, load: Callable, train: Callable, max_seeds: int, budget: Optional[str] = None,
-                      workers: int = 1, log: Callable[[str], None] = print, overrides: Optional[dict] = None) -> int:
-    """The command's entry (see :class:`Procedure`); ``budget``: a duration text (:func:`parse_duration`)."""
+                      workers: int = 1, log: Callable[[str], None] = print, overrides: Optional[dict] = None,
+                      result: Callable[[str], None] = print) -> int:
+    """The command's entry (see :class:`Procedure`); ``budget``: a duration text (:func:`parse_duration`).
+    ``log`` gets the progress lines, ``result`` the summary's (:meth:`Procedure.summary`) once the
+    procedure stops without an error."""
     budget_s = parse_duration(budget) if budget is not None else None
-    return Procedure(specs, store, load, train, max_seeds, budget_s, workers, log, overrides).run()
+    procedure = Procedure(specs, store, load, train, max_seeds, budget_s, workers, log, overrides)
+    rc = procedure.run()
+    if rc == 0:
+        for line in procedure.summary():
+            result(line)
+    return rc
 
 
 __all__ = ["parse_duration", "primary_comparisons", "declared_seeds", "seed_order", "Procedure",

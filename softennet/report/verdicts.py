@@ -27,8 +27,8 @@ from typing import Iterable, Mapping, Optional, Sequence
 import numpy as np
 
 from softennet.errors import UserError
-from softennet.report.frame_metrics import (FrameTable, MetricStat, default_metric_stats, get_stat, has_metric,
-                                            stack_terms)
+from softennet.report.frame_metrics import (FrameTable, MetricStat, NotAdditive, default_metric_stats, get_stat,
+                                            has_metric, stack_terms)
 from softennet.report.seed_stats import MIN_SEEDS, judge_family_detail, paired_t, seeds_needed, tost_p
 
 ALPHA = 0.05
@@ -139,13 +139,22 @@ def seed_values(terms: np.ndarray, aggregation) -> np.ndarray:
     return aggregation.value(terms.sum(axis=-2))
 
 
-def defined_seed_values(terms: np.ndarray, stat: MetricStat, names: Sequence[str]) -> np.ndarray:
-    """(rows, S) table values of (rows, S, F, k) terms; a :class:`UserError` naming the run (``names``
-    in row-major order) whose value is undefined (e.g. an IoU of a class absent from every frame)."""
-    values = seed_values(terms, stat.aggregation)
-    if not np.isfinite(values).all():
-        row, i = np.argwhere(~np.isfinite(values))[0]
-        raise UserError(f"{names[row * values.shape[1] + i]}: {stat.name} is undefined over its test frames")
+def run_values(tables: Sequence[FrameTable], stat: MetricStat, names: Sequence[str]) -> np.ndarray:
+    """(len(tables),) table values of ``stat`` of runs that all hold the same test frames (checked:
+    :func:`~softennet.report.frame_metrics.stack_terms`). An additive rule's value comes from the
+    run's summed per-frame terms; a reduction with no additive form (a median:
+    :class:`~softennet.report.frame_metrics.NotAdditive`) is the registry's reduction of the run's
+    frames (:meth:`MetricStat.table_value`), as evaluation computes it. A :class:`UserError` names
+    the run (``names``, one per table) whose value is undefined (e.g. an IoU of a class absent from
+    every frame)."""
+    terms = stack_terms(tables, stat.aggregation, names)
+    if isinstance(stat.aggregation, NotAdditive):
+        values = np.array([stat.table_value(table) for table in tables], dtype=np.float64)
+    else:
+        values = seed_values(terms, stat.aggregation)
+    undefined = np.flatnonzero(~np.isfinite(values))
+    if undefined.size:
+        raise UserError(f"{names[undefined[0]]}: {stat.name} is undefined over its test frames")
     return values
 
 
@@ -182,8 +191,7 @@ def frame_row_values(runs: Mapping[str, Runs], metrics: Iterable[str], stats: Op
         if not having:
             continue
         wheres = [names[key] for key in having]
-        terms = stack_terms([runs[label][seed] for label, seed in having], stat.aggregation, wheres)[None]
-        for (label, seed), value in zip(having, defined_seed_values(terms, stat, wheres)[0]):
+        for (label, seed), value in zip(having, run_values([runs[label][seed] for label, seed in having], stat, wheres)):
             values[label].setdefault(metric, {})[seed] = float(value)
     return {label: RowValues(values[label], next(iter(tables.values())).n_frames if tables else None)
             for label, tables in runs.items()}
@@ -290,5 +298,5 @@ def ci_contains_zero(ci: tuple[Optional[float], Optional[float]]) -> bool:
 
 __all__ = ["Comparison", "ClaimResult", "SeedDifferences", "RowValues", "TableValues", "evaluate_comparisons",
            "judge_comparisons", "frame_row_values", "row_has_metric", "seed_differences", "row_differences",
-           "per_seed_differences", "shared_seeds", "seed_values", "defined_seed_values", "pooled_sd",
+           "per_seed_differences", "shared_seeds", "seed_values", "run_values", "pooled_sd",
            "ci_contains_zero", "ALPHA", "LEVEL", "VERDICTS", "METHOD", "Runs", "SeedValues"]
