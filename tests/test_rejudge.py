@@ -9,7 +9,9 @@ import shutil
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
+from PIL import Image
 
 from softennet.cli import main
 from softennet.errors import UserError
@@ -211,13 +213,14 @@ def test_a_report_of_the_earlier_method_rejudges(tmp_path, monkeypatch):
     report_dir = tmp_path / "reports" / "phantom-pseudo"
     (report_dir / "figures").mkdir(parents=True)
     (report_dir / "report.json").write_text(OLD_REPORT.read_text())
-    for record in old["provenance"]["figures"]:
-        shutil.copy(REPO / "reports" / "phantom-pseudo" / "figures" / Path(record["file"]).name, report_dir / "figures")
+    # the figure files it names (the committed report has been regenerated since): a distinct PNG each
+    for i, record in enumerate(old["provenance"]["figures"]):
+        Image.fromarray(np.full((4, 4, 3), 40 * i, dtype=np.uint8)).save(report_dir / "figures" / Path(record["file"]).name)
     monkeypatch.chdir(tmp_path)  # figures are recorded as the report's folder was named: reports/phantom-pseudo
     # the report's runs were trained on the earlier split (9 sequences, one test sequence): the --set
-    # that gives the sweep those runs' ids again
+    # that gives the sweep those runs' ids again, and at seed 0 only (the sweep declares three seeds now)
     report = rejudge_report("reports/phantom-pseudo", [REPO / "sweeps" / "phantom" / "pseudo.yaml"],
-                            options=SweepOptions(overrides=EARLIER_SPLIT))
+                            options=SweepOptions(overrides=EARLIER_SPLIT, seeds=(0,)))
     data = _json(report_dir)
     assert data["statistics"]["method"] == METHOD and data["statistics"]["n_primary"] == 2
     assert [(r["metric"], r["verdict"], r["n_seeds"]) for r in data["claims"]] == [
@@ -242,7 +245,7 @@ def test_a_report_of_the_earlier_method_rejudges(tmp_path, monkeypatch):
     # re-judging again changes only the date, and still names the method the report was generated with
     first_entry = data["provenance"]["rejudged"]
     rejudge_report("reports/phantom-pseudo", [REPO / "sweeps" / "phantom" / "pseudo.yaml"],
-                   options=SweepOptions(overrides=EARLIER_SPLIT))
+                   options=SweepOptions(overrides=EARLIER_SPLIT, seeds=(0,)))
     again = _json(report_dir)
     assert again["provenance"]["rejudged"] == dict(first_entry, date=again["provenance"]["rejudged"]["date"])
     assert again["claims"] == data["claims"] and again["tables"] == data["tables"]

@@ -8,10 +8,12 @@
 # the same SoftEnNet on the phantom's true lumen labels. Every test metric is measured on the hidden
 # ground truth of the nine test sequences; the report adds the pseudo-labels' IoU against the true lumen.
 # Budget: the phantom tables' (sweeps/phantom/base.yaml: 5 epochs of 30 steps of 8 pairs). Measured
-# with --workers 1 on a 2-core AMD EPYC (AVX2, so fp32): depth 270 s, each SoftEnNet 517-559 s, 23 min
-# for the whole reproduce; --workers 2 trains the depth and true-label runs side by side. One command: softennet reproduce --sweeps sweeps/phantom/pseudo.yaml --out reports/phantom-pseudo
+# with --workers 2 on a 2-core AMD EPYC (AVX2, so fp32), three seeds: depth 193-251 s, each SoftEnNet
+# 350-494 s, 25.6 min for the whole reproduce of 9 runs. One command: softennet reproduce --sweeps
+# sweeps/phantom/pseudo.yaml --out reports/phantom-pseudo
 name: phantom-pseudo
 description: The paper's pseudo-label recipe for unlabelled video, on a CTM-like double-sphere phantom
+seeds: [0, 1, 2]             # every row at three seeds: fewer give no verdict (docs/verdicts.md)
 base:
   extends: base.yaml
   data:
