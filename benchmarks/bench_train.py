@@ -153,6 +153,26 @@ def timed_step(trainer, batch: dict, device: str) -> tuple[float, float]:
     return time.perf_counter() - t0, time.process_time() - c0, losses
 
 
+# the dense kernels of a step (convolutions forward and backward, matrix products), by profiler name
+DENSE_OPS = frozenset({"aten::mkldnn_convolution", "aten::convolution_backward", "aten::_slow_conv2d_forward",
+                       "aten::_slow_conv2d_backward", "aten::cudnn_convolution", "aten::mm", "aten::addmm",
+                       "aten::addmm_", "aten::bmm", "aten::baddbmm"})
+
+
+def dense_share(trainer, batch: dict) -> float:
+    """The share of one training step's CPU time (profiler self time, every op) spent in
+    :data:`DENSE_OPS`. A compiled step calls the same convolution and matmul kernels (inductor
+    leaves them to oneDNN / BLAS): what compiling can shorten is the rest, so ``1 / dense_share`` is
+    the ceiling of the compiled step's speedup (every other op free)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        trainer.train_step(batch)
+    events = prof.key_averages()
+    total = sum(e.self_cpu_time_total for e in events)
+    return sum(e.self_cpu_time_total for e in events if e.key in DENSE_OPS) / total if total > 0 else float("nan")
+
+
 def _median(values: list[float]) -> float:
     return sorted(values)[len(values) // 2]
 
@@ -230,6 +250,10 @@ def _pair_rows(pathway: str, size: int, batch_size: int, precision: str, steps: 
             wall[i].append(w)
             cpu[i].append(c)
     rows = [_row(t, batch_size, pathway, size, flops, wall[i], cpu[i], device, peaks) for i, t in enumerate(trainers)]
+    if device == "cpu":  # the eager step's dense share, and the compiled speedup it leaves room for
+        share = dense_share(trainers[0], batch)
+        rows[0]["dense_share"] = round(share, 3)
+        rows[0]["compile_ceiling"] = round(1.0 / share, 2)
     if compiled_too:
         steady = _median(wall[1])
         rows[1]["compile_first_s"] = round(first_s - steady, 2)
@@ -243,11 +267,12 @@ def _pair_rows(pathway: str, size: int, batch_size: int, precision: str, steps: 
 
 def run(quick: bool = False, device: str = "cpu", threads: int | None = 1,
         pathways: tuple[str, ...] = tuple(PATHWAYS), precisions: tuple[str, ...] = tuple(DTYPES),
-        sizes: tuple[int, ...] | None = None) -> dict:
+        sizes: tuple[int, ...] | None = None, compiled: bool = True) -> dict:
     """``threads``: torch CPU threads while measuring (restored after); None keeps torch's setting.
-    ``pathways``, ``precisions``, ``sizes``: only these rows of the plan (the runner measures them all)."""
+    ``pathways``, ``precisions``, ``sizes``: only these rows of the plan (the runner measures them all);
+    ``compiled`` False: eager rows only (quick mode never compiles)."""
     with torch_threads(threads if device == "cpu" else None):
-        return _run(quick, device, pathways, precisions, sizes)
+        return _run(quick, device, pathways, precisions, sizes, compiled)
 
 
 def _peaks(quick: bool, device: str, precisions: list[str]) -> dict:
@@ -267,7 +292,7 @@ def _ratios(rows: list[dict], key: str, better, than) -> dict:
 
 
 def _run(quick: bool, device: str, pathways: tuple[str, ...], only_precisions: tuple[str, ...],
-         sizes: tuple[int, ...] | None = None) -> dict:
+         sizes: tuple[int, ...] | None = None, compiled: bool = True) -> dict:
     from softennet.training.compile import CACHE_ENV
 
     plan = [row for row in _plan(quick, device) if row[2] in only_precisions and (sizes is None or row[0] in sizes)]
@@ -282,7 +307,7 @@ def _run(quick: bool, device: str, pathways: tuple[str, ...], only_precisions: t
                 for pathway in pathways:
                     # quick mode: eager only (an inductor compile takes minutes on a small CPU)
                     new = _pair_rows(pathway, size, batch_size, precision, steps, device, peaks, Path(tmp),
-                                     compiled_too=not quick, later_compile=pathway == "pac")
+                                     compiled_too=compiled and not quick, later_compile=pathway == "pac")
                     for row in new:  # progress: each row as it is measured (a full run takes long)
                         print(f"bench_train: {row}", file=sys.stderr, flush=True)
                     rows += new
@@ -320,6 +345,7 @@ if __name__ == "__main__":
     ap.add_argument("--pathways", nargs="+", choices=list(PATHWAYS), default=list(PATHWAYS))
     ap.add_argument("--precisions", nargs="+", choices=list(DTYPES), default=list(DTYPES))
     ap.add_argument("--sizes", nargs="+", type=int, help="only these image sizes of the plan")
+    ap.add_argument("--eager-only", action="store_true", help="no compiled rows (each takes minutes to compile)")
     args = ap.parse_args()
     print(json.dumps(run(args.quick, args.device, args.threads, tuple(args.pathways), tuple(args.precisions),
-                         tuple(args.sizes) if args.sizes else None), indent=1))
+                         tuple(args.sizes) if args.sizes else None, compiled=not args.eager_only), indent=1))

@@ -13,6 +13,8 @@ def test_train_benchmark_runs_in_quick_mode(quick_benchmarks):
         assert row["pairs_per_s"] > 0 and row["gflop_per_pair"] > 0 and 0 < row["fraction_of_peak"]
         # the peak is the best of matmuls and oneDNN convolutions: no training step exceeds it
         assert row["fraction_of_peak"] <= 1 and row["fraction_of_peak_cpu"] <= 1, row
+        # eager CPU rows: the dense kernels' share of the step and the compiled speedup it leaves room for
+        assert 0 < row["dense_share"] <= 1 and row["compile_ceiling"] == pytest.approx(1 / row["dense_share"], abs=0.02)
     for precision in ("fp32", "bf16"):
         kernels = train["peak_kernels_gflops"][precision]
         assert any(k.startswith("matmul") for k in kernels) and any(k.startswith("conv1x1") for k in kernels)
@@ -28,3 +30,21 @@ def test_train_benchmark_runs_in_quick_mode(quick_benchmarks):
     if platform.machine() in ("x86_64", "AMD64"):
         assert results["machine"]["cpu_vector_isa"] in ("DEFAULT", "AVX2", "AVX512")
     assert train["measured"]["date"] == results["date"]
+
+
+def test_dense_share_counts_convolutions_and_matmuls_only():
+    import torch
+
+    from benchmarks.bench_train import dense_share
+
+    class OneOpStep:  # a trainer whose training step is the given work
+        def __init__(self, work):
+            self.work = work
+
+        def train_step(self, batch):
+            return self.work()
+
+    a, image, weight = torch.randn(256, 256), torch.randn(1, 8, 32, 32), torch.randn(8, 8, 3, 3)
+    assert dense_share(OneOpStep(lambda: a @ a), {}) > 0.9
+    assert dense_share(OneOpStep(lambda: torch.nn.functional.conv2d(image, weight)), {}) > 0.5
+    assert dense_share(OneOpStep(lambda: (a * 2).exp_()), {}) == 0.0
