@@ -39,9 +39,17 @@ def read_json(path: Path) -> dict:
 
 
 def test_the_job_runs_every_stage_and_writes_no_absolute_path(repo):
-    stages = reproduce(options())
+    from softennet.report.readme import BEGIN, END, current_block
+
+    (repo / "README.md").write_text(f"# Tiny\n\n{BEGIN}\n{END}\n\nafter\n")
+    stages = reproduce(options(readme="README.md"))
     out = repo / "reports" / "tiny"
     assert list(stages) == ["sweeps", "report", "export", "render_heldout", "predict", "total_seconds"]
+    # --readme: the report stage rewrote the README's results block, and says so
+    assert stages["report"]["command"].endswith("--out reports/tiny --readme README.md")
+    block = current_block((repo / "README.md").read_text())
+    assert "softennet report sweeps/tiny.yaml --out reports/tiny --readme README.md" in block
+    assert (repo / "README.md").read_text().endswith(f"{END}\n\nafter\n")
     assert read_json(out / STAGES_FILE) == stages
     assert stages["sweeps"]["trained"] == 1 and stages["sweeps"]["failed"] == 0
     assert stages["sweeps"]["command"] == "softennet sweep run sweeps/tiny.yaml --executor inline"
@@ -82,6 +90,13 @@ def test_a_failed_run_stops_the_job_with_its_error_and_records_it(repo):
     assert list(stages) == ["sweeps"] and stages["sweeps"]["failed"] == 1
     assert stages["sweeps"]["error"].startswith("StageError: sweeps: 1 of 1 runs failed")
     assert not (repo / "reports" / "tiny" / "report.json").exists()
+
+
+def test_a_readme_without_markers_stops_the_job_before_any_run(repo):
+    (repo / "README.md").write_text("# no markers\n")
+    with pytest.raises(UserError, match="README.md: expected one <!-- softennet:results:begin --> line"):
+        reproduce(options(readme="README.md"))
+    assert not (repo / "runs").exists() and not (repo / "reports").exists()
 
 
 def test_unusable_data_stops_the_job_before_any_run(repo):

@@ -4,7 +4,8 @@ Stages (the sweeps stage skips finished runs and resumes interrupted ones, so an
 continues where it stopped; the later stages are quick and are redone from what is on disk):
 1. sweeps: the CPU-sized twins of the paper's Tables I-III (``sweeps/phantom/``), run together so the
    shared variants train once; the phantom renders into its cache on first use;
-2. report: Tables I-III in every format with figures and provenance (``reports/phantom-cpu/``);
+2. report: Tables I-III in every format with figures and provenance (``reports/phantom-cpu/``; with
+   ``--readme README.md`` also the README's results block);
 3. export: the Table III run (all its variants predict depth and lumen) with the best mean IoU, since
    a steering robot needs the lumen, to ONNX, verified against PyTorch with onnxruntime, with its card;
 4. predict: the exported model on a held-out phantom sequence (rendered with another seed), with its
@@ -64,6 +65,7 @@ class JobOptions:
     heldout_seed_offset: int = 1000
     overrides: dict = field(default_factory=dict)  # --set, over every variant of every sweep
     seeds: Optional[tuple[int, ...]] = None  # --seeds
+    readme: Optional[str] = None  # --readme: a README whose results block the report stage rewrites
 
     @property
     def sweep_options(self):
@@ -170,8 +172,10 @@ def report_stage(opts: JobOptions, entry: dict) -> None:
 
     console = Console(stderr=True)
     report = build_report(list(opts.sweeps), opts.out, store=opts.store, log=lambda m: console.print(f"[dim]{m}[/]"),
-                          options=opts.sweep_options)
+                          options=opts.sweep_options, readme=opts.readme)
     entry.update(tables=[t.name for t in report.tables], warnings=len(report.warnings))
+    if opts.readme is not None:
+        entry["readme"] = portable_path(Path(opts.readme))
 
 
 def export_stage(opts: JobOptions, model_dir: Path, entry: dict) -> None:
@@ -228,7 +232,12 @@ def reproduce(opts: JobOptions = JobOptions()) -> dict:
     :class:`StageError` for failed runs or a model that fails parity); KeyboardInterrupt when stopped.
     """
     out, sweeps = Path(opts.out), [Path(p) for p in opts.sweeps]
+    if opts.readme is not None:  # a README that cannot take the block fails now, not after training
+        from softennet.report.readme import check_readme
+
+        check_readme(Path(opts.readme))
     store = [] if opts.store is None else ["--store", Path(opts.store)]
+    readme = [] if opts.readme is None else ["--readme", Path(opts.readme)]
     changes = option_args(opts)
     log = StageLog(out / STAGES_FILE)
     if opts.overrides or opts.seeds is not None:
@@ -237,7 +246,7 @@ def reproduce(opts: JobOptions = JobOptions()) -> dict:
     with log.stage("sweeps", _cmd("sweep", "run", *sweeps, *store, *changes, "--executor", opts.executor,
                                   *workers)) as entry:
         run_sweeps_stage(opts, entry)
-    with log.stage("report", _cmd("report", *sweeps, *store, *changes, "--out", out)) as entry:
+    with log.stage("report", _cmd("report", *sweeps, *store, *changes, "--out", out, *readme)) as entry:
         report_stage(opts, entry)
     model_dir = out / "model"
     metric = ["--metric", opts.export_metric] if opts.export_metric else []
@@ -283,7 +292,7 @@ def _run(args: argparse.Namespace) -> int:
                       predict_out=args.predict_out, export_sweep=args.export_sweep,
                       export_metric=args.export_metric or None, export_mode=args.export_mode,
                       exporter=args.exporter, executor=args.executor, workers=args.workers,
-                      skip_predict=args.skip_predict)
+                      skip_predict=args.skip_predict, readme=args.readme)
     print(json.dumps(reproduce(opts), indent=2))
     return 0
 
@@ -305,6 +314,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--executor", default="local", choices=EXECUTORS.names())
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--skip-predict", action="store_true")
+    p.add_argument("--readme", metavar="README", help="also rewrite the results block of this README (between its "
+                   "softennet:results markers) from the report, as `softennet report --readme` does")
     from softennet.commands.sweep import add_sweep_options
 
     add_sweep_options(p, only=False)
