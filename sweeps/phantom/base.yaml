@@ -4,9 +4,9 @@
 # has it (train.precision auto, from the cpu preset); the three phantom tables with three seeds
 # (42 runs) estimated at about 55 minutes on 2 idle Xeon cores with AMX (two workers, one thread
 # each) from `python -m benchmarks --only train overhead`. Measured on a 2-core AMD EPYC with AVX2 only
-# (fp32, no native bf16), one thread per run: depth baseline 265-273 s, lumen baseline 206-216 s,
-# two-task runs 513-694 s, so about 3 hours for the 42 runs. The model, loss and PAC-alpha schedule
-# come from the cpu preset.
+# (fp32, no native bf16), one thread per run, two workers, 2026-12-24: depth baseline 172-228 s, lumen
+# baseline 128-136 s, two-task runs 323-352 s, 122 minutes for the 42 runs. The model, loss and
+# PAC-alpha schedule come from the cpu preset.
 extends: cpu
 data:
   dataset: phantom
