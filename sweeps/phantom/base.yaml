@@ -5,7 +5,8 @@
 # (42 runs) estimated at about 55 minutes on 2 idle Xeon cores with AMX (two workers, one thread
 # each) from `python -m benchmarks --only train overhead`. Measured on a 2-core AMD EPYC with AVX2 only
 # (fp32, no native bf16), one thread per run, two workers, 2026-12-24: depth baseline 172-228 s, lumen
-# baseline 128-136 s, two-task runs 323-352 s, 122 minutes for the 42 runs. The model, loss and
+# baseline 128-136 s, two-task runs 275-356 s (437-697 s while other work shared the cores), 122
+# minutes for the 42 runs. The model, loss and
 # PAC-alpha schedule come from the cpu preset.
 extends: cpu
 data:

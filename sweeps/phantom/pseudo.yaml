@@ -9,7 +9,8 @@
 # ground truth of the nine test sequences; the report adds the pseudo-labels' IoU against the true lumen.
 # Budget: the phantom tables' (sweeps/phantom/base.yaml: 5 epochs of 30 steps of 8 pairs). Measured
 # with --workers 2 on a 2-core AMD EPYC (AVX2, so fp32), three seeds: depth 193-251 s, each SoftEnNet
-# 350-494 s, 25.6 min for the whole reproduce of 9 runs. One command: softennet reproduce --sweeps
+# 312-494 s (the slower ones while profiling shared the cores), 25.6 min for the whole reproduce of
+# 9 runs. One command: softennet reproduce --sweeps
 # sweeps/phantom/pseudo.yaml --out reports/phantom-pseudo
 name: phantom-pseudo
 description: The paper's pseudo-label recipe for unlabelled video, on a CTM-like double-sphere phantom
