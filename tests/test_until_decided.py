@@ -190,6 +190,39 @@ def test_a_verdict_is_frozen_at_the_look_that_decided_it_and_the_file_round_trip
         Q.read(path)
 
 
+def _primary(verdict, seeds_needed, diff=0.014, name="c"):
+    return {"table": "t", "name": name, "better": "a", "than": "b", "metric": "abs_rel", "primary": True,
+            "verdict": verdict, "seeds_needed": seeds_needed, "diff": diff, "margin": 0.01,
+            "sd_pooled": 0.0072, "level": 0.05 / 14}
+
+
+def test_the_report_takes_the_procedures_verdict_and_plans_seeds_for_what_it_left_open():
+    """A comparison the one-look test decides but the procedure has not yet: the procedure's
+    ``inconclusive`` wins and gets ``seeds_needed`` at its level and margin (the one-look test
+    planned none, so the report would otherwise say "> 50"); a decided one plans none."""
+    section = {"claims": [_primary("contradicted", None, name="waits"), _primary("inconclusive", 12, name="open"),
+                          _primary("inconclusive", 12, name="done")]}
+    looks = {Q.comparison_key("t", n, "a", "b", "abs_rel"): {"verdict": v, "decided_at": at, "max_seeds": 10,
+                                                              "rule": Q.RULE, "file": ".sequential/x.json"}
+             for n, v, at in (("waits", "inconclusive", None), ("open", "inconclusive", None),
+                              ("done", "equivalent", 4))}
+    waits, still_open, done = Q.annotate_claims(section, looks)["claims"]
+    assert (waits["verdict"], waits["fixed_sample_verdict"], waits["decided_at"]) == ("inconclusive", "contradicted", None)
+    power = lambda n: paired_t_power(n, 0.01 / 0.0072, 0.05 / 14)
+    assert power(waits["seeds_needed"]) >= 0.8 > power(waits["seeds_needed"] - 1)
+    assert still_open["seeds_needed"] == 12
+    assert (done["verdict"], done["decided_at"], done["seeds_needed"]) == ("equivalent", 4, None)
+    assert section["statistics"]["sequential"] == [{"file": ".sequential/x.json", "rule": Q.RULE, "max_seeds": 10}]
+
+
+def paired_t_power(n, effect_size, alpha):
+    """Power of the two-sided one-sample t test, written out apart from seed_stats: P(|T| > t_crit)
+    with T noncentral t (n - 1 df, noncentrality sqrt(n) * effect_size)."""
+    critical = scipy_stats.t.ppf(1 - alpha / 2, n - 1)
+    nc = math.sqrt(n) * effect_size
+    return scipy_stats.nct.sf(critical, n - 1, nc) + scipy_stats.nct.cdf(-critical, n - 1, nc)
+
+
 # ---------------------------------------------------------------------------------------------
 # end to end: the real loop on tiny runs
 

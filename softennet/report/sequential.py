@@ -43,6 +43,7 @@ import numpy as np
 from scipy import stats as scipy_stats
 
 from softennet.errors import DataError, UserError
+from softennet.report.verdicts import planned_seeds
 from softennet.runfiles import atomic_write_json, read_json
 
 ALPHA = 0.05
@@ -415,7 +416,8 @@ def annotate_claims(section: dict, looks: Mapping[str, dict]) -> dict:
     """Add to each primary record of a report's claims section (``claims_section``'s dict) the
     procedure's ``decided_at`` (the seed count of the look that decided it; None when never) and
     ``sequential_verdict`` (its frozen verdict), which also becomes the record's ``verdict`` (the
-    report's one-look verdict on all its seeds is kept as ``fixed_sample_verdict``), where ``looks``
+    report's one-look verdict on all its seeds is kept as ``fixed_sample_verdict``; one the procedure
+    left open gets ``seeds_needed`` as any inconclusive comparison, :func:`planned_seeds`), where ``looks``
     (:func:`load_looks`) has it, and ``statistics.sequential`` (rule, plan, looks files by name).
     Records without a procedure are left as they are."""
     files = {}
@@ -431,6 +433,10 @@ def annotate_claims(section: dict, looks: Mapping[str, dict]) -> dict:
             record["fixed_sample_verdict"], record["verdict"] = record.get("verdict"), found["verdict"]
             if found["verdict"] in DECIDED:
                 record["seeds_needed"] = None
+            elif record.get("seeds_needed") is None:
+                # decided by the one-look test (which plans no seeds) but not yet by the procedure
+                record["seeds_needed"] = planned_seeds(record.get("sd_pooled"), record.get("margin"),
+                                                       record["diff"], record.get("level"))
             files[found["file"]] = {"rule": found["rule"], "max_seeds": found["max_seeds"]}
     if files:
         section.setdefault("statistics", {})["sequential"] = [{"file": f, **v} for f, v in files.items()]

@@ -277,8 +277,8 @@ def _result(c: Comparison, stat: MetricStat, d: SeedDifferences, judgement, sd_p
     margin = c.margin if c.primary else None
     p_tost = tost_p(d.values, margin) if margin is not None and t.n >= 2 else None
     needed = None
-    if judgement is not None and judgement.verdict == "inconclusive" and sd_pooled is not None:
-        needed = seeds_needed(sd_pooled, margin if margin is not None else t.diff, judgement.level, POWER)
+    if judgement is not None and judgement.verdict == "inconclusive":
+        needed = planned_seeds(sd_pooled, margin, t.diff, judgement.level)
     return ClaimResult(
         name=c.name, metric=c.metric, primary=c.primary, better=c.better, than=c.than, direction=stat.direction,
         diff=float(t.diff), ci=(_finite(t.ci[0]), _finite(t.ci[1])), p=_finite(t.p),
@@ -290,13 +290,22 @@ def _result(c: Comparison, stat: MetricStat, d: SeedDifferences, judgement, sd_p
         p_tost_holm=_finite(judgement.p_tost_holm) if judgement else None, n_frames=d.n_frames)
 
 
+def planned_seeds(sd_pooled: Optional[float], margin: Optional[float], diff: float, level: float) -> Optional[int]:
+    """A primary comparison's ``seeds_needed``: paired seeds for :data:`POWER` at its ``level``
+    against a true difference of its ``margin`` (the observed ``diff`` without one), when the per-seed
+    differences spread like ``sd_pooled``; ``None`` ("> 50", or no spread to plan with)."""
+    if sd_pooled is None or level is None:
+        return None
+    return seeds_needed(sd_pooled, margin if margin is not None else diff, level, POWER)
+
+
 def ci_contains_zero(ci: tuple[Optional[float], Optional[float]]) -> bool:
     """Whether 0 lies in the closed interval; an undefined bound (None, NaN) counts as containing 0."""
     low, high = (math.nan if v is None else v for v in ci)
     return not (low > 0 or high < 0)
 
 
-__all__ = ["Comparison", "ClaimResult", "SeedDifferences", "RowValues", "TableValues", "evaluate_comparisons",
+__all__ = ["planned_seeds", "Comparison", "ClaimResult", "SeedDifferences", "RowValues", "TableValues", "evaluate_comparisons",
            "judge_comparisons", "frame_row_values", "row_has_metric", "seed_differences", "row_differences",
            "per_seed_differences", "shared_seeds", "seed_values", "run_values", "pooled_sd",
            "ci_contains_zero", "ALPHA", "LEVEL", "VERDICTS", "METHOD", "Runs", "SeedValues"]
