@@ -366,6 +366,25 @@ def test_committed_readme_block_is_what_the_committed_report_produces():
             assert record["verdict"] != "too few seeds" or record["n_seeds"] < 3
 
 
+def test_a_verdict_of_the_until_decided_procedure_says_at_which_seed_count_it_was_decided():
+    """After ``sweep run --until-decided``, each decided primary comparison reads "VERDICT at k seeds"
+    in every format and in the README block, whose legend names the rule and its looks file."""
+    report = json.loads(json.dumps(_committed_report()))
+    record = next(r for r in report["claims"] if r["primary"])
+    record.update(verdict="equivalent", decided_at=6, sequential_verdict="equivalent", seeds_needed=None)
+    report["statistics"]["sequential"] = [{"file": ".sequential/x.json", "rule": "obrien-fleming", "max_seeds": 10}]
+    texts = {"md": markdown.render_claims(report), "html": html.claims_html(report),
+             "tex": latex.render_claims(report), "readme": results_block(report, "reports/phantom-cpu")}
+    for name, text in texts.items():
+        assert "equivalent at 6 seeds" in text, name
+    assert '<td class="equivalent">equivalent at 6 seeds</td>' in texts["html"]
+    for name in ("md", "html", "readme"):
+        assert "O'Brien-Fleming-type alpha spending, up to 10 seeds" in texts[name].replace("&#x27;", "'"), name
+        assert ".sequential/x.json" in texts[name], name
+    del report["statistics"]["sequential"]
+    assert "until-decided" not in markdown.render_claims(report)
+
+
 def test_a_report_of_the_earlier_method_still_renders_and_says_so():
     """A report.json of the earlier bootstrap method (reports/phantom-pseudo's, as it was committed
     then): the README block is still made from it (every record judged, as it was), with a legend

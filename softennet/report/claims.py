@@ -155,7 +155,33 @@ def claim_cells(record: Mapping) -> list[str]:
             metric_header(record["metric"]), "primary" if primary else "secondary", signed(record["diff"]),
             f"[{signed(low)}, {signed(high)}]", p_text(record.get("p")),
             p_text(record.get("p_holm")) if primary else "-", "-" if margin is None else f"±{margin:g}",
-            str(record["n_seeds"]), seeds_needed_text(record), (record.get("verdict") or "-") if primary else "-"]
+            str(record["n_seeds"]), seeds_needed_text(record), verdict_text(record)]
+
+
+def verdict_text(record: Mapping) -> str:
+    """``equivalent at 6 seeds`` (decided by an until-decided procedure at that look), the verdict
+    word, or ``-`` (secondary)."""
+    if not is_primary(record):
+        return "-"
+    verdict = record.get("verdict") or "-"
+    decided_at = record.get("decided_at")
+    return verdict if decided_at is None else f"{verdict} at {decided_at} seeds"
+
+
+RULE_NAMES = {"obrien-fleming": "O'Brien-Fleming-type alpha spending", "pocock": "Pocock-type alpha spending",
+              "bonferroni": "Bonferroni over the looks"}
+
+
+def sequential_sentence(section: Mapping) -> Optional[str]:
+    """What the verdicts of a report after ``sweep run --until-decided`` are (``None`` without one)."""
+    procedures = (section.get("statistics") or {}).get("sequential") or []
+    if not procedures:
+        return None
+    plans = "; ".join(f"{RULE_NAMES.get(p['rule'], p['rule'])}, up to {p['max_seeds']} seeds, looks in the run "
+                      f"store's {p['file']}" for p in procedures)
+    return (f"Primary verdicts are the until-decided procedure's at its latest look ({plans}): \"at k seeds\" names "
+            "the look that decided one, frozen there; an undecided one is inconclusive, whatever a one-look test "
+            "on all its seeds would say (fixed_sample_verdict in report.json).")
 
 
 def skipped_cells(record: Mapping) -> list[str]:
@@ -203,8 +229,8 @@ def claims_legend(section: Mapping) -> list[str]:
         "the margin (or the observed difference without one) at the comparison's Holm level, from the seed "
         f"spread pooled over the report's comparisons of the metric; > {st.get('seeds_needed_cap', MAX_SEEDS_NEEDED)} "
         "when more. Method: docs/verdicts.md.",
-    ]
+    ] + [sentence for sentence in (sequential_sentence(section),) if sentence]
 
 
-__all__ = ["claims_section", "metrics_of", "claim_cells", "skipped_cells", "claims_legend", "verdict_counts", "is_primary",
+__all__ = ["claims_section", "metrics_of", "claim_cells", "verdict_text", "sequential_sentence", "skipped_cells", "claims_legend", "verdict_counts", "is_primary",
            "seeds_needed_text", "HEADERS", "NUMERIC"]

@@ -114,7 +114,8 @@ def claims_html(section: Mapping) -> str:
         previous = (cells[0], cells[1])
         tds = []
         for header, text in zip(HEADERS, shown):
-            css = "num" if header in NUMERIC else (text.replace(" ", "-") if text in VERDICTS and header == "Verdict"
+            word = text.split(" at ")[0]  # "equivalent at 6 seeds": decided at that look
+            css = "num" if header in NUMERIC else (word.replace(" ", "-") if word in VERDICTS and header == "Verdict"
                                                    else "secondary" if text == "secondary" else "")
             tds.append(f'<td class="{css}">{escape(text)}</td>' if css else f"<td>{escape(text)}</td>")
         out.append("<tr>" + "".join(tds) + "</tr>")

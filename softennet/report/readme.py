@@ -20,7 +20,8 @@ import yaml
 
 from softennet.errors import UserError
 from softennet.report.files import atomic_write_text
-from softennet.report.claims import HEADERS, claim_cells, claims_legend, is_primary, metric_header, verdict_counts
+from softennet.report.claims import (HEADERS, claim_cells, claims_legend, is_primary, metric_header,
+                                     sequential_sentence, verdict_counts)
 from softennet.report.markdown import escape, render_table
 from softennet.report.verdicts import METHOD
 from softennet.report.provenance import rejudged_sentence
@@ -144,6 +145,8 @@ def _claims_part(report: Mapping, report_dir: str) -> list[str]:
                          f" | - | - | - | not evaluated: {escape(record['reason'])} | - |")
     if (report.get("statistics") or {}).get("method") != METHOD:  # an earlier method's verdicts: say so here too
         lines += [""] + claims_legend(report)
+    elif sequential_sentence(report):
+        lines += ["", sequential_sentence(report)]
     lines += ["", f"Every comparison (primary and secondary, with p, p (Holm), margins and how to read them): "
                   f"`{report_dir}/report.md`, section Claims; the method: docs/verdicts.md.", ""]
     return lines
