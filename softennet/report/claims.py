@@ -35,6 +35,7 @@ from softennet.report.aggregate import Table
 from softennet.report.columns import COLUMNS
 from softennet.report.seed_stats import MAX_SEEDS_NEEDED, MIN_SEEDS
 from softennet.report.verdicts import ALPHA, LEVEL, METHOD, POWER, VERDICTS, Comparison, TableValues, judge_comparisons
+from softennet.report.sequential import RULE_NAMES
 
 HEADERS = ("Claim", "Table", "Better", "Than", "Metric", "Role", "Diff", "95% CI", "p", "p (Holm)", "Margin",
            "Seeds", "Seeds needed", "Verdict")
@@ -166,10 +167,6 @@ def verdict_text(record: Mapping) -> str:
     verdict = record.get("verdict") or "-"
     decided_at = record.get("decided_at")
     return verdict if decided_at is None else f"{verdict} at {decided_at} seeds"
-
-
-RULE_NAMES = {"obrien-fleming": "O'Brien-Fleming-type alpha spending", "pocock": "Pocock-type alpha spending",
-              "bonferroni": "Bonferroni over the looks"}
 
 
 def sequential_sentence(section: Mapping) -> Optional[str]:

@@ -145,8 +145,8 @@ def _claims_part(report: Mapping, report_dir: str) -> list[str]:
                          f" | - | - | - | not evaluated: {escape(record['reason'])} | - |")
     if (report.get("statistics") or {}).get("method") != METHOD:  # an earlier method's verdicts: say so here too
         lines += [""] + claims_legend(report)
-    elif sequential_sentence(report):
-        lines += ["", sequential_sentence(report)]
+    elif (sentence := sequential_sentence(report)) is not None:
+        lines += ["", sentence]
     lines += ["", f"Every comparison (primary and secondary, with p, p (Holm), margins and how to read them): "
                   f"`{report_dir}/report.md`, section Claims; the method: docs/verdicts.md.", ""]
     return lines

@@ -49,6 +49,8 @@ from softennet.runfiles import atomic_write_json, read_json
 ALPHA = 0.05
 MIN_SEEDS = 3  # below it: "too few seeds", no look
 RULES = ("obrien-fleming", "pocock", "bonferroni")
+RULE_NAMES = {"obrien-fleming": "O'Brien-Fleming-type alpha spending", "pocock": "Pocock-type alpha spending",
+              "bonferroni": "Bonferroni over the looks"}  # as reports name them
 RULE = "obrien-fleming"  # the rule the command uses (docs/verdicts.md says why)
 DECIDED = ("supported", "contradicted", "equivalent")
 LOOKS_DIR = ".sequential"  # in the run store; a dot folder is no run
@@ -433,8 +435,8 @@ def annotate_claims(section: dict, looks: Mapping[str, dict]) -> dict:
             record["fixed_sample_verdict"], record["verdict"] = record.get("verdict"), found["verdict"]
             if found["verdict"] in DECIDED:
                 record["seeds_needed"] = None
-            elif record.get("seeds_needed") is None:
-                # decided by the one-look test (which plans no seeds) but not yet by the procedure
+            elif record["fixed_sample_verdict"] in DECIDED:
+                # the one-look test decided it, so it planned no seeds; the procedure has not yet
                 record["seeds_needed"] = planned_seeds(record.get("sd_pooled"), record.get("margin"),
                                                        record["diff"], record.get("level"))
             files[found["file"]] = {"rule": found["rule"], "max_seeds": found["max_seeds"]}
@@ -443,7 +445,7 @@ def annotate_claims(section: dict, looks: Mapping[str, dict]) -> dict:
     return section
 
 
-__all__ = ["annotate_claims", "ALPHA", "RULE", "RULES", "MIN_SEEDS", "Look", "Sequential", "spent", "plan_looks",
+__all__ = ["annotate_claims", "ALPHA", "RULE", "RULES", "RULE_NAMES", "MIN_SEEDS", "Look", "Sequential", "spent", "plan_looks",
            "look_tests", "LookTests", "step_down", "simulate_procedures", "SimulatedProcedures", "judge_look",
            "VERDICT_CODES", "comparison_key", "procedure_id", "looks_path", "save", "read", "load_looks",
            "load_states", "row_seeds"]
