@@ -17,8 +17,9 @@ import yaml
 from softennet.cli import main
 from softennet.errors import UserError
 from softennet.config import dump_yaml, load_config
-from softennet.deployment.export import (CARD_JSON, CARD_MD, DEPTH_REL_TOL, MODEL_FILE, compare_outputs,
-                                         median_latency_ms, select_run)
+from softennet.deployment.export import (CARD_JSON, CARD_MD, DEPTH_REL_TOL, MODEL_FILE, STACK_TRACE_KEY,
+                                         compare_outputs, median_latency_ms, portable_stack_traces, select_run)
+from softennet.paths import holds_absolute_path
 
 METRICS = {"abs_rel": 0.31, "sq_rel": 1.2, "rmse": 2.5, "rmse_log": 0.4, "a1": 0.5, "a2": 0.7, "a3": 0.8,
            "lumen_iou": 0.42, "mean_iou": 0.66}
@@ -101,6 +102,9 @@ def test_default_dynamo_export_passes_parity(exported, tmp_path):
     assert model.graph.input[0].type.tensor_type.shape.dim[0].dim_param
     assert {o.domain: o.version for o in model.opset_import}[""] == 18
     assert sum(n.op_type == "Col2Im" for n in model.graph.node) == 10  # PAC's scatter form, 5 levels x 2
+    traces = [p.value for n in model.graph.node for p in n.metadata_props if p.key == STACK_TRACE_KEY]
+    assert any('File "softennet/nets/encoder.py"' in t for t in traces)
+    assert holds_absolute_path([p.value for n in model.graph.node for p in n.metadata_props]) == []
     from softennet.deployment.onnx_profile import profile_graph
 
     parts = set(profile_graph(tmp_path / "dyn" / MODEL_FILE, runs=1, warmup=1, threads=1)["by_part"])
@@ -349,3 +353,36 @@ def test_profile_sums_nodes_by_operator_and_part(exported):
     assert "Conv" in prof["by_op"] and prof["nodes"]["Conv"] >= 40
     table = "\n".join(profile_table(prof))
     assert "| pathways L0 |" in table and "| Conv |" in table
+
+
+def _traced_node(name: str, trace: str):
+    node = onnx.helper.make_node("Identity", ["x"], [name])
+    entry = node.metadata_props.add()
+    entry.key, entry.value = STACK_TRACE_KEY, trace
+    return node
+
+
+def test_stack_traces_name_import_paths_not_this_machines_folders():
+    import softennet.nets.encoder as encoder
+
+    own, lib = Path(encoder.__file__).resolve(), Path(torch.nn.modules.conv.__file__).resolve()
+    trace = f'File "{own}", line 106, in forward\n    x = f(x)\n  File "{lib}", line 5, in g'
+    inner = onnx.helper.make_graph([_traced_node("z", trace)], "sub",
+                                   [], [onnx.helper.make_tensor_value_info("z", onnx.TensorProto.FLOAT, [1])])
+    branch = onnx.helper.make_node("If", ["c"], ["w"], then_branch=inner, else_branch=inner)
+    elsewhere = 'File "/opt/elsewhere/x.py", line 1, in h'
+    graph = onnx.helper.make_graph([_traced_node("y", trace), _traced_node("v", "no file here"), branch,
+                                    _traced_node("t", elsewhere)], "g",
+                                   [], [onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1])])
+    function = onnx.helper.make_function("local", "f", ["x"], ["u"], [_traced_node("u", trace)], [])
+    proto = onnx.helper.make_model(graph, functions=[function])
+
+    assert portable_stack_traces(proto) == 4  # the graph's, the function's and both branches'
+    expected = ('File "softennet/nets/encoder.py", line 106, in forward\n    x = f(x)\n'
+                '  File "torch/nn/modules/conv.py", line 5, in g')
+    assert proto.graph.node[0].metadata_props[0].value == expected
+    assert proto.functions[0].node[0].metadata_props[0].value == expected
+    assert [a.g.node[0].metadata_props[0].value for a in proto.graph.node[2].attribute] == [expected] * 2
+    assert proto.graph.node[1].metadata_props[0].value == "no file here"
+    # outside every import root: left as given (portable_path keeps a path the user chose)
+    assert proto.graph.node[3].metadata_props[0].value == elsewhere

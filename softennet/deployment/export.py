@@ -23,7 +23,9 @@ import hashlib
 import io
 import os
 import platform
+import re
 import statistics
+import sys
 import tempfile
 import time
 import warnings
@@ -55,6 +57,8 @@ MODEL_FILE = "model.onnx"
 CARD_JSON = "model_card.json"
 CARD_MD = "model_card.md"
 CARD_FORMAT = "softennet-model-card/1"
+STACK_TRACE_KEY = "pkg.torch.onnx.stack_trace"  # node metadata the torch.export-based exporter writes
+_TRACED_FILE = re.compile(r'File "([^"]+)"')
 NORMALISATION = {"mean": 0.45, "std": 0.225, "where": "inside the graph: (image - 0.45) / 0.225"}
 
 
@@ -127,6 +131,7 @@ def export_onnx(model, path: Path, height: int, width: int, opset: int = OPSET,
                         opset_version=opset, dynamo=False,
                         dynamic_axes={n: {0: "N"} for n in (INPUT_NAME, *names)})
                 proto = onnx.load_model(tmp)
+        portable_stack_traces(proto)
         for key, value in (metadata or {}).items():
             entry = proto.metadata_props.add()
             entry.key, entry.value = str(key), str(value)
@@ -137,6 +142,58 @@ def export_onnx(model, path: Path, height: int, width: int, opset: int = OPSET,
         if os.path.exists(tmp):
             os.unlink(tmp)
     return path
+
+
+def _source_roots() -> list[Path]:
+    """The folders Python imports from (``sys.path``) and the checkout holding ``softennet``, deepest
+    first: a traced source file is named relative to the first that holds it."""
+    import softennet
+    roots = {Path(softennet.__file__).resolve().parents[1]}
+    roots |= {Path(p).resolve() for p in sys.path if p and Path(p).is_dir()}
+    return sorted((r for r in roots if len(r.parts) > 1), key=lambda r: len(r.parts), reverse=True)
+
+
+def _import_path(path: str, roots: Sequence[Path]) -> str:
+    """``path`` (a traced source file) as ``softennet/nets/encoder.py`` or ``torch/nn/modules/conv.py``
+    when it lies under one of ``roots``, else as :func:`~softennet.paths.portable_path` writes it."""
+    file = Path(path)
+    if not file.is_absolute():
+        return path
+    for candidate in (file, file.resolve()):
+        for root in roots:
+            if candidate.is_relative_to(root):
+                return candidate.relative_to(root).as_posix()
+    return portable_path(file)
+
+
+def _graph_nodes(graph):
+    """Every node of ``graph`` (an onnx GraphProto) and of the subgraphs its nodes hold (If, Loop)."""
+    for node in graph.node:
+        yield node
+        for attr in node.attribute:
+            if attr.HasField("g"):
+                yield from _graph_nodes(attr.g)
+            for sub in attr.graphs:
+                yield from _graph_nodes(sub)
+
+
+def portable_stack_traces(proto) -> int:
+    """Rewrite in place the source files named in the Python stack traces the torch.export-based
+    exporter records on each node (metadata ``pkg.torch.onnx.stack_trace``) as import paths, so that
+    a model file shared or shipped to a robot holds no absolute path of the machine that exported it;
+    the traces still say which line made each node. Main graph, subgraphs and local functions.
+    Returns the number of traces changed."""
+    roots = _source_roots()
+    nodes = [*_graph_nodes(proto.graph), *(n for f in proto.functions for n in f.node)]
+    changed = 0
+    for node in nodes:
+        for entry in node.metadata_props:
+            if entry.key != STACK_TRACE_KEY:
+                continue
+            value = _TRACED_FILE.sub(lambda m: f'File "{_import_path(m.group(1), roots)}"', entry.value)
+            if value != entry.value:
+                entry.value, changed = value, changed + 1
+    return changed
 
 
 # ---------------------------------------------------------------------------------------------
