@@ -52,6 +52,11 @@ def test_compile_cache_sits_beside_the_phantom_cache(monkeypatch, tmp_path):
     assert use_compile_cache() == str(tmp_path / "inductor") and (tmp_path / "inductor").is_dir()
     monkeypatch.setenv(CACHE_ENV, str(tmp_path / "mine"))  # set by the user: kept
     assert use_compile_cache() == str(tmp_path / "mine")
+    # importing torch's dynamo sets the variable to inductor's temporary default: that is not the user's
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+    import softennet.training.train  # noqa: F401  (the import that set it in a sweep's workers)
+    monkeypatch.setenv(CACHE_ENV, default_cache_dir())
+    assert use_compile_cache() == str(tmp_path / "inductor")
 
 
 def _failing_backend(gm, example_inputs):

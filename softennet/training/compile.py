@@ -81,10 +81,23 @@ def compile_cache_dir() -> Path:
     return phantom_cache_root().parent / "inductor"
 
 
+def _torch_default_cache() -> Optional[str]:
+    """Inductor's own default cache folder (``/tmp/torchinductor_<user>``), or None where torch has none."""
+    try:
+        from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+    except ImportError:
+        return None
+    return os.path.abspath(default_cache_dir())
+
+
 def use_compile_cache() -> str:
-    """Point inductor at :func:`compile_cache_dir` unless ``$TORCHINDUCTOR_CACHE_DIR`` is set already;
-    returns the folder in use. Call before the first compile (inductor reads the variable then)."""
-    if not os.environ.get(CACHE_ENV):
+    """Point inductor at :func:`compile_cache_dir` unless the user set ``$TORCHINDUCTOR_CACHE_DIR``;
+    returns the folder in use. Call before the first compile (inductor reads the variable then).
+
+    Importing torch's dynamo sets the variable to inductor's default, a temporary folder, so a value
+    equal to that default counts as unset (a reboot would empty it and every shape would compile again)."""
+    current = os.environ.get(CACHE_ENV)
+    if not current or os.path.abspath(current) == _torch_default_cache():
         folder = compile_cache_dir()
         folder.mkdir(parents=True, exist_ok=True)
         os.environ[CACHE_ENV] = str(folder)
