@@ -147,8 +147,7 @@ def export_onnx(model, path: Path, height: int, width: int, opset: int = OPSET,
 def _source_roots() -> list[Path]:
     """The folders Python imports from (``sys.path``) and the checkout holding ``softennet``, deepest
     first: a traced source file is named relative to the first that holds it."""
-    import softennet
-    roots = {Path(softennet.__file__).resolve().parents[1]}
+    roots = {Path(__file__).resolve().parents[2]}  # softennet/deployment/export.py -> the checkout
     roots |= {Path(p).resolve() for p in sys.path if p and Path(p).is_dir()}
     return sorted((r for r in roots if len(r.parts) > 1), key=lambda r: len(r.parts), reverse=True)
 
