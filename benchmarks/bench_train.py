@@ -225,14 +225,17 @@ def _rel_diff(a: dict, b: dict) -> float:
 
 
 def _pair_rows(pathway: str, size: int, batch_size: int, precision: str, steps: int, device: str,
-               peaks: dict, root: Path, compiled_too: bool, later_compile: bool) -> list[dict]:
+               peaks: dict, root: Path, compiled_too: bool, later_compile: bool,
+               flops_known: dict | None = None) -> list[dict]:
     """The eager and (``compiled_too``) the compiled row of one configuration, their timed steps
     interleaved (eager, compiled, eager, ...) so that load on a shared machine hits both alike. The
     compiled row also has ``compile_first_s`` (its first step less a steady one: tracing and code
     generation with an empty inductor cache), with ``later_compile`` ``compile_later_s`` (the same
     after ``torch._dynamo.reset()``, a fresh trainer and the cache the first one filled: what a later
     run of the same shapes pays), and ``loss_rel_diff``, the largest relative difference of the first
-    compiled step's losses from the eager step's at the same weights and batch."""
+    compiled step's losses from the eager step's at the same weights and batch. ``flops_known``:
+    {(pathway, size, batch): FLOPs per step}, filled and reused: the count depends on the op shapes,
+    not the precision, so another precision's row skips the (slow) counted step."""
     trainers = [_trainer(pathway, size, batch_size, precision, device, root, "off")]
     if compiled_too:
         # every row's compile starts afresh, as a run's process does (one process compiles the trainer's
@@ -240,7 +243,13 @@ def _pair_rows(pathway: str, size: int, batch_size: int, precision: str, steps: 
         torch._dynamo.reset()
         trainers.append(_trainer(pathway, size, batch_size, precision, device, root, "on"))
     batch = next(iter(torch.utils.data.DataLoader(trainers[0].datasets["train"], batch_size=batch_size)))
-    flops, eager_losses = step_flops(trainers[0], batch)  # a real training step: also the eager warm-up
+    known = {} if flops_known is None else flops_known
+    key = (pathway, size, batch_size)
+    if key in known:
+        flops, eager_losses = known[key], trainers[0].train_step(batch)  # the eager warm-up
+    else:  # a real training step, counted: also the eager warm-up
+        flops, eager_losses = step_flops(trainers[0], batch)
+        known[key] = flops
     if compiled_too:
         first_s, _, compiled_losses = timed_step(trainers[1], batch, device)
     wall, cpu = [[] for _ in trainers], [[] for _ in trainers]
@@ -298,7 +307,7 @@ def _run(quick: bool, device: str, pathways: tuple[str, ...], only_precisions: t
     plan = [row for row in _plan(quick, device) if row[2] in only_precisions and (sizes is None or row[0] in sizes)]
     precisions = sorted({p for _, _, p, _ in plan}, key=list(DTYPES).index)
     peaks = _peaks(quick, device, precisions)
-    rows = []
+    rows, flops_known = [], {}
     saved_cache = os.environ.get(CACHE_ENV)
     with tempfile.TemporaryDirectory() as tmp:
         os.environ[CACHE_ENV] = str(Path(tmp) / "inductor")  # empty: the first compile is a first run's
@@ -307,7 +316,8 @@ def _run(quick: bool, device: str, pathways: tuple[str, ...], only_precisions: t
                 for pathway in pathways:
                     # quick mode: eager only (an inductor compile takes minutes on a small CPU)
                     new = _pair_rows(pathway, size, batch_size, precision, steps, device, peaks, Path(tmp),
-                                     compiled_too=compiled and not quick, later_compile=pathway == "pac")
+                                     compiled_too=compiled and not quick, later_compile=pathway == "pac",
+                                     flops_known=flops_known)
                     for row in new:  # progress: each row as it is measured (a full run takes long)
                         print(f"bench_train: {row}", file=sys.stderr, flush=True)
                     rows += new
