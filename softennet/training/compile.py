@@ -82,7 +82,7 @@ def compile_cache_dir() -> Path:
 
 
 def _torch_default_cache() -> Optional[str]:
-    """Inductor's own default cache folder (``/tmp/torchinductor_<user>``), or None where torch has none."""
+    """Inductor's own default cache folder (``torchinductor_<user>`` in the temp folder), or None where torch has none."""
     try:
         from torch._inductor.runtime.cache_dir_utils import default_cache_dir
     except ImportError:
