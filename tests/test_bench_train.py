@@ -44,7 +44,13 @@ def test_dense_share_counts_convolutions_and_matmuls_only():
         def train_step(self, batch):
             return self.work()
 
-    a, image, weight = torch.randn(256, 256), torch.randn(1, 8, 32, 32), torch.randn(8, 8, 3, 3)
-    assert dense_share(OneOpStep(lambda: a @ a), {}) > 0.9
-    assert dense_share(OneOpStep(lambda: torch.nn.functional.conv2d(image, weight)), {}) > 0.5
+    # Work large enough (about 0.3 GFLOP each) that the kernels' time dwarfs the dispatcher's and
+    # the profiler's own per-op overhead, even on a loaded CI machine (a 1x8x32x32 convolution
+    # measured 0.49 there); each is run once before, so oneDNN's primitive setup is not timed.
+    a = torch.randn(512, 512)
+    image, weight = torch.randn(1, 64, 64, 64), torch.randn(64, 64, 3, 3)
+    matmul, conv = (lambda: a @ a), (lambda: torch.nn.functional.conv2d(image, weight))
+    matmul(), conv()
+    assert dense_share(OneOpStep(matmul), {}) > 0.9
+    assert dense_share(OneOpStep(conv), {}) > 0.9
     assert dense_share(OneOpStep(lambda: (a * 2).exp_()), {}) == 0.0
