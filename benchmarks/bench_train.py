@@ -185,7 +185,8 @@ def _plan(quick: bool, device: str) -> list[tuple[int, int, str, int]]:
 
     On a CPU without native bfloat16 (no ``avx512_bf16``/``amx_bf16``; ``auto`` trains fp32 there)
     bf16 is emulated, about 20x slower than fp32 (measured on an AVX2-only AMD EPYC): the full run
-    then times bf16 once, at 64x64 batch 2, to show the cost, instead of spending hours on it."""
+    then times bf16 once, at 64x64 batch 2, to show the cost, instead of spending hours on it; quick
+    mode keeps its bf16 rows but times each one step."""
     from softennet.precision import cpu_has_native_bf16, resolve_precision
 
     steps = 2 if quick else 5
@@ -195,9 +196,11 @@ def _plan(quick: bool, device: str) -> list[tuple[int, int, str, int]]:
         return [(s, b, p, steps) for s, b in sizes for p in sorted({"fp32", auto}, key=list(DTYPES).index)]
     sizes = [(32, 2)] if quick else [(64, 8), (256, 4)]
     rows = [(s, b, p, steps) for s, b in sizes for p in ("fp32", "bf16")]
-    if quick or cpu_has_native_bf16():
+    if cpu_has_native_bf16():
         return rows
     (size, batch), emulated_steps = EMULATED_BF16_PLAN
+    if quick:  # every row still, the emulated ones timed once (about 5 s a step at 32 px)
+        return [(s, b, p, emulated_steps if p == "bf16" else n) for s, b, p, n in rows]
     return [r for r in rows if r[2] == "fp32"] + [(size, batch, "bf16", emulated_steps)]
 
 
