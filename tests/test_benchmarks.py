@@ -57,7 +57,7 @@ def test_train_plan_times_emulated_bf16_once(monkeypatch, native):
     assert fp32 == [(64, 8), (256, 4)]
     (size, batch), steps = EMULATED_BF16_PLAN
     assert bf16 == ([(64, 8, 5), (256, 4, 5)] if native else [(size, batch, steps)])
-    quick = _plan(quick=True, device="cpu")  # quick: always both, every pathway's rows
+    quick = _plan(quick=True, device="cpu")  # quick: both precisions always, emulated bf16 timed less
     assert [(p, n) for _, _, p, n in quick] == [("fp32", 2), ("bf16", 2 if native else steps)]
 
 
