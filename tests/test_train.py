@@ -147,16 +147,26 @@ def _check_frame_table(run, on_disk, cfg):
 
 
 def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path, train_config):
+    """A run stopped after step 5 and resumed from last.pt (step 4) ends as the uninterrupted run:
+    same metrics, per-frame table and log lines. The RNG states of last.pt (plain values and byte
+    tensors, read weights-only) restore every generator: after resuming, step 5 leaves them as the
+    uninterrupted run's step 5 does (both runs draw there, alike, so the comparison still holds)."""
     cfg = train_config()
     # TensorBoard off in one of them: logging is no part of the result
-    straight = train(train_config(**{"logging.tensorboard": False}), tmp_path / "straight", progress=False)
+    straight_draws = _DrawAt(5)
+    straight = train(train_config(**{"logging.tensorboard": False}), tmp_path / "straight", progress=straight_draws)
     assert not (tmp_path / "straight/tb").exists()
     with pytest.raises(KeyboardInterrupt):
         train(cfg, tmp_path / "resumed", progress=_StopAt(5))  # last checkpoint at step 4 (mid epoch 1)
     state = read_checkpoint(tmp_path / "resumed/checkpoints/last.pt")
     assert state.meta.global_step == 4 and state.meta.epochs_completed == 1 and not state.meta.complete
     assert state.training["step_in_epoch"] == 1
-    resumed = train(cfg, tmp_path / "resumed", progress=False)
+    rng = state.training["rng"]
+    assert rng["torch"].dtype == torch.uint8 and isinstance(rng["python"][1], tuple)
+    assert len(rng["numpy"]["key"]) == 624 and all(isinstance(k, int) for k in rng["numpy"]["key"])
+    resumed_draws = _DrawAt(5)
+    resumed = train(cfg, tmp_path / "resumed", progress=resumed_draws)
+    assert straight_draws.draws is not None and resumed_draws.draws == straight_draws.draws
     for key in ("abs_rel", "rmse", "a1", "lumen_iou", "mean_iou"):
         assert resumed[key] == pytest.approx(straight[key], abs=1e-6), key
     lines_a = (tmp_path / "straight/metrics.jsonl").read_text().splitlines()
@@ -171,22 +181,6 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path, train_confi
     for tag in ("loss/total", "weights/g2", "train/lr"):
         assert scalar_steps(tb, tag) == list(range(1, 7)), tag
     assert scalar_steps(tb, "val/abs_rel") == [3, 6] and [e.step for e in tb.Images("val/frames")] == [3, 6]
-
-
-def test_a_resumed_run_draws_what_the_uninterrupted_one_draws(tmp_path, train_config):
-    """The RNG states of last.pt (plain values and byte tensors, read weights-only) restore every
-    generator: after resuming at step 4, step 5 leaves them as the uninterrupted run's step 5 does."""
-    cfg = train_config(**{"logging.tensorboard": False})
-    straight = _DrawAt(5)
-    train(cfg, tmp_path / "straight", progress=straight)
-    with pytest.raises(KeyboardInterrupt):
-        train(cfg, tmp_path / "resumed", progress=_StopAt(5))  # last checkpoint at step 4
-    rng = read_checkpoint(tmp_path / "resumed/checkpoints/last.pt").training["rng"]
-    assert rng["torch"].dtype == torch.uint8 and isinstance(rng["python"][1], tuple)
-    assert len(rng["numpy"]["key"]) == 624 and all(isinstance(k, int) for k in rng["numpy"]["key"])
-    resumed = _DrawAt(5)
-    train(cfg, tmp_path / "resumed", progress=resumed)
-    assert straight.draws is not None and resumed.draws == straight.draws
 
 
 def test_train_without_run_dir_trains_into_the_store_once(tmp_path, capsys, train_config):
