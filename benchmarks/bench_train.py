@@ -229,7 +229,7 @@ def _rel_diff(a: dict, b: dict) -> float:
 
 def _pair_rows(pathway: str, size: int, batch_size: int, precision: str, steps: int, device: str,
                peaks: dict, root: Path, compiled_too: bool, later_compile: bool,
-               flops_known: dict | None = None) -> list[dict]:
+               flops_known: dict) -> list[dict]:
     """The eager and (``compiled_too``) the compiled row of one configuration, their timed steps
     interleaved (eager, compiled, eager, ...) so that load on a shared machine hits both alike. The
     compiled row also has ``compile_first_s`` (its first step less a steady one: tracing and code
@@ -246,13 +246,12 @@ def _pair_rows(pathway: str, size: int, batch_size: int, precision: str, steps: 
         torch._dynamo.reset()
         trainers.append(_trainer(pathway, size, batch_size, precision, device, root, "on"))
     batch = next(iter(torch.utils.data.DataLoader(trainers[0].datasets["train"], batch_size=batch_size)))
-    known = {} if flops_known is None else flops_known
     key = (pathway, size, batch_size)
-    if key in known:
-        flops, eager_losses = known[key], trainers[0].train_step(batch)  # the eager warm-up
+    if key in flops_known:
+        flops, eager_losses = flops_known[key], trainers[0].train_step(batch)  # the eager warm-up
     else:  # a real training step, counted: also the eager warm-up
         flops, eager_losses = step_flops(trainers[0], batch)
-        known[key] = flops
+        flops_known[key] = flops
     if compiled_too:
         first_s, _, compiled_losses = timed_step(trainers[1], batch, device)
     wall, cpu = [[] for _ in trainers], [[] for _ in trainers]
